@@ -1,0 +1,1 @@
+"""Super-resolution (TTSR, TTSR-FD, TTSR-DMK): to come (issue 7)."""

@@ -1,0 +1,28 @@
+"""synxray: synthetic X-ray images from CT, and their super-resolution.
+
+Public API::
+
+    img = synxray.render(vol, angles=(20.0, -10.0))     # torch.float32 (h, w)
+    S, D = synxray.project(vol, angles=(20.0, -10.0))   # raw accumulation arrays
+    views = synxray.Projector(vol).sweep([(0, 0), (5, 0)])
+"""
+
+from synxray.devices import BACKENDS, warp_devices
+from synxray.geometry import rotation_matrix
+from synxray.lut import DEFAULT_LAM, LUT
+from synxray.phantom import head_phantom
+from synxray.projector import Projector, project, render
+
+__all__ = [
+    "render",
+    "project",
+    "Projector",
+    "LUT",
+    "DEFAULT_LAM",
+    "rotation_matrix",
+    "head_phantom",
+    "BACKENDS",
+    "warp_devices",
+]
+
+__version__ = "0.1.0"

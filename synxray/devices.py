@@ -1,0 +1,50 @@
+"""Backend and device selection, validated by string (one place for both)."""
+
+from __future__ import annotations
+
+import functools
+
+__all__ = ["BACKENDS", "warp_devices", "resolve"]
+
+BACKENDS = ("warp", "numba")
+
+
+@functools.lru_cache(maxsize=1)
+def _wp():
+    import warp as wp
+
+    wp.config.quiet = True
+    if hasattr(wp, "LOG_WARNING"):
+        wp.config.log_level = wp.LOG_WARNING
+    wp.init()
+    return wp
+
+
+def warp_devices() -> list[str]:
+    """Aliases of the Warp devices present (``"cpu"``, ``"cuda:0"``, ...)."""
+    return [d.alias for d in _wp().get_devices()]
+
+
+def resolve(backend: str, device) -> tuple[str, str]:
+    """Validate a ``(backend, device)`` pair and fill in the default device.
+
+    ``device=None`` picks Warp's preferred device (the first GPU if any, else
+    the CPU) for ``backend="warp"`` and ``"cpu"`` for ``backend="numba"``.
+    ``"cuda"`` means ``"cuda:0"``.
+    """
+    if not isinstance(backend, str) or backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    if device is not None and not isinstance(device, str):
+        device = str(device)  # accepts torch.device and warp.Device
+    if backend == "numba":
+        if device not in (None, "cpu"):
+            raise ValueError(f"backend 'numba' runs on device 'cpu' only, not {device!r}; use backend='warp' for {device!r}")
+        return backend, "cpu"
+    valid = warp_devices()
+    if device is None:
+        return backend, str(_wp().get_preferred_device().alias)
+    if device == "cuda":
+        device = "cuda:0"
+    if device not in valid:
+        raise ValueError(f"unknown or absent device {device!r}; devices present: {', '.join(valid)}")
+    return backend, device

@@ -1,0 +1,44 @@
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+from PIL import Image
+
+from synxray.cli import main
+
+
+def test_demo_writes_contact_sheet_and_views(tmp_path):
+    out = tmp_path / "demo"
+    assert main(["demo", "-o", str(out), "--size", "24", "--device", "cpu"]) == 0
+    sheet = np.asarray(Image.open(out / "contact_sheet.png"))
+    assert sheet.shape == (3 * 24, 5 * 24) and sheet.dtype == np.uint8
+    views = sorted(out.glob("view_*.png"))
+    assert len(views) == 15
+    centre = np.asarray(Image.open(out / "view_x+000.0_y+000.0.png"))
+    np.testing.assert_array_equal(sheet[24:48, 48:72], centre)
+    assert centre.std() > 5  # the phantom shows structure, not a flat image
+    assert not list(out.glob("*.tmp*")) and not list(out.glob("tmp*"))
+
+
+def test_demo_bad_backend_exits_2(tmp_path, capsys):
+    assert main(["demo", "-o", str(tmp_path / "x"), "--backend", "nope"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown backend" in err[0] and "Traceback" not in err[0]
+    assert not (tmp_path / "x").exists()
+
+
+def test_demo_output_is_a_file_exits_2(tmp_path, capsys):
+    f = tmp_path / "file.png"
+    f.write_bytes(b"x")
+    assert main(["demo", "-o", str(f), "--size", "8"]) == 2
+    assert "not a folder" in capsys.readouterr().err
+
+
+def test_installed_entry_point_runs(tmp_path):
+    exe = shutil.which("synxray")
+    cmd = [exe] if exe else [sys.executable, "-m", "synxray.cli"]
+    r = subprocess.run(cmd + ["demo", "-o", str(tmp_path / "d"), "--size", "16", "--device", "cpu"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "d" / "contact_sheet.png").exists()

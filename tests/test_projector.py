@@ -1,0 +1,166 @@
+"""The projector against independent references: the dictionary method, Numba, and closed forms."""
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import synxray
+from kernels import project_dict
+from synxray.geometry import fixed_matrix, rotation_matrix
+from synxray.lut import LUT
+
+LAM = 3.6
+
+
+def _random_volume(rng, shape, air=0.3):
+    vol = rng.integers(0, 256, shape, dtype=np.uint8)
+    vol[rng.random(shape) < air] = 0
+    return vol
+
+
+def _rel(a, b):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-30), initial=0.0)
+
+
+shapes = st.tuples(st.integers(1, 9), st.integers(1, 11), st.integers(1, 10))
+angles = st.tuples(st.floats(-400, 400, allow_nan=False), st.floats(-400, 400, allow_nan=False))
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(shape=shapes, ang=angles, pad=st.tuples(st.integers(-2, 4), st.integers(-2, 4)), seed=st.integers(0, 2**31))
+def test_counts_and_sums_match_dictionary_reference(backend_device, shape, ang, pad, seed):
+    backend, device = backend_device
+    vol = _random_volume(np.random.default_rng(seed), shape)
+    det = (max(1, shape[1] + pad[0]), max(1, shape[2] + pad[1]))
+    I_ref, D_ref, S_ref = project_dict.project(vol, fixed_matrix(rotation_matrix(*ang)), det, LUT(), LAM)
+    S, D = synxray.project(vol, ang, backend=backend, device=device, detector_shape=det)
+    np.testing.assert_array_equal(D.cpu().numpy(), D_ref)
+    np.testing.assert_allclose(S.cpu().numpy(), S_ref, rtol=1e-5, atol=1e-5)
+    img = synxray.render(vol, ang, backend=backend, device=device, detector_shape=det, lam=LAM)
+    np.testing.assert_allclose(img.cpu().numpy(), I_ref, rtol=1e-5, atol=1e-5)
+    # every voxel that lands on the detector is counted once
+    assert D_ref.sum() <= vol.size
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(shape=st.tuples(st.integers(1, 40), st.integers(1, 48), st.integers(1, 44)), ang=angles, seed=st.integers(0, 2**31))
+def test_warp_matches_numba_on_larger_volumes(device, shape, ang, seed):
+    vol = _random_volume(np.random.default_rng(seed), shape)
+    det = (shape[1] + 8, shape[2] + 6)
+    Sw, Dw = synxray.project(vol, ang, backend="warp", device=device, detector_shape=det)
+    Sn, Dn = synxray.project(vol, ang, backend="numba", detector_shape=det)
+    np.testing.assert_array_equal(Dw.cpu().numpy(), Dn.numpy())
+    assert _rel(Sw.cpu().numpy(), Sn.numpy()) <= 1e-5
+
+
+@pytest.mark.parametrize("ang", [(0.0, 0.0), (20.0, -10.0), (37.3, 81.1), (90.0, 0.0), (0.0, -90.0), (135.0, 200.0)])
+def test_single_voxel_lands_where_spec_predicts(backend_device, ang):
+    backend, device = backend_device
+    n, h, w = 7, 9, 12
+    H, W = 21, 23
+    i, j, k = 5, 2, 9
+    vol = np.zeros((n, h, w), np.uint8)
+    vol[i, j, k] = 200
+    # SPEC 2 in plain float64: centred coordinates, M = Rx Ry, floor(c + 0.5)
+    tx, ty = np.radians(ang)
+    rx = np.array([[1, 0, 0], [0, np.cos(tx), -np.sin(tx)], [0, np.sin(tx), np.cos(tx)]])
+    ry = np.array([[np.cos(ty), 0, np.sin(ty)], [0, 1, 0], [-np.sin(ty), 0, np.cos(ty)]])
+    xr, yr, _ = (rx @ ry) @ np.array([j - (h - 1) / 2, k - (w - 1) / 2, i - (n - 1) / 2])
+    row = int(np.floor(xr + (H - 1) / 2 + 0.5))
+    col = int(np.floor(yr + (W - 1) / 2 + 0.5))
+    S, D = synxray.project(vol, ang, backend=backend, device=device, detector_shape=(H, W))
+    S = S.cpu().numpy()
+    assert np.count_nonzero(S) == 1
+    assert S[row, col] == pytest.approx(200 * LUT().table()[200], rel=1e-6)
+    assert D.cpu().numpy().sum() == n * h * w
+
+
+def test_zero_angles_give_lam_times_mean_weight_along_slices(backend_device):
+    backend, device = backend_device
+    vol = _random_volume(np.random.default_rng(3), (13, 10, 17))
+    w = LUT().weights()
+    expect = LAM * w[vol].mean(axis=0)
+    img = synxray.render(vol, (0.0, 0.0), backend=backend, device=device)
+    np.testing.assert_allclose(img.cpu().numpy(), expect, rtol=1e-6)
+
+
+@pytest.mark.parametrize("turn", [(360.0, 0.0), (0.0, -360.0), (720.0, 360.0)])
+def test_full_turn_gives_same_image(backend_device, turn):
+    backend, device = backend_device
+    vol = synxray.head_phantom((20, 24, 22))
+    base = (23.0, -41.0)
+    a = synxray.render(vol, base, backend=backend, device=device)
+    b = synxray.render(vol, (base[0] + turn[0], base[1] + turn[1]), backend=backend, device=device)
+    # M differs from the unturned one only by float64 rounding of cos/sin; bins are the same here
+    np.testing.assert_array_equal(a.cpu().numpy(), b.cpu().numpy())
+
+
+def test_output_dtype_shape_device(backend_device):
+    backend, device = backend_device
+    vol = synxray.head_phantom((6, 10, 14))
+    img = synxray.render(vol, (10.0, 5.0), backend=backend, device=device, detector_shape=(12, 16))
+    assert img.dtype == torch.float32 and tuple(img.shape) == (12, 16)
+    assert img.device.type == ("cuda" if device.startswith("cuda") else "cpu")
+    S, D = synxray.project(vol, (10.0, 5.0), backend=backend, device=device)
+    assert S.dtype == torch.float32 and D.dtype == torch.int32 and tuple(S.shape) == (10, 14)
+    assert torch.isfinite(img).all() and (img >= 0).all()
+    assert float(img.max()) <= LAM * LUT().weights().max() * (1 + 1e-6)
+
+
+def test_render_shares_memory_with_warp_array(device, monkeypatch):
+    import warp as wp
+
+    from synxray import projector as render_mod
+
+    made = []
+    orig = render_mod.Projector._new_output
+
+    def spy(self, shape):
+        arr, tensor = orig(self, shape)
+        made.append(arr)
+        return arr, tensor
+
+    monkeypatch.setattr(render_mod.Projector, "_new_output", spy)
+    img = synxray.render(synxray.head_phantom((8, 8, 8)), (5.0, 5.0), device=device)
+    (arr,) = made
+    assert isinstance(arr, wp.array)
+    assert img.data_ptr() == arr.ptr
+    # writing through the Warp array is seen by the tensor
+    arr.fill_(7.0)
+    assert float(img[3, 4]) == 7.0
+
+
+def test_sweep_keeps_volume_resident_and_matches_single_views(backend_device):
+    backend, device = backend_device
+    vol = synxray.head_phantom((16, 20, 18))
+    proj = synxray.Projector(vol, backend=backend, device=device)
+    resident = proj._vol
+    pairs = [(0.0, 0.0), (15.0, -5.0), (-120.0, 30.0), (90.0, 90.0)]
+    views = proj.sweep(pairs)
+    assert tuple(views.shape) == (4, 20, 18)
+    assert proj._vol is resident
+    for v, a in enumerate(pairs):
+        np.testing.assert_array_equal(views[v].cpu().numpy(), synxray.render(vol, a, backend=backend, device=device).cpu().numpy())
+
+
+def test_numba_thread_count_does_not_change_counts():
+    from kernels import project_numba
+
+    vol = _random_volume(np.random.default_rng(5), (17, 15, 13))
+    q = fixed_matrix(rotation_matrix(31.0, -12.0))
+    S1, D1 = project_numba.accumulate(vol, LUT().weights().astype(np.float32), q, (15, 13), nchunks=1)
+    S2, D2 = project_numba.accumulate(vol, LUT().weights().astype(np.float32), q, (15, 13), nchunks=5)
+    np.testing.assert_array_equal(D1, D2)
+    assert _rel(S2, S1) <= 1e-6
+
+
+def test_custom_lut_and_lam(backend_device):
+    backend, device = backend_device
+    vol = _random_volume(np.random.default_rng(9), (5, 6, 7))
+    lut = LUT([(0, 127), (128, 255)], [0.5, 1.5])
+    I_ref, _, _ = project_dict.project(vol, fixed_matrix(rotation_matrix(12.0, 34.0)), (6, 7), lut, 2.5)
+    img = synxray.render(vol, (12.0, 34.0), lam=2.5, lut=lut, backend=backend, device=device)
+    np.testing.assert_allclose(img.cpu().numpy(), I_ref, rtol=1e-5)
