@@ -5,7 +5,14 @@ the rays.  Coordinates are exact int64 fixed point (see
 :mod:`synxray.geometry`), stepped incrementally, so no (N, 4) coordinate
 array exists anywhere.  The thread keeps the running weight sum and count of
 the bin it is in and flushes them with one atomic add when the bin changes;
-at (0, 0) a whole line is one flush.
+at (0, 0) a whole line is one flush.  That is the form for GPUs (few atomics,
+coalesced loads when the walk is along axis 0 or 1).
+
+On the CPU, where Warp runs the threads one after another on one core, the
+fastest form measured (``bench/RESULTS.md``) walks the contiguous column axis
+and adds every voxel straight into its bin (``method="direct"``): no run
+bookkeeping, and memory is read in order.  Both methods give identical ``D``;
+``S`` differs only by float32 summation order.
 """
 
 from __future__ import annotations
@@ -15,7 +22,9 @@ import warp as wp
 
 from synxray.geometry import FRAC_BITS
 
-__all__ = ["LinePlan", "line_plan", "accumulate", "intensity"]
+__all__ = ["LinePlan", "line_plan", "accumulate", "intensity", "METHODS"]
+
+METHODS = ("lines", "direct")
 
 wp.set_module_options({"enable_backward": False})
 
@@ -118,6 +127,9 @@ def accumulate_lines(
     x = p.x0 + wp.int64(ib) * p.dxb + wp.int64(ic) * p.dxc
     y = p.y0 + wp.int64(ib) * p.dyb + wp.int64(ic) * p.dyc
     idx = ib * p.sb + ic * p.sc
+    dxa = p.dxa
+    dya = p.dya
+    sa = p.sa
     cur = int(-1)
     acc = float(0.0)
     cnt = int(0)
@@ -134,12 +146,45 @@ def accumulate_lines(
         if b >= 0:
             acc += wtab[int(vol[idx])]
             cnt += 1
-        x += p.dxa
-        y += p.dya
-        idx += p.sa
+        x += dxa
+        y += dya
+        idx += sa
     if cnt > 0:
         wp.atomic_add(S, cur, acc)
         wp.atomic_add(D, cur, cnt)
+
+
+@wp.kernel
+def accumulate_direct(
+    vol: wp.array(dtype=wp.uint8),
+    wtab: wp.array(dtype=wp.float32),
+    p: LinePlan,
+    S: wp.array(dtype=wp.float32),
+    D: wp.array(dtype=wp.int32),
+):
+    tid = wp.tid()
+    ib = tid // p.lc
+    ic = tid - ib * p.lc
+    # offsets folded in: a voxel is on the detector when both are >= 0 and below the size
+    x = p.x0 + wp.int64(ib) * p.dxb + wp.int64(ic) * p.dxc + p.xoff
+    y = p.y0 + wp.int64(ib) * p.dyb + wp.int64(ic) * p.dyc + p.yoff
+    idx = ib * p.sb + ic * p.sc
+    dxa = p.dxa
+    dya = p.dya
+    sa = p.sa
+    rows = p.rows
+    cols = p.cols
+    for t in range(p.la):
+        if x >= wp.int64(0) and y >= wp.int64(0):
+            r = int(x >> _SHIFT)
+            c = int(y >> _SHIFT)
+            if r < rows and c < cols:
+                b = r * cols + c
+                wp.atomic_add(S, b, wtab[int(vol[idx])])
+                wp.atomic_add(D, b, 1)
+        x += dxa
+        y += dya
+        idx += sa
 
 
 @wp.kernel
@@ -160,10 +205,25 @@ def evaluate_intensity(
 
 
 def accumulate(vol: wp.array, wtab: wp.array, q: np.ndarray, shape: tuple, detector_shape: tuple,
-               axis: int, S: wp.array, D: wp.array) -> None:
-    """Add one view's voxels into zeroed flat arrays ``S`` (float32) and ``D`` (int32)."""
+               axis: int, S: wp.array, D: wp.array, method: str = "lines") -> None:
+    """Add one view's voxels into flat arrays ``S`` (float32) and ``D`` (int32), zeroed by the caller.
+
+    Parameters
+    ----------
+    vol : warp.array, uint8, flat (n * h * w,)
+        The volume in C order.
+    wtab : warp.array, float32, (256,)
+        Weight table ``w(g)``.
+    q, shape, detector_shape, axis
+        See :func:`line_plan`.
+    method : {"lines", "direct"}
+        Run accumulator with flushes, or one atomic add per voxel.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     plan, lines = line_plan(q, shape, detector_shape, axis)
-    wp.launch(accumulate_lines, dim=lines, inputs=[vol, wtab, plan, S, D], device=vol.device)
+    kernel = accumulate_lines if method == "lines" else accumulate_direct
+    wp.launch(kernel, dim=lines, inputs=[vol, wtab, plan, S, D], device=vol.device)
 
 
 def intensity(S: wp.array, D: wp.array, lam: float, out: wp.array) -> None:

@@ -97,11 +97,13 @@ class Projector:
         if self.backend == "warp":
             wp = devices._wp()
             self._wp = wp
-            self._vol = wp.array(gray.reshape(-1), dtype=wp.uint8, device=self.device)
+            self._cpu = wp.get_device(self.device).is_cpu
+            # on the CPU the Warp array views the host volume (no second copy); on a GPU it is uploaded once
+            self._host = gray
+            self._vol = wp.array(gray.reshape(-1), dtype=wp.uint8, device=self.device, copy=not self._cpu)
             self._wtab = wp.array(weights, dtype=wp.float32, device=self.device)
             self._S = wp.zeros(H * W, dtype=wp.float32, device=self.device)
             self._D = wp.zeros(H * W, dtype=wp.int32, device=self.device)
-            self._cpu = self._wp.get_device(self.device).is_cpu
         else:
             self._vol = gray
             self._wtab = weights
@@ -117,11 +119,12 @@ class Projector:
             return project_numba.accumulate(self._vol, self._wtab, q, self.detector_shape)
         from kernels import project_warp
 
-        # CPU: walk the contiguous column axis (cache); GPU: the axis along the rays (fewest atomics, coalesced)
-        axis = 2 if self._cpu else walk_axis(m)
+        # CPU: per-voxel adds along the contiguous column axis; GPU: run-accumulating walks along the rays
+        axis, method = (2, "direct") if self._cpu else (walk_axis(m), "lines")
         self._S.zero_()
         self._D.zero_()
-        project_warp.accumulate(self._vol, self._wtab, q, self.shape, self.detector_shape, axis, self._S, self._D)
+        project_warp.accumulate(self._vol, self._wtab, q, self.shape, self.detector_shape, axis,
+                                self._S, self._D, method)
         return self._S, self._D
 
     def _intensity_into(self, S, D, out) -> None:

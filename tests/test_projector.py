@@ -164,3 +164,25 @@ def test_custom_lut_and_lam(backend_device):
     I_ref, _, _ = project_dict.project(vol, fixed_matrix(rotation_matrix(12.0, 34.0)), (6, 7), lut, 2.5)
     img = synxray.render(vol, (12.0, 34.0), lam=2.5, lut=lut, backend=backend, device=device)
     np.testing.assert_allclose(img.cpu().numpy(), I_ref, rtol=1e-5)
+
+
+@pytest.mark.parametrize("method", ["lines", "direct"])
+@pytest.mark.parametrize("axis", [0, 1, 2])
+@pytest.mark.parametrize("ang", [(0.0, 0.0), (23.0, -71.0), (90.0, 45.0), (-200.0, 13.0)])
+def test_every_warp_method_and_walk_axis_matches_numba(device, method, axis, ang):
+    # the GPU path (run-accumulating walk along the rays) is checked here on whatever device is present
+    import warp as wp
+
+    from kernels import project_numba, project_warp
+
+    vol = _random_volume(np.random.default_rng(11), (14, 19, 16))
+    det = (23, 21)
+    q = fixed_matrix(rotation_matrix(*ang))
+    wt = LUT().weights().astype(np.float32)
+    S = wp.zeros(det[0] * det[1], dtype=wp.float32, device=device)
+    D = wp.zeros(det[0] * det[1], dtype=wp.int32, device=device)
+    project_warp.accumulate(wp.array(vol.ravel(), dtype=wp.uint8, device=device), wp.array(wt, device=device),
+                            q, vol.shape, det, axis, S, D, method)
+    Sn, Dn = project_numba.accumulate(vol, wt, q, det)
+    np.testing.assert_array_equal(D.numpy(), Dn)
+    assert _rel(S.numpy(), Sn) <= 1e-5

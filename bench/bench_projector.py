@@ -1,0 +1,51 @@
+"""Projector run time: Warp (each device present), Numba, and the dictionary reference.
+
+Run with::
+
+    python -m pytest bench/bench_projector.py --benchmark-columns=median,min,max,rounds
+
+One view of the embedded head phantom (air included, as in real CT) at angles
+(20, -10), detector = (h, w).  The first call (compilation, upload) is outside
+the timed region: the Projector is built once, as a view loop would.
+"""
+
+import numpy as np
+import pytest
+
+import synxray
+from kernels import project_dict
+from synxray.geometry import fixed_matrix, rotation_matrix
+
+ANGLES = (20.0, -10.0)
+SIZES = (64, 128, 256, 512)
+
+
+@pytest.fixture(scope="module", params=SIZES, ids=lambda s: f"{s}^3")
+def volume(request):
+    return synxray.head_phantom(request.param)
+
+
+def _bench(benchmark, proj):
+    proj.render(ANGLES)  # compile and warm up
+    rounds = 5 if proj.shape[0] >= 512 else 20
+    benchmark.pedantic(proj.render, args=(ANGLES,), rounds=rounds, iterations=1, warmup_rounds=1)
+
+
+def test_warp(benchmark, volume, device):
+    benchmark.group = f"render {volume.shape[0]}^3"
+    _bench(benchmark, synxray.Projector(volume, backend="warp", device=device))
+
+
+def test_numba(benchmark, volume):
+    benchmark.group = f"render {volume.shape[0]}^3"
+    _bench(benchmark, synxray.Projector(volume, backend="numba"))
+
+
+def test_dictionary(benchmark, volume):
+    if volume.shape[0] > 128:
+        pytest.skip("the dictionary reference takes minutes and GBs beyond 128^3")
+    benchmark.group = f"render {volume.shape[0]}^3"
+    q = fixed_matrix(rotation_matrix(*ANGLES))
+    lut = synxray.LUT()
+    det = volume.shape[1:]
+    benchmark.pedantic(project_dict.project, args=(volume, q, det, lut, 3.6), rounds=1, iterations=1)
