@@ -1,0 +1,174 @@
+"""``synxray dataset``: build SynXray RefSR / SISR / ChestXrayRef datasets, verify them.
+
+Examples::
+
+    synxray dataset refsr --ct p1_cor/ p2_cor/ p2_sag/ --patient 1 2 2 --size S -o synxray_s
+    synxray dataset refsr --ct phantom:96 phantom:96 --patient a b --image-size 128 --crop-size 32 --limit 4 -o trial
+    synxray dataset sisr --ct p1_cor/ p2_cor/ --patient 1 2 -o synxray_sisr
+    synxray dataset xray --images radiographs/ -o chestxrayref
+    synxray dataset verify synxray_s
+
+A killed build resumes when rerun with the same arguments; ``--scheduler
+tcp://host:8786`` runs the tasks on a Dask cluster that sees the output folder.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+from synxray.commands import UsageError
+
+
+def _common(p, *, crop=True, test_groups=30):
+    p.add_argument("-o", "--output", required=True, help="output folder (new, empty, or a build to resume)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    p.add_argument("--limit", type=int, default=None, help="build only the first N training pairs (quick trial)")
+    p.add_argument("--image-size", type=int, default=512, help="view side in pixels (default 512)")
+    if crop:
+        p.add_argument("--crop-size", type=int, default=160, help="crop side in pixels (default 160)")
+    p.add_argument("--kernel", default="pil_bicubic",
+                   help="LR degradation kernel recorded / applied (synxray.degrade; default pil_bicubic)")
+    if test_groups is None:
+        p.add_argument("--test-groups", type=int, default=None,
+                       help="test groups of 1 HR + 4 references (default min(23, (images - 2) // 5))")
+    else:
+        p.add_argument("--test-groups", type=int, default=test_groups,
+                       help=f"test groups of 1 HR + 4 references (default {test_groups})")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="local worker processes (default: the CPU count)")
+    p.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
+    p.add_argument("--block", type=int, default=8, help="pairs (or test groups) per task (default 8)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _ct_args(p):
+    p.add_argument("--ct", nargs="+", required=True, metavar="PATH",
+                   help="CT series: DICOM folder / NIfTI (synxray.load_ct), .npy uint8 volume, or phantom:N")
+    p.add_argument("--patient", nargs="+", default=None, metavar="ID",
+                   help="patient id per --ct series (default: the loader's PatientID, else ct0, ct1, ...)")
+    p.add_argument("--test-patient", default=None,
+                   help="patient held out of training (default: the last patient named)")
+    p.add_argument("--size", default=None, help="S (410 pairs), L (1350 pairs) or a pair count")
+    p.add_argument("--backend", default="warp", help="renderer: warp or numba (default warp)")
+    p.add_argument("--device", default="cpu", help="Warp device (default cpu)")
+
+
+def add_parser(sub) -> None:
+    d = sub.add_parser("dataset", help="build SynXray RefSR, SISR and ChestXrayRef datasets; verify them")
+    kinds = d.add_subparsers(dest="kind", required=True)
+    r = kinds.add_parser("refsr", help="SynXray RefSR from CT series (thesis 6.2.1)")
+    _ct_args(r)
+    _common(r)
+    r.set_defaults(func=run, default_size="S")
+    s = kinds.add_parser("sisr", help="SISR pairs: HR inputs of the RefSR selection, LR x4 (thesis 6.2.3)")
+    _ct_args(s)
+    _common(s, crop=False)
+    s.set_defaults(func=run, default_size="S")
+    x = kinds.add_parser("xray", help="ChestXrayRef from a folder of radiographs, DICOM or PNG (thesis 6.2.2)")
+    x.add_argument("--images", required=True, help="folder of radiographs (.dcm, .png, .jpg, .tif)")
+    _common(x, test_groups=None)
+    x.set_defaults(func=run)
+    v = kinds.add_parser("verify", help="check a dataset folder against its manifest")
+    v.add_argument("folder", help="dataset folder")
+    v.set_defaults(func=run)
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr)
+
+
+def _check_args(args) -> None:
+    if args.workers < 1:
+        raise UsageError(f"--workers must be at least 1, got {args.workers}")
+
+
+def _plan_ct(args, patients):
+    from synxray.datasets import plan_refsr, plan_sisr
+
+    common = dict(patients=patients, size=args.size or args.default_size, seed=args.seed,
+                  image_size=args.image_size, kernel=args.kernel, limit=args.limit, test_groups=args.test_groups,
+                  test_patient=args.test_patient, block=args.block, backend=args.backend, device=args.device)
+    if args.kind == "refsr":
+        return plan_refsr(args.ct, crop=args.crop_size, **common)
+    return plan_sisr(args.ct, **common)
+
+
+def _report(kind, out, plan, summary) -> None:
+    c = plan.counts()
+    recs = ", ".join(f"{k} {v}" for k, v in sorted(c["records"].items()))
+    if summary["state"] == "complete":
+        print(f"{out}: {kind} dataset already complete ({recs}); nothing to do")
+        return
+    verb = "resumed and finished" if summary["state"] == "resumed" else "built"
+    print(f"{verb} {kind} dataset in {out}: records {recs}; {c['files']} files; "
+          f"{summary['views']} images rendered/read in {summary['seconds']:.1f} s "
+          f"({summary['images_per_s']:.2f} images/s)")
+
+
+def run(args) -> int:
+    from synxray.datasets import build, check_output, prepare_volumes, read_header, resolve_patients
+
+    if args.kind == "verify":
+        return _verify(args.folder)
+    _check_args(args)
+    out = Path(args.output)
+    state = check_output(out)
+    progress = not args.quiet
+    if args.kind == "xray":
+        from synxray.datasets import plan_xray
+        from synxray.datasets.sources import list_radiographs
+
+        names = [p.name for p in list_radiographs(args.images)]
+        if len(names) < 2:
+            raise UsageError(f"--images {args.images!r} holds {len(names)} radiographs; at least 2 are needed")
+        plan = plan_xray(names, seed=args.seed, image_size=args.image_size, crop=args.crop_size,
+                         kernel=args.kernel, limit=args.limit, test_groups=args.test_groups, block=args.block,
+                         images_dir=args.images)
+        summary = build(plan, out, images_dir=args.images, workers=args.workers, scheduler=args.scheduler,
+                        progress=progress, log=_log)
+        _report("xray", out, plan, summary)
+        return 0
+    if state == "complete":
+        cfg = read_header(out).get("config", {})
+        if cfg.get("recipe") != args.kind or cfg.get("cts") != [str(c) for c in args.ct]:
+            raise UsageError(f"{out} holds a finished dataset built with other settings; use a new folder")
+        plan = _plan_ct(args, args.patient or cfg["patients"])
+        summary = build(plan, out, workers=args.workers, scheduler=args.scheduler, progress=progress, log=_log)
+        _report(args.kind, out, plan, summary)
+        return 0
+    if args.patient and len(args.patient) != len(args.ct):
+        raise UsageError(f"--patient gives {len(args.patient)} ids for {len(args.ct)} --ct series; give one per series")
+    from synxray.datasets.sources import parse_ct_spec
+
+    for spec in args.ct:
+        parse_ct_spec(spec)
+    if args.image_size < 16 or args.image_size % 4:
+        raise UsageError(f"--image-size must be a multiple of 4 and at least 16, got {args.image_size}")
+    volumes = prepare_volumes(args.ct, out / ".work", args.image_size, log=_log if progress else None)
+    patients = resolve_patients(args.ct, args.patient, [v["patient"] for v in volumes])
+    plan = _plan_ct(args, patients)
+    if plan.config["held_out"] is None:
+        _log(f"note: one patient only ({patients[0]}); no patient is held out of training")
+    summary = build(plan, out, volumes=volumes, workers=args.workers, scheduler=args.scheduler, progress=progress,
+                    log=_log)
+    _report(args.kind, out, plan, summary)
+    return 0
+
+
+def _verify(folder) -> int:
+    from synxray.datasets import read_header, read_manifest, verify_dataset
+
+    problems = verify_dataset(folder)
+    if problems:
+        for line in problems[:20]:
+            print(f"{folder}: {line}", file=sys.stderr)
+        more = f" (first 20 shown)" if len(problems) > 20 else ""
+        print(f"{folder}: FAILED, {len(problems)} problems{more}", file=sys.stderr)
+        return 1
+    header = read_header(folder)
+    records = read_manifest(folder)
+    n_files = sum(len(r["files"]) for r in records)
+    print(f"{folder}: ok, {header['recipe']} dataset, {len(records)} records, {n_files} files match the manifest")
+    return 0

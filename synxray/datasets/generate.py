@@ -1,0 +1,354 @@
+"""Run a dataset plan: local worker processes or a Dask cluster, resumable.
+
+Execution
+---------
+A task (one CT series and a block of views, or a block of radiographs) is run
+by :func:`run_task`: it renders all its views in one
+:meth:`synxray.Projector.sweep` of the resident volume (the projector is kept
+per worker process, so later tasks of the same series reuse it), turns them
+into the fluoroscopy look ``255 - rint(clip(I, 0, 255))``, cuts the planned
+crops, writes every PNG atomically and returns the task's manifest records
+with their sha256 checksums.  The driver writes each finished task's records
+to ``.work/parts/<task>.jsonl`` (atomically); a rerun skips tasks that have a
+part, so a killed run resumes where it stopped.  When all parts exist the
+manifest is assembled in plan order and ``dataset.json`` is written last.
+
+Parallelism: ``workers=1`` runs in the calling process; more start that many
+``spawn`` worker processes (Warp CPU launches run on one thread, and Warp is
+not thread safe, so processes, not threads).  ``scheduler="tcp://..."`` sends
+the tasks to a Dask distributed cluster instead; its workers must see the
+output folder (a shared file system) and have synxray installed.  Within one
+process a lock serialises tasks, so a Dask worker with several threads is
+safe too.
+
+Reproducibility: the bytes depend only on the plan and the renderer.  With
+``backend="warp"`` on the CPU a view is summed serially, so results do not
+depend on the number or kind of workers; ``backend="numba"`` sums per thread
+chunk, so its last float bits can change with the thread count.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from synxray.datasets.manifest import (FORMAT, TMP_SUFFIX, dumps_record, read_header, sha256_bytes,
+                                       write_bytes_atomic, write_json_atomic, write_png)
+
+__all__ = ["run_task", "prepare_volumes", "build", "check_output", "fluoroscopy"]
+
+_LOCK = threading.Lock()
+_PROJECTORS: dict = {}
+_RADIOGRAPHS: dict = {}
+
+
+def fluoroscopy(views) -> np.ndarray:
+    """Fluoroscopy look of float intensities: ``255 - rint(clip(I, 0, 255))`` as ``uint8`` (SPEC 4)."""
+    arr = np.asarray(views, dtype=np.float32)
+    return (255 - np.rint(np.clip(arr, 0, 255))).astype(np.uint8)
+
+
+def _projector(path, backend, device, size):
+    key = (str(path), backend, device, size)
+    proj = _PROJECTORS.get(key)
+    if proj is None:
+        import synxray
+
+        vol = np.load(path, allow_pickle=False)
+        proj = synxray.Projector(vol, backend=backend, device=device, detector_shape=(size, size))
+        while len(_PROJECTORS) >= 2:  # keep at most two volumes resident per process
+            _PROJECTORS.pop(next(iter(_PROJECTORS)))
+        _PROJECTORS[key] = proj
+    return proj
+
+
+def _radiograph(path, size):
+    key = (str(path), size)
+    img = _RADIOGRAPHS.get(key)
+    if img is None:
+        from synxray.datasets.sources import read_radiograph
+        from synxray.degrade import resize
+
+        img = resize(read_radiograph(path), (size, size), "pil_bicubic")
+        while len(_RADIOGRAPHS) >= 64:
+            _RADIOGRAPHS.pop(next(iter(_RADIOGRAPHS)))
+        _RADIOGRAPHS[key] = img
+    return img
+
+
+def run_task(task: dict, ctx: dict) -> list[dict]:
+    """Render, cut and write one task; returns its records with ``sha256`` filled in.
+
+    Parameters
+    ----------
+    task : dict
+        A task of :class:`synxray.datasets.recipes.Plan`.
+    ctx : dict
+        ``root`` (output folder), ``image_size``, and ``volumes`` (fitted
+        volume path per series), ``backend``, ``device`` for CT recipes, or
+        ``images_dir`` for radiographs.
+    """
+    from synxray.degrade import downscale
+
+    with _LOCK:
+        size = int(ctx["image_size"])
+        if task.get("angles"):
+            proj = _projector(ctx["volumes"][task["series"]], ctx["backend"], ctx["device"], size)
+            views = fluoroscopy(proj.sweep(task["angles"]).cpu().numpy())
+        else:
+            views = [_radiograph(Path(ctx["images_dir"]) / name, size) for name in task["images"]]
+        root = Path(ctx["root"])
+        sums = {}
+        for f in task["files"]:
+            img = views[f["view"]]
+            if f["box"] is not None:
+                top, left, h, w = f["box"]
+                img = img[top:top + h, left:left + w]
+            if f["lr"] is not None:
+                img = downscale(np.ascontiguousarray(img), f["lr"], 4)
+            sums[f["path"]] = write_png(root / f["path"], np.ascontiguousarray(img))
+    out = []
+    for r in task["records"]:
+        r = dict(r)
+        r["sha256"] = {k: sums[p] for k, p in r["files"].items()}
+        out.append(r)
+    return out
+
+
+def prepare_volumes(cts, work: Path, image_size: int, log=None) -> list[dict]:
+    """Load every CT once and store its fitted volume under ``work/volumes``.
+
+    Returns
+    -------
+    list of dict
+        Per series: ``path`` of the fitted ``.npy``, ``shape`` (as loaded),
+        ``spacing``, ``fitted_shape``, ``sha256`` of the fitted voxels and the
+        loader's ``patient`` id (or None).  Kept in ``ct<i>.json`` beside the
+        volume, so a resumed run does not read the CT again.
+    """
+    from synxray.datasets.sources import fit_volume, load_ct_source
+
+    vdir = Path(work) / "volumes"
+    vdir.mkdir(parents=True, exist_ok=True)
+    out = []
+    for s, spec in enumerate(cts):
+        npy, meta_path = vdir / f"ct{s}.npy", vdir / f"ct{s}.json"
+        meta = None
+        if npy.is_file() and meta_path.is_file():
+            meta = json.loads(meta_path.read_text())
+            if meta.get("ct") != str(spec) or meta.get("image_size") != image_size:
+                meta = None
+        if meta is None:
+            if log:
+                log(f"loading {spec} ...")
+            gray, spacing, patient = load_ct_source(spec)
+            fitted = fit_volume(gray, spacing, image_size)
+            buf = io.BytesIO()
+            np.save(buf, fitted, allow_pickle=False)
+            write_bytes_atomic(npy, buf.getvalue())
+            meta = {"ct": str(spec), "image_size": image_size, "shape": list(gray.shape),
+                    "spacing": list(spacing), "fitted_shape": list(fitted.shape),
+                    "sha256": sha256_bytes(np.ascontiguousarray(fitted).tobytes()), "patient": patient}
+            write_json_atomic(meta_path, meta)
+        meta = dict(meta, path=str(npy))
+        out.append(meta)
+    return out
+
+
+def _sweep_tmp(root: Path) -> int:
+    n = 0
+    for p in root.rglob("*" + TMP_SUFFIX):
+        if p.is_file():
+            p.unlink()
+            n += 1
+    return n
+
+
+def check_output(root) -> str:
+    """State of an output folder: ``"new"``, ``"partial"`` or ``"complete"``.
+
+    Raises
+    ------
+    ValueError
+        If ``root`` is a file, or a non-empty folder that is not a synxray dataset.
+    """
+    root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise ValueError(f"output {str(root)!r} exists and is not a folder")
+    if not root.exists() or not any(root.iterdir()):
+        return "new"
+    if (root / "dataset.json").is_file():
+        return "complete"
+    if (root / ".work" / "plan.json").is_file() or (root / ".work").is_dir():
+        return "partial"
+    raise ValueError(f"output folder {str(root)!r} is not empty and holds no synxray dataset; use a new folder")
+
+
+def _execute(todo, ctx, workers, scheduler, on_done):
+    if scheduler:
+        try:
+            from distributed import Client, as_completed
+        except ImportError:
+            raise ValueError("--scheduler needs dask distributed: pip install 'dask[distributed]'") from None
+        try:
+            client = Client(scheduler, timeout="20s")
+        except (OSError, TimeoutError) as exc:
+            raise ValueError(f"cannot reach the Dask scheduler at {scheduler!r} ({exc})") from None
+        try:
+            futs = {client.submit(run_task, t, ctx, pure=False, key=f"synxray-{t['id']}-{os.getpid()}-{time.time_ns()}"): t
+                    for t in todo}
+            for fut in as_completed(futs):
+                on_done(futs[fut], fut.result())
+        finally:
+            client.close()
+        return
+    if workers <= 1:
+        for t in todo:
+            on_done(t, run_task(t, ctx))
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                             initargs=(max(1, (os.cpu_count() or 1) // workers),)) as pool:
+        futs = {pool.submit(run_task, t, ctx): t for t in todo}
+        try:
+            for fut in as_completed(futs):
+                on_done(futs[fut], fut.result())
+        except BaseException:
+            for f in futs:
+                f.cancel()
+            raise
+
+
+def _init_worker(threads: int) -> None:
+    os.environ.setdefault("NUMBA_NUM_THREADS", str(threads))
+    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
+    try:
+        import torch
+
+        torch.set_num_threads(threads)
+    except ImportError:  # torch is a dependency; keep the worker alive regardless
+        pass
+
+
+def _sort_key(r):
+    return (0 if r["split"] == "train" else 1, r.get("pair", r.get("index", r.get("group", 0))), r.get("crop", 0))
+
+
+def build(plan, root, *, volumes=None, images_dir=None, workers=1, scheduler=None, progress=True,
+          log=None) -> dict:
+    """Build (or resume) the dataset of ``plan`` in ``root``.
+
+    Parameters
+    ----------
+    plan : synxray.datasets.recipes.Plan
+    root : path
+        Output folder: new, empty, or a partial build of the same plan.
+    volumes : list of dict, optional
+        :func:`prepare_volumes` output (CT recipes).
+    images_dir : path, optional
+        Radiograph folder (``xray``).
+    workers : int
+        Local worker processes (ignored with ``scheduler``).
+    scheduler : str, optional
+        Dask scheduler address.
+    progress : bool
+        Show a tqdm bar (images per second) on stderr.
+    log : callable, optional
+        Receives one-line messages.
+
+    Returns
+    -------
+    dict
+        ``state`` ("built", "resumed" or "complete"), ``views``, ``files``,
+        ``tasks_run``, ``seconds`` and ``images_per_s`` (rendered views per
+        second of this run).
+    """
+    root = Path(root)
+    state = check_output(root)
+    work = root / ".work"
+    if state == "complete":
+        header = read_header(root)
+        if header.get("config") != plan.config:
+            raise ValueError(f"{str(root)!r} holds a finished dataset built with other settings; use a new folder")
+        return {"state": "complete", "views": 0, "files": 0, "tasks_run": 0, "seconds": 0.0, "images_per_s": 0.0}
+    plan_path = work / "plan.json"
+    if plan_path.is_file():
+        old = json.loads(plan_path.read_text())
+        if old.get("config") != plan.config:
+            raise ValueError(f"{str(root)!r} holds an unfinished build with other settings; rerun it with the same "
+                             "arguments or use a new folder")
+    else:
+        write_json_atomic(plan_path, {"format": FORMAT, "config": plan.config, "tasks": len(plan.tasks)})
+    swept = _sweep_tmp(root)
+    parts = work / "parts"
+    parts.mkdir(parents=True, exist_ok=True)
+    todo = [t for t in plan.tasks if not (parts / f"{t['id']}.jsonl").is_file()]
+    resumed = len(todo) < len(plan.tasks)
+    if log and resumed:
+        log(f"resuming: {len(plan.tasks) - len(todo)} of {len(plan.tasks)} tasks already done"
+            + (f", {swept} temporary files removed" if swept else ""))
+    ctx = {"root": str(root.resolve()), "image_size": plan.config["image_size"]}
+    if volumes is not None:
+        ctx.update(volumes=[v["path"] if os.path.isabs(v["path"]) else str(Path(v["path"]).resolve())
+                            for v in volumes],
+                   backend=plan.config.get("backend", "warp"), device=plan.config.get("device", "cpu"))
+    if images_dir is not None:
+        ctx["images_dir"] = str(Path(images_dir).resolve())
+
+    def n_views(t):
+        return len(t.get("angles") or t.get("images"))
+
+    total = sum(n_views(t) for t in todo)
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, unit="img", desc=f"synxray dataset {plan.recipe}", disable=not progress,
+               file=sys.stderr, dynamic_ncols=True, smoothing=0.1)
+    t0 = time.perf_counter()
+    files = 0
+
+    def on_done(task, records):
+        nonlocal files
+        body = "".join(dumps_record(r) + "\n" for r in records)
+        write_bytes_atomic(parts / f"{task['id']}.jsonl", body.encode())
+        files += len(task["files"])
+        bar.update(n_views(task))
+
+    try:
+        _execute(todo, ctx, int(workers), scheduler, on_done)
+    finally:
+        bar.close()
+    seconds = time.perf_counter() - t0
+    records = []
+    for t in plan.tasks:
+        for line in (parts / f"{t['id']}.jsonl").read_text().splitlines():
+            records.append(json.loads(line))
+    records.sort(key=_sort_key)
+    body = "".join(dumps_record(r) + "\n" for r in records).encode()
+    write_bytes_atomic(root / "manifest.jsonl", body)
+    counts = plan.counts()
+    header = {"format": FORMAT, "recipe": plan.recipe, "config": plan.config, "counts": counts,
+              "manifest_sha256": sha256_bytes(body), "sources": _header_sources(plan, volumes)}
+    write_json_atomic(root / "dataset.json", header)
+    shutil.rmtree(work, ignore_errors=True)
+    return {"state": "resumed" if resumed else "built", "views": total, "files": files, "tasks_run": len(todo),
+            "seconds": seconds, "images_per_s": total / seconds if seconds > 0 else 0.0}
+
+
+def _header_sources(plan, volumes):
+    if volumes is None:
+        return plan.sources
+    out = []
+    for src, v in zip(plan.sources, volumes):
+        out.append(dict(src, shape=v["shape"], spacing=v["spacing"], fitted_shape=v["fitted_shape"],
+                        fitted_sha256=v["sha256"]))
+    return out

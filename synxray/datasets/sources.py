@@ -1,0 +1,240 @@
+"""Dataset sources: CT volumes fitted to the detector, and real radiographs.
+
+CT specs
+--------
+``--ct`` accepts
+
+- ``phantom`` or ``phantom:N``: the embedded head phantom, ``N`` voxels per
+  axis (default 128);
+- ``*.npy``: a ``uint8`` gray volume ``[n, h, w]`` (SPEC 1), isotropic;
+- anything else (a DICOM folder, a NIfTI file, ...): read by
+  :func:`synxray.load_ct` when that function is present (imported lazily).
+
+Render geometry
+---------------
+Every view of a dataset is ``S x S`` detector bins with one bin per voxel
+pitch (SPEC 2), and no view may be cropped, whatever the angle.  The volume is
+therefore *resampled before rendering* (not the image after): its physical
+box (shape times spacing, in mm) is scaled isotropically so that the box
+diagonal spans ``S - 2`` voxel pitches; the diagonal bounds the projected
+extent of the box in every direction, so every voxel lands on the detector.
+Downsampling uses area averaging (``torch`` ``"area"``), upsampling
+trilinear interpolation; both are deterministic on the CPU.  Rendering the
+smaller volume is also faster than rendering the full one and resizing.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["parse_ct_spec", "load_ct_source", "fit_volume", "fitted_shape", "read_radiograph",
+           "list_radiographs", "RADIOGRAPH_SUFFIXES"]
+
+#: File suffixes taken as radiographs by ``synxray dataset xray`` (besides DICOM files without one).
+RADIOGRAPH_SUFFIXES = (".dcm", ".dicom", ".png", ".jpg", ".jpeg", ".tif", ".tiff")
+
+
+def parse_ct_spec(spec: str) -> dict:
+    """Describe a ``--ct`` argument without reading it.
+
+    Returns
+    -------
+    dict
+        ``{"kind": "phantom", "size": N}``, ``{"kind": "npy", "path": p}`` or
+        ``{"kind": "ct", "path": p}``.
+
+    Raises
+    ------
+    ValueError
+        For a malformed phantom size or a path that does not exist.
+    """
+    spec = str(spec)
+    if spec == "phantom" or spec.startswith("phantom:"):
+        size = spec.partition(":")[2] or "128"
+        try:
+            n = int(size)
+        except ValueError:
+            raise ValueError(f"--ct {spec!r}: phantom size must be an integer, e.g. phantom:128") from None
+        if not 8 <= n <= 1024:
+            raise ValueError(f"--ct {spec!r}: phantom size must be in 8..1024, got {n}")
+        return {"kind": "phantom", "size": n}
+    path = Path(spec)
+    if not path.exists():
+        raise ValueError(f"--ct {spec!r}: no such file or folder (use a CT path, a .npy volume or phantom:N)")
+    if path.suffix.lower() == ".npy":
+        return {"kind": "npy", "path": str(path)}
+    return {"kind": "ct", "path": str(path)}
+
+
+def load_ct_source(spec: str):
+    """Read a ``--ct`` source.
+
+    Returns
+    -------
+    gray : numpy.ndarray, uint8 [n, h, w]
+    spacing : tuple of 3 float
+        Millimetres per voxel along (slice, row, column); ``(1, 1, 1)`` for
+        the phantom and ``.npy`` volumes.
+    patient : str or None
+        The patient id the loader reports (DICOM PatientID), if any.
+    """
+    from synxray.volume import as_gray
+
+    info = parse_ct_spec(spec)
+    if info["kind"] == "phantom":
+        from synxray.phantom import head_phantom
+
+        return head_phantom(info["size"]), (1.0, 1.0, 1.0), None
+    if info["kind"] == "npy":
+        try:
+            arr = np.load(info["path"], allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"--ct {spec!r}: cannot read the .npy volume ({exc})") from None
+        return as_gray(arr), (1.0, 1.0, 1.0), None
+    try:
+        from synxray.io import load_ct
+    except ImportError:
+        raise ValueError(f"--ct {spec!r}: reading CT files needs synxray.load_ct, which this install lacks; "
+                         "pass a .npy volume or phantom:N") from None
+    vol = load_ct(info["path"])
+    gray = as_gray(vol)
+    spacing = getattr(vol, "spacing", None)
+    spacing = (1.0, 1.0, 1.0) if spacing is None else tuple(float(s) for s in spacing)
+    if len(spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in spacing):
+        raise ValueError(f"--ct {spec!r}: the loader reported an unusable voxel spacing {spacing!r}")
+    patient = None
+    for attr in ("patient_id", "patient"):
+        val = getattr(vol, attr, None)
+        if val is None and isinstance(getattr(vol, "meta", None), dict):
+            val = vol.meta.get(attr)
+        if val:
+            patient = str(val)
+            break
+    return gray, spacing, patient
+
+
+def fitted_shape(shape, spacing, image_size: int) -> tuple[int, int, int]:
+    """Isotropic volume shape whose every view fits an ``image_size`` square detector.
+
+    The physical extents ``e = shape * spacing`` are scaled by one factor so
+    that ``sqrt(sum((e' - 1)^2)) <= image_size - 2`` (voxel centres span
+    ``e' - 1`` pitches; the extra bin absorbs the half-up rounding).
+    """
+    ext = np.asarray(shape, dtype=np.float64) * np.asarray(spacing, dtype=np.float64)
+    pitch = float(np.sqrt((ext**2).sum())) / (image_size - 2)
+    while True:
+        out = tuple(max(2, int(round(e / pitch))) for e in ext)
+        if math.sqrt(sum((s - 1) ** 2 for s in out)) <= image_size - 2:
+            return out
+        pitch *= 1.01
+
+
+def fit_volume(gray: np.ndarray, spacing, image_size: int) -> np.ndarray:
+    """Resample ``gray`` to :func:`fitted_shape` (area down, trilinear up); uint8 out."""
+    import torch
+    import torch.nn.functional as F
+
+    target = fitted_shape(gray.shape, spacing, image_size)
+    if target == tuple(gray.shape):
+        return np.ascontiguousarray(gray)
+    t = torch.from_numpy(np.ascontiguousarray(gray)).to(torch.float32)[None, None]
+    down = all(a <= b for a, b in zip(target, gray.shape))
+    with torch.no_grad():
+        if down:
+            r = F.interpolate(t, size=target, mode="area")
+        else:
+            r = F.interpolate(t, size=target, mode="trilinear", align_corners=False)
+    return np.ascontiguousarray(np.clip(np.rint(r[0, 0].numpy()), 0, 255).astype(np.uint8))
+
+
+def _is_dicom(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            head = f.read(132)
+    except OSError:
+        return False
+    return len(head) == 132 and head[128:132] == b"DICM"
+
+
+def list_radiographs(folder) -> list[Path]:
+    """The radiograph files of ``folder`` (not recursive), sorted by name.
+
+    Files with a suffix in :data:`RADIOGRAPH_SUFFIXES` count, and files without
+    a suffix that carry the DICOM preamble.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ValueError(f"--images {str(folder)!r} is not a folder of radiographs")
+    files = []
+    for p in sorted(folder.iterdir()):
+        if not p.is_file() or p.name.startswith("."):
+            continue
+        if p.suffix.lower() in RADIOGRAPH_SUFFIXES or (p.suffix == "" and _is_dicom(p)):
+            files.append(p)
+    return files
+
+
+def _to_uint8(arr: np.ndarray, what: str) -> np.ndarray:
+    arr = np.asarray(arr, dtype=np.float64)
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{what}: image holds NaN/inf values")
+    lo, hi = float(arr.min()), float(arr.max())
+    if hi <= lo:
+        raise ValueError(f"{what}: image is constant ({lo}); nothing to learn from")
+    return np.clip(np.rint((arr - lo) * (255.0 / (hi - lo))), 0, 255).astype(np.uint8)
+
+
+def read_radiograph(path) -> np.ndarray:
+    """A radiograph as a 2-D ``uint8`` image, bone bright.
+
+    DICOM: the modality LUT (rescale slope/intercept) and the VOI window of
+    the file are applied when present, then the values are stretched
+    linearly to 0..255; ``MONOCHROME1`` images (high values dark) are
+    inverted so that every image has the ``MONOCHROME2`` polarity.  PNG/JPEG/
+    TIFF: 8-bit gray is used as it is, colour is converted to gray, other bit
+    depths are stretched linearly to 0..255.
+
+    Raises
+    ------
+    ValueError
+        For unreadable, non-2-D or constant images.
+    """
+    path = Path(path)
+    what = f"radiograph {str(path)!r}"
+    if path.suffix.lower() in (".dcm", ".dicom") or (path.suffix == "" and _is_dicom(path)):
+        import pydicom
+
+        try:
+            ds = pydicom.dcmread(str(path))
+            arr = ds.pixel_array
+        except Exception as exc:  # pydicom raises many kinds for bad files
+            raise ValueError(f"{what}: cannot read DICOM pixels ({type(exc).__name__}: {exc})") from None
+        if arr.ndim == 3 and getattr(ds, "SamplesPerPixel", 1) == 1:
+            arr = arr[0]
+        if arr.ndim != 2:
+            raise ValueError(f"{what}: expected one 2-D gray frame, got pixel array shape {arr.shape}")
+        from pydicom.pixels import apply_modality_lut, apply_voi_lut
+
+        arr = apply_modality_lut(arr, ds)
+        if "WindowCenter" in ds or "VOILUTSequence" in ds:
+            arr = apply_voi_lut(arr, ds)
+        img = _to_uint8(arr, what)
+        if str(getattr(ds, "PhotometricInterpretation", "MONOCHROME2")).strip().upper() == "MONOCHROME1":
+            img = 255 - img
+        return img
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            im.load()
+            if im.mode in ("L", "P", "RGB", "RGBA", "LA"):
+                return np.asarray(im.convert("L"))
+            arr = np.asarray(im)
+    except OSError as exc:
+        raise ValueError(f"{what}: cannot read the image ({exc})") from None
+    if arr.ndim != 2:
+        raise ValueError(f"{what}: expected a 2-D gray image, got shape {arr.shape}")
+    return _to_uint8(arr, what)
