@@ -1,0 +1,175 @@
+"""Experiment configs: one YAML file per experiment, validated before any work.
+
+A config has the sections below; every key is checked, so a typo fails at
+start-up with the dotted key named (``unknown config key 'train.lrr'``).
+``network`` / ``losses[i]`` / ``discriminator`` take a ``type`` from the
+registries (:mod:`sr.archs`, :mod:`sr.losses`) and that class's keyword
+arguments, checked against its signature.  Command-line overrides are
+``dotted.key=value`` with YAML values (``train.epochs=3``, ``data.kernels=[pil_bicubic]``).
+"""
+
+from __future__ import annotations
+
+import copy
+import inspect
+from pathlib import Path
+
+import yaml
+
+from sr.registry import ARCHS, LOSSES
+
+__all__ = ["DEFAULTS", "load_config", "validate", "apply_overrides"]
+
+#: Every accepted key and its default (``None`` where there is no default).
+DEFAULTS = {
+    "name": "experiment",
+    "seed": 0,
+    "device": "auto",  # auto: cuda if present, else cpu; or any torch device string
+    "scale": 4,
+    "network": {"type": "TTSR"},
+    "losses": [{"type": "L1Loss", "weight": 1.0}],
+    "discriminator": {"type": "Discriminator"},
+    "data": {
+        "source": "phantom",      # phantom | chest_ct | folder
+        "volume_size": 128,       # phantom voxels per axis
+        "image_size": None,       # resize views to this side (None: volume size)
+        "n_train": 40, "n_val": 6, "n_test": 12,
+        "seed": 0,
+        "crop": 64,               # training crop side (HR pixels)
+        "crops_per_pair": 5,
+        "kernels": ["pil_bicubic"],  # >1: random per sample (multi-kernel, DMK)
+        "kernel": "pil_bicubic",  # validation kernel
+        "augment": True,
+        "cache_dir": ".cache/sr",
+        "train_path": None, "val_path": None, "test_path": None,
+    },
+    "train": {
+        "epochs": 10,
+        "max_steps": None,        # stop after this many generator steps (a fixed budget)
+        "batch_size": 4,
+        "lr": 1.0e-4,
+        "betas": [0.9, 0.999],
+        "eps": 1.0e-8,
+        "warmup_epochs": 0,       # TTSR warm-up: reconstruction loss only
+        "critic_steps": 1,
+        "val_every": 1,           # epochs
+        "log_every": 10,          # steps
+        "checkpoint_every": None,  # steps (also at every epoch end)
+        "out_dir": None,          # default runs/<name>
+        "resume": None,           # checkpoint path, or "auto" (out_dir/last.pt if present)
+        "progress": True,
+        "threads": None,          # torch.set_num_threads
+        "deterministic": True,
+    },
+}
+
+
+def _check_kwargs(cls, opt: dict, where: str) -> None:
+    params = inspect.signature(cls.__init__).parameters
+    if any(p.kind == p.VAR_KEYWORD for p in params.values()):
+        return
+    for k in opt:
+        if k != "type" and k not in params:
+            raise ValueError(f"unknown config key '{where}.{k}' for {cls.__name__}; "
+                             f"accepted: {', '.join(p for p in params if p != 'self')}")
+
+
+def _merge(defaults: dict, given: dict, where: str) -> dict:
+    out = copy.deepcopy(defaults)
+    for k, v in given.items():
+        key = f"{where}.{k}" if where else k
+        if k not in defaults:
+            raise ValueError(f"unknown config key '{key}'; accepted: {', '.join(defaults)}")
+        if isinstance(defaults[k], dict) and k not in ("network", "discriminator"):
+            if not isinstance(v, dict):
+                raise ValueError(f"config key '{key}' must be a mapping, got {v!r}")
+            out[k] = _merge(defaults[k], v, key)
+        else:
+            out[k] = v
+    return out
+
+
+def validate(cfg: dict) -> dict:
+    """Fill defaults and check every key and value; returns the full config (a new dict).
+
+    Raises
+    ------
+    ValueError
+        Naming the first unknown or invalid key.
+    """
+    if not isinstance(cfg, dict):
+        raise ValueError(f"a config must be a mapping, got {type(cfg).__name__}")
+    cfg = _merge(DEFAULTS, cfg, "")
+    for sect, reg in (("network", ARCHS), ("discriminator", ARCHS)):
+        opt = cfg[sect]
+        if not isinstance(opt, dict) or "type" not in opt:
+            raise ValueError(f"config key '{sect}' needs a 'type'")
+        _check_kwargs(reg.get(opt["type"]), opt, sect)
+    if not isinstance(cfg["losses"], list) or not cfg["losses"]:
+        raise ValueError("config key 'losses' must be a non-empty list of {type, weight, ...}")
+    for i, opt in enumerate(cfg["losses"]):
+        if not isinstance(opt, dict) or "type" not in opt:
+            raise ValueError(f"config key 'losses[{i}]' needs a 'type'")
+        _check_kwargs(LOSSES.get(opt["type"]), opt, f"losses[{i}]")
+    t, d = cfg["train"], cfg["data"]
+    for k in ("epochs", "batch_size", "critic_steps", "val_every", "log_every"):
+        if not isinstance(t[k], int) or t[k] < (0 if k == "epochs" else 1):
+            raise ValueError(f"config key 'train.{k}' must be a positive integer, got {t[k]!r}")
+    for k in ("max_steps", "checkpoint_every"):
+        if t[k] is not None and (not isinstance(t[k], int) or t[k] < 1):
+            raise ValueError(f"config key 'train.{k}' must be a positive integer or null, got {t[k]!r}")
+    if not (isinstance(t["lr"], (int, float)) and t["lr"] > 0):
+        raise ValueError(f"config key 'train.lr' must be a positive number, got {t['lr']!r}")
+    if d["source"] not in ("phantom", "chest_ct", "folder"):
+        raise ValueError(f"config key 'data.source' must be phantom, chest_ct or folder, got {d['source']!r}")
+    from synxray.degrade import KERNELS
+
+    if isinstance(d["kernels"], str):
+        d["kernels"] = [d["kernels"]]
+    for k in list(d["kernels"]) + [d["kernel"]]:
+        if k not in KERNELS:
+            raise ValueError(f"config key 'data.kernels' has unknown kernel {k!r}; choose from {', '.join(KERNELS)}")
+    if cfg["scale"] != 4:
+        raise ValueError(f"config key 'scale': only x4 is implemented, got {cfg['scale']!r}")
+    if t["out_dir"] is None:
+        t["out_dir"] = str(Path("runs") / str(cfg["name"]))
+    return cfg
+
+
+def _set(cfg: dict, dotted: str, value) -> None:
+    node, parts = cfg, dotted.split(".")
+    for p in parts[:-1]:
+        if p.isdigit() and isinstance(node, list):
+            node = node[int(p)]
+            continue
+        node = node.setdefault(p, {})
+        if not isinstance(node, (dict, list)):
+            raise ValueError(f"override {dotted!r}: {p!r} is not a section")
+    last = parts[-1]
+    if isinstance(node, list):
+        node[int(last)] = value
+    else:
+        node[last] = value
+
+
+def apply_overrides(cfg: dict, overrides) -> dict:
+    """Apply ``key.sub=value`` strings (values parsed as YAML; list items by index, ``losses.1.weight=0.1``)."""
+    cfg = copy.deepcopy(cfg)
+    for o in overrides or ():
+        if "=" not in o:
+            raise ValueError(f"override {o!r} must look like key.sub=value")
+        k, v = o.split("=", 1)
+        _set(cfg, k.strip(), yaml.safe_load(v))
+    return cfg
+
+
+def load_config(path, overrides=()) -> dict:
+    """Read a YAML config, apply overrides, validate.  Raises ``OSError``/``ValueError`` one-line."""
+    path = Path(path)
+    if not path.is_file():
+        raise OSError(f"config file {path} not found")
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ValueError(f"config {path} is not valid YAML: {str(exc).splitlines()[0]}") from None
+    return validate(apply_overrides(raw, overrides))

@@ -1,0 +1,286 @@
+"""Training and evaluation data for super-resolution, independent of the dataset generator.
+
+Sample contract (shared with ``synxray``'s dataset classes, issue 6): a dict of
+float32 tensors (1, H, W) in [0, 1]::
+
+    "LR"      HR degraded x4 with a named kernel (synxray.degrade)   (1, H/4, W/4)
+    "LR_sr"   LR PIL-bicubic upsampled to the HR size                 (1, H, W)
+    "HR"      the input view                                          (1, H, W)
+    "Ref"     the reference view, same crop box as HR                 (1, Hr, Wr)
+    "Ref_sr"  Ref PIL-bicubic down x4 then up                         (1, Hr, Wr)
+
+plus ``"kernel"`` (str), the degradation used.  :class:`PairDataset` builds these
+from in-memory uint8 views; :func:`synxray_s` renders a small SynXray-S-style
+set (SPEC 6) from the head phantom or, when ``synxray.load_ct`` and
+``synxray.fetch_example`` exist, the real chest CT; :class:`FolderDataset`
+reads a folder of 8-bit PNGs with a ``manifest.jsonl``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from synxray.degrade import KERNELS, downscale, resize
+
+__all__ = ["PairDataset", "FolderDataset", "synxray_s", "render_views", "load_volume", "build_datasets", "to_tensor"]
+
+log = logging.getLogger("sr")
+
+
+def to_tensor(img8: np.ndarray) -> torch.Tensor:
+    """uint8 (H, W) -> float32 (1, H, W) in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(img8, dtype=np.float32) / 255.0).unsqueeze(0)
+
+
+def make_sample(hr8: np.ndarray, ref8: np.ndarray, kernel: str = "pil_bicubic", scale: int = 4, lr8=None) -> dict:
+    """One sample dict (see module docstring) from uint8 HR and Ref images."""
+    for name, im in (("HR", hr8), ("Ref", ref8)):
+        if im.shape[0] % scale or im.shape[1] % scale:
+            raise ValueError(f"{name} size {im.shape} is not a multiple of the scale {scale}")
+    if lr8 is None:
+        lr8 = downscale(hr8, kernel, scale)
+    ref_sr8 = resize(downscale(ref8, "pil_bicubic", scale), ref8.shape, "pil_bicubic")
+    return {"LR": to_tensor(lr8), "LR_sr": to_tensor(resize(lr8, hr8.shape, "pil_bicubic")), "HR": to_tensor(hr8),
+            "Ref": to_tensor(ref8), "Ref_sr": to_tensor(ref_sr8), "kernel": kernel}
+
+
+class PairDataset(Dataset):
+    """(HR, Ref) uint8 view pairs -> sample dicts, with crops, kernels and flips.
+
+    Parameters
+    ----------
+    hr, ref : sequence of uint8 arrays (H, W)
+        Input views and their references (same size per pair).
+    crop : int, optional
+        Side of the square crop (multiple of 4); the same box on HR and Ref.  ``None``: whole views.
+    crops_per_pair : int
+        Crop boxes per pair, drawn once from ``seed`` (5 in SynXray).
+    kernels : sequence of str
+        Degradation kernel names; more than one draws one per sample and epoch (DMK's multi-kernel).
+    augment : bool
+        Random flips / 90-degree rotation per sample and epoch (applied to HR and Ref alike).
+    seed : int
+        All randomness derives from ``(seed, epoch, index)``, so resumed runs see the same samples.
+    """
+
+    def __init__(self, hr, ref, crop: int | None = None, crops_per_pair: int = 1, kernels=("pil_bicubic",),
+                 scale: int = 4, augment: bool = False, seed: int = 0):
+        if len(hr) != len(ref) or len(hr) == 0:
+            raise ValueError(f"need equally many HR and Ref views (>0), got {len(hr)} and {len(ref)}")
+        for k in kernels:
+            if k not in KERNELS:
+                raise ValueError(f"unknown degradation kernel {k!r}; choose from {', '.join(KERNELS)}")
+        if crop is not None and (crop % scale or crop <= 0):
+            raise ValueError(f"crop must be a positive multiple of {scale}, got {crop}")
+        self.hr, self.ref = list(hr), list(ref)
+        self.crop, self.kernels, self.scale, self.augment, self.seed = crop, tuple(kernels), scale, augment, seed
+        self.epoch = 0
+        rng = np.random.default_rng(seed)
+        self.boxes = []
+        for i, im in enumerate(self.hr):
+            H, W = im.shape
+            if crop is None:
+                self.boxes.append((i, 0, 0, H, W))
+                continue
+            if crop > min(H, W):
+                raise ValueError(f"crop {crop} larger than view {im.shape}")
+            for _ in range(crops_per_pair):
+                y, x = int(rng.integers(0, H - crop + 1)), int(rng.integers(0, W - crop + 1))
+                self.boxes.append((i, y, x, crop, crop))
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the per-epoch kernel and augmentation draws."""
+        self.epoch = int(epoch)
+
+    def __len__(self):
+        return len(self.boxes)
+
+    def __getitem__(self, idx):
+        i, y, x, h, w = self.boxes[idx]
+        hr, ref = self.hr[i][y : y + h, x : x + w], self.ref[i][y : y + h, x : x + w]
+        rng = np.random.default_rng((self.seed, self.epoch, idx))
+        kernel = self.kernels[int(rng.integers(len(self.kernels)))] if len(self.kernels) > 1 else self.kernels[0]
+        if self.augment:
+            flip, rot = rng.integers(2, size=2)
+            if flip:
+                hr, ref = hr[:, ::-1], ref[:, ::-1]
+            if rot and h == w:
+                hr, ref = hr.T, ref.T
+        return make_sample(np.ascontiguousarray(hr), np.ascontiguousarray(ref), kernel, self.scale)
+
+
+class FolderDataset(Dataset):
+    """A folder of 8-bit PNGs with ``manifest.jsonl``, one sample per line.
+
+    Each line names its images relative to the folder: the HR under one of
+    ``HR``/``hr``/``input``, the reference under ``Ref``/``ref``/``reference``
+    (optional ``LR``/``lr``; otherwise made with ``kernel`` or the line's own
+    ``kernel``).  A line that names neither HR nor Ref raises ``ValueError``.
+    """
+
+    _HR, _REF, _LR = ("HR", "hr", "input", "hr_path", "input_path"), ("Ref", "ref", "reference", "ref_path"), ("LR", "lr", "lr_path")
+
+    def __init__(self, root, kernel: str | None = None, scale: int = 4):
+        from PIL import Image
+
+        self._Image = Image
+        self.root, self.kernel, self.scale = Path(root), kernel, scale
+        man = self.root / "manifest.jsonl"
+        if not man.is_file():
+            raise OSError(f"{root}: no manifest.jsonl (expected a dataset folder)")
+        self.rows = []
+        for n, line in enumerate(man.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            row = json.loads(line)
+            hr, ref = self._pick(row, self._HR), self._pick(row, self._REF)
+            if hr is None or ref is None:
+                raise ValueError(f"{man}:{n}: a line needs an HR ({'/'.join(self._HR)}) and a Ref ({'/'.join(self._REF)}) image")
+            self.rows.append((hr, ref, self._pick(row, self._LR), row.get("kernel")))
+        if not self.rows:
+            raise ValueError(f"{man} lists no samples")
+
+    @staticmethod
+    def _pick(row, keys):
+        for k in keys:
+            if isinstance(row.get(k), str):
+                return row[k]
+        return None
+
+    def _read(self, rel):
+        im = np.asarray(self._Image.open(self.root / rel).convert("L"))
+        return im
+
+    def __len__(self):
+        return len(self.rows)
+
+    def __getitem__(self, idx):
+        hr, ref, lr, kern = self.rows[idx]
+        kernel = self.kernel or kern or "pil_bicubic"
+        lr8 = self._read(lr) if (lr is not None and self.kernel is None) else None
+        return make_sample(self._read(hr), self._read(ref), kernel, self.scale, lr8)
+
+
+# ---------------------------------------------------------------- rendering a small SynXray-S-style set
+
+def load_volume(source: str = "phantom", size: int = 128):
+    """A uint8 volume (n, h, w): the head phantom, or the real chest CT when available.
+
+    ``source="chest_ct"`` uses ``synxray.fetch_example`` + ``synxray.load_ct`` when the
+    installed synxray has them, and falls back to the phantom with a warning otherwise.
+    """
+    import synxray
+
+    if source == "chest_ct":
+        if hasattr(synxray, "fetch_example") and hasattr(synxray, "load_ct"):
+            try:
+                vol = synxray.load_ct(synxray.fetch_example())
+                vol = np.asarray(getattr(vol, "volume", vol))
+                return vol, "chest_ct"
+            except Exception as exc:  # network or format: fall back, loudly
+                log.warning("chest CT unavailable (%s); using the head phantom", exc)
+        else:
+            log.warning("synxray.load_ct/fetch_example not available; using the head phantom")
+    elif source != "phantom":
+        raise ValueError(f"data source must be 'phantom' or 'chest_ct', got {source!r}")
+    return synxray.head_phantom(size), "phantom"
+
+
+def render_views(volume, angles, image_size: int | None = None, backend: str = "numba") -> np.ndarray:
+    """Fluoroscopy-look uint8 views (N, S, S) of ``volume`` at ``angles`` ((tx, ty) degrees).
+
+    ``255 - clip(I, 0, 255)`` (SPEC 6); ``image_size`` resizes with PIL bicubic.
+    """
+    import synxray
+
+    proj = synxray.Projector(volume, backend=backend)
+    imgs = 255 - np.clip(proj.sweep(list(angles)).cpu().numpy(), 0, 255).astype(np.uint8)
+    if image_size is not None and imgs.shape[1:] != (image_size, image_size):
+        imgs = np.stack([resize(im, (image_size, image_size), "pil_bicubic") for im in imgs])
+    return imgs
+
+
+def _ref_angles(rng, angles, spread=45.0):
+    return [(tx + float(rng.uniform(-spread, spread)), ty + float(rng.uniform(-spread, spread))) for tx, ty in angles]
+
+
+def synxray_s(source: str = "phantom", volume_size: int = 128, image_size: int | None = None, n_train: int = 40,
+              n_val: int = 6, n_test: int = 12, seed: int = 0, cache_dir=None, backend: str = "numba") -> dict:
+    """A small SynXray-S-style set: train/val inputs on the 24-degree grid, test on the 20-degree grid.
+
+    Train and validation inputs are drawn (without repeats) from the 15x15 grid of
+    24-degree steps; test inputs from a 20-degree grid, excluding angles on the
+    24-degree grid.  Each input's reference is drawn uniformly within +-45 degrees
+    per axis (SPEC 6).  All views come from one volume, so the test set is held
+    out by viewing angle, not by patient.
+
+    Returns
+    -------
+    dict
+        ``{"train"|"val"|"test": (hr uint8 (N, S, S), ref uint8 (N, S, S), angles list)}``, ``"source"``.
+    """
+    key = json.dumps([source, volume_size, image_size, n_train, n_val, n_test, seed, 2])
+    cache = None
+    if cache_dir is not None:
+        cache = Path(cache_dir) / f"synxray_s_{hashlib.sha1(key.encode()).hexdigest()[:12]}.npz"
+        if cache.is_file():
+            z = np.load(cache, allow_pickle=False)
+            out = {s: (z[f"{s}_hr"], z[f"{s}_ref"], [tuple(a) for a in z[f"{s}_ang"].tolist()]) for s in ("train", "val", "test")}
+            out["source"] = str(z["source"])
+            return out
+    rng = np.random.default_rng(seed)
+    grid24 = [(24.0 * i, 24.0 * j) for i in range(-7, 8) for j in range(-7, 8)]
+    pick = rng.permutation(len(grid24))[: n_train + n_val]
+    trval = [grid24[i] for i in pick]
+    on24 = set(grid24)
+    grid20 = [(20.0 * i, 20.0 * j) for i in range(-8, 9) for j in range(-8, 9) if (20.0 * i, 20.0 * j) not in on24]
+    test = [grid20[i] for i in rng.permutation(len(grid20))[:n_test]]
+    vol, used = load_volume(source, volume_size)
+    out = {"source": used}
+    for name, ang in (("train", trval[:n_train]), ("val", trval[n_train:]), ("test", test)):
+        refs = _ref_angles(rng, ang)
+        views = render_views(vol, list(ang) + refs, image_size, backend)
+        out[name] = (views[: len(ang)], views[len(ang):], list(ang))
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cache.with_suffix(".part.npz")
+        np.savez(tmp, source=used, **{f"{s}_{k}": v for s in ("train", "val", "test")
+                                      for k, v in zip(("hr", "ref", "ang"), (out[s][0], out[s][1], np.array(out[s][2])))})
+        os.replace(tmp, cache)
+    return out
+
+
+def build_datasets(opt: dict, splits=("train", "val")) -> dict:
+    """Datasets from a config's ``data`` section (see :mod:`sr.config`).
+
+    ``data.source`` is ``phantom`` or ``chest_ct`` (rendered in memory by
+    :func:`synxray_s`) or ``folder`` (``data.train_path`` / ``val_path`` / ``test_path``).
+    Training crops and kernels come from the section; val/test use whole views and
+    ``pil_bicubic`` (or ``kernel``).
+    """
+    out = {}
+    if opt["source"] == "folder":
+        for s in splits:
+            path = opt.get(f"{s}_path")
+            if path is None:
+                raise ValueError(f"data.source=folder needs data.{s}_path")
+            out[s] = FolderDataset(path, None if s == "train" and len(opt["kernels"]) > 1 else opt["kernels"][0])
+        return out
+    sets = synxray_s(opt["source"], opt["volume_size"], opt["image_size"], opt["n_train"], opt["n_val"], opt["n_test"],
+                     opt["seed"], opt["cache_dir"])
+    for s in splits:
+        hr, ref, _ = sets[s]
+        if s == "train":
+            out[s] = PairDataset(hr, ref, opt["crop"], opt["crops_per_pair"], opt["kernels"], augment=opt["augment"], seed=opt["seed"])
+        else:
+            out[s] = PairDataset(hr, ref, None, 1, (opt.get("kernel") or "pil_bicubic",), seed=opt["seed"])
+    out["source"] = sets["source"]
+    return out

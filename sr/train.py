@@ -1,0 +1,374 @@
+"""Training loop: Adam, TTSR warm-up, WGAN-GP critic, atomic checkpoints, bit-identical resume, DDP.
+
+One process, or many under ``torchrun`` (DDP; gloo on CPU, nccl on CUDA).
+Everything random derives from the config seed: the shuffle of epoch ``e``
+from ``(seed, e)``, per-sample kernels and flips from ``(seed, e, index)``, the
+rest (gradient-penalty interpolation) from the global torch RNG whose state
+the checkpoint keeps, so a resumed single-process run repeats the
+uninterrupted run's losses exactly.
+
+Outputs in ``train.out_dir``: ``last.pt`` and ``best.pt`` (best validation
+PSNR), ``log.jsonl`` and ``log.csv`` (train rows every ``log_every`` steps, a
+val row per validation), ``curves.png`` (loss and validation PSNR).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import os
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import default_collate
+
+from sr.archs import build_network
+from sr.data import build_datasets
+from sr.losses import build_loss
+from sr.metrics import psnr_ssim
+
+__all__ = ["Trainer", "train", "save_checkpoint", "load_checkpoint", "resolve_device"]
+
+log = logging.getLogger("sr")
+
+_TENSOR_KEYS = ("LR", "LR_sr", "HR", "Ref", "Ref_sr")
+
+
+def resolve_device(name: str, local_rank: int = 0) -> torch.device:
+    """``"auto"`` -> ``cuda:<local_rank>`` when CUDA is present, else ``cpu``; other strings as given."""
+    if name == "auto":
+        return torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} requested but CUDA is not available")
+    return dev
+
+
+def save_checkpoint(path, state: dict) -> None:
+    """``torch.save`` to a temporary file in the same folder, then ``os.replace`` (never a partial file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".part{os.getpid()}")
+    try:
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def load_checkpoint(path, map_location="cpu") -> dict:
+    """Load a checkpoint written by :func:`save_checkpoint` (our own files: full unpickling)."""
+    if not Path(path).is_file():
+        raise OSError(f"checkpoint {path} not found")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as exc:
+        raise ValueError(f"{path} is not a readable checkpoint ({type(exc).__name__})") from None
+
+
+def _rng_state(device) -> dict:
+    st = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if device.type == "cuda":
+        st["cuda"] = torch.cuda.get_rng_state(device)
+    return st
+
+
+def _set_rng_state(st: dict, device) -> None:
+    torch.set_rng_state(st["torch"])
+    np.random.set_state(st["numpy"])
+    random.setstate(st["python"])
+    if "cuda" in st and device.type == "cuda":
+        torch.cuda.set_rng_state(st["cuda"], device)
+
+
+class Trainer:
+    """Builds everything from a validated config (:func:`sr.config.validate`) and trains.
+
+    Parameters
+    ----------
+    cfg : dict
+        Validated config.
+    datasets : dict, optional
+        ``{"train": Dataset, "val": Dataset}`` to use instead of ``cfg["data"]`` (tests).
+    """
+
+    def __init__(self, cfg: dict, datasets: dict | None = None):
+        self.cfg, t = cfg, cfg["train"]
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        if t["threads"]:
+            torch.set_num_threads(int(t["threads"]))
+        self.device = resolve_device(cfg["device"], local)
+        if self.world > 1 and not dist.is_initialized():
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+        if t["deterministic"]:
+            torch.use_deterministic_algorithms(True, warn_only=True)
+        seed = int(cfg["seed"])
+        torch.manual_seed(seed)
+        np.random.seed(seed)
+        random.seed(seed)
+        self.out = Path(t["out_dir"])
+        ds = datasets if datasets is not None else build_datasets(cfg["data"])
+        self.train_set, self.val_set = ds["train"], ds.get("val")
+        self.net = build_network(cfg["network"]).to(self.device)
+        self.losses = torch.nn.ModuleList([build_loss(o) for o in cfg["losses"]]).to(self.device)
+        self.loss_names = [type(l).__name__ for l in self.losses]
+        self.adv = next((l for l in self.losses if l.needs_critic), None)
+        self.critic = build_network(cfg["discriminator"]).to(self.device) if self.adv is not None else None
+        aux = [p for l in self.losses for p in l.parameters() if p.requires_grad]
+        self.gen_params = [p for p in self.net.parameters() if p.requires_grad] + aux
+        self.aux_params = aux
+        self.trainable = bool(self.gen_params)
+        adam = dict(lr=float(t["lr"]), betas=tuple(t["betas"]), eps=float(t["eps"]))
+        self.opt_g = torch.optim.Adam(self.gen_params, **adam) if self.trainable else None
+        self.opt_d = torch.optim.Adam(self.critic.parameters(), **adam) if self.critic is not None else None
+        self.model = self.net
+        if self.world > 1 and self.trainable:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+
+            self.model = DDP(self.net, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+        self.epoch, self.batch_pos, self.step = 0, 0, 0
+        self.best = {"psnr": -float("inf"), "epoch": None, "step": None}
+        self.step_losses: list[tuple[int, float]] = []
+        self.elapsed = 0.0
+        self._resume(t["resume"])
+
+    # ---------------------------------------------------------------- state
+
+    def state(self) -> dict:
+        return {
+            "config": self.cfg, "model": self.net.state_dict(),
+            "aux": {i: l.state_dict() for i, l in enumerate(self.losses) if getattr(l, "has_params", False)},
+            "critic": self.critic.state_dict() if self.critic is not None else None,
+            "opt_g": self.opt_g.state_dict() if self.opt_g else None,
+            "opt_d": self.opt_d.state_dict() if self.opt_d else None,
+            "epoch": self.epoch, "batch": self.batch_pos, "step": self.step, "best": dict(self.best),
+            "elapsed_s": self.elapsed, "rng": _rng_state(self.device),
+        }
+
+    def _resume(self, resume) -> None:
+        if resume is None:
+            return
+        path = self.out / "last.pt" if resume == "auto" else Path(resume)
+        if resume == "auto" and not path.is_file():
+            return
+        ck = load_checkpoint(path, self.device)
+        self.net.load_state_dict(ck["model"])
+        for i, sd in ck["aux"].items():
+            self.losses[int(i)].load_state_dict(sd)
+        if self.critic is not None and ck["critic"] is not None:
+            self.critic.load_state_dict(ck["critic"])
+        if self.opt_g and ck["opt_g"]:
+            self.opt_g.load_state_dict(ck["opt_g"])
+        if self.opt_d and ck["opt_d"]:
+            self.opt_d.load_state_dict(ck["opt_d"])
+        self.epoch, self.batch_pos, self.step = ck["epoch"], ck["batch"], ck["step"]
+        self.best, self.elapsed = ck["best"], ck["elapsed_s"]
+        _set_rng_state(ck["rng"], self.device)
+        if self.rank == 0:
+            self._trim_logs(self.step)
+        log.info("resumed from %s at epoch %d batch %d step %d", path, self.epoch, self.batch_pos, self.step)
+
+    def _save(self, best: bool = False) -> None:
+        if self.rank != 0:
+            return
+        st = self.state()
+        save_checkpoint(self.out / "last.pt", st)
+        if best:
+            save_checkpoint(self.out / "best.pt", st)
+
+    # ---------------------------------------------------------------- logs
+
+    def _columns(self):
+        return ["kind", "epoch", "step", "time_s", "loss", *self.loss_names, "critic", "val_psnr", "val_ssim"]
+
+    def _log(self, row: dict) -> None:
+        if self.rank != 0:
+            return
+        self.out.mkdir(parents=True, exist_ok=True)
+        with open(self.out / "log.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+        path, cols = self.out / "log.csv", self._columns()
+        new = not path.exists()
+        with open(path, "a", newline="") as f:
+            w = csv.DictWriter(f, cols, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
+    def _trim_logs(self, step: int) -> None:
+        """Drop log rows written after the checkpoint we resume from."""
+        p = self.out / "log.jsonl"
+        if not p.exists():
+            return
+        rows = [json.loads(l) for l in p.read_text().splitlines() if l.strip()]
+        rows = [r for r in rows if r["step"] <= step]
+        p.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        (self.out / "log.csv").unlink(missing_ok=True)
+        for r in rows:
+            self._log_csv_only(r)
+
+    def _log_csv_only(self, row):
+        path, cols = self.out / "log.csv", self._columns()
+        new = not path.exists()
+        with open(path, "a", newline="") as f:
+            w = csv.DictWriter(f, cols, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
+    def plot(self) -> None:
+        """``curves.png``: training loss (log scale) per step and validation PSNR per epoch."""
+        if self.rank != 0 or not (self.out / "log.jsonl").exists():
+            return
+        from sr.plot import line_plot
+
+        rows = [json.loads(l) for l in (self.out / "log.jsonl").read_text().splitlines() if l.strip()]
+        tr = [r for r in rows if r["kind"] == "train"]
+        va = [r for r in rows if r["kind"] == "val"]
+        line_plot(self.out / "curves.png", [
+            ("training loss (total) vs step", {"loss": ([r["step"] for r in tr], [r["loss"] for r in tr])}, True),
+            ("validation PSNR (dB) vs step", {"val PSNR": ([r["step"] for r in va], [r["val_psnr"] for r in va])}, False),
+        ])
+
+    # ---------------------------------------------------------------- steps
+
+    def _batches(self, epoch: int):
+        n = len(self.train_set)
+        g = torch.Generator().manual_seed(int(self.cfg["seed"]) * 1_000_003 + epoch)
+        perm = torch.randperm(n, generator=g).tolist()
+        perm = perm[: n - n % self.world][self.rank :: self.world]
+        bs = self.cfg["train"]["batch_size"]
+        return [perm[i : i + bs] for i in range(0, len(perm) - bs + 1, bs)] or [perm]
+
+    def _to_device(self, batch):
+        return {k: (v.to(self.device) if k in _TENSOR_KEYS else v) for k, v in batch.items()}
+
+    def _sync_grads(self, params) -> None:
+        """All-reduce (mean) gradients of modules outside DDP (critic, dual model)."""
+        if self.world == 1:
+            return
+        for p in params:
+            if p.grad is not None:
+                dist.all_reduce(p.grad)
+                p.grad /= self.world
+
+    def train_step(self, batch: dict, epoch: int) -> dict:
+        """One generator step (and critic steps after the warm-up); returns float loss terms."""
+        warm = epoch < self.cfg["train"]["warmup_epochs"]
+        active = [(n, l) for n, l in zip(self.loss_names, self.losses) if not warm or getattr(l, "reconstruction", False)]
+        if self.critic is not None:
+            self.critic.requires_grad_(False)
+        out = self.model(batch["LR"], batch["LR_sr"], batch["Ref"], batch["Ref_sr"])
+        terms = {}
+        for n, l in active:
+            terms[n] = l(batch, out, self.net, self.critic) if l.needs_critic else l(batch, out, self.net)
+        total = sum(terms.values())
+        self.opt_g.zero_grad(set_to_none=True)
+        total.backward()
+        self._sync_grads(self.aux_params)
+        self.opt_g.step()
+        res = {"loss": float(total.detach())} | {n: float(v.detach()) for n, v in terms.items()}
+        if self.critic is not None and any(l is self.adv for _, l in active):
+            self.critic.requires_grad_(True)
+            for _ in range(self.cfg["train"]["critic_steps"]):
+                ld = self.adv.critic_loss(self.critic, batch["HR"], out["sr"])
+                self.opt_d.zero_grad(set_to_none=True)
+                ld.backward()
+                self._sync_grads(list(self.critic.parameters()))
+                self.opt_d.step()
+            res["critic"] = float(ld.detach())
+        return res
+
+    @torch.no_grad()
+    def validate(self) -> tuple[float, float]:
+        """Mean PSNR/SSIM (gray, range 255) over the validation set, one image at a time."""
+        self.net.eval()
+        ps, ss = [], []
+        for i in range(len(self.val_set)):
+            b = self._to_device(default_collate([self.val_set[i]]))
+            sr = self.net(b["LR"], b["LR_sr"], b["Ref"], b["Ref_sr"])["sr"]
+            p, s = psnr_ssim(sr[0], b["HR"][0])
+            ps.append(p)
+            ss.append(s)
+        self.net.train()
+        return float(np.mean(ps)), float(np.mean(ss))
+
+    def _val_and_log(self) -> None:
+        if self.val_set is None:
+            return
+        p, s = self.validate()
+        best = p > self.best["psnr"]
+        if best:
+            self.best = {"psnr": p, "epoch": self.epoch, "step": self.step}
+        self._log({"kind": "val", "epoch": self.epoch, "step": self.step, "time_s": round(self.elapsed, 3),
+                   "val_psnr": p, "val_ssim": s})
+        log.info("epoch %d step %d: val PSNR %.3f dB SSIM %.4f%s", self.epoch, self.step, p, s, " (best)" if best else "")
+        return best
+
+    def fit(self) -> dict:
+        """Train until ``train.epochs`` or ``train.max_steps``; returns a summary dict."""
+        from tqdm import tqdm
+
+        t = self.cfg["train"]
+        if not self.trainable:
+            self.epoch = t["epochs"]
+            self._val_and_log()
+            self._save(best=True)
+            return self.summary()
+        max_steps = t["max_steps"]
+        self.net.train()
+        stopped = False
+        while self.epoch < t["epochs"] and not stopped:
+            if hasattr(self.train_set, "set_epoch"):
+                self.train_set.set_epoch(self.epoch)
+            batches = self._batches(self.epoch)
+            bar = tqdm(total=len(batches), initial=self.batch_pos, desc=f"epoch {self.epoch + 1}/{t['epochs']}",
+                       disable=not t["progress"] or self.rank != 0, leave=False)
+            for b in range(self.batch_pos, len(batches)):
+                t0 = time.perf_counter()
+                batch = self._to_device(default_collate([self.train_set[i] for i in batches[b]]))
+                res = self.train_step(batch, self.epoch)
+                self.elapsed += time.perf_counter() - t0
+                self.step += 1
+                self.batch_pos = b + 1
+                self.step_losses.append((self.step, res["loss"]))
+                bar.update(1)
+                bar.set_postfix(loss=f"{res['loss']:.4g}")
+                if self.step % t["log_every"] == 0:
+                    self._log({"kind": "train", "epoch": self.epoch, "step": self.step, "time_s": round(self.elapsed, 3)} | res)
+                if max_steps is not None and self.step >= max_steps:
+                    stopped = True
+                    break
+                if t["checkpoint_every"] and self.step % t["checkpoint_every"] == 0:
+                    self._save()
+            bar.close()
+            if stopped and self.batch_pos < len(batches):
+                self._save(best=bool(self._val_and_log()))
+                break
+            self.epoch, self.batch_pos = self.epoch + 1, 0
+            best = self._val_and_log() if (self.epoch % t["val_every"] == 0 or self.epoch == t["epochs"] or stopped) else False
+            self._save(best=bool(best))
+        self.plot()
+        return self.summary()
+
+    def summary(self) -> dict:
+        return {"out_dir": str(self.out), "epoch": self.epoch, "step": self.step, "train_time_s": round(self.elapsed, 2),
+                "best_val_psnr": self.best["psnr"], "best_epoch": self.best["epoch"], "best_step": self.best["step"]}
+
+
+def train(cfg: dict, datasets: dict | None = None) -> dict:
+    """Train from a validated config; under ``torchrun`` each process calls this."""
+    tr = Trainer(cfg, datasets)
+    try:
+        return tr.fit()
+    finally:
+        if tr.world > 1 and dist.is_initialized():
+            dist.destroy_process_group()
