@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 #: Subcommand modules, in the order ``synxray --help`` lists them.
-MODULES = ("demo", "dataset")
+MODULES = ("demo", "dataset", "sr")
 
 
 class UsageError(Exception):
