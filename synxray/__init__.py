@@ -10,6 +10,8 @@ Public API::
 from synxray.devices import BACKENDS, warp_devices
 from synxray.geometry import rotation_matrix
 from synxray.lut import DEFAULT_LAM, LUT
+from synxray.fetch import fetch_example
+from synxray.io import Volume, load_ct
 from synxray.phantom import head_phantom
 from synxray.projector import Projector, project, render
 
@@ -21,6 +23,9 @@ __all__ = [
     "DEFAULT_LAM",
     "rotation_matrix",
     "head_phantom",
+    "load_ct",
+    "Volume",
+    "fetch_example",
     "BACKENDS",
     "warp_devices",
 ]

@@ -1,0 +1,60 @@
+"""Options shared by ``synxray render`` and ``synxray sweep``: the CT input and the projector."""
+
+from __future__ import annotations
+
+import re
+
+from synxray.commands import UsageError
+
+#: INPUT values naming the embedded head phantom instead of a file.
+PHANTOM_RE = re.compile(r"^phantom(?::(\d+))?$")
+
+
+def add_input_args(p) -> None:
+    """CT input, view and resampling options."""
+    p.add_argument("input", metavar="INPUT",
+                   help="DICOM series folder, .nii/.nii.gz or .npy file, folder of 8-bit PNG/TIFF slices, "
+                        "or 'phantom[:SIZE]' for the embedded head phantom (SIZE voxels per axis, default 256)")
+    p.add_argument("--view", default="slice", choices=("slice", "ap", "pa", "lateral", "axial"),
+                   help="patient view at angles (0, 0) (default slice: rays along the file's slice axis)")
+    p.add_argument("--window", nargs=2, type=float, metavar=("LO", "HI"), default=(-1000.0, 1000.0),
+                   help="HU mapped to gray 0 and 255 (default -1000 1000)")
+    p.add_argument("--series", default=None, metavar="UID", help="SeriesInstanceUID when a folder holds several")
+    p.add_argument("--resample", default="isotropic", choices=("isotropic", "none"),
+                   help="slice interpolation to isotropic voxels (default) or none")
+    p.add_argument("--insert", type=int, default=None, metavar="K",
+                   help="insert K interpolated slices between neighbours instead (thesis interpolation number)")
+    p.add_argument("--spacing", nargs=3, type=float, default=None, metavar=("DZ", "DY", "DX"),
+                   help="voxel spacing in mm (slice, row, column) for .npy/PNG input or to override the header")
+
+
+def add_projector_args(p) -> None:
+    """Projector options."""
+    p.add_argument("--lam", type=float, default=3.6, help="brightness lambda (default 3.6; thesis 2.5 to 4.5)")
+    p.add_argument("--invert", action="store_true", help="fluoroscopy look 255 - clip(I, 0, 255), bone dark")
+    p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: best present)")
+    p.add_argument("--backend", default="warp", help="warp or numba (default warp)")
+    p.add_argument("--detector", nargs=2, type=int, default=None, metavar=("H", "W"),
+                   help="detector bins (default: the volume's rows x columns)")
+
+
+def load_input(args):
+    """The :class:`synxray.Volume` named by ``args.input`` and the input options."""
+    from synxray.io import load_ct, phantom_volume
+
+    m = PHANTOM_RE.match(args.input)
+    if m:
+        size = int(m.group(1) or 256)
+        if not 2 <= size <= 1024:
+            raise UsageError(f"phantom size {size} is out of range; use phantom:N with N in 2..1024")
+        return phantom_volume(size, view=args.view, window=tuple(args.window))
+    return load_ct(args.input, window=tuple(args.window), resample=None if args.resample == "none" else "isotropic",
+                   insert=args.insert, view=args.view, series=args.series, spacing=args.spacing)
+
+
+def make_projector(vol, args):
+    """A :class:`synxray.Projector` with the projector options of ``args``."""
+    import synxray
+
+    detector = tuple(args.detector) if args.detector is not None else None
+    return synxray.Projector(vol, lam=args.lam, device=args.device, backend=args.backend, detector_shape=detector)

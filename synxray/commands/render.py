@@ -1,0 +1,30 @@
+"""``synxray render``: one synthetic X-ray of a CT volume, written as PNG, TIFF or NumPy."""
+
+from __future__ import annotations
+
+from synxray.commands._ct import add_input_args, add_projector_args, load_input, make_projector
+
+
+def add_parser(sub) -> None:
+    r = sub.add_parser("render", help="render one view of a CT volume to .png (8-bit), .tif or .npy (float32)")
+    add_input_args(r)
+    r.add_argument("-o", "--output", required=True,
+                   help="output image: .png (8-bit clip(I, 0, 255)), .tif/.tiff or .npy (float32 I)")
+    r.add_argument("--angles", nargs=2, type=float, default=(0.0, 0.0), metavar=("TX", "TY"),
+                   help="degrees about the row axis (C-arm orbit) and the column axis (tilt); default 0 0")
+    add_projector_args(r)
+    r.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from synxray.io import check_output_path, save_image
+
+    out = check_output_path(args.output)  # fail before loading anything
+    vol = load_input(args)
+    proj = make_projector(vol, args)
+    img = proj.render(tuple(args.angles))
+    save_image(out, img, invert=args.invert)
+    h, w = proj.detector_shape
+    print(f"wrote {out} ({h}x{w}, view {args.view}, angles {args.angles[0]:g} {args.angles[1]:g}; "
+          f"volume {vol.shape[0]}x{vol.shape[1]}x{vol.shape[2]}; backend {proj.backend}, device {proj.device})")
+    return 0

@@ -1,0 +1,96 @@
+"""``synxray sweep``: every view of an angle grid, the volume loaded and uploaded once.
+
+The thesis's C-arm demo grid is ``--x -120 120 5 --y -30 30 5``: 49 x 13 =
+637 views (stops are inclusive).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from synxray.commands import UsageError
+from synxray.commands._ct import add_input_args, add_projector_args, load_input, make_projector
+
+
+def add_parser(sub) -> None:
+    s = sub.add_parser("sweep", help="render every view of an angle grid (one file per view) into a folder")
+    add_input_args(s)
+    s.add_argument("-o", "--output", required=True, help="output folder")
+    s.add_argument("--x", nargs=3, type=float, required=True, metavar=("START", "STOP", "STEP"),
+                   help="tx grid in degrees, stop inclusive (C-arm orbit; thesis -120 120 5)")
+    s.add_argument("--y", nargs=3, type=float, required=True, metavar=("START", "STOP", "STEP"),
+                   help="ty grid in degrees, stop inclusive (tilt; thesis -30 30 5)")
+    s.add_argument("--format", default="png", choices=("png", "tif", "npy"),
+                   help="file type per view (default png, 8-bit)")
+    s.add_argument("--block", type=int, default=16, help="views rendered per Projector.sweep call (default 16)")
+    add_projector_args(s)
+    s.set_defaults(func=run)
+
+
+def grid(start: float, stop: float, step: float, name: str) -> list:
+    """``start, start + step, ...`` up to and including ``stop`` (within 1e-9 of a step)."""
+    if not all(math.isfinite(v) for v in (start, stop, step)):
+        raise UsageError(f"--{name} START STOP STEP must be finite numbers")
+    if step == 0 or (stop - start) * step < 0:
+        raise UsageError(f"--{name} {start:g} {stop:g} {step:g}: STEP must be non-zero and point from START to STOP")
+    count = int(math.floor((stop - start) / step + 1e-9)) + 1
+    if count > 100000:
+        raise UsageError(f"--{name} gives {count} angles; use a larger STEP")
+    return [round(start + i * step, 9) for i in range(count)]
+
+
+def _tag(a: float) -> str:
+    return f"{a:+06.1f}" if abs(a * 10 - round(a * 10)) < 1e-6 else f"{a:+.6g}"
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    from synxray.io import save_image
+
+    xs, ys = grid(*args.x, "x"), grid(*args.y, "y")
+    angles = [(tx, ty) for tx in xs for ty in ys]
+    names = [f"view_x{_tag(tx)}_y{_tag(ty)}.{args.format}" for tx, ty in angles]
+    if len(set(names)) != len(names):
+        raise UsageError("the angle grid repeats file names; use steps of at least 1e-6 degrees")
+    if args.block < 1:
+        raise UsageError(f"--block must be at least 1, got {args.block}")
+    out = Path(args.output)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"output {out} exists and is not a folder; pass a folder path to -o")
+    vol = load_input(args)
+    proj = make_projector(vol, args)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"cannot create the output folder {out}: {exc.strerror or exc}; choose a writable path") from None
+    with tqdm(total=len(angles), unit="view", desc="sweep", file=sys.stderr, dynamic_ncols=True) as bar:
+        for b in range(0, len(angles), args.block):
+            views = proj.sweep(angles[b : b + args.block]).cpu().numpy()
+            for v, img in enumerate(views):
+                save_image(out / names[b + v], img, invert=args.invert)
+            bar.update(len(views))
+    index = "file,tx_deg,ty_deg\n" + "".join(f"{n},{tx:g},{ty:g}\n" for n, (tx, ty) in zip(names, angles))
+    _write_text_atomic(out / "angles.csv", index)
+    h, w = proj.detector_shape
+    print(f"wrote {len(angles)} views ({len(xs)} x {len(ys)}, {h}x{w}, {args.format}) and angles.csv to {out} "
+          f"[view {args.view}, backend {proj.backend}, device {proj.device}]")
+    return 0
