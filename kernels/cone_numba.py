@@ -1,0 +1,167 @@
+"""Numba implementation of the C-arm projector: the independent cross-check of :mod:`kernels.cone_warp`.
+
+Same functions and arguments (NumPy arrays instead of Warp arrays), a
+different formulation: the slices are split into one chunk per thread, each
+chunk splats into a private accumulator, and the private arrays are summed at
+the end (no atomics).  The projective map is the same sum of per-axis float64
+terms, added in the same order, so nearest bins agree exactly with the Warp
+kernels; float32 sums agree to rounding of a different summation order.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+__all__ = ["accumulate_lut", "accumulate_attenuation", "finish_lut", "finish_attenuation", "upload_tables"]
+
+
+@nb.njit(inline="always", nogil=True)
+def _splat(out, r, c, val, H, W, bilinear):
+    if not bilinear:
+        rf = math.floor(r + 0.5)
+        cf = math.floor(c + 0.5)
+        if rf >= 0.0 and cf >= 0.0 and rf < H and cf < W:
+            out[int(rf) * W + int(cf)] += val
+        return
+    rf = math.floor(r)
+    cf = math.floor(c)
+    if rf >= -1.0 and cf >= -1.0 and rf < H and cf < W:
+        fr = np.float32(r - rf)
+        fc = np.float32(c - cf)
+        r0 = int(rf)
+        c0 = int(cf)
+        one = np.float32(1.0)
+        if r0 >= 0:
+            if c0 >= 0:
+                out[r0 * W + c0] += val * (one - fr) * (one - fc)
+            if c0 + 1 < W:
+                out[r0 * W + c0 + 1] += val * (one - fr) * fc
+        if r0 + 1 < H:
+            if c0 >= 0:
+                out[(r0 + 1) * W + c0] += val * fr * (one - fc)
+            if c0 + 1 < W:
+                out[(r0 + 1) * W + c0 + 1] += val * fr * fc
+
+
+@nb.njit(parallel=True, cache=True, nogil=True)
+def _lut(gray, wtab, t0, t1, t2, s0, s1, s2, H, W, bilinear, nchunks):
+    n, h, w = gray.shape
+    ns, hs, ws = n * s0, h * s1, w * s2
+    sp = np.zeros((nchunks, H * W), dtype=np.float32)
+    dp = np.zeros((nchunks, H * W), dtype=np.float32)
+    per = (ns + nchunks - 1) // nchunks
+    for ch in nb.prange(nchunks):
+        S = sp[ch]
+        D = dp[ch]
+        for I in range(ch * per, min(ns, (ch + 1) * per)):
+            i = I // s0
+            for J in range(hs):
+                j = J // s1
+                b0 = t0[I, 0] + t1[J, 0]
+                b1 = t0[I, 1] + t1[J, 1]
+                b2 = t0[I, 2] + t1[J, 2]
+                for K in range(ws):
+                    d = b2 + t2[K, 2]
+                    if d <= 0.0:
+                        continue
+                    inv = 1.0 / d
+                    r = (b0 + t2[K, 0]) * inv
+                    c = (b1 + t2[K, 1]) * inv
+                    _splat(S, r, c, wtab[gray[i, j, K // s2]], H, W, bilinear)
+                    _splat(D, r, c, np.float32(1.0), H, W, bilinear)
+    S = np.zeros(H * W, dtype=np.float32)
+    D = np.zeros(H * W, dtype=np.float32)
+    for ch in range(nchunks):
+        S += sp[ch]
+        D += dp[ch]
+    return S, D
+
+
+@nb.njit(parallel=True, cache=True, nogil=True)
+def _attenuation(mu, extents, t0, t1, t2, s0, s1, s2, H, W, bilinear, nchunks):
+    n, h, w = mu.shape
+    ns, hs = n * s0, h * s1
+    ap = np.zeros((nchunks, H * W), dtype=np.float32)
+    per = (ns + nchunks - 1) // nchunks
+    for ch in nb.prange(nchunks):
+        A = ap[ch]
+        for I in range(ch * per, min(ns, (ch + 1) * per)):
+            i = I // s0
+            for J in range(hs):
+                j = J // s1
+                line = i * h + j
+                b0 = t0[I, 0] + t1[J, 0]
+                b1 = t0[I, 1] + t1[J, 1]
+                b2 = t0[I, 2] + t1[J, 2]
+                for K in range(extents[line, 0] * s2, extents[line, 1] * s2):
+                    v = mu[i, j, K // s2]
+                    if v == 0.0:
+                        continue
+                    d = b2 + t2[K, 2]
+                    if d <= 0.0:
+                        continue
+                    inv = 1.0 / d
+                    _splat(A, (b0 + t2[K, 0]) * inv, (b1 + t2[K, 1]) * inv, v * np.float32(inv * inv), H, W, bilinear)
+    A = np.zeros(H * W, dtype=np.float32)
+    for ch in range(nchunks):
+        A += ap[ch]
+    return A
+
+
+def _chunks(ns: int) -> int:
+    return int(max(1, min(nb.get_num_threads() * 2, ns)))
+
+
+def accumulate_lut(gray, wtab, tables, supersample, shape, detector_shape, bilinear, S, D) -> None:
+    """Fill flat float32 ``S`` and ``D`` with one view (overwritten); see :func:`kernels.cone_warp.accumulate_lut`.
+
+    ``gray`` may be flat or (n, h, w) uint8; ``tables`` NumPy float64 (L, 3).
+    """
+    n, h, w = shape
+    H, W = detector_shape
+    s0, s1, s2 = (int(s) for s in supersample)
+    s, d = _lut(np.asarray(gray).reshape(n, h, w), wtab, *tables, s0, s1, s2, int(H), int(W), bool(bilinear),
+                _chunks(n * s0))
+    S[:] = s
+    D[:] = d
+
+
+def accumulate_attenuation(mu, extents, tables, supersample, shape, detector_shape, bilinear, A) -> None:
+    """Fill flat float32 ``A`` with one view's ``mu / d**2`` (overwritten); see :mod:`kernels.cone_warp`."""
+    n, h, w = shape
+    H, W = detector_shape
+    s0, s1, s2 = (int(s) for s in supersample)
+    A[:] = _attenuation(np.asarray(mu).reshape(n, h, w), extents, *tables, s0, s1, s2, int(H), int(W),
+                        bool(bilinear), _chunks(n * s0))
+
+
+@nb.njit(cache=True, nogil=True)
+def _finish_lut(S, D, lam, extra, image):
+    for t in range(image.size):
+        d = D[t]
+        v = lam * S[t] / d if d > 0 else np.float32(0.0)
+        e = extra[t]
+        if e > 0:
+            a = np.float32(1.0) - np.float32(math.exp(-e))
+            v = v * (np.float32(1.0) - a) + np.float32(255.0) * a
+        image[t] = v
+
+
+def finish_lut(S, D, lam, extra, image) -> None:
+    """``image = lam * S / D`` (0 where ``D == 0``), then the needle composite; all flat float32."""
+    _finish_lut(S, D, np.float32(lam), extra, image)
+
+
+def finish_attenuation(A, scale, extra, image, integral) -> None:
+    """``integral = A * scale + extra`` and ``image = exp(-integral)``; all flat float32."""
+    np.multiply(A, scale, out=integral)
+    integral += extra
+    np.exp(-integral, out=image)
+
+
+def upload_tables(tables, device="cpu") -> tuple:
+    """The tables as C-contiguous float64 NumPy arrays (the Numba backend's 'device' is the host)."""
+    return tuple(np.ascontiguousarray(t, dtype=np.float64) for t in tables)

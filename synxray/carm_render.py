@@ -1,0 +1,377 @@
+"""C-arm rendering: a CT volume through a :class:`synxray.carm.Geometry`, with an optional needle.
+
+Two models:
+
+``model="lut"`` (the thesis, default)
+    Each voxel's weight ``w(g)`` and its count go to the pixel its centre
+    projects to (perspective divide in the cone beam); ``I = lam * S / D``
+    as the parallel projector (SPEC 2, 4).  ``splat="nearest"`` by default.
+``model="attenuation"`` (physical)
+    ``mu = mu_water * (1 + HU / 1000)`` (clipped at 0), and per pixel the
+    line integral ``p = int mu ds`` along the ray from the source through the
+    pixel centre; ``image = exp(-p)``, ``p`` returned too.  ``splat="bilinear"``
+    by default.
+
+Derivation of the voxel-driven line integral (attenuation model)
+----------------------------------------------------------------
+The rays from the source through one pixel fill a thin pyramid of solid
+angle ``Omega = a cos(theta) / L**2`` (pixel area ``a = pr * pc``, ``L`` the
+source-to-pixel distance, ``theta`` the ray's angle to the central ray).  Its
+cross-section at distance ``s`` from the source is ``Omega s**2``, so the
+volume integral of ``mu`` over the pyramid is ``int mu(s) Omega s**2 ds``
+and the line integral is that volume integral divided by ``Omega s**2``.
+A voxel of volume ``V`` at depth ``d`` (distance along the central ray) and
+``s = d / cos(theta)`` contributes ``mu V / (Omega s**2)``; with
+``L = sdd / cos(theta)`` this is ``mu V sdd**2 / (a cos(theta) d**2)``.  The
+kernels therefore add ``mu / d**2`` per voxel (split over pixels by the
+splat weights), and the finishing pass multiplies by
+``V / pixel_factor = V sdd**2 / (a cos(theta))`` of the pixel.  For the
+parallel projection ``d = 1`` and the factor is ``V / a``: the sum of
+``mu`` times the path step.  A voxel's footprint on the detector thus
+grows with its magnification ``sdd / d`` while its weight falls with it, so
+the integral is not biased by where along the ray the tissue lies.  When a
+projected voxel is larger than a pixel (strong magnification or thick
+slices) splatting leaves gaps; ``supersample=(s0, s1, s2)`` splits each
+voxel into sub-voxels (``supersample="auto"`` picks the smallest split that
+keeps every sub-voxel's footprint under one pixel at the isocentre depth).
+"""
+
+from __future__ import annotations
+
+import math
+from numbers import Real
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from synxray import devices
+from synxray.carm import Geometry, Needle, axis_tables, line_extents, needle_chord, pixel_rays
+from synxray.lut import DEFAULT_LAM, as_lut
+from synxray.volume import MAX_VOXELS, as_gray, hu_to_gray
+
+__all__ = ["CarmProjector", "CarmImage", "render_carm", "MODELS", "SPLATS", "MU_WATER"]
+
+#: Accepted values of ``model``.
+MODELS = ("lut", "attenuation")
+#: Accepted values of ``splat``.
+SPLATS = ("nearest", "bilinear")
+#: Linear attenuation of water at about 70 keV (1/mm), SPEC 5.
+MU_WATER = 0.02
+
+
+class CarmImage(NamedTuple):
+    """One rendered view (or a stack of them).
+
+    Attributes
+    ----------
+    image : torch.Tensor, float32, (H, W) or (V, H, W)
+        ``lut``: the thesis bin values ``I`` (display ``clip(I, 0, 255)``).
+        ``attenuation``: the transmission ``exp(-integral)`` in 0..1.
+    integral : torch.Tensor or None
+        ``attenuation``: the line integral ``int mu ds`` (dimensionless);
+        None for ``lut``.
+    """
+
+    image: torch.Tensor
+    integral: torch.Tensor | None
+
+
+def _spacing(spacing, volume) -> tuple[float, float, float]:
+    if spacing is None:
+        spacing = getattr(volume, "spacing", None)
+    if spacing is None:
+        return (1.0, 1.0, 1.0)
+    try:
+        sp = tuple(float(s) for s in spacing)
+    except (TypeError, ValueError):
+        raise TypeError(f"spacing must be three numbers (mm along axes 0, 1, 2), got {spacing!r}") from None
+    if len(sp) != 3 or not all(math.isfinite(s) and s > 0 for s in sp):
+        raise ValueError(f"spacing must be three finite positive mm values (axes 0, 1, 2), got {spacing!r}")
+    return sp
+
+
+def _hu_of(volume) -> np.ndarray:
+    """HU float32 [n, h, w] from a Volume (its ``hu``, else its gray), a float HU array, or a gray uint8 array."""
+    if hasattr(volume, "gray"):
+        hu = getattr(volume, "hu", None)
+        if hu is None:
+            volume = volume.gray
+        else:
+            volume = hu
+    if type(volume).__module__.startswith("torch"):
+        volume = volume.detach().cpu().numpy()
+    arr = np.asarray(volume)
+    if arr.dtype == np.uint8:
+        # gray to HU by the inverse of the thesis window (SPEC 1)
+        return (arr.astype(np.float32) * np.float32(2000.0 / 255.0) - np.float32(1000.0))
+    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+        raise TypeError(f"volume dtype {arr.dtype} is not supported; pass HU as float or gray as uint8")
+    if arr.ndim != 3:
+        raise ValueError(f"volume must be 3-D [n, h, w] (slice, row, column), got {arr.ndim}-D shape {arr.shape}")
+    if arr.size == 0:
+        raise ValueError(f"volume is empty (shape {arr.shape}); every axis needs at least one voxel")
+    if arr.size > MAX_VOXELS:
+        raise ValueError(f"volume has {arr.size} voxels, more than the {MAX_VOXELS} the kernels index")
+    if not np.isfinite(arr).all():
+        raise ValueError("HU volume holds NaN/inf values; replace them before rendering")
+    return np.ascontiguousarray(arr, dtype=np.float32)
+
+
+def _gray_of(volume) -> np.ndarray:
+    if hasattr(volume, "gray"):
+        return as_gray(volume.gray)
+    arr = volume.detach().cpu().numpy() if type(volume).__module__.startswith("torch") else np.asarray(volume)
+    if np.issubdtype(arr.dtype, np.floating) and arr.ndim == 3 and arr.size and np.isfinite(arr).all() \
+            and (arr.min() < 0 or arr.max() > 255):
+        return hu_to_gray(arr)  # a float array outside 0..255 is HU
+    return as_gray(arr)
+
+
+def _check_choice(name, v, options):
+    if not isinstance(v, str) or v not in options:
+        raise ValueError(f"unknown {name} {v!r}; choose one of {', '.join(options)}")
+    return v
+
+
+def auto_supersample(geometry: Geometry, spacing) -> tuple[int, int, int]:
+    """Smallest per-axis split keeping each sub-voxel's projection under one pixel at the isocentre.
+
+    The bound is the sub-voxel's extent times the isocentre magnification over
+    the smaller pixel pitch, for any orientation (each axis is tested on its
+    own, a conservative rule).  Capped at 8 per axis.
+    """
+    m = geometry.magnification
+    pitch = min(geometry.pixel_pitch)
+    return tuple(int(min(8, max(1, math.ceil(s * m / pitch - 1e-9)))) for s in spacing)
+
+
+def _check_supersample(s, geometry, spacing) -> tuple[int, int, int]:
+    if isinstance(s, str):
+        if s != "auto":
+            raise ValueError(f"supersample must be an int >= 1, three ints or 'auto', got {s!r}")
+        return auto_supersample(geometry, spacing)
+    if isinstance(s, (int, np.integer)) and not isinstance(s, bool):
+        s = (s, s, s)
+    try:
+        t = tuple(s)
+    except TypeError:
+        raise TypeError(f"supersample must be an int >= 1, three ints or 'auto', got {s!r}") from None
+    if len(t) != 3 or any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 1 <= v <= 16 for v in t):
+        raise ValueError(f"supersample must be an int in 1..16 or three of them, got {s!r}")
+    return tuple(int(v) for v in t)
+
+
+class CarmProjector:
+    """A CT volume resident on one device, rendered through any number of C-arm geometries.
+
+    Parameters
+    ----------
+    volume : synxray.Volume or array_like (n, h, w)
+        A :class:`synxray.io.Volume` (its ``gray`` feeds ``lut``, its ``hu``
+        feeds ``attenuation``), a float HU array, or a ``uint8`` gray array
+        (converted to HU by the inverse of the thesis window for
+        ``attenuation``).  Axes (slice, row, column).
+    model : {"lut", "attenuation"}
+    spacing : (float, float, float), optional
+        mm per voxel along axes 0, 1, 2; default the Volume's, else 1 mm.
+    lam, lut
+        Brightness and lookup table of the ``lut`` model.
+    mu_water : float
+        1/mm; ``mu = mu_water * (1 + HU / 1000)``, clipped at 0.
+    splat : {"nearest", "bilinear"}, optional
+        Default ``nearest`` for ``lut`` (thesis-exact), ``bilinear`` for
+        ``attenuation``.
+    supersample : int, (int, int, int) or "auto"
+        Sub-voxels per voxel along axes 0, 1, 2 (``"auto"``: see
+        :func:`auto_supersample`, decided per geometry).
+    device, backend
+        As :class:`synxray.Projector`.
+    """
+
+    def __init__(self, volume, *, model="lut", spacing=None, lam=DEFAULT_LAM, lut=None, mu_water=MU_WATER,
+                 splat=None, supersample=1, device=None, backend="warp"):
+        self.model = _check_choice("model", model, MODELS)
+        self.splat = _check_choice("splat", splat or ("nearest" if model == "lut" else "bilinear"), SPLATS)
+        self.backend, self.device = devices.resolve(backend, device)
+        self.spacing = _spacing(spacing, volume)
+        if isinstance(lam, bool) or not isinstance(lam, (Real, np.floating, np.integer)) \
+                or not math.isfinite(float(lam)) or lam < 0:
+            raise ValueError(f"lam must be a finite non-negative number, got {lam!r}")
+        self.lam = float(lam)
+        if isinstance(mu_water, bool) or not isinstance(mu_water, (Real, np.floating, np.integer)) \
+                or not math.isfinite(float(mu_water)) or mu_water <= 0:
+            raise ValueError(f"mu_water must be a finite positive number (1/mm), got {mu_water!r}")
+        self.mu_water = float(mu_water)
+        self._supersample = supersample
+        _check_supersample(supersample, Geometry(), self.spacing)  # validate early
+        self.lut = as_lut(lut)
+        if self.model == "lut":
+            host = _gray_of(volume)
+        else:
+            hu = _hu_of(volume)
+            host = np.maximum(np.float32(self.mu_water) * (np.float32(1.0) + hu / np.float32(1000.0)), np.float32(0.0))
+            host = np.ascontiguousarray(host, dtype=np.float32)
+        self.shape = tuple(int(v) for v in host.shape)
+        if self.backend == "warp":
+            from kernels import cone_warp as k
+
+            wp = devices._wp()
+            self._wp = wp
+            cpu = wp.get_device(self.device).is_cpu
+            self._host = host
+            dt = wp.uint8 if self.model == "lut" else wp.float32
+            self._vol = wp.array(host.reshape(-1), dtype=dt, device=self.device, copy=not cpu)
+        else:
+            from kernels import cone_numba as k
+
+            self._vol = host
+        self._k = k
+        if self.model == "lut":
+            self._wtab = self._arr(self.lut.weights().astype(np.float32))
+        else:
+            self._extents = self._arr(line_extents(host != 0))
+        self._cache = None
+
+    # -- internals -------------------------------------------------------
+    def _arr(self, a):
+        if self.backend == "numba":
+            return np.ascontiguousarray(a)
+        return self._wp.array(np.ascontiguousarray(a), device=self.device)
+
+    def _zeros(self, n):
+        if self.backend == "numba":
+            return np.zeros(n, dtype=np.float32)
+        return self._wp.zeros(n, dtype=self._wp.float32, device=self.device)
+
+    def _torch(self, a, shape):
+        t = torch.from_numpy(a) if self.backend == "numba" else self._wp.to_torch(a)
+        return t.view(*shape)
+
+    def _setup(self, geometry: Geometry):
+        """Scratch arrays and per-geometry pixel tables, reused while the detector is unchanged."""
+        if not isinstance(geometry, Geometry):
+            raise TypeError(f"geometry must be a synxray.carm.Geometry, got {type(geometry).__name__}")
+        sub = _check_supersample(self._supersample, geometry, self.spacing)
+        key = (geometry.detector_shape, geometry.pixel_pitch, geometry.sdd if geometry.projection == "cone" else 0,
+               geometry.principal_point, geometry.projection, sub)
+        if self._cache is None or self._cache[0] != key:
+            HW = geometry.detector_shape[0] * geometry.detector_shape[1]
+            scratch = [self._zeros(HW) for _ in range(2 if self.model == "lut" else 1)]
+            scale = None
+            if self.model == "attenuation":
+                vsub = float(np.prod(self.spacing)) / float(np.prod(sub))
+                scale = self._arr((vsub / geometry.pixel_factor()).astype(np.float32).reshape(-1))
+            self._cache = (key, sub, scratch, scale, self._zeros(HW))
+        return self._cache[1:]
+
+    def _needle_extra(self, geometry, needle, HW):
+        if needle is None:
+            return None
+        if not isinstance(needle, Needle):
+            raise TypeError(f"needle must be a synxray.carm.Needle or None, got {type(needle).__name__}")
+        o, d = pixel_rays(geometry, self.shape, self.spacing)
+        chord = needle_chord(needle, o, d)
+        return self._arr((needle.mu * chord).astype(np.float32).reshape(-1))
+
+    def _view(self, geometry, needle, image, integral):
+        sub, scratch, scale, zero = self._setup(geometry)
+        extra = self._needle_extra(geometry, needle, image.shape[0]) if needle is not None else zero
+        P = geometry.matrix(self.shape, self.spacing)
+        tables = self._k.upload_tables(axis_tables(P, self.shape, sub), self.device)
+        bil = self.splat == "bilinear"
+        det = geometry.detector_shape
+        if self.model == "lut":
+            S, D = scratch
+            if self.backend == "warp":
+                S.zero_()
+                D.zero_()
+            self._k.accumulate_lut(self._vol, self._wtab, tables, sub, self.shape, det, bil, S, D)
+            self._k.finish_lut(S, D, self.lam, extra, image)
+        else:
+            (A,) = scratch
+            if self.backend == "warp":
+                A.zero_()
+            self._k.accumulate_attenuation(self._vol, self._extents, tables, sub, self.shape, det, bil, A)
+            self._k.finish_attenuation(A, scale, extra, image, integral)
+
+    # -- public ------------------------------------------------------------
+    def render(self, geometry: Geometry, needle: Needle | None = None) -> CarmImage:
+        """One view through ``geometry``, with ``needle`` composited into it.
+
+        Returns
+        -------
+        CarmImage
+            ``image`` (H, W) float32 on the projector's device; ``integral``
+            (H, W) for ``attenuation``.  ``lut`` with a needle: the needle's
+            transmission ``T = exp(-mu * chord)`` blends the pixel toward 255
+            (bone-bright), ``I' = T * I + (1 - T) * 255``; ``attenuation``
+            adds ``mu * chord`` to the line integral.
+        """
+        return self.sweep([geometry], needle=needle)._replace_first()
+
+    def sweep(self, geometries, needle: Needle | None = None) -> "_Stack":
+        """Many views: ``image`` (and ``integral``) stacked (V, H, W) for a sequence of geometries.
+
+        All geometries must share the detector shape.
+        """
+        geoms = list(geometries)
+        if not geoms:
+            raise ValueError("sweep needs at least one geometry")
+        for g in geoms:
+            if not isinstance(g, Geometry):
+                raise TypeError(f"geometries must be synxray.carm.Geometry objects, got {type(g).__name__}")
+        det = geoms[0].detector_shape
+        if any(g.detector_shape != det for g in geoms):
+            raise ValueError(f"all geometries of a sweep need the same detector_shape, got "
+                             f"{sorted({g.detector_shape for g in geoms})}")
+        V, HW = len(geoms), det[0] * det[1]
+        img = self._zeros(V * HW)
+        integ = self._zeros(V * HW) if self.model == "attenuation" else None
+        for v, g in enumerate(geoms):
+            sl = slice(v * HW, (v + 1) * HW)
+            self._view(g, needle, img[sl], integ[sl] if integ is not None else None)
+        return _Stack(self._torch(img, (V,) + det), None if integ is None else self._torch(integ, (V,) + det))
+
+
+class _Stack(CarmImage):
+    def _replace_first(self) -> CarmImage:
+        return CarmImage(self.image[0], None if self.integral is None else self.integral[0])
+
+
+def render_carm(volume, geometry: Geometry, *, model="lut", needle: Needle | None = None, spacing=None,
+                lam=DEFAULT_LAM, lut=None, mu_water=MU_WATER, splat=None, supersample=1, device=None,
+                backend="warp") -> CarmImage:
+    """Render one C-arm view of a CT volume, with an optional needle, in one call.
+
+    Parameters
+    ----------
+    volume : synxray.Volume or array_like (n, h, w)
+        See :class:`CarmProjector`.
+    geometry : synxray.carm.Geometry
+        Cone-beam or parallel geometry (mm, degrees).
+    model : {"lut", "attenuation"}
+        Thesis LUT model or physical line integral.
+    needle : synxray.carm.Needle, optional
+        Composited into the same image.
+    spacing, lam, lut, mu_water, splat, supersample, device, backend
+        See :class:`CarmProjector`.
+
+    Returns
+    -------
+    CarmImage
+        ``(image, integral)``; ``integral`` is None for ``lut``.
+
+    Examples
+    --------
+    >>> import numpy as np, synxray
+    >>> from synxray.carm import Geometry
+    >>> hu = np.zeros((8, 8, 8), np.float32)          # water
+    >>> g = Geometry(detector_shape=(8, 8), pixel_pitch=(1.0, 1.0), projection="parallel")
+    >>> out = synxray.render_carm(hu, g, model="attenuation", device="cpu")
+    >>> round(float(out.integral[4, 4]), 4)            # 8 mm of water
+    0.16
+    """
+    proj = CarmProjector(volume, model=model, spacing=spacing, lam=lam, lut=lut, mu_water=mu_water, splat=splat,
+                         supersample=supersample, device=device, backend=backend)
+    return proj.render(geometry, needle=needle)
