@@ -17,14 +17,16 @@ bookkeeping, and memory is read in order.  Both methods give identical ``D``;
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import warp as wp
 
 from synxray.geometry import FRAC_BITS
 
-__all__ = ["LinePlan", "line_plan", "accumulate", "intensity", "METHODS"]
+__all__ = ["LinePlan", "SplatPlan", "line_plan", "splat_plan", "sub_offsets", "accumulate", "intensity", "METHODS"]
 
-METHODS = ("lines", "direct")
+METHODS = ("lines", "direct", "splat", "fixed")
 
 wp.set_module_options({"enable_backward": False})
 
@@ -54,9 +56,11 @@ class LinePlan:
     sa: int
     sb: int
     sc: int
+    # element index of the box's first voxel (crops start past 0)
+    base: int
 
 
-def line_plan(q: np.ndarray, shape: tuple, detector_shape: tuple, axis: int) -> tuple[LinePlan, int]:
+def line_plan(q: np.ndarray, shape: tuple, detector_shape: tuple, axis: int, box=None) -> tuple[LinePlan, int]:
     """Build the walk parameters for one view.
 
     Parameters
@@ -64,19 +68,25 @@ def line_plan(q: np.ndarray, shape: tuple, detector_shape: tuple, axis: int) -> 
     q : ndarray (2, 3) int64
         Fixed-point matrix rows from :func:`synxray.geometry.fixed_matrix`.
     shape : (n, h, w)
-        Volume shape.
+        Volume shape (the centre of the coordinates is the centre of this box).
     detector_shape : (H, W)
         Detector bins.
     axis : int
         Volume axis to walk (0, 1 or 2).
+    box : ((i0, i1), (j0, j1), (k0, k1)), optional
+        Half-open index ranges of the sub-box to visit (a crop); default all.
 
     Returns
     -------
     plan : LinePlan
     lines : int
-        Number of threads to launch (product of the two other axes).
+        Number of threads to launch (product of the box's two other axes).
     """
     n, h, w = shape
+    if box is None:
+        box = ((0, n), (0, h), (0, w))
+    lo = [int(b[0]) for b in box]
+    size = [int(b[1]) - int(b[0]) for b in box]
     strides = (h * w, w, 1)
     # volume axis -> column of q: axis 0 is z (col 2), 1 is x (col 0), 2 is y (col 1)
     qcol = (2, 0, 1)
@@ -85,8 +95,8 @@ def line_plan(q: np.ndarray, shape: tuple, detector_shape: tuple, axis: int) -> 
     x0 = 0
     y0 = 0
     for a in range(3):
-        x0 -= int(q[0, qcol[a]]) * (shape[a] - 1)
-        y0 -= int(q[1, qcol[a]]) * (shape[a] - 1)
+        x0 += int(q[0, qcol[a]]) * (2 * lo[a] - (shape[a] - 1))
+        y0 += int(q[1, qcol[a]]) * (2 * lo[a] - (shape[a] - 1))
     p.x0, p.y0 = wp.int64(x0), wp.int64(y0)
     p.dxa, p.dya = wp.int64(2 * int(q[0, qcol[axis]])), wp.int64(2 * int(q[1, qcol[axis]]))
     p.dxb, p.dyb = wp.int64(2 * int(q[0, qcol[b]])), wp.int64(2 * int(q[1, qcol[b]]))
@@ -94,9 +104,10 @@ def line_plan(q: np.ndarray, shape: tuple, detector_shape: tuple, axis: int) -> 
     H, W = detector_shape
     p.xoff, p.yoff = wp.int64(H << FRAC_BITS), wp.int64(W << FRAC_BITS)
     p.rows, p.cols = int(H), int(W)
-    p.la, p.lc = int(shape[axis]), int(shape[c])
+    p.la, p.lc = size[axis], size[c]
     p.sa, p.sb, p.sc = strides[axis], strides[b], strides[c]
-    return p, shape[b] * shape[c]
+    p.base = lo[0] * strides[0] + lo[1] * strides[1] + lo[2] * strides[2]
+    return p, size[b] * size[c]
 
 
 @wp.func
@@ -126,7 +137,7 @@ def accumulate_lines(
     ic = tid - ib * p.lc
     x = p.x0 + wp.int64(ib) * p.dxb + wp.int64(ic) * p.dxc
     y = p.y0 + wp.int64(ib) * p.dyb + wp.int64(ic) * p.dyc
-    idx = ib * p.sb + ic * p.sc
+    idx = p.base + ib * p.sb + ic * p.sc
     dxa = p.dxa
     dya = p.dya
     sa = p.sa
@@ -159,6 +170,7 @@ def accumulate_direct(
     vol: wp.array(dtype=wp.uint8),
     wtab: wp.array(dtype=wp.float32),
     p: LinePlan,
+    count: int,
     S: wp.array(dtype=wp.float32),
     D: wp.array(dtype=wp.int32),
 ):
@@ -168,23 +180,174 @@ def accumulate_direct(
     # offsets folded in: a voxel is on the detector when both are >= 0 and below the size
     x = p.x0 + wp.int64(ib) * p.dxb + wp.int64(ic) * p.dxc + p.xoff
     y = p.y0 + wp.int64(ib) * p.dyb + wp.int64(ic) * p.dyc + p.yoff
-    idx = ib * p.sb + ic * p.sc
+    idx = p.base + ib * p.sb + ic * p.sc
     dxa = p.dxa
     dya = p.dya
     sa = p.sa
     rows = p.rows
     cols = p.cols
     for t in range(p.la):
-        if x >= wp.int64(0) and y >= wp.int64(0):
+        wv = wtab[int(vol[idx])]
+        # with counts cached (count == 0) zero-weight voxels add nothing
+        if (count != 0 or wv != 0.0) and x >= wp.int64(0) and y >= wp.int64(0):
             r = int(x >> _SHIFT)
             c = int(y >> _SHIFT)
             if r < rows and c < cols:
                 b = r * cols + c
-                wp.atomic_add(S, b, wtab[int(vol[idx])])
-                wp.atomic_add(D, b, 1)
+                wp.atomic_add(S, b, wv)
+                if count != 0:
+                    wp.atomic_add(D, b, 1)
         x += dxa
         y += dya
         idx += sa
+
+
+@wp.struct
+class SplatPlan:
+    # supersampling factor s, and the size s * 2**(F+1) of a bin in scaled fixed-point units
+    s: wp.int64
+    den: wp.int64
+    # bilinear (1) or nearest (0)
+    bilinear: int
+    # nearest: s * H * 2**F ; bilinear: s * (H - 1) * 2**F  (bin centres at integers)
+    xoff: wp.int64
+    yoff: wp.int64
+    # 1: also accumulate D; 0: S only, skipping zero-weight voxels
+    count: int
+
+
+@wp.func
+def _split(pos: wp.int64, den: wp.int64):
+    # floor(pos / den) and the remainder, valid for pos >= -den
+    q = (pos + den) // den - wp.int64(1)
+    return int(q), pos - q * den
+
+
+@wp.kernel
+def accumulate_splat(
+    vol: wp.array(dtype=wp.uint8),
+    wtab: wp.array(dtype=wp.float64),
+    p: LinePlan,
+    sp: SplatPlan,
+    subx: wp.array(dtype=wp.int64),
+    suby: wp.array(dtype=wp.int64),
+    S: wp.array(dtype=Any),
+    D: wp.array(dtype=Any),
+):
+    tid = wp.tid()
+    ib = tid // p.lc
+    ic = tid - ib * p.lc
+    x = p.x0 + wp.int64(ib) * p.dxb + wp.int64(ic) * p.dxc
+    y = p.y0 + wp.int64(ib) * p.dyb + wp.int64(ic) * p.dyc
+    idx = p.base + ib * p.sb + ic * p.sc
+    rows = p.rows
+    cols = p.cols
+    nsub = subx.shape[0]
+    for t in range(p.la):
+        wv = wtab[int(vol[idx])]
+        if sp.count != 0 or wv != wp.float64(0.0):
+            for m in range(nsub):
+                # sub-voxel centre, fixed point scaled by s
+                px = sp.s * x + subx[m] + sp.xoff
+                py = sp.s * y + suby[m] + sp.yoff
+                if sp.bilinear == 0:
+                    if px >= wp.int64(0) and py >= wp.int64(0):
+                        r = int(px // sp.den)
+                        c = int(py // sp.den)
+                        if r < rows and c < cols:
+                            wp.atomic_add(S, r * cols + c, S.dtype(wv))
+                            if sp.count != 0:
+                                wp.atomic_add(D, r * cols + c, D.dtype(1.0))
+                elif px >= -sp.den and py >= -sp.den:
+                    r0, remr = _split(px, sp.den)
+                    c0, remc = _split(py, sp.den)
+                    fr = wp.float64(remr) / wp.float64(sp.den)
+                    fc = wp.float64(remc) / wp.float64(sp.den)
+                    for dr in range(2):
+                        rr = r0 + dr
+                        ar = wp.where(dr == 0, wp.float64(1.0) - fr, fr)
+                        if rr >= 0 and rr < rows:
+                            for dc in range(2):
+                                cc = c0 + dc
+                                a = ar * wp.where(dc == 0, wp.float64(1.0) - fc, fc)
+                                if cc >= 0 and cc < cols and a > wp.float64(0.0):
+                                    wp.atomic_add(S, rr * cols + cc, S.dtype(a * wv))
+                                    if sp.count != 0:
+                                        wp.atomic_add(D, rr * cols + cc, D.dtype(a))
+        x += p.dxa
+        y += p.dya
+        idx += p.sa
+
+
+@wp.func
+def _corner(ar: wp.int64, ac: wp.int64, dr: int, dc: int):
+    # integer bilinear weights in units of 2**-16 summing to exactly 2**16 over the 4 corners
+    ar0 = wp.int64(65536) - ar
+    a11 = (ar * ac) >> wp.int64(16)
+    a01 = (ar0 * ac) >> wp.int64(16)
+    out = ar0 - a01
+    if dr == 0 and dc == 1:
+        out = a01
+    if dr == 1 and dc == 0:
+        out = ar - a11
+    if dr == 1 and dc == 1:
+        out = a11
+    return out
+
+
+@wp.kernel
+def accumulate_fixed(
+    vol: wp.array(dtype=wp.uint8),
+    wq: wp.array(dtype=wp.int64),
+    p: LinePlan,
+    sp: SplatPlan,
+    subx: wp.array(dtype=wp.int64),
+    suby: wp.array(dtype=wp.int64),
+    S: wp.array(dtype=wp.int64),
+    D: wp.array(dtype=wp.int64),
+):
+    # S in units of 2**-32 of w (weight 2**-16 times a 2**-16 splat fraction), D in 2**-16 of a count
+    tid = wp.tid()
+    ib = tid // p.lc
+    ic = tid - ib * p.lc
+    x = p.x0 + wp.int64(ib) * p.dxb + wp.int64(ic) * p.dxc
+    y = p.y0 + wp.int64(ib) * p.dyb + wp.int64(ic) * p.dyc
+    idx = p.base + ib * p.sb + ic * p.sc
+    rows = p.rows
+    cols = p.cols
+    nsub = subx.shape[0]
+    for t in range(p.la):
+        wv = wq[int(vol[idx])]
+        if sp.count != 0 or wv != wp.int64(0):
+            for m in range(nsub):
+                px = sp.s * x + subx[m] + sp.xoff
+                py = sp.s * y + suby[m] + sp.yoff
+                if sp.bilinear == 0:
+                    if px >= wp.int64(0) and py >= wp.int64(0):
+                        r = int(px // sp.den)
+                        c = int(py // sp.den)
+                        if r < rows and c < cols:
+                            wp.atomic_add(S, r * cols + c, wv * wp.int64(65536))
+                            if sp.count != 0:
+                                wp.atomic_add(D, r * cols + c, wp.int64(65536))
+                elif px >= -sp.den and py >= -sp.den:
+                    r0, remr = _split(px, sp.den)
+                    c0, remc = _split(py, sp.den)
+                    ar = (remr * wp.int64(65536)) // sp.den
+                    ac = (remc * wp.int64(65536)) // sp.den
+                    for dr in range(2):
+                        rr = r0 + dr
+                        if rr >= 0 and rr < rows:
+                            for dc in range(2):
+                                cc = c0 + dc
+                                a = _corner(ar, ac, dr, dc)
+                                if cc >= 0 and cc < cols and a > wp.int64(0):
+                                    wp.atomic_add(S, rr * cols + cc, wv * a)
+                                    if sp.count != 0:
+                                        wp.atomic_add(D, rr * cols + cc, a)
+        x += p.dxa
+        y += p.dya
+        idx += p.sa
 
 
 @wp.kernel
@@ -204,28 +367,116 @@ def evaluate_intensity(
     out[r, c] = v
 
 
+@wp.kernel
+def evaluate_intensity_ratio(
+    S: wp.array(dtype=Any),
+    D: wp.array(dtype=Any),
+    scale: wp.float64,
+    out: wp.array2d(dtype=wp.float32),
+):
+    # scale * S / D in float64 (scale folds lam and fixed-point units), 0 where D == 0
+    r, c = wp.tid()
+    t = r * out.shape[1] + c
+    d = wp.float64(D[t])
+    v = wp.float64(0.0)
+    if d > wp.float64(0.0):
+        v = scale * wp.float64(S[t]) / d
+    out[r, c] = wp.float32(v)
+
+
+def splat_plan(q: np.ndarray, detector_shape: tuple, splat: str, supersample: int, count: bool):
+    """Parameters and sub-voxel offset tables of the general (splat / supersample) kernels.
+
+    Sub-voxel ``m = (mi, mj, mk)`` of a voxel sits at offsets ``(2 m + 1) / (2 s) - 1/2``
+    voxel per axis; in the kernels' doubled fixed-point units scaled by ``s`` that is the
+    exact integer ``sum_c q[:, c] * (2 m_c + 1 - s)``.
+
+    Returns
+    -------
+    plan : SplatPlan
+    subx, suby : ndarray (s**3,) int64
+    """
+    s = int(supersample)
+    H, W = detector_shape
+    sp = SplatPlan()
+    sp.s = wp.int64(s)
+    sp.den = wp.int64(s << (FRAC_BITS + 1))
+    sp.bilinear = 1 if splat == "bilinear" else 0
+    # nearest: floor(x' + (H-1)/2 + 1/2) = floor((2x' + H) / 2); bilinear: floor(x' + (H-1)/2)
+    hx = H if splat == "nearest" else H - 1
+    wy = W if splat == "nearest" else W - 1
+    sp.xoff = wp.int64((s * hx) << FRAC_BITS)
+    sp.yoff = wp.int64((s * wy) << FRAC_BITS)
+    sp.count = 1 if count else 0
+    subx, suby = sub_offsets(q, s)
+    return sp, subx, suby
+
+
+def sub_offsets(q: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fixed-point offsets (scaled by s) of the s**3 sub-voxel centres, x and y, int64 (s**3,)."""
+    m = 2 * np.arange(s, dtype=np.int64) + 1 - s
+    mi, mj, mk = np.meshgrid(m, m, m, indexing="ij")
+    # volume axis 0 is z (q column 2), 1 is x (column 0), 2 is y (column 1)
+    subx = q[0, 2] * mi + q[0, 0] * mj + q[0, 1] * mk
+    suby = q[1, 2] * mi + q[1, 0] * mj + q[1, 1] * mk
+    return subx.ravel(), suby.ravel()
+
+
 def accumulate(vol: wp.array, wtab: wp.array, q: np.ndarray, shape: tuple, detector_shape: tuple,
-               axis: int, S: wp.array, D: wp.array, method: str = "lines") -> None:
-    """Add one view's voxels into flat arrays ``S`` (float32) and ``D`` (int32), zeroed by the caller.
+               axis: int, S: wp.array, D: wp.array, method: str = "lines", *, count: bool = True,
+               box=None, splat: str = "nearest", supersample: int = 1) -> None:
+    """Add one view's voxels into flat accumulation arrays ``S`` and ``D`` (zeroed by the caller).
 
     Parameters
     ----------
     vol : warp.array, uint8, flat (n * h * w,)
         The volume in C order.
-    wtab : warp.array, float32, (256,)
-        Weight table ``w(g)``.
-    q, shape, detector_shape, axis
+    wtab : warp.array (256,)
+        Weight table: float32 ``w(g)`` for ``lines``/``direct``, float64 for
+        ``splat``, int64 ``round(w * 2**16)`` for ``fixed``.
+    q, shape, detector_shape, axis, box
         See :func:`line_plan`.
-    method : {"lines", "direct"}
-        Run accumulator with flushes, or one atomic add per voxel.
+    S, D : warp.array, flat (H * W,)
+        float32/int32 for ``lines`` and ``direct``; float32 or float64 for
+        ``splat``; int64 for ``fixed``.
+    method : {"lines", "direct", "splat", "fixed"}
+        Run accumulator with flushes (nearest, float32), one add per voxel
+        (nearest, float32), the general float kernel (bilinear and/or
+        supersampled, float32 or float64 sums), or exact int64 fixed point.
+    count : bool
+        Accumulate ``D`` too; when False only ``S`` is summed and voxels of
+        zero weight are skipped (for counts reused from a cache).
+    splat, supersample
+        Used by ``splat`` and ``fixed`` only.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    plan, lines = line_plan(q, shape, detector_shape, axis)
-    kernel = accumulate_lines if method == "lines" else accumulate_direct
-    wp.launch(kernel, dim=lines, inputs=[vol, wtab, plan, S, D], device=vol.device)
+    plan, lines = line_plan(q, shape, detector_shape, axis, box)
+    if lines == 0 or plan.la == 0:
+        return
+    dev = vol.device
+    if method == "lines":
+        if not count:
+            raise ValueError("method 'lines' always accumulates counts; use 'direct' for an S-only pass")
+        wp.launch(accumulate_lines, dim=lines, inputs=[vol, wtab, plan, S, D], device=dev)
+    elif method == "direct":
+        wp.launch(accumulate_direct, dim=lines, inputs=[vol, wtab, plan, int(count), S, D], device=dev)
+    else:
+        sp, subx, suby = splat_plan(q, detector_shape, splat, supersample, count)
+        subx = wp.array(subx, dtype=wp.int64, device=dev)
+        suby = wp.array(suby, dtype=wp.int64, device=dev)
+        kernel = accumulate_splat if method == "splat" else accumulate_fixed
+        wp.launch(kernel, dim=lines, inputs=[vol, wtab, plan, sp, subx, suby, S, D], device=dev)
 
 
-def intensity(S: wp.array, D: wp.array, lam: float, out: wp.array) -> None:
-    """``out[r, c] = lam * S / D`` (float32), 0 where ``D == 0``; ``out`` is (H, W)."""
-    wp.launch(evaluate_intensity, dim=out.shape, inputs=[S, D, wp.float32(lam), out], device=out.device)
+def intensity(S: wp.array, D: wp.array, lam: float, out: wp.array, scale: float | None = None) -> None:
+    """``out[r, c] = lam * S / D`` as float32, 0 where ``D == 0``; ``out`` is (H, W).
+
+    float32/int32 inputs are evaluated in float32 (thesis-exact default);
+    others in float64 with ``scale`` (default ``lam``) multiplying ``S / D``.
+    """
+    if S.dtype == wp.float32 and D.dtype == wp.int32 and scale is None:
+        wp.launch(evaluate_intensity, dim=out.shape, inputs=[S, D, wp.float32(lam), out], device=out.device)
+    else:
+        sc = float(lam if scale is None else scale)
+        wp.launch(evaluate_intensity_ratio, dim=out.shape, inputs=[S, D, wp.float64(sc), out], device=out.device)

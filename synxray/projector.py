@@ -21,7 +21,7 @@ from synxray.geometry import MAX_AXIS, fixed_matrix, rotation_matrix, walk_axis
 from synxray.lut import DEFAULT_LAM, as_lut
 from synxray.volume import as_gray
 
-__all__ = ["Projector", "render", "project"]
+__all__ = ["Projector", "render", "project", "COUNT_CACHE", "SPLATS", "ACCUMULATE"]
 
 
 def _check_angles(angles) -> tuple[float, float]:
@@ -60,12 +60,79 @@ def _check_lam(lam) -> float:
     return float(lam)
 
 
+SPLATS = ("nearest", "bilinear")
+ACCUMULATE = ("float32", "float64", "fixed")
+#: Largest supersampling factor (keeps fixed-point sums inside int64).
+MAX_SUPERSAMPLE = 4
+
+
+def _check_mode(splat, supersample, accumulate, air_threshold, shape):
+    if splat not in SPLATS:
+        raise ValueError(f"unknown splat {splat!r}; choose one of {', '.join(SPLATS)}")
+    if accumulate not in ACCUMULATE:
+        raise ValueError(f"unknown accumulate {accumulate!r}; choose one of {', '.join(ACCUMULATE)}")
+    if isinstance(supersample, bool) or not isinstance(supersample, (int, np.integer)) or not 1 <= supersample <= MAX_SUPERSAMPLE:
+        raise ValueError(f"supersample must be an integer in 1..{MAX_SUPERSAMPLE}, got {supersample!r}")
+    if air_threshold is not None and (isinstance(air_threshold, bool) or not isinstance(air_threshold, (int, np.integer))
+                                      or not 0 <= air_threshold <= 256):
+        raise ValueError(f"air_threshold must be None or a gray level in 0..256, got {air_threshold!r}")
+    if accumulate == "fixed":
+        # per-bin sums: at most ~4 s^3 sqrt(3) L contributions of at most 2**40.3 each
+        worst = 4 * int(supersample) ** 3 * 1.7321 * max(shape)
+        if worst >= 2**22:
+            raise ValueError(f"accumulate='fixed' with supersample={supersample} supports rays up to "
+                             f"{int(2**22 / (4 * supersample**3 * 1.7321))} voxels; use float64 for this volume")
+    return splat, int(supersample), accumulate, air_threshold
+
+
+class _CountCache:
+    """Counts D keyed by geometry: they depend on shape, angles, detector and mode only.
+
+    Shared by every Projector in the process, so D is reused across volumes
+    of one shape and across LUT or lambda changes.  Bounded in bytes (LRU).
+    """
+
+    def __init__(self, max_bytes=256 * 2**20):
+        self.max_bytes = max_bytes
+        self._items: dict = {}
+        self._bytes = 0
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, key):
+        item = self._items.pop(key, None)
+        if item is None:
+            self.misses += 1
+            return None
+        self._items[key] = item  # most recent last
+        self.hits += 1
+        return item[0]
+
+    def put(self, key, arr, nbytes):
+        if key in self._items or nbytes > self.max_bytes:
+            return
+        self._items[key] = (arr, nbytes)
+        self._bytes += nbytes
+        while self._bytes > self.max_bytes:
+            _, (_, nb) = self._items.pop(next(iter(self._items)))
+            self._bytes -= nb
+
+    def clear(self):
+        self._items.clear()
+        self._bytes = 0
+        self.hits = self.misses = 0
+
+
+COUNT_CACHE = _CountCache()
+
+
 class Projector:
     """A gray volume resident on one device, rendering any number of views.
 
     The volume and the weight table are uploaded once; kernels compile once
     per process (Warp caches them on disk too), so a loop over views costs
-    only the two kernel passes per view.
+    only the kernel passes per view.  On the CPU the Warp array views the
+    caller's array (no copy): do not modify it while the projector lives.
 
     Parameters
     ----------
@@ -81,9 +148,30 @@ class Projector:
         ``"numba"`` runs on the CPU with both cores.
     detector_shape : (int, int), optional
         Detector bins ``(H, W)``; default ``(h, w)``.
+    splat : {"nearest", "bilinear"}
+        ``nearest`` is the thesis (one bin per voxel, ``floor(c + 0.5)``);
+        ``bilinear`` spreads each voxel's weight and count over the 4 nearest
+        bin centres (anti-aliased, D becomes fractional).
+    supersample : int
+        ``s``: each voxel is split into ``s**3`` sub-voxels at offsets
+        ``(2m + 1) / (2s) - 1/2`` per axis, each carrying the voxel's value.
+    accumulate : {"float32", "float64", "fixed"}
+        Sum type.  ``fixed`` is int64 (S in units of 2**-32 of w, D in 2**-16
+        of a count): exact, independent of summation order, identical on
+        every device and thread count.
+    air_threshold : int, optional
+        Gray values below it get zero weight (an approximation that changes
+        the result; D still counts those voxels).
+    cache_counts : bool
+        Reuse D across renders with the same geometry (see ``COUNT_CACHE``);
+        a render with cached counts runs only the S pass over the bounding
+        box of the voxels of non-zero weight.  Results are bit-identical to an
+        uncached render wherever summation order is fixed (all CPU paths, and
+        ``fixed`` everywhere).
     """
 
-    def __init__(self, volume, *, lam=DEFAULT_LAM, lut=None, device=None, backend="warp", detector_shape=None):
+    def __init__(self, volume, *, lam=DEFAULT_LAM, lut=None, device=None, backend="warp", detector_shape=None,
+                 splat="nearest", supersample=1, accumulate="float32", air_threshold=None, cache_counts=True):
         self.backend, self.device = devices.resolve(backend, device)
         gray = as_gray(volume)
         if max(gray.shape) > MAX_AXIS:
@@ -92,7 +180,21 @@ class Projector:
         self.detector_shape = _check_detector(detector_shape, gray.shape)
         self.lam = _check_lam(lam)
         self.lut = as_lut(lut)
-        weights = self.lut.weights().astype(np.float32)
+        self.splat, self.supersample, self.accumulate, self.air_threshold = _check_mode(
+            splat, supersample, accumulate, air_threshold, gray.shape)
+        self.cache_counts = bool(cache_counts)
+        weights = self.lut.weights()
+        if air_threshold:
+            weights = weights.copy()
+            weights[: int(air_threshold)] = 0.0
+        self._weights = weights
+        if self.accumulate == "fixed":
+            self._method, wtab = "fixed", np.round(weights * 65536.0).astype(np.int64)
+        elif self.splat == "nearest" and self.supersample == 1 and self.accumulate == "float32":
+            self._method, wtab = "direct", weights.astype(np.float32)
+        else:
+            self._method, wtab = "splat", weights.astype(np.float64)
+        self._box = None
         H, W = self.detector_shape
         if self.backend == "warp":
             wp = devices._wp()
@@ -101,41 +203,89 @@ class Projector:
             # on the CPU the Warp array views the host volume (no second copy); on a GPU it is uploaded once
             self._host = gray
             self._vol = wp.array(gray.reshape(-1), dtype=wp.uint8, device=self.device, copy=not self._cpu)
-            self._wtab = wp.array(weights, dtype=wp.float32, device=self.device)
-            self._S = wp.zeros(H * W, dtype=wp.float32, device=self.device)
-            self._D = wp.zeros(H * W, dtype=wp.int32, device=self.device)
+            self._wtab = wp.array(wtab, device=self.device)
+            sdt, ddt = {"direct": (wp.float32, wp.int32), "fixed": (wp.int64, wp.int64)}.get(
+                self._method, (wp.float64, wp.float64) if self.accumulate == "float64" else (wp.float32, wp.float32))
+            self._S = wp.zeros(H * W, dtype=sdt, device=self.device)
+            self._D = wp.zeros(H * W, dtype=ddt, device=self.device)
         else:
             self._vol = gray
-            self._wtab = weights
+            self._wtab = wtab
 
     # -- internals ------------------------------------------------------------
+    def _nonzero_box(self):
+        """Half-open index box of the voxels of non-zero weight (None if there are none)."""
+        if self._box is None:
+            vol = self._host if self.backend == "warp" else self._vol
+            nz = (self._weights != 0)[vol]
+            box = []
+            for ax in range(3):
+                other = tuple(a for a in range(3) if a != ax)
+                idx = np.flatnonzero(nz.any(axis=other))
+                box.append((int(idx[0]), int(idx[-1]) + 1) if idx.size else (0, 0))
+            self._box = tuple(box)
+        return self._box
+
+    def _count_key(self, angles):
+        return (self.shape, self.detector_shape, angles, self.splat, self.supersample, self.accumulate,
+                self.backend, self.device)
+
     def _accumulate(self, angles):
-        """Fill the scratch (S, D) of one view; returns them flat."""
-        m = rotation_matrix(*_check_angles(angles))
+        """(S, D) of one view, flat, in the accumulation dtypes."""
+        angles = _check_angles(angles)
+        m = rotation_matrix(*angles)
         q = fixed_matrix(m)
+        key = self._count_key(angles)
+        cached = COUNT_CACHE.get(key) if self.cache_counts else None
+        # with counts cached, only voxels of non-zero weight are visited, in the same order
+        count = cached is None
+        box = None if count else self._nonzero_box()
+        mode = dict(splat=self.splat, supersample=self.supersample)
         if self.backend == "numba":
             from kernels import project_numba
 
-            return project_numba.accumulate(self._vol, self._wtab, q, self.detector_shape)
+            dtype = np.float64 if self.accumulate == "float64" else np.float32
+            S, D = project_numba.accumulate(self._vol, self._wtab, q, self.detector_shape, method=self._method,
+                                            count=count, box=box, dtype=dtype, **mode)
+            if count:
+                if self.cache_counts:
+                    COUNT_CACHE.put(key, D, D.nbytes)
+            else:
+                D = cached
+            return S, D
         from kernels import project_warp
 
-        # CPU: per-voxel adds along the contiguous column axis; GPU: run-accumulating walks along the rays
-        axis, method = (2, "direct") if self._cpu else (walk_axis(m), "lines")
+        method = self._method
+        if self._cpu:
+            axis = 2  # per-voxel adds along the contiguous column axis
+        elif method == "direct" and count:
+            axis, method = walk_axis(m), "lines"  # run-accumulating walks along the rays
+        else:
+            axis = 0  # neighbouring threads read neighbouring columns (coalesced)
         self._S.zero_()
-        self._D.zero_()
+        if count:
+            self._D.zero_()
         project_warp.accumulate(self._vol, self._wtab, q, self.shape, self.detector_shape, axis,
-                                self._S, self._D, method)
-        return self._S, self._D
+                                self._S, self._D if count else cached, method, count=count, box=box, **mode)
+        if count:
+            if self.cache_counts:
+                COUNT_CACHE.put(key, self._wp.clone(self._D), self._D.capacity)
+            return self._S, self._D
+        return self._S, cached
+
+    def _scale(self):
+        # fixed point: S / D carries 2**-32 / 2**-16; sub-voxel counts cancel in the ratio
+        return self.lam / 65536.0 if self.accumulate == "fixed" else None
 
     def _intensity_into(self, S, D, out) -> None:
         if self.backend == "numba":
             from kernels import project_numba
 
-            project_numba.intensity(S, D, self.lam, out)
+            project_numba.intensity(S, D, self.lam, out, self._scale())
         else:
             from kernels import project_warp
 
-            project_warp.intensity(S, D, self.lam, out)
+            project_warp.intensity(S, D, self.lam, out, self._scale())
 
     def _new_output(self, shape):
         if self.backend == "numba":
@@ -150,17 +300,28 @@ class Projector:
 
         Returns
         -------
-        S : torch.Tensor, shape (H, W), float32
-            Sum of ``w(g)`` per bin.
-        D : torch.Tensor, shape (H, W), int32
-            Voxel count per bin.
+        S : torch.Tensor, shape (H, W)
+            Sum of ``w(g)`` per bin, in voxel units.
+        D : torch.Tensor, shape (H, W)
+            Voxel count per bin (fractional for bilinear / supersampled).
+
+        float32 S and int32 D in the default mode; otherwise both float64
+        (float32 for float32 sums), divided by ``supersample**3`` and by the
+        fixed-point units, so that ``I = lam * S / D`` holds in every mode.
         """
         S, D = self._accumulate(angles)
         H, W = self.detector_shape
-        if self.backend == "numba":
-            return torch.from_numpy(S.reshape(H, W)), torch.from_numpy(D.reshape(H, W))
-        wp = self._wp
-        return wp.to_torch(wp.clone(S)).view(H, W), wp.to_torch(wp.clone(D)).view(H, W)
+        if self.backend == "warp":
+            S, D = self._wp.to_torch(self._wp.clone(S)), self._wp.to_torch(self._wp.clone(D))
+        else:
+            S, D = torch.from_numpy(S.copy()), torch.from_numpy(D.copy())
+        S, D = S.view(H, W), D.view(H, W)
+        if self._method == "direct":
+            return S, D
+        sub = float(self.supersample**3)
+        if self.accumulate == "fixed":
+            return S.double() / (2.0**32 * sub), D.double() / (65536.0 * sub)
+        return S / sub, D / sub
 
     def render(self, angles=(0.0, 0.0)) -> torch.Tensor:
         """One view: ``I = lam * S / D``, a float32 tensor (H, W) on the projector's device.
@@ -185,7 +346,7 @@ class Projector:
 
 
 def render(volume, angles=(0.0, 0.0), *, lam=DEFAULT_LAM, lut=None, device=None, backend="warp",
-           detector_shape=None) -> torch.Tensor:
+           detector_shape=None, **mode) -> torch.Tensor:
     """Render one synthetic X-ray: the thesis's bin values ``I = lam * S / D``.
 
     Parameters
@@ -197,6 +358,9 @@ def render(volume, angles=(0.0, 0.0), *, lam=DEFAULT_LAM, lut=None, device=None,
         the column axis (tilt); any finite value, reduced modulo 360.
     lam, lut, device, backend, detector_shape
         See :class:`Projector`.
+    **mode
+        ``splat``, ``supersample``, ``accumulate``, ``air_threshold``,
+        ``cache_counts``: see :class:`Projector`.
 
     Returns
     -------
@@ -212,9 +376,10 @@ def render(volume, angles=(0.0, 0.0), *, lam=DEFAULT_LAM, lut=None, device=None,
     ((8, 8), torch.float32)
     """
     return Projector(volume, lam=lam, lut=lut, device=device, backend=backend,
-                     detector_shape=detector_shape).render(angles)
+                     detector_shape=detector_shape, **mode).render(angles)
 
 
-def project(volume, angles=(0.0, 0.0), *, lut=None, device=None, backend="warp", detector_shape=None):
+def project(volume, angles=(0.0, 0.0), *, lut=None, device=None, backend="warp", detector_shape=None, **mode):
     """Raw ``(S, D)`` of one view, each a tensor (H, W); see :meth:`Projector.project`."""
-    return Projector(volume, lut=lut, device=device, backend=backend, detector_shape=detector_shape).project(angles)
+    return Projector(volume, lut=lut, device=device, backend=backend, detector_shape=detector_shape,
+                     **mode).project(angles)
