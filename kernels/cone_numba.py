@@ -49,7 +49,7 @@ def _splat(out, r, c, val, H, W, bilinear):
 @nb.njit(parallel=True, cache=True, nogil=True)
 def _lut(gray, wtab, t0, t1, t2, s0, s1, s2, H, W, bilinear, nchunks):
     n, h, w = gray.shape
-    ns, hs, ws = n * s0, h * s1, w * s2
+    ns, hs = n * s0, h * s1
     sp = np.zeros((nchunks, H * W), dtype=np.float32)
     dp = np.zeros((nchunks, H * W), dtype=np.float32)
     per = (ns + nchunks - 1) // nchunks
@@ -63,15 +63,17 @@ def _lut(gray, wtab, t0, t1, t2, s0, s1, s2, H, W, bilinear, nchunks):
                 b0 = t0[I, 0] + t1[J, 0]
                 b1 = t0[I, 1] + t1[J, 1]
                 b2 = t0[I, 2] + t1[J, 2]
-                for K in range(ws):
-                    d = b2 + t2[K, 2]
-                    if d <= 0.0:
-                        continue
-                    inv = 1.0 / d
-                    r = (b0 + t2[K, 0]) * inv
-                    c = (b1 + t2[K, 1]) * inv
-                    _splat(S, r, c, wtab[gray[i, j, K // s2]], H, W, bilinear)
-                    _splat(D, r, c, np.float32(1.0), H, W, bilinear)
+                for k in range(w):
+                    g = wtab[gray[i, j, k]]
+                    for K in range(k * s2, (k + 1) * s2):
+                        d = b2 + t2[K, 2]
+                        if d <= 0.0:
+                            continue
+                        inv = 1.0 / d
+                        r = (b0 + t2[K, 0]) * inv
+                        c = (b1 + t2[K, 1]) * inv
+                        _splat(S, r, c, g, H, W, bilinear)
+                        _splat(D, r, c, np.float32(1.0), H, W, bilinear)
     S = np.zeros(H * W, dtype=np.float32)
     D = np.zeros(H * W, dtype=np.float32)
     for ch in range(nchunks):
@@ -96,15 +98,17 @@ def _attenuation(mu, extents, t0, t1, t2, s0, s1, s2, H, W, bilinear, nchunks):
                 b0 = t0[I, 0] + t1[J, 0]
                 b1 = t0[I, 1] + t1[J, 1]
                 b2 = t0[I, 2] + t1[J, 2]
-                for K in range(extents[line, 0] * s2, extents[line, 1] * s2):
-                    v = mu[i, j, K // s2]
+                for k in range(extents[line, 0], extents[line, 1]):
+                    v = mu[i, j, k]
                     if v == 0.0:
                         continue
-                    d = b2 + t2[K, 2]
-                    if d <= 0.0:
-                        continue
-                    inv = 1.0 / d
-                    _splat(A, (b0 + t2[K, 0]) * inv, (b1 + t2[K, 1]) * inv, v * np.float32(inv * inv), H, W, bilinear)
+                    for K in range(k * s2, (k + 1) * s2):
+                        d = b2 + t2[K, 2]
+                        if d <= 0.0:
+                            continue
+                        inv = 1.0 / d
+                        _splat(A, (b0 + t2[K, 0]) * inv, (b1 + t2[K, 1]) * inv, v * np.float32(inv * inv), H, W,
+                               bilinear)
     A = np.zeros(H * W, dtype=np.float32)
     for ch in range(nchunks):
         A += ap[ch]

@@ -109,15 +109,18 @@ def splat_lut(
     J = tid - I * p.hs
     base = ((I // p.s0) * p.h + J // p.s1) * p.w
     b = t0[I] + t1[J]
-    for K in range(p.w * p.s2):
-        q = b + t2[K]
-        d = q[2]
-        if d > wp.float64(0.0):
-            inv = wp.float64(1.0) / d
-            r = q[0] * inv
-            c = q[1] * inv
-            _splat(S, r, c, wtab[int(gray[base + K // p.s2])], p)
-            _splat(D, r, c, wp.float32(1.0), p)
+    s2 = p.s2
+    for k in range(p.w):
+        g = wtab[int(gray[base + k])]
+        for K in range(k * s2, k * s2 + s2):
+            q = b + t2[K]
+            d = q[2]
+            if d > wp.float64(0.0):
+                inv = wp.float64(1.0) / d
+                r = q[0] * inv
+                c = q[1] * inv
+                _splat(S, r, c, g, p)
+                _splat(D, r, c, wp.float32(1.0), p)
 
 
 @wp.kernel
@@ -137,14 +140,16 @@ def splat_attenuation(
     base = line * p.w
     b = t0[I] + t1[J]
     # walk only the line's non-air extent
-    for K in range(extents[line, 0] * p.s2, extents[line, 1] * p.s2):
-        v = mu[base + K // p.s2]
+    s2 = p.s2
+    for k in range(extents[line, 0], extents[line, 1]):
+        v = mu[base + k]
         if v != wp.float32(0.0):
-            q = b + t2[K]
-            d = q[2]
-            if d > wp.float64(0.0):
-                inv = wp.float64(1.0) / d
-                _splat(A, q[0] * inv, q[1] * inv, v * wp.float32(inv * inv), p)
+            for K in range(k * s2, k * s2 + s2):
+                q = b + t2[K]
+                d = q[2]
+                if d > wp.float64(0.0):
+                    inv = wp.float64(1.0) / d
+                    _splat(A, q[0] * inv, q[1] * inv, v * wp.float32(inv * inv), p)
 
 
 @wp.kernel

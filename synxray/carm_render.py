@@ -308,6 +308,8 @@ class CarmProjector:
             (bone-bright), ``I' = T * I + (1 - T) * 255``; ``attenuation``
             adds ``mu * chord`` to the line integral.
         """
+        if not isinstance(geometry, Geometry):
+            raise TypeError(f"geometry must be a synxray.carm.Geometry, got {type(geometry).__name__}")
         return self.sweep([geometry], needle=needle)._replace_first()
 
     def sweep(self, geometries, needle: Needle | None = None) -> "_Stack":
