@@ -200,12 +200,33 @@ def _interp_slices(data: np.ndarray, u: np.ndarray) -> np.ndarray:
     return out
 
 
+def _window_kernel():
+    """Compile (once, cached on disk) the fused windowing loop."""
+    global _WINDOW_KERNEL
+    if _WINDOW_KERNEL is None:
+        import numba
+
+        @numba.njit(parallel=True, cache=True)
+        def window_into(hu, lo, scale, out):
+            # same float64 operations, in the same order, as synxray.volume.hu_to_gray
+            for i in numba.prange(hu.size):
+                g = np.rint((np.float64(hu[i]) - lo) * scale)
+                out[i] = np.uint8(min(max(g, 0.0), 255.0))
+
+        _WINDOW_KERNEL = window_into
+    return _WINDOW_KERNEL
+
+
+_WINDOW_KERNEL = None
+
+
 def _window_chunked(hu: np.ndarray, window) -> np.ndarray:
-    """:func:`hu_to_gray` slab by slab (bounded float64 temporaries)."""
+    """:func:`hu_to_gray` of a float32 volume in one fused parallel pass (equal voxel for voxel)."""
+    lo, hi = (float(v) for v in window)
+    if hu.size < (1 << 25):  # below ~1 s of NumPy, not worth loading the compiled loop
+        return hu_to_gray(hu, window)
     gray = np.empty(hu.shape, dtype=np.uint8)
-    step = max(1, (32 << 20) // max(1, hu[0].size * 8))
-    for i in range(0, hu.shape[0], step):
-        gray[i : i + step] = hu_to_gray(hu[i : i + step], window)
+    _window_kernel()(np.ascontiguousarray(hu, dtype=np.float32).reshape(-1), lo, 255.0 / (hi - lo), gray.reshape(-1))
     return gray
 
 
