@@ -183,8 +183,8 @@ def test_sisr_uses_the_refsr_inputs():
 def test_xray_refs_are_other_images_and_test_images_disjoint():
     names = [f"img{i:02d}.png" for i in range(20)]
     p = plan_xray(names, seed=5, test_groups=3)
-    train, test = _train(p), [r for r in p.records if r["split"] == "test"]
-    assert len(test) == 3 and all(len(r["source"]["refs"]) == 4 for r in test)
+    test = [r for r in p.records if r["split"] == "test"]
+    assert len(_train(p)) == 5 * 5 and len(test) == 3 and all(len(r["source"]["refs"]) == 4 for r in test)
     test_imgs = {r["source"]["HR"] for r in test} | {x for r in test for x in r["source"]["refs"]}
     assert len(test_imgs) == 15
     pairs = _pairs(p)

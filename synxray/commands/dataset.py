@@ -39,6 +39,8 @@ def _common(p, *, crop=True, test_groups=30):
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="local worker processes (default: the CPU count)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
+    p.add_argument("--scheduler-timeout", type=float, default=20.0,
+                   help="seconds to wait for the Dask scheduler (default 20)")
     p.add_argument("--block", type=int, default=8, help="pairs (or test groups) per task (default 8)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -51,6 +53,8 @@ def _ct_args(p):
     p.add_argument("--test-patient", default=None,
                    help="patient held out of training (default: the last patient named)")
     p.add_argument("--size", default=None, help="S (410 pairs), L (1350 pairs) or a pair count")
+    p.add_argument("--view", default="slice",
+                   help="CT view at angles (0, 0), passed to synxray.load_ct: slice, ap, pa, lateral, axial")
     p.add_argument("--backend", default="warp", help="renderer: warp or numba (default warp)")
     p.add_argument("--device", default="cpu", help="Warp device (default cpu)")
 
@@ -84,12 +88,13 @@ def _check_args(args) -> None:
         raise UsageError(f"--workers must be at least 1, got {args.workers}")
 
 
-def _plan_ct(args, patients):
+def _plan_ct(args, patients, test_patient=True):
     from synxray.datasets import plan_refsr, plan_sisr
 
     common = dict(patients=patients, size=args.size or args.default_size, seed=args.seed,
                   image_size=args.image_size, kernel=args.kernel, limit=args.limit, test_groups=args.test_groups,
-                  test_patient=args.test_patient, block=args.block, backend=args.backend, device=args.device)
+                  test_patient=args.test_patient if test_patient else None, block=args.block,
+                  backend=args.backend, device=args.device, view=args.view)
     if args.kind == "refsr":
         return plan_refsr(args.ct, crop=args.crop_size, **common)
     return plan_sisr(args.ct, **common)
@@ -116,6 +121,8 @@ def run(args) -> int:
     out = Path(args.output)
     state = check_output(out)
     progress = not args.quiet
+    opts = dict(workers=args.workers, scheduler=args.scheduler, scheduler_timeout=args.scheduler_timeout,
+                progress=progress, log=_log)
     if args.kind == "xray":
         from synxray.datasets import plan_xray
         from synxray.datasets.sources import list_radiographs
@@ -126,8 +133,7 @@ def run(args) -> int:
         plan = plan_xray(names, seed=args.seed, image_size=args.image_size, crop=args.crop_size,
                          kernel=args.kernel, limit=args.limit, test_groups=args.test_groups, block=args.block,
                          images_dir=args.images)
-        summary = build(plan, out, images_dir=args.images, workers=args.workers, scheduler=args.scheduler,
-                        progress=progress, log=_log)
+        summary = build(plan, out, images_dir=args.images, **opts)
         _report("xray", out, plan, summary)
         return 0
     if state == "complete":
@@ -135,7 +141,7 @@ def run(args) -> int:
         if cfg.get("recipe") != args.kind or cfg.get("cts") != [str(c) for c in args.ct]:
             raise UsageError(f"{out} holds a finished dataset built with other settings; use a new folder")
         plan = _plan_ct(args, args.patient or cfg["patients"])
-        summary = build(plan, out, workers=args.workers, scheduler=args.scheduler, progress=progress, log=_log)
+        summary = build(plan, out, **opts)
         _report(args.kind, out, plan, summary)
         return 0
     if args.patient and len(args.patient) != len(args.ct):
@@ -144,15 +150,15 @@ def run(args) -> int:
 
     for spec in args.ct:
         parse_ct_spec(spec)
-    if args.image_size < 16 or args.image_size % 4:
-        raise UsageError(f"--image-size must be a multiple of 4 and at least 16, got {args.image_size}")
-    volumes = prepare_volumes(args.ct, out / ".work", args.image_size, log=_log if progress else None)
+    # check every option before the (slow) CT loading; patient ids may still come from the files
+    _plan_ct(args, args.patient or resolve_patients(args.ct), test_patient=bool(args.patient))
+    volumes = prepare_volumes(args.ct, out / ".work", args.image_size, log=_log if progress else None,
+                              view=args.view)
     patients = resolve_patients(args.ct, args.patient, [v["patient"] for v in volumes])
     plan = _plan_ct(args, patients)
     if plan.config["held_out"] is None:
         _log(f"note: one patient only ({patients[0]}); no patient is held out of training")
-    summary = build(plan, out, volumes=volumes, workers=args.workers, scheduler=args.scheduler, progress=progress,
-                    log=_log)
+    summary = build(plan, out, volumes=volumes, **opts)
     _report(args.kind, out, plan, summary)
     return 0
 
@@ -164,7 +170,7 @@ def _verify(folder) -> int:
     if problems:
         for line in problems[:20]:
             print(f"{folder}: {line}", file=sys.stderr)
-        more = f" (first 20 shown)" if len(problems) > 20 else ""
+        more = " (first 20 shown)" if len(problems) > 20 else ""
         print(f"{folder}: FAILED, {len(problems)} problems{more}", file=sys.stderr)
         return 1
     header = read_header(folder)

@@ -123,7 +123,7 @@ def run_task(task: dict, ctx: dict) -> list[dict]:
     return out
 
 
-def prepare_volumes(cts, work: Path, image_size: int, log=None) -> list[dict]:
+def prepare_volumes(cts, work: Path, image_size: int, log=None, view: str = "slice") -> list[dict]:
     """Load every CT once and store its fitted volume under ``work/volumes``.
 
     Returns
@@ -144,17 +144,17 @@ def prepare_volumes(cts, work: Path, image_size: int, log=None) -> list[dict]:
         meta = None
         if npy.is_file() and meta_path.is_file():
             meta = json.loads(meta_path.read_text())
-            if meta.get("ct") != str(spec) or meta.get("image_size") != image_size:
+            if meta.get("ct") != str(spec) or meta.get("image_size") != image_size or meta.get("view") != view:
                 meta = None
         if meta is None:
             if log:
                 log(f"loading {spec} ...")
-            gray, spacing, patient = load_ct_source(spec)
+            gray, spacing, patient = load_ct_source(spec, view)
             fitted = fit_volume(gray, spacing, image_size)
             buf = io.BytesIO()
             np.save(buf, fitted, allow_pickle=False)
             write_bytes_atomic(npy, buf.getvalue())
-            meta = {"ct": str(spec), "image_size": image_size, "shape": list(gray.shape),
+            meta = {"ct": str(spec), "image_size": image_size, "view": view, "shape": list(gray.shape),
                     "spacing": list(spacing), "fitted_shape": list(fitted.shape),
                     "sha256": sha256_bytes(np.ascontiguousarray(fitted).tobytes()), "patient": patient}
             write_json_atomic(meta_path, meta)
@@ -192,19 +192,19 @@ def check_output(root) -> str:
     raise ValueError(f"output folder {str(root)!r} is not empty and holds no synxray dataset; use a new folder")
 
 
-def _execute(todo, ctx, workers, scheduler, on_done):
+def _execute(todo, ctx, workers, scheduler, on_done, timeout=20.0):
     if scheduler:
         try:
             from distributed import Client, as_completed
         except ImportError:
             raise ValueError("--scheduler needs dask distributed: pip install 'dask[distributed]'") from None
         try:
-            client = Client(scheduler, timeout="20s")
+            client = Client(scheduler, timeout=f"{float(timeout)}s")
         except (OSError, TimeoutError) as exc:
             raise ValueError(f"cannot reach the Dask scheduler at {scheduler!r} ({exc})") from None
         try:
-            futs = {client.submit(run_task, t, ctx, pure=False, key=f"synxray-{t['id']}-{os.getpid()}-{time.time_ns()}"): t
-                    for t in todo}
+            tag = f"{os.getpid()}-{time.time_ns()}"
+            futs = {client.submit(run_task, t, ctx, pure=False, key=f"synxray-{t['id']}-{tag}"): t for t in todo}
             for fut in as_completed(futs):
                 on_done(futs[fut], fut.result())
         finally:
@@ -244,8 +244,8 @@ def _sort_key(r):
     return (0 if r["split"] == "train" else 1, r.get("pair", r.get("index", r.get("group", 0))), r.get("crop", 0))
 
 
-def build(plan, root, *, volumes=None, images_dir=None, workers=1, scheduler=None, progress=True,
-          log=None) -> dict:
+def build(plan, root, *, volumes=None, images_dir=None, workers=1, scheduler=None, scheduler_timeout=20.0,
+          progress=True, log=None) -> dict:
     """Build (or resume) the dataset of ``plan`` in ``root``.
 
     Parameters
@@ -261,6 +261,8 @@ def build(plan, root, *, volumes=None, images_dir=None, workers=1, scheduler=Non
         Local worker processes (ignored with ``scheduler``).
     scheduler : str, optional
         Dask scheduler address.
+    scheduler_timeout : float
+        Seconds to wait for the scheduler.
     progress : bool
         Show a tqdm bar (images per second) on stderr.
     log : callable, optional
@@ -324,7 +326,7 @@ def build(plan, root, *, volumes=None, images_dir=None, workers=1, scheduler=Non
         bar.update(n_views(task))
 
     try:
-        _execute(todo, ctx, int(workers), scheduler, on_done)
+        _execute(todo, ctx, int(workers), scheduler, on_done, scheduler_timeout)
     finally:
         bar.close()
     seconds = time.perf_counter() - t0

@@ -18,8 +18,10 @@ therefore *resampled before rendering* (not the image after): its physical
 box (shape times spacing, in mm) is scaled isotropically so that the box
 diagonal spans ``S - 2`` voxel pitches; the diagonal bounds the projected
 extent of the box in every direction, so every voxel lands on the detector.
-Downsampling uses area averaging (``torch`` ``"area"``), upsampling
-trilinear interpolation; both are deterministic on the CPU.  Rendering the
+Axes that shrink are area-averaged (``torch`` ``"area"``), axes that grow
+interpolated linearly; both are deterministic on the CPU.  Other paths go
+through :func:`synxray.load_ct` with its defaults (isotropic slice
+interpolation, thesis HU window) and the chosen ``view``.  Rendering the
 smaller volume is also faster than rendering the full one and resizing.
 """
 
@@ -69,8 +71,11 @@ def parse_ct_spec(spec: str) -> dict:
     return {"kind": "ct", "path": str(path)}
 
 
-def load_ct_source(spec: str):
+def load_ct_source(spec: str, view: str = "slice"):
     """Read a ``--ct`` source.
+
+    ``view`` is passed to :func:`synxray.load_ct` (which view angles (0, 0)
+    give); the phantom and ``.npy`` volumes are used as stored.
 
     Returns
     -------
@@ -84,6 +89,9 @@ def load_ct_source(spec: str):
     from synxray.volume import as_gray
 
     info = parse_ct_spec(spec)
+    if info["kind"] != "ct" and view != "slice":
+        raise ValueError(f"--ct {spec!r}: --view {view} needs a CT file read by synxray.load_ct; "
+                         "phantom and .npy volumes are used as stored")
     if info["kind"] == "phantom":
         from synxray.phantom import head_phantom
 
@@ -99,7 +107,7 @@ def load_ct_source(spec: str):
     except ImportError:
         raise ValueError(f"--ct {spec!r}: reading CT files needs synxray.load_ct, which this install lacks; "
                          "pass a .npy volume or phantom:N") from None
-    vol = load_ct(info["path"])
+    vol = load_ct(info["path"], view=view)
     gray = as_gray(vol)
     spacing = getattr(vol, "spacing", None)
     spacing = (1.0, 1.0, 1.0) if spacing is None else tuple(float(s) for s in spacing)
@@ -133,7 +141,13 @@ def fitted_shape(shape, spacing, image_size: int) -> tuple[int, int, int]:
 
 
 def fit_volume(gray: np.ndarray, spacing, image_size: int) -> np.ndarray:
-    """Resample ``gray`` to :func:`fitted_shape` (area down, trilinear up); uint8 out."""
+    """Resample ``gray`` to :func:`fitted_shape`; uint8 out.
+
+    Axes that grow are interpolated linearly first (trilinear, other axes
+    kept), then axes that shrink are area-averaged, so an anisotropic CT
+    (thick slices, fine pixels) is interpolated along the slices and
+    averaged in plane.  Values are rounded half to even.
+    """
     import torch
     import torch.nn.functional as F
 
@@ -141,13 +155,13 @@ def fit_volume(gray: np.ndarray, spacing, image_size: int) -> np.ndarray:
     if target == tuple(gray.shape):
         return np.ascontiguousarray(gray)
     t = torch.from_numpy(np.ascontiguousarray(gray)).to(torch.float32)[None, None]
-    down = all(a <= b for a, b in zip(target, gray.shape))
+    up = tuple(max(a, b) for a, b in zip(target, gray.shape))
     with torch.no_grad():
-        if down:
-            r = F.interpolate(t, size=target, mode="area")
-        else:
-            r = F.interpolate(t, size=target, mode="trilinear", align_corners=False)
-    return np.ascontiguousarray(np.clip(np.rint(r[0, 0].numpy()), 0, 255).astype(np.uint8))
+        if up != tuple(gray.shape):
+            t = F.interpolate(t, size=up, mode="trilinear", align_corners=False)
+        if up != target:
+            t = F.interpolate(t, size=target, mode="area")
+    return np.ascontiguousarray(np.clip(np.rint(t[0, 0].numpy()), 0, 255).astype(np.uint8))
 
 
 def _is_dicom(path: Path) -> bool:
