@@ -372,7 +372,8 @@ def _read_dicom_folder(folder: Path, series) -> _Raw:
         sop_name = getattr(sop, "name", "") or ""
         if "PixelData" not in ds:
             if "Image Storage" in sop_name:
-                raise ValueError(f"{p} is a {sop_name} file without pixel data (truncated?); replace or remove it")
+                raise ValueError(f"{p} is a {sop_name} file without pixel data: it is truncated or corrupt, "
+                                 "replace or remove it")
             skipped.append(p.name)  # DICOMDIR, structured reports, ...
             continue
         groups.setdefault(str(getattr(ds, "SeriesInstanceUID", "") or ""), []).append((p, ds))

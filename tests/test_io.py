@@ -482,3 +482,16 @@ def test_save_image_unwritable_leaves_nothing(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="cannot write .*No space left"):
         save_image(tmp_path / "out.npy", np.zeros((2, 2)))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.png", "file"]
+
+
+def test_large_volume_windowing_equals_hu_to_gray():
+    # above 2**25 voxels load_ct windows with a compiled loop; it must equal the NumPy closed form
+    from synxray.io import _window_chunked
+
+    hu = RNG.uniform(-1500, 2500, size=(129, 512, 512)).astype(np.float32)
+    edges = (np.arange(256) - 0.5) * (2000.0 / 255.0) - 1000.0  # gray rounding boundaries in HU
+    hu[0, 0, :256] = edges
+    hu[0, 1, :256] = np.nextafter(edges.astype(np.float32), np.float32(np.inf))
+    hu[0, 2, :256] = np.nextafter(edges.astype(np.float32), -np.float32(np.inf))
+    for window in [(-1000.0, 1000.0), (-160.0, 240.0)]:
+        np.testing.assert_array_equal(_window_chunked(hu, window), window_ref(hu, *window))
