@@ -245,7 +245,7 @@ def _sort_key(r):
 
 
 def build(plan, root, *, volumes=None, images_dir=None, workers=1, scheduler=None, scheduler_timeout=20.0,
-          progress=True, log=None) -> dict:
+          progress=True, log=None, on_task=None) -> dict:
     """Build (or resume) the dataset of ``plan`` in ``root``.
 
     Parameters
@@ -267,6 +267,8 @@ def build(plan, root, *, volumes=None, images_dir=None, workers=1, scheduler=Non
         Show a tqdm bar (images per second) on stderr.
     log : callable, optional
         Receives one-line messages.
+    on_task : callable, optional
+        Called as ``on_task(seconds_since_start, n_views)`` when a task finishes (for timing).
 
     Returns
     -------
@@ -324,6 +326,8 @@ def build(plan, root, *, volumes=None, images_dir=None, workers=1, scheduler=Non
         write_bytes_atomic(parts / f"{task['id']}.jsonl", body.encode())
         files += len(task["files"])
         bar.update(n_views(task))
+        if on_task is not None:
+            on_task(time.perf_counter() - t0, n_views(task))
 
     try:
         _execute(todo, ctx, int(workers), scheduler, on_done, scheduler_timeout)
