@@ -176,7 +176,8 @@ def _general(vol, wtab, xi, yi, xj, yj, xk, yk, subx, suby, s, bilinear, fixed, 
 
 def accumulate(vol: np.ndarray, wtab: np.ndarray, q: np.ndarray, detector_shape: tuple,
                nchunks: int | None = None, *, method: str = "direct", count: bool = True, box=None,
-               splat: str = "nearest", supersample: int = 1, dtype=np.float32) -> tuple[np.ndarray, np.ndarray]:
+               splat: str = "nearest", supersample: int = 1, dtype=np.float32,
+               ray_axis: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Flat ``S`` and ``D`` of one view; see :func:`kernels.project_warp.accumulate`.
 
     ``method`` is ``"direct"`` (nearest, float32 S and int32 D: the thesis-exact
@@ -184,9 +185,23 @@ def accumulate(vol: np.ndarray, wtab: np.ndarray, q: np.ndarray, detector_shape:
     supersampled) or ``"fixed"`` (int64, units as in the Warp kernel).
     ``wtab`` must be float32, float64 or int64 to match.  ``nchunks`` is the
     number of private accumulators (default: Numba's thread count); the
-    Warp ``lines`` method maps to ``direct`` here.
+    Warp ``lines`` method maps to ``direct`` here.  With ``ray_axis`` set,
+    float32 sums are formed in slabs along that axis and then added, exactly
+    as :func:`kernels.project_warp.accumulate_blocked` does.
     """
-    from kernels.project_warp import sub_offsets
+    from kernels.project_warp import slabs, sub_offsets
+
+    if ray_axis is not None and method != "fixed" and np.dtype(dtype) == np.float32:
+        S = D = None
+        for sub in slabs(box, vol.shape, ray_axis):
+            Sb, Db = accumulate(vol, wtab, q, detector_shape, nchunks, method=method, count=count, box=sub,
+                                splat=splat, supersample=supersample, dtype=dtype)
+            S = Sb if S is None else S + Sb
+            D = Db if D is None else D + Db
+        if S is None:  # an empty box
+            S, D = accumulate(vol, wtab, q, detector_shape, nchunks, method=method, count=count,
+                              box=((0, 0), (0, 0), (0, 0)), splat=splat, supersample=supersample, dtype=dtype)
+        return S, D
 
     H, W = detector_shape
     n, h, w = vol.shape

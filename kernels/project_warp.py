@@ -24,7 +24,8 @@ import warp as wp
 
 from synxray.geometry import FRAC_BITS
 
-__all__ = ["LinePlan", "SplatPlan", "line_plan", "splat_plan", "sub_offsets", "accumulate", "intensity", "METHODS"]
+__all__ = ["LinePlan", "SplatPlan", "line_plan", "splat_plan", "sub_offsets", "slabs", "accumulate",
+           "accumulate_blocked", "intensity", "METHODS", "BLOCK"]
 
 METHODS = ("lines", "direct", "splat", "fixed")
 
@@ -420,6 +421,58 @@ def sub_offsets(q: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray]:
     subx = q[0, 2] * mi + q[0, 0] * mj + q[0, 1] * mk
     suby = q[1, 2] * mi + q[1, 0] * mj + q[1, 1] * mk
     return subx.ravel(), suby.ravel()
+
+
+#: Float32 sums are formed in blocks of this many voxels along the rays, then added up, so
+#: a 2048-deep ray carries ~(64 + 32) roundings instead of 2048 (relative error < 1e-5).
+BLOCK = 64
+
+
+def slabs(box, shape, axis: int, block: int = BLOCK):
+    """Split a box into slabs of ``block`` absolute indices along ``axis`` (empty ones dropped)."""
+    if box is None:
+        box = tuple((0, s) for s in shape)
+    lo, hi = box[axis]
+    out = []
+    for start in range((lo // block) * block, hi, block):
+        sub = list(box)
+        sub[axis] = (max(lo, start), min(hi, start + block))
+        if sub[axis][1] > sub[axis][0]:
+            out.append(tuple(sub))
+    return out
+
+
+@wp.kernel
+def add_into(dst: wp.array(dtype=Any), src: wp.array(dtype=Any)):
+    t = wp.tid()
+    dst[t] = dst[t] + src[t]
+
+
+def accumulate_blocked(vol: wp.array, wtab: wp.array, q: np.ndarray, shape: tuple, detector_shape: tuple,
+                       axis: int, S: wp.array, D: wp.array, method: str, *, ray_axis: int, count: bool = True,
+                       box=None, scratch=None, **mode) -> None:
+    """:func:`accumulate` in slabs of :data:`BLOCK` along ``ray_axis`` for float32 sums.
+
+    ``scratch`` is an optional pair of zeroable block arrays shaped like ``S``
+    and ``D`` (allocated when absent).  Integer and float64 sums are not blocked.
+    """
+    if S.dtype != wp.float32:
+        accumulate(vol, wtab, q, shape, detector_shape, axis, S, D, method, count=count, box=box, **mode)
+        return
+    dev = S.device
+    if scratch is None:
+        scratch = (wp.empty_like(S), wp.empty_like(D))
+    Sb, Db = scratch
+    block_d = count and D.dtype == wp.float32  # int32 counts are exact already
+    for sub in slabs(box, shape, ray_axis):
+        Sb.zero_()
+        if block_d:
+            Db.zero_()
+        accumulate(vol, wtab, q, shape, detector_shape, axis, Sb, Db if block_d else D, method,
+                   count=count, box=sub, **mode)
+        wp.launch(add_into, dim=S.shape[0], inputs=[S, Sb], device=dev)
+        if block_d:
+            wp.launch(add_into, dim=D.shape[0], inputs=[D, Db], device=dev)
 
 
 def accumulate(vol: wp.array, wtab: wp.array, q: np.ndarray, shape: tuple, detector_shape: tuple,

@@ -195,6 +195,7 @@ class Projector:
         else:
             self._method, wtab = "splat", weights.astype(np.float64)
         self._box = None
+        self._scratch = None
         H, W = self.detector_shape
         if self.backend == "warp":
             wp = devices._wp()
@@ -246,7 +247,7 @@ class Projector:
 
             dtype = np.float64 if self.accumulate == "float64" else np.float32
             S, D = project_numba.accumulate(self._vol, self._wtab, q, self.detector_shape, method=self._method,
-                                            count=count, box=box, dtype=dtype, **mode)
+                                            count=count, box=box, dtype=dtype, ray_axis=walk_axis(m), **mode)
             if count:
                 if self.cache_counts:
                     COUNT_CACHE.put(key, D, D.nbytes)
@@ -265,8 +266,11 @@ class Projector:
         self._S.zero_()
         if count:
             self._D.zero_()
-        project_warp.accumulate(self._vol, self._wtab, q, self.shape, self.detector_shape, axis,
-                                self._S, self._D if count else cached, method, count=count, box=box, **mode)
+        if self._scratch is None:
+            self._scratch = (self._wp.empty_like(self._S), self._wp.empty_like(self._D))
+        project_warp.accumulate_blocked(self._vol, self._wtab, q, self.shape, self.detector_shape, axis,
+                                        self._S, self._D if count else cached, method, ray_axis=walk_axis(m),
+                                        count=count, box=box, scratch=self._scratch, **mode)
         if count:
             if self.cache_counts:
                 COUNT_CACHE.put(key, self._wp.clone(self._D), self._D.capacity)
