@@ -177,7 +177,9 @@ class Phantom:
         member = np.asarray(member, dtype=bool)
         vals = self.values
         if self.rule == "add":
-            g = self.background + member.astype(np.int64) @ vals
+            g = np.full(member.shape[:-1], self.background, dtype=np.int64)
+            for k, v in enumerate(vals):
+                g += member[..., k] * v
             return np.clip(g, 0, 255)
         K = member.shape[-1]
         last = K - 1 - np.argmax(member[..., ::-1], axis=-1)
@@ -276,10 +278,21 @@ def gray_at(phantom: Phantom, points, shape) -> np.ndarray:
     pts = np.asarray(points, dtype=np.float64)
     member = np.empty(pts.shape[:-1] + (len(phantom.ellipsoids),), dtype=bool)
     for k, e in enumerate(phantom.ellipsoids):
-        L, b = e.form(shape)
-        q = pts @ L.T - b
-        member[..., k] = (q * q).sum(axis=-1) <= 1.0
+        member[..., k] = _radius2(e.form(shape), pts) <= 1.0
     return phantom.combine(member)
+
+
+def _affine(form, pts) -> np.ndarray:
+    """``pts @ L.T - b`` for points (..., 3), written out (no BLAS threads on small matrices)."""
+    L, b = form
+    x0, x1, x2 = pts[..., 0:1], pts[..., 1:2], pts[..., 2:3]
+    return x0 * L[:, 0] + x1 * L[:, 1] + x2 * L[:, 2] - b
+
+
+def _radius2(form, pts) -> np.ndarray:
+    """Squared radius in the ellipsoid's unit-ball frame; <= 1 inside."""
+    q = _affine(form, pts)
+    return (q * q).sum(axis=-1)
 
 
 def _voxelize_once(phantom: Phantom, shape, offset) -> np.ndarray:
@@ -411,11 +424,11 @@ def _ellipsoid_intervals(phantom, shape, origins, direction):
     t0 = np.full((R, K), np.nan)
     t1 = np.full((R, K), np.nan)
     for k, e in enumerate(phantom.ellipsoids):
-        L, b = e.form(shape)
+        L, _ = e.form(shape)
         ed = L @ direction  # (3,)
-        q = origins @ L.T - b  # (R, 3)
+        q = _affine(e.form(shape), origins)  # (R, 3)
         A = float(ed @ ed)
-        B = q @ ed
+        B = q[:, 0] * ed[0] + q[:, 1] * ed[1] + q[:, 2] * ed[2]
         C = (q * q).sum(axis=1) - 1.0
         disc = B * B - A * C
         hit = disc > 0.0
