@@ -163,6 +163,9 @@ def test_rerun_complete_does_nothing_and_other_settings_refused(built, capsys):
     (["--ct", "phantom:32", "phantom:32", "--patient", "a", "-o", "{out}"], "give one per series"),
     (["--ct", "phantom:32", "--image-size", "64", "--crop-size", "16", "--workers", "0", "-o", "{out}"],
      "--workers must be"),
+    (["--ct", "phantom:32", "--image-size", "64", "--crop-size", "16", "--backend", "cuda", "-o", "{out}"],
+     "unknown backend 'cuda'"),
+    (["--ct", "phantom:32", "--view", "ap", "-o", "{out}"], "phantom and .npy volumes are used as stored"),
 ])
 def test_bad_input_one_line_exit_2(tmp_path, capsys, args, match):
     args = [a.format(out=tmp_path / "o") for a in args]

@@ -35,6 +35,7 @@ def test_chest_ct_dicom_refsr(tmp_path, capsys):
                  "--limit", "2", "--test-groups", "1", "--workers", "1", "--quiet", "-o", str(out)]) == 0
     header = json.loads((out / "dataset.json").read_text())
     src = header["sources"][0]
+    assert header["config"]["patients"] == ["LIDC-IDRI-0001"]  # the series' DICOM PatientID
     # 133 slices of 2.5 mm, 512 x 512 pixels of 0.703 mm: about 333 x 360 x 360 mm, fitted isotropically
     short, mid, long = sorted(src["fitted_shape"])
     assert abs(short / long - 332.5 / 360) < 0.04 and abs(mid - long) <= 1

@@ -86,6 +86,10 @@ def _log(msg: str) -> None:
 def _check_args(args) -> None:
     if args.workers < 1:
         raise UsageError(f"--workers must be at least 1, got {args.workers}")
+    if args.kind in ("refsr", "sisr"):
+        from synxray.devices import resolve
+
+        resolve(args.backend, args.device)
 
 
 def _plan_ct(args, patients, test_patient=True):
@@ -149,7 +153,9 @@ def run(args) -> int:
     from synxray.datasets.sources import parse_ct_spec
 
     for spec in args.ct:
-        parse_ct_spec(spec)
+        if parse_ct_spec(spec)["kind"] != "ct" and args.view != "slice":
+            raise UsageError(f"--ct {spec!r}: --view {args.view} needs a CT file read by synxray.load_ct; "
+                             "phantom and .npy volumes are used as stored")
     # check every option before the (slow) CT loading; patient ids may still come from the files
     _plan_ct(args, args.patient or resolve_patients(args.ct), test_patient=bool(args.patient))
     volumes = prepare_volumes(args.ct, out / ".work", args.image_size, log=_log if progress else None,

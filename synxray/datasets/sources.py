@@ -121,7 +121,28 @@ def load_ct_source(spec: str, view: str = "slice"):
         if val:
             patient = str(val)
             break
+    if patient is None:
+        patient = _dicom_patient_id(Path(info["path"]))
     return gray, spacing, patient
+
+
+def _dicom_patient_id(path: Path):
+    """PatientID of the first DICOM file of a series folder (or of a DICOM file), else None."""
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.is_file() and (p.suffix.lower() == ".dcm" or _is_dicom(p)))
+        if not files:
+            return None
+        path = files[0]
+    elif not (path.suffix.lower() == ".dcm" or _is_dicom(path)):
+        return None
+    try:
+        import pydicom
+
+        pid = pydicom.dcmread(str(path), stop_before_pixels=True).get("PatientID")
+    except Exception:  # the loader already read the series; a missing id is not an error
+        return None
+    pid = str(pid).strip() if pid is not None else ""
+    return pid or None
 
 
 def fitted_shape(shape, spacing, image_size: int) -> tuple[int, int, int]:
