@@ -14,11 +14,17 @@ from synxray.fetch import fetch_example
 from synxray.io import Volume, load_ct
 from synxray.phantom import head_phantom
 from synxray.projector import Projector, project, render
+from synxray.carm import Geometry, Needle
+from synxray.carm_render import CarmProjector, render_carm
 
 __all__ = [
     "render",
     "project",
     "Projector",
+    "render_carm",
+    "CarmProjector",
+    "Geometry",
+    "Needle",
     "LUT",
     "DEFAULT_LAM",
     "rotation_matrix",

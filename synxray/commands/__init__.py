@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 #: Subcommand modules, in the order ``synxray --help`` lists them.
-MODULES = ("demo", "dataset", "render", "sweep", "fetch_example", "sr")
+MODULES = ("demo", "dataset", "render", "sweep", "carm", "fetch_example", "sr")
 
 
 class UsageError(Exception):

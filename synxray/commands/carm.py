@@ -1,0 +1,94 @@
+"""``synxray carm``: one C-arm (cone-beam or parallel) view of a CT volume, with an optional needle."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from synxray.commands import UsageError
+from synxray.commands._ct import add_input_args, load_input
+
+
+def add_parser(sub) -> None:
+    c = sub.add_parser("carm", help="render a C-arm (cone-beam) view from a geometry JSON, optionally with a needle")
+    add_input_args(c)
+    c.add_argument("-o", "--output", required=True,
+                   help="output image: .png (8-bit), .tif/.tiff or .npy (float32 image, or the line integral "
+                        "with --integral)")
+    c.add_argument("--geometry", default=None, metavar="G.json",
+                   help="geometry file (synxray.carm.Geometry.save); default: cone beam, SID 750 mm, SDD 1200 mm, "
+                        "256x256 pixels of 1.5 mm")
+    c.add_argument("--pose", nargs="+", type=float, default=None, metavar="DEG",
+                   help="override the pose: PRIMARY (LAO+/RAO-) [SECONDARY (cranial+/caudal-) [INPLANE]] degrees")
+    c.add_argument("--model", default="lut", choices=("lut", "attenuation"),
+                   help="thesis LUT model (default) or physical attenuation exp(-line integral)")
+    c.add_argument("--needle", nargs=6, type=float, default=None, metavar=("H0", "H1", "H2", "T0", "T1", "T2"),
+                   help="needle hub and tip, mm in the CT frame (along axes 0, 1, 2 from voxel [0, 0, 0])")
+    c.add_argument("--needle-radius", type=float, default=0.6, help="needle radius mm (default 0.6, 18 G)")
+    c.add_argument("--needle-mu", type=float, default=0.23, help="needle attenuation 1/mm (default 0.23, steel)")
+    c.add_argument("--needle-tip", type=float, default=2.0, help="length of the conical tip mm (default 2)")
+    c.add_argument("--splat", default=None, choices=("nearest", "bilinear"),
+                   help="voxel splatting (default nearest for lut, bilinear for attenuation)")
+    c.add_argument("--supersample", default="1", help="sub-voxels per voxel: N, or 'auto' (default 1)")
+    c.add_argument("--integral", action="store_true", help="attenuation: write the line integral, not the image")
+    c.add_argument("--invert", action="store_true",
+                   help="fluoroscopy look (bone dark): 255 - clip(I, 0, 255) for lut, 255 exp(-p) for attenuation")
+    c.add_argument("--lam", type=float, default=3.6, help="brightness lambda of the lut model (default 3.6)")
+    c.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: best present)")
+    c.add_argument("--backend", default="warp", help="warp or numba (default warp)")
+    c.add_argument("--write-geometry", default=None, metavar="G.json", help="also save the geometry used")
+    c.set_defaults(func=run)
+
+
+def _supersample(text):
+    if text == "auto":
+        return "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise UsageError(f"--supersample must be an integer or 'auto', got {text!r}") from None
+
+
+def run(args) -> int:
+    from synxray.carm import Geometry, Needle
+    from synxray.carm_render import render_carm
+    from synxray.io import check_output_path, save_image
+
+    out = check_output_path(args.output)  # fail before loading anything
+    if args.integral and args.model != "attenuation":
+        raise UsageError("--integral needs --model attenuation")
+    g = Geometry.load(args.geometry) if args.geometry else Geometry(detector_shape=(256, 256),
+                                                                     pixel_pitch=(1.5, 1.5))
+    if args.pose is not None:
+        if not 1 <= len(args.pose) <= 3:
+            raise UsageError(f"--pose takes 1 to 3 angles (primary, secondary, inplane), got {len(args.pose)}")
+        g = g.with_pose(*args.pose)
+    needle = None
+    if args.needle is not None:
+        needle = Needle.from_points(args.needle, radius=args.needle_radius, mu=args.needle_mu,
+                                    tip_length=args.needle_tip)
+    sub = _supersample(args.supersample)
+    vol = load_input(args)
+    res = render_carm(vol, g, model=args.model, needle=needle, lam=args.lam, splat=args.splat, supersample=sub,
+                      device=args.device, backend=args.backend)
+    if args.model == "lut":
+        img = res.image  # save_image clips (and inverts) I
+        invert = args.invert
+    elif args.integral:
+        img, invert = res.integral, False
+    else:
+        t = res.image.detach().cpu().numpy()
+        suffix = out.suffix.lower()
+        if suffix == ".png":
+            # 8-bit: radiograph look 255 (1 - T) (bone bright), or the fluoroscopy look 255 T
+            img = np.float32(255.0) * (t if args.invert else 1.0 - t)
+        else:
+            img = t
+        invert = False
+    save_image(out, img, invert=invert)
+    if args.write_geometry:
+        g.save(args.write_geometry)
+    H, W = g.detector_shape
+    print(f"wrote {out} ({H}x{W}, {g.projection} SID {g.sid:g} SDD {g.sdd:g} mm, pose {g.primary:g} {g.secondary:g} "
+          f"{g.inplane:g}, model {args.model}{', needle' if needle else ''}; volume {vol.shape[0]}x{vol.shape[1]}x"
+          f"{vol.shape[2]}, spacing {' '.join(f'{s:g}' for s in vol.spacing)} mm)")
+    return 0

@@ -1,0 +1,51 @@
+"""``synxray carm``: geometry JSON in, image out, needle composited, clear errors."""
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from synxray.carm import Geometry
+from synxray.cli import main
+
+
+@pytest.fixture
+def geom(tmp_path):
+    path = tmp_path / "g.json"
+    Geometry(detector_shape=(40, 36), pixel_pitch=(2.0, 2.0), sid=300.0, sdd=600.0).save(path)
+    return path
+
+
+def test_carm_writes_png_and_geometry(tmp_path, geom, capsys):
+    out, used = tmp_path / "v.png", tmp_path / "used.json"
+    assert main(["carm", "phantom:24", "-o", str(out), "--geometry", str(geom), "--pose", "20", "-5",
+                 "--write-geometry", str(used), "--device", "cpu"]) == 0
+    img = np.asarray(Image.open(out))
+    assert img.shape == (40, 36) and img.dtype == np.uint8 and img.std() > 3
+    g = Geometry.load(used)
+    assert (g.primary, g.secondary, g.sid) == (20.0, -5.0, 300.0)
+    assert "wrote" in capsys.readouterr().out
+
+
+def test_carm_attenuation_integral_with_needle(tmp_path, geom):
+    base, both = tmp_path / "a.npy", tmp_path / "b.npy"
+    args = ["carm", "phantom:24", "--geometry", str(geom), "--model", "attenuation", "--integral",
+            "--backend", "numba"]
+    assert main(args + ["-o", str(base)]) == 0
+    # a needle through the phantom centre along the columns (phantom voxels are 10 mm here: 240 mm FOV)
+    assert main(args + ["-o", str(both), "--needle", "115", "115", "20", "115", "115", "210",
+                        "--needle-radius", "2"]) == 0
+    a, b = np.load(base), np.load(both)
+    assert a.shape == (40, 36) and a.max() > 0.5
+    diff = b - a
+    assert diff.min() >= -1e-6 and diff.max() > 0.5  # the needle only adds attenuation (4 mm chord x 0.23)
+    assert np.count_nonzero(diff > 1e-4) < diff.size // 4
+
+
+def test_carm_bad_geometry_file_exits_2(tmp_path, capsys):
+    bad = tmp_path / "g.json"
+    bad.write_text('{"sid": -5}')
+    assert main(["carm", "phantom:8", "-o", str(tmp_path / "x.png"), "--geometry", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sid must be > 0" in err[0]
+    assert main(["carm", "phantom:8", "-o", str(tmp_path / "x.png"), "--integral"]) == 2
+    assert "--integral needs --model attenuation" in capsys.readouterr().err
