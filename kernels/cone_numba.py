@@ -15,43 +15,54 @@ import math
 import numba as nb
 import numpy as np
 
-__all__ = ["accumulate_lut", "accumulate_attenuation", "finish_lut", "finish_attenuation", "upload_tables"]
+__all__ = ["accumulate_lut", "accumulate_attenuation", "finish_lut", "finish_attenuation", "accumulator_size",
+           "upload_tables"]
 
 
 @nb.njit(inline="always", nogil=True)
 def _splat(out, r, c, val, H, W, bilinear):
+    # out is padded by one pixel on every side, (H + 2) x (W + 2): the 4 bilinear
+    # neighbours of any in-range position are then in the array, with no per-corner tests
+    Wp = W + 2
     if not bilinear:
         rf = math.floor(r + 0.5)
         cf = math.floor(c + 0.5)
         if rf >= 0.0 and cf >= 0.0 and rf < H and cf < W:
-            out[int(rf) * W + int(cf)] += val
+            out[(int(rf) + 1) * Wp + int(cf) + 1] += val
         return
     rf = math.floor(r)
     cf = math.floor(c)
     if rf >= -1.0 and cf >= -1.0 and rf < H and cf < W:
         fr = np.float32(r - rf)
         fc = np.float32(c - cf)
-        r0 = int(rf)
-        c0 = int(cf)
+        b = (int(rf) + 1) * Wp + int(cf) + 1
         one = np.float32(1.0)
-        if r0 >= 0:
-            if c0 >= 0:
-                out[r0 * W + c0] += val * (one - fr) * (one - fc)
-            if c0 + 1 < W:
-                out[r0 * W + c0 + 1] += val * (one - fr) * fc
-        if r0 + 1 < H:
-            if c0 >= 0:
-                out[(r0 + 1) * W + c0] += val * fr * (one - fc)
-            if c0 + 1 < W:
-                out[(r0 + 1) * W + c0 + 1] += val * fr * fc
+        top = val * (one - fr)
+        bot = val * fr
+        out[b] += top * (one - fc)
+        out[b + 1] += top * fc
+        out[b + Wp] += bot * (one - fc)
+        out[b + Wp + 1] += bot * fc
+
+
+@nb.njit(cache=True, nogil=True)
+def _crop_sum(priv, H, W):
+    # sum the private padded accumulators and drop the border
+    out = np.zeros(H * W, dtype=np.float32)
+    Wp = W + 2
+    for ch in range(priv.shape[0]):
+        for r in range(H):
+            for c in range(W):
+                out[r * W + c] += priv[ch, (r + 1) * Wp + c + 1]
+    return out
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
 def _lut(gray, wtab, t0, t1, t2, s0, s1, s2, H, W, bilinear, nchunks):
     n, h, w = gray.shape
     ns, hs = n * s0, h * s1
-    sp = np.zeros((nchunks, H * W), dtype=np.float32)
-    dp = np.zeros((nchunks, H * W), dtype=np.float32)
+    sp = np.zeros((nchunks, (H + 2) * (W + 2)), dtype=np.float32)
+    dp = np.zeros((nchunks, (H + 2) * (W + 2)), dtype=np.float32)
     per = (ns + nchunks - 1) // nchunks
     for ch in nb.prange(nchunks):
         S = sp[ch]
@@ -74,19 +85,14 @@ def _lut(gray, wtab, t0, t1, t2, s0, s1, s2, H, W, bilinear, nchunks):
                         c = (b1 + t2[K, 1]) * inv
                         _splat(S, r, c, g, H, W, bilinear)
                         _splat(D, r, c, np.float32(1.0), H, W, bilinear)
-    S = np.zeros(H * W, dtype=np.float32)
-    D = np.zeros(H * W, dtype=np.float32)
-    for ch in range(nchunks):
-        S += sp[ch]
-        D += dp[ch]
-    return S, D
+    return _crop_sum(sp, H, W), _crop_sum(dp, H, W)
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
 def _attenuation(mu, extents, t0, t1, t2, s0, s1, s2, H, W, bilinear, nchunks):
     n, h, w = mu.shape
     ns, hs = n * s0, h * s1
-    ap = np.zeros((nchunks, H * W), dtype=np.float32)
+    ap = np.zeros((nchunks, (H + 2) * (W + 2)), dtype=np.float32)
     per = (ns + nchunks - 1) // nchunks
     for ch in nb.prange(nchunks):
         A = ap[ch]
@@ -109,18 +115,20 @@ def _attenuation(mu, extents, t0, t1, t2, s0, s1, s2, H, W, bilinear, nchunks):
                         inv = 1.0 / d
                         _splat(A, (b0 + t2[K, 0]) * inv, (b1 + t2[K, 1]) * inv, v * np.float32(inv * inv), H, W,
                                bilinear)
-    A = np.zeros(H * W, dtype=np.float32)
-    for ch in range(nchunks):
-        A += ap[ch]
-    return A
+    return _crop_sum(ap, H, W)
 
 
 def _chunks(ns: int) -> int:
     return int(max(1, min(nb.get_num_threads() * 2, ns)))
 
 
+def accumulator_size(detector_shape) -> int:
+    """Length of the flat accumulators this backend fills: ``H * W`` (the padding stays private)."""
+    return int(detector_shape[0]) * int(detector_shape[1])
+
+
 def accumulate_lut(gray, wtab, tables, supersample, shape, detector_shape, bilinear, S, D) -> None:
-    """Fill flat float32 ``S`` and ``D`` with one view (overwritten); see :func:`kernels.cone_warp.accumulate_lut`.
+    """Fill flat float32 ``S`` and ``D`` (H * W,) with one view (overwritten); see :mod:`kernels.cone_warp`.
 
     ``gray`` may be flat or (n, h, w) uint8; ``tables`` NumPy float64 (L, 3).
     """
@@ -154,12 +162,12 @@ def _finish_lut(S, D, lam, extra, image):
         image[t] = v
 
 
-def finish_lut(S, D, lam, extra, image) -> None:
+def finish_lut(S, D, lam, detector_shape, extra, image) -> None:
     """``image = lam * S / D`` (0 where ``D == 0``), then the needle composite; all flat float32."""
     _finish_lut(S, D, np.float32(lam), extra, image)
 
 
-def finish_attenuation(A, scale, extra, image, integral) -> None:
+def finish_attenuation(A, scale, detector_shape, extra, image, integral) -> None:
     """``integral = A * scale + extra`` and ``image = exp(-integral)``; all flat float32."""
     np.multiply(A, scale, out=integral)
     integral += extra

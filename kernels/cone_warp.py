@@ -28,7 +28,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-__all__ = ["ConePlan", "plan", "accumulate_lut", "accumulate_attenuation", "finish_lut", "finish_attenuation"]
+__all__ = ["ConePlan", "plan", "accumulate_lut", "accumulate_attenuation", "finish_lut", "finish_attenuation",
+           "accumulator_size", "upload_tables"]
 
 wp.set_module_options({"enable_backward": False})
 
@@ -63,33 +64,31 @@ def plan(shape, supersample, detector_shape, bilinear: bool) -> tuple[ConePlan, 
 
 @wp.func
 def _splat(out: wp.array(dtype=wp.float32), r: wp.float64, c: wp.float64, val: wp.float32, p: ConePlan):
-    # nearest bin or 4 bilinear neighbours; out-of-range positions are skipped before int conversion
+    # out is padded by one pixel on every side, (rows + 2) x (cols + 2), so the 4 bilinear
+    # neighbours of an in-range position need no per-corner tests; out-of-range positions
+    # are skipped before the int conversion
     rows = p.rows
     cols = p.cols
+    wpad = cols + 2
     if p.bilinear == 0:
         rf = wp.floor(r + wp.float64(0.5))
         cf = wp.floor(c + wp.float64(0.5))
         if rf >= wp.float64(0.0) and cf >= wp.float64(0.0) and rf < wp.float64(rows) and cf < wp.float64(cols):
-            wp.atomic_add(out, int(rf) * cols + int(cf), val)
+            wp.atomic_add(out, (int(rf) + 1) * wpad + int(cf) + 1, val)
     else:
         rf = wp.floor(r)
         cf = wp.floor(c)
         if rf >= wp.float64(-1.0) and cf >= wp.float64(-1.0) and rf < wp.float64(rows) and cf < wp.float64(cols):
             fr = wp.float32(r - rf)
             fc = wp.float32(c - cf)
-            r0 = int(rf)
-            c0 = int(cf)
+            b = (int(rf) + 1) * wpad + int(cf) + 1
             one = wp.float32(1.0)
-            if r0 >= 0:
-                if c0 >= 0:
-                    wp.atomic_add(out, r0 * cols + c0, val * (one - fr) * (one - fc))
-                if c0 + 1 < cols:
-                    wp.atomic_add(out, r0 * cols + c0 + 1, val * (one - fr) * fc)
-            if r0 + 1 < rows:
-                if c0 >= 0:
-                    wp.atomic_add(out, (r0 + 1) * cols + c0, val * fr * (one - fc))
-                if c0 + 1 < cols:
-                    wp.atomic_add(out, (r0 + 1) * cols + c0 + 1, val * fr * fc)
+            top = val * (one - fr)
+            bot = val * fr
+            wp.atomic_add(out, b, top * (one - fc))
+            wp.atomic_add(out, b + 1, top * fc)
+            wp.atomic_add(out, b + wpad, bot * (one - fc))
+            wp.atomic_add(out, b + wpad + 1, bot * fc)
 
 
 @wp.kernel
@@ -152,19 +151,28 @@ def splat_attenuation(
                     _splat(A, q[0] * inv, q[1] * inv, v * wp.float32(inv * inv), p)
 
 
+@wp.func
+def _padded(t: int, cols: int):
+    # flat pixel index -> index in the accumulator padded by one pixel per side
+    r = t // cols
+    return (r + 1) * (cols + 2) + (t - r * cols) + 1
+
+
 @wp.kernel
 def finish_lut_kernel(
     S: wp.array(dtype=wp.float32),
     D: wp.array(dtype=wp.float32),
     lam: wp.float32,
+    cols: int,
     extra: wp.array(dtype=wp.float32),
     image: wp.array(dtype=wp.float32),
 ):
     t = wp.tid()
-    d = D[t]
+    q = _padded(t, cols)
+    d = D[q]
     v = wp.float32(0.0)
     if d > wp.float32(0.0):
-        v = lam * S[t] / d
+        v = lam * S[q] / d
     # needle: alpha = 1 - exp(-mu * chord) toward the bone-bright 255
     e = extra[t]
     if e > wp.float32(0.0):
@@ -177,12 +185,13 @@ def finish_lut_kernel(
 def finish_attenuation_kernel(
     A: wp.array(dtype=wp.float32),
     scale: wp.array(dtype=wp.float32),
+    cols: int,
     extra: wp.array(dtype=wp.float32),
     image: wp.array(dtype=wp.float32),
     integral: wp.array(dtype=wp.float32),
 ):
     t = wp.tid()
-    li = A[t] * scale[t] + extra[t]
+    li = A[_padded(t, cols)] * scale[t] + extra[t]
     integral[t] = li
     image[t] = wp.exp(-li)
 
@@ -208,7 +217,8 @@ def accumulate_lut(gray, wtab, tables, supersample, shape, detector_shape, bilin
     supersample : (int, int, int)
     shape, detector_shape : (n, h, w), (H, W)
     bilinear : bool
-    S, D : warp.array, float32, flat (H * W,)
+    S, D : warp.array, float32, flat ((H + 2) * (W + 2),)
+        Accumulators padded by one pixel per side (:func:`accumulator_size`).
     """
     dev = gray.device
     for name, arr, dt in (("wtab", wtab, wp.float32), ("S", S, wp.float32), ("D", D, wp.float32)):
@@ -231,15 +241,25 @@ def accumulate_attenuation(mu, extents, tables, supersample, shape, detector_sha
     wp.launch(splat_attenuation, dim=lines, inputs=[mu, extents, *tables, p, A], device=dev)
 
 
-def finish_lut(S, D, lam, extra, image) -> None:
-    """``image = lam * S / D`` (0 where ``D == 0``), then the needle composite; all flat float32."""
-    wp.launch(finish_lut_kernel, dim=image.shape[0], inputs=[S, D, wp.float32(lam), extra, image], device=image.device)
+def finish_lut(S, D, lam, detector_shape, extra, image) -> None:
+    """``image = lam * S / D`` (0 where ``D == 0``), then the needle composite.
+
+    ``S`` and ``D`` are the padded accumulators, ``extra`` and ``image`` flat (H * W,) float32.
+    """
+    wp.launch(finish_lut_kernel, dim=image.shape[0],
+              inputs=[S, D, wp.float32(lam), int(detector_shape[1]), extra, image], device=image.device)
 
 
-def finish_attenuation(A, scale, extra, image, integral) -> None:
-    """``integral = A * scale + extra`` and ``image = exp(-integral)``; all flat float32."""
-    wp.launch(finish_attenuation_kernel, dim=image.shape[0], inputs=[A, scale, extra, image, integral],
-              device=image.device)
+def finish_attenuation(A, scale, detector_shape, extra, image, integral) -> None:
+    """``integral = A * scale + extra`` and ``image = exp(-integral)``; ``A`` padded, the rest flat (H * W,)."""
+    wp.launch(finish_attenuation_kernel, dim=image.shape[0],
+              inputs=[A, scale, int(detector_shape[1]), extra, image, integral], device=image.device)
+
+
+def accumulator_size(detector_shape) -> int:
+    """Length of a flat accumulator for ``(H, W)``: padded by one pixel per side."""
+    H, W = detector_shape
+    return (int(H) + 2) * (int(W) + 2)
 
 
 def upload_tables(tables, device) -> tuple:

@@ -257,7 +257,8 @@ class CarmProjector:
                geometry.principal_point, geometry.projection, sub)
         if self._cache is None or self._cache[0] != key:
             HW = geometry.detector_shape[0] * geometry.detector_shape[1]
-            scratch = [self._zeros(HW) for _ in range(2 if self.model == "lut" else 1)]
+            acc = self._k.accumulator_size(geometry.detector_shape)
+            scratch = [self._zeros(acc) for _ in range(2 if self.model == "lut" else 1)]
             scale = None
             if self.model == "attenuation":
                 vsub = float(np.prod(self.spacing)) / float(np.prod(sub))
@@ -287,13 +288,13 @@ class CarmProjector:
                 S.zero_()
                 D.zero_()
             self._k.accumulate_lut(self._vol, self._wtab, tables, sub, self.shape, det, bil, S, D)
-            self._k.finish_lut(S, D, self.lam, extra, image)
+            self._k.finish_lut(S, D, self.lam, det, extra, image)
         else:
             (A,) = scratch
             if self.backend == "warp":
                 A.zero_()
             self._k.accumulate_attenuation(self._vol, self._extents, tables, sub, self.shape, det, bil, A)
-            self._k.finish_attenuation(A, scale, extra, image, integral)
+            self._k.finish_attenuation(A, scale, det, extra, image, integral)
 
     # -- public ------------------------------------------------------------
     def render(self, geometry: Geometry, needle: Needle | None = None) -> CarmImage:
