@@ -121,6 +121,7 @@ def test_test_groups_on_20_degree_grid_ordered_by_angle_difference(thesis_L):
     for r in (r for r in thesis_L.records if r["split"] == "test"):
         hr = r["hr_angles"]
         assert all(a % 20 == 0 for a in hr)
+        assert not all(a % 24 == 0 and abs(a) <= 168 for a in hr)  # not a training input view
         assert [x["level"] for x in r["refs"]] == [1, 2, 3, 4]
         rot = [_rot_deg(hr, x["angles"]) for x in r["refs"]]
         assert all(a % 20 == 0 for x in r["refs"] for a in x["angles"])
@@ -213,3 +214,12 @@ def test_refsr_bad_options(kwargs, match):
 def test_xray_too_few_images():
     with pytest.raises(ValueError, match="too few"):
         plan_xray(["a.png", "b.png", "c.png"], test_groups=1)
+
+
+def test_test_views_are_never_training_inputs():
+    # the 20 and 24 degree grids meet at -120, 0, 120: 9 of 324 HR views would repeat a training view
+    p = plan_refsr(["a", "b"], patients=["x", "y"], size=5, test_groups=400, seed=1)
+    train_views = set(input_grid())
+    hrs = [tuple(r["hr_angles"]) for r in p.records if r["split"] == "test"]
+    assert len(hrs) == 400 and not set(hrs) & train_views
+    assert len(set(hrs)) > 250  # still spread over the grid

@@ -29,6 +29,7 @@ SynXray RefSR (``refsr``)
   the same box on input and reference.
 - Test: groups on the 20 degree grid ``{-180, -160, ..., 160}``, series taken
   in turn (so every patient, the held-out one included, appears): an HR view
+  (never one of the 225 training input views)
   and 4 references at ``HR + k * 20 * (a, b)`` for levels ``k = 1..4``, with a
   direction ``(a, b) in {-1, 0, 1}^2 \\ {(0, 0)}`` drawn per group.  The
   rotation between HR and reference (the angle of ``M_ref M_HR^T``) grows
@@ -202,10 +203,14 @@ def _select_pairs(train_series, n_pairs, seed, image_size, crop, n_crops, ref_ra
 
 def _test_groups(n_series, n_groups, seed):
     grid = test_grid()
+    train_views = set(input_grid())
     groups = []
     for g in range(n_groups):
         rng = _rng(seed, 2, g)
-        hr = (grid[int(rng.integers(len(grid)))], grid[int(rng.integers(len(grid)))])
+        while True:  # never a training input's view (the grids meet at -120, 0, 120)
+            hr = (grid[int(rng.integers(len(grid)))], grid[int(rng.integers(len(grid)))])
+            if hr not in train_views:
+                break
         a, b = _DIRECTIONS[int(rng.integers(len(_DIRECTIONS)))]
         refs = []
         for k in range(1, LEVELS + 1):
