@@ -222,4 +222,4 @@ def test_test_views_are_never_training_inputs():
     train_views = set(input_grid())
     hrs = [tuple(r["hr_angles"]) for r in p.records if r["split"] == "test"]
     assert len(hrs) == 400 and not set(hrs) & train_views
-    assert len(set(hrs)) > 250  # still spread over the grid
+    assert len(set(hrs)) > 200  # still spread over the grid (expected ~227 distinct of 315)
