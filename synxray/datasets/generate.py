@@ -210,6 +210,7 @@ def _execute(todo, ctx, workers, scheduler, on_done, timeout=20.0):
         finally:
             client.close()
         return
+    workers = min(workers, len(todo))
     if workers <= 1:
         for t in todo:
             on_done(t, run_task(t, ctx))
