@@ -10,7 +10,8 @@ or the pytest-benchmark form (fewer pairs)::
 
 What is timed: :func:`synxray.datasets.build` of a RefSR plan (``size="L"``,
 first ``--pairs`` pairs, no test groups) from one CT already loaded and
-fitted, Warp backend on the CPU.  Each pair is 2 rendered 512 x 512 views and
+fitted, Warp backend on the CPU (1 and 2 worker processes), and for
+comparison the Numba backend in one process (its kernel uses every core).  Each pair is 2 rendered 512 x 512 views and
 10 written 160 x 160 PNG patches.  "images/s" counts rendered views.  Two
 rates are given: *wall* (the whole build, worker start-up included) and
 *steady* (between the first and the last finished task, start-up and the
@@ -57,10 +58,12 @@ def prepare(ct: str, work: Path, image_size: int = 512):
     return vols, time.perf_counter() - t0
 
 
-def run_once(ct: str, volumes, workers: int, pairs: int, out: Path, image_size: int = 512) -> dict:
+def run_once(ct: str, volumes, workers: int, pairs: int, out: Path, image_size: int = 512,
+             backend: str = "warp") -> dict:
     """Build ``pairs`` RefSR pairs with ``workers`` processes; returns the rates."""
     view = "ap" if not ct.startswith("phantom") else "slice"
-    plan = plan_refsr([ct], size="L", limit=pairs, test_groups=0, image_size=image_size, block=2, view=view)
+    plan = plan_refsr([ct], size="L", limit=pairs, test_groups=0, image_size=image_size, block=2, view=view,
+                      backend=backend)
     marks = []
     ru0 = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
     summary = build(plan, out, volumes=volumes, workers=workers, progress=False,
@@ -71,7 +74,7 @@ def run_once(ct: str, volumes, workers: int, pairs: int, out: Path, image_size: 
     if len(marks) >= 3:
         marks.sort()
         steady = sum(n for _, n in marks[1:]) / (marks[-1][0] - marks[0][0])
-    return {"workers": workers, "views": summary["views"], "files": summary["files"], "seconds": summary["seconds"],
+    return {"workers": workers, "backend": backend, "views": summary["views"], "files": summary["files"], "seconds": summary["seconds"],
             "wall": summary["images_per_s"], "steady": steady, "startup": marks[0][0] if marks else float("nan"),
             "cpu_per_view": cpu / max(1, summary["views"])}
 
@@ -102,11 +105,12 @@ def main() -> None:
         print(f"CT {ct}: loaded and fitted in {load_s:.1f} s, fitted volume {vols[0]['fitted_shape']}, "
               f"load average {os.getloadavg()[0]:.2f}, {os.cpu_count()} CPUs")
         rows = [run_once(ct, vols, w, a.pairs, tmp / f"out{w}") for w in (1, 2)]
-        print("\n| workers | views | patches | time (s) | images/s wall | images/s steady | first task done (s) "
+        rows.append(run_once(ct, vols, 1, a.pairs, tmp / "numba", backend="numba"))
+        print("\n| backend, workers | views | patches | time (s) | images/s wall | images/s steady | first task done (s) "
               "| CPU s per view |")
         print("|---|---|---|---|---|---|---|---|")
         for r in rows:
-            print(f"| {r['workers']} | {r['views']} | {r['files']} | {r['seconds']:.1f} | {r['wall']:.2f} | "
+            print(f"| {r['backend']}, {r['workers']} | {r['views']} | {r['files']} | {r['seconds']:.1f} | {r['wall']:.2f} | "
                   f"{r['steady']:.2f} | {r['startup']:.1f} | {r['cpu_per_view']:.3f} |")
         two = rows[1]
         proj = L_VIEWS / two["steady"] + N_SERIES * load_s + two["startup"]

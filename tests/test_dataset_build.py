@@ -292,3 +292,20 @@ def test_xray_folder_png_and_dicom(tmp_path, capsys):
     assert main(["dataset", "xray", "--images", str(imgs), "--image-size", "64", "--crop-size", "16",
                  "--test-groups", "2", "--quiet", "-o", str(tmp_path / "x2")]) == 2
     assert "too few for 2 test groups" in capsys.readouterr().err
+
+
+def test_same_folder_rebuilt_from_another_ct_in_one_process(tmp_path):
+    """A worker's resident volume is keyed by content, so reusing a folder path for another CT renders that CT."""
+    import shutil
+
+    out = tmp_path / "reuse"
+    args = ["--ct", "phantom:48", "--image-size", "64", "--crop-size", "16", "--limit", "2", "--test-groups", "1",
+            "--workers", "1", "--quiet"]
+    assert main(["dataset", "refsr", *args, "-o", str(out)]) == 0
+    first = _tree(out)
+    shutil.rmtree(out)
+    args[1] = "phantom:32"
+    assert main(["dataset", "refsr", *args, "-o", str(out)]) == 0
+    fresh = tmp_path / "fresh"
+    assert main(["dataset", "refsr", *args, "-o", str(fresh)]) == 0
+    assert _tree(out) == _tree(fresh) and _tree(out)["manifest.jsonl"] != first["manifest.jsonl"]

@@ -56,8 +56,8 @@ def fluoroscopy(views) -> np.ndarray:
     return (255 - np.rint(np.clip(arr, 0, 255))).astype(np.uint8)
 
 
-def _projector(path, backend, device, size):
-    key = (str(path), backend, device, size)
+def _projector(path, digest, backend, device, size):
+    key = (str(path), digest, backend, device, size)  # the digest guards against a path reused for another CT
     proj = _PROJECTORS.get(key)
     if proj is None:
         import synxray
@@ -93,15 +93,17 @@ def run_task(task: dict, ctx: dict) -> list[dict]:
         A task of :class:`synxray.datasets.recipes.Plan`.
     ctx : dict
         ``root`` (output folder), ``image_size``, and ``volumes`` (fitted
-        volume path per series), ``backend``, ``device`` for CT recipes, or
-        ``images_dir`` for radiographs.
+        volume path per series), ``volume_sha256`` (their voxel digests),
+        ``backend``, ``device`` for CT recipes, or ``images_dir`` for
+        radiographs.
     """
     from synxray.degrade import downscale
 
     with _LOCK:
         size = int(ctx["image_size"])
         if task.get("angles"):
-            proj = _projector(ctx["volumes"][task["series"]], ctx["backend"], ctx["device"], size)
+            s = task["series"]
+            proj = _projector(ctx["volumes"][s], ctx["volume_sha256"][s], ctx["backend"], ctx["device"], size)
             views = fluoroscopy(proj.sweep(task["angles"]).cpu().numpy())
         else:
             views = [_radiograph(Path(ctx["images_dir"]) / name, size) for name in task["images"]]
@@ -306,6 +308,7 @@ def build(plan, root, *, volumes=None, images_dir=None, workers=1, scheduler=Non
     if volumes is not None:
         ctx.update(volumes=[v["path"] if os.path.isabs(v["path"]) else str(Path(v["path"]).resolve())
                             for v in volumes],
+                   volume_sha256=[v["sha256"] for v in volumes],
                    backend=plan.config.get("backend", "warp"), device=plan.config.get("device", "cpu"))
     if images_dir is not None:
         ctx["images_dir"] = str(Path(images_dir).resolve())
