@@ -7,8 +7,8 @@ Run with::
 The volume is the embedded head phantom in HU (air -1000 HU around the
 head, as in real CT; 22 % of the voxels are not air), 1 mm voxels.  The
 C-arm orbits -60..+60 degrees LAO/RAO at 10 degrees cranial, SID 750 mm,
-SDD 1200 mm, 256 x 256 pixels of 1.2 mm, so each voxel projects to about
-one pixel.  The projector is built once (volume resident, kernels
+SDD 1200 mm, 256 x 256 pixels of 1.6 mm, so a voxel at the isocentre
+projects to one pixel (``supersample=1``) and the head fills the detector.  The projector is built once (volume resident, kernels
 compiled) outside the timed region; a round renders the whole sweep.
 ``extra_info["fps"]`` is frames per second of the median round.
 """
@@ -23,7 +23,7 @@ from synxray.carm import Geometry
 from synxray.carm_render import CarmProjector
 
 VIEWS = 13
-BASE = Geometry(detector_shape=(256, 256), pixel_pitch=(1.2, 1.2), sid=750.0, sdd=1200.0, secondary=10.0)
+BASE = Geometry(detector_shape=(256, 256), pixel_pitch=(1.6, 1.6), sid=750.0, sdd=1200.0, secondary=10.0)
 SWEEP = [BASE.with_pose(float(a), 10.0) for a in np.linspace(-60.0, 60.0, VIEWS)]
 
 
@@ -46,14 +46,14 @@ def _bench(benchmark, proj, model):
 
 @pytest.mark.parametrize("model", ["attenuation", "lut"])
 def test_carm_numba(benchmark, hu256, model):
-    _bench(benchmark, CarmProjector(hu256, model=model, backend="numba"), model)
+    _bench(benchmark, CarmProjector(hu256, model=model, supersample=1, backend="numba"), model)
 
 
 @pytest.mark.parametrize("model", ["attenuation", "lut"])
 def test_carm_warp(benchmark, hu256, device, model):
-    _bench(benchmark, CarmProjector(hu256, model=model, backend="warp", device=device), model)
+    _bench(benchmark, CarmProjector(hu256, model=model, supersample=1, backend="warp", device=device), model)
 
 
 def test_carm_attenuation_nearest_numba(benchmark, hu256):
-    _bench(benchmark, CarmProjector(hu256, model="attenuation", splat="nearest", backend="numba"),
+    _bench(benchmark, CarmProjector(hu256, model="attenuation", splat="nearest", supersample=1, backend="numba"),
            "attenuation, nearest")

@@ -182,15 +182,20 @@ class CarmProjector:
     splat : {"nearest", "bilinear"}, optional
         Default ``nearest`` for ``lut`` (thesis-exact), ``bilinear`` for
         ``attenuation``.
-    supersample : int, (int, int, int) or "auto"
+    supersample : int, (int, int, int), "auto" or None
         Sub-voxels per voxel along axes 0, 1, 2 (``"auto"``: see
-        :func:`auto_supersample`, decided per geometry).
+        :func:`auto_supersample`, decided per geometry).  None (default):
+        1 for ``lut`` (thesis-exact counts), ``"auto"`` for ``attenuation``.
+        Voxel-driven splatting leaves empty pixels wherever a projected
+        (sub-)voxel is larger than a pixel; in the ``lut`` model such
+        pixels have ``D = 0`` and read 0, so choose the pitch or the split
+        accordingly.
     device, backend
         As :class:`synxray.Projector`.
     """
 
     def __init__(self, volume, *, model="lut", spacing=None, lam=DEFAULT_LAM, lut=None, mu_water=MU_WATER,
-                 splat=None, supersample=1, device=None, backend="warp"):
+                 splat=None, supersample=None, device=None, backend="warp"):
         self.model = _check_choice("model", model, MODELS)
         self.splat = _check_choice("splat", splat or ("nearest" if model == "lut" else "bilinear"), SPLATS)
         self.backend, self.device = devices.resolve(backend, device)
@@ -203,6 +208,8 @@ class CarmProjector:
                 or not math.isfinite(float(mu_water)) or mu_water <= 0:
             raise ValueError(f"mu_water must be a finite positive number (1/mm), got {mu_water!r}")
         self.mu_water = float(mu_water)
+        if supersample is None:
+            supersample = 1 if self.model == "lut" else "auto"
         self._supersample = supersample
         _check_supersample(supersample, Geometry(), self.spacing)  # validate early
         self.lut = as_lut(lut)
@@ -343,7 +350,7 @@ class _Stack(CarmImage):
 
 
 def render_carm(volume, geometry: Geometry, *, model="lut", needle: Needle | None = None, spacing=None,
-                lam=DEFAULT_LAM, lut=None, mu_water=MU_WATER, splat=None, supersample=1, device=None,
+                lam=DEFAULT_LAM, lut=None, mu_water=MU_WATER, splat=None, supersample=None, device=None,
                 backend="warp") -> CarmImage:
     """Render one C-arm view of a CT volume, with an optional needle, in one call.
 

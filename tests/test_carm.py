@@ -57,11 +57,11 @@ def test_point_voxel_lands_where_the_pinhole_model_predicts(backend_device, pose
     c = [i * s for i, s in zip(ijk, spacing)]
     want = _pinhole(c, iso, sid, sdd, pitch, pp, det, rot)
     # bilinear splatting keeps the centroid exactly at the projected centre
-    img = render_carm(vol, g, model="attenuation", spacing=spacing, splat="bilinear", device=device,
+    img = render_carm(vol, g, model="attenuation", spacing=spacing, splat="bilinear", supersample=1, device=device,
                       backend=backend).integral.cpu().numpy()
     np.testing.assert_allclose(_centroid(img), want, atol=1e-4)
     # nearest splatting: the one pixel floor(row + 0.5), floor(col + 0.5)
-    img = render_carm(vol, g, model="attenuation", spacing=spacing, splat="nearest", device=device,
+    img = render_carm(vol, g, model="attenuation", spacing=spacing, splat="nearest", supersample=1, device=device,
                       backend=backend).integral.cpu().numpy()
     assert np.count_nonzero(img) == 1
     assert np.unravel_index(np.argmax(img), img.shape) == tuple(int(math.floor(w + 0.5)) for w in want)
@@ -74,7 +74,8 @@ def test_magnification_is_sdd_over_sid_at_the_isocentre(backend_device):
     vol = _point_volume(shape, [(5, 5, 10), (5, 15, 10)])
     sid, sdd, pitch = 500.0, 1250.0, 0.25
     g = Geometry(detector_shape=(128, 32), pixel_pitch=(pitch, pitch), sid=sid, sdd=sdd)
-    img = render_carm(vol, g, model="attenuation", spacing=(1.0, 1.0, 1.0), device=device, backend=backend).integral
+    img = render_carm(vol, g, model="attenuation", spacing=(1.0, 1.0, 1.0), supersample=1, device=device,
+                      backend=backend).integral
     img = img.cpu().numpy()
     top, bottom = _centroid(img[:64]), _centroid(img[64:])
     sep_px = bottom[0] + 64 - top[0]
@@ -104,9 +105,11 @@ def test_parallel_attenuation_of_a_uniform_box_is_mu_times_thickness(backend_dev
     backend, device = backend_device
     hu = np.full((10, 6, 7), 500.0, np.float32)  # mu = 0.02 * 1.5
     g = Geometry(detector_shape=(6, 7), pixel_pitch=(0.8, 1.2), projection="parallel")
-    out = render_carm(hu, g, model="attenuation", spacing=(1.5, 0.8, 1.2), device=device, backend=backend)
+    # voxel centres project onto pixel centres (pitch = spacing), so every bilinear weight is 1
+    out = render_carm(hu, g, model="attenuation", spacing=(1.5, 0.8, 1.2), supersample=1, device=device,
+                      backend=backend)
     integral = out.integral.cpu().numpy()
-    np.testing.assert_allclose(integral, 0.03 * 10 * 1.5, rtol=1e-5)
+    np.testing.assert_allclose(integral, 0.03 * 10 * 1.5, rtol=1e-5)  # 10 slices of 1.5 mm
     np.testing.assert_allclose(out.image.cpu().numpy(), np.exp(-integral), rtol=1e-6)
 
 
@@ -232,7 +235,8 @@ def test_inplane_rotation_turns_the_image_about_the_principal_point(backend_devi
     backend, device = backend_device
     vol = _point_volume((9, 21, 21), [(4, 4, 10)])  # 6 mm above the isocentre along the rows
     g = Geometry(detector_shape=(64, 64), pixel_pitch=(0.5, 0.5), sid=300.0, sdd=600.0, inplane=90.0)
-    img = render_carm(vol, g, model="attenuation", device=device, backend=backend).integral.cpu().numpy()
+    img = render_carm(vol, g, model="attenuation", supersample=1, device=device,
+                      backend=backend).integral.cpu().numpy()
     # x'' = -y' = 0, y'' = x' = -6 mm; magnification 2 -> col 31.5 - 24
     np.testing.assert_allclose(_centroid(img), (31.5, 31.5 - 24.0), atol=1e-4)
 
@@ -254,7 +258,7 @@ def test_resident_projector_sweep_matches_single_renders():
     hu = synxray.head_phantom(32, hu=True)
     g = Geometry(detector_shape=(40, 40), pixel_pitch=(1.5, 1.5), sid=250.0, sdd=500.0)
     geoms = [g.with_pose(a, 10.0) for a in (-30.0, 0.0, 45.0)]
-    proj = CarmProjector(hu, model="attenuation", backend="numba")
+    proj = CarmProjector(hu, model="attenuation", supersample="auto", backend="numba")
     stack = proj.sweep(geoms)
     assert tuple(stack.integral.shape) == (3, 40, 40)
     for v, gv in enumerate(geoms):
@@ -304,3 +308,16 @@ def test_bad_inputs_raise_clear_errors(tmp_path):
     (tmp_path / "bad.json").write_text("{not json")
     with pytest.raises(ValueError, match="not valid JSON"):
         Geometry.load(tmp_path / "bad.json")
+
+
+def test_volume_input_uses_its_hu_gray_and_spacing():
+    from synxray.io import Volume
+
+    hu = np.full((6, 5, 4), 1000.0, np.float32)  # mu = 0.04 /mm
+    vol = Volume(gray=synxray.volume.hu_to_gray(hu), hu=hu, spacing=(2.0, 1.0, 1.0))
+    g = Geometry(detector_shape=(5, 4), pixel_pitch=(1.0, 1.0), projection="parallel")
+    li = render_carm(vol, g, model="attenuation", backend="numba").integral.numpy()
+    np.testing.assert_allclose(li, 0.04 * 6 * 2.0, rtol=1e-5)  # 6 slices of 2 mm
+    # the lut model reads the gray values: a uniform volume gives lam * w(g)
+    img = render_carm(vol, g, backend="numba").image.numpy()
+    np.testing.assert_allclose(img, 3.6 * synxray.LUT().weights()[255], rtol=1e-5)

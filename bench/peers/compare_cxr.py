@@ -84,6 +84,8 @@ def main(argv=None) -> int:
     ap.add_argument("--row-batch", type=int, default=0, help="DiffDRR rows per call (0 = all at once)")
     ap.add_argument("--out", default="bench/out/peers")
     ap.add_argument("--skip-itk", action="store_true")
+    ap.add_argument("--itk-shift", type=float, nargs="+", default=[0.0],
+                    help="ITK image origin offsets in voxels to try (the first one is the headline)")
     args = ap.parse_args(argv)
 
     import torch
@@ -134,7 +136,6 @@ def main(argv=None) -> int:
         itk.MultiThreaderBase.SetGlobalDefaultNumberOfThreads(2)
         img3 = itk.image_from_array(mu_my)  # index (x, y, z) = synxray axes (2, 1, 0)
         img3.SetSpacing([spacing[2], spacing[1], spacing[0]])
-        img3.SetOrigin([0.0, 0.0, 0.0])
 
     for name, (prim, sec, inp) in POSES.items():
         g = base.with_pose(prim, sec, inp)
@@ -169,7 +170,9 @@ def main(argv=None) -> int:
         _png(out / f"{name}_diffdrr.png", ddr, vmax)
         np.save(out / f"{name}_synxray.npy", mine.astype(np.float32))
         np.save(out / f"{name}_diffdrr.npy", ddr.astype(np.float32))
-        if itk is not None:
+        for shift in ([] if itk is None else args.itk_shift):
+            img3.SetOrigin([shift * spacing[2], shift * spacing[1], shift * spacing[0]])
+            key = "" if shift == args.itk_shift[0] else f"_shift{shift:+g}"
             H = W = args.size
             P = g.pixel_points(hu.shape, spacing)
             rev = lambda p: [float(p[2]), float(p[1]), float(p[0])]  # noqa: E731
@@ -193,12 +196,12 @@ def main(argv=None) -> int:
             res.SetOutputDirection(itk.matrix_from_array(dirm))
             t = time.perf_counter()
             res.Update()
-            v["itk_raycast_s"] = time.perf_counter() - t
+            v[f"itk_raycast{key}_s"] = time.perf_counter() - t
             ik = itk.array_from_image(res.GetOutput())[0].astype(np.float64)  # (rows, cols)
-            v["vs_itk"] = _metrics(mine, ik)
-            v["diffdrr_vs_itk"] = _metrics(ik, ddr)
-            _png(out / f"{name}_itk.png", ik, vmax)
-            np.save(out / f"{name}_itk.npy", ik.astype(np.float32))
+            v[f"vs_itk{key}"] = _metrics(mine, ik)
+            v[f"diffdrr_vs_itk{key}"] = _metrics(ik, ddr)
+            _png(out / f"{name}_itk{key}.png", ik, vmax)
+            np.save(out / f"{name}_itk{key}.npy", ik.astype(np.float32))
         v.pop("li_numba")
         v.pop("li_warp")
         rec["views"][name] = v

@@ -28,7 +28,8 @@ def add_parser(sub) -> None:
     c.add_argument("--needle-tip", type=float, default=2.0, help="length of the conical tip mm (default 2)")
     c.add_argument("--splat", default=None, choices=("nearest", "bilinear"),
                    help="voxel splatting (default nearest for lut, bilinear for attenuation)")
-    c.add_argument("--supersample", default="1", help="sub-voxels per voxel: N, or 'auto' (default 1)")
+    c.add_argument("--supersample", default=None,
+                   help="sub-voxels per voxel: N, or 'auto' (default 1 for lut, auto for attenuation)")
     c.add_argument("--integral", action="store_true", help="attenuation: write the line integral, not the image")
     c.add_argument("--invert", action="store_true",
                    help="fluoroscopy look (bone dark): 255 - clip(I, 0, 255) for lut, 255 exp(-p) for attenuation")
@@ -40,7 +41,7 @@ def add_parser(sub) -> None:
 
 
 def _supersample(text):
-    if text == "auto":
+    if text is None or text == "auto":
         return "auto"
     try:
         return int(text)
