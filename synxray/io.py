@@ -354,6 +354,10 @@ def _read_dicom_folder(folder: Path, series) -> _Raw:
 
     files = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
     if not files:
+        subs = sorted(p.name for p in folder.iterdir() if p.is_dir())
+        if subs:
+            shown = ", ".join(subs[:3]) + (", ..." if len(subs) > 3 else "")
+            raise ValueError(f"{folder} holds only folders ({shown}); pass the folder of one series")
         raise ValueError(f"{folder} is an empty folder; {_HINT}")
     groups: dict[str, list] = {}
     skipped = []
@@ -652,6 +656,22 @@ def load_ct(path, *, window=(-1000, 1000), resample="isotropic", insert=None, vi
         (non-DICOM, a single slice, mixed series, truncated files, unequal
         slice sizes, NaN values, a missing decoder) and invalid options; the
         message is one line naming the problem and the fix.
+
+    Notes
+    -----
+    Interpolation runs on HU (float32) when the input has them, then the
+    result is windowed; gray stacks are interpolated and rounded half to even.
+    Reorientation picks, for each view axis, the closest array axis (oblique
+    acquisitions are not resampled; ``meta["obliquity_deg"]`` says how far
+    off they are).  Gantry-tilted DICOM series are stacked along the slice
+    normal without de-shearing (``meta["gantry_tilt_deg"]``).  DICOM
+    padding values are kept as their HU (they window to 0, like air).
+
+    Examples
+    --------
+    >>> vol = synxray.load_ct(synxray.fetch_example("chest-ct-dicom"), view="ap")  # doctest: +SKIP
+    >>> vol.shape, vol.spacing  # doctest: +SKIP
+    ((512, 470, 512), (0.703125, 0.703125, 0.703125))
     """
     window = _check_window(window)
     if resample not in ("isotropic", None):

@@ -173,6 +173,7 @@ def test_dicom_folder_ignores_other_files(tmp_path):
 @pytest.mark.parametrize("case, match", [
     ("missing", "does not exist"),
     ("empty", "empty folder"),
+    ("nested", r"holds only folders \(series1\)"),
     ("not_dicom", "no DICOM image files"),
     ("single_slice", "single image"),
     ("single_file", "single DICOM image"),
@@ -192,6 +193,8 @@ def test_bad_input_raises_one_line_value_error(tmp_path, case, match):
         path = tmp_path / "nope"
     elif case == "empty":
         path.mkdir()
+    elif case == "nested":
+        write_series(path / "series1", hu)
     elif case == "not_dicom":
         path.mkdir()
         (path / "a.txt").write_text("hello " * 100)
@@ -408,10 +411,13 @@ def test_nifti_truncated(tmp_path):
 # phantom, Volume in the projector, output
 # ---------------------------------------------------------------------------
 def test_phantom_deterministic_fast_and_realistic():
-    t = time.perf_counter()
-    a = synxray.head_phantom(256)
-    elapsed = time.perf_counter() - t
-    assert elapsed < 1.0, f"head_phantom(256) took {elapsed:.2f} s"
+    # CPU seconds (process time), best of 3, so a busy machine does not fail it
+    cpu = []
+    for _ in range(3):
+        t = time.process_time()
+        a = synxray.head_phantom(256)
+        cpu.append(time.process_time() - t)
+    assert min(cpu) < 1.0, f"head_phantom(256) took {min(cpu):.2f} CPU s"
     np.testing.assert_array_equal(a, synxray.head_phantom(256))
     hu = synxray.head_phantom(64, hu=True)
     np.testing.assert_array_equal(synxray.head_phantom(64), window_ref(hu))
