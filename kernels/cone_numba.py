@@ -58,7 +58,7 @@ def _crop_sum(priv, H, W):
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
-def _lut(gray, wtab, t0, t1, t2, s0, s1, s2, H, W, bilinear, nchunks):
+def _lut(gray, wtab, t0, t1, t2, s0, s1, s2, H, W, bilinear, wscale, nchunks):
     n, h, w = gray.shape
     ns, hs = n * s0, h * s1
     sp = np.zeros((nchunks, (H + 2) * (W + 2)), dtype=np.float32)
@@ -83,8 +83,9 @@ def _lut(gray, wtab, t0, t1, t2, s0, s1, s2, H, W, bilinear, nchunks):
                         inv = 1.0 / d
                         r = (b0 + t2[K, 0]) * inv
                         c = (b1 + t2[K, 1]) * inv
-                        _splat(S, r, c, g, H, W, bilinear)
-                        _splat(D, r, c, np.float32(1.0), H, W, bilinear)
+                        fw = np.float32(wscale * inv * inv)
+                        _splat(S, r, c, g * fw, H, W, bilinear)
+                        _splat(D, r, c, fw, H, W, bilinear)
     return _crop_sum(sp, H, W), _crop_sum(dp, H, W)
 
 
@@ -127,7 +128,7 @@ def accumulator_size(detector_shape) -> int:
     return int(detector_shape[0]) * int(detector_shape[1])
 
 
-def accumulate_lut(gray, wtab, tables, supersample, shape, detector_shape, bilinear, S, D) -> None:
+def accumulate_lut(gray, wtab, tables, supersample, shape, detector_shape, bilinear, wscale, S, D) -> None:
     """Fill flat float32 ``S`` and ``D`` (H * W,) with one view (overwritten); see :mod:`kernels.cone_warp`.
 
     ``gray`` may be flat or (n, h, w) uint8; ``tables`` NumPy float64 (L, 3).
@@ -136,7 +137,7 @@ def accumulate_lut(gray, wtab, tables, supersample, shape, detector_shape, bilin
     H, W = detector_shape
     s0, s1, s2 = (int(s) for s in supersample)
     s, d = _lut(np.asarray(gray).reshape(n, h, w), wtab, *tables, s0, s1, s2, int(H), int(W), bool(bilinear),
-                _chunks(n * s0))
+                float(wscale), _chunks(n * s0))
     S[:] = s
     D[:] = d
 

@@ -7,8 +7,9 @@ float64 terms (:func:`synxray.carm.axis_tables`), then divided by its depth
 axis.  Two models:
 
 ``lut``
-    ``S[bin] += w(g)``, ``D[bin] += 1`` (thesis, SPEC 4); nearest bin
-    ``floor(row + 0.5)`` or bilinear weights over the 4 nearest pixels.
+    ``S[bin] += w(g) f``, ``D[bin] += f`` with the footprint weight
+    ``f = (sid / d)**2`` (``f = 1`` for parallel: the thesis, SPEC 4); nearest
+    bin ``floor(row + 0.5)`` or bilinear weights over the 4 nearest pixels.
 ``attenuation``
     ``A[bin] += mu / d**2`` (times the splat weight); the finishing pass
     multiplies by the sub-voxel volume and divides by the pixel factor of
@@ -49,9 +50,11 @@ class ConePlan:
     cols: int
     # 1 for bilinear splatting, 0 for the nearest bin
     bilinear: int
+    # lut model: voxel weight wscale / d**2 (sid**2 for the cone beam, 1 for parallel where d = 1)
+    wscale: wp.float64
 
 
-def plan(shape, supersample, detector_shape, bilinear: bool) -> tuple[ConePlan, int]:
+def plan(shape, supersample, detector_shape, bilinear: bool, wscale: float = 1.0) -> tuple[ConePlan, int]:
     """Kernel parameters and the thread count (sub-voxel lines ``n s0 * h s1``)."""
     p = ConePlan()
     p.s0, p.s1, p.s2 = (int(s) for s in supersample)
@@ -59,6 +62,7 @@ def plan(shape, supersample, detector_shape, bilinear: bool) -> tuple[ConePlan, 
     p.hs = p.h * p.s1
     p.rows, p.cols = (int(v) for v in detector_shape)
     p.bilinear = 1 if bilinear else 0
+    p.wscale = wp.float64(wscale)
     return p, int(shape[0]) * p.s0 * p.hs
 
 
@@ -118,8 +122,10 @@ def splat_lut(
                 inv = wp.float64(1.0) / d
                 r = q[0] * inv
                 c = q[1] * inv
-                _splat(S, r, c, g, p)
-                _splat(D, r, c, wp.float32(1.0), p)
+                # footprint weight (sid / d)**2: S / D stays the path-length mean along the ray
+                fw = wp.float32(p.wscale * inv * inv)
+                _splat(S, r, c, g * fw, p)
+                _splat(D, r, c, fw, p)
 
 
 @wp.kernel
@@ -203,8 +209,13 @@ def _check(name, arr, dtype, device):
         raise ValueError(f"{name} is on device {arr.device}, the volume on {device} (they must match)")
 
 
-def accumulate_lut(gray, wtab, tables, supersample, shape, detector_shape, bilinear, S, D) -> None:
+def accumulate_lut(gray, wtab, tables, supersample, shape, detector_shape, bilinear, wscale, S, D) -> None:
     """Add one view's voxels into flat float32 ``S`` and ``D`` (zeroed by the caller).
+
+    Each (sub-)voxel adds ``w(g) * f`` to ``S`` and ``f`` to ``D`` with
+    ``f = wscale / d**2`` (times the splat weight): ``wscale = sid**2`` in the
+    cone beam, 1 for parallel (``d = 1``, so ``f = 1`` exactly and ``D`` is
+    the thesis's voxel count).
 
     Parameters
     ----------
@@ -217,13 +228,14 @@ def accumulate_lut(gray, wtab, tables, supersample, shape, detector_shape, bilin
     supersample : (int, int, int)
     shape, detector_shape : (n, h, w), (H, W)
     bilinear : bool
+    wscale : float
     S, D : warp.array, float32, flat ((H + 2) * (W + 2),)
         Accumulators padded by one pixel per side (:func:`accumulator_size`).
     """
     dev = gray.device
     for name, arr, dt in (("wtab", wtab, wp.float32), ("S", S, wp.float32), ("D", D, wp.float32)):
         _check(name, arr, dt, dev)
-    p, lines = plan(shape, supersample, detector_shape, bilinear)
+    p, lines = plan(shape, supersample, detector_shape, bilinear, wscale)
     wp.launch(splat_lut, dim=lines, inputs=[gray, wtab, *tables, p, S, D], device=dev)
 
 

@@ -6,6 +6,13 @@ Two models:
     Each voxel's weight ``w(g)`` and its count go to the pixel its centre
     projects to (perspective divide in the cone beam); ``I = lam * S / D``
     as the parallel projector (SPEC 2, 4).  ``splat="nearest"`` by default.
+    In the cone beam both are scaled by the footprint weight ``(sid / d)**2``
+    of the derivation below, so that ``S / D`` is the path-length mean of
+    ``w`` along the ray (SPEC 5's ``I*``) rather than a count-weighted mean
+    that favours tissue near the detector (where more voxels share a pixel)
+    and shows moire rings where the voxel lattices of different depths beat
+    against the pixel grid.  With the parallel projection the weight is
+    exactly 1: ``D`` is the thesis's voxel count.
 ``model="attenuation"`` (physical)
     ``mu = mu_water * (1 + HU / 1000)`` (clipped at 0), and per pixel the
     line integral ``p = int mu ds`` along the ray from the source through the
@@ -294,7 +301,8 @@ class CarmProjector:
             if self.backend == "warp":
                 S.zero_()
                 D.zero_()
-            self._k.accumulate_lut(self._vol, self._wtab, tables, sub, self.shape, det, bil, S, D)
+            wscale = geometry.sid**2 if geometry.projection == "cone" else 1.0
+            self._k.accumulate_lut(self._vol, self._wtab, tables, sub, self.shape, det, bil, wscale, S, D)
             self._k.finish_lut(S, D, self.lam, det, extra, image)
         else:
             (A,) = scratch

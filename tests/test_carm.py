@@ -321,3 +321,16 @@ def test_volume_input_uses_its_hu_gray_and_spacing():
     # the lut model reads the gray values: a uniform volume gives lam * w(g)
     img = render_carm(vol, g, backend="numba").image.numpy()
     np.testing.assert_allclose(img, 3.6 * synxray.LUT().weights()[255], rtol=1e-5)
+
+
+def test_cone_lut_is_the_path_length_mean_along_the_ray(backend_device):
+    backend, device = backend_device
+    # front half (toward the source) bright, back half air: along the central rays half the
+    # path is bright, so SPEC 5's I* = lam * w(255) / 2; a plain voxel count would weight the
+    # back half by depth**2 and give lam * w(255) * 0.395 at this strong perspective
+    vol = np.zeros((64, 32, 32), np.uint8)
+    vol[:32] = 255
+    g = Geometry(detector_shape=(9, 9), pixel_pitch=(1.5, 1.5), sid=150.0, sdd=150.0)
+    img = render_carm(vol, g, splat="bilinear", supersample=2, device=device, backend=backend).image.cpu().numpy()
+    want = 3.6 * synxray.LUT().weights()[255] / 2
+    np.testing.assert_allclose(img[3:6, 3:6], want, rtol=0.01)
