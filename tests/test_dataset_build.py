@@ -309,3 +309,23 @@ def test_same_folder_rebuilt_from_another_ct_in_one_process(tmp_path):
     fresh = tmp_path / "fresh"
     assert main(["dataset", "refsr", *args, "-o", str(fresh)]) == 0
     assert _tree(out) == _tree(fresh) and _tree(out)["manifest.jsonl"] != first["manifest.jsonl"]
+
+
+def test_fit_axis_fills_the_frame(tmp_path):
+    """--fit axis: the longest axis spans the view (thesis-like framing); more of each view is body."""
+    from synxray.datasets.sources import fitted_shape
+
+    assert fitted_shape((40, 56, 48), (1.5, 1.0, 1.0), 64, "axis") == (64, 60, 51)  # 60, 56, 48 mm times 64/60
+    common = ["--ct", "phantom:48", "--image-size", "64", "--crop-size", "16", "--limit", "2", "--test-groups", "2",
+              "--workers", "1", "--quiet"]
+    body = {}
+    for fit in ("diagonal", "axis"):
+        out = tmp_path / fit
+        assert main(["dataset", "refsr", *common, "--fit", fit, "-o", str(out)]) == 0
+        header = json.loads((out / "dataset.json").read_text())
+        assert header["config"]["fit"] == fit
+        shape = header["sources"][0]["fitted_shape"]
+        assert (max(shape) == 64) == (fit == "axis")
+        hr = [_png(out / r["files"]["HR"]) for r in _records(out) if r["split"] == "test"]
+        body[fit] = np.mean([(h < 250).mean() for h in hr])
+    assert body["axis"] > 1.8 * body["diagonal"]  # area scales by about (64 / (62 / sqrt(3)))^2 = 3.2

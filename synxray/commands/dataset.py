@@ -55,6 +55,9 @@ def _ct_args(p):
     p.add_argument("--size", default=None, help="S (410 pairs), L (1350 pairs) or a pair count")
     p.add_argument("--view", default="slice",
                    help="CT view at angles (0, 0), passed to synxray.load_ct: slice, ap, pa, lateral, axial")
+    p.add_argument("--fit", default="diagonal", choices=("diagonal", "axis"),
+                   help="scale the CT so its box diagonal spans the view (no view cropped; default) or its "
+                        "longest axis (fills the frame like the thesis's 512x512 slices; oblique views lose corners)")
     p.add_argument("--backend", default="warp", help="renderer: warp or numba (default warp)")
     p.add_argument("--device", default="cpu", help="Warp device (default cpu)")
 
@@ -98,7 +101,7 @@ def _plan_ct(args, patients, test_patient=True):
     common = dict(patients=patients, size=args.size or args.default_size, seed=args.seed,
                   image_size=args.image_size, kernel=args.kernel, limit=args.limit, test_groups=args.test_groups,
                   test_patient=args.test_patient if test_patient else None, block=args.block,
-                  backend=args.backend, device=args.device, view=args.view)
+                  backend=args.backend, device=args.device, view=args.view, fit=args.fit)
     if args.kind == "refsr":
         return plan_refsr(args.ct, crop=args.crop_size, **common)
     return plan_sisr(args.ct, **common)
@@ -159,7 +162,7 @@ def run(args) -> int:
     # check every option before the (slow) CT loading; patient ids may still come from the files
     _plan_ct(args, args.patient or resolve_patients(args.ct), test_patient=bool(args.patient))
     volumes = prepare_volumes(args.ct, out / ".work", args.image_size, log=_log if progress else None,
-                              view=args.view)
+                              view=args.view, fit=args.fit)
     patients = resolve_patients(args.ct, args.patient, [v["patient"] for v in volumes])
     plan = _plan_ct(args, patients)
     if plan.config["held_out"] is None:

@@ -125,7 +125,8 @@ def run_task(task: dict, ctx: dict) -> list[dict]:
     return out
 
 
-def prepare_volumes(cts, work: Path, image_size: int, log=None, view: str = "slice") -> list[dict]:
+def prepare_volumes(cts, work: Path, image_size: int, log=None, view: str = "slice",
+                    fit: str = "diagonal") -> list[dict]:
     """Load every CT once and store its fitted volume under ``work/volumes``.
 
     Returns
@@ -146,17 +147,18 @@ def prepare_volumes(cts, work: Path, image_size: int, log=None, view: str = "sli
         meta = None
         if npy.is_file() and meta_path.is_file():
             meta = json.loads(meta_path.read_text())
-            if meta.get("ct") != str(spec) or meta.get("image_size") != image_size or meta.get("view") != view:
+            if (meta.get("ct"), meta.get("image_size"), meta.get("view"), meta.get("fit")) != (str(spec), image_size,
+                                                                                               view, fit):
                 meta = None
         if meta is None:
             if log:
                 log(f"loading {spec} ...")
             gray, spacing, patient = load_ct_source(spec, view)
-            fitted = fit_volume(gray, spacing, image_size)
+            fitted = fit_volume(gray, spacing, image_size, fit)
             buf = io.BytesIO()
             np.save(buf, fitted, allow_pickle=False)
             write_bytes_atomic(npy, buf.getvalue())
-            meta = {"ct": str(spec), "image_size": image_size, "view": view, "shape": list(gray.shape),
+            meta = {"ct": str(spec), "image_size": image_size, "view": view, "fit": fit, "shape": list(gray.shape),
                     "spacing": list(spacing), "fitted_shape": list(fitted.shape),
                     "sha256": sha256_bytes(np.ascontiguousarray(fitted).tobytes()), "patient": patient}
             write_json_atomic(meta_path, meta)

@@ -231,10 +231,14 @@ def _ct_sources(cts, patients):
 
 
 def _ct_config(recipe, cts, patients, held, seed, image_size, crop, kernel, limit, n_groups, backend, device,
-               view, extra):
+               view, fit, extra):
+    from synxray.datasets.sources import FITS
+
+    if fit not in FITS:
+        raise ValueError(f"unknown fit {fit!r}; choose one of {', '.join(FITS)}")
     cfg = {"recipe": recipe, "cts": [str(c) for c in cts], "patients": list(patients), "held_out": held,
            "seed": int(seed), "image_size": int(image_size), "kernel": kernel, "limit": limit,
-           "test_groups": int(n_groups), "backend": backend, "device": device, "view": view,
+           "test_groups": int(n_groups), "backend": backend, "device": device, "view": view, "fit": fit,
            "input_grid": {"step": INPUT_STEP, "count": INPUT_COUNT}, "test_step": TEST_STEP, "levels": LEVELS,
            "look": "fluoroscopy: 255 - rint(clip(I, 0, 255))"}
     if crop is not None:
@@ -245,7 +249,7 @@ def _ct_config(recipe, cts, patients, held, seed, image_size, crop, kernel, limi
 
 def plan_refsr(cts, *, patients=None, size="S", seed=0, image_size=512, crop=160, n_crops=N_CROPS,
                kernel="pil_bicubic", limit=None, test_groups=30, test_patient=None, ref_range=REF_RANGE,
-               block=8, backend="warp", device="cpu", view="slice") -> Plan:
+               block=8, backend="warp", device="cpu", view="slice", fit="diagonal") -> Plan:
     """Plan a SynXray RefSR dataset (see the module notes).
 
     Parameters
@@ -277,6 +281,8 @@ def plan_refsr(cts, *, patients=None, size="S", seed=0, image_size=512, crop=160
         Renderer (recorded; bytes are reproducible per backend and device).
     view : str
         CT view passed to :func:`synxray.load_ct` (recorded).
+    fit : {"diagonal", "axis"}
+        Volume scaling to the detector (:func:`synxray.datasets.sources.fitted_shape`).
     """
     _check_common(image_size, crop, seed, limit, block)
     _check_kernel(kernel)
@@ -300,7 +306,7 @@ def plan_refsr(cts, *, patients=None, size="S", seed=0, image_size=512, crop=160
     groups = _test_groups(len(cts), int(test_groups), seed)
     sources = _ct_sources(cts, patients)
     config = _ct_config("refsr", cts, patients, held, seed, image_size, crop, kernel, limit, test_groups, backend,
-                        device, view, {"size": str(size).upper() if str(size).upper() in SIZES else int(n_pairs),
+                        device, view, fit, {"size": str(size).upper() if str(size).upper() in SIZES else int(n_pairs),
                                  "pairs": n_pairs, "n_crops": int(n_crops), "ref_range": float(ref_range),
                                  "block": int(block)})
 
@@ -372,7 +378,8 @@ def _finish(recipe, config, sources, tasks):
 
 
 def plan_sisr(cts, *, patients=None, size="S", seed=0, image_size=512, kernel="pil_bicubic", limit=None,
-              test_groups=30, test_patient=None, block=8, backend="warp", device="cpu", view="slice") -> Plan:
+              test_groups=30, test_patient=None, block=8, backend="warp", device="cpu", view="slice",
+              fit="diagonal") -> Plan:
     """Plan the SISR dataset: HR inputs of the RefSR selection, LR by ``kernel`` x4 (see module notes).
 
     Parameters are those of :func:`plan_refsr`; the pair selection is the
@@ -397,7 +404,7 @@ def plan_sisr(cts, *, patients=None, size="S", seed=0, image_size=512, kernel="p
     groups = _test_groups(len(cts), int(test_groups), seed)
     sources = _ct_sources(cts, patients)
     config = _ct_config("sisr", cts, patients, held, seed, image_size, None, kernel, limit, test_groups, backend,
-                        device, view, {"size": str(size).upper() if str(size).upper() in SIZES else int(n_pairs),
+                        device, view, fit, {"size": str(size).upper() if str(size).upper() in SIZES else int(n_pairs),
                                  "pairs": n_pairs, "block": int(block), "scale": 4})
     lr = [image_size // 4, image_size // 4]
     tasks = []

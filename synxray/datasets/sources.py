@@ -17,7 +17,10 @@ pitch (SPEC 2), and no view may be cropped, whatever the angle.  The volume is
 therefore *resampled before rendering* (not the image after): its physical
 box (shape times spacing, in mm) is scaled isotropically so that the box
 diagonal spans ``S - 2`` voxel pitches; the diagonal bounds the projected
-extent of the box in every direction, so every voxel lands on the detector.
+extent of the box in every direction, so every voxel lands on the detector
+(``fit="diagonal"``, the default).  ``fit="axis"`` instead lets the longest
+extent span ``S`` pitches, like the thesis's 512 x 512 slices rendered one
+bin per pixel: the object fills the frame and oblique views lose corners.
 Axes that shrink are area-averaged (``torch`` ``"area"``), axes that grow
 interpolated linearly; both are deterministic on the CPU.  Other paths go
 through :func:`synxray.load_ct` with its defaults (isotropic slice
@@ -32,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["parse_ct_spec", "load_ct_source", "fit_volume", "fitted_shape", "read_radiograph",
+__all__ = ["parse_ct_spec", "load_ct_source", "fit_volume", "fitted_shape", "FITS", "read_radiograph",
            "list_radiographs", "RADIOGRAPH_SUFFIXES"]
 
 #: File suffixes taken as radiographs by ``synxray dataset xray`` (besides DICOM files without one).
@@ -145,14 +148,27 @@ def _dicom_patient_id(path: Path):
     return pid or None
 
 
-def fitted_shape(shape, spacing, image_size: int) -> tuple[int, int, int]:
-    """Isotropic volume shape whose every view fits an ``image_size`` square detector.
+#: Accepted ``fit`` values: how the volume is scaled to the detector.
+FITS = ("diagonal", "axis")
 
-    The physical extents ``e = shape * spacing`` are scaled by one factor so
-    that ``sqrt(sum((e' - 1)^2)) <= image_size - 2`` (voxel centres span
-    ``e' - 1`` pitches; the extra bin absorbs the half-up rounding).
+
+def fitted_shape(shape, spacing, image_size: int, fit: str = "diagonal") -> tuple[int, int, int]:
+    """Isotropic volume shape for an ``image_size`` square detector.
+
+    ``fit="diagonal"``: the physical extents ``e = shape * spacing`` are
+    scaled by one factor so that ``sqrt(sum((e' - 1)^2)) <= image_size - 2``
+    (voxel centres span ``e' - 1`` pitches; the extra bin absorbs the half-up
+    rounding): every view at every angle fits.  ``fit="axis"``: the longest
+    extent spans ``image_size`` pitches, as the thesis's 512 x 512 slices
+    rendered one bin per pixel; the object fills the frame and oblique views
+    lose their corners.
     """
+    if fit not in FITS:
+        raise ValueError(f"unknown fit {fit!r}; choose one of {', '.join(FITS)}")
     ext = np.asarray(shape, dtype=np.float64) * np.asarray(spacing, dtype=np.float64)
+    if fit == "axis":
+        pitch = float(ext.max()) / image_size
+        return tuple(min(image_size, max(2, int(round(e / pitch)))) for e in ext)
     pitch = float(np.sqrt((ext**2).sum())) / (image_size - 2)
     while True:
         out = tuple(max(2, int(round(e / pitch))) for e in ext)
@@ -161,7 +177,7 @@ def fitted_shape(shape, spacing, image_size: int) -> tuple[int, int, int]:
         pitch *= 1.01
 
 
-def fit_volume(gray: np.ndarray, spacing, image_size: int) -> np.ndarray:
+def fit_volume(gray: np.ndarray, spacing, image_size: int, fit: str = "diagonal") -> np.ndarray:
     """Resample ``gray`` to :func:`fitted_shape`; uint8 out.
 
     Axes that grow are interpolated linearly first (trilinear, other axes
@@ -172,7 +188,7 @@ def fit_volume(gray: np.ndarray, spacing, image_size: int) -> np.ndarray:
     import torch
     import torch.nn.functional as F
 
-    target = fitted_shape(gray.shape, spacing, image_size)
+    target = fitted_shape(gray.shape, spacing, image_size, fit)
     if target == tuple(gray.shape):
         return np.ascontiguousarray(gray)
     t = torch.from_numpy(np.ascontiguousarray(gray)).to(torch.float32)[None, None]
