@@ -26,7 +26,8 @@ Run (writes PNGs and ``results.json`` under ``--out``)::
     nice -n 10 python bench/peers/compare_cxr.py --size 256 --out bench/out/peers
 
 Metrics per view: relative L2 ``||a - b|| / ||b||`` (b the peer) and
-Pearson correlation, over all detector pixels.
+Pearson correlation, over all detector pixels and over the central rows
+(see :func:`_metrics`).  Images are written head up.
 """
 
 from __future__ import annotations
@@ -49,9 +50,21 @@ def _peak_gb() -> float:
 
 
 def _metrics(a, b) -> dict:
-    a = np.asarray(a, np.float64).ravel()
-    b = np.asarray(b, np.float64).ravel()
-    return {"rel_l2": float(np.linalg.norm(a - b) / np.linalg.norm(b)), "corr": float(np.corrcoef(a, b)[0, 1])}
+    """Relative L2 and correlation over all pixels, and over the central rows (``central_*``).
+
+    The central rows leave out the top and bottom eighth of the detector, where rays cross the
+    CT's first and last (2.5 mm) slices: ITK's ray caster needs both neighbours of a sample
+    in the volume and trims the ray there (``AdjustRayLength``), DiffDRR and synxray do not.
+    """
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    e = a.shape[0] // 8
+    out = {}
+    for key, (x, y) in (("", (a, b)), ("central_", (a[e:-e], b[e:-e]))):
+        x, y = x.ravel(), y.ravel()
+        out[f"{key}rel_l2"] = float(np.linalg.norm(x - y) / np.linalg.norm(y))
+        out[f"{key}corr"] = float(np.corrcoef(x, y)[0, 1])
+    return out
 
 
 def _png(path, img, vmax):
@@ -100,12 +113,14 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     path, hu_ddr, affine, drr = load()
     t_load = time.perf_counter() - t0
-    # synxray axes: (DiffDRR j, k, i): rays at pose 0 run along j (anterior-posterior in RAS), rows along k
-    hu = np.ascontiguousarray(hu_ddr.transpose(1, 2, 0))
+    # synxray axes: (DiffDRR j, reversed k, i): rays at pose 0 run along j (anterior-posterior in RAS),
+    # rows run down from the head (k is superior in RAS), columns along i
+    nk = hu_ddr.shape[2]
+    hu = np.ascontiguousarray(hu_ddr.transpose(1, 2, 0)[:, ::-1, :])
     sp_ijk = np.linalg.norm(affine[:3, :3], axis=0)
     spacing = (float(sp_ijk[1]), float(sp_ijk[2]), float(sp_ijk[0]))
     mu_my = np.maximum(0.02 * (1.0 + hu / 1000.0), 0.0).astype(np.float32)
-    mu_ddr = torch.from_numpy(np.ascontiguousarray(mu_my.transpose(2, 0, 1)))  # back to (i, j, k)
+    mu_ddr = torch.from_numpy(np.ascontiguousarray(mu_my[:, ::-1, :].transpose(2, 0, 1)))  # back to (i, j, k)
     pitch = args.pitch or 512.0 / args.size
     base = Geometry(detector_shape=(args.size, args.size), pixel_pitch=(pitch, pitch), sid=args.sid, sdd=args.sdd)
     sub = auto_supersample(base, spacing)
@@ -113,7 +128,7 @@ def main(argv=None) -> int:
     def to_world(c):
         """synxray CT frame (mm along its axes 0, 1, 2) -> DiffDRR world (mm)."""
         c = np.asarray(c, np.float64)
-        ijk = np.stack([c[..., 2] / spacing[2], c[..., 0] / spacing[0], c[..., 1] / spacing[1]], axis=-1)
+        ijk = np.stack([c[..., 2] / spacing[2], c[..., 0] / spacing[0], (nk - 1) - c[..., 1] / spacing[1]], axis=-1)
         return ijk @ affine[:3, :3].T + affine[:3, 3]
 
     rec = {
