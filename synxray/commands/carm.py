@@ -12,8 +12,8 @@ def add_parser(sub) -> None:
     c = sub.add_parser("carm", help="render a C-arm (cone-beam) view from a geometry JSON, optionally with a needle")
     add_input_args(c)
     c.add_argument("-o", "--output", required=True,
-                   help="output image: .png (8-bit), .tif/.tiff or .npy (float32 image, or the line integral "
-                        "with --integral)")
+                   help="output image: .png (8-bit; attenuation: the line integral scaled to its 99.5th "
+                        "percentile), .tif/.tiff or .npy (float32 image, or the line integral with --integral)")
     c.add_argument("--geometry", default=None, metavar="G.json",
                    help="geometry file (synxray.carm.Geometry.save); default: cone beam, SID 750 mm, SDD 1200 mm, "
                         "256x256 pixels of 1.5 mm")
@@ -32,7 +32,7 @@ def add_parser(sub) -> None:
                    help="sub-voxels per voxel: N, or 'auto' (default 1 for lut, auto for attenuation)")
     c.add_argument("--integral", action="store_true", help="attenuation: write the line integral, not the image")
     c.add_argument("--invert", action="store_true",
-                   help="fluoroscopy look (bone dark): 255 - clip(I, 0, 255) for lut, 255 exp(-p) for attenuation")
+                   help="fluoroscopy look (bone dark) for .png: 255 - the 8-bit image")
     c.add_argument("--lam", type=float, default=3.6, help="brightness lambda of the lut model (default 3.6)")
     c.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: best present)")
     c.add_argument("--backend", default="warp", help="warp or numba (default warp)")
@@ -76,15 +76,14 @@ def run(args) -> int:
         invert = args.invert
     elif args.integral:
         img, invert = res.integral, False
+    elif out.suffix.lower() == ".png":
+        # 8-bit: the negative log (line integral) scaled so its 99.5th percentile is 255 -- the
+        # radiograph look, bone bright; --invert gives the fluoroscopy look, bone dark
+        p = res.integral.detach().cpu().numpy()
+        top = float(np.percentile(p, 99.5)) or 1.0
+        img, invert = np.float32(255.0 / top) * p, args.invert
     else:
-        t = res.image.detach().cpu().numpy()
-        suffix = out.suffix.lower()
-        if suffix == ".png":
-            # 8-bit: radiograph look 255 (1 - T) (bone bright), or the fluoroscopy look 255 T
-            img = np.float32(255.0) * (t if args.invert else 1.0 - t)
-        else:
-            img = t
-        invert = False
+        img, invert = res.image, False
     save_image(out, img, invert=invert)
     if args.write_geometry:
         g.save(args.write_geometry)
