@@ -324,7 +324,11 @@ def _transfer_offsets(v, index, out_hw, ksize, stride, pad, q_hw, r_hw):
     return out / cnt[:, :, pad : pad + Ho, pad : pad + Wo]
 
 
-def transfer(v, index, q_hw, r_hw, level: int, dense: bool = False):
+#: Above this size of the unfolded value tensor, :func:`transfer` uses the offset form.
+_DENSE_TRANSFER_BYTES = 256 * 2**20
+
+
+def transfer(v, index, q_hw, r_hw, level: int, dense: bool | None = None):
     """Transferred texture ``T`` at one level from hard-attention indices.
 
     Parameters
@@ -335,8 +339,10 @@ def transfer(v, index, q_hw, r_hw, level: int, dense: bool = False):
         From :func:`relevance`.
     q_hw, r_hw : (int, int)
         Query (LR) and reference feature sizes at level 3.
-    dense : bool
-        Use the unfold/fold reference form (memory grows with k*k*C*h*w).
+    dense : bool, optional
+        ``True``: the unfold/fold form (memory grows with k*k*C*h*w); ``False``: one gather
+        per patch offset (memory of the output only); ``None``: unfold/fold under autograd
+        while its tensor stays below 256 MiB (its backward is cheaper), offsets otherwise.
 
     Returns
     -------
@@ -348,6 +354,9 @@ def transfer(v, index, q_hw, r_hw, level: int, dense: bool = False):
     out_hw = (q_hw[0] * f, q_hw[1] * f)
     if tuple(v.shape[-2:]) != (r_hw[0] * f, r_hw[1] * f):
         raise ValueError(f"value features {tuple(v.shape)} do not match reference size {r_hw} at level {level}")
+    if dense is None:  # unfold/fold is faster under autograd; offsets when it would be large or without grad
+        big = v.shape[0] * v.shape[1] * ksize * ksize * index.shape[1] * v.element_size() > _DENSE_TRANSFER_BYTES
+        dense = torch.is_grad_enabled() and v.requires_grad and not big
     if dense:
         return _transfer_dense(v, index, out_hw, ksize, stride, pad)
     return _transfer_offsets(v, index, out_hw, ksize, stride, pad, q_hw, r_hw)
@@ -364,7 +373,8 @@ def search_transfer(q, k, values, chunk: int | None = 1024, dense: bool = False)
     chunk : int or None
         Queries per relevance block (``None``: dense).
     dense : bool
-        Dense relevance and unfold/fold transfer (the original form, for tests).
+        Dense relevance and unfold/fold transfer (the original form, for tests);
+        otherwise chunked relevance and :func:`transfer`'s automatic choice.
 
     Returns
     -------
@@ -375,7 +385,7 @@ def search_transfer(q, k, values, chunk: int | None = 1024, dense: bool = False)
     """
     star, index = relevance(q, k, None if dense else chunk)
     q_hw, r_hw = tuple(q.shape[-2:]), tuple(k.shape[-2:])
-    T = tuple(transfer(v, index, q_hw, r_hw, lvl, dense) for v, lvl in zip(values, (1, 2, 3)))
+    T = tuple(transfer(v, index, q_hw, r_hw, lvl, True if dense else None) for v, lvl in zip(values, (1, 2, 3)))
     return star.view(q.shape[0], 1, *q_hw), T
 
 

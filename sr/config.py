@@ -97,6 +97,9 @@ def validate(cfg: dict) -> dict:
     ValueError
         Naming the first unknown or invalid key.
     """
+    import sr.archs  # noqa: F401  (fill the registries)
+    import sr.losses  # noqa: F401
+
     if not isinstance(cfg, dict):
         raise ValueError(f"a config must be a mapping, got {type(cfg).__name__}")
     cfg = _merge(DEFAULTS, cfg, "")

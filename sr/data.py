@@ -30,7 +30,7 @@ from torch.utils.data import Dataset
 
 from synxray.degrade import KERNELS, downscale, resize
 
-__all__ = ["PairDataset", "FolderDataset", "synxray_s", "render_views", "load_volume", "build_datasets", "to_tensor"]
+__all__ = ["PairDataset", "FolderDataset", "open_folder", "synxray_s", "render_views", "load_volume", "build_datasets", "to_tensor"]
 
 log = logging.getLogger("sr")
 
@@ -169,26 +169,51 @@ class FolderDataset(Dataset):
         return make_sample(self._read(hr), self._read(ref), kernel, self.scale, lr8)
 
 
+def open_folder(root, split: str = "test", kernel: str | None = None) -> Dataset:
+    """A dataset folder: one built by ``synxray dataset`` (``dataset.json`` present; its
+    ``SynXrayRefSR`` / ``ChestXrayRef`` / ``SynXraySISR`` class, ``split`` train or test), else a
+    :class:`FolderDataset`.  ``kernel``: a kernel name, ``"random"`` (DMK's PIL kernels) or None
+    (the manifest's)."""
+    root = Path(root)
+    if (root / "dataset.json").is_file():
+        from synxray.datasets import ChestXrayRef, SynXrayRefSR, SynXraySISR, read_header
+
+        recipe = read_header(root)["recipe"]
+        cls = {"refsr": SynXrayRefSR, "xray": ChestXrayRef, "sisr": SynXraySISR}.get(recipe)
+        if cls is None:
+            raise ValueError(f"{root}: unknown dataset recipe {recipe!r}")
+        return cls(root, split, kernel=kernel)
+    return FolderDataset(root, None if kernel == "random" else kernel)
+
+
 # ---------------------------------------------------------------- rendering a small SynXray-S-style set
 
-def load_volume(source: str = "phantom", size: int = 128):
-    """A uint8 volume (n, h, w): the head phantom, or the real chest CT when available.
+def _downsample(gray: np.ndarray, size: int) -> np.ndarray:
+    """Block-mean the volume by the integer factor that brings its largest axis nearest ``size``."""
+    f = max(1, int(round(max(gray.shape) / float(size))))
+    if f == 1:
+        return gray
+    n, h, w = (s // f * f for s in gray.shape)
+    g = gray[:n, :h, :w].reshape(n // f, f, h // f, f, w // f, f).mean(axis=(1, 3, 5))
+    return np.rint(g).astype(np.uint8)
 
-    ``source="chest_ct"`` uses ``synxray.fetch_example`` + ``synxray.load_ct`` when the
-    installed synxray has them, and falls back to the phantom with a warning otherwise.
+
+def load_volume(source: str = "phantom", size: int = 128):
+    """A uint8 volume (n, h, w) with its largest axis near ``size``, and the source actually used.
+
+    ``"phantom"``: :func:`synxray.head_phantom`.  ``"chest_ct"``: the real chest CT
+    (``synxray.fetch_example("chest-ct-nifti")``, ``load_ct(view="ap")``, so angles
+    (0, 0) give a frontal radiograph), block-mean downsampled; if it cannot be
+    fetched the phantom is used and a warning logged.
     """
     import synxray
 
     if source == "chest_ct":
-        if hasattr(synxray, "fetch_example") and hasattr(synxray, "load_ct"):
-            try:
-                vol = synxray.load_ct(synxray.fetch_example())
-                vol = np.asarray(getattr(vol, "volume", vol))
-                return vol, "chest_ct"
-            except Exception as exc:  # network or format: fall back, loudly
-                log.warning("chest CT unavailable (%s); using the head phantom", exc)
-        else:
-            log.warning("synxray.load_ct/fetch_example not available; using the head phantom")
+        try:
+            vol = synxray.load_ct(synxray.fetch_example("chest-ct-nifti"), view="ap")
+            return _downsample(np.asarray(vol.gray), size), "chest_ct"
+        except Exception as exc:  # no network / no wheel: fall back, loudly
+            log.warning("chest CT unavailable (%s); using the head phantom", str(exc).splitlines()[0] if str(exc) else exc)
     elif source != "phantom":
         raise ValueError(f"data source must be 'phantom' or 'chest_ct', got {source!r}")
     return synxray.head_phantom(size), "phantom"
@@ -197,15 +222,15 @@ def load_volume(source: str = "phantom", size: int = 128):
 def render_views(volume, angles, image_size: int | None = None, backend: str = "numba") -> np.ndarray:
     """Fluoroscopy-look uint8 views (N, S, S) of ``volume`` at ``angles`` ((tx, ty) degrees).
 
-    ``255 - clip(I, 0, 255)`` (SPEC 6); ``image_size`` resizes with PIL bicubic.
+    ``255 - rint(clip(I, 0, 255))`` (SPEC 4, 6) on a square ``S x S`` detector,
+    ``S = image_size`` (default the volume's largest in-plane side).
     """
     import synxray
 
-    proj = synxray.Projector(volume, backend=backend)
-    imgs = 255 - np.clip(proj.sweep(list(angles)).cpu().numpy(), 0, 255).astype(np.uint8)
-    if image_size is not None and imgs.shape[1:] != (image_size, image_size):
-        imgs = np.stack([resize(im, (image_size, image_size), "pil_bicubic") for im in imgs])
-    return imgs
+    side = int(image_size) if image_size is not None else int(max(np.shape(volume)[1:]))
+    proj = synxray.Projector(volume, backend=backend, detector_shape=(side, side))
+    views = proj.sweep(list(angles)).cpu().numpy()
+    return (255 - np.rint(np.clip(views, 0, 255))).astype(np.uint8)
 
 
 def _ref_angles(rng, angles, spread=45.0):
@@ -216,8 +241,9 @@ def synxray_s(source: str = "phantom", volume_size: int = 128, image_size: int |
               n_val: int = 6, n_test: int = 12, seed: int = 0, cache_dir=None, backend: str = "numba") -> dict:
     """A small SynXray-S-style set: train/val inputs on the 24-degree grid, test on the 20-degree grid.
 
-    Train and validation inputs are drawn (without repeats) from the 15x15 grid of
-    24-degree steps; test inputs from a 20-degree grid, excluding angles on the
+    Validation inputs and then train inputs are drawn from the 15x15 grid of
+    24-degree steps, disjoint (train reuses its angles, with new references,
+    beyond 225 - n_val pairs); test inputs from a 20-degree grid, excluding angles on the
     24-degree grid.  Each input's reference is drawn uniformly within +-45 degrees
     per axis (SPEC 6).  All views come from one volume, so the test set is held
     out by viewing angle, not by patient.
@@ -238,8 +264,11 @@ def synxray_s(source: str = "phantom", volume_size: int = 128, image_size: int |
             return out
     rng = np.random.default_rng(seed)
     grid24 = [(24.0 * i, 24.0 * j) for i in range(-7, 8) for j in range(-7, 8)]
-    pick = rng.permutation(len(grid24))[: n_train + n_val]
-    trval = [grid24[i] for i in pick]
+    perm = rng.permutation(len(grid24))
+    pool = perm[n_val:]
+    if n_train > len(pool):  # more pairs than grid angles: reuse inputs with new references
+        pool = np.concatenate([pool, rng.choice(pool, n_train - len(pool))])
+    trval = [grid24[i] for i in np.concatenate([pool[:n_train], perm[:n_val]])]
     on24 = set(grid24)
     grid20 = [(20.0 * i, 20.0 * j) for i in range(-8, 9) for j in range(-8, 9) if (20.0 * i, 20.0 * j) not in on24]
     test = [grid20[i] for i in rng.permutation(len(grid20))[:n_test]]
@@ -251,7 +280,7 @@ def synxray_s(source: str = "phantom", volume_size: int = 128, image_size: int |
         out[name] = (views[: len(ang)], views[len(ang):], list(ang))
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache.with_suffix(".part.npz")
+        tmp = cache.with_name(f"{cache.stem}.part{os.getpid()}.npz")
         np.savez(tmp, source=used, **{f"{s}_{k}": v for s in ("train", "val", "test")
                                       for k, v in zip(("hr", "ref", "ang"), (out[s][0], out[s][1], np.array(out[s][2])))})
         os.replace(tmp, cache)
@@ -262,7 +291,8 @@ def build_datasets(opt: dict, splits=("train", "val")) -> dict:
     """Datasets from a config's ``data`` section (see :mod:`sr.config`).
 
     ``data.source`` is ``phantom`` or ``chest_ct`` (rendered in memory by
-    :func:`synxray_s`) or ``folder`` (``data.train_path`` / ``val_path`` / ``test_path``).
+    :func:`synxray_s`) or ``folder`` (``data.train_path`` / ``val_path`` / ``test_path``, see
+    :func:`open_folder`; a ``synxray dataset`` folder's test split serves validation).
     Training crops and kernels come from the section; val/test use whole views and
     ``pil_bicubic`` (or ``kernel``).
     """
@@ -272,7 +302,9 @@ def build_datasets(opt: dict, splits=("train", "val")) -> dict:
             path = opt.get(f"{s}_path")
             if path is None:
                 raise ValueError(f"data.source=folder needs data.{s}_path")
-            out[s] = FolderDataset(path, None if s == "train" and len(opt["kernels"]) > 1 else opt["kernels"][0])
+            multi = s == "train" and len(opt["kernels"]) > 1
+            out[s] = open_folder(path, "train" if s == "train" else "test",
+                                 "random" if multi else (opt["kernels"][0] if s == "train" else opt["kernel"]))
         return out
     sets = synxray_s(opt["source"], opt["volume_size"], opt["image_size"], opt["n_train"], opt["n_val"], opt["n_test"],
                      opt["seed"], opt["cache_dir"])

@@ -8,6 +8,7 @@ as centred log-magnitude spectra.
 from __future__ import annotations
 
 import csv
+import logging
 import time
 from pathlib import Path
 
@@ -29,7 +30,13 @@ def load_model(path, device="cpu"):
     ck = load_checkpoint(path, "cpu")
     if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
         raise ValueError(f"{path} is not an sr training checkpoint (no model/config)")
-    net = build_network(ck["config"]["network"])
+    lg = logging.getLogger("sr")
+    level = lg.level
+    lg.setLevel(logging.ERROR)  # the random-init notice does not apply: weights come from the checkpoint
+    try:
+        net = build_network(ck["config"]["network"])
+    finally:
+        lg.setLevel(level)
     net.load_state_dict(ck["model"])
     return net.to(device).eval(), ck["config"]
 

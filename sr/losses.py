@@ -50,6 +50,8 @@ def gradient_penalty(critic: nn.Module, real, fake):
 
 class _Weighted(nn.Module):
     needs_critic = False
+    #: Active during the warm-up epochs (pixel-fidelity terms: L1, FD, dual); the others wait.
+    reconstruction = False
 
     def __init__(self, weight: float = 1.0):
         super().__init__()
@@ -68,7 +70,9 @@ class L1Loss(_Weighted):
 
 @LOSSES.register
 class FDLoss(_Weighted):
-    """``weight * fd_loss(SR, HR)``; thesis's lambda_fd = 1e-2."""
+    """``weight * fd_loss(SR, HR)``; thesis's lambda_fd = 1e-2.  A fidelity term: active in the warm-up."""
+
+    reconstruction = True
 
     def forward(self, batch, out, model=None):
         return self.weight * fd_loss(out["sr"], batch["HR"])
@@ -145,6 +149,7 @@ class DualLoss(_Weighted):
     """
 
     has_params = True
+    reconstruction = True
 
     def __init__(self, weight: float = 1e-3, n_feats: int = 64, in_channels: int = 1, scale: int = 4):
         super().__init__(weight)

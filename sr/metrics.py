@@ -29,6 +29,8 @@ def psnr(sr, hr) -> float:
     sr8, hr8 = to_uint8(sr), to_uint8(hr)
     if sr8.shape != hr8.shape:
         raise ValueError(f"sr and hr shapes do not match ({sr8.shape} vs {hr8.shape})")
+    if np.array_equal(sr8, hr8):
+        return float("inf")
     return float(peak_signal_noise_ratio(hr8, sr8, data_range=255))
 
 

@@ -137,7 +137,8 @@ class Trainer:
         self.epoch, self.batch_pos, self.step = 0, 0, 0
         self.best = {"psnr": -float("inf"), "epoch": None, "step": None}
         self.step_losses: list[tuple[int, float]] = []
-        self.elapsed = 0.0
+        self.elapsed = 0.0  # wall seconds in training steps
+        self.cpu = 0.0      # process CPU seconds in training steps (all threads)
         self._resume(t["resume"])
 
     # ---------------------------------------------------------------- state
@@ -150,7 +151,7 @@ class Trainer:
             "opt_g": self.opt_g.state_dict() if self.opt_g else None,
             "opt_d": self.opt_d.state_dict() if self.opt_d else None,
             "epoch": self.epoch, "batch": self.batch_pos, "step": self.step, "best": dict(self.best),
-            "elapsed_s": self.elapsed, "rng": _rng_state(self.device),
+            "elapsed_s": self.elapsed, "cpu_s": self.cpu, "rng": _rng_state(self.device),
         }
 
     def _resume(self, resume) -> None:
@@ -170,7 +171,7 @@ class Trainer:
         if self.opt_d and ck["opt_d"]:
             self.opt_d.load_state_dict(ck["opt_d"])
         self.epoch, self.batch_pos, self.step = ck["epoch"], ck["batch"], ck["step"]
-        self.best, self.elapsed = ck["best"], ck["elapsed_s"]
+        self.best, self.elapsed, self.cpu = ck["best"], ck["elapsed_s"], ck.get("cpu_s", 0.0)
         _set_rng_state(ck["rng"], self.device)
         if self.rank == 0:
             self._trim_logs(self.step)
@@ -187,7 +188,7 @@ class Trainer:
     # ---------------------------------------------------------------- logs
 
     def _columns(self):
-        return ["kind", "epoch", "step", "time_s", "loss", *self.loss_names, "critic", "val_psnr", "val_ssim"]
+        return ["kind", "epoch", "step", "time_s", "cpu_s", "loss", *self.loss_names, "critic", "val_psnr", "val_ssim"]
 
     def _log(self, row: dict) -> None:
         if self.rank != 0:
@@ -261,7 +262,11 @@ class Trainer:
                 p.grad /= self.world
 
     def train_step(self, batch: dict, epoch: int) -> dict:
-        """One generator step (and critic steps after the warm-up); returns float loss terms."""
+        """One generator step (and critic steps after the warm-up); returns float loss terms.
+
+        During ``train.warmup_epochs`` only the losses marked ``reconstruction``
+        (L1, FD, dual) are active; adversarial and perceptual terms start after.
+        """
         warm = epoch < self.cfg["train"]["warmup_epochs"]
         active = [(n, l) for n, l in zip(self.loss_names, self.losses) if not warm or getattr(l, "reconstruction", False)]
         if self.critic is not None:
@@ -333,17 +338,19 @@ class Trainer:
             bar = tqdm(total=len(batches), initial=self.batch_pos, desc=f"epoch {self.epoch + 1}/{t['epochs']}",
                        disable=not t["progress"] or self.rank != 0, leave=False)
             for b in range(self.batch_pos, len(batches)):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 batch = self._to_device(default_collate([self.train_set[i] for i in batches[b]]))
                 res = self.train_step(batch, self.epoch)
                 self.elapsed += time.perf_counter() - t0
+                self.cpu += time.process_time() - c0
                 self.step += 1
                 self.batch_pos = b + 1
                 self.step_losses.append((self.step, res["loss"]))
                 bar.update(1)
                 bar.set_postfix(loss=f"{res['loss']:.4g}")
                 if self.step % t["log_every"] == 0:
-                    self._log({"kind": "train", "epoch": self.epoch, "step": self.step, "time_s": round(self.elapsed, 3)} | res)
+                    self._log({"kind": "train", "epoch": self.epoch, "step": self.step, "time_s": round(self.elapsed, 3),
+                               "cpu_s": round(self.cpu, 3)} | res)
                 if max_steps is not None and self.step >= max_steps:
                     stopped = True
                     break
@@ -361,6 +368,7 @@ class Trainer:
 
     def summary(self) -> dict:
         return {"out_dir": str(self.out), "epoch": self.epoch, "step": self.step, "train_time_s": round(self.elapsed, 2),
+                "train_cpu_s": round(self.cpu, 2),
                 "best_val_psnr": self.best["psnr"], "best_epoch": self.best["epoch"], "best_step": self.best["step"]}
 
 

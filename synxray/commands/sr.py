@@ -23,7 +23,8 @@ def add_parser(sub) -> None:
     e = s.add_parser("eval", help="PSNR/SSIM per degradation kernel, tables and panels")
     e.add_argument("--checkpoint", action="append", required=True, help="checkpoint .pt (repeat for several methods)")
     e.add_argument("--data", required=True,
-                   help="dataset folder with manifest.jsonl, or 'rendered' for the checkpoint config's held-out test views")
+                   help="a 'synxray dataset' folder (its test split), a folder with manifest.jsonl, "
+                        "or 'rendered' for the checkpoint config's held-out test views")
     e.add_argument("--kernels", default="pil_bicubic,pil_nearest,pil_bilinear,cv_cubic,cv_linear",
                    help="comma-separated degradation kernels (default all five)")
     e.add_argument("-o", "--output", default="sr_eval", help="output folder (default sr_eval)")
@@ -68,7 +69,7 @@ def _read_gray(path) -> np.ndarray:
 def run_eval(args) -> int:
     from synxray.degrade import KERNELS
     from sr.archs import Bicubic
-    from sr.data import FolderDataset, PairDataset, synxray_s
+    from sr.data import PairDataset, open_folder, synxray_s
     from sr.evaluate import evaluate, load_model, save_panels, write_table
 
     _logging()
@@ -86,7 +87,7 @@ def run_eval(args) -> int:
         hr, ref, _ = sets["test"]
         datasets = {k: PairDataset(hr, ref, None, 1, (k,)) for k in kernels}
     else:
-        datasets = {k: FolderDataset(args.data, k) for k in kernels}
+        datasets = {k: open_folder(args.data, "test", k) for k in kernels}
     table = {}
     for k in kernels:
         t0 = time.perf_counter()

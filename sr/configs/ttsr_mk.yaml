@@ -1,0 +1,16 @@
+# TTSR-MK (TTSR, LR from a random PIL kernel per sample; thesis 6.4) on a SynXray-S-style set, thesis settings (SPEC 7, thesis 6.3.1); a GPU run.
+#   synxray sr train sr/configs/ttsr_mk.yaml
+# Pretrained VGG19: add vgg19_weights: /path/vgg19.pth to network and PerceptualLoss.
+name: TTSR-MK
+seed: 0
+device: auto
+network: {type: TTSR, n_feats: 64, n_res_blocks: [16, 16, 8, 4], in_channels: 3}
+losses:
+  - {type: L1Loss, weight: 1.0}
+  - {type: AdversarialLoss, weight: 1.0e-3}
+  - {type: PerceptualLoss, weight: 1.0e-2, layer: relu5_4}
+  - {type: TransferalPerceptualLoss, weight: 1.0e-2}
+discriminator: {type: Discriminator, n_feats: 32}
+data: {source: chest_ct, volume_size: 512, image_size: 512, n_train: 400, n_val: 10, n_test: 40, crop: 160,
+       crops_per_pair: 5, kernels: [pil_bicubic, pil_bilinear, pil_nearest]}
+train: {epochs: 100, batch_size: 4, lr: 1.0e-4, betas: [0.9, 0.999], eps: 1.0e-8, warmup_epochs: 2}

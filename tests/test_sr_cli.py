@@ -1,0 +1,102 @@
+"""``synxray sr train|eval|infer`` end to end on tiny data; user errors exit 2 with one line."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from synxray.cli import main
+
+
+def _folder(path, n, seed):
+    path.mkdir()
+    rng = np.random.default_rng(seed)
+    rows = []
+    for i in range(n):
+        for kind in ("hr", "ref"):
+            img = np.clip(rng.normal(128, 40, (4, 4)).repeat(8, 0).repeat(8, 1) + rng.normal(0, 5, (32, 32)), 0, 255)
+            Image.fromarray(img.astype(np.uint8)).save(path / f"{kind}{i}.png")
+        rows.append({"HR": f"hr{i}.png", "Ref": f"ref{i}.png"})
+    (path / "manifest.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return path
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sr_cli")
+    tr, va = _folder(root / "train", 2, 0), _folder(root / "val", 1, 1)
+    cfg = root / "tiny.yaml"
+    cfg.write_text(f"""# tiny
+#   synxray sr train tiny.yaml
+name: TinyTTSR
+device: cpu
+network: {{type: TTSR, n_feats: 8, n_res_blocks: [1, 1, 1, 1]}}
+losses: [{{type: L1Loss, weight: 1.0}}, {{type: FDLoss, weight: 0.01}}]
+data: {{source: folder, train_path: {tr}, val_path: {va}}}
+train: {{epochs: 1, batch_size: 2, progress: false, out_dir: {root / 'run'}}}
+""")
+    assert main(["sr", "train", str(cfg), "train.epochs=2"]) == 0
+    return root
+
+
+def test_train_wrote_checkpoints_logs_and_plot(trained):
+    run = trained / "run"
+    assert (run / "last.pt").is_file() and (run / "best.pt").is_file() and (run / "curves.png").is_file()
+    rows = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows if r["kind"] == "val"] == [1, 2]
+
+
+def test_eval_writes_kernel_table_and_panels(trained, capsys):
+    out = trained / "eval"
+    rc = main(["sr", "eval", "--checkpoint", str(trained / "run" / "best.pt"), "--data", str(trained / "val"),
+               "--kernels", "pil_bicubic,cv_linear", "-o", str(out), "--panels", "1"])
+    assert rc == 0
+    md = (out / "results.md").read_text()
+    assert "| Method | pil_bicubic | cv_linear |" in md and "| TinyTTSR |" in md and "| Bicubic |" in md
+    assert len((out / "results.csv").read_text().splitlines()) == 1 + 2 * 2
+    for k in ("pil_bicubic", "cv_linear"):
+        assert Image.open(out / f"panel_{k}_sr.png").size[0] > 32 * 4
+        assert (out / f"panel_{k}_spectrum.png").is_file()
+
+
+def test_infer_writes_x4_png(trained, capsys):
+    lr = trained / "lr.png"
+    Image.fromarray(np.full((8, 12), 90, np.uint8)).save(lr)
+    out = trained / "sr.png"
+    rc = main(["sr", "infer", "--checkpoint", str(trained / "run" / "last.pt"), "--lr", str(lr),
+               "--ref", str(trained / "val" / "ref0.png"), "-o", str(out)])
+    assert rc == 0 and Image.open(out).size == (48, 32)
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["sr", "train", "missing.yaml"], "not found"),
+    (["sr", "eval", "--checkpoint", "missing.pt", "--data", "."], "not found"),
+    (["sr", "eval", "--checkpoint", "x.pt", "--data", ".", "--kernels", "lanczos"], "unknown kernel"),
+])
+def test_user_errors_exit_2_one_line(argv, msg, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and msg in err[0] and "Traceback" not in err[0]
+
+
+def test_unknown_config_key_exit_2(tmp_path, capsys):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("name: x\ntrain: {epoch: 3}\n")
+    assert main(["sr", "train", str(cfg)]) == 2
+    assert "'train.epoch'" in capsys.readouterr().err
+
+
+def test_infer_errors(trained, tmp_path, capsys):
+    ck = str(trained / "run" / "last.pt")
+    lr = trained / "lr2.png"
+    Image.fromarray(np.zeros((8, 8), np.uint8)).save(lr)
+    assert main(["sr", "infer", "--checkpoint", ck, "--lr", str(lr), "-o", str(tmp_path / "o.png")]) == 2
+    assert "pass --ref" in capsys.readouterr().err
+    assert main(["sr", "infer", "--checkpoint", ck, "--lr", str(tmp_path / "none.png"), "--ref", str(lr),
+                 "-o", str(tmp_path / "o.png")]) == 2
+    assert "not found" in capsys.readouterr().err
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    assert main(["sr", "infer", "--checkpoint", str(junk), "--lr", str(lr), "--ref", str(lr), "-o", str(tmp_path / "o.png")]) == 2
+    assert "checkpoint" in capsys.readouterr().err

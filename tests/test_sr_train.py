@@ -1,0 +1,130 @@
+"""Training: overfitting one batch, bit-identical resume, warm-up, atomic checkpoints, logs and plot."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+import sr.train as train_mod
+from sr.archs import build_network
+from sr.config import validate
+from sr.data import PairDataset
+from sr.train import Trainer, load_checkpoint
+
+
+def _views(n, size=32, seed=0):
+    """Smooth random uint8 images (no projector needed)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        x = torch.from_numpy(rng.random((1, 1, size // 4, size // 4))).float()
+        x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False)[0, 0].numpy()
+        x = x + 0.05 * rng.standard_normal((size, size))
+        out.append(np.clip(x * 255, 0, 255).astype(np.uint8))
+    return out
+
+
+def _cfg(tmp_path, **train):
+    return validate({
+        "name": "tiny", "seed": 3, "device": "cpu",
+        "network": {"type": "TTSR", "n_feats": 8, "n_res_blocks": [1, 1, 1, 1]},
+        "losses": [{"type": "L1Loss", "weight": 1.0}, {"type": "FDLoss", "weight": 1e-2},
+                   {"type": "AdversarialLoss", "weight": 1e-3}, {"type": "PerceptualLoss", "weight": 1e-2, "layer": "relu1_2"},
+                   {"type": "TransferalPerceptualLoss", "weight": 1e-2}, {"type": "DualLoss", "weight": 1e-3, "n_feats": 4}],
+        "discriminator": {"type": "Discriminator", "n_feats": 4, "n_stages": 2},
+        "train": {"epochs": 3, "batch_size": 2, "warmup_epochs": 1, "log_every": 1, "progress": False,
+                  "out_dir": str(tmp_path), **train},
+    })
+
+
+def _sets(seed=0):
+    v = _views(4, 32, seed)
+    return {"train": PairDataset(v[:3], v[1:4], crop=16, crops_per_pair=2,
+                                 kernels=("pil_bicubic", "pil_nearest", "pil_bilinear"), augment=True, seed=5),
+            "val": PairDataset(v[3:], v[:1])}
+
+
+def test_overfits_one_fixed_batch():
+    """250 Adam steps on one fixed batch: the L1 loss falls by more than 4x (measured 6.2x)."""
+    torch.manual_seed(0)
+    net = build_network({"type": "TTSR", "n_feats": 8, "n_res_blocks": [1, 1, 1, 1]})
+    ds = PairDataset(_views(2, 32), _views(2, 32, seed=1))
+    b = {k: torch.stack([ds[i][k] for i in range(2)]) for k in ("LR", "LR_sr", "HR", "Ref", "Ref_sr")}
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(250):
+        loss = F.l1_loss(net(b["LR"], b["LR_sr"], b["Ref"], b["Ref_sr"])["sr"], b["HR"])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    first, last = losses[0], float(np.mean(losses[-10:]))
+    assert first / last > 4.0, f"loss fell only {first / last:.1f}x ({first:.4f} -> {last:.4f})"
+
+
+def test_resume_repeats_the_uninterrupted_losses_exactly(tmp_path):
+    full = Trainer(_cfg(tmp_path / "full", max_steps=7), _sets())
+    full.fit()
+    part = Trainer(_cfg(tmp_path / "part", max_steps=4), _sets())  # stops mid-epoch 2 (3 steps per epoch)
+    part.fit()
+    ck = load_checkpoint(tmp_path / "part" / "last.pt")
+    assert (ck["epoch"], ck["batch"], ck["step"]) == (1, 1, 4)
+    assert set(ck["rng"]) >= {"torch", "numpy", "python"} and ck["opt_g"] and ck["opt_d"] and ck["aux"]
+    resumed = Trainer(_cfg(tmp_path / "part", max_steps=7, resume="auto"), _sets())
+    resumed.fit()
+    assert [s for s, _ in resumed.step_losses] == [5, 6, 7]
+    assert resumed.step_losses == full.step_losses[4:]  # exact float equality
+    assert part.step_losses == full.step_losses[:4]
+    a, b = full.net.state_dict(), resumed.net.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    rows = [json.loads(l) for l in (tmp_path / "part" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if r["kind"] == "train"] == list(range(1, 8))
+    assert not list((tmp_path / "part").glob("*.part*"))
+
+
+def test_warmup_uses_reconstruction_losses_only(tmp_path):
+    tr = Trainer(_cfg(tmp_path, max_steps=4), _sets())
+    tr.fit()
+    rows = [json.loads(l) for l in (tmp_path / "log.jsonl").read_text().splitlines()]
+    train = [r for r in rows if r["kind"] == "train"]
+    assert set(train[0]) >= {"L1Loss", "FDLoss", "DualLoss"}
+    assert "AdversarialLoss" not in train[0] and "PerceptualLoss" not in train[0] and "critic" not in train[0]
+    assert {"AdversarialLoss", "PerceptualLoss", "TransferalPerceptualLoss", "critic"} <= set(train[3])
+    assert (tmp_path / "best.pt").is_file() and (tmp_path / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    header = (tmp_path / "log.csv").read_text().splitlines()[0].split(",")
+    assert header[:6] == ["kind", "epoch", "step", "time_s", "cpu_s", "loss"]
+
+
+def test_best_checkpoint_tracks_validation_psnr(tmp_path):
+    tr = Trainer(_cfg(tmp_path, max_steps=9, epochs=3), _sets())
+    tr.fit()
+    rows = [json.loads(l) for l in (tmp_path / "log.jsonl").read_text().splitlines() if '"val"' in l]
+    best = max(rows, key=lambda r: r["val_psnr"])
+    ck = load_checkpoint(tmp_path / "best.pt")
+    assert ck["best"]["psnr"] == pytest.approx(best["val_psnr"]) and ck["step"] == best["step"]
+
+
+def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
+    tr = Trainer(_cfg(tmp_path, max_steps=1), _sets())
+    tr.fit()
+    before = (tmp_path / "last.pt").read_bytes()
+
+    def broken_save(obj, f, *a, **k):
+        open(f, "wb").write(b"half")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(train_mod.torch, "save", broken_save)
+    with pytest.raises(OSError, match="disk full"):
+        tr._save()
+    assert (tmp_path / "last.pt").read_bytes() == before
+    assert not list(tmp_path.glob("*.part*"))
+
+
+def test_bicubic_needs_no_training(tmp_path):
+    cfg = _cfg(tmp_path)
+    cfg["network"] = {"type": "Bicubic"}
+    cfg["losses"] = [{"type": "L1Loss", "weight": 1.0}]
+    s = Trainer(cfg, _sets()).fit()
+    assert s["step"] == 0 and np.isfinite(s["best_val_psnr"])
