@@ -15,8 +15,17 @@ zero-weight voxels leaves float sums bit-identical.
 
 from __future__ import annotations
 
+import os
+
 import numba as nb
 import numpy as np
+
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    # OpenMP worker threads spin-wait between parallel regions: on this shared 2-core
+    # machine one tiny render took 74 ms with 'omp' and 0.6 ms with 'workqueue'
+    # (bench/RESULTS.md).  Set NUMBA_THREADING_LAYER to choose another layer; note
+    # that 'workqueue' must not be entered from several Python threads at once.
+    nb.config.THREADING_LAYER = "workqueue"
 
 from synxray.geometry import FRAC_BITS
 
