@@ -36,6 +36,11 @@ def add_projector_args(p) -> None:
     p.add_argument("--backend", default="warp", help="warp or numba (default warp)")
     p.add_argument("--detector", nargs=2, type=int, default=None, metavar=("H", "W"),
                    help="detector bins (default: the volume's rows x columns)")
+    p.add_argument("--splat", default="nearest", help="nearest (thesis, default) or bilinear (anti-aliased)")
+    p.add_argument("--supersample", type=int, default=1, metavar="S", help="S^3 sub-voxels per voxel (default 1)")
+    p.add_argument("--accumulate", default="float32", help="float32 (default), float64 or fixed (exact int64)")
+    p.add_argument("--air-threshold", type=int, default=None, metavar="G",
+                   help="give gray values below G no weight (an approximation; default off)")
 
 
 def load_input(args):
@@ -57,4 +62,6 @@ def make_projector(vol, args):
     import synxray
 
     detector = tuple(args.detector) if args.detector is not None else None
-    return synxray.Projector(vol, lam=args.lam, device=args.device, backend=args.backend, detector_shape=detector)
+    return synxray.Projector(vol, lam=args.lam, device=args.device, backend=args.backend, detector_shape=detector,
+                             splat=args.splat, supersample=args.supersample, accumulate=args.accumulate,
+                             air_threshold=args.air_threshold)
