@@ -25,3 +25,24 @@ def test_bad_mode_exits_2_without_output(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "unknown splat 'cubic'" in err[0]
     assert not out.exists()
+
+
+def test_render_and_sweep_through_a_geometry_file(tmp_path):
+    from synxray.carm import Geometry
+    from synxray.carm_render import render_carm
+    from synxray.io import phantom_volume
+
+    g = Geometry(detector_shape=(40, 36), pixel_pitch=(2.0, 2.0), sid=400.0, sdd=600.0)
+    gfile = tmp_path / "g.json"
+    g.save(gfile)
+    out = tmp_path / "c.npy"
+    assert main(["render", "phantom:32", "-o", str(out), "--geometry", str(gfile), "--angles", "25", "-5",
+                 "--device", "cpu"]) == 0
+    v = phantom_volume(32)
+    expect = render_carm(v, g.with_pose(25.0, -5.0), model="lut", device="cpu").image.numpy()
+    got = np.load(out)
+    assert got.shape == (40, 36)
+    np.testing.assert_array_equal(got, expect)
+    assert main(["sweep", "phantom:32", "-o", str(tmp_path / "sw"), "--geometry", str(gfile), "--x", "25", "30", "5",
+                 "--y", "-5", "-5", "1", "--format", "npy", "--device", "cpu"]) == 0
+    np.testing.assert_array_equal(np.load(tmp_path / "sw" / "view_x+025.0_y-005.0.npy"), expect)

@@ -41,6 +41,9 @@ def add_projector_args(p) -> None:
     p.add_argument("--accumulate", default="float32", help="float32 (default), float64 or fixed (exact int64)")
     p.add_argument("--air-threshold", type=int, default=None, metavar="G",
                    help="give gray values below G no weight (an approximation; default off)")
+    p.add_argument("--geometry", default=None, metavar="G.json",
+                   help="C-arm geometry file (synxray.carm.Geometry.save): render through it with the thesis "
+                        "LUT, the angles becoming its pose (primary, secondary); see also 'synxray carm'")
 
 
 def load_input(args):
@@ -57,10 +60,36 @@ def load_input(args):
                    insert=args.insert, view=args.view, series=args.series, spacing=args.spacing)
 
 
+class _CarmViews:
+    """A :class:`synxray.CarmProjector` (lut model) behind the ``render``/``sweep`` interface of a Projector."""
+
+    def __init__(self, vol, args):
+        from synxray.carm import Geometry
+        from synxray.carm_render import CarmProjector
+
+        if args.detector is not None:
+            raise UsageError("--detector and --geometry both set the detector; give the size in the geometry file")
+        self.geometry = Geometry.load(args.geometry)
+        self._proj = CarmProjector(vol, model="lut", lam=args.lam, device=args.device, backend=args.backend,
+                                   splat=args.splat, supersample=args.supersample)
+        self.backend, self.device = self._proj.backend, self._proj.device
+        self.detector_shape = tuple(self.geometry.detector_shape)
+
+    def render(self, angles):
+        return self._proj.render(self.geometry.with_pose(*angles)).image
+
+    def sweep(self, angles):
+        return self._proj.sweep([self.geometry.with_pose(*a) for a in angles]).image
+
+
 def make_projector(vol, args):
-    """A :class:`synxray.Projector` with the projector options of ``args``."""
+    """A :class:`synxray.Projector` with the projector options of ``args`` (or C-arm views with ``--geometry``)."""
     import synxray
 
+    if getattr(args, "geometry", None):
+        if args.accumulate != "float32" or args.air_threshold is not None:
+            raise UsageError("--geometry renders take --splat and --supersample only; drop --accumulate/--air-threshold")
+        return _CarmViews(vol, args)
     detector = tuple(args.detector) if args.detector is not None else None
     return synxray.Projector(vol, lam=args.lam, device=args.device, backend=args.backend, detector_shape=detector,
                              splat=args.splat, supersample=args.supersample, accumulate=args.accumulate,
