@@ -119,7 +119,10 @@ def save_panels(result: dict, dataset, out_dir, stem: str = "panel") -> list[Pat
         lr_big = np.kron(lr8, np.ones((hr8.shape[0] // lr8.shape[0], hr8.shape[1] // lr8.shape[1]), np.uint8))
         row = [("GT", hr8), ("LR", lr_big)] + [(n, result[n]["images"][i]) for n in names] + [("Ref", to_uint8(s["Ref"]))]
         rows.append(row)
-        specs.append([(f"{lab} MS", magnitude_spectrum(im)) for lab, im in row[:-1]])
+        f = hr8.shape[0] // lr8.shape[0], hr8.shape[1] // lr8.shape[1]
+        lr_ms = np.kron(magnitude_spectrum(lr8), np.ones(f, np.uint8))  # the LR's own spectrum, enlarged
+        specs.append([("GT MS", magnitude_spectrum(hr8)), ("LR MS", lr_ms)]
+                     + [(f"{lab} MS", magnitude_spectrum(im)) for lab, im in row[2:-1]])
     paths = [out / f"{stem}_sr.png", out / f"{stem}_spectrum.png"]
     panel(paths[0], rows)
     panel(paths[1], specs)

@@ -23,6 +23,7 @@ def save_png(path, img: Image.Image) -> None:
     os.close(fd)
     try:
         img.save(tmp, format="PNG")
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -39,7 +40,7 @@ def _axes(draw, box, title, xr, yr, logy):
         yv = yr[0] + (yr[1] - yr[0]) * i / 4
         yy = y1 - (y1 - y0) * i / 4
         draw.line((x0 - 3, yy, x0, yy), fill=(0, 0, 0))
-        draw.text((2, yy - 6), fmt(yv), fill=(0, 0, 0))
+        draw.text((x0 - 56, yy - 6), fmt(yv), fill=(0, 0, 0))
     for i in range(5):
         xv = xr[0] + (xr[1] - xr[0]) * i / 4
         xx = x0 + (x1 - x0) * i / 4
