@@ -100,3 +100,24 @@ def test_infer_errors(trained, tmp_path, capsys):
     junk.write_bytes(b"not a checkpoint")
     assert main(["sr", "infer", "--checkpoint", str(junk), "--lr", str(lr), "--ref", str(lr), "-o", str(tmp_path / "o.png")]) == 2
     assert "checkpoint" in capsys.readouterr().err
+
+
+def test_train_and_eval_on_a_synxray_dataset_folder(tmp_path, capsys):
+    ds = tmp_path / "ds"
+    assert main(["dataset", "refsr", "--ct", "phantom:48", "--patient", "a", "--image-size", "64", "--crop-size", "16",
+                 "--limit", "4", "--test-groups", "2", "--seed", "7", "--quiet", "--workers", "1", "-o", str(ds)]) == 0
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"""name: DMKTiny
+device: cpu
+network: {{type: TTSR, n_feats: 8, n_res_blocks: [1, 1, 1, 1]}}
+losses: [{{type: L1Loss}}, {{type: DualLoss, weight: 1.0e-3, n_feats: 4}}]
+data: {{source: folder, train_path: {ds}, val_path: {ds}, kernels: [pil_bicubic, pil_bilinear, pil_nearest]}}
+train: {{epochs: 1, max_steps: 2, batch_size: 4, progress: false, out_dir: {tmp_path / 'run'}}}
+""")
+    assert main(["sr", "train", str(cfg)]) == 0
+    out = tmp_path / "eval"
+    assert main(["sr", "eval", "--checkpoint", str(tmp_path / "run" / "best.pt"), "--data", str(ds),
+                 "--kernels", "cv_cubic", "-o", str(out), "--panels", "0"]) == 0
+    rows = (out / "results.csv").read_text().splitlines()
+    assert rows[0] == "method,kernel,psnr,ssim,n" and len(rows) == 3 and rows[2].startswith("DMKTiny,cv_cubic,")
+    assert rows[2].endswith(",8")  # 2 test groups x 4 reference levels
