@@ -13,6 +13,7 @@ import torch
 
 WORKER = textwrap.dedent('''
     import json, sys
+    from pathlib import Path
     import numpy as np, torch
     from sr.config import validate
     from sr.data import PairDataset
@@ -29,6 +30,7 @@ WORKER = textwrap.dedent('''
     tr = Trainer(cfg, {"train": PairDataset(views, views), "val": PairDataset(views[:1], views[:1])})
     init = {k: v.clone() for k, v in tr.net.state_dict().items()}
     tr.fit()
+    Path(out).mkdir(parents=True, exist_ok=True)  # only rank 0 writes the run folder
     torch.save({"net": tr.net.state_dict(), "dual": tr.losses[1].state_dict(), "init": init, "world": tr.world,
                 "ddp": type(tr.model).__name__}, f"{out}/rank{tr.rank}.pt")
 ''')
