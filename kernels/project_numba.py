@@ -4,7 +4,7 @@ Same conventions and modes as :mod:`kernels.project_warp`, but a different
 formulation: every voxel's bin is computed directly from three per-axis
 tables of exact int64 fixed-point terms (no incremental walk, no run
 accumulator), loops run in memory order, and the cores each fill a private
-``(S, D)`` pair that is summed at the end.  Bins therefore agree exactly with
+``(S, D)`` pair (float64 partial sums) that is summed at the end.  Bins therefore agree exactly with
 the Warp kernels; float sums agree to rounding of a different summation
 order, and ``fixed`` sums agree bit for bit.
 
@@ -47,7 +47,8 @@ def axis_terms(q: np.ndarray, shape: tuple) -> tuple[np.ndarray, ...]:
 def _nearest(vol, wtab, xi, yi, xj, yj, xk, yk, H, W, nchunks, box, count):
     n = vol.shape[0]
     i0, i1, j0, j1, k0, k1 = box
-    s_priv = np.zeros((nchunks, H * W), dtype=np.float32)
+    # per-thread partial sums in float64: float32 roundings only once, at the end
+    s_priv = np.zeros((nchunks, H * W), dtype=np.float64)
     d_priv = np.zeros((nchunks, H * W), dtype=np.int32)
     xoff = np.int64(H) << FRAC_BITS
     yoff = np.int64(W) << FRAC_BITS
@@ -75,12 +76,12 @@ def _nearest(vol, wtab, xi, yi, xj, yj, xk, yk, H, W, nchunks, box, count):
                     sp[b] += wv
                     if count != 0:
                         dp[b] += 1
-    S = np.zeros(H * W, dtype=np.float32)
+    S = np.zeros(H * W, dtype=np.float64)
     D = np.zeros(H * W, dtype=np.int32)
     for ch in range(nchunks):
         S += s_priv[ch]
         D += d_priv[ch]
-    return S, D
+    return S.astype(np.float32), D
 
 
 @nb.njit(cache=True, inline="always")
@@ -104,8 +105,10 @@ def _general(vol, wtab, xi, yi, xj, yj, xk, yk, subx, suby, s, bilinear, fixed, 
     # S_like selects the accumulator dtype: float32, float64, or int64 (fixed point)
     n = vol.shape[0]
     i0, i1, j0, j1, k0, k1 = box
-    s_priv = np.zeros((nchunks, H * W), dtype=S_like.dtype)
-    d_priv = np.zeros((nchunks, H * W), dtype=S_like.dtype)
+    # float sums are formed in float64 per thread and stored in S_like's dtype at the end
+    acc = np.zeros(1, dtype=np.int64) if fixed else np.zeros(1, dtype=np.float64)
+    s_priv = np.zeros((nchunks, H * W), dtype=acc.dtype)
+    d_priv = np.zeros((nchunks, H * W), dtype=acc.dtype)
     den = np.int64(s) << (FRAC_BITS + 1)
     hx = H if bilinear == 0 else H - 1
     wy = W if bilinear == 0 else W - 1
@@ -175,18 +178,17 @@ def _general(vol, wtab, xi, yi, xj, yj, xk, yk, subx, suby, s, bilinear, fixed, 
                                             sp[b] += a * wv
                                             if count != 0:
                                                 dp[b] += a
-    S = np.zeros(H * W, dtype=S_like.dtype)
-    D = np.zeros(H * W, dtype=S_like.dtype)
+    S = np.zeros(H * W, dtype=acc.dtype)
+    D = np.zeros(H * W, dtype=acc.dtype)
     for ch in range(nchunks):
         S += s_priv[ch]
         D += d_priv[ch]
-    return S, D
+    return S.astype(S_like.dtype), D.astype(S_like.dtype)
 
 
 def accumulate(vol: np.ndarray, wtab: np.ndarray, q: np.ndarray, detector_shape: tuple,
                nchunks: int | None = None, *, method: str = "direct", count: bool = True, box=None,
-               splat: str = "nearest", supersample: int = 1, dtype=np.float32,
-               ray_axis: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+               splat: str = "nearest", supersample: int = 1, dtype=np.float32) -> tuple[np.ndarray, np.ndarray]:
     """Flat ``S`` and ``D`` of one view; see :func:`kernels.project_warp.accumulate`.
 
     ``method`` is ``"direct"`` (nearest, float32 S and int32 D: the thesis-exact
@@ -194,23 +196,14 @@ def accumulate(vol: np.ndarray, wtab: np.ndarray, q: np.ndarray, detector_shape:
     supersampled) or ``"fixed"`` (int64, units as in the Warp kernel).
     ``wtab`` must be float32, float64 or int64 to match.  ``nchunks`` is the
     number of private accumulators (default: Numba's thread count); the
-    Warp ``lines`` method maps to ``direct`` here.  With ``ray_axis`` set,
-    float32 sums are formed in slabs along that axis and then added, exactly
-    as :func:`kernels.project_warp.accumulate_blocked` does.
-    """
-    from kernels.project_warp import slabs, sub_offsets
+    Warp ``lines`` method maps to ``direct`` here.
 
-    if ray_axis is not None and method != "fixed" and np.dtype(dtype) == np.float32:
-        S = D = None
-        for sub in slabs(box, vol.shape, ray_axis):
-            Sb, Db = accumulate(vol, wtab, q, detector_shape, nchunks, method=method, count=count, box=sub,
-                                splat=splat, supersample=supersample, dtype=dtype)
-            S = Sb if S is None else S + Sb
-            D = Db if D is None else D + Db
-        if S is None:  # an empty box
-            S, D = accumulate(vol, wtab, q, detector_shape, nchunks, method=method, count=count,
-                              box=((0, 0), (0, 0), (0, 0)), splat=splat, supersample=supersample, dtype=dtype)
-        return S, D
+    Float sums of either dtype are formed in float64 per thread and rounded
+    to ``dtype`` once at the end (the Warp kernels instead block float32 sums
+    in 64-voxel slabs: cheaper atomics on a GPU); both keep 2048-deep rays
+    within 1e-5 of float64.
+    """
+    from kernels.project_warp import sub_offsets
 
     H, W = detector_shape
     n, h, w = vol.shape

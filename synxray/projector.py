@@ -247,7 +247,7 @@ class Projector:
 
             dtype = np.float64 if self.accumulate == "float64" else np.float32
             S, D = project_numba.accumulate(self._vol, self._wtab, q, self.detector_shape, method=self._method,
-                                            count=count, box=box, dtype=dtype, ray_axis=walk_axis(m), **mode)
+                                            count=count, box=box, dtype=dtype, **mode)
             if count:
                 if self.cache_counts:
                     COUNT_CACHE.put(key, D, D.nbytes)
