@@ -101,12 +101,12 @@ def _corner(ar, ac, dr, dc):
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
-def _general(vol, wtab, xi, yi, xj, yj, xk, yk, subx, suby, s, bilinear, fixed, H, W, nchunks, box, count, S_like):
-    # S_like selects the accumulator dtype: float32, float64, or int64 (fixed point)
+def _general(vol, wtab, xi, yi, xj, yj, xk, yk, subx, suby, s, bilinear, fixed, H, W, nchunks, box, count, S_like,
+             acc):
+    # S_like: dtype of the result (float32, float64, or int64 for fixed point); acc: dtype of the
+    # per-thread sums (float64 for float results: float32 roundings only once, at the end)
     n = vol.shape[0]
     i0, i1, j0, j1, k0, k1 = box
-    # float sums are formed in float64 per thread and stored in S_like's dtype at the end
-    acc = np.zeros(1, dtype=np.int64) if fixed else np.zeros(1, dtype=np.float64)
     s_priv = np.zeros((nchunks, H * W), dtype=acc.dtype)
     d_priv = np.zeros((nchunks, H * W), dtype=acc.dtype)
     den = np.int64(s) << (FRAC_BITS + 1)
@@ -220,8 +220,9 @@ def accumulate(vol: np.ndarray, wtab: np.ndarray, q: np.ndarray, detector_shape:
         raise ValueError(f"unknown method {method!r}; choose one of direct, splat, fixed")
     subx, suby = sub_offsets(q, int(supersample))
     like = np.zeros(1, dtype=np.int64 if method == "fixed" else dtype)
+    acc = np.zeros(1, dtype=np.int64 if method == "fixed" else np.float64)
     return _general(vol, wtab, *terms, subx, suby, np.int64(supersample), int(splat == "bilinear"),
-                    method == "fixed", int(H), int(W), nchunks, flat_box, int(count), like)
+                    method == "fixed", int(H), int(W), nchunks, flat_box, int(count), like, acc)
 
 
 @nb.njit(cache=True, nogil=True)
