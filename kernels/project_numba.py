@@ -247,3 +247,33 @@ def intensity(S: np.ndarray, D: np.ndarray, lam: float, out: np.ndarray, scale: 
         _intensity(S, D, np.float32(lam), out)
     else:
         _intensity_ratio(S, D, float(lam if scale is None else scale), out)
+
+
+@nb.njit(cache=True, nogil=True)
+def _box_of(vol, nonzero):
+    n, h, w = vol.shape
+    lo = np.array([n, h, w], dtype=np.int64)
+    hi = np.zeros(3, dtype=np.int64)
+    for i in range(n):
+        for j in range(h):
+            for k in range(w):
+                if nonzero[vol[i, j, k]]:
+                    lo[0] = min(lo[0], i)
+                    hi[0] = max(hi[0], i + 1)
+                    lo[1] = min(lo[1], j)
+                    hi[1] = max(hi[1], j + 1)
+                    lo[2] = min(lo[2], k)
+                    hi[2] = max(hi[2], k + 1)
+    return lo, hi
+
+
+def nonzero_box(vol: np.ndarray, weights: np.ndarray) -> tuple:
+    """Half-open index box ``((i0, i1), (j0, j1), (k0, k1))`` of the voxels whose weight is non-zero.
+
+    One pass over the volume without a temporary mask; all ``(0, 0)`` when
+    every weight is zero.
+    """
+    lo, hi = _box_of(vol, np.asarray(weights) != 0)
+    if hi[0] == 0:
+        return ((0, 0), (0, 0), (0, 0))
+    return tuple((int(a), int(b)) for a, b in zip(lo, hi))

@@ -217,14 +217,9 @@ class Projector:
     def _nonzero_box(self):
         """Half-open index box of the voxels of non-zero weight (None if there are none)."""
         if self._box is None:
-            vol = self._host if self.backend == "warp" else self._vol
-            nz = (self._weights != 0)[vol]
-            box = []
-            for ax in range(3):
-                other = tuple(a for a in range(3) if a != ax)
-                idx = np.flatnonzero(nz.any(axis=other))
-                box.append((int(idx[0]), int(idx[-1]) + 1) if idx.size else (0, 0))
-            self._box = tuple(box)
+            from kernels.project_numba import nonzero_box
+
+            self._box = nonzero_box(self._host if self.backend == "warp" else self._vol, self._weights)
         return self._box
 
     def _count_key(self, angles):

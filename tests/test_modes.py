@@ -165,3 +165,21 @@ def test_bad_modes(kw, match):
 def test_fixed_refuses_rays_it_cannot_sum_exactly():
     with pytest.raises(ValueError, match="use float64"):
         synxray.Projector(np.zeros((16384, 1, 1), np.uint8), device="cpu", accumulate="fixed", supersample=4)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_nonzero_box_matches_numpy(seed):
+    from kernels.project_numba import nonzero_box
+
+    rng = np.random.default_rng(seed)
+    vol = np.zeros((9, 11, 13), np.uint8)
+    lo = rng.integers(0, 4, 3)
+    hi = lo + rng.integers(1, 5, 3)
+    vol[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = rng.integers(1, 256, tuple(hi - lo))
+    w = W.copy()
+    got = nonzero_box(vol, w)
+    nz = w[vol] != 0
+    expect = tuple((int(np.flatnonzero(nz.any(axis=tuple(b for b in range(3) if b != a)))[0]),
+                    int(np.flatnonzero(nz.any(axis=tuple(b for b in range(3) if b != a)))[-1]) + 1) for a in range(3))
+    assert got == expect
+    assert nonzero_box(np.zeros((3, 3, 3), np.uint8), w) == ((0, 0), (0, 0), (0, 0))
