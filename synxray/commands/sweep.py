@@ -7,12 +7,8 @@ The thesis's C-arm demo grid is ``--x -120 120 5 --y -30 30 5``: 49 x 13 =
 from __future__ import annotations
 
 import math
-import os
 import sys
-import tempfile
 from pathlib import Path
-
-import numpy as np
 
 from synxray.commands import UsageError
 from synxray.commands._ct import add_input_args, add_projector_args, load_input, make_projector
@@ -49,21 +45,10 @@ def _tag(a: float) -> str:
     return f"{a:+06.1f}" if abs(a * 10 - round(a * 10)) < 1e-6 else f"{a:+.6g}"
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def run(args) -> int:
     from tqdm import tqdm
 
+    from synxray.datasets.manifest import write_bytes_atomic
     from synxray.io import save_image
 
     xs, ys = grid(*args.x, "x"), grid(*args.y, "y")
@@ -89,7 +74,7 @@ def run(args) -> int:
                 save_image(out / names[b + v], img, invert=args.invert)
             bar.update(len(views))
     index = "file,tx_deg,ty_deg\n" + "".join(f"{n},{tx:g},{ty:g}\n" for n, (tx, ty) in zip(names, angles))
-    _write_text_atomic(out / "angles.csv", index)
+    write_bytes_atomic(out / "angles.csv", index.encode())
     h, w = proj.detector_shape
     print(f"wrote {len(angles)} views ({len(xs)} x {len(ys)}, {h}x{w}, {args.format}) and angles.csv to {out} "
           f"[view {args.view}, backend {proj.backend}, device {proj.device}]")
