@@ -7,8 +7,7 @@ import pytest
 
 from synxray.cli import main
 
-distributed = pytest.importorskip("distributed",
-                                  reason="dask distributed is not installed (pip install 'dask[distributed]')")
+import distributed  # a core dependency (pyproject.toml)
 
 ARGS = ["--ct", "phantom:48", "phantom:40", "--patient", "a", "b", "--image-size", "64", "--crop-size", "16",
         "--limit", "10", "--block", "2", "--test-groups", "3", "--seed", "11", "--quiet"]
