@@ -112,6 +112,16 @@ def line_plan(q: np.ndarray, shape: tuple, detector_shape: tuple, axis: int, box
 
 
 @wp.func
+def _line_start(tid: int, p: LinePlan):
+    # fixed-point x', y' (doubled, before offsets) and element index of the first voxel of line tid
+    ib = tid // p.lc
+    ic = tid - ib * p.lc
+    x = p.x0 + wp.int64(ib) * p.dxb + wp.int64(ic) * p.dxc
+    y = p.y0 + wp.int64(ib) * p.dyb + wp.int64(ic) * p.dyc
+    return x, y, p.base + ib * p.sb + ic * p.sc
+
+
+@wp.func
 def _bin_of(x: wp.int64, y: wp.int64, p: LinePlan):
     # flat bin index, or -1 when the voxel misses the detector
     tx = x + p.xoff
@@ -133,12 +143,7 @@ def accumulate_lines(
     S: wp.array(dtype=wp.float32),
     D: wp.array(dtype=wp.int32),
 ):
-    tid = wp.tid()
-    ib = tid // p.lc
-    ic = tid - ib * p.lc
-    x = p.x0 + wp.int64(ib) * p.dxb + wp.int64(ic) * p.dxc
-    y = p.y0 + wp.int64(ib) * p.dyb + wp.int64(ic) * p.dyc
-    idx = p.base + ib * p.sb + ic * p.sc
+    x, y, idx = _line_start(wp.tid(), p)
     dxa = p.dxa
     dya = p.dya
     sa = p.sa
@@ -175,13 +180,10 @@ def accumulate_direct(
     S: wp.array(dtype=wp.float32),
     D: wp.array(dtype=wp.int32),
 ):
-    tid = wp.tid()
-    ib = tid // p.lc
-    ic = tid - ib * p.lc
+    x, y, idx = _line_start(wp.tid(), p)
     # offsets folded in: a voxel is on the detector when both are >= 0 and below the size
-    x = p.x0 + wp.int64(ib) * p.dxb + wp.int64(ic) * p.dxc + p.xoff
-    y = p.y0 + wp.int64(ib) * p.dyb + wp.int64(ic) * p.dyc + p.yoff
-    idx = p.base + ib * p.sb + ic * p.sc
+    x += p.xoff
+    y += p.yoff
     dxa = p.dxa
     dya = p.dya
     sa = p.sa
@@ -235,12 +237,7 @@ def accumulate_splat(
     S: wp.array(dtype=Any),
     D: wp.array(dtype=Any),
 ):
-    tid = wp.tid()
-    ib = tid // p.lc
-    ic = tid - ib * p.lc
-    x = p.x0 + wp.int64(ib) * p.dxb + wp.int64(ic) * p.dxc
-    y = p.y0 + wp.int64(ib) * p.dyb + wp.int64(ic) * p.dyc
-    idx = p.base + ib * p.sb + ic * p.sc
+    x, y, idx = _line_start(wp.tid(), p)
     rows = p.rows
     cols = p.cols
     nsub = subx.shape[0]
@@ -308,12 +305,7 @@ def accumulate_fixed(
     D: wp.array(dtype=wp.int64),
 ):
     # S in units of 2**-32 of w (weight 2**-16 times a 2**-16 splat fraction), D in 2**-16 of a count
-    tid = wp.tid()
-    ib = tid // p.lc
-    ic = tid - ib * p.lc
-    x = p.x0 + wp.int64(ib) * p.dxb + wp.int64(ic) * p.dxc
-    y = p.y0 + wp.int64(ib) * p.dyb + wp.int64(ic) * p.dyc
-    idx = p.base + ib * p.sb + ic * p.sc
+    x, y, idx = _line_start(wp.tid(), p)
     rows = p.rows
     cols = p.cols
     nsub = subx.shape[0]
