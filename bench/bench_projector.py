@@ -8,9 +8,10 @@ One view of the embedded head phantom (air included, as in real CT) at angles
 (20, -10), detector = (h, w).  The first call (compilation, upload) is outside
 the timed region: the Projector is built once, as a view loop would.
 
-``test_warp`` / ``test_numba`` time a full view (S and D, count cache off):
-what every new angle of a sweep costs.  ``*_cached`` time a repeat of a
-geometry whose counts D are cached: only the S pass over the non-air box.
+``test_warp`` / ``test_numba`` ``[full]`` time a full view (S and D, count
+cache off): what every new angle of a sweep costs.  ``[cached]`` times a
+repeat of a geometry whose counts D are cached: only the S pass over the
+non-air box.
 """
 
 import numpy as np
@@ -35,24 +36,16 @@ def _bench(benchmark, proj):
     benchmark.pedantic(proj.render, args=(ANGLES,), rounds=rounds, iterations=1, warmup_rounds=1)
 
 
-def test_warp(benchmark, volume, device):
+@pytest.mark.parametrize("cached", [False, True], ids=["full", "cached"])
+def test_warp(benchmark, volume, device, cached):
     benchmark.group = f"render {volume.shape[0]}^3"
-    _bench(benchmark, synxray.Projector(volume, backend="warp", device=device, cache_counts=False))
+    _bench(benchmark, synxray.Projector(volume, backend="warp", device=device, cache_counts=cached))
 
 
-def test_numba(benchmark, volume):
+@pytest.mark.parametrize("cached", [False, True], ids=["full", "cached"])
+def test_numba(benchmark, volume, cached):
     benchmark.group = f"render {volume.shape[0]}^3"
-    _bench(benchmark, synxray.Projector(volume, backend="numba", cache_counts=False))
-
-
-def test_warp_cached(benchmark, volume, device):
-    benchmark.group = f"render {volume.shape[0]}^3"
-    _bench(benchmark, synxray.Projector(volume, backend="warp", device=device, cache_counts=True))
-
-
-def test_numba_cached(benchmark, volume):
-    benchmark.group = f"render {volume.shape[0]}^3"
-    _bench(benchmark, synxray.Projector(volume, backend="numba", cache_counts=True))
+    _bench(benchmark, synxray.Projector(volume, backend="numba", cache_counts=cached))
 
 
 def test_dictionary(benchmark, volume):

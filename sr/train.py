@@ -196,13 +196,7 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         with open(self.out / "log.jsonl", "a") as f:
             f.write(json.dumps(row) + "\n")
-        path, cols = self.out / "log.csv", self._columns()
-        new = not path.exists()
-        with open(path, "a", newline="") as f:
-            w = csv.DictWriter(f, cols, extrasaction="ignore")
-            if new:
-                w.writeheader()
-            w.writerow(row)
+        self._log_csv_only(row)
 
     def _trim_logs(self, step: int) -> None:
         """Drop log rows written after the checkpoint we resume from."""

@@ -85,17 +85,12 @@ class CarmImage(NamedTuple):
 
 
 def _spacing(spacing, volume) -> tuple[float, float, float]:
+    """mm per voxel along axes 0, 1, 2: the argument, else the Volume's, else 1 mm."""
+    from synxray.io import _check_spacing
+
     if spacing is None:
         spacing = getattr(volume, "spacing", None)
-    if spacing is None:
-        return (1.0, 1.0, 1.0)
-    try:
-        sp = tuple(float(s) for s in spacing)
-    except (TypeError, ValueError):
-        raise TypeError(f"spacing must be three numbers (mm along axes 0, 1, 2), got {spacing!r}") from None
-    if len(sp) != 3 or not all(math.isfinite(s) and s > 0 for s in sp):
-        raise ValueError(f"spacing must be three finite positive mm values (axes 0, 1, 2), got {spacing!r}")
-    return sp
+    return (1.0, 1.0, 1.0) if spacing is None else _check_spacing(spacing)
 
 
 def _hu_of(volume) -> np.ndarray:

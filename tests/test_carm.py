@@ -285,7 +285,7 @@ def test_bad_inputs_raise_clear_errors(tmp_path):
         render_carm(hu, g, model="xray")
     with pytest.raises(ValueError, match="unknown splat 'cubic'"):
         render_carm(hu, g, splat="cubic")
-    with pytest.raises(ValueError, match="spacing must be three finite positive"):
+    with pytest.raises(ValueError, match="spacing must be 3 positive numbers"):
         render_carm(hu, g, spacing=(1.0, 0.0, 1.0))
     with pytest.raises(ValueError, match="supersample must be"):
         render_carm(hu, g, supersample=0)
