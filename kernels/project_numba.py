@@ -203,7 +203,7 @@ def accumulate(vol: np.ndarray, wtab: np.ndarray, q: np.ndarray, detector_shape:
     in 64-voxel slabs: cheaper atomics on a GPU); both keep 2048-deep rays
     within 1e-5 of float64.
     """
-    from kernels.project_warp import sub_offsets
+    from synxray.kernels.project_warp import sub_offsets
 
     H, W = detector_shape
     n, h, w = vol.shape

@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from sr.registry import ARCHS
+from synxray.sr.registry import ARCHS
 
 __all__ = [
     "ARCHS", "build_network", "VGG19", "LTE", "TTSR", "DualModel", "RCAN", "RRDBNet", "Bicubic",

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import yaml
 
-from sr.registry import ARCHS, LOSSES
+from synxray.sr.registry import ARCHS, LOSSES
 
 __all__ = ["DEFAULTS", "load_config", "validate", "apply_overrides"]
 
@@ -97,8 +97,8 @@ def validate(cfg: dict) -> dict:
     ValueError
         Naming the first unknown or invalid key.
     """
-    import sr.archs  # noqa: F401  (fill the registries)
-    import sr.losses  # noqa: F401
+    import synxray.sr.archs  # noqa: F401  (fill the registries)
+    import synxray.sr.losses  # noqa: F401
 
     if not isinstance(cfg, dict):
         raise ValueError(f"a config must be a mapping, got {type(cfg).__name__}")

@@ -16,10 +16,10 @@ import numpy as np
 import torch
 from torch.utils.data import default_collate
 
-from sr.archs import build_network
-from sr.data import PairDataset, make_sample
-from sr.metrics import psnr_ssim, to_uint8
-from sr.train import load_checkpoint, resolve_device
+from synxray.sr.archs import build_network
+from synxray.sr.data import PairDataset, make_sample
+from synxray.sr.metrics import psnr_ssim, to_uint8
+from synxray.sr.train import load_checkpoint, resolve_device
 
 __all__ = ["load_model", "evaluate", "kernel_table", "write_table", "save_panels", "infer"]
 
@@ -108,7 +108,7 @@ def write_table(table: dict, out_dir, stem: str = "results", title: str = "") ->
 
 def save_panels(result: dict, dataset, out_dir, stem: str = "panel") -> list[Path]:
     """SR panel and magnitude-spectrum panel PNGs from :func:`evaluate` output with ``keep > 0``."""
-    from sr.plot import magnitude_spectrum, panel
+    from synxray.sr.plot import magnitude_spectrum, panel
 
     out = Path(out_dir)
     names = list(result)

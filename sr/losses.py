@@ -11,8 +11,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from sr.archs import VGG19, DualModel
-from sr.registry import LOSSES
+from synxray.sr.archs import VGG19, DualModel
+from synxray.sr.registry import LOSSES
 
 __all__ = ["LOSSES", "build_loss", "fd_loss", "gradient_penalty", "L1Loss", "FDLoss", "PerceptualLoss",
            "TransferalPerceptualLoss", "AdversarialLoss", "DualLoss"]

@@ -27,10 +27,10 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import default_collate
 
-from sr.archs import build_network
-from sr.data import build_datasets
-from sr.losses import build_loss
-from sr.metrics import psnr_ssim
+from synxray.sr.archs import build_network
+from synxray.sr.data import build_datasets
+from synxray.sr.losses import build_loss
+from synxray.sr.metrics import psnr_ssim
 
 __all__ = ["Trainer", "train", "save_checkpoint", "load_checkpoint", "resolve_device"]
 
@@ -223,7 +223,7 @@ class Trainer:
         """``curves.png``: training loss (log scale) per step and validation PSNR per epoch."""
         if self.rank != 0 or not (self.out / "log.jsonl").exists():
             return
-        from sr.plot import line_plot
+        from synxray.sr.plot import line_plot
 
         rows = [json.loads(l) for l in (self.out / "log.jsonl").read_text().splitlines() if l.strip()]
         tr = [r for r in rows if r["kind"] == "train"]

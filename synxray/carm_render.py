@@ -223,7 +223,7 @@ class CarmProjector:
             host = np.ascontiguousarray(host, dtype=np.float32)
         self.shape = tuple(int(v) for v in host.shape)
         if self.backend == "warp":
-            from kernels import cone_warp as k
+            from synxray.kernels import cone_warp as k
 
             wp = devices._wp()
             self._wp = wp
@@ -232,7 +232,7 @@ class CarmProjector:
             dt = wp.uint8 if self.model == "lut" else wp.float32
             self._vol = wp.array(host.reshape(-1), dtype=dt, device=self.device, copy=not cpu)
         else:
-            from kernels import cone_numba as k
+            from synxray.kernels import cone_numba as k
 
             self._vol = host
         self._k = k

@@ -217,7 +217,7 @@ class Projector:
     def _nonzero_box(self):
         """Half-open index box of the voxels of non-zero weight (None if there are none)."""
         if self._box is None:
-            from kernels.project_numba import nonzero_box
+            from synxray.kernels.project_numba import nonzero_box
 
             self._box = nonzero_box(self._host if self.backend == "warp" else self._vol, self._weights)
         return self._box
@@ -238,7 +238,7 @@ class Projector:
         box = None if count else self._nonzero_box()
         mode = dict(splat=self.splat, supersample=self.supersample)
         if self.backend == "numba":
-            from kernels import project_numba
+            from synxray.kernels import project_numba
 
             dtype = np.float64 if self.accumulate == "float64" else np.float32
             S, D = project_numba.accumulate(self._vol, self._wtab, q, self.detector_shape, method=self._method,
@@ -249,7 +249,7 @@ class Projector:
             else:
                 D = cached
             return S, D
-        from kernels import project_warp
+        from synxray.kernels import project_warp
 
         method = self._method
         if self._cpu:
@@ -278,11 +278,11 @@ class Projector:
 
     def _intensity_into(self, S, D, out) -> None:
         if self.backend == "numba":
-            from kernels import project_numba
+            from synxray.kernels import project_numba
 
             project_numba.intensity(S, D, self.lam, out, self._scale())
         else:
-            from kernels import project_warp
+            from synxray.kernels import project_warp
 
             project_warp.intensity(S, D, self.lam, out, self._scale())
 

@@ -84,7 +84,7 @@ def test_modes_match_float64_numpy_reference(backend_device, splat, s, accumulat
 
 @pytest.mark.parametrize("splat, s", MODES)
 def test_fixed_is_bit_identical_across_runs_backends_and_threads(device, splat, s):
-    from kernels import project_numba
+    from synxray.kernels import project_numba
     from synxray.geometry import fixed_matrix, rotation_matrix
 
     vol = _vol(2, (15, 13, 17))
@@ -169,7 +169,7 @@ def test_fixed_refuses_rays_it_cannot_sum_exactly():
 
 @pytest.mark.parametrize("seed", range(4))
 def test_nonzero_box_matches_numpy(seed):
-    from kernels.project_numba import nonzero_box
+    from synxray.kernels.project_numba import nonzero_box
 
     rng = np.random.default_rng(seed)
     vol = np.zeros((9, 11, 13), np.uint8)

@@ -7,7 +7,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import synxray
-from kernels import project_dict
+from synxray.kernels import project_dict
 from synxray.geometry import fixed_matrix, rotation_matrix
 from synxray.lut import LUT
 
@@ -147,7 +147,7 @@ def test_sweep_keeps_volume_resident_and_matches_single_views(backend_device):
 
 
 def test_numba_thread_count_does_not_change_counts():
-    from kernels import project_numba
+    from synxray.kernels import project_numba
 
     vol = _random_volume(np.random.default_rng(5), (17, 15, 13))
     q = fixed_matrix(rotation_matrix(31.0, -12.0))
@@ -173,7 +173,7 @@ def test_every_warp_method_and_walk_axis_matches_numba(device, method, axis, ang
     # the GPU path (run-accumulating walk along the rays) is checked here on whatever device is present
     import warp as wp
 
-    from kernels import project_numba, project_warp
+    from synxray.kernels import project_numba, project_warp
 
     vol = _random_volume(np.random.default_rng(11), (14, 19, 16))
     det = (23, 21)

@@ -5,7 +5,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from sr.archs import (ARCHS, LTE, DualModel, VGG19, _transfer_dense, _transfer_offsets, _vgg19_features, build_network,
+from synxray.sr.archs import (ARCHS, LTE, DualModel, VGG19, _transfer_dense, _transfer_offsets, _vgg19_features, build_network,
                       relevance, search_transfer, transfer)
 
 TINY = {

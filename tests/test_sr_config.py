@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from sr.config import apply_overrides, load_config, validate
+from synxray.sr.config import apply_overrides, load_config, validate
 
 CONFIGS = sorted((Path(__file__).resolve().parents[1] / "sr" / "configs").glob("*.yaml"))
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 from PIL import Image
 
-from sr.data import FolderDataset, PairDataset, synxray_s
+from synxray.sr.data import FolderDataset, PairDataset, synxray_s
 from synxray.degrade import downscale, resize
 
 KEYS = ("LR", "LR_sr", "HR", "Ref", "Ref_sr")

@@ -15,9 +15,9 @@ WORKER = textwrap.dedent('''
     import json, sys
     from pathlib import Path
     import numpy as np, torch
-    from sr.config import validate
-    from sr.data import PairDataset
-    from sr.train import Trainer
+    from synxray.sr.config import validate
+    from synxray.sr.data import PairDataset
+    from synxray.sr.train import Trainer
 
     out, batch = sys.argv[1], int(sys.argv[2])
     rng = np.random.default_rng(0)

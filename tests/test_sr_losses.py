@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from sr.losses import DualLoss, FDLoss, L1Loss, build_loss, fd_loss, gradient_penalty
+from synxray.sr.losses import DualLoss, FDLoss, L1Loss, build_loss, fd_loss, gradient_penalty
 
 
 def test_fd_loss_equals_numpy_fft():

@@ -8,9 +8,9 @@ import pytest
 import torch
 from skimage.metrics import structural_similarity
 
-from sr.evaluate import write_table
-from sr.metrics import psnr, ssim, to_uint8
-from sr.plot import magnitude_spectrum
+from synxray.sr.evaluate import write_table
+from synxray.sr.metrics import psnr, ssim, to_uint8
+from synxray.sr.plot import magnitude_spectrum
 
 
 def test_psnr_of_constant_offset_is_analytic():

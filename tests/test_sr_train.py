@@ -7,11 +7,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-import sr.train as train_mod
-from sr.archs import build_network
-from sr.config import validate
-from sr.data import PairDataset
-from sr.train import Trainer, load_checkpoint
+import synxray.sr.train as train_mod
+from synxray.sr.archs import build_network
+from synxray.sr.config import validate
+from synxray.sr.data import PairDataset
+from synxray.sr.train import Trainer, load_checkpoint
 
 
 def _views(n, size=32, seed=0):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import synxray
-from kernels import project_dict
+from synxray.kernels import project_dict
 from synxray.geometry import fixed_matrix, rotation_matrix
 from synxray.lut import LUT
 

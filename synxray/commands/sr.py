@@ -45,8 +45,8 @@ def _logging():
 
 
 def run_train(args) -> int:
-    from sr.config import load_config
-    from sr.train import train
+    from synxray.sr.config import load_config
+    from synxray.sr.train import train
 
     _logging()
     cfg = load_config(args.config, args.overrides)
@@ -68,9 +68,9 @@ def _read_gray(path) -> np.ndarray:
 
 def run_eval(args) -> int:
     from synxray.degrade import KERNELS
-    from sr.archs import Bicubic
-    from sr.data import PairDataset, open_folder, synxray_s
-    from sr.evaluate import evaluate, load_model, save_panels, write_table
+    from synxray.sr.archs import Bicubic
+    from synxray.sr.data import PairDataset, open_folder, synxray_s
+    from synxray.sr.evaluate import evaluate, load_model, save_panels, write_table
 
     _logging()
     kernels = [k.strip() for k in args.kernels.split(",") if k.strip()]
@@ -103,7 +103,7 @@ def run_eval(args) -> int:
 
 
 def run_infer(args) -> int:
-    from sr.evaluate import infer, load_model
+    from synxray.sr.evaluate import infer, load_model
 
     _logging()
     net, _ = load_model(args.checkpoint, args.device)
