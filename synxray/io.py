@@ -37,12 +37,12 @@ import itertools
 import math
 import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from synxray import atomic
 from synxray.volume import hu_to_gray
 
 __all__ = ["Volume", "load_ct", "phantom_volume", "save_image", "check_output_path", "VIEWS", "IMAGE_SUFFIXES"]
@@ -734,7 +734,7 @@ def check_output_path(path) -> Path:
 
 
 def save_image(path, image, *, invert: bool = False) -> Path:
-    """Write one rendered view atomically (temporary file, then ``os.replace``).
+    """Write one rendered view atomically (:mod:`synxray.atomic`; the mode follows the umask).
 
     Parameters
     ----------
@@ -761,25 +761,13 @@ def save_image(path, image, *, invert: bool = False) -> Path:
     if invert:
         img = np.float32(255.0) - np.clip(img, 0.0, 255.0)
     suffix = path.suffix.lower()
-    tmp = None
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
-        with os.fdopen(fd, "wb") as fh:
-            if suffix == ".npy":
-                np.save(fh, img)
-            else:
-                from PIL import Image
-
-                if suffix == ".png":
-                    Image.fromarray(np.clip(img, 0, 255).astype(np.uint8)).save(fh, format="PNG")
-                else:
-                    Image.fromarray(np.ascontiguousarray(img)).save(fh, format="TIFF")
-        os.replace(tmp, path)
-        tmp = None
+        if suffix == ".npy":
+            atomic.write_npy(path, img)
+        elif suffix == ".png":
+            atomic.write_image(path, np.clip(img, 0, 255).astype(np.uint8), "PNG")
+        else:
+            atomic.write_image(path, img, "TIFF")
     except OSError as exc:
         raise ValueError(f"cannot write {path}: {exc.strerror or exc}; choose a writable output path") from None
-    finally:
-        if tmp is not None and os.path.exists(tmp):
-            os.unlink(tmp)
     return path

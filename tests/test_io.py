@@ -480,7 +480,7 @@ def test_save_image_unwritable_leaves_nothing(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="unknown image type"):
         save_image(tmp_path / "x.jpg", np.zeros((2, 2)))
 
-    def failing_save(fh, arr):  # a write that dies half way
+    def failing_save(fh, arr, **kw):  # a write that dies half way
         fh.write(b"\x93NUMPY partial")
         raise OSError(28, "No space left on device")
 

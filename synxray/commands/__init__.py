@@ -9,11 +9,9 @@ them as one line and returns 2.
 
 from __future__ import annotations
 
-import os
-import tempfile
-from pathlib import Path
-
 import numpy as np
+
+from synxray import atomic
 
 #: Subcommand modules, in the order ``synxray --help`` lists them.
 MODULES = ("demo", "dataset", "render", "sweep", "carm", "fetch_example", "sr")
@@ -24,17 +22,5 @@ class UsageError(Exception):
 
 
 def save_png_atomic(path, img8: np.ndarray) -> None:
-    """Write an 8-bit image as PNG through a temporary file and a rename (no partial files)."""
-    from PIL import Image
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png.part", dir=path.parent)
-    os.close(fd)
-    try:
-        Image.fromarray(img8).save(tmp, format="PNG")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write an 8-bit image as PNG atomically (:mod:`synxray.atomic`: no partial files, umask honoured)."""
+    atomic.write_image(path, img8, "PNG")

@@ -10,10 +10,9 @@ Layout of a dataset folder ``DIR``::
     DIR/.work/           while building: plan, fitted volumes, one manifest
                          part per finished task; removed when complete
 
-Every file is written to a temporary name in its folder and renamed over the
-final name (``os.replace``), so a killed run leaves whole files or none
-(temporary ``*.part`` files are swept at the next run).  Renames protect
-against a killed process, not a power cut: no ``fsync`` is issued.
+Every file is written through :mod:`synxray.atomic` (temporary name in its
+folder, ``fsync``, ``os.replace``), so a killed run leaves whole files or none
+(temporary ``*.part`` files are swept at the next run).
 """
 
 from __future__ import annotations
@@ -21,11 +20,11 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from synxray import atomic
 
 __all__ = ["FORMAT", "write_bytes_atomic", "write_json_atomic", "png_bytes", "write_png", "sha256_file",
            "sha256_bytes", "dumps_record", "read_manifest", "read_header", "verify_dataset", "TMP_SUFFIX"]
@@ -33,22 +32,12 @@ __all__ = ["FORMAT", "write_bytes_atomic", "write_json_atomic", "png_bytes", "wr
 #: Format tag in ``dataset.json``.
 FORMAT = "synxray-dataset/1"
 #: Suffix of temporary files (never a final name).
-TMP_SUFFIX = ".part"
+TMP_SUFFIX = atomic.TMP_SUFFIX
 
 
 def write_bytes_atomic(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=TMP_SUFFIX, dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write ``data`` to ``path`` atomically (:func:`synxray.atomic.write_bytes`)."""
+    atomic.write_bytes(path, data)
 
 
 def dumps_record(obj) -> str:
@@ -58,7 +47,7 @@ def dumps_record(obj) -> str:
 
 def write_json_atomic(path, obj) -> None:
     """Write ``obj`` as indented, key-sorted JSON, atomically."""
-    write_bytes_atomic(path, (json.dumps(obj, sort_keys=True, indent=1, allow_nan=False) + "\n").encode())
+    atomic.write_json(path, obj, indent=1, sort_keys=True)
 
 
 def png_bytes(img8: np.ndarray) -> bytes:
