@@ -1,0 +1,527 @@
+"""Warp kernels of the ray-driven attenuation projector: one thread per ray, no atomics in the forward pass.
+
+Conventions
+-----------
+Ray
+    Origin ``o`` and unit direction ``d`` in the CT frame (mm along axes 0,
+    1, 2 from the centre of voxel ``[0, 0, 0]``, :mod:`synxray.carm`); only
+    the part with ``t >= 0`` counts, ``t`` in mm.
+Voxel-edge space
+    ``u = o / spacing + 0.5``: voxel ``[i, j, k]`` fills the unit cube
+    ``[i, i+1) x [j, j+1) x [k, k+1)`` and the volume box is ``[0, n] x [0, h]
+    x [0, w]``.  ``mu`` is 0 outside the box.
+``siddon``
+    The exact integral of the piecewise-constant volume: ``sum mu_v * chord_v``
+    over the voxels the ray crosses (Amanatides and Woo's traversal of Siddon's
+    parametric planes).
+``trilinear``
+    ``mu`` interpolated trilinearly between voxel centres (the edge value held
+    in the outer half voxel), integrated by the midpoint rule: the ray's chord
+    ``[t0, t1]`` through the volume box is cut into ``N = ceil((t1 - t0) /
+    step)`` equal steps ``dt`` and ``sum mu(t0 + (k + 1/2) dt) * dt``.
+
+Both kernels may be given a smaller "march box" (voxel-edge space) outside of
+which the volume is known to be zero (the non-air box): they skip the rest of
+the ray, which leaves the result unchanged (trilinear samples keep the
+positions of the full box).  Geometry is float64, ``mu`` float32 or float64,
+sums float64.
+
+The backward kernels give the gradient of each ray's integral with respect to
+its origin and direction (the chain rule through the plane crossings and the
+sample positions, by hand) and, optionally, scatter it into the volume
+(``atomic_add``; then the march box must be the full box).  The same code runs
+on the CPU and on CUDA; on the CPU, :func:`integrate` splits the rays over
+threads, each launching on its own slice (a ray reads only its own inputs, so
+the result does not depend on the thread count).
+"""
+
+
+import functools
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import warp as wp
+
+__all__ = ["METHODS", "integrate", "integrate_backward", "support_box", "default_threads"]
+
+wp.set_module_options({"enable_backward": False})
+
+#: Accepted integration methods (index = the kernels' method code).
+METHODS = ("siddon", "trilinear")
+
+_BIG = 1.0e300
+
+
+@wp.func
+def ray_box(uo: wp.vec3d, ud: wp.vec3d, lo: wp.vec3d, hi: wp.vec3d):
+    # entry/exit parameters of the ray (t >= 0) and the axes of the planes it
+    # enters and leaves through (-1: the ray starts inside, or no plane)
+    t0 = wp.float64(0.0)
+    t1 = wp.float64(_BIG)
+    a0 = int(-1)
+    a1 = int(-1)
+    for a in range(3):
+        if ud[a] == wp.float64(0.0):
+            if uo[a] < lo[a] or uo[a] > hi[a]:
+                t1 = wp.float64(-1.0)
+        else:
+            ta = (lo[a] - uo[a]) / ud[a]
+            tb = (hi[a] - uo[a]) / ud[a]
+            tmin = wp.min(ta, tb)
+            tmax = wp.max(ta, tb)
+            if tmin > t0:
+                t0 = tmin
+                a0 = a
+            if tmax < t1:
+                t1 = tmax
+                a1 = a
+    return t0, t1, a0, a1
+
+
+@wp.func
+def lerp_index(q: wp.float64, n: int):
+    # lower corner and weight of the clamped trilinear stencil along one axis, and
+    # whether q is inside the interpolated range (else the value is held: no slope)
+    if n == 1:
+        return int(0), wp.float64(0.0), wp.float64(0.0)
+    hi = wp.float64(n - 1)
+    inside = wp.float64(1.0)
+    qc = q
+    if qc <= wp.float64(0.0):
+        qc = wp.float64(0.0)
+        inside = wp.float64(0.0)
+    if qc >= hi:
+        qc = hi
+        inside = wp.float64(0.0)
+    i0 = int(wp.floor(qc))
+    if i0 > n - 2:
+        i0 = n - 2
+    return i0, qc - wp.float64(i0), inside
+
+
+def _make(dtype):
+    """Forward and backward kernels for one volume dtype (float32 or float64)."""
+
+    @wp.func
+    def sample(mu: wp.array3d(dtype=dtype), u: wp.vec3d):
+        i, fi, _gi = lerp_index(u[0] - wp.float64(0.5), mu.shape[0])
+        j, fj, _gj = lerp_index(u[1] - wp.float64(0.5), mu.shape[1])
+        k, fk, _gk = lerp_index(u[2] - wp.float64(0.5), mu.shape[2])
+        i1 = wp.min(i + 1, mu.shape[0] - 1)
+        j1 = wp.min(j + 1, mu.shape[1] - 1)
+        k1 = wp.min(k + 1, mu.shape[2] - 1)
+        one = wp.float64(1.0)
+        c00 = wp.float64(mu[i, j, k]) * (one - fk) + wp.float64(mu[i, j, k1]) * fk
+        c01 = wp.float64(mu[i, j1, k]) * (one - fk) + wp.float64(mu[i, j1, k1]) * fk
+        c10 = wp.float64(mu[i1, j, k]) * (one - fk) + wp.float64(mu[i1, j, k1]) * fk
+        c11 = wp.float64(mu[i1, j1, k]) * (one - fk) + wp.float64(mu[i1, j1, k1]) * fk
+        c0 = c00 * (one - fj) + c01 * fj
+        c1 = c10 * (one - fj) + c11 * fj
+        return c0 * (one - fi) + c1 * fi
+
+    @wp.func
+    def sample_grad(mu: wp.array3d(dtype=dtype), u: wp.vec3d, gmu: wp.array3d(dtype=dtype), scatter: int,
+                    w: wp.float64):
+        # value and gradient (per unit of u) at u; with scatter, adds w * weight to gmu at the 8 corners
+        i, fi, gi = lerp_index(u[0] - wp.float64(0.5), mu.shape[0])
+        j, fj, gj = lerp_index(u[1] - wp.float64(0.5), mu.shape[1])
+        k, fk, gk = lerp_index(u[2] - wp.float64(0.5), mu.shape[2])
+        i1 = wp.min(i + 1, mu.shape[0] - 1)
+        j1 = wp.min(j + 1, mu.shape[1] - 1)
+        k1 = wp.min(k + 1, mu.shape[2] - 1)
+        one = wp.float64(1.0)
+        v000 = wp.float64(mu[i, j, k])
+        v001 = wp.float64(mu[i, j, k1])
+        v010 = wp.float64(mu[i, j1, k])
+        v011 = wp.float64(mu[i, j1, k1])
+        v100 = wp.float64(mu[i1, j, k])
+        v101 = wp.float64(mu[i1, j, k1])
+        v110 = wp.float64(mu[i1, j1, k])
+        v111 = wp.float64(mu[i1, j1, k1])
+        c00 = v000 * (one - fk) + v001 * fk
+        c01 = v010 * (one - fk) + v011 * fk
+        c10 = v100 * (one - fk) + v101 * fk
+        c11 = v110 * (one - fk) + v111 * fk
+        c0 = c00 * (one - fj) + c01 * fj
+        c1 = c10 * (one - fj) + c11 * fj
+        val = c0 * (one - fi) + c1 * fi
+        di = (c1 - c0) * gi
+        dj = ((c01 - c00) * (one - fi) + (c11 - c10) * fi) * gj
+        e0 = (v001 - v000) * (one - fj) + (v011 - v010) * fj
+        e1 = (v101 - v100) * (one - fj) + (v111 - v110) * fj
+        dk = (e0 * (one - fi) + e1 * fi) * gk
+        if scatter != 0:
+            wi0 = w * (one - fi)
+            wi1 = w * fi
+            wp.atomic_add(gmu, i, j, k, dtype(wi0 * (one - fj) * (one - fk)))
+            wp.atomic_add(gmu, i, j, k1, dtype(wi0 * (one - fj) * fk))
+            wp.atomic_add(gmu, i, j1, k, dtype(wi0 * fj * (one - fk)))
+            wp.atomic_add(gmu, i, j1, k1, dtype(wi0 * fj * fk))
+            wp.atomic_add(gmu, i1, j, k, dtype(wi1 * (one - fj) * (one - fk)))
+            wp.atomic_add(gmu, i1, j, k1, dtype(wi1 * (one - fj) * fk))
+            wp.atomic_add(gmu, i1, j1, k, dtype(wi1 * fj * (one - fk)))
+            wp.atomic_add(gmu, i1, j1, k1, dtype(wi1 * fj * fk))
+        return val, wp.vec3d(di, dj, dk)
+
+    @wp.func
+    def edge_ray(o: wp.vec3d, d: wp.vec3d, inv_s: wp.vec3d):
+        uo = wp.cw_mul(o, inv_s) + wp.vec3d(wp.float64(0.5), wp.float64(0.5), wp.float64(0.5))
+        return uo, wp.cw_mul(d, inv_s)
+
+    @wp.func
+    def steps_of(t0: wp.float64, t1: wp.float64, step: wp.float64):
+        n = int(wp.ceil((t1 - t0) / step))
+        if n < 1:
+            n = 1
+        return n, (t1 - t0) / wp.float64(n)
+
+    @wp.func
+    def sample_range(uo: wp.vec3d, ud: wp.vec3d, lo: wp.vec3d, hi: wp.vec3d, t0: wp.float64, dt: wp.float64,
+                     n: int):
+        # samples k0..k1-1 whose positions can lie inside the march box
+        m0, m1, _b0, _b1 = ray_box(uo, ud, lo, hi)
+        k0 = int(0)
+        k1 = int(0)
+        if m1 > m0:
+            k0 = wp.max(0, int(wp.floor((m0 - t0) / dt - wp.float64(0.5))))
+            k1 = wp.min(n, int(wp.ceil((m1 - t0) / dt - wp.float64(0.5))) + 1)
+        return k0, k1
+
+    @wp.kernel(module="unique")
+    def trilinear_forward(mu: wp.array3d(dtype=dtype), inv_s: wp.vec3d, orig: wp.array(dtype=wp.vec3d),
+                          dirs: wp.array(dtype=wp.vec3d), lo: wp.vec3d, hi: wp.vec3d, step: wp.float64,
+                          out: wp.array(dtype=wp.float64)):
+        r = wp.tid()
+        uo, ud = edge_ray(orig[r], dirs[r], inv_s)
+        full = wp.vec3d(wp.float64(mu.shape[0]), wp.float64(mu.shape[1]), wp.float64(mu.shape[2]))
+        t0, t1, _a0, _a1 = ray_box(uo, ud, wp.vec3d(), full)
+        acc = wp.float64(0.0)
+        dt = wp.float64(0.0)
+        if t1 > t0:
+            n, dt = steps_of(t0, t1, step)
+            k0, k1 = sample_range(uo, ud, lo, hi, t0, dt, n)
+            for k in range(k0, k1):
+                acc += sample(mu, uo + (t0 + (wp.float64(k) + wp.float64(0.5)) * dt) * ud)
+        out[r] = acc * dt
+
+    @wp.kernel(module="unique")
+    def trilinear_backward(mu: wp.array3d(dtype=dtype), inv_s: wp.vec3d, orig: wp.array(dtype=wp.vec3d),
+                           dirs: wp.array(dtype=wp.vec3d), lo: wp.vec3d, hi: wp.vec3d, step: wp.float64,
+                           gout: wp.array(dtype=wp.float64), go: wp.array(dtype=wp.vec3d),
+                           gd: wp.array(dtype=wp.vec3d), gmu: wp.array3d(dtype=dtype), scatter: int):
+        r = wp.tid()
+        uo, ud = edge_ray(orig[r], dirs[r], inv_s)
+        full = wp.vec3d(wp.float64(mu.shape[0]), wp.float64(mu.shape[1]), wp.float64(mu.shape[2]))
+        t0, t1, a0, a1 = ray_box(uo, ud, wp.vec3d(), full)
+        g = gout[r]
+        guo = wp.vec3d()
+        gud = wp.vec3d()
+        if t1 > t0:
+            n, dt = steps_of(t0, t1, step)
+            k0, k1 = sample_range(uo, ud, lo, hi, t0, dt, n)
+            fn = wp.float64(n)
+            s = wp.float64(0.0)
+            b0 = wp.float64(0.0)
+            b1 = wp.float64(0.0)
+            for k in range(k0, k1):
+                a = (wp.float64(k) + wp.float64(0.5)) / fn
+                t = t0 + (wp.float64(k) + wp.float64(0.5)) * dt
+                val, gq = sample_grad(mu, uo + t * ud, gmu, scatter, g * dt)
+                s += val
+                guo += gq
+                gud += t * gq
+                st = wp.dot(gq, ud)
+                b0 += st * (wp.float64(1.0) - a)
+                b1 += st * a
+            # the sample positions and dt move with the entry and exit planes
+            g0 = -s / fn + dt * b0
+            g1 = s / fn + dt * b1
+            guo = dt * guo
+            gud = dt * gud
+            if a0 >= 0:
+                guo[a0] = guo[a0] - g0 / ud[a0]
+                gud[a0] = gud[a0] - g0 * t0 / ud[a0]
+            if a1 >= 0:
+                guo[a1] = guo[a1] - g1 / ud[a1]
+                gud[a1] = gud[a1] - g1 * t1 / ud[a1]
+        go[r] = g * wp.cw_mul(guo, inv_s)
+        gd[r] = g * wp.cw_mul(gud, inv_s)
+
+    @wp.func
+    def first_cell(u: wp.float64, ud: wp.float64, lo: int, hi: int, entering: int):
+        # voxel index along one axis at the entry point
+        i = int(0)
+        if entering != 0:
+            if ud > wp.float64(0.0):
+                i = lo
+            else:
+                i = hi - 1
+        else:
+            f = wp.floor(u)
+            i = int(f)
+            if ud < wp.float64(0.0) and f == u:
+                i = i - 1
+        return wp.clamp(i, lo, hi - 1)
+
+    @wp.func
+    def next_plane(uo: wp.float64, ud: wp.float64, i: int):
+        # parameter of the first plane crossed after voxel i's entry, step in t per voxel, index step
+        if ud > wp.float64(0.0):
+            return (wp.float64(i + 1) - uo) / ud, wp.float64(1.0) / ud, int(1)
+        if ud < wp.float64(0.0):
+            return (wp.float64(i) - uo) / ud, -wp.float64(1.0) / ud, int(-1)
+        return wp.float64(_BIG), wp.float64(_BIG), int(0)
+
+    @wp.kernel(module="unique")
+    def siddon_forward(mu: wp.array3d(dtype=dtype), inv_s: wp.vec3d, orig: wp.array(dtype=wp.vec3d),
+                       dirs: wp.array(dtype=wp.vec3d), lo: wp.vec3d, hi: wp.vec3d, step: wp.float64,
+                       out: wp.array(dtype=wp.float64)):
+        r = wp.tid()
+        uo, ud = edge_ray(orig[r], dirs[r], inv_s)
+        t0, t1, a0, _a1 = ray_box(uo, ud, lo, hi)
+        acc = wp.float64(0.0)
+        if t1 > t0:
+            lo0 = int(lo[0])
+            lo1 = int(lo[1])
+            lo2 = int(lo[2])
+            hi0 = int(hi[0])
+            hi1 = int(hi[1])
+            hi2 = int(hi[2])
+            i = first_cell(uo[0] + t0 * ud[0], ud[0], lo0, hi0, int(a0 == 0))
+            j = first_cell(uo[1] + t0 * ud[1], ud[1], lo1, hi1, int(a0 == 1))
+            k = first_cell(uo[2] + t0 * ud[2], ud[2], lo2, hi2, int(a0 == 2))
+            ti, dti, si = next_plane(uo[0], ud[0], i)
+            tj, dtj, sj = next_plane(uo[1], ud[1], j)
+            tk, dtk, sk = next_plane(uo[2], ud[2], k)
+            t = t0
+            for _it in range((hi0 - lo0) + (hi1 - lo1) + (hi2 - lo2) + 3):
+                tm = wp.min(ti, wp.min(tj, tk))
+                te = wp.min(tm, t1)
+                acc += wp.float64(mu[i, j, k]) * (te - t)
+                if tm >= t1:
+                    break
+                t = tm
+                if ti == tm:
+                    i += si
+                    ti += dti
+                elif tj == tm:
+                    j += sj
+                    tj += dtj
+                else:
+                    k += sk
+                    tk += dtk
+                if i < lo0 or i >= hi0 or j < lo1 or j >= hi1 or k < lo2 or k >= hi2:
+                    break
+        out[r] = acc
+
+    @wp.kernel(module="unique")
+    def siddon_backward(mu: wp.array3d(dtype=dtype), inv_s: wp.vec3d, orig: wp.array(dtype=wp.vec3d),
+                        dirs: wp.array(dtype=wp.vec3d), lo: wp.vec3d, hi: wp.vec3d, step: wp.float64,
+                        gout: wp.array(dtype=wp.float64), go: wp.array(dtype=wp.vec3d),
+                        gd: wp.array(dtype=wp.vec3d), gmu: wp.array3d(dtype=dtype), scatter: int):
+        # each plane crossed at t_c = (c - uo_a) / ud_a moves the integral by
+        # (mu before - mu after) dt_c, with dt_c/duo_a = -1/ud_a, dt_c/dud_a = -t_c/ud_a
+        r = wp.tid()
+        uo, ud = edge_ray(orig[r], dirs[r], inv_s)
+        t0, t1, a0, a1 = ray_box(uo, ud, lo, hi)
+        g = gout[r]
+        guo = wp.vec3d()
+        gud = wp.vec3d()
+        if t1 > t0:
+            lo0 = int(lo[0])
+            lo1 = int(lo[1])
+            lo2 = int(lo[2])
+            hi0 = int(hi[0])
+            hi1 = int(hi[1])
+            hi2 = int(hi[2])
+            i = first_cell(uo[0] + t0 * ud[0], ud[0], lo0, hi0, int(a0 == 0))
+            j = first_cell(uo[1] + t0 * ud[1], ud[1], lo1, hi1, int(a0 == 1))
+            k = first_cell(uo[2] + t0 * ud[2], ud[2], lo2, hi2, int(a0 == 2))
+            ti, dti, si = next_plane(uo[0], ud[0], i)
+            tj, dtj, sj = next_plane(uo[1], ud[1], j)
+            tk, dtk, sk = next_plane(uo[2], ud[2], k)
+            prev = wp.float64(mu[i, j, k])
+            if a0 >= 0:
+                guo[a0] = guo[a0] + prev / ud[a0]
+                gud[a0] = gud[a0] + prev * t0 / ud[a0]
+            t = t0
+            for _it in range((hi0 - lo0) + (hi1 - lo1) + (hi2 - lo2) + 3):
+                tm = wp.min(ti, wp.min(tj, tk))
+                te = wp.min(tm, t1)
+                if scatter != 0:
+                    wp.atomic_add(gmu, i, j, k, dtype(g * (te - t)))
+                if tm >= t1:
+                    break
+                t = tm
+                ax = int(2)
+                if ti == tm:
+                    i += si
+                    ti += dti
+                    ax = 0
+                elif tj == tm:
+                    j += sj
+                    tj += dtj
+                    ax = 1
+                else:
+                    k += sk
+                    tk += dtk
+                nxt = wp.float64(0.0)
+                out_of_box = i < lo0 or i >= hi0 or j < lo1 or j >= hi1 or k < lo2 or k >= hi2
+                if not out_of_box:
+                    nxt = wp.float64(mu[i, j, k])
+                jump = prev - nxt
+                guo[ax] = guo[ax] - jump / ud[ax]
+                gud[ax] = gud[ax] - jump * tm / ud[ax]
+                prev = nxt
+                if out_of_box:
+                    break
+            if prev != wp.float64(0.0) and a1 >= 0:
+                # left through the exit plane inside a non-zero voxel
+                guo[a1] = guo[a1] - prev / ud[a1]
+                gud[a1] = gud[a1] - prev * t1 / ud[a1]
+        go[r] = g * wp.cw_mul(guo, inv_s)
+        gd[r] = g * wp.cw_mul(gud, inv_s)
+
+    return {"siddon": (siddon_forward, siddon_backward), "trilinear": (trilinear_forward, trilinear_backward)}
+
+
+_KERNELS = {}
+
+
+def _kernels(dtype, method):
+    key = np.dtype(dtype).name
+    if key not in _KERNELS:
+        _KERNELS[key] = _make(wp.float32 if key == "float32" else wp.float64)
+    return _KERNELS[key][method]
+
+
+def default_threads() -> int:
+    """CPU threads for a launch: ``SYNXRAY_THREADS`` if set, else the cores this process may use."""
+    env = os.environ.get("SYNXRAY_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+@functools.lru_cache(maxsize=8)
+def _pool(n):
+    return ThreadPoolExecutor(max_workers=n, thread_name_prefix="synxray-ray")
+
+
+def _split(count, threads):
+    threads = max(1, min(int(threads), count // 256 or 1))
+    edges = np.linspace(0, count, threads + 1).astype(int)
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
+def support_box(mu: np.ndarray, method: str) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel-edge box outside of which ``method`` sees only ``mu == 0``, float64 (lo, hi).
+
+    Siddon: the bounding box of the non-zero voxels.  Trilinear: that box grown
+    by half a voxel on every side (the interpolation's support), within the
+    volume box.  An all-zero volume gives an empty box.
+    """
+    shape = np.asarray(mu.shape, dtype=np.float64)
+    nz = [np.flatnonzero(np.asarray(mu).any(axis=tuple(b for b in range(3) if b != a))) for a in range(3)]
+    if any(len(x) == 0 for x in nz):
+        return np.zeros(3), np.zeros(3)
+    lo = np.array([x[0] for x in nz], dtype=np.float64)
+    hi = np.array([x[-1] + 1 for x in nz], dtype=np.float64)
+    if method == "trilinear":
+        lo, hi = np.maximum(lo - 0.5, 0.0), np.minimum(hi + 0.5, shape)
+    return lo, hi
+
+
+def integrate(mu, spacing, origins, directions, method, step, box, out, threads=None):
+    """Line integral of ``mu`` along each ray into ``out`` (float64, one per ray).
+
+    Parameters
+    ----------
+    mu : warp.array3d, float32 or float64, (n, h, w)
+        Attenuation per voxel (1/mm), axes (slice, row, column).
+    spacing : (float, float, float)
+        mm per voxel along axes 0, 1, 2.
+    origins, directions : warp.array of vec3d, (R,)
+        Ray origins (mm, CT frame) and unit directions.
+    method : {"siddon", "trilinear"}
+    step : float
+        Trilinear step (mm); unused by Siddon.
+    box : (lo, hi)
+        March box in voxel-edge space (see :func:`support_box`); the full box
+        ``((0, 0, 0), mu.shape)`` if unknown.
+    out : warp.array of float64, (R,)
+    threads : int, optional
+        CPU threads (default :func:`default_threads`); ignored on CUDA.
+    """
+    fwd, _ = _kernels(_np_dtype(mu), method)
+    inv_s = wp.vec3d(*(1.0 / float(s) for s in spacing))
+    lo, hi = (wp.vec3d(*(float(v) for v in b)) for b in box)
+
+    def run(a, b):
+        wp.launch(fwd, dim=b - a, device=mu.device,
+                  inputs=[mu, inv_s, origins[a:b], directions[a:b], lo, hi, wp.float64(step), out[a:b]])
+
+    if len(out):
+        _run_parts(_parts(len(out), mu.device, threads), run)
+
+
+def _np_dtype(mu):
+    return np.float32 if mu.dtype == wp.float32 else np.float64
+
+
+def _parts(count, device, threads):
+    return _split(count, threads or default_threads()) if wp.get_device(device).is_cpu else [(0, count)]
+
+
+def _run_parts(parts, run):
+    if len(parts) == 1:
+        run(*parts[0])
+        return
+    futures = [_pool(len(parts)).submit(run, a, b) for a, b in parts]
+    for f in futures:
+        f.result()
+
+
+def integrate_backward(mu, spacing, origins, directions, method, step, box, grad_out, grad_origins,
+                       grad_directions, grad_mu=None, threads=None):
+    """Gradients of :func:`integrate`: ``grad_out`` (float64, per ray) times d(integral)/d(origin, direction).
+
+    Writes ``grad_origins`` and ``grad_directions`` (vec3d per ray).  With
+    ``grad_mu`` (a zeroed array like ``mu``) also adds the volume gradient into
+    it; ``box`` must then be the full volume box (voxels outside a smaller box
+    get no gradient).  On the CPU each thread scatters into its own copy, so
+    no two threads write one voxel.
+    """
+    _, bwd = _kernels(_np_dtype(mu), method)
+    inv_s = wp.vec3d(*(1.0 / float(s) for s in spacing))
+    lo, hi = (wp.vec3d(*(float(v) for v in b)) for b in box)
+    parts = _parts(len(grad_out), mu.device, threads)
+    scatter = grad_mu is not None
+    dummy = wp.zeros((1, 1, 1), dtype=mu.dtype, device=mu.device)
+    if scatter and len(parts) > 1:
+        bufs = [grad_mu] + [wp.zeros_like(grad_mu) for _ in parts[1:]]
+    else:
+        bufs = [grad_mu if scatter else dummy] * len(parts)
+
+    def run(a, b, buf):
+        wp.launch(bwd, dim=b - a, device=mu.device,
+                  inputs=[mu, inv_s, origins[a:b], directions[a:b], lo, hi, wp.float64(step), grad_out[a:b],
+                          grad_origins[a:b], grad_directions[a:b], buf, int(scatter)])
+
+    if len(grad_out) == 0:
+        return
+    if len(parts) == 1:
+        run(*parts[0], bufs[0])
+    else:
+        futures = [_pool(len(parts)).submit(run, a, b, buf) for (a, b), buf in zip(parts, bufs)]
+        for f in futures:
+            f.result()
+        if scatter:
+            total = grad_mu.numpy()
+            for buf in bufs[1:]:
+                total += buf.numpy()
+            wp.copy(grad_mu, wp.array(total, dtype=grad_mu.dtype, device=grad_mu.device))
