@@ -1,0 +1,281 @@
+"""Ray-driven attenuation images: the line integral of mu along each pixel's ray, exactly as documented.
+
+What a pixel is (SPEC 5, :mod:`synxray.carm`): the line integral of
+``mu = mu_water * (1 + HU / 1000)`` (clipped at 0) along the ray from the
+source through the pixel centre, ``mu`` trilinear between voxel centres (the
+edge value held in the outer half voxel, 0 outside the volume box); with
+``pixel_samples=s`` the mean of that integral over the ``s x s`` rays
+through the centres of the pixel's ``s x s`` sub-squares.
+
+``method="trilinear"`` (default) integrates that definition by the midpoint
+rule at ``step`` mm; ``method="siddon"`` gives the exact integral of the
+piecewise-constant volume (each voxel's ``mu`` times its chord), the other
+renderer DiffDRR offers.  Kernels: :mod:`synxray.kernels.ray_warp` (Warp, CPU
+on all cores and CUDA), reference :mod:`synxray.kernels.ray_numpy`.
+"""
+
+from __future__ import annotations
+
+import math
+from numbers import Real
+
+import numpy as np
+import torch
+
+from synxray import devices
+from synxray.carm import Geometry
+
+__all__ = ["RayProjector", "raycast", "geometry_rays", "rays_from_pose", "METHODS", "DEFAULT_STEP"]
+
+#: Accepted values of ``method``.
+METHODS = ("trilinear", "siddon")
+#: Default trilinear step, in units of the smallest voxel spacing.
+DEFAULT_STEP = 0.5
+
+
+def _rot(deg, axis):
+    """3x3 rotation by ``deg`` degrees about x (rows), y (columns) or z, as SPEC 2 (torch, differentiable)."""
+    r = torch.deg2rad(deg)
+    c, s = torch.cos(r), torch.sin(r)
+    one, zero = torch.ones_like(c), torch.zeros_like(c)
+    if axis == "x":
+        rows = [[one, zero, zero], [zero, c, -s], [zero, s, c]]
+    elif axis == "y":
+        rows = [[c, zero, s], [zero, one, zero], [-s, zero, c]]
+    else:
+        rows = [[c, -s, zero], [s, c, zero], [zero, zero, one]]
+    return torch.stack([torch.stack(r_, dim=-1) for r_ in rows], dim=-2)
+
+
+def rotation(primary, secondary, inplane):
+    """``R = Rz(inplane) @ Rx(primary) @ Ry(secondary)`` (degrees), torch (..., 3, 3); see :mod:`synxray.carm`."""
+    return _rot(inplane, "z") @ _rot(primary, "x") @ _rot(secondary, "y")
+
+
+def _detector_grid(geometry: Geometry, pixel_samples: int, dtype):
+    """Detector coordinates (mm) of the ray points, (H, s, ) rows and (W, s) columns, sub-squares' centres."""
+    H, W = geometry.detector_shape
+    pr, pc = geometry.pixel_pitch
+    s = pixel_samples
+    sub = (torch.arange(s, dtype=dtype) + 0.5) / s - 0.5
+    u = ((torch.arange(H, dtype=dtype) - (H - 1) / 2.0)[:, None] + sub[None, :]) * pr - geometry.principal_point[0]
+    v = ((torch.arange(W, dtype=dtype) - (W - 1) / 2.0)[:, None] + sub[None, :]) * pc - geometry.principal_point[1]
+    return u, v
+
+
+def rays_from_pose(geometry: Geometry, shape, spacing, *, primary, secondary, inplane, isocenter, sid, sdd,
+                   pixel_samples: int = 1):
+    """Ray origins and unit directions in the CT frame (mm) for a pose given as torch tensors.
+
+    The detector (shape, pitch, principal point, projection) comes from
+    ``geometry``; the pose arguments override its pose and may carry
+    gradients.  Shapes: angles and ``sid``/``sdd`` scalars (degrees, mm),
+    ``isocenter`` (3,) mm in the CT frame.
+
+    Returns
+    -------
+    origins, directions : torch.Tensor, float64, (H * W * s * s, 3)
+        Ordered (row, column, sub-row, sub-column).
+    """
+    dt = torch.float64
+    u, v = _detector_grid(geometry, pixel_samples, dt)
+    H, W = geometry.detector_shape
+    s = pixel_samples
+    uu = u[:, None, :, None].expand(H, W, s, s)
+    vv = v[None, :, None, :].expand(H, W, s, s)
+    R = rotation(primary, secondary, inplane)
+    perm = torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], dtype=dt)  # (x, y, z) -> (c0, c1, c2)
+    M = perm @ R.transpose(-1, -2)  # camera (x', y', z') -> CT-frame offsets from the isocentre
+    if geometry.projection == "cone":
+        sdd_ = sdd * torch.ones_like(uu)
+        dcam = torch.stack([uu, vv, sdd_], dim=-1)
+        dcam = dcam / torch.linalg.norm(dcam, dim=-1, keepdim=True)
+        src = M @ torch.stack([torch.zeros_like(sid), torch.zeros_like(sid), -sid]) + isocenter
+        d = dcam.reshape(-1, 3) @ M.T
+        o = src.expand_as(d)
+    else:
+        ext = float(np.linalg.norm(np.asarray(shape) * np.asarray(spacing))) + 1e3
+        ocam = torch.stack([uu, vv, torch.full_like(uu, -ext)], dim=-1).reshape(-1, 3)
+        o = ocam @ M.T + isocenter
+        d = (M @ torch.tensor([0.0, 0.0, 1.0], dtype=dt)).expand_as(o)
+    return o.contiguous(), d.contiguous()
+
+
+def _iso_of(geometry: Geometry, shape, spacing):
+    return geometry._iso(shape, spacing)
+
+
+def geometry_rays(geometry: Geometry, shape, spacing, pixel_samples: int = 1):
+    """:func:`rays_from_pose` at the pose of ``geometry`` (no gradients), float64 tensors (R, 3)."""
+    t = lambda x: torch.tensor(float(x), dtype=torch.float64)  # noqa: E731
+    return rays_from_pose(geometry, shape, spacing, primary=t(geometry.primary), secondary=t(geometry.secondary),
+                          inplane=t(geometry.inplane),
+                          isocenter=torch.as_tensor(_iso_of(geometry, shape, spacing), dtype=torch.float64),
+                          sid=t(geometry.sid), sdd=t(geometry.sdd), pixel_samples=pixel_samples)
+
+
+def _check_method(method):
+    if not isinstance(method, str) or method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    return method
+
+
+def _check_samples(s):
+    if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or not 1 <= s <= 16:
+        raise ValueError(f"pixel_samples must be an int in 1..16 (rays per pixel side), got {s!r}")
+    return int(s)
+
+
+def check_pose_values(**values):
+    """Reject a pose that cannot be rendered: NaN/inf anywhere, ``sid <= 0`` or ``sdd <= 0`` (detector behind the source)."""
+    for name, v in values.items():
+        a = v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else np.asarray(v, dtype=np.float64)
+        if not np.isfinite(a).all():
+            raise ValueError(f"pose {name} must be finite, got {a.tolist()}; check the optimiser or the geometry file")
+    for name in ("sid", "sdd"):
+        if name in values:
+            v = values[name]
+            v = float(v.detach()) if isinstance(v, torch.Tensor) else float(v)
+            if v <= 0:
+                what = "the source sits at or beyond the isocentre" if name == "sid" else \
+                    "the detector is at or behind the source"
+                raise ValueError(f"{name} must be > 0 mm, got {v:g} ({what}); use a positive distance")
+
+
+class RayProjector:
+    """A CT volume resident on one Warp device as ``mu`` (1/mm), rendered by ray casting.
+
+    Parameters
+    ----------
+    volume : synxray.Volume or array_like (n, h, w)
+        As :class:`synxray.carm_render.CarmProjector` (HU float, gray uint8
+        or a Volume); axes (slice, row, column).
+    spacing : (float, float, float), optional
+        mm per voxel along axes 0, 1, 2; default the Volume's, else 1 mm.
+    mu_water : float
+        1/mm; ``mu = mu_water * (1 + HU / 1000)``, clipped at 0.
+    method : {"trilinear", "siddon"}
+    step : float, optional
+        Trilinear step in mm; default ``DEFAULT_STEP`` times the smallest spacing.
+    pixel_samples : int
+        Rays per pixel side (the pixel's area response), 1..16.
+    device : str, optional
+        Warp device (``"cpu"``, ``"cuda:0"``; default the best present).
+    threads : int, optional
+        CPU threads (default all cores this process may use).
+    mu : array_like, optional
+        Pass ``mu`` (1/mm, float32/float64) directly instead of HU.
+    """
+
+    def __init__(self, volume=None, *, spacing=None, mu_water=None, method="trilinear", step=None, pixel_samples=1,
+                 device=None, threads=None, mu=None):
+        from synxray.carm_render import MU_WATER, _hu_of, _spacing
+
+        self.method = _check_method(method)
+        self.pixel_samples = _check_samples(pixel_samples)
+        _, self.device = devices.resolve("warp", device)
+        self.spacing = _spacing(spacing, volume)
+        mu_water = MU_WATER if mu_water is None else mu_water
+        if isinstance(mu_water, bool) or not isinstance(mu_water, (Real, np.floating, np.integer)) \
+                or not math.isfinite(float(mu_water)) or mu_water <= 0:
+            raise ValueError(f"mu_water must be a finite positive number (1/mm), got {mu_water!r}")
+        self.mu_water = float(mu_water)
+        if (volume is None) == (mu is None):
+            raise ValueError("pass exactly one of volume (HU or gray) and mu (1/mm)")
+        if mu is not None:
+            host = mu.detach().cpu().numpy() if isinstance(mu, torch.Tensor) else np.asarray(mu)
+            if host.ndim != 3 or host.size == 0:
+                raise ValueError(f"mu must be a non-empty 3-D array [n, h, w], got shape {host.shape}")
+            if host.dtype not in (np.float32, np.float64):
+                host = host.astype(np.float32)
+            if not np.isfinite(host).all() or (host < 0).any():
+                raise ValueError("mu must be finite and >= 0 (1/mm)")
+        else:
+            hu = _hu_of(volume)
+            host = np.maximum(np.float32(self.mu_water) * (np.float32(1.0) + hu / np.float32(1000.0)),
+                              np.float32(0.0))
+        self.mu_host = np.ascontiguousarray(host)
+        self.shape = tuple(int(v) for v in host.shape)
+        if step is None:
+            step = DEFAULT_STEP * min(self.spacing)
+        if isinstance(step, bool) or not isinstance(step, (Real, np.floating, np.integer)) \
+                or not math.isfinite(float(step)) or not 1e-3 * min(self.spacing) <= float(step) <= 1e3:
+            raise ValueError(f"step must be a number of mm in [{1e-3 * min(self.spacing):g}, 1000], got {step!r}")
+        self.step = float(step)
+        self.threads = threads
+        from synxray.kernels import ray_warp
+
+        self._k = ray_warp
+        self._wp = devices._wp()
+        self._mu = self._wp.array(self.mu_host, device=self.device)
+        self.box = ray_warp.support_box(self.mu_host, self.method)
+        self.full_box = (np.zeros(3), np.asarray(self.shape, dtype=np.float64))
+
+    def integrate_rays(self, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+        """Line integrals along rays (CT frame mm, unit directions), float64 (R,) on the CPU."""
+        wp = self._wp
+        o = wp.array(origins.detach().cpu().numpy().astype(np.float64), dtype=wp.vec3d, device=self.device)
+        d = wp.array(directions.detach().cpu().numpy().astype(np.float64), dtype=wp.vec3d, device=self.device)
+        out = wp.empty(len(o), dtype=wp.float64, device=self.device)
+        self._k.integrate(self._mu, self.spacing, o, d, self.method, self.step, self.box, out, self.threads)
+        return torch.from_numpy(out.numpy())
+
+    def integral(self, geometry: Geometry) -> torch.Tensor:
+        """Line-integral image ``int mu ds`` through ``geometry``, float32 (H, W) on the CPU."""
+        if not isinstance(geometry, Geometry):
+            raise TypeError(f"geometry must be a synxray.carm.Geometry, got {type(geometry).__name__}")
+        o, d = geometry_rays(geometry, self.shape, self.spacing, self.pixel_samples)
+        vals = self.integrate_rays(o, d)
+        H, W = geometry.detector_shape
+        s = self.pixel_samples
+        return vals.view(H, W, s * s).mean(dim=-1).to(torch.float32)
+
+    def sweep(self, geometries) -> torch.Tensor:
+        """Line-integral images for many geometries, float32 (V, H, W); all share the detector shape."""
+        geoms = list(geometries)
+        if not geoms:
+            raise ValueError("sweep needs at least one geometry")
+        det = geoms[0].detector_shape if isinstance(geoms[0], Geometry) else None
+        for g in geoms:
+            if not isinstance(g, Geometry):
+                raise TypeError(f"geometries must be synxray.carm.Geometry objects, got {type(g).__name__}")
+            if g.detector_shape != det:
+                raise ValueError(f"all geometries of a sweep need the same detector_shape, got "
+                                 f"{sorted({x.detector_shape for x in geoms})}")
+        rays = [geometry_rays(g, self.shape, self.spacing, self.pixel_samples) for g in geoms]
+        vals = self.integrate_rays(torch.cat([r[0] for r in rays]), torch.cat([r[1] for r in rays]))
+        H, W = det
+        s = self.pixel_samples
+        return vals.view(len(geoms), H, W, s * s).mean(dim=-1).to(torch.float32)
+
+
+def raycast(volume, geometry: Geometry, *, spacing=None, mu_water=None, method="trilinear", step=None,
+            pixel_samples=1, device=None, threads=None) -> torch.Tensor:
+    """Line-integral image of a CT volume through a C-arm geometry, by ray casting.
+
+    Parameters
+    ----------
+    volume : synxray.Volume or array_like (n, h, w)
+        HU (float), gray (uint8) or a Volume; axes (slice, row, column).
+    geometry : synxray.carm.Geometry
+        Cone-beam or parallel geometry (mm, degrees).
+    spacing, mu_water, method, step, pixel_samples, device, threads
+        See :class:`RayProjector`.
+
+    Returns
+    -------
+    torch.Tensor, float32 (H, W)
+        ``int mu ds`` per pixel (dimensionless); the transmission is ``exp(-p)``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from synxray.carm import Geometry
+    >>> hu = np.zeros((8, 8, 8), np.float32)          # water, 1 mm voxels
+    >>> g = Geometry(detector_shape=(8, 8), pixel_pitch=(1.0, 1.0), projection="parallel")
+    >>> round(float(raycast(hu, g, device="cpu")[4, 4]), 4)   # 8 mm of water
+    0.16
+    """
+    proj = RayProjector(volume, spacing=spacing, mu_water=mu_water, method=method, step=step,
+                        pixel_samples=pixel_samples, device=device, threads=threads)
+    return proj.integral(geometry)
