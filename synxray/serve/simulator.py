@@ -1,0 +1,177 @@
+"""The simulator behind ``synxray serve``: one CT resident in C-arm projectors, views rendered and encoded as frames.
+
+A frame is one binary WebSocket message::
+
+    b"SXF1" | uint32 little-endian header length | header (UTF-8 JSON) | image (PNG or JPEG)
+
+The header carries the request id, the exact geometry the image was
+rendered through (``Geometry.to_dict``, what ``synxray carm --geometry``
+reads), the needle end points, the display settings, the render and encode
+times, and the ``synxray carm`` command line that reproduces the image.
+
+Display (8-bit, the same arithmetic as ``synxray carm``'s PNG):
+``lut``: ``v = I``; ``attenuation``: ``v = p * 255 / q995(p)`` for the line
+integral ``p`` (bone bright).  Then the window ``v' = (v - level + width / 2)
+* 255 / width`` (skipped at the default 127.5 / 255), the optional inversion
+``255 - clip(v', 0, 255)``, and ``uint8(clip(v', 0, 255))`` (fractions dropped).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import shlex
+import struct
+import time
+
+import numpy as np
+
+from synxray.carm_render import CarmProjector
+from synxray.serve.request import Limits, ViewRequest
+
+__all__ = ["Simulator", "encode_frame", "decode_frame", "display_image", "FRAME_MAGIC", "default_pitch"]
+
+FRAME_MAGIC = b"SXF1"
+_IDENTITY = (127.5, 255.0)
+
+
+def default_pitch(shape, spacing, size: int, sid: float, sdd: float) -> float:
+    """Pixel pitch (mm) at which the volume's largest half-extent ``r``, nearest the source, spans half the detector.
+
+    ``pitch = sdd * r / (sid - r) / (size / 2)``: the widest the volume can
+    project in any pose with its bounding box's half-extent facing the
+    source; it is also at least the footprint of one voxel there, so the
+    ``lut`` model's nearest splat leaves no empty pixels at this zoom.
+    """
+    r = 0.5 * max((n - 1) * s for n, s in zip(shape, spacing))
+    r = max(r, 1.0)
+    sid = max(sid, 2.0 * r)
+    return float(sdd * r / (sid - r) / (size / 2.0))
+
+
+def display_image(model: str, image, integral, level: float, width: float, invert: bool) -> np.ndarray:
+    """The 8-bit display of one rendered view (module docstring), uint8 (H, W)."""
+    if model == "lut":
+        v = np.asarray(image, dtype=np.float32)
+    else:
+        p = np.asarray(integral, dtype=np.float32)
+        top = float(np.percentile(p, 99.5)) or 1.0
+        v = np.float32(255.0 / top) * p
+    if (level, width) != _IDENTITY:
+        v = (v - np.float32(level - width / 2.0)) * np.float32(255.0 / width)
+    if invert:
+        v = np.float32(255.0) - np.clip(v, 0.0, 255.0)
+    return np.clip(v, 0, 255).astype(np.uint8)
+
+
+def encode_frame(header: dict, image: bytes) -> bytes:
+    """Pack a header and the encoded image into one frame message."""
+    h = json.dumps(header, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    return FRAME_MAGIC + struct.pack("<I", len(h)) + h + image
+
+
+def decode_frame(data: bytes) -> tuple[dict, bytes]:
+    """Inverse of :func:`encode_frame`: ``(header, image bytes)``."""
+    if len(data) < 8 or data[:4] != FRAME_MAGIC:
+        raise ValueError("not a synxray frame (bad magic)")
+    (n,) = struct.unpack("<I", data[4:8])
+    if 8 + n > len(data):
+        raise ValueError(f"frame header of {n} bytes overruns the {len(data)}-byte message")
+    return json.loads(data[8:8 + n].decode("utf-8")), data[8 + n:]
+
+
+def _fmt(x: float) -> str:
+    return repr(float(x))  # shortest text that reads back to the same float
+
+
+class Simulator:
+    """One CT volume resident in a C-arm projector per model, rendering :class:`ViewRequest` views.
+
+    Not thread-safe: the server calls :meth:`render` from one worker thread only.
+
+    Parameters
+    ----------
+    volume : synxray.Volume
+        The CT (``gray`` for ``lut``, ``hu`` for ``attenuation``), axes (slice, row, column).
+    model : {"lut", "attenuation"}
+        Initial model of the page; the other is built on first use and kept.
+    size : int
+        Initial detector pixels per side.
+    max_size : int
+        Largest detector size a request may ask for.
+    backend, device
+        As :class:`synxray.CarmProjector`.
+    input_args : list of str
+        The ``synxray carm`` arguments that load the same volume (input and its options), for the
+        command line shown on the page.
+    """
+
+    def __init__(self, volume, *, model="lut", size=256, max_size=1024, backend="numba", device=None,
+                 input_args=("INPUT",)):
+        if isinstance(size, bool) or not isinstance(size, int) or not 16 <= size <= max_size:
+            raise ValueError(f"size must be an int in 16..{max_size}, got {size!r}")
+        self.volume = volume
+        self.backend, self.device = backend, device
+        self._projectors = {}
+        self._input_args = list(input_args)
+        self.shape = tuple(int(v) for v in volume.shape)
+        self.spacing = tuple(float(s) for s in volume.spacing)
+        box = tuple((n - 1) * s for n, s in zip(self.shape, self.spacing))
+        self.limits = Limits(max_size=max_size, box_mm=box)
+        g = ViewRequest()
+        self.defaults = ViewRequest(model=model, size=size,
+                                    pitch=round(default_pitch(self.shape, self.spacing, size, g.sid, g.sdd), 3))
+        self.projector(model)  # load the initial model now: a bad volume fails before the server starts
+
+    def projector(self, model: str) -> CarmProjector:
+        """The resident projector of ``model`` (built on first use)."""
+        if model not in self._projectors:
+            self._projectors[model] = CarmProjector(self.volume, model=model, backend=self.backend,
+                                                    device=self.device)
+        return self._projectors[model]
+
+    def info(self) -> dict:
+        """The ``hello`` message: volume, defaults and limits for the page."""
+        d = self.defaults.to_dict()
+        return {"type": "hello", "shape": list(self.shape), "spacing": list(self.spacing),
+                "box_mm": list(self.limits.box_mm), "max_size": self.limits.max_size, "defaults": d,
+                "backend": self.backend, "device": self.device or "", "input": " ".join(self._input_args)}
+
+    def command_line(self, req: ViewRequest) -> str:
+        """The ``synxray carm`` call that renders this view's image (default window) from the saved files."""
+        args = ["synxray", "carm", *self._input_args, "--geometry", "geometry.json", "--model", req.model,
+                "--backend", self.backend]
+        if self.device:
+            args += ["--device", self.device]
+        if req.invert:
+            args.append("--invert")
+        pts = req.needle_points()
+        if pts is not None:
+            args += ["--needle", *(_fmt(c) for c in pts[0] + pts[1])]
+        args += ["-o", "view.png"]
+        return shlex.join(args)
+
+    def render(self, req: ViewRequest, extra: dict | None = None) -> bytes:
+        """Render, display-map and encode one view; returns the frame message (``extra`` joins its header)."""
+        from PIL import Image
+
+        g = req.geometry()
+        t0 = time.perf_counter()
+        res = self.projector(req.model).render(g, needle=req.make_needle())
+        img = res.image.detach().cpu().numpy()
+        integ = None if res.integral is None else res.integral.detach().cpu().numpy()
+        t1 = time.perf_counter()
+        u8 = display_image(req.model, img, integ, req.level, req.width, req.invert)
+        buf = io.BytesIO()
+        if req.format == "png":
+            Image.fromarray(u8).save(buf, format="PNG", compress_level=1)
+        else:
+            Image.fromarray(u8).save(buf, format="JPEG", quality=req.quality)
+        t2 = time.perf_counter()
+        pts = req.needle_points()
+        header = {"type": "frame", "id": req.id, "save": req.save, "geometry": g.to_dict(), "model": req.model,
+                  "level": req.level, "width": req.width, "invert": req.invert, "format": req.format,
+                  "needle": None if pts is None else {"hub": list(pts[0]), "tip": list(pts[1])},
+                  "render_ms": round(1e3 * (t1 - t0), 2), "encode_ms": round(1e3 * (t2 - t1), 2),
+                  "command": self.command_line(req), **(extra or {})}
+        return encode_frame(header, buf.getvalue())
