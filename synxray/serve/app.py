@@ -23,14 +23,17 @@ from __future__ import annotations
 import asyncio
 import json
 import socket
+import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from importlib import resources
 from urllib.parse import urlsplit
 
 from synxray.serve.request import RequestError, parse_request
 from synxray.serve.simulator import Simulator
 
-__all__ = ["create_app", "make_server", "bind_socket", "WS_MAX_BYTES"]
+__all__ = ["create_app", "make_server", "bind_socket", "serve_in_thread", "WS_MAX_BYTES"]
 
 #: Transport-level cap (the WebSocket layer closes the connection above it).
 WS_MAX_BYTES = 1 << 20
@@ -193,3 +196,27 @@ def make_server(app, *, graceful_s: int = 2):
                             ws_ping_interval=None, timeout_graceful_shutdown=graceful_s, lifespan="on",
                             access_log=False)
     return uvicorn.Server(config)
+
+
+@contextmanager
+def serve_in_thread(sim: Simulator, host: str = "127.0.0.1", port: int = 0, *, timeout_s: float = 30.0):
+    """Run the simulator's server on a background thread (notebooks, tests); yields ``"host:port"``.
+
+    The server stops (open connections closed) when the ``with`` block ends.
+    """
+    sock = bind_socket(host, port)
+    server = make_server(create_app(sim))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="synxray-serve", daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not server.started:
+            if not thread.is_alive() or time.monotonic() > deadline:
+                raise RuntimeError(f"the simulator server did not start within {timeout_s:g} s")
+            time.sleep(0.02)
+        h, p = sock.getsockname()[:2]
+        yield f"{h}:{p}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout_s)
+        sock.close()

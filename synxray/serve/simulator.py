@@ -38,10 +38,11 @@ _IDENTITY = (127.5, 255.0)
 def default_pitch(shape, spacing, size: int, sid: float, sdd: float) -> float:
     """Pixel pitch (mm) at which the volume's largest half-extent ``r``, nearest the source, spans half the detector.
 
-    ``pitch = sdd * r / (sid - r) / (size / 2)``: the widest the volume can
-    project in any pose with its bounding box's half-extent facing the
-    source; it is also at least the footprint of one voxel there, so the
-    ``lut`` model's nearest splat leaves no empty pixels at this zoom.
+    ``pitch = sdd * r / (sid - r) / (size / 2)``: the volume's widest axis
+    fills the detector in the poses that show it face-on.  When that axis has
+    at least ``size`` voxels, the pitch is also at least one voxel's
+    footprint at that near face, so the ``lut`` model's nearest splat leaves
+    no empty pixels at this zoom.
     """
     r = 0.5 * max((n - 1) * s for n, s in zip(shape, spacing))
     r = max(r, 1.0)
