@@ -1,11 +1,13 @@
-"""Numba implementation of the C-arm projector: the independent cross-check of :mod:`kernels.cone_warp`.
+"""Numba implementation of the C-arm projector: the cross-check of :mod:`synxray.kernels.cone_warp`.
 
 Same functions and arguments (NumPy arrays instead of Warp arrays), a
-different formulation: the slices are split into one chunk per thread, each
-chunk splats into a private accumulator, and the private arrays are summed at
-the end (no atomics).  The projective map is the same sum of per-axis float64
-terms, added in the same order, so nearest bins agree exactly with the Warp
-kernels; float32 sums agree to rounding of a different summation order.
+different formulation: the sub-voxel slices are split into one chunk per
+thread, each chunk splats into a private accumulator, and the private arrays
+are summed at the end (no atomics).  The projective map is the same sum of
+per-axis float64 terms, added in the same order, so nearest bins agree
+exactly with the Warp kernels; float32 sums agree to rounding of a different
+summation order.  Splat modes, footprints and the padding are described in
+:mod:`synxray.kernels.cone_warp`.
 """
 
 from __future__ import annotations
@@ -15,85 +17,141 @@ import math
 import numba as nb
 import numpy as np
 
-__all__ = ["accumulate_lut", "accumulate_attenuation", "finish_lut", "finish_attenuation", "accumulator_size",
-           "upload_tables"]
+__all__ = ["PAD", "accumulate_counts", "accumulate_weights", "accumulate_attenuation", "finish_lut",
+           "finish_attenuation", "accumulator_size", "upload_tables"]
+
+#: Pixels of padding per side of the private accumulators (the area splat reaches 1.5 pixels out).
+PAD = 2
 
 
 @nb.njit(inline="always", nogil=True)
-def _splat(out, r, c, val, H, W, bilinear):
-    # out is padded by one pixel on every side, (H + 2) x (W + 2): the 4 bilinear
-    # neighbours of any in-range position are then in the array, with no per-corner tests
-    Wp = W + 2
-    if not bilinear:
+def _frac(t, lo, inv):
+    # fraction of the footprint [lo, lo + width] left of t
+    return min(max((t - lo) * inv, 0.0), 1.0)
+
+
+@nb.njit(inline="always", nogil=True)
+def _splat(out, r, c, inv, val, H, W, mode, ar, ac):
+    # out is padded by PAD pixels on every side, (H + 2 PAD) x (W + 2 PAD)
+    Wp = W + 2 * PAD
+    if mode == 0:
         rf = math.floor(r + 0.5)
         cf = math.floor(c + 0.5)
         if rf >= 0.0 and cf >= 0.0 and rf < H and cf < W:
-            out[(int(rf) + 1) * Wp + int(cf) + 1] += val
+            out[(int(rf) + PAD) * Wp + int(cf) + PAD] += val
         return
-    rf = math.floor(r)
-    cf = math.floor(c)
-    if rf >= -1.0 and cf >= -1.0 and rf < H and cf < W:
-        fr = np.float32(r - rf)
-        fc = np.float32(c - cf)
-        b = (int(rf) + 1) * Wp + int(cf) + 1
-        one = np.float32(1.0)
-        top = val * (one - fr)
-        bot = val * fr
-        out[b] += top * (one - fc)
-        out[b + 1] += top * fc
-        out[b + Wp] += bot * (one - fc)
-        out[b + Wp + 1] += bot * fc
+    if mode == 1:
+        rf = math.floor(r)
+        cf = math.floor(c)
+        if rf >= -1.0 and cf >= -1.0 and rf < H and cf < W:
+            fr = np.float32(r - rf)
+            fc = np.float32(c - cf)
+            b = (int(rf) + PAD) * Wp + int(cf) + PAD
+            one = np.float32(1.0)
+            top = val * (one - fr)
+            bot = val * fr
+            out[b] += top * (one - fc)
+            out[b + 1] += top * fc
+            out[b + Wp] += bot * (one - fc)
+            out[b + Wp + 1] += bot * fc
+        return
+    # area: the sub-voxel's footprint, a box of wr x wc pixels (at most 2 x 2), integrated over the
+    # pixels q - 1, q, q + 1 of each axis (q = the pixel holding the centre)
+    qr = math.floor(r + 0.5)
+    qc = math.floor(c + 0.5)
+    if qr < -1.0 or qc < -1.0 or qr > H or qc > W:
+        return
+    wr = min(max(ar * inv, 1e-6), 2.0)
+    wc = min(max(ac * inv, 1e-6), 2.0)
+    lr = r - 0.5 * wr
+    lc = c - 0.5 * wc
+    r0 = _frac(qr - 0.5, lr, 1.0 / wr)
+    r1 = _frac(qr + 0.5, lr, 1.0 / wr)
+    c0 = _frac(qc - 0.5, lc, 1.0 / wc)
+    c1 = _frac(qc + 0.5, lc, 1.0 / wc)
+    b = (int(qr) + PAD) * Wp + int(qc) + PAD
+    for dr in range(3):
+        a = r0 if dr == 0 else (r1 - r0 if dr == 1 else 1.0 - r1)
+        if a > 0.0:
+            row = b + (dr - 1) * Wp
+            if c0 > 0.0:
+                out[row - 1] += np.float32(val * (a * c0))
+            if c1 > c0:
+                out[row] += np.float32(val * (a * (c1 - c0)))
+            if c1 < 1.0:
+                out[row + 1] += np.float32(val * (a * (1.0 - c1)))
 
 
 @nb.njit(cache=True, nogil=True)
 def _crop_sum(priv, H, W):
-    # sum the private padded accumulators and drop the border
+    # sum the private padded accumulators (in chunk order) and drop the border
     out = np.zeros(H * W, dtype=np.float32)
-    Wp = W + 2
+    Wp = W + 2 * PAD
     for ch in range(priv.shape[0]):
         for r in range(H):
             for c in range(W):
-                out[r * W + c] += priv[ch, (r + 1) * Wp + c + 1]
+                out[r * W + c] += priv[ch, (r + PAD) * Wp + c + PAD]
     return out
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
-def _lut(gray, wtab, t0, t1, t2, s0, s1, s2, H, W, bilinear, wscale, nchunks):
+def _counts(shape, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, wscale, nchunks):
+    n, h, w = shape
+    ns, hs, ws = n * s0, h * s1, w * s2
+    dp = np.zeros((nchunks, (H + 2 * PAD) * (W + 2 * PAD)), dtype=np.float32)
+    per = (ns + nchunks - 1) // nchunks
+    for ch in nb.prange(nchunks):
+        D = dp[ch]
+        for I in range(ch * per, min(ns, (ch + 1) * per)):
+            for J in range(hs):
+                b0 = t0[I, 0] + t1[J, 0]
+                b1 = t0[I, 1] + t1[J, 1]
+                b2 = t0[I, 2] + t1[J, 2]
+                for K in range(ws):
+                    d = b2 + t2[K, 2]
+                    if d <= 0.0:
+                        continue
+                    inv = 1.0 / d
+                    fw = np.float32(wscale * inv * inv)
+                    _splat(D, (b0 + t2[K, 0]) * inv, (b1 + t2[K, 1]) * inv, inv, fw, H, W, mode, ar, ac)
+    return _crop_sum(dp, H, W)
+
+
+@nb.njit(parallel=True, cache=True, nogil=True)
+def _weights(gray, extents, wtab, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, wscale, nchunks):
     n, h, w = gray.shape
     ns, hs = n * s0, h * s1
-    sp = np.zeros((nchunks, (H + 2) * (W + 2)), dtype=np.float32)
-    dp = np.zeros((nchunks, (H + 2) * (W + 2)), dtype=np.float32)
+    sp = np.zeros((nchunks, (H + 2 * PAD) * (W + 2 * PAD)), dtype=np.float32)
     per = (ns + nchunks - 1) // nchunks
     for ch in nb.prange(nchunks):
         S = sp[ch]
-        D = dp[ch]
         for I in range(ch * per, min(ns, (ch + 1) * per)):
             i = I // s0
             for J in range(hs):
                 j = J // s1
+                line = i * h + j
                 b0 = t0[I, 0] + t1[J, 0]
                 b1 = t0[I, 1] + t1[J, 1]
                 b2 = t0[I, 2] + t1[J, 2]
-                for k in range(w):
+                for k in range(extents[line, 0], extents[line, 1]):
                     g = wtab[gray[i, j, k]]
+                    if g == 0.0:
+                        continue
                     for K in range(k * s2, (k + 1) * s2):
                         d = b2 + t2[K, 2]
                         if d <= 0.0:
                             continue
                         inv = 1.0 / d
-                        r = (b0 + t2[K, 0]) * inv
-                        c = (b1 + t2[K, 1]) * inv
                         fw = np.float32(wscale * inv * inv)
-                        _splat(S, r, c, g * fw, H, W, bilinear)
-                        _splat(D, r, c, fw, H, W, bilinear)
-    return _crop_sum(sp, H, W), _crop_sum(dp, H, W)
+                        _splat(S, (b0 + t2[K, 0]) * inv, (b1 + t2[K, 1]) * inv, inv, g * fw, H, W, mode, ar, ac)
+    return _crop_sum(sp, H, W)
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
-def _attenuation(mu, extents, t0, t1, t2, s0, s1, s2, H, W, bilinear, nchunks):
+def _attenuation(mu, extents, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, nchunks):
     n, h, w = mu.shape
     ns, hs = n * s0, h * s1
-    ap = np.zeros((nchunks, (H + 2) * (W + 2)), dtype=np.float32)
+    ap = np.zeros((nchunks, (H + 2 * PAD) * (W + 2 * PAD)), dtype=np.float32)
     per = (ns + nchunks - 1) // nchunks
     for ch in nb.prange(nchunks):
         A = ap[ch]
@@ -114,8 +172,8 @@ def _attenuation(mu, extents, t0, t1, t2, s0, s1, s2, H, W, bilinear, nchunks):
                         if d <= 0.0:
                             continue
                         inv = 1.0 / d
-                        _splat(A, (b0 + t2[K, 0]) * inv, (b1 + t2[K, 1]) * inv, v * np.float32(inv * inv), H, W,
-                               bilinear)
+                        _splat(A, (b0 + t2[K, 0]) * inv, (b1 + t2[K, 1]) * inv, inv, v * np.float32(inv * inv), H,
+                               W, mode, ar, ac)
     return _crop_sum(ap, H, W)
 
 
@@ -128,27 +186,41 @@ def accumulator_size(detector_shape) -> int:
     return int(detector_shape[0]) * int(detector_shape[1])
 
 
-def accumulate_lut(gray, wtab, tables, supersample, shape, detector_shape, bilinear, wscale, S, D) -> None:
-    """Fill flat float32 ``S`` and ``D`` (H * W,) with one view (overwritten); see :mod:`kernels.cone_warp`.
+def _args(supersample, detector_shape, footprint):
+    s0, s1, s2 = (int(s) for s in supersample)
+    H, W = (int(v) for v in detector_shape)
+    ar, ac = (float(v) for v in footprint)
+    return s0, s1, s2, H, W, ar, ac
+
+
+def accumulate_counts(tables, supersample, shape, detector_shape, mode, footprint, wscale, D) -> None:
+    """Fill flat float32 ``D`` (H * W,) with the footprint weights of every sub-voxel of a ``shape`` box.
+
+    See :func:`synxray.kernels.cone_warp.accumulate_counts`; ``D`` is overwritten.
+    """
+    s0, s1, s2, H, W, ar, ac = _args(supersample, detector_shape, footprint)
+    n, h, w = (int(v) for v in shape)
+    D[:] = _counts((n, h, w), *tables, s0, s1, s2, H, W, int(mode), ar, ac, float(wscale), _chunks(n * s0))
+
+
+def accumulate_weights(gray, extents, wtab, tables, supersample, shape, detector_shape, mode, footprint, wscale,
+                       S) -> None:
+    """Fill flat float32 ``S`` (H * W,) with one view's ``w(g) f`` (overwritten); see :mod:`.cone_warp`.
 
     ``gray`` may be flat or (n, h, w) uint8; ``tables`` NumPy float64 (L, 3).
     """
+    s0, s1, s2, H, W, ar, ac = _args(supersample, detector_shape, footprint)
     n, h, w = shape
-    H, W = detector_shape
-    s0, s1, s2 = (int(s) for s in supersample)
-    s, d = _lut(np.asarray(gray).reshape(n, h, w), wtab, *tables, s0, s1, s2, int(H), int(W), bool(bilinear),
-                float(wscale), _chunks(n * s0))
-    S[:] = s
-    D[:] = d
+    S[:] = _weights(np.asarray(gray).reshape(n, h, w), extents, wtab, *tables, s0, s1, s2, H, W, int(mode), ar, ac,
+                    float(wscale), _chunks(n * s0))
 
 
-def accumulate_attenuation(mu, extents, tables, supersample, shape, detector_shape, bilinear, A) -> None:
-    """Fill flat float32 ``A`` with one view's ``mu / d**2`` (overwritten); see :mod:`kernels.cone_warp`."""
+def accumulate_attenuation(mu, extents, tables, supersample, shape, detector_shape, mode, footprint, A) -> None:
+    """Fill flat float32 ``A`` with one view's ``mu / d**2`` (overwritten); see :mod:`.cone_warp`."""
+    s0, s1, s2, H, W, ar, ac = _args(supersample, detector_shape, footprint)
     n, h, w = shape
-    H, W = detector_shape
-    s0, s1, s2 = (int(s) for s in supersample)
-    A[:] = _attenuation(np.asarray(mu).reshape(n, h, w), extents, *tables, s0, s1, s2, int(H), int(W),
-                        bool(bilinear), _chunks(n * s0))
+    A[:] = _attenuation(np.asarray(mu).reshape(n, h, w), extents, *tables, s0, s1, s2, H, W, int(mode), ar, ac,
+                        _chunks(n * s0))
 
 
 @nb.njit(cache=True, nogil=True)

@@ -4,24 +4,40 @@ Every (sub-)voxel centre is mapped by the 3x4 projective matrix of
 :meth:`synxray.carm.Geometry.matrix`, evaluated as the sum of three per-axis
 float64 terms (:func:`synxray.carm.axis_tables`), then divided by its depth
 ``d``.  One thread walks one line of sub-voxels along the contiguous column
-axis.  Two models:
+axis.  Passes:
 
-``lut``
-    ``S[bin] += w(g) f``, ``D[bin] += f`` with the footprint weight
-    ``f = (sid / d)**2`` (``f = 1`` for parallel: the thesis, SPEC 4); nearest
-    bin ``floor(row + 0.5)`` or bilinear weights over the 4 nearest pixels.
-``attenuation``
-    ``A[bin] += mu / d**2`` (times the splat weight); the finishing pass
-    multiplies by the sub-voxel volume and divides by the pixel factor of
-    :meth:`synxray.carm.Geometry.pixel_factor`, which gives ``sum mu * step``
-    along the pixel's ray.  Air (``mu == 0``) is skipped, and so are the runs
-    of air outside each line's extent.
+counts (``lut``)
+    ``D[bin] += f`` for every sub-voxel of the box, air included, with the
+    footprint weight ``f = wscale / d**2`` (``(sid / d)**2`` in the cone beam,
+    1 for parallel: the thesis's count, SPEC 4).  It depends on the geometry
+    only, so the caller caches it.
+weights (``lut``)
+    ``S[bin] += w(g) f`` over the non-air extent of each line, skipping
+    ``w(g) == 0``.
+attenuation
+    ``A[bin] += mu / d**2`` over the non-air extent of each line; the
+    finishing pass multiplies by the sub-voxel volume and divides by the
+    pixel factor of :meth:`synxray.carm.Geometry.pixel_factor`, which gives
+    ``sum mu * step`` along the pixel's ray.
 
-Coordinates are float64 and the three terms are added in one fixed order
-with no multiplications, so nearest bins agree exactly with
-:mod:`kernels.cone_numba`; accumulators are float32 (sums agree to float32
-rounding of a different order).  The device is the arrays' device: the same
-code runs on the CPU and on CUDA.
+Splat modes (``mode``): 0 ``nearest`` (the bin ``floor(row + 0.5)``, the
+thesis), 1 ``bilinear`` (weights over the 4 nearest pixels: a one-pixel
+tent), 2 ``area`` (the sub-voxel's footprint, a box ``ar / d`` by ``ac / d``
+pixels, at most 2 x 2, integrated over the pixels it covers).  The area
+footprints of a lattice of sub-voxels tile the detector without gaps or
+overlaps at every depth, so, unlike a tent whose width does not match the
+projected voxel pitch, it draws no beat pattern (the cross through the
+principal point where all depths are in phase).
+
+The accumulators are padded by :data:`PAD` pixels per side, so no tap needs
+a bounds test.  A launch covers a range ``[I0, I1)`` of sub-voxel slices; on
+the CPU the launchers split the slices into fixed parts
+(:mod:`synxray.kernels.threads`), run each part on its own thread into its
+own accumulator and add them in part order (Warp's CPU launch is one core;
+it releases the GIL), so results do not depend on timing.  On CUDA one launch
+with atomic adds.  Coordinates are float64 and the three terms are added in
+one fixed order with no multiplications, so nearest bins agree exactly with
+:mod:`synxray.kernels.cone_numba`; accumulators are float32.
 """
 
 from __future__ import annotations
@@ -29,10 +45,15 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-__all__ = ["ConePlan", "plan", "accumulate_lut", "accumulate_attenuation", "finish_lut", "finish_attenuation",
-           "accumulator_size", "upload_tables"]
+from synxray.kernels import threads as _threads
+
+__all__ = ["PAD", "ConePlan", "plan", "accumulate_counts", "accumulate_weights", "accumulate_attenuation",
+           "finish_lut", "finish_attenuation", "accumulator_size", "upload_tables"]
 
 wp.set_module_options({"enable_backward": False})
+
+#: Pixels of padding per side of the accumulators (the area splat reaches 1.5 pixels out).
+PAD = wp.constant(2)
 
 
 @wp.struct
@@ -41,51 +62,79 @@ class ConePlan:
     s0: int
     s1: int
     s2: int
-    # volume rows and columns (voxels), and sub-voxel rows
+    # volume rows and columns (voxels), sub-voxel rows and columns
     h: int
     w: int
     hs: int
+    ws: int
+    # first sub-voxel slice of the launch
+    I0: int
     # detector rows and columns
     rows: int
     cols: int
-    # 1 for bilinear splatting, 0 for the nearest bin
-    bilinear: int
-    # lut model: voxel weight wscale / d**2 (sid**2 for the cone beam, 1 for parallel where d = 1)
+    # 0 nearest, 1 bilinear, 2 area
+    mode: int
+    # area footprint in pixels at depth 1 (pixels * mm): rows, columns
+    ar: wp.float64
+    ac: wp.float64
+    # lut model: footprint weight wscale / d**2
     wscale: wp.float64
 
 
-def plan(shape, supersample, detector_shape, bilinear: bool, wscale: float = 1.0) -> tuple[ConePlan, int]:
-    """Kernel parameters and the thread count (sub-voxel lines ``n s0 * h s1``)."""
+def plan(shape, supersample, detector_shape, mode, footprint=(1.0, 1.0), wscale=1.0, I0=0, I1=None):
+    """Kernel parameters and the thread count (sub-voxel lines ``(I1 - I0) * h s1``)."""
     p = ConePlan()
     p.s0, p.s1, p.s2 = (int(s) for s in supersample)
     p.h, p.w = int(shape[1]), int(shape[2])
-    p.hs = p.h * p.s1
+    p.hs, p.ws = p.h * p.s1, p.w * p.s2
+    p.I0 = int(I0)
     p.rows, p.cols = (int(v) for v in detector_shape)
-    p.bilinear = 1 if bilinear else 0
+    p.mode = int(mode)
+    p.ar, p.ac = (wp.float64(float(v)) for v in footprint)
     p.wscale = wp.float64(wscale)
-    return p, int(shape[0]) * p.s0 * p.hs
+    I1 = int(shape[0]) * p.s0 if I1 is None else int(I1)
+    return p, (I1 - p.I0) * p.hs
 
 
 @wp.func
-def _splat(out: wp.array(dtype=wp.float32), r: wp.float64, c: wp.float64, val: wp.float32, p: ConePlan):
-    # out is padded by one pixel on every side, (rows + 2) x (cols + 2), so the 4 bilinear
-    # neighbours of an in-range position need no per-corner tests; out-of-range positions
-    # are skipped before the int conversion
+def _frac(t: wp.float64, lo: wp.float64, inv: wp.float64):
+    # fraction of the footprint [lo, lo + width] left of t
+    return wp.min(wp.max((t - lo) * inv, wp.float64(0.0)), wp.float64(1.0))
+
+
+@wp.func
+def _tap(out: wp.array(dtype=wp.float32), i: int, val: wp.float32, wgt: wp.float64):
+    if wgt > wp.float64(0.0):
+        wp.atomic_add(out, i, val * wp.float32(wgt))
+
+
+@wp.func
+def _row(out: wp.array(dtype=wp.float32), row: int, val: wp.float32, a: wp.float64, c0: wp.float64, c1: wp.float64):
+    # one detector row of the area splat: weight a times the column fractions
+    if a > wp.float64(0.0):
+        _tap(out, row - 1, val, a * c0)
+        _tap(out, row, val, a * (c1 - c0))
+        _tap(out, row + 1, val, a * (wp.float64(1.0) - c1))
+
+
+@wp.func
+def _splat(out: wp.array(dtype=wp.float32), r: wp.float64, c: wp.float64, inv: wp.float64, val: wp.float32,
+           p: ConePlan):
     rows = p.rows
     cols = p.cols
-    wpad = cols + 2
-    if p.bilinear == 0:
+    wpad = cols + 2 * PAD
+    if p.mode == 0:
         rf = wp.floor(r + wp.float64(0.5))
         cf = wp.floor(c + wp.float64(0.5))
         if rf >= wp.float64(0.0) and cf >= wp.float64(0.0) and rf < wp.float64(rows) and cf < wp.float64(cols):
-            wp.atomic_add(out, (int(rf) + 1) * wpad + int(cf) + 1, val)
-    else:
+            wp.atomic_add(out, (int(rf) + PAD) * wpad + int(cf) + PAD, val)
+    elif p.mode == 1:
         rf = wp.floor(r)
         cf = wp.floor(c)
         if rf >= wp.float64(-1.0) and cf >= wp.float64(-1.0) and rf < wp.float64(rows) and cf < wp.float64(cols):
             fr = wp.float32(r - rf)
             fc = wp.float32(c - cf)
-            b = (int(rf) + 1) * wpad + int(cf) + 1
+            b = (int(rf) + PAD) * wpad + int(cf) + PAD
             one = wp.float32(1.0)
             top = val * (one - fr)
             bot = val * fr
@@ -93,43 +142,80 @@ def _splat(out: wp.array(dtype=wp.float32), r: wp.float64, c: wp.float64, val: w
             wp.atomic_add(out, b + 1, top * fc)
             wp.atomic_add(out, b + wpad, bot * (one - fc))
             wp.atomic_add(out, b + wpad + 1, bot * fc)
+    else:
+        # area: the footprint box integrated over pixels q - 1, q, q + 1 per axis
+        qr = wp.floor(r + wp.float64(0.5))
+        qc = wp.floor(c + wp.float64(0.5))
+        if qr >= wp.float64(-1.0) and qc >= wp.float64(-1.0) and qr <= wp.float64(rows) and qc <= wp.float64(cols):
+            wr = wp.min(wp.max(p.ar * inv, wp.float64(1e-6)), wp.float64(2.0))
+            wc = wp.min(wp.max(p.ac * inv, wp.float64(1e-6)), wp.float64(2.0))
+            lr = r - wp.float64(0.5) * wr
+            lc = c - wp.float64(0.5) * wc
+            ir = wp.float64(1.0) / wr
+            ic = wp.float64(1.0) / wc
+            r0 = _frac(qr - wp.float64(0.5), lr, ir)
+            r1 = _frac(qr + wp.float64(0.5), lr, ir)
+            c0 = _frac(qc - wp.float64(0.5), lc, ic)
+            c1 = _frac(qc + wp.float64(0.5), lc, ic)
+            q = (int(qr) + PAD) * wpad + int(qc) + PAD
+            _row(out, q - wpad, val, r0, c0, c1)
+            _row(out, q, val, r1 - r0, c0, c1)
+            _row(out, q + wpad, val, wp.float64(1.0) - r1, c0, c1)
 
 
 @wp.kernel
-def splat_lut(
+def counts_kernel(
+    t0: wp.array(dtype=wp.vec3d),
+    t1: wp.array(dtype=wp.vec3d),
+    t2: wp.array(dtype=wp.vec3d),
+    p: ConePlan,
+    D: wp.array(dtype=wp.float32),
+):
+    tid = wp.tid()
+    # sub-voxel line (I, J); no volume is read: the counts depend on the geometry only
+    I = p.I0 + tid // p.hs
+    J = tid - (tid // p.hs) * p.hs
+    b = t0[I] + t1[J]
+    for K in range(p.ws):
+        q = b + t2[K]
+        d = q[2]
+        if d > wp.float64(0.0):
+            inv = wp.float64(1.0) / d
+            _splat(D, q[0] * inv, q[1] * inv, inv, wp.float32(p.wscale * inv * inv), p)
+
+
+@wp.kernel
+def weights_kernel(
     gray: wp.array(dtype=wp.uint8),
+    extents: wp.array2d(dtype=wp.int32),
     wtab: wp.array(dtype=wp.float32),
     t0: wp.array(dtype=wp.vec3d),
     t1: wp.array(dtype=wp.vec3d),
     t2: wp.array(dtype=wp.vec3d),
     p: ConePlan,
     S: wp.array(dtype=wp.float32),
-    D: wp.array(dtype=wp.float32),
 ):
     tid = wp.tid()
-    # sub-voxel line (I, J) and the voxel line it reads
-    I = tid // p.hs
-    J = tid - I * p.hs
-    base = ((I // p.s0) * p.h + J // p.s1) * p.w
+    I = p.I0 + tid // p.hs
+    J = tid - (tid // p.hs) * p.hs
+    line = (I // p.s0) * p.h + J // p.s1
+    base = line * p.w
     b = t0[I] + t1[J]
     s2 = p.s2
-    for k in range(p.w):
+    for k in range(extents[line, 0], extents[line, 1]):
         g = wtab[int(gray[base + k])]
-        for K in range(k * s2, k * s2 + s2):
-            q = b + t2[K]
-            d = q[2]
-            if d > wp.float64(0.0):
-                inv = wp.float64(1.0) / d
-                r = q[0] * inv
-                c = q[1] * inv
-                # footprint weight (sid / d)**2: S / D stays the path-length mean along the ray
-                fw = wp.float32(p.wscale * inv * inv)
-                _splat(S, r, c, g * fw, p)
-                _splat(D, r, c, fw, p)
+        if g != wp.float32(0.0):
+            for K in range(k * s2, k * s2 + s2):
+                q = b + t2[K]
+                d = q[2]
+                if d > wp.float64(0.0):
+                    inv = wp.float64(1.0) / d
+                    # footprint weight (sid / d)**2: S / D stays the path-length mean along the ray
+                    _splat(S, q[0] * inv, q[1] * inv, inv, g * wp.float32(p.wscale * inv * inv), p)
 
 
 @wp.kernel
-def splat_attenuation(
+def attenuation_kernel(
     mu: wp.array(dtype=wp.float32),
     extents: wp.array2d(dtype=wp.int32),
     t0: wp.array(dtype=wp.vec3d),
@@ -139,8 +225,8 @@ def splat_attenuation(
     A: wp.array(dtype=wp.float32),
 ):
     tid = wp.tid()
-    I = tid // p.hs
-    J = tid - I * p.hs
+    I = p.I0 + tid // p.hs
+    J = tid - (tid // p.hs) * p.hs
     line = (I // p.s0) * p.h + J // p.s1
     base = line * p.w
     b = t0[I] + t1[J]
@@ -154,14 +240,14 @@ def splat_attenuation(
                 d = q[2]
                 if d > wp.float64(0.0):
                     inv = wp.float64(1.0) / d
-                    _splat(A, q[0] * inv, q[1] * inv, v * wp.float32(inv * inv), p)
+                    _splat(A, q[0] * inv, q[1] * inv, inv, v * wp.float32(inv * inv), p)
 
 
 @wp.func
 def _padded(t: int, cols: int):
-    # flat pixel index -> index in the accumulator padded by one pixel per side
+    # flat pixel index -> index in the accumulator padded by PAD pixels per side
     r = t // cols
-    return (r + 1) * (cols + 2) + (t - r * cols) + 1
+    return (r + PAD) * (cols + 2 * PAD) + (t - r * cols) + PAD
 
 
 @wp.kernel
@@ -209,48 +295,87 @@ def _check(name, arr, dtype, device):
         raise ValueError(f"{name} is on device {arr.device}, the volume on {device} (they must match)")
 
 
-def accumulate_lut(gray, wtab, tables, supersample, shape, detector_shape, bilinear, wscale, S, D) -> None:
-    """Add one view's voxels into flat float32 ``S`` and ``D`` (zeroed by the caller).
+def _launch(kernel, inputs_of, shape, supersample, detector_shape, mode, footprint, wscale, out, scratch, dev):
+    """Zero ``out`` and fill it: one launch (CUDA, or one part), else one part per scratch array and thread."""
+    ns = int(shape[0]) * int(supersample[0])
+    parts = _threads.partition(ns, len(scratch) + 1 if (scratch and wp.get_device(dev).is_cpu) else 1)
+    if len(parts) <= 1:
+        out.zero_()
+        if ns:
+            p, lines = plan(shape, supersample, detector_shape, mode, footprint, wscale)
+            wp.launch(kernel, dim=lines, inputs=[*inputs_of, p, out], device=dev)
+        return
+    accs = [out] + list(scratch[:len(parts) - 1])
+    for a in accs:
+        _check("scratch", a, wp.float32, dev)
+        if a.shape != out.shape:
+            raise ValueError(f"scratch accumulators must match the output ({a.shape} vs {out.shape})")
 
-    Each (sub-)voxel adds ``w(g) * f`` to ``S`` and ``f`` to ``D`` with
-    ``f = wscale / d**2`` (times the splat weight): ``wscale = sid**2`` in the
-    cone beam, 1 for parallel (``d = 1``, so ``f = 1`` exactly and ``D`` is
-    the thesis's voxel count).
+    def part(i, lo, hi):
+        accs[i].zero_()
+        p, lines = plan(shape, supersample, detector_shape, mode, footprint, wscale, lo, hi)
+        wp.launch(kernel, dim=lines, inputs=[*inputs_of, p, accs[i]], device=dev)
+        wp.synchronize_device(dev)
+
+    _threads.run_parts(part, parts)
+    host = [a.numpy() for a in accs]  # views on the CPU
+    _threads.reduce_in_order(host, out=host[0])
+
+
+def accumulate_counts(tables, supersample, shape, detector_shape, mode, footprint, wscale, D, scratch=()) -> None:
+    """Overwrite the flat float32 ``D`` with the footprint weights of every sub-voxel of a ``shape`` box.
+
+    Each sub-voxel adds ``f = wscale / d**2`` (times the splat weight):
+    ``wscale = sid**2`` in the cone beam, 1 for parallel (``d = 1``, so
+    ``f = 1`` and ``D`` is the thesis's voxel count).
 
     Parameters
     ----------
-    gray : warp.array, uint8, flat (n * h * w,)
-        Gray volume in C order.
-    wtab : warp.array, float32 (256,)
-        Weight table ``w(g)``.
     tables : (T0, T1, T2) warp.array of vec3d
-        From :func:`synxray.carm.axis_tables`, on the volume's device.
+        From :func:`synxray.carm.axis_tables`, on the accumulator's device.
     supersample : (int, int, int)
     shape, detector_shape : (n, h, w), (H, W)
-    bilinear : bool
+    mode : int
+        0 nearest, 1 bilinear, 2 area.
+    footprint : (float, float)
+        Area splat: a sub-voxel's footprint in pixels times its depth (rows, columns).
     wscale : float
-    S, D : warp.array, float32, flat ((H + 2) * (W + 2),)
-        Accumulators padded by one pixel per side (:func:`accumulator_size`).
+    D : warp.array, float32, flat ((H + 2 PAD) * (W + 2 PAD),)
+        See :func:`accumulator_size`.
+    scratch : sequence of warp.array
+        CPU: private accumulators like ``D`` for threads 2, 3, ... (none: one thread).
+    """
+    dev = D.device
+    _check("D", D, wp.float32, dev)
+    _launch(counts_kernel, list(tables), shape, supersample, detector_shape, mode, footprint, wscale, D, scratch, dev)
+
+
+def accumulate_weights(gray, extents, wtab, tables, supersample, shape, detector_shape, mode, footprint, wscale, S,
+                       scratch=()) -> None:
+    """Overwrite the flat float32 ``S`` with one view's ``sum w(g) f`` over the non-air voxels.
+
+    ``gray`` is the flat uint8 volume (C order) of ``shape``, ``extents`` the
+    int32 ``(n * h, 2)`` array of :func:`synxray.carm.line_extents`, ``wtab``
+    the float32 (256,) weight table; the rest as :func:`accumulate_counts`.
     """
     dev = gray.device
-    for name, arr, dt in (("wtab", wtab, wp.float32), ("S", S, wp.float32), ("D", D, wp.float32)):
+    for name, arr, dt in (("wtab", wtab, wp.float32), ("S", S, wp.float32), ("extents", extents, wp.int32)):
         _check(name, arr, dt, dev)
-    p, lines = plan(shape, supersample, detector_shape, bilinear, wscale)
-    wp.launch(splat_lut, dim=lines, inputs=[gray, wtab, *tables, p, S, D], device=dev)
+    _launch(weights_kernel, [gray, extents, wtab, *tables], shape, supersample, detector_shape, mode, footprint,
+            wscale, S, scratch, dev)
 
 
-def accumulate_attenuation(mu, extents, tables, supersample, shape, detector_shape, bilinear, A) -> None:
-    """Add one view's ``mu / d**2`` into the flat float32 ``A`` (zeroed by the caller).
+def accumulate_attenuation(mu, extents, tables, supersample, shape, detector_shape, mode, footprint, A,
+                           scratch=()) -> None:
+    """Overwrite the flat float32 ``A`` with one view's ``sum mu / d**2``.
 
-    ``mu`` is the flat float32 volume (1/mm), ``extents`` the int32
-    ``(n * h, 2)`` array of :func:`synxray.carm.line_extents`; the rest as
-    :func:`accumulate_lut`.
+    ``mu`` is the flat float32 volume (1/mm); the rest as :func:`accumulate_weights`.
     """
     dev = mu.device
     _check("A", A, wp.float32, dev)
     _check("extents", extents, wp.int32, dev)
-    p, lines = plan(shape, supersample, detector_shape, bilinear)
-    wp.launch(splat_attenuation, dim=lines, inputs=[mu, extents, *tables, p, A], device=dev)
+    _launch(attenuation_kernel, [mu, extents, *tables], shape, supersample, detector_shape, mode, footprint, 1.0, A,
+            scratch, dev)
 
 
 def finish_lut(S, D, lam, detector_shape, extra, image) -> None:
@@ -269,9 +394,9 @@ def finish_attenuation(A, scale, detector_shape, extra, image, integral) -> None
 
 
 def accumulator_size(detector_shape) -> int:
-    """Length of a flat accumulator for ``(H, W)``: padded by one pixel per side."""
+    """Length of a flat accumulator for ``(H, W)``: padded by :data:`PAD` pixels per side."""
     H, W = detector_shape
-    return (int(H) + 2) * (int(W) + 2)
+    return (int(H) + 2 * PAD) * (int(W) + 2 * PAD)
 
 
 def upload_tables(tables, device) -> tuple:

@@ -3,21 +3,30 @@
 Two models:
 
 ``model="lut"`` (the thesis, default)
-    Each voxel's weight ``w(g)`` and its count go to the pixel its centre
+    Each voxel's weight ``w(g)`` and its count go to the pixels its centre
     projects to (perspective divide in the cone beam); ``I = lam * S / D``
-    as the parallel projector (SPEC 2, 4).  ``splat="nearest"`` by default.
-    In the cone beam both are scaled by the footprint weight ``(sid / d)**2``
-    of the derivation below, so that ``S / D`` is the path-length mean of
-    ``w`` along the ray (SPEC 5's ``I*``) rather than a count-weighted mean
-    that favours tissue near the detector (where more voxels share a pixel)
-    and shows moire rings where the voxel lattices of different depths beat
-    against the pixel grid.  With the parallel projection the weight is
-    exactly 1: ``D`` is the thesis's voxel count.
+    as the parallel projector (SPEC 2, 4).  In the cone beam both are scaled
+    by the footprint weight ``(sid / d)**2`` of the derivation below, so that
+    ``S / D`` is the path-length mean of ``w`` along the ray (SPEC 5's
+    ``I*``) rather than a count-weighted mean that favours tissue near the
+    detector (where more voxels share a pixel).  With the parallel
+    projection the weight is exactly 1: ``D`` is the thesis's voxel count.
+    ``D`` depends on the geometry only and is cached per geometry.
 ``model="attenuation"`` (physical)
     ``mu = mu_water * (1 + HU / 1000)`` (clipped at 0), and per pixel the
     line integral ``p = int mu ds`` along the ray from the source through the
-    pixel centre; ``image = exp(-p)``, ``p`` returned too.  ``splat="bilinear"``
-    by default.
+    pixel centre; ``image = exp(-p)``, ``p`` returned too.
+
+Splats (``splat``, both models)
+    ``"area"`` (default): each (sub-)voxel's footprint, a box of its
+    projected size, integrated over the pixels it covers; footprints of the
+    voxel lattice tile the detector at every depth, so the image has no grid
+    artefacts.  ``"nearest"``: the pixel ``floor(row + 0.5)``, thesis-exact
+    with ``supersample=1`` (its default); where a projected voxel is smaller
+    or larger than a pixel the voxel grid beats against the pixel grid and
+    draws a bright/dark cross through the principal point (all depths in
+    phase there) and banding.  ``"bilinear"``: a one-pixel tent, which beats
+    the same way, weaker, wherever the projected voxel is not one pixel.
 
 Derivation of the voxel-driven line integral (attenuation model)
 ----------------------------------------------------------------
@@ -39,8 +48,9 @@ grows with its magnification ``sdd / d`` while its weight falls with it, so
 the integral is not biased by where along the ray the tissue lies.  When a
 projected voxel is larger than a pixel (strong magnification or thick
 slices) splatting leaves gaps; ``supersample=(s0, s1, s2)`` splits each
-voxel into sub-voxels (``supersample="auto"`` picks the smallest split that
-keeps every sub-voxel's footprint under one pixel at the isocentre depth).
+voxel into sub-voxels (``supersample="auto"``, :func:`auto_supersample`,
+picks the smallest split that keeps every sub-voxel's footprint under the
+splat's limit at the depth nearest the source, i.e. at every depth).
 """
 
 from __future__ import annotations
@@ -57,12 +67,17 @@ from synxray.carm import Geometry, Needle, axis_tables, line_extents, needle_cho
 from synxray.lut import DEFAULT_LAM, as_lut
 from synxray.volume import MAX_VOXELS, as_gray, hu_to_gray
 
-__all__ = ["CarmProjector", "CarmImage", "render_carm", "MODELS", "SPLATS", "MU_WATER"]
+__all__ = ["CarmProjector", "CarmImage", "render_carm", "auto_supersample", "body_mask", "MODELS", "SPLATS",
+           "MU_WATER"]
 
 #: Accepted values of ``model``.
 MODELS = ("lut", "attenuation")
-#: Accepted values of ``splat``.
-SPLATS = ("nearest", "bilinear")
+#: Accepted values of ``splat`` (kernel mode numbers 0, 1, 2).
+SPLATS = ("nearest", "bilinear", "area")
+#: Largest projected sub-voxel (pixels) each splat takes without gaps or beating: ``auto_supersample``'s bound.
+_FOOTPRINT_LIMIT = {"nearest": 1.0, "bilinear": 1.0, "area": 2.0}
+#: Geometries whose counts ``D`` a projector keeps (lut model).
+_COUNT_CACHE = 64
 #: Linear attenuation of water at about 70 keV (1/mm), SPEC 5.
 MU_WATER = 0.02
 
@@ -136,23 +151,40 @@ def _check_choice(name, v, options):
     return v
 
 
-def auto_supersample(geometry: Geometry, spacing) -> tuple[int, int, int]:
-    """Smallest per-axis split keeping each sub-voxel's projection under one pixel at the isocentre.
+def max_magnification(geometry: Geometry, shape, spacing) -> float:
+    """Largest magnification ``sdd / d`` over the volume box (its corner nearest the source); 1 for parallel.
 
-    The bound is the sub-voxel's extent times the isocentre magnification over
-    the smaller pixel pitch, for any orientation (each axis is tested on its
-    own, a conservative rule).  Capped at 8 per axis.
+    A box reaching behind the source (``d <= 0`` at a corner) gives ``inf``.
     """
-    m = geometry.magnification
-    pitch = min(geometry.pixel_pitch)
-    return tuple(int(min(8, max(1, math.ceil(s * m / pitch - 1e-9)))) for s in spacing)
+    if geometry.projection != "cone":
+        return 1.0
+    P = geometry.matrix(shape, spacing)
+    corners = np.array([[a, b, c, 1.0] for a in (-0.5, shape[0] - 0.5) for b in (-0.5, shape[1] - 0.5)
+                        for c in (-0.5, shape[2] - 0.5)])
+    d = float((corners @ P[2]).min())
+    return geometry.sdd / d if d > 0 else math.inf
 
 
-def _check_supersample(s, geometry, spacing) -> tuple[int, int, int]:
+def auto_supersample(geometry: Geometry, spacing, shape=None, splat="area") -> tuple[int, int, int]:
+    """Smallest per-axis split keeping every sub-voxel's projection under the splat's limit at every depth.
+
+    The bound is the sub-voxel's extent times the largest magnification over
+    the volume (:func:`max_magnification`; the isocentre's ``sdd / sid`` when
+    ``shape`` is None) over the smaller pixel pitch, for any orientation (each
+    axis on its own, a conservative rule).  The limit is 2 pixels for
+    ``area`` (its footprint box reaches 3 pixels per axis) and 1 pixel for
+    ``nearest`` and ``bilinear``.  Capped at 8 per axis.
+    """
+    m = geometry.magnification if shape is None else max_magnification(geometry, shape, spacing)
+    limit = min(geometry.pixel_pitch) * _FOOTPRINT_LIMIT[splat]
+    return tuple(int(min(8, max(1, math.ceil(s * m / limit - 1e-9)))) if math.isfinite(m) else 8 for s in spacing)
+
+
+def _check_supersample(s, geometry, spacing, shape=None, splat="area") -> tuple[int, int, int]:
     if isinstance(s, str):
         if s != "auto":
             raise ValueError(f"supersample must be an int >= 1, three ints or 'auto', got {s!r}")
-        return auto_supersample(geometry, spacing)
+        return auto_supersample(geometry, spacing, shape, splat)
     if isinstance(s, (int, np.integer)) and not isinstance(s, bool):
         s = (s, s, s)
     try:
@@ -162,6 +194,50 @@ def _check_supersample(s, geometry, spacing) -> tuple[int, int, int]:
     if len(t) != 3 or any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 1 <= v <= 16 for v in t):
         raise ValueError(f"supersample must be an int in 1..16 or three of them, got {s!r}")
     return tuple(int(v) for v in t)
+
+
+def _largest_component(mask: np.ndarray) -> np.ndarray:
+    from scipy import ndimage
+
+    labels, count = ndimage.label(mask)
+    if count <= 1:
+        return mask
+    sizes = np.bincount(labels.ravel())
+    sizes[0] = 0
+    return labels == int(np.argmax(sizes))
+
+
+def body_mask(hu: np.ndarray, air_hu: float) -> np.ndarray:
+    """The body: the largest 6-connected component of ``hu >= air_hu``, bool of ``hu``'s shape.
+
+    An approximation: it removes the couch, the padding outside the scan
+    circle and air noise wherever they do not touch the body, and also any
+    tissue not connected to the largest part (an arm apart from the trunk);
+    air inside the body (lungs, bowel) stays, as it is enclosed.
+    """
+    return _largest_component(np.asarray(hu) >= np.float32(air_hu))
+
+
+def _crop_box(nonzero: np.ndarray):
+    """``(offset, slices)`` of the smallest box holding every True voxel (a 1-voxel box at 0 if none)."""
+    idx = []
+    for ax in range(3):
+        other = tuple(a for a in range(3) if a != ax)
+        anyv = nonzero.any(axis=other)
+        nz = np.flatnonzero(anyv)
+        idx.append((int(nz[0]), int(nz[-1]) + 1) if nz.size else (0, 1))
+    return tuple(lo for lo, _ in idx), tuple(slice(lo, hi) for lo, hi in idx)
+
+
+def _check_air(air_hu, body):
+    if air_hu is not None and (isinstance(air_hu, bool) or not isinstance(air_hu, (Real, np.floating, np.integer))
+                               or not math.isfinite(float(air_hu))):
+        raise ValueError(f"air_hu must be None or a finite HU value, got {air_hu!r}")
+    if not isinstance(body, bool):
+        raise TypeError(f"body must be True or False, got {body!r}")
+    if body and air_hu is None:
+        raise ValueError("body=True needs air_hu (the HU threshold the body mask is taken at)")
+    return None if air_hu is None else float(air_hu)
 
 
 class CarmProjector:
@@ -181,25 +257,41 @@ class CarmProjector:
         Brightness and lookup table of the ``lut`` model.
     mu_water : float
         1/mm; ``mu = mu_water * (1 + HU / 1000)``, clipped at 0.
-    splat : {"nearest", "bilinear"}, optional
-        Default ``nearest`` for ``lut`` (thesis-exact), ``bilinear`` for
-        ``attenuation``.
+    splat : {"area", "nearest", "bilinear"}, optional
+        Default ``area`` (free of grid artefacts, module docstring);
+        ``nearest`` with ``supersample=1`` is the thesis.
     supersample : int, (int, int, int), "auto" or None
         Sub-voxels per voxel along axes 0, 1, 2 (``"auto"``: see
         :func:`auto_supersample`, decided per geometry).  None (default):
-        1 for ``lut`` (thesis-exact counts), ``"auto"`` for ``attenuation``.
-        Voxel-driven splatting leaves empty pixels wherever a projected
-        (sub-)voxel is larger than a pixel; in the ``lut`` model such
-        pixels have ``D = 0`` and read 0, so choose the pitch or the split
-        accordingly.
+        1 for ``nearest`` (thesis-exact counts), ``"auto"`` otherwise.
+    air_hu : float, optional
+        Voxels below this HU are air: no weight (``lut``) or ``mu = 0``
+        (``attenuation``), so the kernels skip them.  An approximation (its
+        effect on the line integral is tabulated in ``bench/RESULTS.md``);
+        None keeps every voxel.  ``lut`` counts ``D`` over the whole box
+        either way.
+    body : bool
+        Keep only the largest connected component above ``air_hu``
+        (:func:`body_mask`): drops the couch and the padding; an approximation.
     device, backend
         As :class:`synxray.Projector`.
+    threads : int, optional
+        Warp on the CPU: threads per view, each filling a private accumulator
+        over a fixed range of slices (:mod:`synxray.kernels.threads`; default
+        ``$SYNXRAY_THREADS`` or every CPU).  Numba uses its own thread count.
+
+    Notes
+    -----
+    The volume is cropped to the box of its non-air voxels (after ``air_hu``
+    and ``body``); the ``lut`` counts still cover the whole volume box.
     """
 
     def __init__(self, volume, *, model="lut", spacing=None, lam=DEFAULT_LAM, lut=None, mu_water=MU_WATER,
-                 splat=None, supersample=None, device=None, backend="warp"):
+                 splat=None, supersample=None, device=None, backend="warp", air_hu=None, body=False, threads=None):
+        from synxray.kernels import threads as _threads
+
         self.model = _check_choice("model", model, MODELS)
-        self.splat = _check_choice("splat", splat or ("nearest" if model == "lut" else "bilinear"), SPLATS)
+        self.splat = _check_choice("splat", "area" if splat is None else splat, SPLATS)
         self.backend, self.device = devices.resolve(backend, device)
         self.spacing = _spacing(spacing, volume)
         if isinstance(lam, bool) or not isinstance(lam, (Real, np.floating, np.integer)) \
@@ -210,37 +302,55 @@ class CarmProjector:
                 or not math.isfinite(float(mu_water)) or mu_water <= 0:
             raise ValueError(f"mu_water must be a finite positive number (1/mm), got {mu_water!r}")
         self.mu_water = float(mu_water)
+        self.air_hu = _check_air(air_hu, body)
+        self.body = body
+        self.threads = _threads.resolve_threads(threads)
         if supersample is None:
-            supersample = 1 if self.model == "lut" else "auto"
+            supersample = 1 if self.splat == "nearest" else "auto"
         self._supersample = supersample
         _check_supersample(supersample, Geometry(), self.spacing)  # validate early
         self.lut = as_lut(lut)
+        keep = None
         if self.model == "lut":
             host = _gray_of(volume)
+            if self.air_hu is not None:
+                hu = _hu_of(volume) if self.body else None
+                keep = body_mask(hu, self.air_hu) if self.body else host >= hu_to_gray(np.float32(self.air_hu))
+                host = np.where(keep, host, np.uint8(0))  # w(0) = 0: no weight, still counted in D
         else:
             hu = _hu_of(volume)
+            if self.air_hu is not None:
+                keep = body_mask(hu, self.air_hu) if self.body else hu >= np.float32(self.air_hu)
             host = np.maximum(np.float32(self.mu_water) * (np.float32(1.0) + hu / np.float32(1000.0)), np.float32(0.0))
+            if keep is not None:
+                host = np.where(keep, host, np.float32(0.0))
             host = np.ascontiguousarray(host, dtype=np.float32)
         self.shape = tuple(int(v) for v in host.shape)
+        # the box of the voxels that add anything
+        nonzero = (self.lut.weights() != 0)[host] if self.model == "lut" else host != 0
+        self._offset, box = _crop_box(nonzero)
+        host = np.ascontiguousarray(host[box])
+        self.crop_shape = tuple(int(v) for v in host.shape)
         if self.backend == "warp":
             from synxray.kernels import cone_warp as k
 
             wp = devices._wp()
             self._wp = wp
-            cpu = wp.get_device(self.device).is_cpu
+            self._cpu = wp.get_device(self.device).is_cpu
             self._host = host
             dt = wp.uint8 if self.model == "lut" else wp.float32
-            self._vol = wp.array(host.reshape(-1), dtype=dt, device=self.device, copy=not cpu)
+            self._vol = wp.array(host.reshape(-1), dtype=dt, device=self.device, copy=not self._cpu)
         else:
             from synxray.kernels import cone_numba as k
 
+            self._cpu = True
             self._vol = host
         self._k = k
+        self._extents = self._arr(line_extents(nonzero[box]))
         if self.model == "lut":
             self._wtab = self._arr(self.lut.weights().astype(np.float32))
-        else:
-            self._extents = self._arr(line_extents(host != 0))
         self._cache = None
+        self._counts = {}
 
     # -- internals -------------------------------------------------------
     def _arr(self, a):
@@ -257,23 +367,60 @@ class CarmProjector:
         t = torch.from_numpy(a) if self.backend == "numba" else self._wp.to_torch(a)
         return t.view(*shape)
 
+    def supersample_for(self, geometry: Geometry) -> tuple[int, int, int]:
+        """The split ``(s0, s1, s2)`` a view through ``geometry`` uses."""
+        return _check_supersample(self._supersample, geometry, self.spacing, self.shape, self.splat)
+
     def _setup(self, geometry: Geometry):
         """Scratch arrays and per-geometry pixel tables, reused while the detector is unchanged."""
         if not isinstance(geometry, Geometry):
             raise TypeError(f"geometry must be a synxray.carm.Geometry, got {type(geometry).__name__}")
-        sub = _check_supersample(self._supersample, geometry, self.spacing)
+        sub = self.supersample_for(geometry)
         key = (geometry.detector_shape, geometry.pixel_pitch, geometry.sdd if geometry.projection == "cone" else 0,
                geometry.principal_point, geometry.projection, sub)
         if self._cache is None or self._cache[0] != key:
             HW = geometry.detector_shape[0] * geometry.detector_shape[1]
             acc = self._k.accumulator_size(geometry.detector_shape)
-            scratch = [self._zeros(acc) for _ in range(2 if self.model == "lut" else 1)]
+            spare = self.threads - 1 if (self.backend == "warp" and self._cpu) else 0
+            scratch = [self._zeros(acc) for _ in range(1 + spare)]  # S or A, then private parts
             scale = None
             if self.model == "attenuation":
                 vsub = float(np.prod(self.spacing)) / float(np.prod(sub))
                 scale = self._arr((vsub / geometry.pixel_factor()).astype(np.float32).reshape(-1))
             self._cache = (key, sub, scratch, scale, self._zeros(HW))
         return self._cache[1:]
+
+    def _footprint(self, geometry: Geometry, sub) -> tuple[float, float]:
+        """Area splat: a sub-voxel's projected extent in pixels times its depth, along detector rows and columns.
+
+        The extent along a detector axis is the root sum of squares of the
+        sub-voxel edges projected on it (the width of the box of equal second
+        moment); for a view along a volume axis it is exactly the edge.
+        """
+        cam = geometry.camera_matrix(self.shape, self.spacing)[:3, :3]
+        edge = np.asarray(self.spacing, dtype=np.float64) / np.asarray(sub, dtype=np.float64)
+        ext = np.sqrt(((cam[:2] * edge[None, :]) ** 2).sum(axis=1))
+        f = geometry.sdd if geometry.projection == "cone" else 1.0
+        return float(ext[0] * f / geometry.pixel_pitch[0]), float(ext[1] * f / geometry.pixel_pitch[1])
+
+    def _counts_for(self, geometry, sub, tables_full, mode, footprint, wscale, scratch):
+        """The lut counts ``D`` of ``geometry`` (geometry only), computed once and kept (LRU)."""
+        key = (geometry, sub, mode)
+        D = self._counts.pop(key, None)
+        if D is None:
+            D = self._zeros(self._k.accumulator_size(geometry.detector_shape))
+            self._k.accumulate_counts(tables_full, sub, self.shape, geometry.detector_shape, mode, footprint, wscale, D,
+                                      *self._parts(scratch))
+            while len(self._counts) >= _COUNT_CACHE:
+                self._counts.pop(next(iter(self._counts)))
+        self._counts[key] = D
+        return D
+
+    def _parts(self, scratch):
+        return (scratch[1:],) if self.backend == "warp" else ()
+
+    def _tables(self, P, shape, sub):
+        return self._k.upload_tables(axis_tables(P, shape, sub), self.device)
 
     def _needle_extra(self, geometry, needle, HW):
         if needle is None:
@@ -288,25 +435,31 @@ class CarmProjector:
         sub, scratch, scale, zero = self._setup(geometry)
         extra = self._needle_extra(geometry, needle, image.shape[0]) if needle is not None else zero
         P = geometry.matrix(self.shape, self.spacing)
-        tables = self._k.upload_tables(axis_tables(P, self.shape, sub), self.device)
-        bil = self.splat == "bilinear"
+        # the cropped box: voxel (i, j, k) of the crop is (i, j, k) + offset of the volume
+        Pc = P.copy()
+        Pc[:, 3] += P[:, :3] @ np.asarray(self._offset, dtype=np.float64)
+        tables = self._tables(Pc, self.crop_shape, sub)
+        mode = SPLATS.index(self.splat)
+        fp = self._footprint(geometry, sub)
         det = geometry.detector_shape
         if self.model == "lut":
-            S, D = scratch
-            if self.backend == "warp":
-                S.zero_()
-                D.zero_()
             wscale = geometry.sid**2 if geometry.projection == "cone" else 1.0
-            self._k.accumulate_lut(self._vol, self._wtab, tables, sub, self.shape, det, bil, wscale, S, D)
+            D = self._counts_for(geometry, sub, self._tables(P, self.shape, sub), mode, fp, wscale, scratch)
+            S = scratch[0]
+            self._k.accumulate_weights(self._vol, self._extents, self._wtab, tables, sub, self.crop_shape, det, mode,
+                                       fp, wscale, S, *self._parts(scratch))
             self._k.finish_lut(S, D, self.lam, det, extra, image)
         else:
-            (A,) = scratch
-            if self.backend == "warp":
-                A.zero_()
-            self._k.accumulate_attenuation(self._vol, self._extents, tables, sub, self.shape, det, bil, A)
+            A = scratch[0]
+            self._k.accumulate_attenuation(self._vol, self._extents, tables, sub, self.crop_shape, det, mode, fp, A,
+                                           *self._parts(scratch))
             self._k.finish_attenuation(A, scale, det, extra, image, integral)
 
     # -- public ------------------------------------------------------------
+    def clear_cache(self) -> None:
+        """Forget the cached lut counts (the next view of each geometry computes them: 'cold')."""
+        self._counts.clear()
+
     def render(self, geometry: Geometry, needle: Needle | None = None) -> CarmImage:
         """One view through ``geometry``, with ``needle`` composited into it.
 
@@ -354,7 +507,7 @@ class _Stack(CarmImage):
 
 def render_carm(volume, geometry: Geometry, *, model="lut", needle: Needle | None = None, spacing=None,
                 lam=DEFAULT_LAM, lut=None, mu_water=MU_WATER, splat=None, supersample=None, device=None,
-                backend="warp") -> CarmImage:
+                backend="warp", air_hu=None, body=False, threads=None) -> CarmImage:
     """Render one C-arm view of a CT volume, with an optional needle, in one call.
 
     Parameters
@@ -367,7 +520,7 @@ def render_carm(volume, geometry: Geometry, *, model="lut", needle: Needle | Non
         Thesis LUT model or physical line integral.
     needle : synxray.carm.Needle, optional
         Composited into the same image.
-    spacing, lam, lut, mu_water, splat, supersample, device, backend
+    spacing, lam, lut, mu_water, splat, supersample, device, backend, air_hu, body, threads
         See :class:`CarmProjector`.
 
     Returns
@@ -386,5 +539,6 @@ def render_carm(volume, geometry: Geometry, *, model="lut", needle: Needle | Non
     0.16
     """
     proj = CarmProjector(volume, model=model, spacing=spacing, lam=lam, lut=lut, mu_water=mu_water, splat=splat,
-                         supersample=supersample, device=device, backend=backend)
+                         supersample=supersample, device=device, backend=backend, air_hu=air_hu, body=body,
+                         threads=threads)
     return proj.render(geometry, needle=needle)

@@ -91,9 +91,9 @@ def test_large_source_distance_converges_to_the_parallel_projector(backend_devic
     def cone(sid):
         g = Geometry(detector_shape=(40, 40), pixel_pitch=(1.0, 1.0), sid=sid, sdd=sid, primary=angles[0],
                      secondary=angles[1])
-        return render_carm(vol, g, device=device, backend=backend).image.cpu().numpy()
+        return render_carm(vol, g, splat="nearest", device=device, backend=backend).image.cpu().numpy()
 
-    # perspective shift at sid = 1e8 is below 20 * 20 / 1e8 voxel: bins equal the parallel ones
+    # the thesis's nearest splat on both sides; perspective shift at sid = 1e8 is below 20 * 20 / 1e8 voxel: bins equal the parallel ones
     # (a bin flip needs a voxel within 4e-6 of a bin edge); tolerance = float32 summation order
     far = cone(1e8)
     np.testing.assert_allclose(far, ref, rtol=1e-5, atol=1e-4)

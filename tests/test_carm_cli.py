@@ -27,15 +27,18 @@ def test_carm_writes_png_and_geometry(tmp_path, geom, capsys):
 
 
 def test_carm_attenuation_integral_with_needle(tmp_path, geom):
+    from synxray.io import phantom_volume
+
     base, both = tmp_path / "a.npy", tmp_path / "b.npy"
     args = ["carm", "phantom:24", "--geometry", str(geom), "--model", "attenuation", "--integral",
             "--backend", "numba"]
     assert main(args + ["-o", str(base)]) == 0
-    # a needle through the phantom centre along the columns (phantom voxels are 10 mm here: 240 mm FOV)
-    assert main(args + ["-o", str(both), "--needle", "115", "115", "20", "115", "115", "210",
-                        "--needle-radius", "2"]) == 0
+    # a needle through the phantom centre along the columns, in mm of the phantom's own spacing
+    s0, s1, s2 = phantom_volume(24).spacing
+    hub, tip = (11.5 * s0, 11.5 * s1, 1.0 * s2), (11.5 * s0, 11.5 * s1, 22.0 * s2)
+    assert main(args + ["-o", str(both), "--needle", *map(str, hub + tip), "--needle-radius", "2"]) == 0
     a, b = np.load(base), np.load(both)
-    assert a.shape == (40, 36) and a.max() > 0.5
+    assert a.shape == (40, 36) and a.max() > 0.3  # 24 voxels of about water: 0.02 * 24 * s0
     diff = b - a
     assert diff.min() >= -1e-6 and diff.max() > 0.5  # the needle only adds attenuation (4 mm chord x 0.23)
     assert np.count_nonzero(diff > 1e-4) < diff.size // 4
