@@ -1,35 +1,36 @@
 """Numba implementation of the projector: the independent cross-check.
 
-Same conventions and modes as :mod:`kernels.project_warp`, but a different
-formulation: every voxel's bin is computed directly from three per-axis
-tables of exact int64 fixed-point terms (no incremental walk, no run
-accumulator), loops run in memory order, and the cores each fill a private
-``(S, D)`` pair (float64 partial sums) that is summed at the end.  Bins therefore agree exactly with
-the Warp kernels; float sums agree to rounding of a different summation
-order, and ``fixed`` sums agree bit for bit.
+Same conventions and modes as :mod:`synxray.kernels.project_warp`, formulated
+separately: bins come from per-axis tables of exact int64 fixed-point terms
+(:func:`axis_terms`, no incremental walk along the rays), loops run in memory
+order, and every partition (a fixed range of absolute slice index, see
+:mod:`synxray.kernels.threads`) fills its own float64 ``(S, D)`` pair on its
+own thread (``nogil`` kernels, no Numba threading layer), added up in
+partition order.  Bins agree exactly with the Warp kernels; float sums agree
+to the rounding of another summation order, and ``fixed`` sums bit for bit.
 
-Chunks are fixed ranges of absolute slice index, so a crop (``box``) visits
-each chunk's voxels in the same order as the full volume does: skipping
+Nearest mode, the default, bins line by line (issue 10): with ``M = Rx Ry``
+the detector row ``x' = x cos(ty) + z sin(ty)`` does not depend on the column
+index k, so a line ``vol[i, j, :]`` falls into one detector row; its column
+advances by ``2 q[1, 1]`` fixed-point units per voxel.  The running sum stays
+in a register and is written when the column bin changes, and the count of
+the run is its length.  With per-line extents of the non-zero voxels
+(:func:`line_extents`) an S-only pass reads only ``vol[i, j, e0:e1]``.
+
+Partitions are ranges of absolute slice index, so a crop visits each
+partition's voxels in the same order as the full volume does: skipping
 zero-weight voxels leaves float sums bit-identical.
 """
 
 from __future__ import annotations
 
-import os
-
 import numba as nb
 import numpy as np
 
-if "NUMBA_THREADING_LAYER" not in os.environ:
-    # OpenMP worker threads spin-wait between parallel regions: on this shared 2-core
-    # machine one tiny render took 74 ms with 'omp' and 0.6 ms with 'workqueue'
-    # (bench/RESULTS.md).  Set NUMBA_THREADING_LAYER to choose another layer; note
-    # that 'workqueue' must not be entered from several Python threads at once.
-    nb.config.THREADING_LAYER = "workqueue"
-
 from synxray.geometry import FRAC_BITS
+from synxray.kernels.threads import partition, reduce_in_order, resolve_threads, run_parts
 
-__all__ = ["axis_terms", "accumulate", "intensity"]
+__all__ = ["axis_terms", "sub_terms", "accumulate", "intensity", "line_extents", "extents_box", "nonzero_box"]
 
 _SHIFT = FRAC_BITS + 1
 
@@ -43,45 +44,135 @@ def axis_terms(q: np.ndarray, shape: tuple) -> tuple[np.ndarray, ...]:
     return (q[0, 2] * z2, q[1, 2] * z2, q[0, 0] * x2, q[1, 0] * x2, q[0, 1] * y2, q[1, 1] * y2)
 
 
-@nb.njit(parallel=True, cache=True, nogil=True)
-def _nearest(vol, wtab, xi, yi, xj, yj, xk, yk, H, W, nchunks, box, count):
-    n = vol.shape[0]
+def sub_terms(q: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray]:
+    """x', y' offsets of the ``s**3`` sub-voxel centres, in fixed-point units scaled by ``s``.
+
+    Sub-voxel ``(a, b, c)`` of voxel ``(i, j, k)`` sits at ``i + (2a + 1) / (2s) - 1/2``
+    (and likewise per axis); its doubled coordinate times ``s`` is
+    ``s * (2i - (n - 1)) + (2a + 1 - s)``, so the offset is the matrix applied to
+    ``2a + 1 - s`` per axis.  Order: a (slices) slowest, c (columns) fastest.
+    """
+    offx, offy = [], []
+    for a in range(s):
+        for b in range(s):
+            for c in range(s):
+                dz, dx, dy = 2 * a + 1 - s, 2 * b + 1 - s, 2 * c + 1 - s
+                offx.append(int(q[0, 0]) * dx + int(q[0, 1]) * dy + int(q[0, 2]) * dz)
+                offy.append(int(q[1, 0]) * dx + int(q[1, 1]) * dy + int(q[1, 2]) * dz)
+    return np.array(offx, dtype=np.int64), np.array(offy, dtype=np.int64)
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _on_detector(t0, dy, ka, kb, W):
+    # the k in [ka, kb) with 0 <= t0 + k * dy < W * 2**(F+1), i.e. a column bin on the detector
+    top = np.int64(W) << _SHIFT
+    if dy > 0:
+        lo = (dy - 1 - t0) // dy  # ceil(-t0 / dy), floor division
+        hi = (top - t0 + dy - 1) // dy
+    elif dy < 0:
+        lo = (t0 - top) // -dy + 1
+        hi = t0 // -dy + 1
+    else:
+        lo = np.int64(0)
+        hi = kb if 0 <= t0 < top else np.int64(0)
+    return max(ka, lo), min(kb, hi)
+
+
+@nb.njit(cache=True, nogil=True)
+def _rows(vol, wtab, xi, yi, xj, yj, dy, y0, H, W, box, ext, use_ext, count, S, D):
+    # one detector row per line vol[i, j, :]; S float64, D int32 (count == 1 only)
     i0, i1, j0, j1, k0, k1 = box
-    # per-thread partial sums in float64: float32 roundings only once, at the end
-    s_priv = np.zeros((nchunks, H * W), dtype=np.float64)
-    d_priv = np.zeros((nchunks, H * W), dtype=np.int32)
     xoff = np.int64(H) << FRAC_BITS
-    yoff = np.int64(W) << FRAC_BITS
-    per = (n + nchunks - 1) // nchunks
-    for ch in nb.prange(nchunks):
-        sp = s_priv[ch]
-        dp = d_priv[ch]
-        for i in range(max(i0, ch * per), min(i1, (ch + 1) * per)):
-            for j in range(j0, j1):
-                bx = xi[i] + xj[j] + xoff
-                by = yi[i] + yj[j] + yoff
-                for k in range(k0, k1):
-                    wv = wtab[vol[i, j, k]]
-                    if count == 0 and wv == 0.0:
-                        continue
-                    tx = bx + xk[k]
-                    ty = by + yk[k]
-                    if tx < 0 or ty < 0:
-                        continue
-                    r = tx >> _SHIFT
-                    c = ty >> _SHIFT
-                    if r >= H or c >= W:
-                        continue
-                    b = r * W + c
-                    sp[b] += wv
-                    if count != 0:
-                        dp[b] += 1
-    S = np.zeros(H * W, dtype=np.float64)
-    D = np.zeros(H * W, dtype=np.int32)
-    for ch in range(nchunks):
-        S += s_priv[ch]
-        D += d_priv[ch]
-    return S.astype(np.float32), D
+    yoff = (np.int64(W) << FRAC_BITS) + y0
+    for i in range(i0, i1):
+        for j in range(j0, j1):
+            X = xi[i] + xj[j] + xoff
+            if X < 0:
+                continue
+            r = X >> _SHIFT
+            if r >= H:
+                continue
+            ka = k0
+            kb = k1
+            if use_ext:
+                ka = max(ka, np.int64(ext[i, j, 0]))
+                kb = min(kb, np.int64(ext[i, j, 1]))
+            t0 = yi[i] + yj[j] + yoff
+            # voxels whose column misses the detector are never read
+            ka, kb = _on_detector(t0, dy, ka, kb, W)
+            if ka >= kb:
+                continue
+            base = r * W
+            t = t0 + ka * dy
+            cur = t >> _SHIFT
+            start = ka
+            acc = 0.0
+            line = vol[i, j]
+            for k in range(ka, kb):
+                c = t >> _SHIFT
+                if c != cur:
+                    # column bin changed: write the run
+                    S[base + cur] += acc
+                    if count:
+                        D[base + cur] += k - start
+                    cur = c
+                    start = k
+                    acc = 0.0
+                acc += wtab[line[k]]
+                t += dy
+            S[base + cur] += acc
+            if count:
+                D[base + cur] += kb - start
+
+
+@nb.njit(cache=True, nogil=True)
+def _extents(vol, nonzero, i0, i1, ext):
+    # first and one-past-last column of non-zero weight per line; (0, 0) when none
+    h, w = vol.shape[1], vol.shape[2]
+    for i in range(i0, i1):
+        for j in range(h):
+            line = vol[i, j]
+            lo = 0
+            while lo < w and not nonzero[line[lo]]:
+                lo += 1
+            hi = w
+            while hi > lo and not nonzero[line[hi - 1]]:
+                hi -= 1
+            if lo == w:
+                lo = 0
+                hi = 0
+            ext[i, j, 0] = lo
+            ext[i, j, 1] = hi
+
+
+def line_extents(vol: np.ndarray, weights: np.ndarray, threads=None) -> np.ndarray:
+    """Per-line extents of the voxels of non-zero weight, int32 ``(n, h, 2)``.
+
+    ``ext[i, j] = (e0, e1)``: ``w(vol[i, j, k]) == 0`` for every ``k < e0`` and
+    ``k >= e1``; ``(0, 0)`` for a line without any.
+    """
+    n, h, _ = vol.shape
+    nonzero = np.ascontiguousarray(np.asarray(weights) != 0)
+    ext = np.empty((n, h, 2), dtype=np.int32)
+    run_parts(lambda p, lo, hi: _extents(vol, nonzero, lo, hi, ext), partition(n, resolve_threads(threads)))
+    return ext
+
+
+def extents_box(ext: np.ndarray) -> tuple:
+    """Half-open index box ``((i0, i1), (j0, j1), (k0, k1))`` of the non-empty lines' extents (all (0, 0) if none)."""
+    full = ext[..., 1] > ext[..., 0]
+    if not full.any():
+        return ((0, 0), (0, 0), (0, 0))
+    ii = np.flatnonzero(full.any(axis=1))
+    jj = np.flatnonzero(full.any(axis=0))
+    k0 = int(ext[..., 0][full].min())
+    k1 = int(ext[..., 1][full].max())
+    return ((int(ii[0]), int(ii[-1]) + 1), (int(jj[0]), int(jj[-1]) + 1), (k0, k1))
+
+
+def nonzero_box(vol: np.ndarray, weights: np.ndarray) -> tuple:
+    """Half-open index box of the voxels whose weight is non-zero; all ``(0, 0)`` when there are none."""
+    return extents_box(line_extents(vol, weights))
 
 
 @nb.njit(cache=True, inline="always")
@@ -100,129 +191,157 @@ def _corner(ar, ac, dr, dc):
     return a11 if dc == 1 else ar - a11
 
 
-@nb.njit(parallel=True, cache=True, nogil=True)
-def _general(vol, wtab, xi, yi, xj, yj, xk, yk, subx, suby, s, bilinear, fixed, H, W, nchunks, box, count, S_like,
-             acc):
-    # S_like: dtype of the result (float32, float64, or int64 for fixed point); acc: dtype of the
-    # per-thread sums (float64 for float results: float32 roundings only once, at the end)
-    n = vol.shape[0]
+@nb.njit(cache=True, nogil=True)
+def _general(vol, wtab, xi, yi, xj, yj, xk, yk, subx, suby, s, bilinear, fixed, H, W, box, count, sp, dp):
+    # one partition (box's slice range) into its private sums sp, dp (float64, or int64 for fixed point)
     i0, i1, j0, j1, k0, k1 = box
-    s_priv = np.zeros((nchunks, H * W), dtype=acc.dtype)
-    d_priv = np.zeros((nchunks, H * W), dtype=acc.dtype)
     den = np.int64(s) << (FRAC_BITS + 1)
     hx = H if bilinear == 0 else H - 1
     wy = W if bilinear == 0 else W - 1
     xoff = np.int64(s * hx) << FRAC_BITS
     yoff = np.int64(s * wy) << FRAC_BITS
     nsub = subx.shape[0]
-    per = (n + nchunks - 1) // nchunks
-    for ch in nb.prange(nchunks):
-        sp = s_priv[ch]
-        dp = d_priv[ch]
-        for i in range(max(i0, ch * per), min(i1, (ch + 1) * per)):
-            for j in range(j0, j1):
-                for k in range(k0, k1):
-                    wv = wtab[vol[i, j, k]]
-                    if count == 0 and wv == 0:
-                        continue
-                    bx = s * (xi[i] + xj[j] + xk[k]) + xoff
-                    by = s * (yi[i] + yj[j] + yk[k]) + yoff
-                    for m in range(nsub):
-                        px = bx + subx[m]
-                        py = by + suby[m]
-                        if bilinear == 0:
-                            if px < 0 or py < 0:
-                                continue
-                            r = px // den
-                            c = py // den
-                            if r >= H or c >= W:
-                                continue
-                            b = r * W + c
-                            if fixed:
-                                sp[b] += wv * 65536
-                                if count != 0:
-                                    dp[b] += 65536
-                            else:
-                                sp[b] += wv
-                                if count != 0:
-                                    dp[b] += 1.0
+    for i in range(i0, i1):
+        for j in range(j0, j1):
+            for k in range(k0, k1):
+                wv = wtab[vol[i, j, k]]
+                if count == 0 and wv == 0:
+                    continue
+                bx = s * (xi[i] + xj[j] + xk[k]) + xoff
+                by = s * (yi[i] + yj[j] + yk[k]) + yoff
+                for m in range(nsub):
+                    px = bx + subx[m]
+                    py = by + suby[m]
+                    if bilinear == 0:
+                        if px < 0 or py < 0:
+                            continue
+                        r = px // den
+                        c = py // den
+                        if r >= H or c >= W:
+                            continue
+                        b = r * W + c
+                        if fixed:
+                            sp[b] += wv * 65536
+                            if count != 0:
+                                dp[b] += 65536
                         else:
-                            if px < -den or py < -den:
+                            sp[b] += wv
+                            if count != 0:
+                                dp[b] += 1.0
+                    else:
+                        if px < -den or py < -den:
+                            continue
+                        r0, remr = _floor_split(px, den)
+                        c0, remc = _floor_split(py, den)
+                        if fixed:
+                            ar = (remr * 65536) // den
+                            ac = (remc * 65536) // den
+                        else:
+                            fr = np.float64(remr) / np.float64(den)
+                            fc = np.float64(remc) / np.float64(den)
+                        for dr in range(2):
+                            rr = r0 + dr
+                            if rr < 0 or rr >= H:
                                 continue
-                            r0, remr = _floor_split(px, den)
-                            c0, remc = _floor_split(py, den)
-                            if fixed:
-                                ar = (remr * 65536) // den
-                                ac = (remc * 65536) // den
-                            else:
-                                fr = np.float64(remr) / np.float64(den)
-                                fc = np.float64(remc) / np.float64(den)
-                            for dr in range(2):
-                                rr = r0 + dr
-                                if rr < 0 or rr >= H:
+                            for dc in range(2):
+                                cc = c0 + dc
+                                if cc < 0 or cc >= W:
                                     continue
-                                for dc in range(2):
-                                    cc = c0 + dc
-                                    if cc < 0 or cc >= W:
-                                        continue
-                                    b = rr * W + cc
-                                    if fixed:
-                                        a = _corner(ar, ac, dr, dc)
-                                        if a > 0:
-                                            sp[b] += wv * a
-                                            if count != 0:
-                                                dp[b] += a
-                                    else:
-                                        a = (1.0 - fr if dr == 0 else fr) * (1.0 - fc if dc == 0 else fc)
-                                        if a > 0.0:
-                                            sp[b] += a * wv
-                                            if count != 0:
-                                                dp[b] += a
-    S = np.zeros(H * W, dtype=acc.dtype)
-    D = np.zeros(H * W, dtype=acc.dtype)
-    for ch in range(nchunks):
-        S += s_priv[ch]
-        D += d_priv[ch]
-    return S.astype(S_like.dtype), D.astype(S_like.dtype)
+                                b = rr * W + cc
+                                if fixed:
+                                    a = _corner(ar, ac, dr, dc)
+                                    if a > 0:
+                                        sp[b] += wv * a
+                                        if count != 0:
+                                            dp[b] += a
+                                else:
+                                    a = (1.0 - fr if dr == 0 else fr) * (1.0 - fc if dc == 0 else fc)
+                                    if a > 0.0:
+                                        sp[b] += a * wv
+                                        if count != 0:
+                                            dp[b] += a
 
 
 def accumulate(vol: np.ndarray, wtab: np.ndarray, q: np.ndarray, detector_shape: tuple,
                nchunks: int | None = None, *, method: str = "direct", count: bool = True, box=None,
-               splat: str = "nearest", supersample: int = 1, dtype=np.float32) -> tuple[np.ndarray, np.ndarray]:
-    """Flat ``S`` and ``D`` of one view; see :func:`kernels.project_warp.accumulate`.
+               splat: str = "nearest", supersample: int = 1, dtype=np.float32,
+               ext: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Flat ``S`` and ``D`` of one view; see :func:`synxray.kernels.project_warp.accumulate`.
 
-    ``method`` is ``"direct"`` (nearest, float32 S and int32 D: the thesis-exact
-    default), ``"splat"`` (float sums of ``dtype``, bilinear and/or
-    supersampled) or ``"fixed"`` (int64, units as in the Warp kernel).
-    ``wtab`` must be float32, float64 or int64 to match.  ``nchunks`` is the
-    number of private accumulators (default: Numba's thread count); the
-    Warp ``lines`` method maps to ``direct`` here.
+    Parameters
+    ----------
+    vol : ndarray (n, h, w) uint8, C order
+    wtab : ndarray (256,)
+        float32/float64 ``w(g)``, or int64 ``round(w * 2**16)`` for ``fixed``.
+    q : ndarray (2, 3) int64
+        :func:`synxray.geometry.fixed_matrix`; nearest mode needs ``q[0, 1] == 0``
+        (true for every ``M = Rx Ry``).
+    detector_shape : (H, W)
+    nchunks : int, optional
+        Partitions, one thread each (default :func:`synxray.kernels.threads.resolve_threads`).
+    method : {"direct", "lines", "splat", "fixed"}
+        ``direct``/``lines``: nearest, float32 S and int32 D (the thesis-exact
+        default, line-wise); ``splat``: float sums of ``dtype`` (bilinear and/or
+        supersampled); ``fixed``: int64, units as in the Warp kernel.
+    count : bool
+        Accumulate D; when False only S (zero-weight voxels skipped; D comes back zero).
+    box : ((i0, i1), (j0, j1), (k0, k1)), optional
+        Half-open sub-box to visit.
+    ext : ndarray (n, h, 2) int32, optional
+        Per-line extents from :func:`line_extents`; a nearest S-only pass reads
+        only inside them.
 
-    Float sums of either dtype are formed in float64 per thread and rounded
-    to ``dtype`` once at the end (the Warp kernels instead block float32 sums
-    in 64-voxel slabs: cheaper atomics on a GPU); both keep 2048-deep rays
-    within 1e-5 of float64.
+    Float sums are formed in float64 per partition and rounded to ``dtype``
+    once, at the end.
     """
-    from synxray.kernels.project_warp import sub_offsets
-
-    H, W = detector_shape
+    H, W = (int(v) for v in detector_shape)
     n, h, w = vol.shape
-    if nchunks is None:
-        nchunks = nb.get_num_threads()
-    nchunks = int(max(1, min(nchunks, n)))
+    parts = partition(n, resolve_threads(nchunks))
     if box is None:
         box = ((0, n), (0, h), (0, w))
-    flat_box = np.array([v for b in box for v in b], dtype=np.int64)
-    terms = axis_terms(q, vol.shape)
+    (i0, i1), (j0, j1), (k0, k1) = box
+    xi, yi, xj, yj, xk, yk = axis_terms(q, vol.shape)
+
+    def sub_box(lo, hi):
+        return np.array([max(i0, lo), min(i1, hi), j0, j1, k0, k1], dtype=np.int64)
+
     if method in ("direct", "lines"):
-        return _nearest(vol, wtab, *terms, int(H), int(W), nchunks, flat_box, int(count))
+        if q[0, 1] != 0:
+            raise ValueError("line-wise binning needs q[0, 1] == 0 (every M = Rx(tx) @ Ry(ty) has it)")
+        w64 = np.asarray(wtab, dtype=np.float64)
+        use_ext = ext is not None and not count
+        ext_arr = ext if use_ext else np.zeros((1, 1, 2), np.int32)
+        dy = np.int64(2 * int(q[1, 1]))
+        y0 = np.int64(-int(q[1, 1]) * (w - 1))
+
+        def one(p, lo, hi):
+            S = np.zeros(H * W, dtype=np.float64)
+            D = np.zeros(H * W if count else 1, dtype=np.int32)
+            _rows(vol, w64, xi, yi, xj, yj, dy, y0, H, W, sub_box(lo, hi), ext_arr, use_ext, int(count), S, D)
+            return S, D
+
+        res = run_parts(one, parts)
+        S = reduce_in_order([r[0] for r in res], out=np.empty(H * W, np.float32))
+        D = reduce_in_order([r[1] for r in res]) if count else np.zeros(H * W, np.int32)
+        return S, D
     if method not in ("splat", "fixed"):
-        raise ValueError(f"unknown method {method!r}; choose one of direct, splat, fixed")
-    subx, suby = sub_offsets(q, int(supersample))
-    like = np.zeros(1, dtype=np.int64 if method == "fixed" else dtype)
-    acc = np.zeros(1, dtype=np.int64 if method == "fixed" else np.float64)
-    return _general(vol, wtab, *terms, subx, suby, np.int64(supersample), int(splat == "bilinear"),
-                    method == "fixed", int(H), int(W), nchunks, flat_box, int(count), like, acc)
+        raise ValueError(f"unknown method {method!r}; choose one of direct, lines, splat, fixed")
+    fixed = method == "fixed"
+    acc = np.int64 if fixed else np.float64
+    out_dtype = np.int64 if fixed else dtype
+    subx, suby = sub_terms(q, int(supersample))
+
+    def one(p, lo, hi):
+        sp = np.zeros(H * W, dtype=acc)
+        dp = np.zeros(H * W, dtype=acc)
+        _general(vol, wtab, xi, yi, xj, yj, xk, yk, subx, suby, np.int64(supersample), int(splat == "bilinear"),
+                 fixed, H, W, sub_box(lo, hi), int(count), sp, dp)
+        return sp, dp
+
+    res = run_parts(one, parts)
+    S = reduce_in_order([r[0] for r in res], out=np.empty(H * W, out_dtype))
+    D = reduce_in_order([r[1] for r in res], out=np.empty(H * W, out_dtype))
+    return S, D
 
 
 @nb.njit(cache=True, nogil=True)
@@ -247,33 +366,3 @@ def intensity(S: np.ndarray, D: np.ndarray, lam: float, out: np.ndarray, scale: 
         _intensity(S, D, np.float32(lam), out)
     else:
         _intensity_ratio(S, D, float(lam if scale is None else scale), out)
-
-
-@nb.njit(cache=True, nogil=True)
-def _box_of(vol, nonzero):
-    n, h, w = vol.shape
-    lo = np.array([n, h, w], dtype=np.int64)
-    hi = np.zeros(3, dtype=np.int64)
-    for i in range(n):
-        for j in range(h):
-            for k in range(w):
-                if nonzero[vol[i, j, k]]:
-                    lo[0] = min(lo[0], i)
-                    hi[0] = max(hi[0], i + 1)
-                    lo[1] = min(lo[1], j)
-                    hi[1] = max(hi[1], j + 1)
-                    lo[2] = min(lo[2], k)
-                    hi[2] = max(hi[2], k + 1)
-    return lo, hi
-
-
-def nonzero_box(vol: np.ndarray, weights: np.ndarray) -> tuple:
-    """Half-open index box ``((i0, i1), (j0, j1), (k0, k1))`` of the voxels whose weight is non-zero.
-
-    One pass over the volume without a temporary mask; all ``(0, 0)`` when
-    every weight is zero.
-    """
-    lo, hi = _box_of(vol, np.asarray(weights) != 0)
-    if hi[0] == 0:
-        return ((0, 0), (0, 0), (0, 0))
-    return tuple((int(a), int(b)) for a, b in zip(lo, hi))

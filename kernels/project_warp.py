@@ -17,15 +17,20 @@ bookkeeping, and memory is read in order.  Both methods give identical ``D``;
 
 from __future__ import annotations
 
+import logging
+import threading
 from typing import Any
 
 import numpy as np
 import warp as wp
 
-from synxray.geometry import FRAC_BITS
+from synxray.geometry import FRAC_BITS, fixed_matrix, rotation_matrix
+from synxray.kernels.threads import partition, reduce_in_order, resolve_threads, run_parts
+
+log = logging.getLogger("synxray.kernels")
 
 __all__ = ["LinePlan", "SplatPlan", "line_plan", "splat_plan", "sub_offsets", "slabs", "accumulate",
-           "accumulate_blocked", "intensity", "METHODS", "BLOCK"]
+           "accumulate_blocked", "accumulate_cpu", "line_extents", "threads_ok", "intensity", "METHODS", "BLOCK"]
 
 METHODS = ("lines", "direct", "splat", "fixed")
 
@@ -203,6 +208,99 @@ def accumulate_direct(
         x += dxa
         y += dya
         idx += sa
+
+
+@wp.func
+def _floor_div(a: wp.int64, b: wp.int64):
+    # floor(a / b) for b > 0, whichever way // rounds
+    q = a // b
+    if q * b > a:
+        q = q - wp.int64(1)
+    return q
+
+
+@wp.kernel
+def accumulate_rows(
+    vol: wp.array(dtype=wp.uint8),
+    wtab: wp.array(dtype=wp.float64),
+    p: LinePlan,
+    ext: wp.array(dtype=wp.int32),
+    use_ext: int,
+    count: int,
+    S: wp.array(dtype=wp.float64),
+    D: wp.array(dtype=wp.int32),
+):
+    # walk axis 2: x' is constant along the line (M[0, 1] == 0), so the line falls in one detector row
+    x, y, idx = _line_start(wp.tid(), p)
+    tx = x + p.xoff
+    if tx < wp.int64(0):
+        return
+    r = int(tx >> _SHIFT)
+    if r >= p.rows:
+        return
+    ka = int(0)
+    kb = p.la
+    if use_ext != 0:
+        # extents are absolute columns of line i * h + j; idx is the line's first voxel in the box
+        li = idx // p.sc
+        k0 = idx - li * p.sc
+        ka = wp.max(ka, int(ext[2 * li]) - k0)
+        kb = wp.min(kb, int(ext[2 * li + 1]) - k0)
+    # clip to the columns on the detector: 0 <= t0 + k * dy < cols * 2**(F+1)
+    t0 = y + p.yoff
+    dy = p.dya
+    top = wp.int64(p.cols) << _SHIFT
+    if dy > wp.int64(0):
+        ka = wp.max(ka, int(_floor_div(dy - wp.int64(1) - t0, dy)))
+        kb = wp.min(kb, int(_floor_div(top - t0 + dy - wp.int64(1), dy)))
+    elif dy < wp.int64(0):
+        ka = wp.max(ka, int(_floor_div(t0 - top, -dy)) + 1)
+        kb = wp.min(kb, int(_floor_div(t0, -dy)) + 1)
+    elif t0 < wp.int64(0) or t0 >= top:
+        kb = 0
+    if ka >= kb:
+        return
+    base = r * p.cols
+    t = t0 + wp.int64(ka) * dy
+    idx += ka
+    cur = int(t >> _SHIFT)
+    start = ka
+    acc = wp.float64(0.0)
+    for k in range(ka, kb):
+        c = int(t >> _SHIFT)
+        if c != cur:
+            # column bin changed: one add per run, not per voxel
+            wp.atomic_add(S, base + cur, acc)
+            if count != 0:
+                wp.atomic_add(D, base + cur, k - start)
+            cur = c
+            start = k
+            acc = wp.float64(0.0)
+        acc += wtab[int(vol[idx])]
+        t += dy
+        idx += 1
+    wp.atomic_add(S, base + cur, acc)
+    if count != 0:
+        wp.atomic_add(D, base + cur, kb - start)
+
+
+@wp.kernel
+def find_extents(vol: wp.array(dtype=wp.uint8), nonzero: wp.array(dtype=wp.int32), w: int,
+                 ext: wp.array(dtype=wp.int32)):
+    # first and one-past-last column of non-zero weight of line tid = i * h + j; (0, 0) when none
+    li = wp.tid()
+    base = li * w
+    lo = int(0)
+    while lo < w and nonzero[int(vol[base + lo])] == 0:
+        lo += 1
+    hi = w
+    while hi > lo and nonzero[int(vol[base + hi - 1])] == 0:
+        hi -= 1
+    if lo == w:
+        lo = 0
+        hi = 0
+    ext[2 * li] = lo
+    ext[2 * li + 1] = hi
 
 
 @wp.struct
@@ -525,3 +623,168 @@ def intensity(S: wp.array, D: wp.array, lam: float, out: wp.array, scale: float 
     else:
         sc = float(lam if scale is None else scale)
         wp.launch(evaluate_intensity_ratio, dim=out.shape, inputs=[S, D, wp.float64(sc), out], device=out.device)
+
+
+# -- CPU: partitions on threads --------------------------------------------------------------------
+
+_warm = set()
+_warm_lock = threading.Lock()
+_threads_state: dict = {}
+
+
+def _launch_parts(key, fn, parts):
+    """Run ``fn(p, lo, hi)`` over ``parts`` on threads; the first use of ``key`` runs serially.
+
+    A kernel's first launch compiles or loads its module; that stays on one thread.
+    """
+    with _warm_lock:
+        first = key not in _warm
+        if first:
+            out = [fn(p, lo, hi) for p, (lo, hi) in enumerate(parts)]
+            _warm.add(key)
+            return out
+    return run_parts(fn, parts)
+
+
+def threads_ok(device="cpu") -> bool:
+    """Whether concurrent Warp CPU launches from Python threads give the serial result (checked once).
+
+    Launches :func:`accumulate_rows` over 4 partitions of a random volume on
+    threads, three times, against a serial run.  On a mismatch or an error it
+    logs a warning and returns False: the launcher then runs on one thread.
+    """
+    if device in _threads_state:
+        return _threads_state[device]
+    rng = np.random.default_rng(12345)
+    shape = (16, 12, 40)
+    vol = wp.array(rng.integers(0, 256, shape, dtype=np.uint8).ravel(), dtype=wp.uint8, device=device)
+    wtab = wp.array(rng.random(256), dtype=wp.float64, device=device)
+    q = fixed_matrix(rotation_matrix(23.0, -31.0))
+    det = (20, 44)
+    parts = partition(shape[0], 4)
+
+    def run(parallel):
+        S = np.zeros(det[0] * det[1])
+        D = np.zeros(det[0] * det[1], np.int32)
+        res = _rows_parts(vol, wtab, q, shape, det, None, None, True, parts, parallel)
+        return reduce_in_order([r[0] for r in res], out=S), reduce_in_order([r[1] for r in res], out=D)
+
+    ok = True
+    try:
+        S0, D0 = run(False)
+        for _ in range(3):
+            S1, D1 = run(True)
+            ok = ok and np.array_equal(S0, S1) and np.array_equal(D0, D1)
+    except Exception as exc:  # noqa: BLE001 - any failure means: do not thread
+        log.warning("Warp %s: CPU launches from several threads failed (%s); running on one thread", wp.__version__, exc)
+        ok = False
+    else:
+        if not ok:
+            log.warning("Warp %s: CPU launches from several threads gave a result different from one thread; "
+                        "running on one thread", wp.__version__)
+    _threads_state[device] = ok
+    return ok
+
+
+def _part_box(box, lo, hi):
+    (i0, i1), jj, kk = box
+    return ((max(i0, lo), min(i1, hi)), jj, kk)
+
+
+def _rows_parts(vol, wtab, q, shape, detector_shape, box, ext, count, parts, parallel=True):
+    dev = vol.device
+    n, h, w = shape
+    box = box or ((0, n), (0, h), (0, w))
+    H, W = detector_shape
+    use_ext = ext is not None and not count
+    ext_arr = ext if use_ext else wp.zeros(2, dtype=wp.int32, device=dev)
+
+    def one(p, lo, hi):
+        S = wp.zeros(H * W, dtype=wp.float64, device=dev)
+        D = wp.zeros(H * W if count else 1, dtype=wp.int32, device=dev)
+        plan, lines = line_plan(q, shape, detector_shape, 2, _part_box(box, lo, hi))
+        if lines > 0 and plan.la > 0:
+            wp.launch(accumulate_rows, dim=lines, inputs=[vol, wtab, plan, ext_arr, int(use_ext), int(count), S, D],
+                      device=dev)
+        return S.numpy(), D.numpy()
+
+    if not parallel:
+        return [one(p, lo, hi) for p, (lo, hi) in enumerate(parts)]
+    return _launch_parts(("rows", str(dev)), one, parts)
+
+
+def accumulate_cpu(vol: wp.array, wtab: wp.array, q: np.ndarray, shape: tuple, detector_shape: tuple,
+                   S: np.ndarray, D: np.ndarray | None, method: str, *, threads=None, count: bool = True, box=None,
+                   ext: wp.array | None = None, splat: str = "nearest", supersample: int = 1) -> None:
+    """One view on the CPU: partitions of absolute slice index on threads, private sums, fixed-order reduction.
+
+    Parameters
+    ----------
+    vol, wtab, q, shape, detector_shape, box, splat, supersample
+        As for :func:`accumulate`; ``wtab`` is float64 ``w(g)`` for
+        ``rows`` and ``splat``, int64 for ``fixed``.
+    S, D : ndarray, flat (H * W,)
+        Outputs, overwritten (not added to): float32 S / int32 D for ``rows``,
+        float32 or float64 for ``splat``, int64 for ``fixed``.  ``D`` is left
+        untouched when ``count`` is False.
+    method : {"rows", "splat", "fixed"}
+        ``rows``: nearest, line-wise run accumulation (:func:`accumulate_rows`);
+        the others as in :func:`accumulate`.
+    threads : int, optional
+        Partitions, one thread each (:func:`synxray.kernels.threads.resolve_threads`);
+        one thread when :func:`threads_ok` found concurrent launches unsafe.
+    ext : warp.array int32 (n * h * 2,), optional
+        Per-line extents (:func:`line_extents`); an S-only ``rows`` pass reads only inside them.
+
+    Float partial sums are float64 and rounded to ``S``'s dtype once, after
+    the reduction, so results do not depend on timing; ``fixed`` sums do not
+    depend on the thread count either.
+    """
+    dev = vol.device
+    nthreads = resolve_threads(threads)
+    if nthreads > 1 and not threads_ok(str(dev)):
+        nthreads = 1
+    parts = partition(shape[0], nthreads)
+    if method == "rows":
+        if q[0, 1] != 0:
+            raise ValueError("line-wise binning needs q[0, 1] == 0 (every M = Rx(tx) @ Ry(ty) has it)")
+        res = _rows_parts(vol, wtab, q, shape, detector_shape, box, ext, count, parts)
+    elif method in ("splat", "fixed"):
+        acc = wp.int64 if method == "fixed" else wp.float64
+        kernel = accumulate_fixed if method == "fixed" else accumulate_splat
+        H, W = detector_shape
+        n, h, w = shape
+        full = box or ((0, n), (0, h), (0, w))
+        sp, subx, suby = splat_plan(q, detector_shape, splat, supersample, count)
+        subx = wp.array(subx, dtype=wp.int64, device=dev)
+        suby = wp.array(suby, dtype=wp.int64, device=dev)
+
+        def one(p, lo, hi):
+            Sp = wp.zeros(H * W, dtype=acc, device=dev)
+            Dp = wp.zeros(H * W, dtype=acc, device=dev)
+            plan, lines = line_plan(q, shape, detector_shape, 2, _part_box(full, lo, hi))
+            if lines > 0 and plan.la > 0:
+                wp.launch(kernel, dim=lines, inputs=[vol, wtab, plan, sp, subx, suby, Sp, Dp], device=dev)
+            return Sp.numpy(), Dp.numpy()
+
+        res = _launch_parts((method, str(dev)), one, parts)
+    else:
+        raise ValueError(f"unknown method {method!r}; choose one of rows, splat, fixed")
+    reduce_in_order([r[0] for r in res], out=S)
+    if count and D is not None:
+        reduce_in_order([r[1] for r in res], out=D)
+
+
+def line_extents(vol: wp.array, weights: np.ndarray, shape: tuple) -> wp.array:
+    """Per-line extents of the voxels of non-zero weight: int32 ``(n * h * 2,)`` on ``vol``'s device.
+
+    ``ext[2 (i h + j)] = e0``, ``ext[2 (i h + j) + 1] = e1``: ``w(vol[i, j, k]) == 0``
+    outside ``e0 <= k < e1``; ``(0, 0)`` for a line without any.
+    """
+    n, h, w = shape
+    dev = vol.device
+    nonzero = wp.array((np.asarray(weights) != 0).astype(np.int32), dtype=wp.int32, device=dev)
+    ext = wp.empty(2 * n * h, dtype=wp.int32, device=dev)
+    if n * h > 0:
+        wp.launch(find_extents, dim=n * h, inputs=[vol, nonzero, int(w), ext], device=dev)
+    return ext

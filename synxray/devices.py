@@ -6,7 +6,9 @@ import functools
 
 __all__ = ["BACKENDS", "warp_devices", "resolve"]
 
-BACKENDS = ("warp", "numba")
+BACKENDS = ("auto", "warp", "numba")
+#: Backend that ``"auto"`` picks on the CPU: the faster one in bench/RESULTS.md (issue 10).
+CPU_BACKEND = "numba"
 
 
 @functools.lru_cache(maxsize=1)
@@ -28,6 +30,8 @@ def warp_devices() -> list[str]:
 def resolve(backend: str, device) -> tuple[str, str]:
     """Validate a ``(backend, device)`` pair and fill in the default device.
 
+    ``backend="auto"`` becomes ``"warp"`` on a CUDA device (asked for, or
+    present when ``device`` is None) and :data:`CPU_BACKEND` on the CPU.
     ``device=None`` picks Warp's preferred device (the first GPU if any, else
     the CPU) for ``backend="warp"`` and ``"cpu"`` for ``backend="numba"``.
     ``"cuda"`` means ``"cuda:0"``.
@@ -36,6 +40,11 @@ def resolve(backend: str, device) -> tuple[str, str]:
         raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
     if device is not None and not isinstance(device, str):
         device = str(device)  # accepts torch.device and warp.Device
+    if backend == "auto":
+        if device is None:
+            backend = "warp" if any(d.startswith("cuda") for d in warp_devices()) else CPU_BACKEND
+        else:
+            backend = CPU_BACKEND if device == "cpu" else "warp"
     if backend == "numba":
         if device not in (None, "cpu"):
             raise ValueError(f"backend 'numba' runs on device 'cpu' only, not {device!r}; use backend='warp' for {device!r}")

@@ -11,6 +11,7 @@ empty bins are 0.
 from __future__ import annotations
 
 import math
+import os
 from numbers import Real
 
 import numpy as np
@@ -18,6 +19,7 @@ import torch
 
 from synxray import devices
 from synxray.geometry import MAX_AXIS, fixed_matrix, rotation_matrix, walk_axis
+from synxray.kernels.threads import resolve_threads
 from synxray.lut import DEFAULT_LAM, as_lut
 from synxray.volume import as_gray
 
@@ -58,6 +60,31 @@ def _check_lam(lam) -> float:
     if isinstance(lam, bool) or not isinstance(lam, (Real, np.floating, np.integer)) or not math.isfinite(float(lam)) or lam < 0:
         raise ValueError(f"lam must be a finite non-negative number (the thesis uses 2.5 to 4.5), got {lam!r}")
     return float(lam)
+
+
+def memory_limit() -> int:
+    """Bytes a projector may allocate: ``$SYNXRAY_MEMORY_LIMIT`` (bytes) or half of physical memory."""
+    env = os.environ.get("SYNXRAY_MEMORY_LIMIT", "").strip()
+    if env:
+        try:
+            return int(float(env))
+        except ValueError:
+            raise ValueError(f"$SYNXRAY_MEMORY_LIMIT must be a number of bytes, got {env!r}") from None
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
+    except (ValueError, OSError, AttributeError):
+        return 8 * 2**30
+
+
+def _gib(b) -> str:
+    return f"{b / 2**30:.1f} GiB"
+
+
+def _check_memory(need: int, what: str) -> None:
+    limit = memory_limit()
+    if need > limit:
+        raise ValueError(f"{what} needs about {_gib(need)}, more than the limit of {_gib(limit)} (half of physical "
+                          f"memory; set SYNXRAY_MEMORY_LIMIT in bytes to change it): use a smaller detector or fewer views")
 
 
 SPLATS = ("nearest", "bilinear")
@@ -144,8 +171,10 @@ class Projector:
         Lookup table; the thesis's Table 3 by default.
     device : str, optional
         Warp device (``"cpu"``, ``"cuda:0"``, ...); default the preferred one.
-    backend : {"warp", "numba"}
-        ``"numba"`` runs on the CPU with both cores.
+    backend : {"auto", "warp", "numba"}
+        ``"auto"`` (default): Warp on a CUDA device when one is present or
+        asked for, else the faster CPU backend here (``devices.CPU_BACKEND``,
+        from ``bench/RESULTS.md``).  Both CPU backends run on ``threads`` cores.
     detector_shape : (int, int), optional
         Detector bins ``(H, W)``; default ``(h, w)``.
     splat : {"nearest", "bilinear"}
@@ -164,14 +193,28 @@ class Projector:
         the result; D still counts those voxels).
     cache_counts : bool
         Reuse D across renders with the same geometry (see ``COUNT_CACHE``);
-        a render with cached counts runs only the S pass over the bounding
-        box of the voxels of non-zero weight.  Results are bit-identical to an
-        uncached render wherever summation order is fixed (all CPU paths, and
-        ``fixed`` everywhere).
+        a render with cached counts runs only the S pass, and from the
+        projector's second pass on it reads only the voxels of non-zero weight
+        (per-line extents, found once and kept with the projector).  Results
+        are bit-identical to an uncached render wherever summation order is
+        fixed (all CPU paths, and ``fixed`` everywhere).
+    threads : int, optional
+        CPU threads (partitions of the slice axis, each with private sums,
+        added in a fixed order): default ``$SYNXRAY_THREADS``, else every CPU
+        available.  Results do not depend on timing; ``fixed`` sums do not
+        depend on the thread count either.  Ignored on CUDA.
+
+    Notes
+    -----
+    The extents and the volume are the projector's: modifying the array it
+    was built from while the projector lives gives wrong images.  Detector
+    and sweep allocations are checked against :func:`memory_limit` before
+    anything is allocated.
     """
 
-    def __init__(self, volume, *, lam=DEFAULT_LAM, lut=None, device=None, backend="warp", detector_shape=None,
-                 splat="nearest", supersample=1, accumulate="float32", air_threshold=None, cache_counts=True):
+    def __init__(self, volume, *, lam=DEFAULT_LAM, lut=None, device=None, backend="auto", detector_shape=None,
+                 splat="nearest", supersample=1, accumulate="float32", air_threshold=None, cache_counts=True,
+                 threads=None):
         self.backend, self.device = devices.resolve(backend, device)
         gray = as_gray(volume)
         if max(gray.shape) > MAX_AXIS:
@@ -183,24 +226,33 @@ class Projector:
         self.splat, self.supersample, self.accumulate, self.air_threshold = _check_mode(
             splat, supersample, accumulate, air_threshold, gray.shape)
         self.cache_counts = bool(cache_counts)
+        self.threads = resolve_threads(threads)
         weights = self.lut.weights()
         if air_threshold:
             weights = weights.copy()
             weights[: int(air_threshold)] = 0.0
         self._weights = weights
-        if self.accumulate == "fixed":
-            self._method, wtab = "fixed", np.round(weights * 65536.0).astype(np.int64)
-        elif self.splat == "nearest" and self.supersample == 1 and self.accumulate == "float32":
-            self._method, wtab = "direct", weights.astype(np.float32)
-        else:
-            self._method, wtab = "splat", weights.astype(np.float64)
+        self._ext = None  # per-line extents of non-zero weight, found on the second pass
         self._box = None
+        self._passes = 0
         self._scratch = None
         H, W = self.detector_shape
+        self._check_bins(1)
         if self.backend == "warp":
             wp = devices._wp()
             self._wp = wp
             self._cpu = wp.get_device(self.device).is_cpu
+        else:
+            self._cpu = True
+        if self.accumulate == "fixed":
+            self._method, wtab = "fixed", np.round(weights * 65536.0).astype(np.int64)
+        elif self.splat == "nearest" and self.supersample == 1 and self.accumulate == "float32":
+            # float32 weights (as every backend uses), summed in float64 on the CPU
+            self._method = "direct"
+            wtab = weights.astype(np.float32).astype(np.float64) if self._cpu else weights.astype(np.float32)
+        else:
+            self._method, wtab = "splat", weights.astype(np.float64)
+        if self.backend == "warp":
             # on the CPU the Warp array views the host volume (no second copy); on a GPU it is uploaded once
             self._host = gray
             self._vol = wp.array(gray.reshape(-1), dtype=wp.uint8, device=self.device, copy=not self._cpu)
@@ -213,13 +265,43 @@ class Projector:
             self._vol = gray
             self._wtab = wtab
 
-    # -- internals ------------------------------------------------------------
-    def _nonzero_box(self):
-        """Half-open index box of the voxels of non-zero weight (None if there are none)."""
-        if self._box is None:
-            from synxray.kernels.project_numba import nonzero_box
+    def _check_bins(self, views):
+        """Refuse, before allocating, a detector (times views) whose arrays exceed :func:`memory_limit`."""
+        H, W = self.detector_shape
+        # S and D (<= 16 B), private float64/int64 sums per thread (<= 16 B each), the output and
+        # a cached D copy (<= 12 B) per bin; a sweep adds 4 B per bin and view
+        per_bin = 16 + 16 * self.threads + 12
+        need = H * W * per_bin + 4 * H * W * max(0, views - 1)
+        what = f"a {H}x{W} (H x W) detector" + (f" over {views} views" if views > 1 else "")
+        _check_memory(need, what)
 
-            self._box = nonzero_box(self._host if self.backend == "warp" else self._vol, self._weights)
+    # -- internals ------------------------------------------------------------
+    def _extents(self):
+        """Per-line extents of non-zero weight, each backend by its own kernel (found once)."""
+        if self._ext is None:
+            if self.backend == "warp":
+                from synxray.kernels import project_warp
+
+                self._ext = project_warp.line_extents(self._vol, self._weights, self.shape)
+            else:
+                from synxray.kernels import project_numba
+
+                self._ext = project_numba.line_extents(self._vol, self._weights, self.threads)
+        return self._ext
+
+    def _nonzero_box(self):
+        """Half-open index box of the voxels of non-zero weight (all ``(0, 0)`` if there are none)."""
+        if self._box is None:
+            ext = self._extents()
+            ext = (ext.numpy() if self.backend == "warp" else ext).reshape(self.shape[0], self.shape[1], 2)
+            full = ext[..., 1] > ext[..., 0]
+            if not full.any():
+                self._box = ((0, 0), (0, 0), (0, 0))
+            else:
+                ii = np.flatnonzero(full.any(axis=1))
+                jj = np.flatnonzero(full.any(axis=0))
+                self._box = ((int(ii[0]), int(ii[-1]) + 1), (int(jj[0]), int(jj[-1]) + 1),
+                             (int(ext[..., 0][full].min()), int(ext[..., 1][full].max())))
         return self._box
 
     def _count_key(self, angles):
@@ -233,16 +315,20 @@ class Projector:
         q = fixed_matrix(m)
         key = self._count_key(angles)
         cached = COUNT_CACHE.get(key) if self.cache_counts else None
-        # with counts cached, only voxels of non-zero weight are visited, in the same order
         count = cached is None
-        box = None if count else self._nonzero_box()
+        # a projector's first pass reads every voxel (one-call renders pay nothing for the crop);
+        # later S-only passes visit only the voxels of non-zero weight, in the same order
+        crop = not count and self._passes > 0
+        self._passes += 1
         mode = dict(splat=self.splat, supersample=self.supersample)
         if self.backend == "numba":
             from synxray.kernels import project_numba
 
             dtype = np.float64 if self.accumulate == "float64" else np.float32
-            S, D = project_numba.accumulate(self._vol, self._wtab, q, self.detector_shape, method=self._method,
-                                            count=count, box=box, dtype=dtype, **mode)
+            ext = self._extents() if crop and self._method == "direct" else None
+            box = self._nonzero_box() if crop and self._method != "direct" else None
+            S, D = project_numba.accumulate(self._vol, self._wtab, q, self.detector_shape, self.threads,
+                                            method=self._method, count=count, box=box, ext=ext, dtype=dtype, **mode)
             if count:
                 if self.cache_counts:
                     COUNT_CACHE.put(key, D, D.nbytes)
@@ -251,26 +337,34 @@ class Projector:
             return S, D
         from synxray.kernels import project_warp
 
-        method = self._method
         if self._cpu:
-            axis = 2  # per-voxel adds along the contiguous column axis
-        elif method == "direct" and count:
-            axis, method = walk_axis(m), "lines"  # run-accumulating walks along the rays
+            method = "rows" if self._method == "direct" else self._method
+            ext = self._extents() if crop and method == "rows" else None
+            box = self._nonzero_box() if crop and method != "rows" else None
+            project_warp.accumulate_cpu(self._vol, self._wtab, q, self.shape, self.detector_shape, self._S.numpy(),
+                                        self._D.numpy() if count else None, method, threads=self.threads,
+                                        count=count, box=box, ext=ext, **mode)
         else:
-            axis = 0  # neighbouring threads read neighbouring columns (coalesced)
-        self._S.zero_()
-        if count:
-            self._D.zero_()
-        if self._scratch is None:
-            self._scratch = (self._wp.empty_like(self._S), self._wp.empty_like(self._D))
-        project_warp.accumulate_blocked(self._vol, self._wtab, q, self.shape, self.detector_shape, axis,
-                                        self._S, self._D if count else cached, method, ray_axis=walk_axis(m),
-                                        count=count, box=box, scratch=self._scratch, **mode)
+            method = self._method
+            box = self._nonzero_box() if crop else None
+            if method == "direct" and count:
+                axis, method = walk_axis(m), "lines"  # run-accumulating walks along the rays
+            else:
+                axis = 0  # neighbouring threads read neighbouring columns (coalesced)
+            self._S.zero_()
+            if count:
+                self._D.zero_()
+            if self._scratch is None:
+                self._scratch = (self._wp.empty_like(self._S), self._wp.empty_like(self._D))
+            project_warp.accumulate_blocked(self._vol, self._wtab, q, self.shape, self.detector_shape, axis,
+                                            self._S, self._D if count else cached, method, ray_axis=walk_axis(m),
+                                            count=count, box=box, scratch=self._scratch, **mode)
         if count:
             if self.cache_counts:
                 COUNT_CACHE.put(key, self._wp.clone(self._D), self._D.capacity)
             return self._S, self._D
         return self._S, cached
+
 
     def _scale(self):
         # fixed point: S / D carries 2**-32 / 2**-16; sub-voxel counts cancel in the ratio
@@ -337,6 +431,7 @@ class Projector:
         pairs = [_check_angles(a) for a in angles]
         if not pairs:
             raise ValueError("sweep needs at least one (tx, ty) angle pair")
+        self._check_bins(len(pairs))
         out, tensor = self._new_output((len(pairs),) + self.detector_shape)
         for v, a in enumerate(pairs):
             S, D = self._accumulate(a)
@@ -344,7 +439,7 @@ class Projector:
         return tensor
 
 
-def render(volume, angles=(0.0, 0.0), *, lam=DEFAULT_LAM, lut=None, device=None, backend="warp",
+def render(volume, angles=(0.0, 0.0), *, lam=DEFAULT_LAM, lut=None, device=None, backend="auto",
            detector_shape=None, **mode) -> torch.Tensor:
     """Render one synthetic X-ray: the thesis's bin values ``I = lam * S / D``.
 
@@ -359,7 +454,15 @@ def render(volume, angles=(0.0, 0.0), *, lam=DEFAULT_LAM, lut=None, device=None,
         See :class:`Projector`.
     **mode
         ``splat``, ``supersample``, ``accumulate``, ``air_threshold``,
-        ``cache_counts``: see :class:`Projector`.
+        ``cache_counts``, ``threads``: see :class:`Projector`.
+
+    Notes
+    -----
+    Each call builds a :class:`Projector` (on the CPU a view of the array, no
+    copy) and reads every voxel once; the count cache saves the counts but
+    costs no extra pass.  For many views of one volume keep a ``Projector``:
+    from its second view on it reads only the non-air voxels.  A projector is
+    not reused across calls, since the caller may change the array between them.
 
     Returns
     -------
@@ -378,7 +481,7 @@ def render(volume, angles=(0.0, 0.0), *, lam=DEFAULT_LAM, lut=None, device=None,
                      detector_shape=detector_shape, **mode).render(angles)
 
 
-def project(volume, angles=(0.0, 0.0), *, lut=None, device=None, backend="warp", detector_shape=None, **mode):
+def project(volume, angles=(0.0, 0.0), *, lut=None, device=None, backend="auto", detector_shape=None, **mode):
     """Raw ``(S, D)`` of one view, each a tensor (H, W); see :meth:`Projector.project`."""
     return Projector(volume, lut=lut, device=device, backend=backend, detector_shape=detector_shape,
                      **mode).project(angles)

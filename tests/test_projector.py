@@ -124,7 +124,7 @@ def test_render_shares_memory_with_warp_array(device, monkeypatch):
         return arr, tensor
 
     monkeypatch.setattr(render_mod.Projector, "_new_output", spy)
-    img = synxray.render(synxray.head_phantom((8, 8, 8)), (5.0, 5.0), device=device)
+    img = synxray.render(synxray.head_phantom((8, 8, 8)), (5.0, 5.0), backend="warp", device=device)
     (arr,) = made
     assert isinstance(arr, wp.array)
     assert img.data_ptr() == arr.ptr
