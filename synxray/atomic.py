@@ -22,14 +22,16 @@ import contextlib
 import io
 import json
 import os
+import signal
 import tempfile
+import threading
 from pathlib import Path
 from typing import Callable, BinaryIO
 
 import numpy as np
 
 __all__ = ["TMP_SUFFIX", "write_atomic", "write_bytes", "write_text", "write_json", "write_npy", "write_image",
-           "open_atomic", "sweep_temporaries", "umask_mode"]
+           "open_atomic", "sweep_temporaries", "umask_mode", "deferred_interrupt"]
 
 #: Suffix of temporary files (never a final name).
 TMP_SUFFIX = ".part"
@@ -162,3 +164,25 @@ def sweep_temporaries(folder, recursive: bool = True) -> int:
                 p.unlink()
                 n += 1
     return n
+
+
+@contextlib.contextmanager
+def deferred_interrupt():
+    """Hold Ctrl-C (SIGINT) back while a group of writes that belong together runs.
+
+    Used where several files must agree (a view and the index naming it): a
+    SIGINT during the block is remembered and raised as ``KeyboardInterrupt``
+    when the block ends, so it never falls between them.  Only effective in
+    the main thread (where Python runs signal handlers); elsewhere a no-op.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    hits = []
+    old = signal.signal(signal.SIGINT, lambda signum, frame: hits.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+    if hits:
+        raise KeyboardInterrupt

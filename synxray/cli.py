@@ -2,6 +2,8 @@
 
 Subcommands live in :mod:`synxray.commands`, one module each.  Errors the
 user can fix end with one line on stderr and exit code 2, no traceback.
+Ctrl-C (SIGINT) ends with one line and exit code 130 (128 + SIGINT, the shell
+convention); every writer is atomic, so only complete files remain.
 """
 
 from __future__ import annotations
@@ -25,9 +27,17 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """Run the command line on ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
-    args = _parser().parse_args(argv)
+    try:
+        args = _parser().parse_args(argv)
+    except KeyboardInterrupt:  # Ctrl-C while the subcommand modules import
+        print("synxray: interrupted", file=sys.stderr)
+        return 130
     try:
         return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print(f"synxray {args.command}: interrupted; complete outputs are kept, partial ones removed",
+              file=sys.stderr)
+        return 130
     except (UsageError, ValueError, TypeError, OSError) as exc:
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         print(f"synxray {args.command}: error: {msg}", file=sys.stderr)

@@ -416,8 +416,8 @@ def _read_dicom_folder(folder: Path, series) -> _Raw:
     for p, ds in items[1:]:
         size = (int(ds.Rows), int(ds.Columns))
         if size != size0:
-            raise ValueError(f"unequal slice sizes in series {uid}: {p0.name} is {size0[0]}x{size0[1]} but "
-                             f"{p.name} is {size[0]}x{size[1]}; remove the odd slices or split the series")
+            raise ValueError(f"unequal slice sizes in series {uid}: {p0.name} is {_rc(*size0)} but "
+                             f"{p.name} is {_rc(*size)}; remove the odd slices or split the series")
 
     # order the slices along the slice normal
     has_geometry = all("ImagePositionPatient" in ds and "ImageOrientationPatient" in ds for _, ds in items)
@@ -575,16 +575,45 @@ def _read_slices(folder: Path, files: list) -> _Raw:
             raise ValueError(f"{p.name} has image mode {mode}; slices must be 8-bit gray (mode L) "
                              "-- export 8-bit slices, or load the DICOM series instead")
         if slices and a.shape != slices[0].shape:
-            raise ValueError(f"unequal slice sizes in {folder}: {files[0].name} is {slices[0].shape[0]}x"
-                             f"{slices[0].shape[1]} but {p.name} is {a.shape[0]}x{a.shape[1]}")
+            raise ValueError(f"unequal slice sizes in {folder}: {files[0].name} is {_rc(*slices[0].shape)} but "
+                             f"{p.name} is {_rc(*a.shape)}")
         slices.append(a)
     meta = {"format": "slices", "path": str(folder), "files": [p.name for p in files]}
     return _Raw(np.stack(slices).astype(np.uint8), False, (1.0, 1.0, 1.0), None, None, meta)
 
 
+def _rc(rows, cols) -> str:
+    # "470x512" reads as width x height to many users: spell the axes out
+    return f"{int(rows)} rows x {int(cols)} columns"
+
+
+#: ``phantom`` or ``phantom:N`` names the embedded head phantom (load_ct and the CLI).
+PHANTOM_RE = re.compile(r"^phantom(?::(.*))?$")
+
+
+def parse_phantom(spec) -> int | None:
+    """Size ``N`` of a ``"phantom"`` / ``"phantom:N"`` spec (256 for bare ``phantom``); None for other paths.
+
+    Raises ``ValueError`` for a malformed size (``phantom:abc``) or one outside 2..1024.
+    """
+    m = PHANTOM_RE.match(str(spec))
+    if not m:
+        return None
+    text = m.group(1)
+    if text is None:
+        return 256
+    try:
+        size = int(text)
+    except ValueError:
+        raise ValueError(f"{spec!r}: the phantom size must be an integer number of voxels, e.g. phantom:128") from None
+    if not 2 <= size <= 1024:
+        raise ValueError(f"{spec!r}: phantom size {size} is out of range; use phantom:N with N in 2..1024")
+    return size
+
+
 def _read_any(path: Path, series) -> _Raw:
     if not path.exists():
-        raise ValueError(f"{path} does not exist; {_HINT}")
+        raise FileNotFoundError(f"{path} does not exist; {_HINT}")
     if path.is_dir():
         files = [p for p in path.iterdir() if p.is_file() and not p.name.startswith(".")]
         images = [p for p in files if p.suffix.lower() in _SLICE_SUFFIXES]
@@ -620,14 +649,16 @@ def load_ct(path, *, window=(-1000, 1000), resample="isotropic", insert=None, vi
     path : str or os.PathLike
         A folder of DICOM slices (one series, or several with ``series``), a
         NIfTI file (``.nii``, ``.nii.gz``), a NumPy ``.npy`` array ``[n, h, w]``
-        (``uint8`` = gray values, any other number type = HU), or a folder of
-        8-bit PNG/TIFF slices (gray used as it is, files in natural name order).
+        (``uint8`` = gray values, any other number type = HU), a folder of
+        8-bit PNG/TIFF slices (gray used as it is, files in natural name order),
+        or ``"phantom"`` / ``"phantom:N"``: :func:`phantom_volume` (as the CLI).
     window : (float, float)
         HU mapped to gray 0 and 255 (SPEC 1): thesis default (-1000, 1000).
-    resample : {"isotropic", None}
+    resample : {"isotropic", "none", None}
         ``"isotropic"``: linear interpolation along the slice axis to the
         in-plane spacing (the smaller of row and column spacing), from the
-        slice positions (uneven gaps are handled); ``None``: keep the slices.
+        slice positions (uneven gaps are handled); ``"none"`` or ``None``
+        (the same): keep the slices.
     insert : int, optional
         The thesis's interpolation number k: k linearly interpolated slices
         between neighbours, ``n' = (n - 1)(k + 1) + 1``.  Takes the place of
@@ -651,8 +682,10 @@ def load_ct(path, *, window=(-1000, 1000), resample="isotropic", insert=None, vi
 
     Raises
     ------
+    FileNotFoundError
+        For a path that does not exist.
     ValueError
-        For a missing path, an empty folder, files that are not a volume
+        For an empty folder, files that are not a volume
         (non-DICOM, a single slice, mixed series, truncated files, unequal
         slice sizes, NaN values, a missing decoder) and invalid options; the
         message is one line naming the problem and the fix.
@@ -674,17 +707,25 @@ def load_ct(path, *, window=(-1000, 1000), resample="isotropic", insert=None, vi
     ((512, 470, 512), (0.703125, 0.703125, 0.703125))
     """
     window = _check_window(window)
+    if resample == "none":
+        resample = None
     if resample not in ("isotropic", None):
-        raise ValueError(f"resample must be 'isotropic' or None, got {resample!r}")
+        raise ValueError(f"resample must be 'isotropic' or 'none' (None), got {resample!r}")
     insert = _check_insert(insert)
     if view not in VIEWS:
         raise ValueError(f"unknown view {view!r}; choose one of {', '.join(VIEWS)}")
     spacing = _check_spacing(spacing)
+    size = parse_phantom(os.fspath(path)) if isinstance(path, str) else None
+    if size is not None:
+        if insert is not None or series is not None or spacing is not None:
+            raise ValueError(f"{path!r} is the embedded phantom (one isotropic series of 1 mm voxels); "
+                             "drop the insert/series/spacing options")
+        return phantom_volume(size, view=view, window=window)
     raw = _read_any(Path(os.fspath(path)), series)
     return _finish(raw, window=window, resample=resample, insert=insert, view=view, spacing=spacing)
 
 
-def phantom_volume(size=256, *, view="slice", window=(-1000, 1000), fov_mm=240.0) -> Volume:
+def phantom_volume(size=256, *, view="slice", window=(-1000, 1000), fov_mm=None) -> Volume:
     """The embedded head phantom as a :class:`Volume`, reorientable like real CT.
 
     Parameters
@@ -695,8 +736,11 @@ def phantom_volume(size=256, *, view="slice", window=(-1000, 1000), fov_mm=240.0
         ``"slice"`` keeps the phantom's own axes (L, I, P): a lateral view.
     window : (float, float)
         HU window to gray.
-    fov_mm : float
+    fov_mm : float, optional
         Field of view of the cube in mm (spacing ``fov_mm / size`` per axis).
+        Default: 1 mm voxels, the spacing every projector assumes for the
+        bare array of :func:`synxray.head_phantom`, so ``phantom:N`` and
+        ``head_phantom(N)`` give the same images.
     """
     from synxray.phantom import PHANTOM_AXES, head_phantom
 
@@ -704,7 +748,7 @@ def phantom_volume(size=256, *, view="slice", window=(-1000, 1000), fov_mm=240.0
     if view not in VIEWS:
         raise ValueError(f"unknown view {view!r}; choose one of {', '.join(VIEWS)}")
     hu = head_phantom(size, hu=True)
-    sp = tuple(float(fov_mm) / s for s in hu.shape)
+    sp = (1.0, 1.0, 1.0) if fov_mm is None else tuple(float(fov_mm) / s for s in hu.shape)
     directions = np.array([_LPS[a] for a in PHANTOM_AXES]).T
     meta = {"format": "phantom", "path": f"phantom:{hu.shape[0]}", "direction_lps": directions.tolist()}
     raw = _Raw(hu, True, sp, None, directions, meta)

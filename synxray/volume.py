@@ -37,7 +37,7 @@ def as_gray(volume) -> np.ndarray:
     if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
         raise TypeError(
             f"volume dtype {arr.dtype} is not supported; pass uint8 gray values "
-            "(or integers/floats in 0..255, e.g. from synxray.hu_to_gray)"
+            "(or integers/floats in 0..255, e.g. from synxray.volume.hu_to_gray)"
         )
     if arr.ndim != 3:
         raise ValueError(f"volume must be 3-D [n, h, w] (slice, row, column), got {arr.ndim}-D shape {arr.shape}")
@@ -54,7 +54,7 @@ def as_gray(volume) -> np.ndarray:
     if lo < 0 or hi > 255:
         raise ValueError(
             f"volume values span {lo}..{hi}, outside the gray range 0..255; "
-            "window CT numbers first (synxray.hu_to_gray) or pass uint8"
+            "window CT numbers first (synxray.volume.hu_to_gray) or pass uint8"
         )
     if np.issubdtype(arr.dtype, np.floating):
         arr = np.rint(arr)

@@ -42,3 +42,35 @@ def test_installed_entry_point_runs(tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "d" / "contact_sheet.png").exists()
+
+
+def _synxray_cmd():
+    exe = shutil.which("synxray")
+    return [exe] if exe else [sys.executable, "-m", "synxray.cli"]
+
+
+def test_ctrl_c_during_sweep_exits_130_with_complete_outputs(tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "sw"
+    p = subprocess.Popen(_synxray_cmd() + ["sweep", "phantom:24", "-o", str(out), "--x", "-170", "170", "1",
+                                           "--y", "0", "0", "1", "--block", "1", "--device", "cpu"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and len(list(out.glob("view_*.png"))) < 3:
+        time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err
+    assert err.strip().splitlines()[-1].startswith("synxray sweep: interrupted")
+    views = sorted(x.name for x in out.glob("view_*.png"))
+    assert 3 <= len(views) < 341  # stopped part way
+    lines = (out / "angles.csv").read_text().splitlines()
+    assert lines[0] == "file,tx_deg,ty_deg"
+    assert sorted(ln.split(",")[0] for ln in lines[1:]) == views  # the index names exactly the views on disk
+    for name in views:
+        with Image.open(out / name) as im:
+            assert im.size == (24, 24)
+    assert not [x for x in out.iterdir() if x.name.endswith(".part")]

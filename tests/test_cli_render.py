@@ -27,7 +27,7 @@ def test_render_png_tif_npy_match_the_library(tmp_path, capsys):
     for suffix in (".png", ".tif", ".npy"):
         out = tmp_path / f"v{suffix}"
         assert main(["render", "phantom:24", "-o", str(out), "--angles", "20", "-10", "--backend", "numba"]) == 0
-        assert f"wrote {out} (24x24" in capsys.readouterr().out
+        assert f"wrote {out} (24 rows x 24 columns" in capsys.readouterr().out
         if suffix == ".npy":
             np.testing.assert_array_equal(np.load(out), ref)
         elif suffix == ".tif":
@@ -71,7 +71,13 @@ def test_render_npy_with_spacing_and_insert(tmp_path):
     out2 = tmp_path / "iso.npy"
     assert main(["render", str(tmp_path / "g.npy"), "-o", str(out2), "--spacing", "2", "1", "1",
                  "--backend", "numba", "--angles", "0", "90"]) == 0
-    assert np.load(out2).shape == (5, 5)
+    got = np.load(out2)
+    # 2 mm slices resampled to 1 mm: 5 slices, so the side view spans 5 bins along the slice axis
+    spaced = load_ct(tmp_path / "g.npy", spacing=(2, 1, 1))
+    assert spaced.shape == (5, 5, 5)
+    np.testing.assert_array_equal(got, reference(spaced, (0.0, 90.0)))
+    plain = reference(load_ct(tmp_path / "g.npy"), (0.0, 90.0))  # 1 mm default: 3 slices
+    assert np.count_nonzero(plain.any(axis=1)) == 3 and np.count_nonzero(got.any(axis=1)) == 5
 
 
 def _bad_input(tmp_path, case):
@@ -175,7 +181,7 @@ def test_sweep_writes_every_view_once(tmp_path, capsys):
         np.testing.assert_array_equal(np.load(out / r["file"]), want)
     assert (out / "view_x-010.0_y+005.0.npy").exists()
     cap = capsys.readouterr()
-    assert "wrote 15 views (5 x 3, 16x16, npy)" in cap.out and "15/15" in cap.err  # the progress bar
+    assert "wrote 15 views (5 x 3, 16 rows x 16 columns, npy)" in cap.out and "15/15" in cap.err  # the progress bar
 
 
 def test_sweep_png_invert(tmp_path):
@@ -223,3 +229,41 @@ def test_installed_entry_point_renders(tmp_path):
     bad = subprocess.run(cmd + ["render", str(tmp_path / "none"), "-o", str(tmp_path / "n.png")],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "Traceback" not in bad.stderr
+
+
+def test_render_bad_phantom_size_says_what_is_wrong(tmp_path, capsys):
+    assert main(["render", "phantom:abc", "-o", str(tmp_path / "x.png")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "phantom size must be an integer" in err[0] and "does not exist" not in err[0]
+
+
+def test_render_missing_geometry_file_is_one_clear_line(tmp_path, capsys):
+    assert main(["render", "phantom:8", "-o", str(tmp_path / "x.png"), "--geometry", str(tmp_path / "g.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no such file" in err[0] and "[Errno" not in err[0]
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_render_geometry_without_angles_uses_the_file_pose(tmp_path):
+    from synxray.carm import Geometry
+
+    gpath = tmp_path / "g.json"
+    g = Geometry(detector_shape=(20, 22), pixel_pitch=(2.0, 2.0), sid=300.0, sdd=500.0).with_pose(35.0, -15.0)
+    gpath.write_text(g.to_json())
+    base = ["phantom:16", "--geometry", str(gpath), "--backend", "numba"]
+    assert main(["render", *base, "-o", str(tmp_path / "file.npy")]) == 0
+    assert main(["render", *base, "-o", str(tmp_path / "pose.npy"), "--angles", "35", "-15"]) == 0
+    assert main(["render", *base, "-o", str(tmp_path / "zero.npy"), "--angles", "0", "0"]) == 0
+    file_pose, pose, zero = (np.load(tmp_path / f"{n}.npy") for n in ("file", "pose", "zero"))
+    assert file_pose.shape == (20, 22)
+    np.testing.assert_array_equal(file_pose, pose)
+    assert np.abs(file_pose - zero).max() > 1.0
+
+
+def test_render_reports_rows_and_columns(tmp_path, capsys):
+    assert main(["render", "phantom:12", "-o", str(tmp_path / "x.png"), "--detector", "14", "10",
+                 "--backend", "numba"]) == 0
+    out = capsys.readouterr().out
+    assert "(14 rows x 10 columns" in out
+    with Image.open(tmp_path / "x.png") as im:
+        assert im.size == (10, 14)  # PIL: (width, height)

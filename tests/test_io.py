@@ -171,7 +171,6 @@ def test_dicom_folder_ignores_other_files(tmp_path):
 
 
 @pytest.mark.parametrize("case, match", [
-    ("missing", "does not exist"),
     ("empty", "empty folder"),
     ("nested", r"holds only folders \(series1\)"),
     ("not_dicom", "no DICOM image files"),
@@ -179,7 +178,7 @@ def test_dicom_folder_ignores_other_files(tmp_path):
     ("single_file", "single DICOM image"),
     ("truncated", r"img001\.dcm.*truncated or corrupt"),
     ("truncated_header", r"img001\.dcm.*(truncated|not a readable)"),
-    ("unequal", r"unequal slice sizes.*4x4.*5x4"),
+    ("unequal", r"unequal slice sizes.*4 rows x 4 columns.*5 rows x 4 columns"),
     ("duplicate", "same slice position"),
     ("nan_npy", "NaN"),
     ("npy_2d", "3-D"),
@@ -189,9 +188,7 @@ def test_dicom_folder_ignores_other_files(tmp_path):
 def test_bad_input_raises_one_line_value_error(tmp_path, case, match):
     hu = np.rint(hu_volume(3, 4, 4))
     path = tmp_path / "in"
-    if case == "missing":
-        path = tmp_path / "nope"
-    elif case == "empty":
+    if case == "empty":
         path.mkdir()
     elif case == "nested":
         write_series(path / "series1", hu)
@@ -232,6 +229,65 @@ def test_bad_input_raises_one_line_value_error(tmp_path, case, match):
     with pytest.raises(ValueError, match=match) as e:
         load_ct(path, resample=None)
     assert "\n" not in str(e.value)
+
+
+def test_missing_path_raises_file_not_found(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist; pass a DICOM") as e:
+        load_ct(tmp_path / "nope")
+    assert "\n" not in str(e.value) and "[Errno" not in str(e.value)
+    with pytest.raises(FileNotFoundError):
+        load_ct("/nonexistent")
+
+
+def test_load_ct_phantom_spec_and_resample_none():
+    # the CLI's INPUT forms work in the library too
+    v = load_ct("phantom:24", view="ap")
+    ref = phantom_volume(24, view="ap")
+    np.testing.assert_array_equal(v.gray, ref.gray)
+    assert v.spacing == ref.spacing == (1.0, 1.0, 1.0)
+    assert load_ct("phantom").shape == (256, 256, 256)
+    for bad, match in (("phantom:abc", "phantom size must be an integer"), ("phantom:1", "out of range"),
+                       ("phantom:", "must be an integer")):
+        with pytest.raises(ValueError, match=match) as e:
+            load_ct(bad)
+        assert "does not exist" not in str(e.value)
+    with pytest.raises(ValueError, match="drop the insert/series/spacing"):
+        load_ct("phantom:8", spacing=(2, 1, 1))
+
+
+def test_resample_none_string_equals_none(tmp_path):
+    for i, z in enumerate([0.0, 2.0, 4.0]):
+        write(ct_slice(np.full((3, 3), 100.0 * i), position=(0, 0, z), pixel_spacing=(1.0, 1.0)), tmp_path / f"u{i}.dcm")
+    a, b = load_ct(tmp_path, resample="none"), load_ct(tmp_path, resample=None)
+    assert a.shape == b.shape == (3, 3, 3) and a.spacing == (2.0, 1.0, 1.0)
+    np.testing.assert_array_equal(a.gray, b.gray)
+    assert load_ct(tmp_path).shape == (5, 3, 3)  # the default still interpolates
+
+
+def test_phantom_spec_and_head_phantom_give_the_same_carm_image():
+    from synxray.carm import Geometry
+
+    g = Geometry(detector_shape=(20, 20), pixel_pitch=(2.0, 2.0), sid=300.0, sdd=500.0).with_pose(25.0, 10.0)
+    a = synxray.render_carm(synxray.head_phantom(16), g, model="lut").image
+    b = synxray.render_carm(phantom_volume(16), g, model="lut").image
+    assert np.asarray(a).std() > 0
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_gray_range_message_names_a_function_that_exists():
+    import importlib
+    import re
+
+    with pytest.raises(ValueError) as e:
+        synxray.Projector(np.full((2, 2, 2), 300.0))
+    name = re.search(r"\((?:e\.g\. from )?(synxray[\w.]*hu_to_gray)\)", str(e.value)).group(1)
+    mod, _, attr = name.rpartition(".")
+    assert callable(getattr(importlib.import_module(mod), attr))
+    with pytest.raises(TypeError) as e:
+        synxray.Projector(np.zeros((2, 2, 2), dtype=bool))
+    name = re.search(r"(synxray[\w.]*hu_to_gray)", str(e.value)).group(1)
+    mod, _, attr = name.rpartition(".")
+    assert callable(getattr(importlib.import_module(mod), attr))
 
 
 def test_uneven_gaps_interpolate_on_the_positions(tmp_path):
@@ -437,7 +493,8 @@ def test_phantom_volume_views():
     ph = synxray.head_phantom(24)
     sl = phantom_volume(24)
     np.testing.assert_array_equal(sl.gray, ph)
-    assert sl.axes == ("L", "I", "P") and sl.spacing == (10.0, 10.0, 10.0)
+    assert sl.axes == ("L", "I", "P") and sl.spacing == (1.0, 1.0, 1.0)  # as the bare head_phantom array
+    assert phantom_volume(24, fov_mm=240.0).spacing == (10.0, 10.0, 10.0)
     # ap (A, I, L) from (L, I, P): axis 0 = reversed axis 2, axis 1 = axis 1, axis 2 = axis 0
     np.testing.assert_array_equal(phantom_volume(24, view="ap").gray, ph.transpose(2, 1, 0)[::-1])
 

@@ -2,19 +2,14 @@
 
 from __future__ import annotations
 
-import re
-
 from synxray.commands import UsageError
-
-#: INPUT values naming the embedded head phantom instead of a file.
-PHANTOM_RE = re.compile(r"^phantom(?::(\d+))?$")
 
 
 def add_input_args(p) -> None:
     """CT input, view and resampling options."""
     p.add_argument("input", metavar="INPUT",
                    help="DICOM series folder, .nii/.nii.gz or .npy file, folder of 8-bit PNG/TIFF slices, "
-                        "or 'phantom[:SIZE]' for the embedded head phantom (SIZE voxels per axis, default 256)")
+                        "or 'phantom[:SIZE]' for the embedded head phantom (SIZE voxels of 1 mm per axis, default 256)")
     p.add_argument("--view", default="slice", choices=("slice", "ap", "pa", "lateral", "axial"),
                    help="patient view at angles (0, 0) (default slice: rays along the file's slice axis)")
     p.add_argument("--window", nargs=2, type=float, metavar=("LO", "HI"), default=(-1000.0, 1000.0),
@@ -48,28 +43,37 @@ def add_projector_args(p) -> None:
 
 def load_input(args):
     """The :class:`synxray.Volume` named by ``args.input`` and the input options."""
-    from synxray.io import load_ct, phantom_volume
+    from synxray.io import load_ct
 
-    m = PHANTOM_RE.match(args.input)
-    if m:
-        size = int(m.group(1) or 256)
-        if not 2 <= size <= 1024:
-            raise UsageError(f"phantom size {size} is out of range; use phantom:N with N in 2..1024")
-        return phantom_volume(size, view=args.view, window=tuple(args.window))
-    return load_ct(args.input, window=tuple(args.window), resample=None if args.resample == "none" else "isotropic",
-                   insert=args.insert, view=args.view, series=args.series, spacing=args.spacing)
+    return load_ct(args.input, window=tuple(args.window), resample=args.resample, insert=args.insert,
+                   view=args.view, series=args.series, spacing=args.spacing)
+
+
+def load_geometry(path):
+    """:meth:`synxray.carm.Geometry.load` with one-line messages for a missing or unreadable file."""
+    from synxray.carm import Geometry
+
+    try:
+        return Geometry.load(path)
+    except FileNotFoundError:
+        raise UsageError(f"--geometry {path}: no such file; write one with 'synxray carm --write-geometry' "
+                         "or synxray.carm.Geometry.save") from None
+    except IsADirectoryError:
+        raise UsageError(f"--geometry {path} is a folder; pass a geometry .json file") from None
+    except OSError as exc:
+        raise UsageError(f"--geometry {path}: cannot read it ({exc.strerror or exc}); check the path and "
+                         "its permissions") from None
 
 
 class _CarmViews:
     """A :class:`synxray.CarmProjector` (lut model) behind the ``render``/``sweep`` interface of a Projector."""
 
     def __init__(self, vol, args):
-        from synxray.carm import Geometry
         from synxray.carm_render import CarmProjector
 
         if args.detector is not None:
             raise UsageError("--detector and --geometry both set the detector; give the size in the geometry file")
-        self.geometry = Geometry.load(args.geometry)
+        self.geometry = load_geometry(args.geometry)
         self._proj = CarmProjector(vol, model="lut", lam=args.lam, device=args.device, backend=args.backend,
                                    splat=args.splat, supersample=args.supersample)
         self.backend, self.device = self._proj.backend, self._proj.device
@@ -77,6 +81,10 @@ class _CarmViews:
 
     def render(self, angles):
         return self._proj.render(self.geometry.with_pose(*angles)).image
+
+    def render_pose(self):
+        """The view at the pose saved in the geometry file."""
+        return self._proj.render(self.geometry).image
 
     def sweep(self, angles):
         return self._proj.sweep([self.geometry.with_pose(*a) for a in angles]).image

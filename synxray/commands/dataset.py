@@ -59,7 +59,9 @@ def _ct_args(p):
                    help="scale the CT so its box diagonal spans the view (no view cropped; default) or its "
                         "longest axis (fills the frame like the thesis's 512x512 slices; oblique views lose corners)")
     p.add_argument("--backend", default="warp", help="renderer: warp or numba (default warp)")
-    p.add_argument("--device", default="cpu", help="Warp device (default cpu)")
+    p.add_argument("--device", default=None,
+                   help="Warp device, e.g. cpu or cuda:0 (default: best present, as in render; recorded in the "
+                        "manifest; rebuilds are byte-identical on the Warp CPU backend)")
 
 
 def add_parser(sub) -> None:
@@ -92,7 +94,7 @@ def _check_args(args) -> None:
     if args.kind in ("refsr", "sisr"):
         from synxray.devices import resolve
 
-        resolve(args.backend, args.device)
+        args.backend, args.device = resolve(args.backend, args.device)
 
 
 def _plan_ct(args, patients, test_patient=True):

@@ -36,6 +36,7 @@ def run(args) -> int:
         sheet[r * h : (r + 1) * h, c * w : (c + 1) * w] = img8[v]
         save_png_atomic(out / f"view_x{tx:+06.1f}_y{ty:+06.1f}.png", img8[v])
     save_png_atomic(out / "contact_sheet.png", sheet)
-    print(f"wrote {len(angles)} views and contact_sheet.png ({rows}x{cols}, {h}x{w} each) to {out} "
+    print(f"wrote {len(angles)} views and contact_sheet.png ({rows} x {cols} views of {h} rows x {w} columns) "
+          f"to {out} "
           f"[backend {proj.backend}, device {proj.device}]")
     return 0

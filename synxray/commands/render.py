@@ -10,8 +10,9 @@ def add_parser(sub) -> None:
     add_input_args(r)
     r.add_argument("-o", "--output", required=True,
                    help="output image: .png (8-bit clip(I, 0, 255)), .tif/.tiff or .npy (float32 I)")
-    r.add_argument("--angles", nargs=2, type=float, default=(0.0, 0.0), metavar=("TX", "TY"),
-                   help="degrees about the row axis (C-arm orbit) and the column axis (tilt); default 0 0")
+    r.add_argument("--angles", nargs=2, type=float, default=None, metavar=("TX", "TY"),
+                   help="degrees about the row axis (C-arm orbit) and the column axis (tilt); default 0 0, "
+                        "or the pose saved in the --geometry file")
     add_projector_args(r)
     r.set_defaults(func=run)
 
@@ -22,9 +23,19 @@ def run(args) -> int:
     out = check_output_path(args.output)  # fail before loading anything
     vol = load_input(args)
     proj = make_projector(vol, args)
-    img = proj.render(tuple(args.angles))
+    if args.angles is not None:
+        angles = tuple(args.angles)
+        img = proj.render(angles)
+    elif getattr(proj, "geometry", None) is not None:  # the file's own pose, in-plane rotation included
+        g = proj.geometry
+        angles = (g.primary, g.secondary)
+        img = proj.render_pose()
+    else:
+        angles = (0.0, 0.0)
+        img = proj.render(angles)
     save_image(out, img, invert=args.invert)
     h, w = proj.detector_shape
-    print(f"wrote {out} ({h}x{w}, view {args.view}, angles {args.angles[0]:g} {args.angles[1]:g}; "
-          f"volume {vol.shape[0]}x{vol.shape[1]}x{vol.shape[2]}; backend {proj.backend}, device {proj.device})")
+    n, vh, vw = vol.shape
+    print(f"wrote {out} ({h} rows x {w} columns, view {args.view}, angles {angles[0]:g} {angles[1]:g}; "
+          f"volume {n} slices x {vh} rows x {vw} columns; backend {proj.backend}, device {proj.device})")
     return 0

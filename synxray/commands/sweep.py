@@ -48,7 +48,7 @@ def _tag(a: float) -> str:
 def run(args) -> int:
     from tqdm import tqdm
 
-    from synxray.datasets.manifest import write_bytes_atomic
+    from synxray.atomic import deferred_interrupt, write_text
     from synxray.io import save_image
 
     xs, ys = grid(*args.x, "x"), grid(*args.y, "y")
@@ -67,15 +67,22 @@ def run(args) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UsageError(f"cannot create the output folder {out}: {exc.strerror or exc}; choose a writable path") from None
+    rows = []
+
+    def index():  # angles.csv lists exactly the views on disk, so an interrupted sweep is consistent
+        write_text(out / "angles.csv", "file,tx_deg,ty_deg\n" + "".join(rows))
+
     with tqdm(total=len(angles), unit="view", desc="sweep", file=sys.stderr, dynamic_ncols=True) as bar:
         for b in range(0, len(angles), args.block):
             views = proj.sweep(angles[b : b + args.block]).cpu().numpy()
-            for v, img in enumerate(views):
-                save_image(out / names[b + v], img, invert=args.invert)
+            with deferred_interrupt():  # a Ctrl-C lands between blocks, never between a view and its row
+                for v, img in enumerate(views):
+                    save_image(out / names[b + v], img, invert=args.invert)
+                    tx, ty = angles[b + v]
+                    rows.append(f"{names[b + v]},{tx:g},{ty:g}\n")
+                index()
             bar.update(len(views))
-    index = "file,tx_deg,ty_deg\n" + "".join(f"{n},{tx:g},{ty:g}\n" for n, (tx, ty) in zip(names, angles))
-    write_bytes_atomic(out / "angles.csv", index.encode())
     h, w = proj.detector_shape
-    print(f"wrote {len(angles)} views ({len(xs)} x {len(ys)}, {h}x{w}, {args.format}) and angles.csv to {out} "
+    print(f"wrote {len(angles)} views ({len(xs)} x {len(ys)}, {h} rows x {w} columns, {args.format}) and angles.csv to {out} "
           f"[view {args.view}, backend {proj.backend}, device {proj.device}]")
     return 0
