@@ -57,7 +57,8 @@
   function showError(text, id) {
     sim.errors += 1;
     sim.lastError = text;
-    sim.errorAfter = Math.max(id == null ? sim.nextId - 1 : id, sim.nextId - 1);
+    sim.errorId = id;
+    sim.errorAfter = sim.nextId - 1;  // cleared by the frame of a request sent after this error
     $("error").textContent = text;
     $("error").hidden = false;
   }
