@@ -260,28 +260,30 @@ def accumulate_rows(
         kb = 0
     if ka >= kb:
         return
-    base = r * p.cols
+    base = wp.int64(r * p.cols)
     t = t0 + wp.int64(ka) * dy
     idx += ka
-    cur = int(t >> _SHIFT)
+    cur = t >> _SHIFT
     start = ka
     acc = wp.float64(0.0)
-    for k in range(ka, kb):
-        c = int(t >> _SHIFT)
+    k = ka
+    while k < kb:
+        c = t >> _SHIFT
         if c != cur:
             # column bin changed: one add per run, not per voxel
-            wp.atomic_add(S, base + cur, acc)
+            wp.atomic_add(S, int(base + cur), acc)
             if count != 0:
-                wp.atomic_add(D, base + cur, k - start)
+                wp.atomic_add(D, int(base + cur), k - start)
             cur = c
             start = k
             acc = wp.float64(0.0)
         acc += wtab[int(vol[idx])]
         t += dy
         idx += 1
-    wp.atomic_add(S, base + cur, acc)
+        k += 1
+    wp.atomic_add(S, int(base + cur), acc)
     if count != 0:
-        wp.atomic_add(D, base + cur, kb - start)
+        wp.atomic_add(D, int(base + cur), kb - start)
 
 
 @wp.kernel
