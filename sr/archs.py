@@ -133,7 +133,7 @@ class VGG19(nn.Module):
     Parameters
     ----------
     layer : str
-        Last layer, e.g. ``"relu5_4"`` (thesis Eq. 2-12) or ``"relu5_1"``.
+        Last layer: ``"relu5_1"`` (``features[0:30]``, the official TTSR's) or e.g. ``"relu5_4"``.
     weights : str, optional
         Local VGG19 state-dict file (see :func:`load_vgg19_weights`); random init without.
     in_channels : int
@@ -142,7 +142,7 @@ class VGG19(nn.Module):
     Input (B, 1, H, W) in ``[0, 1]``; output (B, 512, H/16, W/16) for ``relu5_*``.
     """
 
-    def __init__(self, layer: str = "relu5_4", weights: str | None = None, in_channels: int = 3):
+    def __init__(self, layer: str = "relu5_1", weights: str | None = None, in_channels: int = 3):
         super().__init__()
         self.in_channels = int(in_channels)
         self.norm = _ImageNetNorm(self.in_channels)
@@ -391,8 +391,12 @@ def search_transfer(q, k, values, chunk: int | None = 1024, dense: bool = False)
 
 # ---------------------------------------------------------------- TTSR
 
+def _up(x, f):
+    return F.interpolate(x, scale_factor=f, mode="bicubic", align_corners=False)
+
+
 class _CSFI2(nn.Module):
-    """Cross-scale feature integration of x1 and x2 features."""
+    """Cross-scale feature integration of x1 and x2 features (official ``CSFI2``, same concatenation order)."""
 
     def __init__(self, nf):
         super().__init__()
@@ -401,13 +405,13 @@ class _CSFI2(nn.Module):
         self.merge1, self.merge2 = _conv(2 * nf, nf), _conv(2 * nf, nf)
 
     def forward(self, x1, x2):
-        up = F.relu(self.up(F.interpolate(x1, scale_factor=2, mode="bicubic", align_corners=False)))
+        up = F.relu(self.up(_up(x1, 2)))
         down = F.relu(self.down(x2))
-        return F.relu(self.merge1(torch.cat([x1, down], 1))), F.relu(self.merge2(torch.cat([up, x2], 1)))
+        return F.relu(self.merge1(torch.cat([x1, down], 1))), F.relu(self.merge2(torch.cat([x2, up], 1)))
 
 
 class _CSFI3(nn.Module):
-    """Cross-scale feature integration of x1, x2 and x4 features."""
+    """Cross-scale feature integration of x1, x2 and x4 features (official ``CSFI3``, same concatenation order)."""
 
     def __init__(self, nf):
         super().__init__()
@@ -416,13 +420,24 @@ class _CSFI3(nn.Module):
         self.merge1, self.merge2, self.merge4 = (_conv(3 * nf, nf) for _ in range(3))
 
     def forward(self, x1, x2, x4):
-        def up(conv, x, f):
-            return F.relu(conv(F.interpolate(x, scale_factor=f, mode="bicubic", align_corners=False)))
-
         y1 = torch.cat([x1, F.relu(self.down21(x2)), F.relu(self.down41b(F.relu(self.down41a(x4))))], 1)
-        y2 = torch.cat([up(self.up12, x1, 2), x2, F.relu(self.down42(x4))], 1)
-        y4 = torch.cat([up(self.up14, x1, 4), up(self.up24, x2, 2), x4], 1)
+        y2 = torch.cat([x2, F.relu(self.up12(_up(x1, 2))), F.relu(self.down42(x4))], 1)
+        y4 = torch.cat([x4, F.relu(self.up14(_up(x1, 4))), F.relu(self.up24(_up(x2, 2)))], 1)
         return F.relu(self.merge1(y1)), F.relu(self.merge2(y2)), F.relu(self.merge4(y4))
+
+
+class _MergeTail(nn.Module):
+    """Official ``MergeTail``: 1x1 conv + ReLU on the upsampled x1 and x2 branches, merge, two convs."""
+
+    def __init__(self, nf, out_channels):
+        super().__init__()
+        self.up14, self.up24 = _conv(nf, nf, 1), _conv(nf, nf, 1)
+        self.merge = _conv(3 * nf, nf)
+        self.tail1, self.tail2 = _conv(nf, nf // 2), _conv(nf // 2, out_channels, 1)
+
+    def forward(self, x1, x2, x4):
+        y = torch.cat([x4, F.relu(self.up14(_up(x1, 4))), F.relu(self.up24(_up(x2, 2)))], 1)
+        return self.tail2(self.tail1(F.relu(self.merge(y))))
 
 
 @ARCHS.register
@@ -471,7 +486,7 @@ class TTSR(nn.Module):
         self.fuse33 = _conv(nf + c1, nf)
         self.csfi3 = _CSFI3(nf)
         self.rb31, self.rb32, self.rb33 = _res_stack(nf, n3), _res_stack(nf, n3), _res_stack(nf, n3)
-        self.tail = nn.Sequential(_conv(3 * nf, nf), nn.ReLU(inplace=True), _conv(nf, nf // 2), _conv(nf // 2, self.in_channels, 1))
+        self.tail = _MergeTail(nf, self.in_channels)
 
     def forward(self, lr, lr_sr=None, ref=None, ref_sr=None):
         _check_lr(lr, 4, lr_sr)
@@ -488,17 +503,18 @@ class TTSR(nn.Module):
         x1 = x + self.fuse11(torch.cat([x, T3], 1)) * S
         x1 = x1 + self.rb11(x1)
         x2 = self.up12(x1)
-        x2 = x2 + self.fuse22(torch.cat([x2, T2], 1)) * F.interpolate(S, scale_factor=2, mode="bicubic", align_corners=False)
+        x2 = x2 + self.fuse22(torch.cat([x2, T2], 1)) * _up(S, 2)
+        # official MainNet: the residual stacks run on the CSFI output, the skips come from before it
         a1, a2 = self.csfi2(x1, x2)
-        x1, x2 = a1 + self.rb21(a1), a2 + self.rb22(a2)
+        x1, x2 = x1 + self.rb21(a1), x2 + self.rb22(a2)
         x4 = self.up23(x2)
-        x4 = x4 + self.fuse33(torch.cat([x4, T1], 1)) * F.interpolate(S, scale_factor=4, mode="bicubic", align_corners=False)
+        x4 = x4 + self.fuse33(torch.cat([x4, T1], 1)) * _up(S, 4)
         a1, a2, a4 = self.csfi3(x1, x2, x4)
-        x1, x2, x4 = a1 + self.rb31(a1), a2 + self.rb32(a2), a4 + self.rb33(a4)
-        y = self.tail(torch.cat([F.interpolate(x1, scale_factor=4, mode="bicubic", align_corners=False),
-                                 F.interpolate(x2, scale_factor=2, mode="bicubic", align_corners=False), x4], 1))
+        x1, x2, x4 = x1 + self.rb31(a1), x2 + self.rb32(a2), x4 + self.rb33(a4)
+        y = self.tail(x1, x2, x4)
         if self.global_residual:
             y = y + _to_net(lr_sr, self.in_channels)
+        y = y.clamp(-1.0, 1.0)  # official MergeTail's clamp (after the residual, when there is one)
         return {"sr": _from_net(y), "S": S, "T": (T1, T2, T3)}
 
 
@@ -658,7 +674,8 @@ class Bicubic(nn.Module):
 class Discriminator(nn.Module):
     """WGAN-GP critic: strided convs + LeakyReLU, global average pool, linear; no normalisation.
 
-    Input (B, 1, H, W) in [0, 1], any H, W >= 32; output (B,) critic scores.
+    Input (B, 1, H, W) in [-1, 1] (:class:`sr.losses.AdversarialLoss` maps to it), any H, W >= 32;
+    output (B,) critic scores.
     """
 
     def __init__(self, in_channels: int = 1, n_feats: int = 32, n_stages: int = 5):
@@ -672,4 +689,4 @@ class Discriminator(nn.Module):
         self.fc = nn.Sequential(nn.Linear(c, 256), nn.LeakyReLU(0.2, inplace=True), nn.Linear(256, 1))
 
     def forward(self, x):
-        return self.fc(self.body(x * 2.0 - 1.0).mean(dim=(2, 3))).squeeze(1)
+        return self.fc(self.body(x).mean(dim=(2, 3))).squeeze(1)

@@ -39,7 +39,8 @@ DEFAULTS = {
         "crops_per_pair": 5,
         "kernels": ["pil_bicubic"],  # >1: random per sample (multi-kernel, DMK)
         "kernel": "pil_bicubic",  # validation kernel
-        "augment": True,
+        "augment": True,          # random flip / transpose of training crops (both paths)
+        "val_fraction": 0.1,      # folder datasets: share of training angles held out for validation
         "cache_dir": ".cache/sr",
         "train_path": None, "val_path": None, "test_path": None,
     },
@@ -48,10 +49,13 @@ DEFAULTS = {
         "max_steps": None,        # stop after this many generator steps (a fixed budget)
         "batch_size": 4,
         "lr": 1.0e-4,
+        "lr_lte": 1.0e-5,         # texture extractor's own group (official lr_rate_lte); null: same as lr
         "betas": [0.9, 0.999],
         "eps": 1.0e-8,
         "warmup_epochs": 0,       # TTSR warm-up: reconstruction loss only
-        "critic_steps": 1,
+        "critic_steps": 2,        # WGAN-GP critic steps per generator step (official GAN_k)
+        "critic_lr": 1.0e-4,
+        "critic_betas": [0.0, 0.9],
         "val_every": 1,           # epochs
         "log_every": 10,          # steps
         "checkpoint_every": None,  # steps (also at every epoch end)
@@ -121,8 +125,11 @@ def validate(cfg: dict) -> dict:
     for k in ("max_steps", "checkpoint_every"):
         if t[k] is not None and (not isinstance(t[k], int) or t[k] < 1):
             raise ValueError(f"config key 'train.{k}' must be a positive integer or null, got {t[k]!r}")
-    if not (isinstance(t["lr"], (int, float)) and t["lr"] > 0):
-        raise ValueError(f"config key 'train.lr' must be a positive number, got {t['lr']!r}")
+    for k in ("lr", "critic_lr", "lr_lte"):
+        if k == "lr_lte" and t[k] is None:
+            continue
+        if not (isinstance(t[k], (int, float)) and not isinstance(t[k], bool) and t[k] > 0):
+            raise ValueError(f"config key 'train.{k}' must be a positive number, got {t[k]!r}")
     if d["source"] not in ("phantom", "chest_ct", "folder"):
         raise ValueError(f"config key 'data.source' must be phantom, chest_ct or folder, got {d['source']!r}")
     from synxray.degrade import KERNELS

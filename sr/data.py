@@ -52,6 +52,16 @@ def make_sample(hr8: np.ndarray, ref8: np.ndarray, kernel: str = "pil_bicubic", 
             "Ref": to_tensor(ref8), "Ref_sr": to_tensor(ref_sr8), "kernel": kernel}
 
 
+def _flip_transpose(hr, ref, rng):
+    """The same random horizontal flip and transpose (square images only) on HR and Ref."""
+    flip, rot = rng.integers(2, size=2)
+    if flip:
+        hr, ref = hr[:, ::-1], ref[:, ::-1]
+    if rot and hr.shape[0] == hr.shape[1] and ref.shape[0] == ref.shape[1]:
+        hr, ref = hr.T, ref.T
+    return np.ascontiguousarray(hr), np.ascontiguousarray(ref)
+
+
 class PairDataset(Dataset):
     """(HR, Ref) uint8 view pairs -> sample dicts, with crops, kernels and flips.
 
@@ -109,11 +119,7 @@ class PairDataset(Dataset):
         rng = np.random.default_rng((self.seed, self.epoch, idx))
         kernel = self.kernels[int(rng.integers(len(self.kernels)))] if len(self.kernels) > 1 else self.kernels[0]
         if self.augment:
-            flip, rot = rng.integers(2, size=2)
-            if flip:
-                hr, ref = hr[:, ::-1], ref[:, ::-1]
-            if rot and h == w:
-                hr, ref = hr.T, ref.T
+            hr, ref = _flip_transpose(hr, ref, rng)
         return make_sample(np.ascontiguousarray(hr), np.ascontiguousarray(ref), kernel, self.scale)
 
 
@@ -124,15 +130,18 @@ class FolderDataset(Dataset):
     ``HR``/``hr``/``input``, the reference under ``Ref``/``ref``/``reference``
     (optional ``LR``/``lr``; otherwise made with ``kernel`` or the line's own
     ``kernel``).  A line that names neither HR nor Ref raises ``ValueError``.
+    ``augment``: a flip / transpose per item and epoch drawn from ``(seed, epoch, index)``
+    (lines with their own LR are not augmented).
     """
 
     _HR, _REF, _LR = ("HR", "hr", "input", "hr_path", "input_path"), ("Ref", "ref", "reference", "ref_path"), ("LR", "lr", "lr_path")
 
-    def __init__(self, root, kernel: str | None = None, scale: int = 4):
+    def __init__(self, root, kernel: str | None = None, scale: int = 4, augment: bool = False, seed: int = 0):
         from PIL import Image
 
         self._Image = Image
         self.root, self.kernel, self.scale = Path(root), kernel, scale
+        self.augment, self.seed, self.epoch = bool(augment), int(seed), 0
         man = self.root / "manifest.jsonl"
         if not man.is_file():
             raise OSError(f"{root}: no manifest.jsonl (expected a dataset folder)")
@@ -166,14 +175,33 @@ class FolderDataset(Dataset):
         hr, ref, lr, kern = self.rows[idx]
         kernel = self.kernel or kern or "pil_bicubic"
         lr8 = self._read(lr) if (lr is not None and self.kernel is None) else None
-        return make_sample(self._read(hr), self._read(ref), kernel, self.scale, lr8)
+        hr8, ref8 = self._read(hr), self._read(ref)
+        if self.augment and lr8 is None:
+            hr8, ref8 = _flip_transpose(hr8, ref8, np.random.default_rng((self.seed, self.epoch, idx)))
+        return make_sample(hr8, ref8, kernel, self.scale, lr8)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
 
 
-def open_folder(root, split: str = "test", kernel: str | None = None) -> Dataset:
+def open_folder(root, split: str = "test", kernel: str | None = None, *, val_fraction: float = 0.0,
+                augment: bool = False, level: int | None = None) -> Dataset:
     """A dataset folder: one built by ``synxray dataset`` (``dataset.json`` present; its
-    ``SynXrayRefSR`` / ``ChestXrayRef`` / ``SynXraySISR`` class, ``split`` train or test), else a
-    :class:`FolderDataset`.  ``kernel``: a kernel name, ``"random"`` (DMK's PIL kernels) or None
-    (the manifest's)."""
+    ``SynXrayRefSR`` / ``ChestXrayRef`` / ``SynXraySISR`` class), else a :class:`FolderDataset`.
+
+    Parameters
+    ----------
+    split : {"train", "val", "test"}
+        For a ``synxray dataset`` folder, ``val`` holds out ``val_fraction`` of the training
+        angles (and a patient where several exist), disjoint from ``train`` and ``test``
+        (:mod:`synxray.datasets.torch_data`).  A plain manifest folder is one split whatever is asked.
+    kernel : str, optional
+        A kernel name, ``"random"`` (DMK's PIL kernels) or None (the manifest's).
+    augment : bool
+        Random flip / transpose of HR and Ref (training).
+    level : int, optional
+        Test split of a RefSR folder: references of this similarity level only (1..4).
+    """
     root = Path(root)
     if (root / "dataset.json").is_file():
         from synxray.datasets import ChestXrayRef, SynXrayRefSR, SynXraySISR, read_header
@@ -182,8 +210,10 @@ def open_folder(root, split: str = "test", kernel: str | None = None) -> Dataset
         cls = {"refsr": SynXrayRefSR, "xray": ChestXrayRef, "sisr": SynXraySISR}.get(recipe)
         if cls is None:
             raise ValueError(f"{root}: unknown dataset recipe {recipe!r}")
-        return cls(root, split, kernel=kernel)
-    return FolderDataset(root, None if kernel == "random" else kernel)
+        kw = {"level": level} if (level is not None and cls is not SynXraySISR) else {}
+        return cls(root, split, kernel=kernel, val_fraction=val_fraction if split != "test" else 0.0,
+                   augment=augment, **kw)
+    return FolderDataset(root, None if kernel == "random" else kernel, augment=augment)
 
 
 # ---------------------------------------------------------------- rendering a small SynXray-S-style set
@@ -292,19 +322,25 @@ def build_datasets(opt: dict, splits=("train", "val")) -> dict:
 
     ``data.source`` is ``phantom`` or ``chest_ct`` (rendered in memory by
     :func:`synxray_s`) or ``folder`` (``data.train_path`` / ``val_path`` / ``test_path``, see
-    :func:`open_folder`; a ``synxray dataset`` folder's test split serves validation).
+    :func:`open_folder`; a ``synxray dataset`` folder's ``val`` split, ``data.val_fraction`` of its
+    training angles, serves validation: never its test split).
     Training crops and kernels come from the section; val/test use whole views and
     ``pil_bicubic`` (or ``kernel``).
     """
     out = {}
     if opt["source"] == "folder":
+        paths = {s: opt.get(f"{s}_path") for s in ("train", "val", "test")}
         for s in splits:
-            path = opt.get(f"{s}_path")
+            path = paths[s]
             if path is None:
                 raise ValueError(f"data.source=folder needs data.{s}_path")
+            if s == "val" and paths["test"] is not None and Path(path).resolve() == Path(paths["test"]).resolve() \
+                    and not (Path(path) / "dataset.json").is_file():
+                raise ValueError("data.val_path is data.test_path: validation must not select on the test set")
             multi = s == "train" and len(opt["kernels"]) > 1
-            out[s] = open_folder(path, "train" if s == "train" else "test",
-                                 "random" if multi else (opt["kernels"][0] if s == "train" else opt["kernel"]))
+            kern = "random" if multi else (opt["kernels"][0] if s == "train" else opt["kernel"])
+            out[s] = open_folder(path, s, kern, val_fraction=float(opt["val_fraction"]),
+                                 augment=bool(opt["augment"]) and s == "train")
         return out
     sets = synxray_s(opt["source"], opt["volume_size"], opt["image_size"], opt["n_train"], opt["n_val"], opt["n_test"],
                      opt["seed"], opt["cache_dir"])

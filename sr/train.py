@@ -63,28 +63,59 @@ def save_checkpoint(path, state: dict) -> None:
 
 
 def load_checkpoint(path, map_location="cpu") -> dict:
-    """Load a checkpoint written by :func:`save_checkpoint` (our own files: full unpickling)."""
+    """Load a checkpoint written by :func:`save_checkpoint` with ``torch.load(weights_only=True)``.
+
+    Checkpoints hold tensors, numbers, strings, lists, tuples and dicts only, so
+    nothing in the file can run code on load; a file carrying any other pickled
+    object is refused with ``ValueError``.
+    """
+    import pickle
+
     if not Path(path).is_file():
         raise OSError(f"checkpoint {path} not found")
     try:
-        return torch.load(path, map_location=map_location, weights_only=False)
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError:
+        raise ValueError(f"{path} holds pickled objects other than tensors and plain types; refused "
+                         "(loading it could run code): use a checkpoint written by 'synxray sr train'") from None
     except Exception as exc:
         raise ValueError(f"{path} is not a readable checkpoint ({type(exc).__name__})") from None
 
 
 def _rng_state(device) -> dict:
-    st = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    """RNG states as tensors and plain lists (loadable with ``weights_only=True``)."""
+    name, keys, pos, has_gauss, gauss = np.random.get_state()
+    version, mt, gauss_next = random.getstate()
+    st = {"torch": torch.get_rng_state(),
+          "numpy": {"name": str(name), "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)), "pos": int(pos),
+                    "has_gauss": int(has_gauss), "gauss": float(gauss)},
+          "python": [int(version), [int(v) for v in mt], gauss_next]}
     if device.type == "cuda":
         st["cuda"] = torch.cuda.get_rng_state(device)
     return st
 
 
 def _set_rng_state(st: dict, device) -> None:
-    torch.set_rng_state(st["torch"])
-    np.random.set_state(st["numpy"])
-    random.setstate(st["python"])
+    torch.set_rng_state(st["torch"].cpu())
+    n = st["numpy"]
+    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    version, mt, gauss_next = st["python"]
+    random.setstate((version, tuple(mt), gauss_next))
     if "cuda" in st and device.type == "cuda":
-        torch.cuda.set_rng_state(st["cuda"], device)
+        torch.cuda.set_rng_state(st["cuda"].cpu(), device)
+
+
+def _param_groups(net, aux, lr: float, lr_lte) -> list[dict]:
+    """Generator parameter groups: the network (and loss modules such as the dual model) at ``lr``,
+    the texture extractor ``net.lte`` at ``lr_lte`` (official TTSR ``lr_rate_lte``) when it has one."""
+    lte = getattr(net, "lte", None)
+    lte_ids = {id(p) for p in lte.parameters()} if (lte is not None and lr_lte is not None) else set()
+    main = [p for p in net.parameters() if p.requires_grad and id(p) not in lte_ids] + list(aux)
+    groups = [{"params": main, "lr": lr, "name": "main"}] if main else []
+    lte_params = [p for p in net.parameters() if p.requires_grad and id(p) in lte_ids]
+    if lte_params:
+        groups.append({"params": lte_params, "lr": float(lr_lte), "name": "lte"})
+    return groups
 
 
 class Trainer:
@@ -123,12 +154,15 @@ class Trainer:
         self.adv = next((l for l in self.losses if l.needs_critic), None)
         self.critic = build_network(cfg["discriminator"]).to(self.device) if self.adv is not None else None
         aux = [p for l in self.losses for p in l.parameters() if p.requires_grad]
-        self.gen_params = [p for p in self.net.parameters() if p.requires_grad] + aux
         self.aux_params = aux
+        groups = _param_groups(self.net, aux, float(t["lr"]), t["lr_lte"])
+        self.gen_params = [p for g in groups for p in g["params"]]
         self.trainable = bool(self.gen_params)
-        adam = dict(lr=float(t["lr"]), betas=tuple(t["betas"]), eps=float(t["eps"]))
-        self.opt_g = torch.optim.Adam(self.gen_params, **adam) if self.trainable else None
-        self.opt_d = torch.optim.Adam(self.critic.parameters(), **adam) if self.critic is not None else None
+        adam = dict(betas=tuple(t["betas"]), eps=float(t["eps"]))
+        self.opt_g = torch.optim.Adam(groups, lr=float(t["lr"]), **adam) if self.trainable else None
+        # the official TTSR critic: Adam betas (0, 0.9), its own lr (option.py lr_rate_dis)
+        self.opt_d = (torch.optim.Adam(self.critic.parameters(), lr=float(t["critic_lr"]), betas=tuple(t["critic_betas"]),
+                                       eps=float(t["eps"])) if self.critic is not None else None)
         self.model = self.net
         if self.world > 1 and self.trainable:
             from torch.nn.parallel import DistributedDataParallel as DDP
@@ -256,16 +290,30 @@ class Trainer:
                 p.grad /= self.world
 
     def train_step(self, batch: dict, epoch: int) -> dict:
-        """One generator step (and critic steps after the warm-up); returns float loss terms.
+        """One generator step, preceded by ``train.critic_steps`` critic steps after the warm-up.
 
-        During ``train.warmup_epochs`` only the losses marked ``reconstruction``
-        (L1, FD, dual) are active; adversarial and perceptual terms start after.
+        As the official TTSR (loss/loss.py ``AdversarialLoss.forward``): the critic
+        is updated first on the detached SR of this step, then the generator's
+        adversarial term uses the updated critic.  During ``train.warmup_epochs``
+        only the losses marked ``reconstruction`` (L1, FD, dual) are active.
         """
         warm = epoch < self.cfg["train"]["warmup_epochs"]
         active = [(n, l) for n, l in zip(self.loss_names, self.losses) if not warm or getattr(l, "reconstruction", False)]
+        out = self.model(batch["LR"], batch["LR_sr"], batch["Ref"], batch["Ref_sr"])
+        res = {}
+        adv_on = self.critic is not None and any(l is self.adv for _, l in active)
+        if adv_on:
+            self.critic.requires_grad_(True)
+            fake = out["sr"].detach()
+            for _ in range(self.cfg["train"]["critic_steps"]):
+                ld = self.adv.critic_loss(self.critic, batch["HR"], fake)
+                self.opt_d.zero_grad(set_to_none=True)
+                ld.backward()
+                self._sync_grads(list(self.critic.parameters()))
+                self.opt_d.step()
+            res["critic"] = float(ld.detach())
         if self.critic is not None:
             self.critic.requires_grad_(False)
-        out = self.model(batch["LR"], batch["LR_sr"], batch["Ref"], batch["Ref_sr"])
         terms = {}
         for n, l in active:
             terms[n] = l(batch, out, self.net, self.critic) if l.needs_critic else l(batch, out, self.net)
@@ -274,17 +322,7 @@ class Trainer:
         total.backward()
         self._sync_grads(self.aux_params)
         self.opt_g.step()
-        res = {"loss": float(total.detach())} | {n: float(v.detach()) for n, v in terms.items()}
-        if self.critic is not None and any(l is self.adv for _, l in active):
-            self.critic.requires_grad_(True)
-            for _ in range(self.cfg["train"]["critic_steps"]):
-                ld = self.adv.critic_loss(self.critic, batch["HR"], out["sr"])
-                self.opt_d.zero_grad(set_to_none=True)
-                ld.backward()
-                self._sync_grads(list(self.critic.parameters()))
-                self.opt_d.step()
-            res["critic"] = float(ld.detach())
-        return res
+        return {"loss": float(total.detach())} | {n: float(v.detach()) for n, v in terms.items()} | res
 
     @torch.no_grad()
     def validate(self) -> tuple[float, float]:

@@ -7,6 +7,18 @@ import pytest
 from PIL import Image
 
 from synxray.cli import main
+import torch
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """One intra-op thread: on the shared 2-core machine two spinning OpenMP threads made
+    tiny convolutions 15x slower (1.5 s against 0.1 s per tiny TTSR step, load 5)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
 
 
 def _folder(path, n, seed):
@@ -34,7 +46,7 @@ device: cpu
 network: {{type: TTSR, n_feats: 8, n_res_blocks: [1, 1, 1, 1]}}
 losses: [{{type: L1Loss, weight: 1.0}}, {{type: FDLoss, weight: 0.01}}]
 data: {{source: folder, train_path: {tr}, val_path: {va}}}
-train: {{epochs: 1, batch_size: 2, progress: false, out_dir: {root / 'run'}}}
+train: {{epochs: 1, batch_size: 2, progress: false, threads: 1, out_dir: {root / "run"}}}
 """)
     assert main(["sr", "train", str(cfg), "train.epochs=2"]) == 0
     return root
@@ -112,7 +124,7 @@ device: cpu
 network: {{type: TTSR, n_feats: 8, n_res_blocks: [1, 1, 1, 1]}}
 losses: [{{type: L1Loss}}, {{type: DualLoss, weight: 1.0e-3, n_feats: 4}}]
 data: {{source: folder, train_path: {ds}, val_path: {ds}, kernels: [pil_bicubic, pil_bilinear, pil_nearest]}}
-train: {{epochs: 1, max_steps: 2, batch_size: 4, progress: false, out_dir: {tmp_path / 'run'}}}
+train: {{epochs: 1, max_steps: 2, batch_size: 4, progress: false, threads: 1, out_dir: {tmp_path / 'run'}}}
 """)
     assert main(["sr", "train", str(cfg)]) == 0
     out = tmp_path / "eval"
@@ -121,3 +133,23 @@ train: {{epochs: 1, max_steps: 2, batch_size: 4, progress: false, out_dir: {tmp_
     rows = (out / "results.csv").read_text().splitlines()
     assert rows[0] == "method,kernel,psnr,ssim,n" and len(rows) == 3 and rows[2].startswith("DMKTiny,cv_cubic,")
     assert rows[2].endswith(",8")  # 2 test groups x 4 reference levels
+
+
+def test_eval_and_infer_refuse_a_code_running_checkpoint(trained, tmp_path, capsys):
+    import torch
+
+    from tests.test_sr_train import _RunsCode
+
+    ck = torch.load(trained / "run" / "last.pt", weights_only=True)
+    marker = tmp_path / "code_ran"
+    ck["config"]["name"] = _RunsCode(marker)
+    bad = tmp_path / "bad.pt"
+    torch.save(ck, bad)
+    lr = tmp_path / "lr.png"
+    Image.fromarray(np.zeros((8, 8), np.uint8)).save(lr)
+    for argv in (["sr", "eval", "--checkpoint", str(bad), "--data", str(trained / "val"), "-o", str(tmp_path / "e")],
+                 ["sr", "infer", "--checkpoint", str(bad), "--lr", str(lr), "--ref", str(lr), "-o", str(tmp_path / "o.png")]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "refused" in err[0] and "Traceback" not in err[0]
+    assert not marker.exists() and not (tmp_path / "e").exists() and not (tmp_path / "o.png").exists()

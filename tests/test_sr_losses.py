@@ -7,6 +7,17 @@ import torch
 from synxray.sr.losses import DualLoss, FDLoss, L1Loss, build_loss, fd_loss, gradient_penalty
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """One intra-op thread: on the shared 2-core machine two spinning OpenMP threads made
+    tiny convolutions 15x slower (1.5 s against 0.1 s per tiny TTSR step, load 5)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+
 def test_fd_loss_equals_numpy_fft():
     rng = np.random.default_rng(0)
     hr, sr = rng.random((2, 1, 12, 10)), rng.random((2, 1, 12, 10))
@@ -23,7 +34,8 @@ def test_fd_loss_module_weight_zero_and_gradient():
     m = FDLoss(weight=0.01)
     assert m({"HR": hr}, {"sr": hr}).item() == 0.0
     v = m({"HR": hr}, {"sr": sr})
-    assert v.item() == pytest.approx(0.01 * fd_loss(sr, hr).item(), rel=1e-6)
+    assert v.item() == pytest.approx(0.01 * fd_loss(2 * sr - 1, 2 * hr - 1).item(), rel=1e-6)  # on [-1, 1]
+    assert v.item() == pytest.approx(0.02 * fd_loss(sr, hr).item(), rel=1e-5)  # linear: twice the [0, 1] value
     v.backward()
     assert torch.isfinite(sr.grad).all() and sr.grad.abs().sum() > 0
 
@@ -43,10 +55,11 @@ def test_l1_and_dual_losses_equal_manual():
     g = torch.Generator().manual_seed(1)
     hr, sr, lr = torch.rand(2, 1, 16, 16, generator=g), torch.rand(2, 1, 16, 16, generator=g), torch.rand(2, 1, 4, 4, generator=g)
     batch, out = {"HR": hr, "LR": lr}, {"sr": sr}
-    assert L1Loss(2.0)(batch, out).item() == pytest.approx(2.0 * (sr - hr).abs().mean().item(), rel=1e-6)
+    # on [-1, 1] images (the official TTSR's range): twice the [0, 1] difference
+    assert L1Loss(2.0)(batch, out).item() == pytest.approx(2.0 * 2.0 * (sr - hr).abs().mean().item(), rel=1e-6)
     d = DualLoss(weight=1e-3, n_feats=4)
     with torch.no_grad():
-        want = 1e-3 * (lr - d.dual(sr)).abs().mean()
+        want = 1e-3 * ((2 * lr - 1) - (2 * d.dual(sr) - 1)).abs().mean()
     assert d(batch, out).item() == pytest.approx(want.item(), rel=1e-6)
     assert sum(p.numel() for p in d.parameters()) > 0  # the dual model trains with the generator
 
@@ -58,7 +71,8 @@ def test_adversarial_critic_loss_sign():
         return x.flatten(1).mean(1)
 
     real, fake = torch.ones(2, 1, 4, 4), torch.zeros(2, 1, 4, 4)
-    assert adv.critic_loss(critic, real, fake).item() == pytest.approx(-1.0)  # E[D(fake)] - E[D(real)]
+    # the critic sees [-1, 1]: real -> 1, fake -> -1, so E[D(fake)] - E[D(real)] = -2
+    assert adv.critic_loss(critic, real, fake).item() == pytest.approx(-2.0)
     assert adv({}, {"sr": real}, None, critic).item() == pytest.approx(-1e-3)
 
 

@@ -14,6 +14,17 @@ from synxray.sr.data import PairDataset
 from synxray.sr.train import Trainer, load_checkpoint
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """One intra-op thread: on the shared 2-core machine two spinning OpenMP threads made
+    tiny convolutions 15x slower (1.5 s against 0.1 s per tiny TTSR step, load 5)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+
 def _views(n, size=32, seed=0):
     """Smooth random uint8 images (no projector needed)."""
     rng = np.random.default_rng(seed)
@@ -47,14 +58,14 @@ def _sets(seed=0):
 
 
 def test_overfits_one_fixed_batch():
-    """250 Adam steps on one fixed batch: the L1 loss falls by more than 4x (measured 6.2x)."""
+    """80 Adam steps (lr 3e-3) on one fixed 16x16 batch: the L1 loss falls by more than 4x (measured 9.5x)."""
     torch.manual_seed(0)
     net = build_network({"type": "TTSR", "n_feats": 8, "n_res_blocks": [1, 1, 1, 1]})
-    ds = PairDataset(_views(2, 32), _views(2, 32, seed=1))
+    ds = PairDataset(_views(2, 16), _views(2, 16, seed=1))
     b = {k: torch.stack([ds[i][k] for i in range(2)]) for k in ("LR", "LR_sr", "HR", "Ref", "Ref_sr")}
-    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     losses = []
-    for _ in range(250):
+    for _ in range(80):
         loss = F.l1_loss(net(b["LR"], b["LR_sr"], b["Ref"], b["Ref_sr"])["sr"], b["HR"])
         opt.zero_grad()
         loss.backward()
@@ -128,3 +139,34 @@ def test_bicubic_needs_no_training(tmp_path):
     cfg["losses"] = [{"type": "L1Loss", "weight": 1.0}]
     s = Trainer(cfg, _sets()).fit()
     assert s["step"] == 0 and np.isfinite(s["best_val_psnr"])
+
+
+class _RunsCode:
+    """Unpickling this calls os.makedirs(marker): the kind of object a crafted .pt carries."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        import os
+
+        return os.makedirs, (self.marker,)
+
+
+def test_checkpoint_with_a_code_running_object_is_refused(tmp_path):
+    tr = Trainer(_cfg(tmp_path / "run", max_steps=1), _sets())
+    tr.fit()
+    ck = torch.load(tmp_path / "run" / "last.pt", weights_only=True)  # our own files are plain data
+    assert isinstance(ck["rng"]["torch"], torch.Tensor) and isinstance(ck["rng"]["python"], list)
+    marker = tmp_path / "code_ran"
+    ck["extra"] = _RunsCode(marker)
+    bad = tmp_path / "bad.pt"
+    torch.save(ck, bad)
+    with pytest.raises(ValueError, match="refused"):
+        load_checkpoint(bad)
+    assert not marker.exists()
+    with pytest.raises(ValueError, match="refused"):
+        Trainer(_cfg(tmp_path / "run2", resume=str(bad)), _sets())
+    assert not marker.exists()
+    torch.load(bad, weights_only=False)  # the object really runs code when fully unpickled
+    assert marker.is_dir()

@@ -8,7 +8,7 @@ network: {type: TTSR, n_feats: 64, n_res_blocks: [16, 16, 8, 4], in_channels: 3}
 losses:
   - {type: L1Loss, weight: 1.0}
   - {type: AdversarialLoss, weight: 1.0e-3}
-  - {type: PerceptualLoss, weight: 1.0e-2, layer: relu5_4}
+  - {type: PerceptualLoss, weight: 1.0e-2, layer: relu5_1}
   - {type: TransferalPerceptualLoss, weight: 1.0e-2}
 discriminator: {type: Discriminator, n_feats: 32}
 data: {source: chest_ct, volume_size: 512, image_size: 512, n_train: 400, n_val: 10, n_test: 40, crop: 160,
