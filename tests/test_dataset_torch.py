@@ -71,7 +71,8 @@ def test_refsr_train_items(roots):
     lr = _pil(hr, (8, 8), Image.BILINEAR)
     np.testing.assert_array_equal(_u8(it["LR"]), lr)
     np.testing.assert_array_equal(_u8(it["LR_sr"]), _pil(lr, (32, 32), Image.BICUBIC))
-    np.testing.assert_array_equal(_u8(it["Ref_sr"]), _pil(_pil(ref, (8, 8), Image.BILINEAR), (32, 32), Image.BICUBIC))
+    # Ref_sr is PIL bicubic down and up whatever the LR kernel (thesis 6.3.1): never the sample's own kernel
+    np.testing.assert_array_equal(_u8(it["Ref_sr"]), _pil(_pil(ref, (8, 8), Image.BICUBIC), (32, 32), Image.BICUBIC))
     assert it["meta"]["kernel"] == "pil_bilinear"
     assert set(SynXrayRefSR(roots / "refsr")[0]) == KEYS  # no extra keys unless asked
 
@@ -128,3 +129,56 @@ def test_xray_items_and_wrong_kind(roots):
     loader = torch.utils.data.DataLoader(ds, batch_size=4, shuffle=False)
     batch = next(iter(loader))
     assert batch["HR"].shape == (4, 1, 32, 32) and batch["LR"].shape == (4, 1, 8, 8)
+
+
+def test_ref_sr_ignores_an_unseen_test_kernel(roots):
+    for k in ("cv_cubic", "pil_nearest"):
+        it = SynXrayRefSR(roots / "refsr", "test", kernel=k)[0]
+        ref = _u8(it["Ref"])
+        side = ref.shape[0]
+        want = _pil(_pil(ref, (side // 4, side // 4), Image.BICUBIC), (side, side), Image.BICUBIC)
+        np.testing.assert_array_equal(_u8(it["Ref_sr"]), want)
+
+
+def test_validation_split_is_disjoint_by_angle_and_patient(tmp_path):
+    root = tmp_path / "three"
+    assert main(["dataset", "refsr", "--ct", "phantom:40", "phantom:40", "phantom:40", "--patient", "a", "b", "c",
+                 "--image-size", "64", "--crop-size", "32", "--limit", "12", "--test-groups", "2", "--workers", "1",
+                 "--quiet", "-o", str(root)]) == 0
+    full = SynXrayRefSR(root, "train").records
+    tr = SynXrayRefSR(root, "train", val_fraction=0.25).records
+    va = SynXrayRefSR(root, "val", val_fraction=0.25).records
+    te = SynXrayRefSR(root, "test").records
+
+    def angles(recs, key="input_angles"):
+        return {tuple(r[key]) for r in recs}
+
+    def patients(recs):
+        return {r["source"]["patient"] for r in recs}
+
+    assert tr and va and not angles(tr) & angles(va)
+    assert len(patients(full)) == 2 and len(patients(va)) == 1 and not patients(tr) & patients(va)
+    assert not angles(va) & angles(te, "hr_angles")  # 24-degree grid against the test grid
+    assert {r["pair"] for r in va}.isdisjoint({r["pair"] for r in tr})
+    assert len(SynXrayRefSR(root, "val", val_fraction=0.25)) == len(va) * 1  # one item per patch pair
+    with pytest.raises(ValueError, match="val_fraction"):
+        SynXrayRefSR(root, "val")
+
+
+def test_augmentation_flips_hr_and_ref_alike_before_degrading(roots):
+    plain = SynXrayRefSR(roots / "refsr", kernel="pil_bicubic")
+    g = torch.Generator().manual_seed(3)
+    aug = SynXrayRefSR(roots / "refsr", kernel="pil_bicubic", augment=True, generator=g)
+    changed = 0
+    for i in range(6):
+        a, p = aug[i], plain[i]
+        hr, ref = _u8(p["HR"]), _u8(p["Ref"])
+        for f in (lambda x: x, lambda x: x[:, ::-1], lambda x: x.T, lambda x: x[:, ::-1].T):
+            if np.array_equal(_u8(a["HR"]), f(hr)) and np.array_equal(_u8(a["Ref"]), f(ref)):
+                lr = _pil(np.ascontiguousarray(f(hr)), (8, 8), Image.BICUBIC)
+                np.testing.assert_array_equal(_u8(a["LR"]), lr)  # LR made from the flipped HR
+                changed += not np.array_equal(f(hr), hr)
+                break
+        else:
+            raise AssertionError(f"item {i}: HR and Ref not transformed alike")
+    assert changed > 0
