@@ -232,8 +232,10 @@ class Geometry:
         return cls.from_dict(d)
 
     def save(self, path) -> None:
-        """Write :meth:`to_json` to ``path``."""
-        Path(path).write_text(self.to_json() + "\n")
+        """Write :meth:`to_json` to ``path`` atomically (:func:`synxray.atomic.write_text`: old file or new, never torn)."""
+        from synxray.atomic import write_text
+
+        write_text(path, self.to_json() + "\n")
 
     @classmethod
     def load(cls, path) -> "Geometry":

@@ -254,17 +254,6 @@ def test_warp_and_numba_agree(device):
             np.testing.assert_allclose(a.integral.cpu().numpy(), b.integral.numpy(), rtol=2e-5, atol=1e-6)
 
 
-def test_resident_projector_sweep_matches_single_renders():
-    hu = synxray.head_phantom(32, hu=True)
-    g = Geometry(detector_shape=(40, 40), pixel_pitch=(1.5, 1.5), sid=250.0, sdd=500.0)
-    geoms = [g.with_pose(a, 10.0) for a in (-30.0, 0.0, 45.0)]
-    proj = CarmProjector(hu, model="attenuation", supersample="auto", backend="numba")
-    stack = proj.sweep(geoms)
-    assert tuple(stack.integral.shape) == (3, 40, 40)
-    for v, gv in enumerate(geoms):
-        np.testing.assert_array_equal(stack.integral[v].numpy(), proj.render(gv).integral.numpy())
-
-
 @pytest.mark.parametrize("kwargs, match", [
     (dict(sid=0.0), "sid must be > 0"),
     (dict(sdd=-1.0), "sdd must be > 0"),
@@ -334,3 +323,200 @@ def test_cone_lut_is_the_path_length_mean_along_the_ray(backend_device):
     img = render_carm(vol, g, splat="bilinear", supersample=2, device=device, backend=backend).image.cpu().numpy()
     want = 3.6 * synxray.LUT().weights()[255] / 2
     np.testing.assert_allclose(img[3:6, 3:6], want, rtol=0.01)
+
+
+# -- independent float64 reference of the voxel-driven cone beam (issue 15.8) ------------------------
+# Written from the conventions in the synxray.carm and synxray.carm_render docstrings only: no
+# Geometry.matrix, no axis_tables, no kernel code.  Per (sub-)voxel centre in CT-frame mm: centre on
+# the isocentre, rotate (Ry, then Rx, then the in-plane turn, each written out), pinhole divide,
+# then splat in float64 with np.add.at.
+
+
+def _rotate(x, y, z, primary, secondary, inplane):
+    a, b, g = (math.radians(v) for v in (secondary, primary, inplane))
+    x, z = x * math.cos(a) + z * math.sin(a), -x * math.sin(a) + z * math.cos(a)  # Ry(secondary)
+    y, z = y * math.cos(b) - z * math.sin(b), y * math.sin(b) + z * math.cos(b)  # Rx(primary)
+    x, y = x * math.cos(g) - y * math.sin(g), x * math.sin(g) + y * math.cos(g)  # in-plane
+    return x, y, z
+
+
+def _edge_on_detector(g, edge):
+    """Root sum of squares of the sub-voxel edges projected on the detector row and column directions (mm)."""
+    out = np.zeros(2)
+    for ax in range(3):
+        e = [0.0, 0.0, 0.0]
+        e[ax] = edge[ax]
+        x, y, _ = _rotate(e[1], e[2], e[0], g.primary, g.secondary, g.inplane)  # CT axis 1 -> x, 2 -> y, 0 -> z
+        out += np.array([x, y]) ** 2
+    return np.sqrt(out)
+
+
+def _weights_1d(x, width, mode, n):
+    """Pixels and weights of one axis for positions ``x`` (float64), or None where the splat drops them."""
+    if mode == "nearest":
+        return [(np.floor(x + 0.5), np.ones_like(x))]
+    if mode == "bilinear":
+        f = np.floor(x)
+        return [(f, 1.0 - (x - f)), (f + 1, x - f)]
+    # area: overlap of [x - width/2, x + width/2] with pixel [p - 1/2, p + 1/2], over the width
+    lo, hi = x - width / 2, x + width / 2
+    q = np.floor(x + 0.5)
+    return [(q + o, np.clip(np.minimum(hi, q + o + 0.5) - np.maximum(lo, q + o - 0.5), 0, None) / width)
+            for o in (-1, 0, 1)]
+
+
+def cone_reference(values, geometry, spacing, supersample=(1, 1, 1), splat="nearest", model="lut", lam=3.6):
+    """Float64 cone-beam image: ``lut`` (``values`` = gray uint8) or ``attenuation`` (``values`` = mu 1/mm).
+
+    lut: ``I = lam * sum w(g) f / sum f`` with ``f = (sid / d)**2`` (0 where the sum of ``f`` is 0);
+    attenuation: ``sum mu V / d**2 / (pr pc cos(theta) / sdd**2)``.  Returns (H, W) float64.
+    """
+    g = geometry
+    n, h, w = values.shape
+    s = [int(v) for v in supersample]
+    idx = [(np.arange(N * S) + 0.5) / S - 0.5 for N, S in zip((n, h, w), s)]
+    I, J, K = np.meshgrid(*idx, indexing="ij")
+    src = values[np.floor(I + 0.5).astype(int), np.floor(J + 0.5).astype(int), np.floor(K + 0.5).astype(int)]
+    c0, c1, c2 = I * spacing[0], J * spacing[1], K * spacing[2]
+    iso = g.isocenter or tuple((N - 1) / 2 * sp for N, sp in zip((n, h, w), spacing))
+    x, y, z = _rotate(c1 - iso[1], c2 - iso[2], c0 - iso[0], g.primary, g.secondary, g.inplane)
+    d = z + g.sid
+    H, W = g.detector_shape
+    pr, pc = g.pixel_pitch
+    row = (g.sdd * x / d + g.principal_point[0]) / pr + (H - 1) / 2
+    col = (g.sdd * y / d + g.principal_point[1]) / pc + (W - 1) / 2
+    ext = _edge_on_detector(g, [sp / S for sp, S in zip(spacing, s)])
+    wr, wc = ext[0] * g.sdd / (d * pr), ext[1] * g.sdd / (d * pc)
+    if model == "lut":
+        f = (g.sid / d) ** 2
+        fields = [synxray.LUT().weights()[src] * f, f]
+    else:
+        fields = [src / d**2]
+    out = [np.zeros((H, W)) for _ in fields]
+    for rr, ar in _weights_1d(row.ravel(), wr.ravel(), splat, H):
+        for cc, ac in _weights_1d(col.ravel(), wc.ravel(), splat, W):
+            ok = (rr >= 0) & (rr < H) & (cc >= 0) & (cc < W) & (d.ravel() > 0)
+            for o, v in zip(out, fields):
+                np.add.at(o, (rr[ok].astype(int), cc[ok].astype(int)), (v.ravel() * ar * ac)[ok])
+    if model == "lut":
+        S, D = out
+        return np.where(D > 0, lam * S / np.where(D > 0, D, 1.0), 0.0)
+    u = (np.arange(H) - (H - 1) / 2) * pr - g.principal_point[0]
+    v = (np.arange(W) - (W - 1) / 2) * pc - g.principal_point[1]
+    cos = g.sdd / np.sqrt(g.sdd**2 + u[:, None] ** 2 + v[None, :] ** 2)
+    return out[0] * (np.prod(spacing) / np.prod(s)) / (pr * pc * cos / g.sdd**2)
+
+
+_REF_GEOM = Geometry(detector_shape=(30, 26), pixel_pitch=(1.2, 1.4), sid=160.0, sdd=290.0, primary=27.0,
+                     secondary=-14.0, inplane=8.0, principal_point=(1.7, -2.6))
+
+
+def _ref_volume(seed=3, shape=(14, 17, 15)):
+    rng = np.random.default_rng(seed)
+    gray = rng.integers(0, 256, shape).astype(np.uint8)
+    gray[rng.random(shape) < 0.3] = 0  # air runs: the kernels skip them, the reference does not
+    return gray
+
+
+@pytest.mark.parametrize("splat, supersample", [("nearest", (1, 1, 1)), ("bilinear", (1, 2, 1)), ("area", (1, 1, 1)),
+                                                ("area", (2, 1, 3))])
+@pytest.mark.parametrize("model", ["lut", "attenuation"])
+def test_cone_kernels_match_the_float64_reference(backend_device, model, splat, supersample):
+    backend, device = backend_device
+    gray = _ref_volume()
+    spacing = (1.3, 0.9, 1.1)
+    vol = gray if model == "lut" else gray.astype(np.float32) * np.float32(2000 / 255) - np.float32(1000)
+    mu = np.maximum(0.02 * (1 + vol.astype(np.float64) / 1000), 0) if model == "attenuation" else gray
+    want = cone_reference(mu, _REF_GEOM, spacing, supersample, splat, model)
+    out = render_carm(vol, _REF_GEOM, model=model, spacing=spacing, splat=splat, supersample=supersample,
+                      device=device, backend=backend)
+    got = (out.image if model == "lut" else out.integral).cpu().numpy()
+    assert np.count_nonzero(want) > 0.5 * want.size  # the volume covers most of the detector
+    # float32 accumulation against float64: relative 1e-5 of the image scale
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+
+
+def test_resident_sweep_matches_the_reference_with_cold_and_warm_counts(backend_device):
+    backend, device = backend_device
+    gray = _ref_volume(seed=8)
+    spacing = (1.3, 0.9, 1.1)
+    geoms = [_REF_GEOM.with_pose(a, 10.0) for a in (-30.0, 0.0, 45.0)]
+    proj = CarmProjector(gray, spacing=spacing, supersample=(1, 2, 1), device=device, backend=backend)
+    want = np.stack([cone_reference(gray, gv, spacing, (1, 2, 1), "area") for gv in geoms])
+    assert np.abs(want[0] - want[2]).max() > 1.0  # the views differ
+    for _ in range(2):  # counts computed, then taken from the cache
+        got = proj.sweep(geoms).image.cpu().numpy()
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * want.max())
+    # a single render is the sweep's view, through the same cache
+    np.testing.assert_allclose(proj.render(geoms[1]).image.cpu().numpy(), want[1], rtol=1e-5, atol=1e-5 * want.max())
+
+
+def _depth_ramp(n=40):
+    # gray rises along the beam (axis 0) only: the exact view is smooth, so any cross or banding is the splat's
+    return np.broadcast_to(np.round(np.linspace(30, 250, n))[:, None, None], (n, n, n)).astype(np.uint8).copy()
+
+
+def _grid_artefact(img):
+    """Largest mean second difference of a row (or column) across the image, relative to its mean."""
+    img = np.asarray(img, np.float64)[5:-5, 5:-5]  # inside the box's shadow at every depth
+    rows = (img[1:-1] - 0.5 * (img[:-2] + img[2:])).mean(axis=1)
+    cols = (img[:, 1:-1] - 0.5 * (img[:, :-2] + img[:, 2:])).mean(axis=0)
+    return max(np.abs(rows).max(), np.abs(cols).max()) / img.mean()
+
+
+# depth 120..280 mm from the source: a 1 mm voxel covers 1.25 pixels nearest the source, 0.54 at the back
+_RAMP_GEOM = Geometry(detector_shape=(24, 24), pixel_pitch=(2.0, 2.0), sid=200.0, sdd=300.0)
+_RAMP_SPACING = (4.0, 1.0, 1.0)
+
+
+@pytest.mark.parametrize("model", ["lut", "attenuation"])
+def test_default_view_has_no_cross_or_banding(backend_device, model):
+    backend, device = backend_device
+    gray = _depth_ramp()
+    vol = gray if model == "lut" else gray.astype(np.float32) * np.float32(2000 / 255) - np.float32(1000)
+
+    def artefact(**kw):
+        out = render_carm(vol, _RAMP_GEOM, model=model, spacing=_RAMP_SPACING, device=device, backend=backend, **kw)
+        return _grid_artefact((out.image if model == "lut" else out.integral).cpu().numpy())
+
+    # the probe sees the cross of the thesis's nearest splat and of the earlier defaults (issue 16.3)
+    assert artefact(splat="nearest", supersample=1) > 0.02
+    assert artefact(splat="bilinear", supersample=(3, 1, 1)) > 2e-3  # lut 0.8 %, attenuation 0.24 %
+    assert artefact() < 1e-4
+
+
+def test_auto_supersample_bounds_the_footprint_at_the_depth_nearest_the_source():
+    from synxray.carm_render import auto_supersample, max_magnification
+
+    shape = (40, 40, 40)
+    # nearest corner: depth sid - 40 * 4 / 2 = 120 mm, magnification 300 / 120 = 2.5
+    assert max_magnification(_RAMP_GEOM, shape, _RAMP_SPACING) == pytest.approx(2.5)
+    # edge * 2.5 / (2 mm * limit): area limit 2 px -> 4 mm: 2.5 -> 3, 1 mm: 0.625 -> 1; bilinear limit 1 px
+    assert auto_supersample(_RAMP_GEOM, _RAMP_SPACING, shape, "area") == (3, 1, 1)
+    assert auto_supersample(_RAMP_GEOM, _RAMP_SPACING, shape, "bilinear") == (5, 2, 2)
+    # the isocentre's magnification 1.5 alone (the old rule) would allow (3, 1, 1) for bilinear
+    assert auto_supersample(_RAMP_GEOM, _RAMP_SPACING, None, "bilinear") == (3, 1, 1)
+
+
+def test_geometry_save_is_atomic(tmp_path, monkeypatch):
+    import os
+
+    path = tmp_path / "g.json"
+    old = Geometry(sid=500.0)
+    old.save(path)
+    before = path.read_bytes()
+
+    class Killed(Exception):
+        pass
+
+    def killed(*args, **kwargs):  # the writer dies after writing its bytes, before they replace the file
+        raise Killed
+
+    monkeypatch.setattr(os, "replace", killed)
+    with pytest.raises(Killed):
+        Geometry(sid=900.0).save(path)
+    monkeypatch.undo()
+    assert path.read_bytes() == before and Geometry.load(path) == old
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["g.json"]  # no temporary left behind
+    Geometry(sid=900.0).save(path)
+    assert Geometry.load(path).sid == 900.0
