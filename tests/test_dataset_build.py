@@ -68,16 +68,28 @@ def test_counts_files_and_verify(built, capsys):
 
 
 def test_patches_are_crops_of_independent_renders(built):
-    """Input and reference patches equal the same box cut from views rendered here."""
+    """Input and reference patches equal the same box cut from views rendered here by another implementation.
+
+    The build renders with Warp; the views here come from a fresh Numba projector per view (its own kernels,
+    no state shared with the build), so equality checks the angles, box, splat mode and look end to end.
+    Float sums in another order may round a pixel by one gray level, no more.
+    """
     recs = _records(built)
     vols = {"phantom:48": fit_volume(synxray.head_phantom(48), (1, 1, 1), 64),
             "phantom:40": fit_volume(synxray.head_phantom(40), (1, 1, 1), 64)}
     header = json.loads((built / "dataset.json").read_text())
     assert [s["fitted_shape"] for s in header["sources"]] == [list(v.shape) for v in vols.values()]
+    cfg = header["config"]
+    assert cfg["backend"] == "warp" and cfg["splat"] == "bilinear"  # the recipe default, recorded
 
     def view(ct, angles):
-        img = synxray.Projector(vols[ct], backend="warp", device="cpu", detector_shape=(64, 64)).render(angles)
+        img = synxray.Projector(vols[ct], backend="numba", detector_shape=(64, 64), splat="bilinear",
+                                cache_counts=False).render(angles)
         return (255 - np.rint(np.clip(img.numpy(), 0, 255))).astype(np.uint8)
+
+    def close(got, want):
+        d = np.abs(got.astype(int) - want.astype(int))
+        assert d.max() <= 1 and (d > 0).mean() < 0.02, (d.max(), (d > 0).mean())
 
     checked = 0
     for r in recs:
@@ -85,12 +97,17 @@ def test_patches_are_crops_of_independent_renders(built):
             continue
         top, left, h, w = r["box"]
         inp, ref = view(r["source"]["ct"], r["input_angles"]), view(r["source"]["ct"], r["ref_angles"])
-        np.testing.assert_array_equal(_png(built / r["files"]["input"]), inp[top:top + h, left:left + w])
-        np.testing.assert_array_equal(_png(built / r["files"]["ref"]), ref[top:top + h, left:left + w])
+        close(_png(built / r["files"]["input"]), inp[top:top + h, left:left + w])
+        close(_png(built / r["files"]["ref"]), ref[top:top + h, left:left + w])
         checked += 1
     assert checked == 12
     g = next(r for r in recs if r["split"] == "test")
-    np.testing.assert_array_equal(_png(built / g["files"]["ref_L3"]), view(g["source"]["ct"], g["refs"][2]["angles"]))
+    close(_png(built / g["files"]["ref_L3"]), view(g["source"]["ct"], g["refs"][2]["angles"]))
+    # a nearest-splat render differs visibly: the comparison above can tell the modes apart
+    near = synxray.Projector(vols[g["source"]["ct"]], backend="numba", detector_shape=(64, 64),
+                             splat="nearest").render(g["refs"][2]["angles"]).numpy()
+    near8 = (255 - np.rint(np.clip(near, 0, 255))).astype(np.uint8)
+    assert np.abs(near8.astype(int) - _png(built / g["files"]["ref_L3"]).astype(int)).max() > 1
 
 
 def test_fitted_volume_keeps_every_view_on_the_detector():

@@ -24,7 +24,9 @@ from synxray.commands import UsageError
 def _common(p, *, crop=True, test_groups=30):
     p.add_argument("-o", "--output", required=True, help="output folder (new, empty, or a build to resume)")
     p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
-    p.add_argument("--limit", type=int, default=None, help="build only the first N training pairs (quick trial)")
+    p.add_argument("--limit", type=int, default=None,
+                   help="quick trial: build only the first N training pairs and at most N test groups "
+                        "(unless --test-groups is given)")
     p.add_argument("--image-size", type=int, default=512, help="view side in pixels (default 512)")
     if crop:
         p.add_argument("--crop-size", type=int, default=160, help="crop side in pixels (default 160)")
@@ -34,8 +36,9 @@ def _common(p, *, crop=True, test_groups=30):
         p.add_argument("--test-groups", type=int, default=None,
                        help="test groups of 1 HR + 4 references (default min(23, (images - 2) // 5))")
     else:
-        p.add_argument("--test-groups", type=int, default=test_groups,
-                       help=f"test groups of 1 HR + 4 references (default {test_groups})")
+        p.add_argument("--test-groups", type=int, default=None,
+                       help=f"test groups of 1 HR + 4 references (default {test_groups}, or N with --limit N)")
+        p.set_defaults(default_test_groups=test_groups)
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="local worker processes (default: the CPU count)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
@@ -59,6 +62,9 @@ def _ct_args(p):
                    help="scale the CT so its box diagonal spans the view (no view cropped; default) or its "
                         "longest axis (fills the frame like the thesis's 512x512 slices; oblique views lose corners)")
     p.add_argument("--backend", default="warp", help="renderer: warp or numba (default warp)")
+    p.add_argument("--splat", default="bilinear", choices=("bilinear", "nearest"),
+                   help="projector splat: bilinear (anti-aliased, default) or nearest (thesis-exact bins, "
+                        "grid streaks in oblique views)")
     p.add_argument("--device", default=None,
                    help="Warp device, e.g. cpu or cuda:0 (default: best present, as in render; recorded in the "
                         "manifest; rebuilds are byte-identical on the Warp CPU backend)")
@@ -70,6 +76,9 @@ def add_parser(sub) -> None:
     r = kinds.add_parser("refsr", help="SynXray RefSR from CT series (thesis 6.2.1)")
     _ct_args(r)
     _common(r)
+    r.add_argument("--min-body", type=float, default=0.5, metavar="F",
+                   help="least body fraction of a training crop (input patch, pixels with I > 4); boxes below "
+                        "are redrawn, up to 16 seeded tries per crop (default 0.5; 0: crops anywhere)")
     r.set_defaults(func=run, default_size="S")
     s = kinds.add_parser("sisr", help="SISR pairs: HR inputs of the RefSR selection, LR x4 (thesis 6.2.3)")
     _ct_args(s)
@@ -88,9 +97,21 @@ def _log(msg: str) -> None:
     print(msg, file=sys.stderr)
 
 
+def _test_groups(args) -> None:
+    """Resolve --test-groups: --limit N caps the default too, and says so."""
+    if args.test_groups is not None or getattr(args, "default_test_groups", None) is None:
+        return
+    args.test_groups = args.default_test_groups
+    if args.limit is not None and args.limit < args.test_groups:
+        args.test_groups = args.limit
+        _log(f"--limit {args.limit}: at most {args.limit} training pairs and {args.limit} of "
+             f"{args.default_test_groups} test groups (pass --test-groups to choose)")
+
+
 def _check_args(args) -> None:
     if args.workers < 1:
         raise UsageError(f"--workers must be at least 1, got {args.workers}")
+    _test_groups(args)
     if args.kind in ("refsr", "sisr"):
         from synxray.devices import resolve
 
@@ -103,9 +124,9 @@ def _plan_ct(args, patients, test_patient=True):
     common = dict(patients=patients, size=args.size or args.default_size, seed=args.seed,
                   image_size=args.image_size, kernel=args.kernel, limit=args.limit, test_groups=args.test_groups,
                   test_patient=args.test_patient if test_patient else None, block=args.block,
-                  backend=args.backend, device=args.device, view=args.view, fit=args.fit)
+                  backend=args.backend, device=args.device, view=args.view, fit=args.fit, splat=args.splat)
     if args.kind == "refsr":
-        return plan_refsr(args.ct, crop=args.crop_size, **common)
+        return plan_refsr(args.ct, crop=args.crop_size, min_body=args.min_body, **common)
     return plan_sisr(args.ct, **common)
 
 
@@ -139,6 +160,11 @@ def run(args) -> int:
         names = [p.name for p in list_radiographs(args.images)]
         if len(names) < 2:
             raise UsageError(f"--images {args.images!r} holds {len(names)} radiographs; at least 2 are needed")
+        auto = max(0, min(23, (len(names) - 2) // 5))
+        if args.test_groups is None and args.limit is not None and args.limit < auto:
+            args.test_groups = args.limit
+            _log(f"--limit {args.limit}: at most {args.limit} training pairs and {args.limit} of {auto} test "
+                 "groups (pass --test-groups to choose)")
         plan = plan_xray(names, seed=args.seed, image_size=args.image_size, crop=args.crop_size,
                          kernel=args.kernel, limit=args.limit, test_groups=args.test_groups, block=args.block,
                          images_dir=args.images)
@@ -163,13 +189,16 @@ def run(args) -> int:
                              "phantom and .npy volumes are used as stored")
     # check every option before the (slow) CT loading; patient ids may still come from the files
     _plan_ct(args, args.patient or resolve_patients(args.ct), test_patient=bool(args.patient))
-    volumes = prepare_volumes(args.ct, out / ".work", args.image_size, log=_log if progress else None,
-                              view=args.view, fit=args.fit)
-    patients = resolve_patients(args.ct, args.patient, [v["patient"] for v in volumes])
-    plan = _plan_ct(args, patients)
-    if plan.config["held_out"] is None:
-        _log(f"note: one patient only ({patients[0]}); no patient is held out of training")
-    summary = build(plan, out, volumes=volumes, **opts)
+    from synxray.datasets.lock import BuildLock
+
+    with BuildLock(out / ".work" / "lock", log=_log):  # held from the first file written to the last
+        volumes = prepare_volumes(args.ct, out / ".work", args.image_size, log=_log if progress else None,
+                                  view=args.view, fit=args.fit)
+        patients = resolve_patients(args.ct, args.patient, [v["patient"] for v in volumes])
+        plan = _plan_ct(args, patients)
+        if plan.config["held_out"] is None:
+            _log(f"note: one patient only ({patients[0]}); no patient is held out of training")
+        summary = build(plan, out, volumes=volumes, lock_held=True, **opts)
     _report(args.kind, out, plan, summary)
     return 0
 

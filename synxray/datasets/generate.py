@@ -15,11 +15,21 @@ manifest is assembled in plan order and ``dataset.json`` is written last.
 
 Parallelism: ``workers=1`` runs in the calling process; more start that many
 ``spawn`` worker processes (Warp CPU launches run on one thread, and Warp is
-not thread safe, so processes, not threads).  ``scheduler="tcp://..."`` sends
+not thread safe, so processes, not threads).  Workers ignore Ctrl-C (the
+driver stops them) and exit on their own when the driver dies
+(:mod:`synxray.datasets.lock`); one build at a time holds a folder
+(``.work/lock``, stale locks are taken over with a message).  ``scheduler="tcp://..."`` sends
 the tasks to a Dask distributed cluster instead; its workers must see the
 output folder (a shared file system) and have synxray installed.  Within one
 process a lock serialises tasks, so a Dask worker with several threads is
 safe too.
+
+Crops inside the body: a planned crop has candidate boxes (the first is the
+seeded box of old); the worker takes the first whose input patch is at least
+``min_body`` body (pixels darker than ``255 - body_level`` in the fluoroscopy
+look, i.e. ``I > body_level``), else the candidate with the most body, and
+records the box and its ``body_fraction``.  The choice depends only on the
+plan and the rendered view, so it is as reproducible as the pixels.
 
 Reproducibility: the bytes depend only on the plan and the renderer.  With
 ``backend="warp"`` on the CPU a view is summed serially, so results do not
@@ -40,6 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
+from synxray.datasets.lock import BuildLock, orphaned, start_orphan_watch
 from synxray.datasets.manifest import (FORMAT, TMP_SUFFIX, dumps_record, read_header, sha256_bytes,
                                        write_bytes_atomic, write_json_atomic, write_png)
 
@@ -56,14 +67,14 @@ def fluoroscopy(views) -> np.ndarray:
     return (255 - np.rint(np.clip(arr, 0, 255))).astype(np.uint8)
 
 
-def _projector(path, digest, backend, device, size):
-    key = (str(path), digest, backend, device, size)  # the digest guards against a path reused for another CT
+def _projector(path, digest, backend, device, size, splat):
+    key = (str(path), digest, backend, device, size, splat)  # the digest guards against a path reused for another CT
     proj = _PROJECTORS.get(key)
     if proj is None:
         import synxray
 
         vol = np.load(path, allow_pickle=False)
-        proj = synxray.Projector(vol, backend=backend, device=device, detector_shape=(size, size))
+        proj = synxray.Projector(vol, backend=backend, device=device, detector_shape=(size, size), splat=splat)
         while len(_PROJECTORS) >= 2:  # keep at most two volumes resident per process
             _PROJECTORS.pop(next(iter(_PROJECTORS)))
         _PROJECTORS[key] = proj
@@ -94,8 +105,9 @@ def run_task(task: dict, ctx: dict) -> list[dict]:
     ctx : dict
         ``root`` (output folder), ``image_size``, and ``volumes`` (fitted
         volume path per series), ``volume_sha256`` (their voxel digests),
-        ``backend``, ``device`` for CT recipes, or ``images_dir`` for
-        radiographs.
+        ``backend``, ``device``, ``splat`` for CT recipes, or ``images_dir``
+        for radiographs; ``crop_body`` (``min_fraction``, ``level``) when
+        crops have candidate boxes.
     """
     from synxray.degrade import downscale
 
@@ -103,26 +115,60 @@ def run_task(task: dict, ctx: dict) -> list[dict]:
         size = int(ctx["image_size"])
         if task.get("angles"):
             s = task["series"]
-            proj = _projector(ctx["volumes"][s], ctx["volume_sha256"][s], ctx["backend"], ctx["device"], size)
+            proj = _projector(ctx["volumes"][s], ctx["volume_sha256"][s], ctx["backend"], ctx["device"], size,
+                              ctx.get("splat", "nearest"))
             views = fluoroscopy(proj.sweep(task["angles"]).cpu().numpy())
         else:
             views = [_radiograph(Path(ctx["images_dir"]) / name, size) for name in task["images"]]
         root = Path(ctx["root"])
-        sums = {}
+        sums, chosen = {}, {}
         for f in task["files"]:
             img = views[f["view"]]
-            if f["box"] is not None:
-                top, left, h, w = f["box"]
+            box = f["box"]
+            if f.get("candidates"):
+                key = tuple(f["crop_id"])
+                if key not in chosen:
+                    chosen[key] = choose_box(views[f["body_view"]], f["candidates"], **ctx["crop_body"])
+                box = chosen[key][0]
+            if box is not None:
+                top, left, h, w = box
                 img = img[top:top + h, left:left + w]
             if f["lr"] is not None:
                 img = downscale(np.ascontiguousarray(img), f["lr"], 4)
+            if orphaned():  # the driver died: its successor may own the folder now
+                raise SystemExit("synxray dataset worker: the build that started me is gone; stopping")
             sums[f["path"]] = write_png(root / f["path"], np.ascontiguousarray(img))
     out = []
     for r in task["records"]:
         r = dict(r)
+        key = (r.get("pair"), r.get("crop"))
+        if key in chosen:
+            r["box"], r["body_fraction"] = chosen[key]
         r["sha256"] = {k: sums[p] for k, p in r["files"].items()}
         out.append(r)
     return out
+
+
+def body_fraction(patch, level: int) -> float:
+    """Fraction of ``patch`` (fluoroscopy look, uint8) that is body: pixels below ``255 - level``."""
+    patch = np.asarray(patch)
+    return float(np.count_nonzero(patch < 255 - int(level))) / patch.size
+
+
+def choose_box(view, candidates, min_fraction: float, level: int):
+    """The first candidate box of ``view`` with body fraction >= ``min_fraction``, else the one with the most.
+
+    Returns ``(box, fraction)``; the fraction is rounded to 6 decimals (as recorded).
+    """
+    best = None
+    for box in candidates:
+        top, left, h, w = box
+        frac = round(body_fraction(view[top:top + h, left:left + w], level), 6)
+        if frac >= min_fraction:
+            return list(box), frac
+        if best is None or frac > best[1]:
+            best = (list(box), frac)
+    return best
 
 
 def prepare_volumes(cts, work: Path, image_size: int, log=None, view: str = "slice",
@@ -222,19 +268,31 @@ def _execute(todo, ctx, workers, scheduler, on_done, timeout=20.0):
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                             initargs=(max(1, (os.cpu_count() or 1) // workers),)) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                               initargs=(max(1, (os.cpu_count() or 1) // workers), os.getpid()))
+    try:
         futs = {pool.submit(run_task, t, ctx): t for t in todo}
-        try:
-            for fut in as_completed(futs):
-                on_done(futs[fut], fut.result())
-        except BaseException:
-            for f in futs:
-                f.cancel()
-            raise
+        for fut in as_completed(futs):
+            on_done(futs[fut], fut.result())
+    except BaseException:
+        # Ctrl-C or a failed task: stop now rather than wait for the running tasks (their files are
+        # atomic and unrecorded, so a resumed build redoes them)
+        procs = list(getattr(pool, "_processes", {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        for p in procs:
+            p.join(timeout=10)
+        raise
+    pool.shutdown(wait=True)
 
 
-def _init_worker(threads: int) -> None:
+def _init_worker(threads: int, parent_pid: int) -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the driver handles it
+    start_orphan_watch(parent_pid)
     os.environ.setdefault("NUMBA_NUM_THREADS", str(threads))
     os.environ.setdefault("OMP_NUM_THREADS", str(threads))
     try:
@@ -250,7 +308,7 @@ def _sort_key(r):
 
 
 def build(plan, root, *, volumes=None, images_dir=None, workers=1, scheduler=None, scheduler_timeout=20.0,
-          progress=True, log=None, on_task=None) -> dict:
+          progress=True, log=None, on_task=None, lock_held=False) -> dict:
     """Build (or resume) the dataset of ``plan`` in ``root``.
 
     Parameters
@@ -274,6 +332,9 @@ def build(plan, root, *, volumes=None, images_dir=None, workers=1, scheduler=Non
         Receives one-line messages.
     on_task : callable, optional
         Called as ``on_task(seconds_since_start, n_views)`` when a task finishes (for timing).
+    lock_held : bool
+        The caller already holds ``root/.work/lock`` (:class:`BuildLock`);
+        otherwise ``build`` takes it for the run.
 
     Returns
     -------
@@ -281,15 +342,27 @@ def build(plan, root, *, volumes=None, images_dir=None, workers=1, scheduler=Non
         ``state`` ("built", "resumed" or "complete"), ``views``, ``files``,
         ``tasks_run``, ``seconds`` and ``images_per_s`` (rendered views per
         second of this run).
+
+    Raises
+    ------
+    synxray.datasets.lock.FolderBusy
+        If another running build holds ``root``.
     """
     root = Path(root)
     state = check_output(root)
-    work = root / ".work"
     if state == "complete":
         header = read_header(root)
         if header.get("config") != plan.config:
             raise ValueError(f"{str(root)!r} holds a finished dataset built with other settings; use a new folder")
         return {"state": "complete", "views": 0, "files": 0, "tasks_run": 0, "seconds": 0.0, "images_per_s": 0.0}
+    if lock_held:
+        return _build(plan, root, volumes, images_dir, workers, scheduler, scheduler_timeout, progress, log, on_task)
+    with BuildLock(root / ".work" / "lock", log=log):
+        return _build(plan, root, volumes, images_dir, workers, scheduler, scheduler_timeout, progress, log, on_task)
+
+
+def _build(plan, root, volumes, images_dir, workers, scheduler, scheduler_timeout, progress, log, on_task):
+    work = root / ".work"
     plan_path = work / "plan.json"
     if plan_path.is_file():
         old = json.loads(plan_path.read_text())
@@ -311,7 +384,10 @@ def build(plan, root, *, volumes=None, images_dir=None, workers=1, scheduler=Non
         ctx.update(volumes=[v["path"] if os.path.isabs(v["path"]) else str(Path(v["path"]).resolve())
                             for v in volumes],
                    volume_sha256=[v["sha256"] for v in volumes],
-                   backend=plan.config.get("backend", "warp"), device=plan.config.get("device", "cpu"))
+                   backend=plan.config.get("backend", "warp"), device=plan.config.get("device", "cpu"),
+                   splat=plan.config.get("splat", "nearest"))
+    if "crop_body" in plan.config:
+        ctx["crop_body"] = {k: plan.config["crop_body"][k] for k in ("min_fraction", "level")}
     if images_dir is not None:
         ctx["images_dir"] = str(Path(images_dir).resolve())
 

@@ -26,7 +26,14 @@ SynXray RefSR (``refsr``)
   ``L`` = 1350 pairs (with the thesis's 6 training series: every input once),
   ``S`` = 410 pairs (the first 410 of the same order, so S is a subset of L).
 - Crops: 5 boxes ``crop x crop`` per pair, top-left uniform over the image,
-  the same box on input and reference.
+  the same box on input and reference.  Inside the body: each crop has
+  ``crop_candidates`` seeded boxes (the first is the box above); the first
+  whose input patch is at least ``min_body`` body is taken, else the one with
+  the most body (:func:`synxray.datasets.generate.choose_box`; the manifest
+  records the box and its ``body_fraction``, the config the threshold).
+- Splatting: ``splat="bilinear"`` by default (anti-aliased; bench/RESULTS.md
+  recommends it for datasets: nearest leaves grid streaks in oblique views),
+  ``"nearest"`` for the thesis-exact bins; recorded in the config.
 - Test: groups on the 20 degree grid ``{-180, -160, ..., 160}``, series taken
   in turn (so every patient, the held-out one included, appears): an HR view
   (never one of the 225 training input views)
@@ -49,7 +56,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SIZES", "INPUT_STEP", "INPUT_COUNT", "TEST_STEP", "REF_RANGE", "LEVELS", "input_grid", "test_grid",
+__all__ = ["SPLATS", "DEFAULT_SPLAT", "SIZES", "INPUT_STEP", "INPUT_COUNT", "TEST_STEP", "REF_RANGE", "LEVELS", "input_grid", "test_grid",
            "rotation_between", "resolve_patients", "plan_refsr", "plan_sisr", "plan_xray", "Plan"]
 
 #: Pair counts of SynXray-S and SynXray-L.
@@ -182,7 +189,7 @@ def _held_out(patients, test_patient):
     return str(test_patient)
 
 
-def _select_pairs(train_series, n_pairs, seed, image_size, crop, n_crops, ref_range):
+def _select_pairs(train_series, n_pairs, seed, image_size, crop, n_crops, ref_range, n_candidates=1):
     grid = input_grid()
     pool = [(s, a) for s in train_series for a in range(len(grid))]
     sel = _rng(seed, 0)
@@ -196,9 +203,34 @@ def _select_pairs(train_series, n_pairs, seed, image_size, crop, n_crops, ref_ra
         tx, ty = grid[a]
         u, v = rng.uniform(-ref_range, ref_range, size=2)
         ref = (round(tx + float(u), 3), round(ty + float(v), 3))
+        boxes = _boxes(rng, image_size, crop, n_crops)
+        # further candidates come after every earlier draw, so the angles and first boxes do not depend on them
+        extra = _boxes(rng, image_size, crop, n_crops * (n_candidates - 1))
+        cands = [[boxes[c]] + extra[c * (n_candidates - 1):(c + 1) * (n_candidates - 1)] for c in range(n_crops)]
         pairs.append({"pair": i, "series": s, "input_angles": [tx, ty], "ref_angles": list(ref),
-                      "boxes": _boxes(rng, image_size, crop, n_crops), "sample_seed": [seed, 1, i]})
+                      "boxes": boxes, "candidates": cands, "sample_seed": [seed, 1, i]})
     return pairs
+
+
+#: Splat modes a dataset may be rendered with (SPEC 5).
+SPLATS = ("nearest", "bilinear")
+#: Default dataset splat (bench/RESULTS.md: bilinear for datasets).
+DEFAULT_SPLAT = "bilinear"
+
+
+def _check_splat(splat):
+    if splat not in SPLATS:
+        raise ValueError(f"unknown splat mode {splat!r}; choose one of {', '.join(SPLATS)}")
+
+
+def _check_body(min_body, body_level, candidates):
+    if isinstance(min_body, bool) or not isinstance(min_body, (int, float, np.integer, np.floating)) or not (
+            0.0 <= float(min_body) <= 1.0):
+        raise ValueError(f"minimum body fraction must be in 0..1, got {min_body!r}")
+    if isinstance(body_level, bool) or not isinstance(body_level, (int, np.integer)) or not 0 <= body_level < 255:
+        raise ValueError(f"body level must be an integer in 0..254, got {body_level!r}")
+    if isinstance(candidates, bool) or not isinstance(candidates, (int, np.integer)) or not 1 <= candidates <= 1000:
+        raise ValueError(f"crop candidates must be an integer in 1..1000, got {candidates!r}")
 
 
 def _test_groups(n_series, n_groups, seed):
@@ -249,7 +281,8 @@ def _ct_config(recipe, cts, patients, held, seed, image_size, crop, kernel, limi
 
 def plan_refsr(cts, *, patients=None, size="S", seed=0, image_size=512, crop=160, n_crops=N_CROPS,
                kernel="pil_bicubic", limit=None, test_groups=30, test_patient=None, ref_range=REF_RANGE,
-               block=8, backend="warp", device="cpu", view="slice", fit="diagonal") -> Plan:
+               block=8, backend="warp", device="cpu", view="slice", fit="diagonal", splat=DEFAULT_SPLAT,
+               min_body=0.5, body_level=4, crop_candidates=16) -> Plan:
     """Plan a SynXray RefSR dataset (see the module notes).
 
     Parameters
@@ -283,9 +316,22 @@ def plan_refsr(cts, *, patients=None, size="S", seed=0, image_size=512, crop=160
         CT view passed to :func:`synxray.load_ct` (recorded).
     fit : {"diagonal", "axis"}
         Volume scaling to the detector (:func:`synxray.datasets.sources.fitted_shape`).
+    splat : {"bilinear", "nearest"}
+        Projector splat mode (recorded).
+    min_body : float
+        Least body fraction of a training crop's input patch, 0..1 (0: crops
+        anywhere, as drawn).
+    body_level : int
+        A pixel is body when ``I > body_level`` (fluoroscopy value below
+        ``255 - body_level``).
+    crop_candidates : int
+        Seeded boxes tried per crop.
     """
     _check_common(image_size, crop, seed, limit, block)
     _check_kernel(kernel)
+    _check_splat(splat)
+    _check_body(min_body, body_level, crop_candidates)
+    n_cand = int(crop_candidates) if min_body > 0 else 1
     if not cts:
         raise ValueError("give at least one CT series (--ct)")
     patients = list(patients) if patients else resolve_patients(cts)
@@ -300,15 +346,18 @@ def plan_refsr(cts, *, patients=None, size="S", seed=0, image_size=512, crop=160
     n_pairs = _pairs_wanted(size)
     held = _held_out(patients, test_patient)
     train_series = [s for s, p in enumerate(patients) if p != held]
-    pairs = _select_pairs(train_series, n_pairs, seed, image_size, crop, n_crops, float(ref_range))
+    pairs = _select_pairs(train_series, n_pairs, seed, image_size, crop, n_crops, float(ref_range), n_cand)
     if limit is not None:
         pairs = pairs[:limit]
     groups = _test_groups(len(cts), int(test_groups), seed)
     sources = _ct_sources(cts, patients)
+    extra = {"size": str(size).upper() if str(size).upper() in SIZES else int(n_pairs), "pairs": n_pairs,
+             "n_crops": int(n_crops), "ref_range": float(ref_range), "block": int(block), "splat": splat}
+    if min_body > 0:
+        extra["crop_body"] = {"min_fraction": float(min_body), "level": int(body_level), "candidates": n_cand,
+                              "measured_on": "input patch"}
     config = _ct_config("refsr", cts, patients, held, seed, image_size, crop, kernel, limit, test_groups, backend,
-                        device, view, fit, {"size": str(size).upper() if str(size).upper() in SIZES else int(n_pairs),
-                                 "pairs": n_pairs, "n_crops": int(n_crops), "ref_range": float(ref_range),
-                                 "block": int(block)})
+                        device, view, fit, extra)
 
     def src(s):
         return {"ct": sources[s]["ct"], "patient": sources[s]["patient"], "series": s}
@@ -324,8 +373,13 @@ def plan_refsr(cts, *, patients=None, size="S", seed=0, image_size=512, crop=160
                 for c, box in enumerate(p["boxes"]):
                     stem = f"{p['pair']:05d}_{c}"
                     fi, fr = f"train/input/{stem}.png", f"train/ref/{stem}.png"
-                    files += [{"path": fi, "view": vi, "box": box, "lr": None},
-                              {"path": fr, "view": vr, "box": box, "lr": None}]
+                    fin = {"path": fi, "view": vi, "box": box, "lr": None}
+                    fre = {"path": fr, "view": vr, "box": box, "lr": None}
+                    if n_cand > 1:  # the worker picks the box from the rendered input view
+                        pick = {"candidates": p["candidates"][c], "crop_id": [p["pair"], c], "body_view": vi}
+                        fin.update(pick)
+                        fre.update(pick)
+                    files += [fin, fre]
                     records.append({"split": "train", "recipe": "refsr", "pair": p["pair"], "crop": c,
                                     "source": src(s), "input_angles": p["input_angles"],
                                     "ref_angles": p["ref_angles"], "box": box, "kernel": kernel, "seed": int(seed),
@@ -379,7 +433,7 @@ def _finish(recipe, config, sources, tasks):
 
 def plan_sisr(cts, *, patients=None, size="S", seed=0, image_size=512, kernel="pil_bicubic", limit=None,
               test_groups=30, test_patient=None, block=8, backend="warp", device="cpu", view="slice",
-              fit="diagonal") -> Plan:
+              fit="diagonal", splat=DEFAULT_SPLAT) -> Plan:
     """Plan the SISR dataset: HR inputs of the RefSR selection, LR by ``kernel`` x4 (see module notes).
 
     Parameters are those of :func:`plan_refsr`; the pair selection is the
@@ -387,6 +441,7 @@ def plan_sisr(cts, *, patients=None, size="S", seed=0, image_size=512, kernel="p
     """
     _check_common(image_size, 4, seed, limit, block)
     _check_kernel(kernel)
+    _check_splat(splat)
     if not cts:
         raise ValueError("give at least one CT series (--ct)")
     patients = list(patients) if patients else resolve_patients(cts)
@@ -405,7 +460,7 @@ def plan_sisr(cts, *, patients=None, size="S", seed=0, image_size=512, kernel="p
     sources = _ct_sources(cts, patients)
     config = _ct_config("sisr", cts, patients, held, seed, image_size, None, kernel, limit, test_groups, backend,
                         device, view, fit, {"size": str(size).upper() if str(size).upper() in SIZES else int(n_pairs),
-                                 "pairs": n_pairs, "block": int(block), "scale": 4})
+                                 "pairs": n_pairs, "block": int(block), "scale": 4, "splat": splat})
     lr = [image_size // 4, image_size // 4]
     tasks = []
     for s in range(len(cts)):
