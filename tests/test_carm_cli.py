@@ -52,3 +52,25 @@ def test_carm_bad_geometry_file_exits_2(tmp_path, capsys):
     assert len(err) == 1 and "sid must be > 0" in err[0]
     assert main(["carm", "phantom:8", "-o", str(tmp_path / "x.png"), "--integral"]) == 2
     assert "--integral needs --model attenuation" in capsys.readouterr().err
+
+
+def test_carm_default_is_the_area_splat_and_nearest_is_the_thesis(tmp_path, geom, capsys):
+    from synxray.carm_render import render_carm
+    from synxray.io import phantom_volume
+
+    g, vol = Geometry.load(geom), phantom_volume(24)
+    outs = {}
+    for name, extra in (("default", []), ("nearest", ["--splat", "nearest"])):
+        outs[name] = tmp_path / f"{name}.npy"
+        assert main(["carm", "phantom:24", "-o", str(outs[name]), "--geometry", str(geom), "--backend", "numba"]
+                    + extra) == 0
+    # the default view is the artefact-free area splat (tests/test_carm.py); nearest is the thesis: 1 sub-voxel
+    np.testing.assert_array_equal(np.load(outs["default"]), render_carm(vol, g, splat="area", backend="numba").image)
+    thesis = render_carm(vol, g, splat="nearest", supersample=1, backend="numba").image.numpy()
+    np.testing.assert_array_equal(np.load(outs["nearest"]), thesis)
+    assert np.abs(np.load(outs["default"]) - thesis).max() > 1.0
+    capsys.readouterr()
+    assert main(["carm", "phantom:8", "-o", str(tmp_path / "x.png"), "--body"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--body needs --air-hu" in err[0]
+    assert not (tmp_path / "x.png").exists()

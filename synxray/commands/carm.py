@@ -26,10 +26,17 @@ def add_parser(sub) -> None:
     c.add_argument("--needle-radius", type=float, default=0.6, help="needle radius mm (default 0.6, 18 G)")
     c.add_argument("--needle-mu", type=float, default=0.23, help="needle attenuation 1/mm (default 0.23, steel)")
     c.add_argument("--needle-tip", type=float, default=2.0, help="length of the conical tip mm (default 2)")
-    c.add_argument("--splat", default=None, choices=("nearest", "bilinear"),
-                   help="voxel splatting (default nearest for lut, bilinear for attenuation)")
+    c.add_argument("--splat", default=None, choices=("area", "nearest", "bilinear"),
+                   help="voxel splatting: area (default: each voxel's footprint, no grid artefacts), nearest "
+                        "(the thesis, with supersample 1: shows a cross and banding where a voxel is not one "
+                        "pixel) or bilinear")
     c.add_argument("--supersample", default=None,
-                   help="sub-voxels per voxel: N, or 'auto' (default 1 for lut, auto for attenuation)")
+                   help="sub-voxels per voxel: N, or 'auto' (default 1 for nearest, auto otherwise)")
+    c.add_argument("--air-hu", type=float, default=None, metavar="HU",
+                   help="voxels below HU count as air and are skipped (faster; an approximation, see "
+                        "bench/RESULTS.md); default: keep every voxel")
+    c.add_argument("--body", action="store_true",
+                   help="with --air-hu: keep only the largest connected body part (drops couch and padding)")
     c.add_argument("--integral", action="store_true", help="attenuation: write the line integral, not the image")
     c.add_argument("--invert", action="store_true",
                    help="fluoroscopy look (bone dark) for .png: 255 - the 8-bit image")
@@ -41,7 +48,9 @@ def add_parser(sub) -> None:
 
 
 def _supersample(text):
-    if text is None or text == "auto":
+    if text is None:
+        return None  # the projector's default for the splat
+    if text == "auto":
         return "auto"
     try:
         return int(text)
@@ -68,9 +77,11 @@ def run(args) -> int:
         needle = Needle.from_points(args.needle, radius=args.needle_radius, mu=args.needle_mu,
                                     tip_length=args.needle_tip)
     sub = _supersample(args.supersample)
+    if args.body and args.air_hu is None:
+        raise UsageError("--body needs --air-hu (the HU threshold of the body mask), e.g. --air-hu -900")
     vol = load_input(args)
     res = render_carm(vol, g, model=args.model, needle=needle, lam=args.lam, splat=args.splat, supersample=sub,
-                      device=args.device, backend=args.backend)
+                      device=args.device, backend=args.backend, air_hu=args.air_hu, body=args.body)
     if args.model == "lut":
         img = res.image  # save_image clips (and inverts) I
         invert = args.invert
