@@ -30,7 +30,7 @@ from torch.utils.data import Dataset
 
 from synxray.degrade import KERNELS, downscale, resize
 
-__all__ = ["PairDataset", "FolderDataset", "open_folder", "synxray_s", "render_views", "load_volume", "build_datasets", "to_tensor"]
+__all__ = ["PairDataset", "FolderDataset", "open_folder", "test_levels", "synxray_s", "render_views", "load_volume", "build_datasets", "to_tensor"]
 
 log = logging.getLogger("sr")
 
@@ -214,6 +214,21 @@ def open_folder(root, split: str = "test", kernel: str | None = None, *, val_fra
         return cls(root, split, kernel=kernel, val_fraction=val_fraction if split != "test" else 0.0,
                    augment=augment, **kw)
     return FolderDataset(root, None if kernel == "random" else kernel, augment=augment)
+
+
+def test_levels(root) -> list:
+    """Reference levels (ints, e.g. ``[1, 2, 3, 4]``) of a RefSR/xray dataset folder's test split; ``[]`` otherwise."""
+    import re
+
+    root = Path(root)
+    if not (root / "dataset.json").is_file():
+        return []
+    from synxray.datasets import read_header, read_manifest
+
+    if read_header(root)["recipe"] not in ("refsr", "xray"):
+        return []
+    names = {k for r in read_manifest(root) if r["split"] == "test" for k in r["files"] if k != "HR"}
+    return sorted({int(m.group(1)) for k in names if (m := re.fullmatch(r"ref_L?(\d+)", k))})
 
 
 # ---------------------------------------------------------------- rendering a small SynXray-S-style set

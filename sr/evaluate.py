@@ -8,6 +8,7 @@ as centred log-magnitude spectra.
 from __future__ import annotations
 
 import csv
+import io
 import logging
 import time
 from pathlib import Path
@@ -18,7 +19,7 @@ from torch.utils.data import default_collate
 
 from synxray.sr.archs import build_network
 from synxray.sr.data import PairDataset, make_sample
-from synxray.sr.metrics import psnr_ssim, to_uint8
+from synxray.sr.metrics import METRICS, all_metrics, to_uint8
 from synxray.sr.train import load_checkpoint, resolve_device
 
 __all__ = ["load_model", "evaluate", "kernel_table", "write_table", "save_panels", "infer"]
@@ -48,8 +49,8 @@ def predict(net, sample: dict, device) -> np.ndarray:
     return to_uint8(net(b["LR"], b["LR_sr"], b["Ref"], b["Ref_sr"])["sr"][0])
 
 
-def evaluate(nets: dict, dataset, device="cpu", keep: int = 0) -> dict:
-    """Mean PSNR/SSIM of each network over a dataset.
+def evaluate(nets: dict, dataset, device="cpu", keep: int = 0, limit: int | None = None, progress=None) -> dict:
+    """PSNR/SSIM of each network over a dataset, per image and averaged.
 
     Parameters
     ----------
@@ -57,25 +58,35 @@ def evaluate(nets: dict, dataset, device="cpu", keep: int = 0) -> dict:
     dataset : Dataset of sample dicts
     keep : int
         Keep the first ``keep`` predictions (uint8) for panels.
+    limit : int, optional
+        Only the first ``limit`` images.
+    progress : callable, optional
+        Called with no argument after each image (all networks), e.g. a tqdm bar's ``update``.
 
     Returns
     -------
-    dict name -> {"psnr", "ssim", "n", "images"}
+    dict name -> {"psnr", "ssim", "psnr_y", "ssim_y", "n", "images", "per_image"}
+        Means of :data:`sr.metrics.METRICS` over the images; ``per_image`` lists one dict
+        of those metrics per image, in dataset order.
     """
     device = resolve_device(device) if isinstance(device, str) else device
-    res = {n: {"psnr": [], "ssim": [], "images": []} for n in nets}
-    for i in range(len(dataset)):
+    n = len(dataset) if limit is None else min(int(limit), len(dataset))
+    res = {name: {"per_image": [], "images": []} for name in nets}
+    for i in range(n):
         s = dataset[i]
         hr8 = to_uint8(s["HR"])
         for name, net in nets.items():
             sr8 = predict(net, s, device)
-            p, q = psnr_ssim(sr8, hr8)
-            res[name]["psnr"].append(p)
-            res[name]["ssim"].append(q)
+            res[name]["per_image"].append(all_metrics(sr8, hr8))
             if i < keep:
                 res[name]["images"].append(sr8)
-    return {n: {"psnr": float(np.mean(r["psnr"])), "ssim": float(np.mean(r["ssim"])), "n": len(r["psnr"]),
-                "images": r["images"]} for n, r in res.items()}
+        if progress is not None:
+            progress()
+    out = {}
+    for name, r in res.items():
+        out[name] = {m: float(np.mean([x[m] for x in r["per_image"]])) if n else float("nan") for m in METRICS}
+        out[name] |= {"n": n, "images": r["images"], "per_image": r["per_image"]}
+    return out
 
 
 def kernel_table(nets: dict, hr, ref, kernels, device="cpu", keep: int = 0) -> dict:
@@ -83,26 +94,61 @@ def kernel_table(nets: dict, hr, ref, kernels, device="cpu", keep: int = 0) -> d
     return {k: evaluate(nets, PairDataset(hr, ref, None, 1, (k,)), device, keep) for k in kernels}
 
 
-def write_table(table: dict, out_dir, stem: str = "results", title: str = "") -> tuple[Path, Path]:
-    """Write ``{kernel: {method: {psnr, ssim, n}}}`` as ``stem.md`` (methods x kernels, PSNR/SSIM) and ``stem.csv``."""
+def _fmt(v, digits):
+    return "inf" if v == float("inf") else f"{v:.{digits}f}"
+
+
+def write_table(table: dict, out_dir, stem: str = "results", title: str = "", levels: dict | None = None) -> tuple[Path, Path]:
+    """Write evaluation tables as ``stem.md``, ``stem.csv`` and the per-image ``stem_per_image.csv`` (atomically).
+
+    Parameters
+    ----------
+    table : dict
+        ``{kernel: {method: {psnr, ssim, psnr_y, ssim_y, n[, per_image]}}}`` (one reference level), or
+        ignored when ``levels`` is given.
+    levels : dict, optional
+        ``{level label: table}``, e.g. ``{"L1": ..., "L2": ...}``; the first is the headline.
+
+    The Markdown has, per level, methods x kernels of gray PSNR/SSIM (SPEC 7) and of the
+    TTSR code's Y-channel PSNR/SSIM.  The CSV has one row per (method, kernel, level) with
+    every metric; the per-image CSV one row per (method, kernel, level, image index).
+    """
+    from synxray.atomic import write_text
+
+    levels = levels if levels is not None else {"all": table}
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    kernels = list(table)
-    methods = list(next(iter(table.values())))
-    lines = ([f"### {title}", ""] if title else []) + ["| Method | " + " | ".join(kernels) + " |",
-                                                        "|---|" + "---|" * len(kernels)]
-    for m in methods:
-        lines.append(f"| {m} | " + " | ".join(f"{table[k][m]['psnr']:.3f}/{table[k][m]['ssim']:.4f}" for k in kernels) + " |")
-    n = table[kernels[0]][methods[0]]["n"]
-    lines += ["", f"PSNR (dB) / SSIM, gray, data range 255, mean over {n} test images."]
-    md, cv = out / f"{stem}.md", out / f"{stem}.csv"
-    md.write_text("\n".join(lines) + "\n")
-    with open(cv, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["method", "kernel", "psnr", "ssim", "n"])
+    lines = [f"### {title}", ""] if title else []
+    rows = [["method", "kernel", "level", "psnr", "ssim", "psnr_y", "ssim_y", "n"]]
+    per = [["method", "kernel", "level", "index", "psnr", "ssim", "psnr_y", "ssim_y"]]
+    for li, (lev, tab) in enumerate(levels.items()):
+        kernels = list(tab)
+        methods = list(next(iter(tab.values())))
+        n = tab[kernels[0]][methods[0]]["n"]
+        if len(levels) > 1 or lev != "all":
+            lines += [f"#### Reference level {lev}" + (" (headline)" if li == 0 else ""), ""]
+        for what, (a, b) in (("gray PSNR (dB) / SSIM, data range 255 (SPEC 7)", ("psnr", "ssim")),
+                             ("Y-channel PSNR (dB) / SSIM as the TTSR code (11x11 Gaussian SSIM)", ("psnr_y", "ssim_y"))):
+            lines += [f"{what}, mean over {n} test images:", "",
+                      "| Method | " + " | ".join(kernels) + " |", "|---|" + "---|" * len(kernels)]
+            for m in methods:
+                lines.append(f"| {m} | " + " | ".join(f"{_fmt(tab[k][m][a], 3)}/{_fmt(tab[k][m][b], 4)}" for k in kernels) + " |")
+            lines.append("")
         for k in kernels:
             for m in methods:
-                w.writerow([m, k, f"{table[k][m]['psnr']:.4f}", f"{table[k][m]['ssim']:.5f}", table[k][m]["n"]])
+                r = tab[k][m]
+                rows.append([m, k, lev] + [_fmt(r[x], 5) for x in METRICS] + [r["n"]])
+                for i, x in enumerate(r.get("per_image", [])):
+                    per.append([m, k, lev, i] + [_fmt(x[c], 5) for c in METRICS])
+
+    def csv_text(table_rows):
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerows(table_rows)
+        return buf.getvalue()
+
+    md, cv, pi = out / f"{stem}.md", out / f"{stem}.csv", out / f"{stem}_per_image.csv"
+    write_text(md, "\n".join(lines).rstrip("\n") + "\n")
+    write_text(cv, csv_text(rows))
+    write_text(pi, csv_text(per))
     return md, cv
 
 

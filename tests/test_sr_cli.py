@@ -1,5 +1,6 @@
 """``synxray sr train|eval|infer`` end to end on tiny data; user errors exit 2 with one line."""
 
+import csv
 import json
 
 import numpy as np
@@ -66,7 +67,10 @@ def test_eval_writes_kernel_table_and_panels(trained, capsys):
     assert rc == 0
     md = (out / "results.md").read_text()
     assert "| Method | pil_bicubic | cv_linear |" in md and "| TinyTTSR |" in md and "| Bicubic |" in md
+    assert "Y-channel PSNR" in md
     assert len((out / "results.csv").read_text().splitlines()) == 1 + 2 * 2
+    per = list(csv.DictReader(open(out / "results_per_image.csv")))
+    assert len(per) == 2 * 2 * 1 and set(per[0]) == {"method", "kernel", "level", "index", "psnr", "ssim", "psnr_y", "ssim_y"}
     for k in ("pil_bicubic", "cv_linear"):
         assert Image.open(out / f"panel_{k}_sr.png").size[0] > 32 * 4
         assert (out / f"panel_{k}_spectrum.png").is_file()
@@ -78,7 +82,16 @@ def test_infer_writes_x4_png(trained, capsys):
     out = trained / "sr.png"
     rc = main(["sr", "infer", "--checkpoint", str(trained / "run" / "last.pt"), "--lr", str(lr),
                "--ref", str(trained / "val" / "ref0.png"), "-o", str(out)])
-    assert rc == 0 and Image.open(out).size == (48, 32)
+    assert rc == 0 and Image.open(out).size == (48, 32) and Image.open(out).format == "PNG"
+    for suffix, fmt in ((".jpg", "JPEG"), (".tif", "TIFF")):
+        o = trained / f"sr{suffix}"
+        assert main(["sr", "infer", "--checkpoint", str(trained / "run" / "last.pt"), "--lr", str(lr),
+                     "--ref", str(trained / "val" / "ref0.png"), "-o", str(o)]) == 0
+        assert Image.open(o).format == fmt  # the format the suffix names, not PNG bytes
+    assert main(["sr", "infer", "--checkpoint", str(trained / "run" / "last.pt"), "--lr", str(lr),
+                 "--ref", str(trained / "val" / "ref0.png"), "-o", str(trained / "sr.webm")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "unknown image suffix" in err[-1] and not (trained / "sr.webm").exists()
 
 
 @pytest.mark.parametrize("argv, msg", [
@@ -90,6 +103,23 @@ def test_user_errors_exit_2_one_line(argv, msg, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and msg in err[0] and "Traceback" not in err[0]
+
+
+def test_train_on_a_data_file_names_it(tmp_path, capsys):
+    fake = tmp_path / "fake.nii.gz"
+    fake.write_bytes(b"\x1f\x8b\x08\x00binary")
+    assert main(["sr", "train", str(fake)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(fake) in err[0] and "not a YAML config" in err[0]
+    assert main(["sr", "train", str(tmp_path / "missing.nii.gz")]) == 2
+    assert "missing.nii.gz" in capsys.readouterr().err
+
+
+def test_infer_help_documents_checkpoint_and_device(capsys):
+    with pytest.raises(SystemExit):
+        main(["sr", "infer", "--help"])
+    h = " ".join(capsys.readouterr().out.split())
+    assert "checkpoint .pt written by 'synxray sr train'" in h and "torch device: auto" in h
 
 
 def test_unknown_config_key_exit_2(tmp_path, capsys):
@@ -130,9 +160,30 @@ train: {{epochs: 1, max_steps: 2, batch_size: 4, progress: false, threads: 1, ou
     out = tmp_path / "eval"
     assert main(["sr", "eval", "--checkpoint", str(tmp_path / "run" / "best.pt"), "--data", str(ds),
                  "--kernels", "cv_cubic", "-o", str(out), "--panels", "0"]) == 0
-    rows = (out / "results.csv").read_text().splitlines()
-    assert rows[0] == "method,kernel,psnr,ssim,n" and len(rows) == 3 and rows[2].startswith("DMKTiny,cv_cubic,")
-    assert rows[2].endswith(",8")  # 2 test groups x 4 reference levels
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert [(r["method"], r["level"], r["n"]) for r in rows] == [(m, f"L{lv}", "2") for lv in (1, 2, 3, 4)
+                                                                 for m in ("Bicubic", "DMKTiny")]
+    md = (out / "results.md").read_text()
+    assert "Reference level L1 (headline)" in md and md.index("level L1") < md.index("level L4")
+    per = list(csv.DictReader(open(out / "results_per_image.csv")))
+    assert len(per) == 2 * 4 * 2  # methods x levels x groups
+    # the per-image rows are independent measurements: their mean is the table's mean
+    r = next(r for r in rows if r["method"] == "DMKTiny" and r["level"] == "L2")
+    vals = [float(p["psnr"]) for p in per if p["method"] == "DMKTiny" and p["level"] == "L2"]
+    assert float(r["psnr"]) == pytest.approx(np.mean(vals), abs=1e-4)
+    # --limit, --levels; progress and an estimate on stderr
+    capsys.readouterr()
+    out2 = tmp_path / "eval2"
+    assert main(["sr", "eval", "--checkpoint", str(tmp_path / "run" / "best.pt"), "--data", str(ds), "--levels", "1,3",
+                 "--limit", "1", "--kernels", "pil_bicubic,cv_cubic", "-o", str(out2), "--panels", "0"]) == 0
+    err = capsys.readouterr().err
+    assert "estimated time:" in err and "sr eval" in err and "4 test images" in err
+    rows = list(csv.DictReader(open(out2 / "results.csv")))
+    assert {(r["level"], r["kernel"], r["n"]) for r in rows} == {(f"L{lv}", k, "1") for lv in (1, 3)
+                                                                 for k in ("pil_bicubic", "cv_cubic")}
+    assert main(["sr", "eval", "--checkpoint", str(tmp_path / "run" / "best.pt"), "--data", str(ds), "--levels", "7",
+                 "-o", str(out2)]) == 2
+    assert "has levels 1, 2, 3, 4" in capsys.readouterr().err
 
 
 def test_eval_and_infer_refuse_a_code_running_checkpoint(trained, tmp_path, capsys):

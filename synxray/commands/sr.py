@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from synxray.commands import UsageError, save_png_atomic
+from synxray.commands import UsageError
 
 
 def add_parser(sub) -> None:
@@ -27,31 +27,47 @@ def add_parser(sub) -> None:
                         "or 'rendered' for the checkpoint config's held-out test views")
     e.add_argument("--kernels", default="pil_bicubic,pil_nearest,pil_bilinear,cv_cubic,cv_linear",
                    help="comma-separated degradation kernels (default all five)")
+    e.add_argument("--levels", default=None,
+                   help="comma-separated reference levels of a RefSR test split, e.g. 1,2 (default all; L1 is the headline)")
+    e.add_argument("--limit", type=int, default=None, help="evaluate only the first N test images per kernel and level")
     e.add_argument("-o", "--output", default="sr_eval", help="output folder (default sr_eval)")
     e.add_argument("--panels", type=int, default=3, help="test images in the PNG panels (default 3; 0: none)")
     e.add_argument("--device", default="auto", help="torch device (default: cuda if present, else cpu)")
     e.set_defaults(func=run_eval)
     i = s.add_parser("infer", help="super-resolve one LR image with a reference")
-    i.add_argument("--checkpoint", required=True)
+    i.add_argument("--checkpoint", required=True, help="checkpoint .pt written by 'synxray sr train' (last.pt or best.pt)")
     i.add_argument("--lr", required=True, help="LR image (8-bit gray or converted to gray)")
     i.add_argument("--ref", help="reference image, sides multiples of 4 (needed by TTSR models)")
-    i.add_argument("-o", "--output", required=True, help="output PNG")
-    i.add_argument("--device", default="auto")
+    i.add_argument("-o", "--output", required=True,
+                   help="output image; the suffix names the format: .png, .tif/.tiff, .jpg/.jpeg (lossy), .npy")
+    i.add_argument("--device", default="auto", help="torch device: auto (cuda if present, else cpu), cpu, cuda:0, ...")
     i.set_defaults(func=run_infer)
 
 
 def _logging():
-    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s", stream=sys.stderr)
+    """INFO to stderr on rank 0 only: under torchrun the other ranks log warnings and errors."""
+    import os
+
+    rank = int(os.environ.get("RANK", "0"))
+    logging.basicConfig(level=logging.INFO if rank == 0 else logging.WARNING, format="%(name)s: %(message)s",
+                        stream=sys.stderr)
 
 
 def run_train(args) -> int:
     from synxray.sr.config import load_config
     from synxray.sr.train import train
 
+    import os
+
     _logging()
-    cfg = load_config(args.config, args.overrides)
+    p = Path(args.config)
+    if p.is_file() and p.suffix.lower() not in (".yaml", ".yml", ".json"):
+        raise UsageError(f"{p} is not a YAML config (suffix {p.suffix or 'none'}); "
+                         "give an experiment file such as sr/configs/ttsr_fd.yaml, the data path goes in data.*_path")
+    cfg = load_config(p, args.overrides)
     summary = train(cfg)
-    print(json.dumps(summary))
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps(summary))
     return 0
 
 
@@ -66,7 +82,28 @@ def _read_gray(path) -> np.ndarray:
         raise UsageError(f"{path} is not a readable image") from None
 
 
+def _levels(arg, data) -> list:
+    """Reference levels to evaluate: ``[None]`` (no levels) unless ``data`` is a RefSR test split."""
+    from synxray.sr.data import test_levels
+
+    have = test_levels(data) if data != "rendered" else []
+    if arg is None:
+        return have or [None]
+    try:
+        want = [int(v) for v in arg.split(",") if v.strip()]
+    except ValueError:
+        raise UsageError(f"--levels takes comma-separated integers such as 1,2, got {arg!r}") from None
+    if not have:
+        raise UsageError(f"--levels: {data} has no reference levels (only a RefSR dataset's test split has L1..L4)")
+    bad = [v for v in want if v not in have]
+    if bad or not want:
+        raise UsageError(f"--levels {arg}: {data} has levels {', '.join(map(str, have))}")
+    return want
+
+
 def run_eval(args) -> int:
+    from tqdm import tqdm
+
     from synxray.degrade import KERNELS
     from synxray.sr.archs import Bicubic
     from synxray.sr.data import PairDataset, open_folder, synxray_s
@@ -77,28 +114,54 @@ def run_eval(args) -> int:
     for k in kernels:
         if k not in KERNELS:
             raise UsageError(f"unknown kernel {k!r}; choose from {', '.join(KERNELS)}")
+    if args.limit is not None and args.limit < 1:
+        raise UsageError(f"--limit must be a positive number of images, got {args.limit}")
+    if args.data != "rendered" and not Path(args.data).exists():
+        raise UsageError(f"--data {args.data} not found (a dataset folder, or 'rendered')")
     nets, cfg = {"Bicubic": Bicubic()}, None
     for c in args.checkpoint:
         net, cfg = load_model(c, args.device)
         nets[str(cfg["name"])] = net
+    levels = _levels(args.levels, args.data)
+    sets = {}
     if args.data == "rendered":
         d = cfg["data"]
-        sets = synxray_s(d["source"], d["volume_size"], d["image_size"], d["n_train"], d["n_val"], d["n_test"], d["seed"], d["cache_dir"])
-        hr, ref, _ = sets["test"]
-        datasets = {k: PairDataset(hr, ref, None, 1, (k,)) for k in kernels}
+        views = synxray_s(d["source"], d["volume_size"], d["image_size"], d["n_train"], d["n_val"], d["n_test"], d["seed"], d["cache_dir"])
+        hr, ref, _ = views["test"]
+        sets = {(None, k): PairDataset(hr, ref, None, 1, (k,)) for k in kernels}
     else:
-        datasets = {k: open_folder(args.data, "test", k) for k in kernels}
-    table = {}
-    for k in kernels:
-        t0 = time.perf_counter()
-        table[k] = evaluate(nets, datasets[k], args.device, keep=args.panels)
-        print(f"{k}: " + ", ".join(f"{n} {r['psnr']:.3f}/{r['ssim']:.4f}" for n, r in table[k].items())
-              + f"  ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
-        if args.panels:
-            save_panels(table[k], datasets[k], args.output, f"panel_{k}")
-    md, cv = write_table(table, args.output, "results", "PSNR/SSIM per degradation kernel")
+        sets = {(lv, k): open_folder(args.data, "test", k, level=lv) for lv in levels for k in kernels}
+    sizes = {key: len(ds) if args.limit is None else min(args.limit, len(ds)) for key, ds in sets.items()}
+    total = sum(sizes.values())
+    print(f"evaluating {len(nets)} methods on {total} test images ({len(levels)} level(s) x {len(kernels)} kernel(s))",
+          file=sys.stderr)
+    bar = tqdm(total=total, desc="sr eval", unit="img", file=sys.stderr, dynamic_ncols=True)
+    t_start, done = time.perf_counter(), [0]
+
+    def tick():
+        bar.update(1)
+        done[0] += 1
+        if done[0] == min(3, total) and total > done[0]:
+            per = (time.perf_counter() - t_start) / done[0]
+            tqdm.write(f"estimated time: {per * (total - done[0]):.0f} s more for {total - done[0]} images "
+                       f"({per:.1f} s per image, all methods)", file=sys.stderr)
+
+    by_level = {}
+    try:
+        for (lv, k), ds in sets.items():
+            t0 = time.perf_counter()
+            r = evaluate(nets, ds, args.device, keep=args.panels, limit=args.limit, progress=tick)
+            label = f"L{lv}" if lv is not None else "all"
+            by_level.setdefault(label, {})[k] = r
+            tqdm.write(f"{label} {k}: " + ", ".join(f"{n} {x['psnr']:.3f}/{x['ssim']:.4f}" for n, x in r.items())
+                       + f"  ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+            if args.panels and lv == levels[0]:
+                save_panels(r, ds, args.output, f"panel_{k}")
+    finally:
+        bar.close()
+    md, cv = write_table({}, args.output, "results", "PSNR/SSIM per degradation kernel", levels=by_level)
     print(md.read_text())
-    print(f"wrote {md} and {cv}")
+    print(f"wrote {md}, {cv} and {Path(args.output) / 'results_per_image.csv'}")
     return 0
 
 
@@ -106,6 +169,7 @@ def run_infer(args) -> int:
     from synxray.sr.evaluate import infer, load_model
 
     _logging()
+    _output_format(args.output)
     net, _ = load_model(args.checkpoint, args.device)
     lr8 = _read_gray(args.lr)
     if args.ref is None:
@@ -114,9 +178,28 @@ def run_infer(args) -> int:
         ref8 = np.zeros((4, 4), np.uint8)
     else:
         ref8 = _read_gray(args.ref)
+    fmt = _output_format(args.output)
     t0 = time.perf_counter()
     sr8 = infer(net, lr8, ref8, args.device)
     dt = time.perf_counter() - t0
-    save_png_atomic(args.output, sr8)
-    print(f"wrote {args.output} ({sr8.shape[0]}x{sr8.shape[1]}) in {dt:.2f} s")
+    if fmt == "npy":
+        from synxray.atomic import write_npy
+
+        write_npy(args.output, sr8)
+    else:
+        from synxray.atomic import write_image
+
+        write_image(args.output, sr8, fmt)
+    print(f"wrote {args.output} ({sr8.shape[0]}x{sr8.shape[1]}, {fmt}) in {dt:.2f} s")
     return 0
+
+
+_FORMATS = {".png": "PNG", ".tif": "TIFF", ".tiff": "TIFF", ".jpg": "JPEG", ".jpeg": "JPEG", ".npy": "npy"}
+
+
+def _output_format(path) -> str:
+    """The image format the output suffix names; unknown suffixes are refused before any work."""
+    suf = Path(path).suffix.lower()
+    if suf not in _FORMATS:
+        raise UsageError(f"-o {path}: unknown image suffix {suf or '(none)'!r}; use one of {', '.join(_FORMATS)}")
+    return _FORMATS[suf]
