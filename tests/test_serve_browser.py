@@ -88,6 +88,12 @@ def _shown(pg) -> np.ndarray:
     return np.asarray(data, dtype=np.uint8).reshape(h, w, 4)[..., 0]
 
 
+def _width(img) -> int:
+    """Columns spanned by the non-black pixels."""
+    cols = np.flatnonzero(img.max(axis=0) > 0)
+    return int(cols[-1] - cols[0] + 1)
+
+
 def _wait_pose(pg, key, value):
     pg.wait_for_function(f"() => window.synxraySim.last.header.geometry.{key} === {float(value)!r}",
                          timeout=WAIT_MS)
@@ -112,13 +118,16 @@ def test_slider_changes_image_and_geometry(page):
     np.testing.assert_array_equal(_shown(page), after)
     assert "LAO/RAO 35.0\u00b0" in page.text_content("#geometry")
     assert page.input_value('input[type=number][name="primary"]') == "35"
-    # the zoom (pixel pitch) slider magnifies: fewer pixels see the head's edge at a larger pitch
-    page.locator('input[type=number][name="pitch"]').fill("3.5")
+    # zoom: twice the pixel pitch halves the head's width on the detector
+    pitch = page.evaluate("() => window.synxraySim.hello.defaults.pitch")
+    page.locator('input[type=number][name="pitch"]').fill(str(2 * pitch))
     page.locator('input[type=number][name="pitch"]').dispatch_event("input")
-    page.wait_for_function("() => window.synxraySim.last.header.geometry.pixel_pitch[0] === 3.5", timeout=WAIT_MS)
-    zoomed = _frame_png(page).astype(np.int64)
-    assert (zoomed > 0).sum() > (after > 0).sum()  # the head covers more of the detector at half the pitch
-    assert "64x64 px of 3.5 mm" in page.text_content("#geometry")
+    page.wait_for_function(f"() => window.synxraySim.last.header.geometry.pixel_pitch[0] === {2 * pitch!r}",
+                           timeout=WAIT_MS)
+    zoomed = _frame_png(page)
+    ratio = _width(zoomed) / _width(after)
+    assert 0.4 < ratio < 0.6, ratio
+    assert f"64x64 px of {2 * pitch!r} mm" in page.text_content("#geometry")
 
 
 def test_keyboard_turns_the_carm(page):

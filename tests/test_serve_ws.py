@@ -24,7 +24,7 @@ TIMEOUT = 30.0
 
 @pytest.fixture(scope="module")
 def vol():
-    return phantom_volume(32)  # 240 mm FOV: 7.5 mm voxels
+    return phantom_volume(32, fov_mm=48.0)  # 1.5 mm voxels: a 46.5 mm box
 
 
 def _recv(ws, kind, timeout=TIMEOUT):
@@ -39,6 +39,8 @@ def _recv(ws, kind, timeout=TIMEOUT):
         m = json.loads(msg)
         if m["type"] == kind:
             return m, None
+        if m["type"] == "error":
+            raise AssertionError(f"server error while waiting for {kind}: {m['message']}")
 
 
 def _png(data):
@@ -51,20 +53,22 @@ def test_frame_is_the_library_render(vol, backend_device):
     with serve_in_thread(sim) as addr, connect(f"ws://{addr}/ws", open_timeout=TIMEOUT) as ws:
         hello, _ = _recv(ws, "hello")
         assert hello["shape"] == [32, 32, 32] and hello["defaults"]["size"] == 32
-        needle = {"entry": [116.25, 0.0, 116.25], "direction": [0, 1, 0], "depth": 150.0}
+        assert hello["box_mm"] == [46.5, 46.5, 46.5]
+        needle = {"entry": [23.25, 0.0, 23.25], "direction": [0, 1, 0], "depth": 30.0}
         ws.send(json.dumps({"id": 5, "primary": 25.0, "secondary": -10.0, "inplane": 15.0, "sid": 700, "sdd": 1100,
-                            "pitch": 6.0, "invert": True, "needle": needle}))
+                            "pitch": 2.5, "invert": True, "needle": needle}))
         header, data = _recv(ws, "frame")
-        g = Geometry(detector_shape=(32, 32), pixel_pitch=(6.0, 6.0), sid=700.0, sdd=1100.0, primary=25.0,
+        g = Geometry(detector_shape=(32, 32), pixel_pitch=(2.5, 2.5), sid=700.0, sdd=1100.0, primary=25.0,
                      secondary=-10.0, inplane=15.0)
         assert header["id"] == 5 and Geometry.from_dict(header["geometry"]) == g
-        assert header["needle"] == {"hub": [116.25, 0.0, 116.25], "tip": [116.25, 150.0, 116.25]}
+        assert header["needle"] == {"hub": [23.25, 0.0, 23.25], "tip": [23.25, 30.0, 23.25]}
         # reference: the library's one-call render and the fluoroscopy look of SPEC 4
-        ref = render_carm(vol, g, needle=Needle((116.25, 0.0, 116.25), (116.25, 150.0, 116.25)), backend=backend,
+        ref = render_carm(vol, g, needle=Needle((23.25, 0.0, 23.25), (23.25, 30.0, 23.25)), backend=backend,
                           device=device).image.cpu().numpy()
         expect = (255.0 - np.clip(ref.astype(np.float64), 0, 255)).astype(np.uint8)
+        assert expect.std() > 10
         np.testing.assert_array_equal(_png(data), expect)
-        assert header["render_ms"] > 0 and "--needle 116.25 0.0 116.25 116.25 150.0 116.25" in header["command"]
+        assert header["render_ms"] > 0 and "--needle 23.25 0.0 23.25 23.25 30.0 23.25" in header["command"]
 
         ws.send(json.dumps({"id": 6, "model": "attenuation", "format": "jpeg", "quality": 95}))
         header, data = _recv(ws, "frame")

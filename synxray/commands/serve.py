@@ -21,8 +21,8 @@ def add_parser(sub) -> None:
     c.add_argument("--max-size", type=int, default=1024,
                    help="largest detector size the page may ask for (default 1024)")
     c.add_argument("--model", default="lut", choices=("lut", "attenuation"), help="initial model (default lut)")
-    c.add_argument("--backend", default=None,
-                   help="warp or numba (default: warp with a CUDA device present, else numba, the faster CPU path)")
+    c.add_argument("--backend", default="auto",
+                   help="auto (default: warp on a CUDA device, else numba, the faster CPU path), warp or numba")
     c.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: best present)")
     c.set_defaults(func=run)
 
@@ -45,16 +45,6 @@ def _input_args(args) -> list[str]:
     return out
 
 
-def _backend(args) -> str:
-    if args.backend is not None:
-        return args.backend
-    if args.device not in (None, "cpu"):
-        return "warp"
-    import synxray
-
-    return "warp" if any(d.startswith("cuda") for d in synxray.warp_devices()) else "numba"
-
-
 def run(args) -> int:
     try:
         import starlette  # noqa: F401
@@ -75,7 +65,7 @@ def run(args) -> int:
     sock = bind_socket(args.host, args.port)  # a busy port fails before the CT loads
     try:
         vol = load_input(args)
-        sim = Simulator(vol, model=args.model, size=args.size, max_size=args.max_size, backend=_backend(args),
+        sim = Simulator(vol, model=args.model, size=args.size, max_size=args.max_size, backend=args.backend,
                         device=args.device, input_args=_input_args(args))
         sim.render(sim.defaults)  # compile the kernels before the first page asks
         server = make_server(create_app(sim))

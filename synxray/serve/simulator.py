@@ -26,6 +26,7 @@ import time
 
 import numpy as np
 
+from synxray import devices
 from synxray.carm_render import CarmProjector
 from synxray.serve.request import Limits, ViewRequest
 
@@ -101,18 +102,18 @@ class Simulator:
     max_size : int
         Largest detector size a request may ask for.
     backend, device
-        As :class:`synxray.CarmProjector`.
+        As :class:`synxray.CarmProjector`; ``"auto"`` (default) is Warp on a CUDA device, else Numba.
     input_args : list of str
         The ``synxray carm`` arguments that load the same volume (input and its options), for the
         command line shown on the page.
     """
 
-    def __init__(self, volume, *, model="lut", size=256, max_size=1024, backend="numba", device=None,
+    def __init__(self, volume, *, model="lut", size=256, max_size=1024, backend="auto", device=None,
                  input_args=("INPUT",)):
         if isinstance(size, bool) or not isinstance(size, int) or not 16 <= size <= max_size:
             raise ValueError(f"size must be an int in 16..{max_size}, got {size!r}")
         self.volume = volume
-        self.backend, self.device = backend, device
+        self.backend, self.device = devices.resolve(backend, device)  # the command line names the pair used
         self._projectors = {}
         self._input_args = list(input_args)
         self.shape = tuple(int(v) for v in volume.shape)
@@ -142,7 +143,7 @@ class Simulator:
         """The ``synxray carm`` call that renders this view's image (default window) from the saved files."""
         args = ["synxray", "carm", *self._input_args, "--geometry", "geometry.json", "--model", req.model,
                 "--backend", self.backend]
-        if self.device:
+        if self.backend == "warp":
             args += ["--device", self.device]
         if req.invert:
             args.append("--invert")
