@@ -52,7 +52,7 @@ def test_dictionary(benchmark, volume):
     if volume.shape[0] > 128:
         pytest.skip("the dictionary reference takes minutes and GBs beyond 128^3")
     benchmark.group = f"render {volume.shape[0]}^3"
-    q = fixed_matrix(rotation_matrix(*ANGLES))
+    m = rotation_matrix(*ANGLES)
     lut = synxray.LUT()
     det = volume.shape[1:]
-    benchmark.pedantic(project_dict.project, args=(volume, q, det, lut, 3.6), rounds=1, iterations=1)
+    benchmark.pedantic(project_dict.project, args=(volume, m, det, lut, 3.6), rounds=1, iterations=1)

@@ -2,38 +2,92 @@
 
 For small volumes only (pure Python, about a microsecond per voxel and a LUT
 build per bin).  It keeps the published method as the yardstick for the
-kernels: Algorithm 1 registers every voxel's value under its bin key,
-Algorithm 2 builds ``LUT_p`` with ``p = lam / d`` for each key and sums
-``val * LUT_p[val]``.  Bins use the SPEC's exact integer rounding
-(:func:`synxray.geometry.bin_fixed`).
+kernels, in its own formulation: plain float64 ``M @ coords`` and
+``floor(c + 0.5)`` as the thesis writes them (no fixed point), Algorithm 1
+registering every voxel's value under its bin key, Algorithm 2 building
+``LUT_p`` with ``p = lam / d`` for each key and summing ``val * LUT_p[val]``.
+
+The kernels bin in exact int64 fixed point (:mod:`synxray.geometry`); the two
+can disagree only for a voxel whose coordinate lies within the fixed-point
+error of a bin edge.  Those voxels are counted (``ties``), so a test can
+accept the fixed-point bins there and report how many there were.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from synxray.geometry import bin_fixed
+from synxray.geometry import FRAC_BITS
 
-__all__ = ["build_dict", "pixel_values", "project"]
+__all__ = ["build_dict", "pixel_values", "project", "tie_window"]
 
 
-def build_dict(vol: np.ndarray, q: np.ndarray, detector_shape: tuple) -> dict:
-    """Algorithm 1: ``{(row, col): [pixel values]}`` over every voxel on the detector."""
+def tie_window(shape) -> float:
+    """Distance to a bin edge (voxels) within which float64 and fixed-point bins may differ.
+
+    The fixed-point coordinate is off by at most ``3 * 2**-(FRAC_BITS+1) * max(shape)``
+    voxels (:mod:`synxray.geometry`); float64 adds about 1e-13.  Twice that, plus 1e-12.
+    """
+    return 2 * 3 * 2.0 ** -(FRAC_BITS + 1) * max(shape) + 1e-12
+
+
+def _matrix(m) -> np.ndarray:
+    m = np.asarray(m)
+    if m.dtype.kind != "f" or m.shape not in ((3, 3), (4, 4)):
+        raise ValueError(f"project_dict takes the float64 rotation matrix M (3x3 or 4x4), got {m.dtype} {m.shape}")
+    return np.asarray(m[:3, :3], dtype=np.float64)
+
+
+def build_dict(vol: np.ndarray, m: np.ndarray, detector_shape: tuple):
+    """Algorithm 1: ``{(row, col): [pixel values]}`` over every voxel on the detector.
+
+    Parameters
+    ----------
+    vol : ndarray (n, h, w) uint8
+    m : ndarray (3, 3) or (4, 4) float64
+        ``M = Rx(tx) @ Ry(ty)`` (:func:`synxray.geometry.rotation_matrix`).
+    detector_shape : (H, W)
+
+    Returns
+    -------
+    table : dict
+    dropped : int
+        Voxels whose bin misses the detector.
+    ties : int
+        Voxels within :func:`tie_window` of a bin edge in row or column.
+    """
     n, h, w = vol.shape
     H, W = detector_shape
-    ii, jj, kk = np.meshgrid(np.arange(n), np.arange(h), np.arange(w), indexing="ij")
-    rows, cols = bin_fixed(q, vol.shape, detector_shape, ii.ravel(), jj.ravel(), kk.ravel())
-    pixels = vol.ravel().tolist()
+    m = _matrix(m)
+    eps = tie_window(vol.shape)
     table: dict = {}
-    for r, c, val in zip(rows.tolist(), cols.tolist(), pixels):
-        if not (0 <= r < H and 0 <= c < W):
-            continue
-        key = (r, c)
-        if key not in table:
-            table[key] = [val]
-        else:
-            table[key].append(val)
-    return table
+    dropped = 0
+    ties = 0
+    for i in range(n):
+        z = i - (n - 1) / 2.0
+        for j in range(h):
+            x = j - (h - 1) / 2.0
+            for k in range(w):
+                y = k - (w - 1) / 2.0
+                # c = M @ (x, y, z); bins floor(c + 0.5) on the centred detector
+                cr = m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + (H - 1) / 2.0 + 0.5
+                cc = m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + (W - 1) / 2.0 + 0.5
+                r = math.floor(cr)
+                c = math.floor(cc)
+                if min(cr - r, r + 1 - cr, cc - c, c + 1 - cc) < eps:
+                    ties += 1
+                if not (0 <= r < H and 0 <= c < W):
+                    dropped += 1
+                    continue
+                key = (r, c)
+                val = int(vol[i, j, k])
+                if key not in table:
+                    table[key] = [val]
+                else:
+                    table[key].append(val)
+    return table, dropped, ties
 
 
 def pixel_values(values: list, lut, lam: float) -> float:
@@ -47,7 +101,7 @@ def pixel_values(values: list, lut, lam: float) -> float:
     return sumval
 
 
-def project(vol: np.ndarray, q: np.ndarray, detector_shape: tuple, lut, lam: float):
+def project(vol: np.ndarray, m: np.ndarray, detector_shape: tuple, lut, lam: float, *, info: bool = False):
     """Image, counts and weight sums of one view by the dictionary method.
 
     Returns
@@ -58,14 +112,19 @@ def project(vol: np.ndarray, q: np.ndarray, detector_shape: tuple, lut, lam: flo
         ``len(values)`` per key.
     S : ndarray (H, W) float64
         ``sum(val * LUT_1[val])`` per key, so that ``I = lam * S / D``.
+    info : dict, only with ``info=True``
+        ``{"dropped": voxels off the detector, "ties": voxels at a bin edge}``.
     """
     H, W = detector_shape
     I = np.zeros((H, W), dtype=np.float64)
     D = np.zeros((H, W), dtype=np.int64)
     S = np.zeros((H, W), dtype=np.float64)
     lut1 = lut.table(1.0)
-    for (r, c), values in build_dict(vol, q, detector_shape).items():
+    table, dropped, ties = build_dict(vol, m, detector_shape)
+    for (r, c), values in table.items():
         I[r, c] = pixel_values(values, lut, lam)
         D[r, c] = len(values)
         S[r, c] = sum(val * lut1[val] for val in values)
+    if info:
+        return I, D, S, {"dropped": dropped, "ties": ties}
     return I, D, S

@@ -10,6 +10,7 @@ import synxray
 from synxray.kernels import project_dict
 from synxray.geometry import fixed_matrix, rotation_matrix
 from synxray.lut import LUT
+from synxray.projector import COUNT_CACHE
 
 LAM = 3.6
 
@@ -18,6 +19,19 @@ def _random_volume(rng, shape, air=0.3):
     vol = rng.integers(0, 256, shape, dtype=np.uint8)
     vol[rng.random(shape) < air] = 0
     return vol
+
+
+def _dict_ref(vol, ang, det, lut=None, lam=LAM):
+    """The dictionary reference (float64 bins) and its count of bin-edge ties."""
+    return project_dict.project(vol, rotation_matrix(*ang), det, lut or LUT(), lam, info=True)
+
+
+def _assert_bins(D, D_ref, info):
+    """D equals the float64 reference except for voxels the reference reports at a bin edge (each moves <= 2 counts)."""
+    D = np.asarray(D)
+    moved = int(np.abs(D.astype(np.int64) - D_ref).sum())
+    assert moved <= 2 * info["ties"], (moved, info)
+    return moved
 
 
 def _rel(a, b):
@@ -35,14 +49,48 @@ def test_counts_and_sums_match_dictionary_reference(backend_device, shape, ang, 
     backend, device = backend_device
     vol = _random_volume(np.random.default_rng(seed), shape)
     det = (max(1, shape[1] + pad[0]), max(1, shape[2] + pad[1]))
-    I_ref, D_ref, S_ref = project_dict.project(vol, fixed_matrix(rotation_matrix(*ang)), det, LUT(), LAM)
+    I_ref, D_ref, S_ref, info = _dict_ref(vol, ang, det)
     S, D = synxray.project(vol, ang, backend=backend, device=device, detector_shape=det)
-    np.testing.assert_array_equal(D.cpu().numpy(), D_ref)
-    np.testing.assert_allclose(S.cpu().numpy(), S_ref, rtol=1e-5, atol=1e-5)
-    img = synxray.render(vol, ang, backend=backend, device=device, detector_shape=det, lam=LAM)
-    np.testing.assert_allclose(img.cpu().numpy(), I_ref, rtol=1e-5, atol=1e-5)
-    # every voxel that lands on the detector is counted once
-    assert D_ref.sum() <= vol.size
+    S, D = S.cpu().numpy(), D.cpu().numpy()
+    same = D == D_ref
+    _assert_bins(D, D_ref, info)
+    np.testing.assert_allclose(S[same], S_ref[same], rtol=1e-5, atol=1e-5)
+    img = synxray.render(vol, ang, backend=backend, device=device, detector_shape=det, lam=LAM).cpu().numpy()
+    np.testing.assert_allclose(img[same], I_ref[same], rtol=1e-5, atol=1e-5)
+    # every voxel is counted once, on the detector or off it (the reference counts those it drops)
+    assert int(D.sum()) + info["dropped"] == vol.size
+
+
+def _framed(rng, shape, margin):
+    """A random volume inside a frame of air: the cropped (extents) passes skip the frame."""
+    vol = np.zeros(shape, np.uint8)
+    inner = tuple(slice(min(m, s // 3), s - min(m, s // 3)) for m, s in zip(margin, shape))
+    vol[inner] = _random_volume(rng, vol[inner].shape, air=0.2)
+    return vol
+
+
+deep = st.sampled_from([(130, 5, 6), (5, 131, 4), (4, 6, 133), (140, 3, 3)])
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(shape=deep, ang=angles, margin=st.tuples(*[st.integers(0, 20)] * 3), seed=st.integers(0, 2**31))
+def test_deep_and_cropped_volumes_match_dictionary_reference(backend_device, shape, ang, margin, seed):
+    # deeper than two 64-voxel slabs along any axis, uncropped (first pass) and cropped to the
+    # per-line extents of the non-air voxels (second pass, counts cached)
+    backend, device = backend_device
+    vol = _framed(np.random.default_rng(seed), shape, margin)
+    diag = int(np.ceil(np.linalg.norm(shape))) + 2
+    det = (min(diag, 60), min(diag, 150))  # some views crop the detector too
+    I_ref, D_ref, S_ref, info = _dict_ref(vol, ang, det)
+    proj = synxray.Projector(vol, backend=backend, device=device, detector_shape=det, lam=LAM, cache_counts=True,
+                             threads=3)
+    COUNT_CACHE.clear()
+    for _ in range(3):
+        S, D = (a.cpu().numpy() for a in proj.project(ang))
+        same = D == D_ref
+        _assert_bins(D, D_ref, info)
+        np.testing.assert_allclose(S[same], S_ref[same], rtol=1e-5, atol=1e-5)
+    assert proj._ext is not None  # the last pass was the cropped one
 
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -161,7 +209,8 @@ def test_custom_lut_and_lam(backend_device):
     backend, device = backend_device
     vol = _random_volume(np.random.default_rng(9), (5, 6, 7))
     lut = LUT([(0, 127), (128, 255)], [0.5, 1.5])
-    I_ref, _, _ = project_dict.project(vol, fixed_matrix(rotation_matrix(12.0, 34.0)), (6, 7), lut, 2.5)
+    I_ref, D_ref, _, info = _dict_ref(vol, (12.0, 34.0), (6, 7), lut, 2.5)
+    assert info["ties"] == 0
     img = synxray.render(vol, (12.0, 34.0), lam=2.5, lut=lut, backend=backend, device=device)
     np.testing.assert_allclose(img.cpu().numpy(), I_ref, rtol=1e-5)
 

@@ -37,8 +37,9 @@ def test_extreme_angles_and_shapes(backend_device, shape, mode):
         img = proj.render(a).cpu().numpy()
         assert np.all(img[D == 0] == 0.0) and np.all(S[D == 0] == 0.0)
         if not mode:
-            _, D_ref, _ = project_dict.project(vol, fixed_matrix(rotation_matrix(*a)), det, LUT(), LAM)
-            np.testing.assert_array_equal(D, D_ref)
+            _, D_ref, _, info = project_dict.project(vol, rotation_matrix(*a), det, LUT(), LAM, info=True)
+            # float64 and fixed-point bins differ only for voxels at a bin edge (reported by the reference)
+            assert np.abs(D.astype(np.int64) - D_ref).sum() <= 2 * info["ties"], info
 
 
 def test_huge_angles_reduce_modulo_360(backend_device):
@@ -52,21 +53,34 @@ def test_huge_angles_reduce_modulo_360(backend_device):
 @pytest.mark.parametrize("mode, bound", [
     (dict(), 1e-5),
     (dict(accumulate="float64"), 1e-12),
-    (dict(accumulate="fixed"), 2.0**-16 / WMAX),  # w quantised to 2**-16
-    (dict(accumulate="fixed", supersample=4), 2.0**-16 / WMAX),
-    (dict(splat="bilinear"), 1e-5),
+    (dict(accumulate="fixed"), 2.0**-17 / 0.05),  # each w rounded to 2**-16; mean w here >= 0.05
 ])
 @pytest.mark.parametrize("angles", [(0.0, 0.0), (0.0, 3.0)])
 def test_2048_deep_maximal_volume(backend_device, mode, bound, angles):
+    # random values along 2048-deep rays: a voxel in the wrong bin, a lost run or a float32 drift shows
     backend, device = backend_device
-    vol = np.full((2048, 3, 3), 255, np.uint8)
-    img = synxray.render(vol, angles, backend=backend, device=device, detector_shape=(5, 5),
+    rng = np.random.default_rng(2048)
+    vol = rng.integers(40, 256, (2048, 3, 3), dtype=np.uint8)
+    det = (5, 5)
+    img = synxray.render(vol, angles, backend=backend, device=device, detector_shape=det,
                          cache_counts=False, **mode).cpu().numpy().astype(np.float64)
-    expect = LAM * WMAX
-    hit = img > 0
-    assert hit[1:4, 1:4].all()
-    # every non-empty bin is the mean of identical values: exactly lam * w(255) up to the stated bound
-    assert np.max(np.abs(img[hit] - expect)) / expect <= max(bound, 2 * np.finfo(np.float32).eps)
+    I_ref, D_ref, _, info = project_dict.project(vol, rotation_matrix(*angles), det, LUT(), LAM, info=True)
+    assert info["ties"] == 0 and (D_ref[1:4, 1:4] > 0).all()
+    hit = D_ref > 0
+    assert np.all(img[~hit] == 0.0)
+    assert np.max(np.abs(img[hit] - I_ref[hit]) / I_ref[hit]) <= max(bound, 2 * np.finfo(np.float32).eps)
+
+
+@pytest.mark.parametrize("mode, rtol", [(dict(splat="bilinear"), 1e-5), (dict(supersample=4, accumulate="fixed"), 1e-4),
+                                        (dict(supersample=2), 1e-5)])
+def test_2048_deep_other_modes_at_zero_angles(backend_device, mode, rtol):
+    # at (0, 0) with H = h, W = w every voxel (and sub-voxel) centre maps into its own column's bin:
+    # the image is the float64 mean of w along each column, though the values vary along the ray
+    backend, device = backend_device
+    vol = np.random.default_rng(7).integers(40, 256, (2048, 3, 3), dtype=np.uint8)
+    img = synxray.render(vol, (0.0, 0.0), backend=backend, device=device, cache_counts=False, **mode).cpu().numpy()
+    expect = LAM * LUT().weights()[vol].mean(axis=0)
+    np.testing.assert_allclose(img, expect, rtol=rtol)
 
 
 def test_all_air_volume_gives_zero_image(backend_device):
