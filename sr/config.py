@@ -61,7 +61,8 @@ DEFAULTS = {
         "checkpoint_every": None,  # steps (also at every epoch end)
         "out_dir": None,          # default runs/<name>
         "resume": None,           # checkpoint path, or "auto" (out_dir/last.pt if present)
-        "progress": True,
+        "progress": True,         # training progress bar
+        "val_progress": True,     # validation progress bar (shown even when progress is off)
         "threads": None,          # torch.set_num_threads
         "deterministic": True,
     },

@@ -15,6 +15,7 @@ val row per validation), ``curves.png`` (loss and validation PSNR).
 from __future__ import annotations
 
 import csv
+import io
 import json
 import logging
 import os
@@ -50,16 +51,10 @@ def resolve_device(name: str, local_rank: int = 0) -> torch.device:
 
 
 def save_checkpoint(path, state: dict) -> None:
-    """``torch.save`` to a temporary file in the same folder, then ``os.replace`` (never a partial file)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".part{os.getpid()}")
-    try:
-        torch.save(state, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    """``torch.save`` through :func:`synxray.atomic.write_atomic` (temporary file, fsync, ``os.replace``)."""
+    from synxray.atomic import write_atomic
+
+    write_atomic(path, lambda fh: torch.save(state, fh))
 
 
 def load_checkpoint(path, map_location="cpu") -> dict:
@@ -233,18 +228,28 @@ class Trainer:
         self._log_csv_only(row)
 
     def _trim_logs(self, step: int) -> None:
-        """Drop log rows written after the checkpoint we resume from."""
+        """Drop log rows written after the checkpoint we resume from (both logs rewritten atomically)."""
+        from synxray.atomic import write_text
+
         p = self.out / "log.jsonl"
         if not p.exists():
             return
-        rows = [json.loads(l) for l in p.read_text().splitlines() if l.strip()]
+        rows = []
+        for line in p.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:  # a line torn by a crash mid-append
+                continue
         rows = [r for r in rows if r["step"] <= step]
-        p.write_text("".join(json.dumps(r) + "\n" for r in rows))
-        (self.out / "log.csv").unlink(missing_ok=True)
-        for r in rows:
-            self._log_csv_only(r)
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, self._columns(), extrasaction="ignore", lineterminator="\r\n")
+        w.writeheader()
+        w.writerows(rows)
+        write_text(self.out / "log.csv", buf.getvalue())
+        write_text(p, "".join(json.dumps(r) + "\n" for r in rows))
 
     def _log_csv_only(self, row):
+        # appends one line; a crash mid-line is repaired by the atomic rewrite on resume
         path, cols = self.out / "log.csv", self._columns()
         new = not path.exists()
         with open(path, "a", newline="") as f:
@@ -326,15 +331,21 @@ class Trainer:
 
     @torch.no_grad()
     def validate(self) -> tuple[float, float]:
-        """Mean PSNR/SSIM (gray, range 255) over the validation set, one image at a time."""
+        """Mean PSNR/SSIM (gray, range 255) over the validation set, one image at a time (with a progress bar)."""
+        from tqdm import tqdm
+
         self.net.eval()
         ps, ss = [], []
+        bar = tqdm(total=len(self.val_set), desc=f"validation (epoch {self.epoch})", unit="img", leave=False,
+                   disable=not self.cfg["train"]["val_progress"] or self.rank != 0)
         for i in range(len(self.val_set)):
             b = self._to_device(default_collate([self.val_set[i]]))
             sr = self.net(b["LR"], b["LR_sr"], b["Ref"], b["Ref_sr"])["sr"]
             p, s = psnr_ssim(sr[0], b["HR"][0])
             ps.append(p)
             ss.append(s)
+            bar.update(1)
+        bar.close()
         self.net.train()
         return float(np.mean(ps)), float(np.mean(ss))
 
@@ -355,6 +366,10 @@ class Trainer:
         from tqdm import tqdm
 
         t = self.cfg["train"]
+        if self.rank == 0:  # the run's full config (loss forms, FD norm, ranges) beside its logs
+            from synxray.atomic import write_json
+
+            write_json(self.out / "config.json", self.cfg)
         if not self.trainable:
             self.epoch = t["epochs"]
             self._val_and_log()

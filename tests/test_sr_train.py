@@ -123,14 +123,14 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
     before = (tmp_path / "last.pt").read_bytes()
 
     def broken_save(obj, f, *a, **k):
-        open(f, "wb").write(b"half")
+        f.write(b"half")  # a torn write into the temporary file
         raise OSError("disk full")
 
     monkeypatch.setattr(train_mod.torch, "save", broken_save)
     with pytest.raises(OSError, match="disk full"):
         tr._save()
     assert (tmp_path / "last.pt").read_bytes() == before
-    assert not list(tmp_path.glob("*.part*"))
+    assert not list(tmp_path.glob("*.part*")) and not list(tmp_path.glob(".*"))
 
 
 def test_bicubic_needs_no_training(tmp_path):
@@ -170,3 +170,27 @@ def test_checkpoint_with_a_code_running_object_is_refused(tmp_path):
     assert not marker.exists()
     torch.load(bad, weights_only=False)  # the object really runs code when fully unpickled
     assert marker.is_dir()
+
+
+def test_log_rewrite_on_resume_is_atomic(tmp_path, monkeypatch):
+    import synxray.atomic as atomic
+
+    Trainer(_cfg(tmp_path, max_steps=4), _sets()).fit()
+    before = {n: (tmp_path / n).read_bytes() for n in ("log.jsonl", "log.csv")}
+    with open(tmp_path / "log.jsonl", "a") as f:
+        f.write('{"kind": "train", "step": 9, "tor')  # a row torn by a crash
+    torn = (tmp_path / "log.jsonl").read_bytes()
+
+    def no_rename(*a, **k):
+        raise OSError("killed before the rename")
+
+    monkeypatch.setattr(atomic.os, "replace", no_rename)
+    with pytest.raises(OSError, match="killed"):
+        Trainer(_cfg(tmp_path, max_steps=5, resume="auto"), _sets())
+    assert (tmp_path / "log.jsonl").read_bytes() == torn and (tmp_path / "log.csv").read_bytes() == before["log.csv"]
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(atomic.TMP_SUFFIX)]
+    monkeypatch.undo()
+    Trainer(_cfg(tmp_path, max_steps=5, resume="auto"), _sets())  # the torn row is dropped, the rest kept
+    assert (tmp_path / "log.jsonl").read_bytes() == before["log.jsonl"]
+    assert (tmp_path / "log.csv").read_bytes() == before["log.csv"]
+    assert json.loads((tmp_path / "config.json").read_text())["train"]["max_steps"] == 4
