@@ -204,3 +204,21 @@ def test_eval_and_infer_refuse_a_code_running_checkpoint(trained, tmp_path, caps
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "refused" in err[0] and "Traceback" not in err[0]
     assert not marker.exists() and not (tmp_path / "e").exists() and not (tmp_path / "o.png").exists()
+
+
+def test_torchrun_ranks_above_0_log_warnings_only(monkeypatch):
+    import logging
+
+    from synxray.commands.sr import _logging
+
+    lg = logging.getLogger("sr")
+    level = lg.level
+    try:
+        monkeypatch.setenv("RANK", "1")
+        _logging()
+        assert not lg.isEnabledFor(logging.INFO) and lg.isEnabledFor(logging.WARNING)
+        monkeypatch.setenv("RANK", "0")
+        _logging()
+        assert lg.isEnabledFor(logging.INFO)
+    finally:
+        lg.setLevel(level)

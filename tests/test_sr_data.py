@@ -92,3 +92,19 @@ def test_rendered_set_holds_out_test_angles(tmp_path):
     assert all(a % 20 == 0 and b % 20 == 0 for a, b in s["test"][2])
     cached = synxray_s("phantom", 32, None, n_train=3, n_val=1, n_test=2, seed=0, cache_dir=tmp_path)
     assert np.array_equal(cached["test"][1], s["test"][1])
+
+
+def test_folder_training_validates_on_a_held_out_split_never_test(tmp_path):
+    from synxray.cli import main
+    from synxray.sr.data import build_datasets
+
+    ds = tmp_path / "ds"
+    assert main(["dataset", "refsr", "--ct", "phantom:40", "--patient", "a", "--image-size", "64", "--crop-size", "16",
+                 "--limit", "6", "--test-groups", "1", "--quiet", "--workers", "1", "-o", str(ds)]) == 0
+    opt = {"source": "folder", "train_path": str(ds), "val_path": str(ds), "test_path": None, "kernels": ["pil_bicubic"],
+           "kernel": "pil_bicubic", "val_fraction": 0.34, "augment": True}
+    sets = build_datasets(opt)
+    tr, va = sets["train"].records, sets["val"].records
+    assert {r["split"] for r in tr + va} == {"train"}  # validation is never the test split
+    assert not {tuple(r["input_angles"]) for r in tr} & {tuple(r["input_angles"]) for r in va}
+    assert len({tuple(r["input_angles"]) for r in va}) == 2 and sets["train"].augment and not sets["val"].augment

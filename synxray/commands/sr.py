@@ -49,8 +49,8 @@ def _logging():
     import os
 
     rank = int(os.environ.get("RANK", "0"))
-    logging.basicConfig(level=logging.INFO if rank == 0 else logging.WARNING, format="%(name)s: %(message)s",
-                        stream=sys.stderr)
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s", stream=sys.stderr)
+    logging.getLogger("sr").setLevel(logging.INFO if rank == 0 else logging.WARNING)
 
 
 def run_train(args) -> int:
