@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import functools
+import os
+import sys
+import tempfile
 
 __all__ = ["BACKENDS", "warp_devices", "resolve"]
 
 BACKENDS = ("auto", "warp", "numba")
 #: Backend that ``"auto"`` picks on the CPU: the faster one in bench/RESULTS.md (issue 10).
 CPU_BACKEND = "numba"
+
+
+_NO_DRIVER = "Could not find or load the NVIDIA CUDA driver"
+_held_notes: list[str] = []
 
 
 @functools.lru_cache(maxsize=1)
@@ -18,8 +25,34 @@ def _wp():
     wp.config.quiet = True
     if hasattr(wp, "LOG_WARNING"):
         wp.config.log_level = wp.LOG_WARNING
-    wp.init()
+    # Warp's native init prints "no CUDA driver" to stderr on every CPU-only machine; hold that
+    # line back (it is shown when a CUDA device is asked for) and pass anything else through
+    text = _capture_stderr(wp.init)
+    for line in text.splitlines(keepends=True):
+        if _NO_DRIVER in line:
+            _held_notes.append(line.strip())
+        else:
+            sys.stderr.write(line)
     return wp
+
+
+def _capture_stderr(fn) -> str:
+    """Run ``fn()`` with file descriptor 2 sent to a temporary file; return what was written."""
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):
+        fn()
+        return ""
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        try:
+            os.dup2(tmp.fileno(), 2)
+            fn()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        tmp.seek(0)
+        return tmp.read().decode("utf-8", "replace")
 
 
 def warp_devices() -> list[str]:
@@ -55,5 +88,6 @@ def resolve(backend: str, device) -> tuple[str, str]:
     if device == "cuda":
         device = "cuda:0"
     if device not in valid:
-        raise ValueError(f"unknown or absent device {device!r}; devices present: {', '.join(valid)}")
+        why = f" ({_held_notes[0]})" if device.startswith("cuda") and _held_notes else ""
+        raise ValueError(f"unknown or absent device {device!r}{why}; devices present: {', '.join(valid)}")
     return backend, device

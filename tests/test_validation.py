@@ -72,3 +72,45 @@ def test_float_and_torch_volumes_are_rounded_gray():
 def test_empty_sweep_rejected():
     with pytest.raises(ValueError, match="at least one"):
         synxray.Projector(np.zeros((2, 2, 2), np.uint8), device="cpu").sweep([])
+
+
+def _maxrss_mib():
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+@pytest.mark.parametrize("backend", ["warp", "numba"])
+def test_huge_detector_refused_before_allocating(backend):
+    # 40000 x 40000 bins is legal for the kernels' indices but needs tens of GiB
+    before = _maxrss_mib()
+    with pytest.raises(ValueError, match=r"40000x40000 \(H x W\) detector needs about \d+\.\d GiB, more than the limit"):
+        synxray.Projector(np.zeros((2, 2, 2), np.uint8), backend=backend, device="cpu", detector_shape=(40000, 40000))
+    assert _maxrss_mib() - before < 200  # nothing of that size was touched
+
+
+def test_huge_sweep_refused_before_allocating(monkeypatch):
+    monkeypatch.setenv("SYNXRAY_MEMORY_LIMIT", str(64 * 2**20))
+    proj = synxray.Projector(np.zeros((2, 2, 2), np.uint8), device="cpu", detector_shape=(512, 512))
+    with pytest.raises(ValueError, match="over 100 views needs about"):
+        proj.sweep([(0.0, 0.0)] * 100)
+    assert proj.sweep([(0.0, 0.0)] * 2).shape == (2, 512, 512)
+
+
+def test_cli_huge_detector_is_one_line_exit_2(capsys):
+    from synxray.cli import main
+
+    rc = main(["render", "phantom:16", "-o", "/nonexistent-dir/x.png", "--detector", "40000", "40000"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "needs about" in err[0] and "limit" in err[0]
+
+
+def test_no_cuda_driver_warning_on_a_cpu_render():
+    # Warp prints "no CUDA driver" from native code at init on CPU-only machines; a CPU render must not show it
+    import subprocess
+    import sys
+
+    code = "import numpy as np, synxray; synxray.render(np.zeros((3, 3, 3), np.uint8), backend='warp', device='cpu')"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "CUDA driver" not in out.stderr, out.stderr
