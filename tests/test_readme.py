@@ -1,0 +1,290 @@
+"""README and docs/ promise only what the repository delivers (issue 16 items 5 to 8).
+
+Links: every relative link in README.md and docs/*.md resolves to a file of the repository,
+every repository path quoted in code spans exists, and nothing points into ``shared/`` (a
+clone does not have it).
+
+Commands: the README's ``bash`` blocks are extracted and checked by these rules.
+
+1. A block whose fence line directly follows the line ``<!-- readme-test: quick -->`` is
+   *quick*: each of its commands is run, in-process through ``synxray.cli.main``, in a
+   temporary folder in which ``sr/`` and ``docs/`` link to the repository's.  Quick blocks
+   must stay fast (small phantoms, a few steps).  Every other block is only *parsed*.
+2. Every ``synxray`` command in every block, quick or not, must parse with the real
+   command-line parser.  Repository paths in it (``sr/configs/...``, ``docs/...``) must
+   exist, and an ``sr train`` config must load and validate with its dotted overrides.
+3. In quick blocks, a few kinds of command are checked without being run.  ``pip install``
+   would change the environment, so it is checked to pin ``torch==2.13.0`` in the same
+   command.  ``synxray fetch-example`` downloads, so it is parsed only.  The example CT
+   (``~/.cache/synxray/...``) is replaced by ``phantom:64``.
+4. A run must exit 0 and leave the outputs it promises.  ``-o`` images must be readable,
+   non-empty and not constant.  Dataset folders must be complete and pass
+   ``synxray dataset verify``.  ``sr train`` must leave ``best.pt`` and ``last.pt``, and
+   ``sr eval`` its result tables.  ``--write-geometry`` files must load with the pose that
+   was asked for.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shlex
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+DOCS = sorted((ROOT / "docs").glob("*.md"))
+QUICK = "<!-- readme-test: quick -->"
+#: Stand-in for the example CT in quick commands.
+PHANTOM = "phantom:64"
+IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".npy")
+REPO_DIRS = ("synxray", "kernels", "sr", "tests", "bench", "docs")
+
+
+# ------------------------------------------------------------------ README parsing
+
+def bash_blocks(text: str):
+    """``[(quick, [command argv, ...]), ...]`` for the ```bash blocks of ``text``."""
+    lines = text.splitlines()
+    blocks = []
+    i = 0
+    while i < len(lines):
+        if lines[i].strip() == "```bash":
+            quick = i > 0 and lines[i - 1].strip() == QUICK
+            j = i + 1
+            while lines[j].strip() != "```":
+                j += 1
+            blocks.append((quick, commands("\n".join(lines[i + 1 : j]))))
+            i = j
+        i += 1
+    return blocks
+
+
+def commands(body: str):
+    """Shell commands of a block body: continuations joined, comments dropped, ``&&`` split."""
+    out = []
+    for line in body.replace("\\\n", " ").splitlines():
+        toks = shlex.split(line, comments=True)
+        cur = []
+        for t in toks:
+            if t == "&&":
+                out.append(cur)
+                cur = []
+            else:
+                cur.append(t)
+        if cur:
+            out.append(cur)
+    return out
+
+
+def synxray_argv(cmd):
+    """The ``synxray`` arguments of a command, or None when it is not a synxray command."""
+    if cmd[0] == "synxray":
+        return cmd[1:]
+    if cmd[0] == "torchrun" and "synxray.cli" in cmd:
+        return cmd[cmd.index("synxray.cli") + 1 :]
+    return None
+
+
+# ------------------------------------------------------------------ links
+
+LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)\)")
+CODE = re.compile(r"`([^`\s]+)`")
+
+
+def _md_files():
+    return [README] + DOCS
+
+
+@pytest.mark.parametrize("md", _md_files(), ids=lambda p: str(p.relative_to(ROOT)))
+def test_links_resolve_inside_the_repository(md):
+    text = md.read_text()
+    links = LINK.findall(text)
+    for target in links:
+        if re.match(r"^[a-z]+:", target) or target.startswith("#"):
+            continue
+        path = (md.parent / target.split("#")[0]).resolve()
+        assert path.is_relative_to(ROOT), f"{md.name}: link {target} leaves the repository"
+        assert path.exists(), f"{md.name}: link {target} does not resolve ({path})"
+    # repository paths quoted as code must exist too
+    for span in CODE.findall(text):
+        if span.split("/")[0] in REPO_DIRS and span.endswith((".md", ".py", ".yaml", ".json")):
+            assert (ROOT / span).exists(), f"{md.name}: `{span}` is not in the repository"
+    assert not re.search(r"(?<![\w-])(\.\./)*shared/", text), f"{md.name} refers to shared/, which a clone lacks"
+
+
+def test_readme_links_the_docs():
+    text = README.read_text()
+    assert "docs/README.md" in LINK.findall(text) or "docs/" in LINK.findall(text)
+    for name in ("projection.md", "orientation.md", "carm.md", "datasets.md", "sr.md"):
+        assert (ROOT / "docs" / name).is_file()
+        assert f"({name})" in (ROOT / "docs" / "README.md").read_text(), f"docs/README.md does not link {name}"
+
+
+# ------------------------------------------------------------------ set-up
+
+def test_two_setup_commands_and_the_torch_pin():
+    text = README.read_text()
+    setup = text.split("## Set up", 1)[1].split("\n## ", 1)[0]
+    blocks = bash_blocks(setup)
+    assert len(blocks) == 2, f"README's set-up must be two commands, found {len(blocks)} blocks"
+    (install,), (tests,) = blocks[0][1][:1], blocks[1][1]
+    assert install[:2] == ["pip", "install"] and "torch==2.13.0" in install, install
+    assert any(c[:2] == ["synxray", "demo"] for c in blocks[0][1]), "the first set-up command must run the demo"
+    assert tests == ["python", "-m", "pytest", "-q", "tests"]
+    # how a user elsewhere gets the CPU build (issue 16 item 8)
+    assert "https://download.pytorch.org/whl/cpu" in setup
+
+
+# ------------------------------------------------------------------ every command parses
+
+def _all_commands():
+    out = []
+    for n, (quick, cmds) in enumerate(bash_blocks(README.read_text())):
+        for cmd in cmds:
+            out.append(pytest.param(quick, cmd, id=f"block{n}-" + "-".join(cmd[:3])))
+    return out
+
+
+def _parse(argv):
+    from synxray.cli import _parser
+
+    try:
+        return _parser().parse_args(argv)
+    except SystemExit as exc:
+        pytest.fail(f"README command does not parse: synxray {' '.join(argv)} (exit {exc.code})")
+
+
+@pytest.mark.parametrize("quick,cmd", _all_commands())
+def test_every_readme_command_parses(quick, cmd):
+    if cmd[:2] == ["pip", "install"]:
+        assert "torch==2.13.0" in cmd, "pin torch in the same pip command as anything depending on it"
+        return
+    if cmd[:3] == ["python", "-m", "pytest"]:
+        return
+    argv = synxray_argv(cmd)
+    assert argv is not None, f"README shows a command the test does not know: {' '.join(cmd)}"
+    args = _parse(argv)
+    for tok in argv:
+        if tok.split("/")[0] in ("sr", "docs") and "/" in tok:
+            assert (ROOT / tok).exists(), f"{tok} (in: synxray {' '.join(argv)}) is not in the repository"
+    if argv[:2] == ["sr", "train"]:
+        from synxray.sr.config import load_config
+
+        load_config(ROOT / args.config, args.overrides)  # unknown keys / bad values raise here
+
+
+# ------------------------------------------------------------------ quick commands run
+
+def _quick_commands():
+    out = []
+    for n, (quick, cmds) in enumerate(bash_blocks(README.read_text())):
+        if quick:
+            out.append(pytest.param(cmds, id=f"block{n}"))
+    return out
+
+
+def _substitute(argv):
+    return [PHANTOM if a.startswith("~/.cache/synxray/") else a for a in argv]
+
+
+def _check_image(path: Path):
+    assert path.is_file() and path.stat().st_size > 0, f"{path} was not written"
+    if path.suffix == ".npy":
+        img = np.load(path, allow_pickle=False)
+    else:
+        from PIL import Image
+
+        img = np.asarray(Image.open(path))
+    assert img.ndim == 2 and img.size > 0 and np.isfinite(img).all(), (path, img.shape)
+    assert img.max() > img.min(), f"{path} is constant"
+    return img
+
+
+def _check_outputs(argv, args, cwd: Path):
+    from synxray.cli import main
+
+    sub = argv[0] if argv[0] not in ("dataset", "sr") else " ".join(argv[:2])
+    out = Path(getattr(args, "output", "") or "")
+    if sub == "demo":
+        sheet = _check_image(cwd / out / "contact_sheet.png")
+        assert len(list((cwd / out).glob("view_*.png"))) == 15 and sheet.ndim == 2
+    elif sub in ("render", "carm", "sr infer"):
+        _check_image(cwd / out)
+    elif sub.startswith("dataset ") and sub != "dataset verify":
+        header = json.loads((cwd / out / "dataset.json").read_text())
+        assert header["recipe"] == argv[1]
+        assert main(["dataset", "verify", str(cwd / out)]) == 0
+    elif sub == "sr train":
+        over = dict(o.split("=", 1) for o in args.overrides)
+        run = cwd / over.get("train.out_dir", "runs")
+        assert (run / "best.pt").is_file() and (run / "last.pt").is_file()
+    elif sub == "sr eval":
+        import csv
+
+        with open(cwd / out / "results.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+        kernels = args.kernels.split(",") if args.kernels else []
+        assert rows and {"method", "kernel", "psnr", "ssim"} <= set(rows[0]), rows[:1]
+        for k in kernels:
+            got = [r for r in rows if r["kernel"] == k]
+            assert got, f"no result row for kernel {k}"
+            assert all(np.isfinite(float(r["psnr"])) and 0 < float(r["ssim"]) <= 1 for r in got), got
+        assert {"Bicubic"} < {r["method"] for r in rows}, "eval must list the checkpoint beside bicubic"
+        assert (cwd / out / "results.md").is_file()
+    write_geometry = getattr(args, "write_geometry", None)
+    if write_geometry:
+        from synxray import Geometry
+
+        g = Geometry.load(cwd / write_geometry)
+        if args.pose:
+            assert (g.primary, g.secondary, g.inplane)[: len(args.pose)] == tuple(args.pose)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cmds", _quick_commands())
+def test_quick_readme_blocks_run(cmds, tmp_path, monkeypatch):
+    from synxray.cli import main
+
+    for name in ("sr", "docs"):
+        (tmp_path / name).symlink_to(ROOT / name)
+    monkeypatch.chdir(tmp_path)
+    for cmd in cmds:
+        if cmd[:2] == ["pip", "install"]:
+            assert "torch==2.13.0" in cmd
+            continue
+        argv = synxray_argv(cmd)
+        assert argv is not None, f"quick block holds a command the test cannot run: {' '.join(cmd)}"
+        if argv[0] == "fetch-example":
+            _parse(argv)  # network: parsed only (rule 3)
+            continue
+        argv = _substitute(argv)
+        rc = main(argv)
+        assert rc == 0, f"README command failed (exit {rc}): synxray {' '.join(argv)}"
+        _check_outputs(argv, _parse(argv), tmp_path)
+
+
+def test_example_geometry_file():
+    """docs/example_geometry.json loads, holds what docs/carm.md says, and renders."""
+    from synxray import Geometry, render_carm
+    from synxray.io import load_ct
+
+    g = Geometry.load(ROOT / "docs" / "example_geometry.json")
+    assert g.detector_shape == (240, 320) and g.pixel_pitch == (1.2, 1.2)
+    assert (g.sid, g.sdd, g.primary, g.secondary, g.inplane) == (750.0, 1200.0, 30.0, 15.0, 0.0)
+    assert g.projection == "cone" and g.isocenter is None and g.principal_point == (0.0, 0.0)
+    assert g.magnification == pytest.approx(1.6)
+    vol = load_ct("phantom:48")  # 1 mm voxels
+    res = render_carm(vol, g, model="attenuation")
+    integral = res.integral.detach().cpu().numpy()
+    assert integral.shape == (240, 320) and np.isfinite(integral).all()
+    # physical check of the file's magnification: at pose (0, 0) the phantom's shadow is the
+    # head's width times about sdd/sid, in 1.2 mm pixels (the scalp ellipsoid spans 0.78 of the
+    # half-width along axis 2, so 2 * 0.78 * 24 = 37.4 mm at the isocentre)
+    flat = render_carm(vol, g.with_pose(0.0, 0.0, 0.0), model="attenuation").integral.detach().cpu().numpy()
+    cols = np.flatnonzero((flat > 1e-3).any(axis=0))
+    width_mm = (cols[-1] - cols[0] + 1) * 1.2
+    assert 37.4 * 1.6 * 0.9 < width_mm < 37.4 * 1.6 * 1.15, width_mm
