@@ -1,0 +1,73 @@
+"""Multi-seed campaign at toy size: trains, evaluates per image, resumes without retraining; paired statistics vs SciPy."""
+
+import numpy as np
+import pytest
+import torch
+from scipy import stats as sps
+
+import synxray.sr.multiseed as ms
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """One intra-op thread (see tests/test_sr_train.py)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_t_quantiles_are_scipy_s():
+    for df, q in ms._T975.items():
+        assert q == pytest.approx(sps.t.ppf(0.975, df), abs=1e-3)
+
+
+def test_paired_stats_against_scipy():
+    rng = np.random.default_rng(0)
+    bic = np.tile(rng.normal(29, 1, 12), (4, 1))
+    a = bic + 0.3 + rng.normal(0, 0.2, (4, 12))
+    b = bic + 0.5 + rng.normal(0, 0.2, (4, 12))
+    rows = ms.paired_stats({"pil_bicubic": {"A": a, "B": b, "Bicubic": bic}}, "A")
+    r = next(r for r in rows if r["arm"] == "B" and r["baseline"] == "A")
+    d = b.mean(1) - a.mean(1)
+    half = sps.t.ppf(0.975, 3) * d.std(ddof=1) / 2
+    assert r["diff"] == pytest.approx(d.mean(), abs=1e-12)
+    assert (r["ci_lo"], r["ci_hi"]) == pytest.approx((d.mean() - half, d.mean() + half), abs=2e-3)
+    res = sps.ttest_rel(b.mean(1), a.mean(1))
+    assert res.confidence_interval(0.95).low == pytest.approx(r["ci_lo"], abs=2e-3)
+    assert r["boot_lo"] < (b - a).mean() < r["boot_hi"]
+    assert {(r["arm"], r["baseline"]) for r in rows} == {("A", "Bicubic"), ("B", "Bicubic"), ("B", "A")}
+
+
+def _config(path, name, network):
+    path.write_text(f"""name: {name}
+device: cpu
+network: {network}
+losses: [{{type: L1Loss}}]
+data: {{source: phantom, volume_size: 32, n_train: 2, n_val: 1, n_test: 2, crop: 16, crops_per_pair: 1, cache_dir: null}}
+train: {{epochs: 1, max_steps: 1, batch_size: 2, progress: false, val_progress: false, threads: 1}}
+""")
+    return path
+
+
+def test_toy_campaign_trains_evaluates_and_resumes(tmp_path, monkeypatch):
+    cfgs = [_config(tmp_path / "a.yaml", "TinyTTSR", "{type: TTSR, n_feats: 4, n_res_blocks: [1, 1, 1, 1], global_residual: true}"),
+            _config(tmp_path / "b.yaml", "TinyRCAN", "{type: RCAN, n_feats: 4, n_resgroups: 1, n_resblocks: 1, reduction: 2, "
+                                                      "global_residual: true}")]
+    out = tmp_path / "ms"
+    stats = ms.run_campaign(cfgs, [0, 1], out, kernels=("pil_bicubic",))
+    for arm in ("TinyTTSR", "TinyRCAN"):
+        for s in (0, 1):
+            assert (out / arm / f"seed{s}" / "best.pt").is_file()
+            assert len((out / arm / f"seed{s}" / "eval_per_image.csv").read_text().splitlines()) == 1 + 2
+    r = next(r for r in stats if r["arm"] == "TinyRCAN" and r["baseline"] == "TinyTTSR")
+    assert r["n_seeds"] == 2 and r["n_images"] == 2 and np.isfinite(r["diff"])
+    assert "TinyRCAN" in (out / "stats.md").read_text()
+    # seeds differ (they are not one run counted twice)
+    import csv
+
+    p0, p1 = ([row["psnr"] for row in csv.DictReader(open(out / "TinyTTSR" / f"seed{s}" / "eval_per_image.csv"))] for s in (0, 1))
+    assert p0 != p1
+    # a rerun resumes: nothing is trained again, the statistics are the same
+    monkeypatch.setattr("synxray.sr.train.train", lambda cfg: pytest.fail("retrained a finished run"))
+    assert ms.run_campaign(cfgs, [0, 1], out, kernels=("pil_bicubic",)) == stats
