@@ -177,6 +177,66 @@ def test_every_readme_command_parses(quick, cmd):
         load_config(ROOT / args.config, args.overrides)  # unknown keys / bad values raise here
 
 
+# ------------------------------------------------------------------ every input exists before it is read
+
+#: The user's own data, named as placeholders in the README (CT folders, radiographs, an image).
+USER_DATA = {"p1_cor/", "p2_cor/", "p2_sag/", "p3_sag/", "p4_sag/", "p5_cor/", "p5_sag/", "radiographs/", "ref.png"}
+
+
+def _io(argv, args):
+    """``(inputs, outputs)`` paths of one synxray command (rule: what it reads, what it writes)."""
+    from synxray.sr.config import load_config
+
+    sub = argv[0] if argv[0] not in ("dataset", "sr") else " ".join(argv[:2])
+    ins, outs = [], []
+    if getattr(args, "output", None):
+        outs.append(args.output)
+    if getattr(args, "write_geometry", None):
+        outs.append(args.write_geometry)
+    if sub in ("render", "sweep", "carm"):
+        ins.append(args.input)
+        if args.geometry:
+            ins.append(args.geometry)
+    elif sub in ("dataset refsr", "dataset sisr"):
+        ins += args.ct
+    elif sub == "dataset xray":
+        ins.append(args.images)
+    elif sub == "dataset verify":
+        ins.append(args.folder)
+    elif sub == "fetch-example":
+        outs.append(f"~/.cache/synxray/{args.name}")
+    elif sub == "sr train":
+        ins.append(args.config)
+        cfg = load_config(ROOT / args.config, args.overrides)
+        ins += [cfg["data"][f"{s}_path"] for s in ("train", "val", "test") if cfg["data"].get(f"{s}_path")]
+        outs.append(cfg["train"]["out_dir"] or f"runs/{cfg['name']}")
+    elif sub == "sr eval":
+        ins += args.checkpoint
+        if args.data != "rendered":
+            ins.append(args.data)
+    elif sub == "sr infer":
+        ins += [args.checkpoint, args.lr] + ([args.ref] if args.ref else [])
+    return ins, outs
+
+
+def test_every_input_exists_before_a_command_reads_it():
+    """Read in order, each command's inputs are repository files, the phantom, the user's own data
+    (:data:`USER_DATA`) or the output of an earlier README command: ``--data synxray_s`` with
+    nothing building ``synxray_s`` fails here."""
+    made = []
+    for _, cmds in bash_blocks(README.read_text()):
+        for cmd in cmds:
+            argv = synxray_argv(cmd)
+            if argv is None:
+                continue
+            ins, outs = _io(argv, _parse(argv))
+            for p in ins:
+                ok = (re.fullmatch(r"phantom(:\d+)?", p) or p in USER_DATA or (ROOT / p).exists()
+                      or any(p == m or p.startswith(m.rstrip("/") + "/") for m in made))
+                assert ok, f"synxray {' '.join(argv)}: nothing in the README makes {p!r} first"
+            made += outs
+
+
 # ------------------------------------------------------------------ quick commands run
 
 def _quick_commands():
