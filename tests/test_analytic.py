@@ -141,7 +141,11 @@ def test_uniform_box_gives_lam_w_everywhere_at_any_angle():
         np.testing.assert_allclose(ref[chord > 0], LAM * W_TAB[190], rtol=1e-14)
         assert (ref[chord == 0] == 0).all()
         img = synxray.render(vol, angles, backend="numba", detector_shape=(48, 48), lam=LAM).numpy()
-        np.testing.assert_allclose(img[img > 0], LAM * W_TAB[190], rtol=1e-6)
+        # the render's footprint is the box's shadow (up to its one-bin rim) and every bin in it is lam * w
+        hit = img != 0
+        inner = chord > 1.0
+        assert hit[inner].mean() > 0.97 and not hit[chord == 0].any()
+        np.testing.assert_allclose(img[hit], LAM * W_TAB[190], rtol=1e-6)
 
 
 # -- voxelisation --------------------------------------------------------------------
@@ -232,20 +236,6 @@ def test_nearest_render_agrees_with_reference_and_not_with_confusable_angles(ang
         assert own < 0.5 * _rmse(img, ref2, chord2), other
 
 
-def _accepts(**kwargs) -> bool:
-    """Whether render takes these mode keywords yet (issue 4); unknown keywords raise TypeError."""
-    try:
-        synxray.render(np.zeros((2, 2, 2), np.uint8), (0.0, 0.0), backend="numba", **kwargs)
-    except (TypeError, NotImplementedError):
-        return False
-    return True
-
-
-needs_bilinear = pytest.mark.skipif(not _accepts(splat="bilinear"),
-                                    reason="render(splat='bilinear') not implemented yet (issue 4)")
-needs_supersample = pytest.mark.skipif(not _accepts(supersample=2),
-                                       reason="render(supersample=s) not implemented yet (issue 4)")
-
 OBLIQUE = [(20.0, 0.0), (45.0, 0.0)]
 
 
@@ -255,7 +245,6 @@ def _mode_rmse(vol, angles, backend="numba", **mode):
     return _rmse(img.cpu().numpy(), ref, chord)
 
 
-@needs_bilinear
 @pytest.mark.parametrize("backend", ["numba", "warp"])
 @pytest.mark.parametrize("angles", OBLIQUE + [(30.0, 15.0)])
 def test_bilinear_beats_nearest_at_oblique_angles(sl_volume, angles, backend):
@@ -265,7 +254,6 @@ def test_bilinear_beats_nearest_at_oblique_angles(sl_volume, angles, backend):
     assert bilinear < 0.97 * nearest, (nearest, bilinear)
 
 
-@needs_bilinear
 def test_bilinear_equals_nearest_on_axis_aligned_views(sl_volume):
     # at multiples of 90 degrees with H = h, W = w every voxel centre sits on a bin centre
     for angles in [(0.0, 0.0), (90.0, 0.0), (0.0, 90.0)]:
@@ -274,7 +262,6 @@ def test_bilinear_equals_nearest_on_axis_aligned_views(sl_volume):
         np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-5)
 
 
-@needs_supersample
 @pytest.mark.parametrize("backend", ["numba", "warp"])
 def test_error_shrinks_as_supersampling_grows(sl_volume, backend):
     # the voxelisation error (centre-sampled 64^3 volume) is a floor no projector removes, so the

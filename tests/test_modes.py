@@ -20,7 +20,7 @@ def _vol(seed, shape, air=0.3):
     return v
 
 
-def _reference(vol, angles, det, splat, s):
+def _reference(vol, angles, det, splat, s, contributions=False):
     """S and D in plain float64 NumPy from SPEC 2 and 5, every sub-voxel explicit."""
     n, h, w = vol.shape
     H, Wd = det
@@ -39,6 +39,7 @@ def _reference(vol, angles, det, splat, s):
     xr, yr = xr.ravel(), yr.ravel()
     S = np.zeros((H, Wd))
     D = np.zeros((H, Wd))
+    C = np.zeros((H, Wd))  # sub-voxel contributions per bin (for the fixed-point quantisation bound)
     if splat == "nearest":
         corners = [(np.floor(xr + 0.5), np.floor(yr + 0.5), np.ones_like(xr))]
     else:
@@ -49,6 +50,9 @@ def _reference(vol, angles, det, splat, s):
         ok = (r >= 0) & (r < H) & (c >= 0) & (c < Wd)
         np.add.at(S, (r[ok].astype(int), c[ok].astype(int)), a[ok] * wv[ok])
         np.add.at(D, (r[ok].astype(int), c[ok].astype(int)), a[ok])
+        np.add.at(C, (r[ok].astype(int), c[ok].astype(int)), (a[ok] > 0).astype(float))
+    if contributions:
+        return S / s**3, D / s**3, C
     return S / s**3, D / s**3
 
 
@@ -62,13 +66,24 @@ def test_modes_match_float64_numpy_reference(backend_device, splat, s, accumulat
     backend, device = backend_device
     vol = _vol(1, (6, 9, 7))
     det = (12, 11)
-    S_ref, D_ref = _reference(vol, ang, det, splat, s)
+    S_ref, D_ref, C = _reference(vol, ang, det, splat, s, contributions=True)
     S, D = synxray.project(vol, ang, backend=backend, device=device, detector_shape=det, splat=splat,
                            supersample=s, accumulate=accumulate, cache_counts=False)
-    # fixed quantises w to 2**-16 and splat fractions to 2**-16
-    tol = {"float32": 2e-5, "float64": 1e-9, "fixed": 5e-4}[accumulate]
-    np.testing.assert_allclose(D.cpu().numpy(), D_ref, rtol=tol, atol=tol)
-    np.testing.assert_allclose(S.cpu().numpy(), S_ref, rtol=tol, atol=tol * W.max())
+    S, D = S.cpu().numpy(), D.cpu().numpy()
+    if accumulate == "fixed":
+        # the quantisation bound per bin: each contribution carries w rounded to 2**-16 (error <= 2**-17)
+        # and, bilinear, a splat fraction within 4 units of 2**-16 of exact; sums are exact integers
+        frac = 4 * 2.0**-16 if splat == "bilinear" else 0.0
+        d_tol = C * frac / s**3
+        s_tol = C * (2.0**-17 + W.max() * frac) / s**3 + 1e-12
+        if splat == "nearest":
+            np.testing.assert_array_equal(D, D_ref)  # sub-voxel counts are exact
+        assert np.all(np.abs(D - D_ref) <= d_tol + 1e-12)
+        assert np.all(np.abs(S - S_ref) <= s_tol)
+    else:
+        tol = {"float32": 2e-5, "float64": 1e-9}[accumulate]
+        np.testing.assert_allclose(D, D_ref, rtol=tol, atol=tol)
+        np.testing.assert_allclose(S, S_ref, rtol=tol, atol=tol * W.max())
     img = synxray.render(vol, ang, backend=backend, device=device, detector_shape=det, splat=splat,
                          supersample=s, accumulate=accumulate, cache_counts=False).cpu().numpy()
     expect = np.where(D_ref > 0, LAM * S_ref / np.where(D_ref > 0, D_ref, 1), 0.0)
@@ -79,7 +94,10 @@ def test_modes_match_float64_numpy_reference(backend_device, splat, s, accumulat
         np.testing.assert_allclose(img[keep], expect[keep], rtol=2e-3 if accumulate == "fixed" else 1e-4,
                                    atol=2e-3 if accumulate == "fixed" else 0)
     else:
-        np.testing.assert_allclose(img, expect, rtol=5e-4 if accumulate == "fixed" else 2e-5, atol=1e-4)
+        if accumulate == "fixed":  # D exact, S within 2**-17 per voxel: I within lam * 2**-17, plus float32 output
+            np.testing.assert_allclose(img, expect, rtol=1e-6, atol=LAM * 2.0**-17)
+        else:
+            np.testing.assert_allclose(img, expect, rtol=2e-5, atol=1e-4)
 
 
 @pytest.mark.parametrize("splat, s", MODES)

@@ -181,15 +181,28 @@ def test_render_shares_memory_with_warp_array(device, monkeypatch):
     assert float(img[3, 4]) == 7.0
 
 
-def test_sweep_keeps_volume_resident_and_matches_single_views(backend_device):
+def test_sweep_keeps_volume_resident_and_matches_single_views(backend_device, monkeypatch):
     backend, device = backend_device
+    from synxray.kernels import project_numba, project_warp
+
     vol = synxray.head_phantom((16, 20, 18))
+    seen = []  # data pointer of the volume each kernel call reads
+    for mod, name in [(project_warp, "accumulate_cpu"), (project_warp, "accumulate_blocked"), (project_numba, "accumulate")]:
+        real = getattr(mod, name)
+
+        def spy(v, *a, _real=real, **k):
+            seen.append(v.ptr if hasattr(v, "ptr") else v.ctypes.data)
+            return _real(v, *a, **k)
+
+        monkeypatch.setattr(mod, name, spy)
     proj = synxray.Projector(vol, backend=backend, device=device)
-    resident = proj._vol
     pairs = [(0.0, 0.0), (15.0, -5.0), (-120.0, 30.0), (90.0, 90.0)]
     views = proj.sweep(pairs)
     assert tuple(views.shape) == (4, 20, 18)
-    assert proj._vol is resident
+    # every view read the one resident copy: on the CPU the caller's own array (no copy at all)
+    assert len(seen) == len(pairs) and len(set(seen)) == 1
+    if device == "cpu":
+        assert seen[0] == vol.ctypes.data
     for v, a in enumerate(pairs):
         np.testing.assert_array_equal(views[v].cpu().numpy(), synxray.render(vol, a, backend=backend, device=device).cpu().numpy())
 
