@@ -59,6 +59,8 @@ DEFAULTS = {
         "val_every": 1,           # epochs
         "log_every": 10,          # steps
         "checkpoint_every": None,  # steps (also at every epoch end)
+        "time_limit_s": None,     # end this process after this many wall seconds (a slice; resume=auto continues)
+        "best_fp16": False,       # best.pt weights in float16 (evaluation only; last.pt stays exact float32)
         "out_dir": None,          # default runs/<name>
         "resume": None,           # checkpoint path, or "auto" (out_dir/last.pt if present)
         "progress": True,         # training progress bar
@@ -123,6 +125,8 @@ def validate(cfg: dict) -> dict:
     for k in ("epochs", "batch_size", "critic_steps", "val_every", "log_every"):
         if not isinstance(t[k], int) or t[k] < (0 if k == "epochs" else 1):
             raise ValueError(f"config key 'train.{k}' must be a positive integer, got {t[k]!r}")
+    if t["time_limit_s"] is not None and not (isinstance(t["time_limit_s"], (int, float)) and t["time_limit_s"] >= 0):
+        raise ValueError(f"config key 'train.time_limit_s' must be a number of seconds >= 0 or null, got {t['time_limit_s']!r}")
     for k in ("max_steps", "checkpoint_every"):
         if t[k] is not None and (not isinstance(t[k], int) or t[k] < 1):
             raise ValueError(f"config key 'train.{k}' must be a positive integer or null, got {t[k]!r}")

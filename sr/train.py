@@ -211,8 +211,11 @@ class Trainer:
             return
         st = self.state()
         save_checkpoint(self.out / "last.pt", st)
-        if best:
-            save_checkpoint(self.out / "best.pt", st)
+        if best:  # for evaluation only: no optimizer or critic state (never duplicated), fp16 weights if asked
+            half = self.cfg["train"]["best_fp16"]
+            model = {k: (v.half() if half and v.is_floating_point() else v) for k, v in st["model"].items()}
+            save_checkpoint(self.out / "best.pt", {k: st[k] for k in ("config", "epoch", "batch", "step", "best",
+                                                                       "elapsed_s", "cpu_s")} | {"model": model})
 
     # ---------------------------------------------------------------- logs
 
@@ -377,8 +380,9 @@ class Trainer:
             return self.summary()
         max_steps = t["max_steps"]
         self.net.train()
-        stopped = False
-        while self.epoch < t["epochs"] and not stopped:
+        stopped = sliced = False
+        fit_start = time.perf_counter()
+        while self.epoch < t["epochs"] and not stopped and not sliced:
             if hasattr(self.train_set, "set_epoch"):
                 self.train_set.set_epoch(self.epoch)
             batches = self._batches(self.epoch)
@@ -403,9 +407,15 @@ class Trainer:
                     break
                 if t["checkpoint_every"] and self.step % t["checkpoint_every"] == 0:
                     self._save()
+                if t["time_limit_s"] is not None and self._time_up(time.perf_counter() - fit_start >= t["time_limit_s"]):
+                    sliced = True  # a slice ends: checkpoint and exit; the next process resumes exactly here
+                    break
             bar.close()
             if stopped and self.batch_pos < len(batches):
                 self._save(best=bool(self._val_and_log()))
+                break
+            if sliced and self.batch_pos < len(batches):
+                self._save()  # no validation mid-epoch: the sliced run logs what the uninterrupted one does
                 break
             self.epoch, self.batch_pos = self.epoch + 1, 0
             best = self._val_and_log() if (self.epoch % t["val_every"] == 0 or self.epoch == t["epochs"] or stopped) else False
@@ -413,8 +423,19 @@ class Trainer:
         self.plot()
         return self.summary()
 
+    def _time_up(self, mine: bool) -> bool:
+        """Whether any rank's slice time is up (all ranks stop at the same step under DDP)."""
+        if self.world == 1:
+            return mine
+        flag = torch.tensor([1.0 if mine else 0.0], device=self.device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return bool(flag.item())
+
     def summary(self) -> dict:
-        return {"out_dir": str(self.out), "epoch": self.epoch, "step": self.step, "train_time_s": round(self.elapsed, 2),
+        t = self.cfg["train"]
+        done = self.epoch >= t["epochs"] or (t["max_steps"] is not None and self.step >= t["max_steps"])
+        return {"out_dir": str(self.out), "finished": bool(done or not self.trainable), "epoch": self.epoch, "step": self.step,
+                "train_time_s": round(self.elapsed, 2),
                 "train_cpu_s": round(self.cpu, 2),
                 "best_val_psnr": self.best["psnr"], "best_epoch": self.best["epoch"], "best_step": self.best["step"]}
 

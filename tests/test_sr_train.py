@@ -194,3 +194,40 @@ def test_log_rewrite_on_resume_is_atomic(tmp_path, monkeypatch):
     assert (tmp_path / "log.jsonl").read_bytes() == before["log.jsonl"]
     assert (tmp_path / "log.csv").read_bytes() == before["log.csv"]
     assert json.loads((tmp_path / "config.json").read_text())["train"]["max_steps"] == 4
+
+
+def test_two_time_slices_equal_one_uninterrupted_run(tmp_path):
+    from synxray.sr.slices import run_slices
+
+    full = Trainer(_cfg(tmp_path / "full", max_steps=7), _sets())
+    full.fit()
+    cfg_file = tmp_path / "c.yaml"
+    cfg_file.write_text("name: tiny\n")
+
+    sliced = []
+
+    def runner(config, overrides):  # in-process slices (the default runs each in a new process)
+        from synxray.sr.config import apply_overrides
+
+        cfg = validate(apply_overrides(_cfg(tmp_path / "sliced", max_steps=7), overrides))
+        if len(sliced) == 0:
+            cfg["train"]["time_limit_s"] = 0.0  # the first slice ends after its first step
+        tr = Trainer(cfg, _sets())
+        s = tr.fit()
+        sliced.append((tr.step_losses, s))
+        return s
+
+    summary = run_slices(cfg_file, [f"train.out_dir={tmp_path / 'sliced'}"], slice_s=3600, max_mb=60, runner=runner,
+                         log=lambda m: None)
+    assert len(sliced) == 2 and sliced[0][1]["step"] == 1 and not sliced[0][1]["finished"] and summary["finished"]
+    assert sliced[0][0] + sliced[1][0] == full.step_losses  # exact float equality, step by step
+    a = full.net.state_dict()
+    b = load_checkpoint(tmp_path / "sliced" / "last.pt")["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    rows = lambda d: [l for l in (d / "log.jsonl").read_text().splitlines()]  # noqa: E731
+    strip = lambda r: {k: v for k, v in json.loads(r).items() if k not in ("time_s", "cpu_s")}  # noqa: E731
+    assert [strip(r) for r in rows(tmp_path / "sliced")] == [strip(r) for r in rows(tmp_path / "full")]
+    best = load_checkpoint(tmp_path / "sliced" / "best.pt")
+    assert "opt_g" not in best and "critic" not in best  # weights only: nothing stored twice
+    with pytest.raises(ValueError, match="above --max-mb"):
+        run_slices(cfg_file, [f"train.out_dir={tmp_path / 'sliced'}"], max_mb=1e-3, runner=runner, log=lambda m: None)

@@ -1,0 +1,21 @@
+# Thesis-scale TTSR-FD (SPEC 7, thesis 6.3.1) in time slices on an accelerator (issue 13 item 13).
+#   python -m synxray.sr.slices sr/configs/full_ttsr_fd.yaml --slice-s 480 --max-mb 60
+# Full networks, 160x160 crops, all losses after the 2 warm-up epochs; device auto (cuda when present).
+# Pretrained VGG19: add vgg19_weights: /path/vgg19.pth to network and PerceptualLoss (random init without).
+# last.pt (exact resume: float32 weights and Adam moments of generator and critic) is about 139 MB at this
+# size, above 60 MB: see sr/RESULTS.md section 3.
+name: TTSR-FD-full
+seed: 0
+device: auto
+network: {type: TTSR, n_feats: 64, n_res_blocks: [16, 16, 8, 4], in_channels: 3}
+losses:
+  - {type: L1Loss, weight: 1.0}
+  - {type: FDLoss, weight: 1.0e-2, norm: backward}
+  - {type: AdversarialLoss, weight: 1.0e-3}
+  - {type: PerceptualLoss, weight: 1.0e-2, layer: relu5_1}
+  - {type: TransferalPerceptualLoss, weight: 1.0e-2}
+discriminator: {type: Discriminator, n_feats: 32}
+data: {source: chest_ct, volume_size: 512, image_size: 512, n_train: 400, n_val: 10, n_test: 40, crop: 160,
+       crops_per_pair: 5, kernels: [pil_bicubic], cache_dir: .cache/sr}
+train: {epochs: 100, batch_size: 4, lr: 1.0e-4, lr_lte: 1.0e-5, warmup_epochs: 2, checkpoint_every: 500,
+        best_fp16: true, out_dir: runs/full_ttsr_fd, progress: false}
