@@ -74,7 +74,7 @@ def _siddon(mu, uo, ud):
     return out
 
 
-def _trilinear(mu, uo, ud, step, chunk=4096):
+def _trilinear(mu, uo, ud, step, chunk=1024):
     from scipy.ndimage import map_coordinates
 
     out = np.zeros(len(uo))

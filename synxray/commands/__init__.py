@@ -14,7 +14,7 @@ import numpy as np
 from synxray import atomic
 
 #: Subcommand modules, in the order ``synxray --help`` lists them.
-MODULES = ("demo", "dataset", "render", "sweep", "carm", "fetch_example", "sr", "serve")
+MODULES = ("demo", "dataset", "render", "sweep", "carm", "register", "fetch_example", "sr", "serve")
 
 
 class UsageError(Exception):

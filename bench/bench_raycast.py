@@ -1,0 +1,160 @@
+"""Ray-driven attenuation projector (issue 11): speed and accuracy on the real chest CT.
+
+Speed (pytest-benchmark), 256 x 256 cone-beam view of the chest CT resampled to 256^3, Warp CPU all cores::
+
+    python -m pytest bench/bench_raycast.py --benchmark-columns=median,min,max,rounds
+
+forward (trilinear, Siddon, and the voxel-driven splat of ``render_carm`` for comparison) and
+forward + backward (pose gradients; pose + volume gradients) per view.
+
+Accuracy study (script): five poses (cone AP, LAO30/CRA15, lateral; parallel AP and oblique)
+on a 128 x 128 detector, each renderer's relative L2 error against the float64 NumPy ray
+integrator of :mod:`synxray.kernels.ray_numpy` (trilinear mu, step 0.1 of the smallest
+spacing: the SPEC 5 definition of a pixel), with its time per view::
+
+    python bench/bench_raycast.py [--det 128] [--out bench/raycast_accuracy.json]
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from synxray.carm import Geometry
+
+CONE = Geometry(detector_shape=(256, 256), pixel_pitch=(1.6, 1.6), sid=750.0, sdd=1200.0, secondary=10.0)
+
+
+def chest256():
+    """The fetched chest CT (``synxray fetch-example chest-ct-dicom``) resampled linearly to 256^3, HU and mm."""
+    from scipy.ndimage import zoom
+
+    import synxray
+
+    vol = synxray.load_ct(str(synxray.fetch_example("chest-ct-dicom")), view="ap")
+    f = [256 / n for n in vol.hu.shape]
+    hu = zoom(vol.hu, f, order=1).astype(np.float32)
+    return hu, tuple(s * n / 256 for s, n in zip(vol.spacing, vol.hu.shape))
+
+
+@pytest.fixture(scope="module")
+def chest():
+    return chest256()
+
+
+@pytest.mark.parametrize("method", ["trilinear", "siddon"])
+def test_ray_forward(benchmark, chest, device, method):
+    from synxray.raycast import RayProjector
+
+    hu, sp = chest
+    proj = RayProjector(hu, spacing=sp, method=method, device=device)
+    proj.integral(CONE)
+    benchmark.group = "256^2 from the 256^3 chest CT, one cone view: forward"
+    benchmark.pedantic(proj.integral, args=(CONE,), rounds=5, warmup_rounds=1)
+
+
+def test_splat_forward(benchmark, chest, device):
+    from synxray.carm_render import CarmProjector
+
+    hu, sp = chest
+    proj = CarmProjector(hu, model="attenuation", spacing=sp, device=device, splat="bilinear", supersample="auto")
+    proj.render(CONE)
+    benchmark.group = "256^2 from the 256^3 chest CT, one cone view: forward"
+    benchmark.pedantic(proj.render, args=(CONE,), rounds=5, warmup_rounds=1)
+
+
+@pytest.mark.parametrize("what", ["pose", "pose+volume"])
+@pytest.mark.parametrize("method", ["trilinear", "siddon"])
+def test_ray_forward_backward(benchmark, chest, device, method, what):
+    from synxray.diff import Pose, render
+    from synxray.raycast import RayProjector
+
+    hu, sp = chest
+    proj = RayProjector(hu, spacing=sp, method=method, device=device)
+    mu = torch.from_numpy(proj.mu_host).requires_grad_(what == "pose+volume")
+
+    def step():
+        pose = Pose.from_geometry(CONE, proj.shape, proj.spacing, requires_grad=True)
+        img = render(proj, pose, mu=mu if what == "pose+volume" else None)
+        img.sum().backward()
+
+    step()
+    benchmark.group = "256^2 from the 256^3 chest CT, one cone view: forward + backward"
+    benchmark.pedantic(step, rounds=3, warmup_rounds=1)
+
+
+POSES = {
+    "cone AP": dict(projection="cone"),
+    "cone LAO30/CRA15": dict(projection="cone", primary=30.0, secondary=15.0),
+    "cone lateral": dict(projection="cone", primary=90.0),
+    "parallel AP": dict(projection="parallel"),
+    "parallel oblique 30/15": dict(projection="parallel", primary=30.0, secondary=15.0),
+}
+
+
+def _rel(a, b):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+def _timed(fn, reps=3):
+    fn()
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        out = fn()
+        ts.append(time.perf_counter() - t)
+    return out, float(np.median(ts))
+
+
+def study(det=128, out=None, ref_step=0.1):
+    from synxray.carm_render import CarmProjector
+    from synxray.kernels import ray_numpy
+    from synxray.raycast import RayProjector, geometry_rays
+
+    hu, sp = chest256()
+    load = os.getloadavg()
+    renderers = {
+        "ray trilinear (step 0.5 voxel)": RayProjector(hu, spacing=sp, method="trilinear"),
+        "ray trilinear (step 1 voxel)": RayProjector(hu, spacing=sp, method="trilinear", step=min(sp)),
+        "ray siddon": RayProjector(hu, spacing=sp, method="siddon"),
+        "splat bilinear, supersample auto": CarmProjector(hu, model="attenuation", spacing=sp),
+        "splat bilinear, supersample 2": CarmProjector(hu, model="attenuation", spacing=sp, supersample=2),
+    }
+    rows = []
+    for name, kw in POSES.items():
+        pitch = 3.2 if kw["projection"] == "cone" else 2.0
+        g = Geometry(detector_shape=(det, det), pixel_pitch=(pitch, pitch), sid=750.0, sdd=1200.0, **kw)
+        o, d = geometry_rays(g, hu.shape, sp)
+        mu = renderers["ray siddon"].mu_host
+        t = time.perf_counter()
+        ref = ray_numpy.integrate(mu, sp, o.numpy(), d.numpy(), "trilinear", ref_step * min(sp)).reshape(det, det)
+        t_ref = time.perf_counter() - t
+        for rname, r in renderers.items():
+            if isinstance(r, RayProjector):
+                img, sec = _timed(lambda: r.integral(g).numpy())
+            else:
+                img, sec = _timed(lambda: r.render(g).integral.numpy())
+            rows.append(dict(pose=name, renderer=rname, rel_l2=_rel(img, ref), seconds=sec))
+            print(f"{name:24s} {rname:34s} rel L2 {100 * rows[-1]['rel_l2']:.3f} %  {sec * 1e3:8.1f} ms", flush=True)
+        print(f"{name:24s} float64 reference {t_ref:.1f} s", flush=True)
+    info = dict(detector=det, volume="chest CT resampled to 256^3", spacing=sp, reference_step_mm=ref_step * min(sp),
+                load_before=load, load_after=os.getloadavg(), machine=subprocess.run(
+                    ["uname", "-a"], capture_output=True, text=True).stdout.strip(), rows=rows)
+    if out:
+        with open(out, "w") as fh:
+            json.dump(info, fh, indent=1)
+    return info
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--det", type=int, default=128)
+    ap.add_argument("--out", default="bench/raycast_accuracy.json")
+    a = ap.parse_args()
+    study(a.det, a.out)
