@@ -158,6 +158,9 @@ def test_wheel_has_only_the_synxray_namespace(installed):
     packed = {n.rsplit("/", 1)[1]: z.read(n) for n in names
               if n.startswith("synxray/sr/configs/") and n.endswith(".yaml")}
     assert ours and packed == ours
+    # the console script points into our namespace
+    (ep,) = [n for n in names if n.endswith(".dist-info/entry_points.txt")]
+    assert "synxray = synxray.cli:main" in z.read(ep).decode()
 
 
 def test_both_packages_import_from_the_fresh_env(installed, tmp_path):
