@@ -11,6 +11,11 @@ The final file gets the mode a plain ``open(path, "w")`` would give,
 ``0o666 & ~umask`` (``mkstemp`` creates 0600; keeping that would hide outputs
 from the group and other users).  An existing file's mode is kept.
 
+Writers of many small files (a dataset task, a sweep block) pass
+``durable=False`` and call :func:`sync_files` once for the batch: the rename
+is just as atomic, and one file-system flush (``syncfs`` on Linux) replaces
+an ``fsync`` per file, which costs about 10 ms each on this machine's disk.
+
 On any exception, ``KeyboardInterrupt`` included, the temporary file is
 removed.  Only a SIGKILL can leave one behind; its name starts with ``.`` and
 ends with :data:`TMP_SUFFIX`, so :func:`sweep_temporaries` can clear it.
@@ -23,6 +28,7 @@ import io
 import json
 import os
 import signal
+import sys
 import tempfile
 import threading
 from pathlib import Path
@@ -31,7 +37,7 @@ from typing import Callable, BinaryIO
 import numpy as np
 
 __all__ = ["TMP_SUFFIX", "write_atomic", "write_bytes", "write_text", "write_json", "write_npy", "write_image",
-           "open_atomic", "sweep_temporaries", "umask_mode", "deferred_interrupt"]
+           "open_atomic", "sweep_temporaries", "umask_mode", "deferred_interrupt", "sync_files"]
 
 #: Suffix of temporary files (never a final name).
 TMP_SUFFIX = ".part"
@@ -62,7 +68,7 @@ def _fsync_dir(folder: Path) -> None:
 
 
 @contextlib.contextmanager
-def open_atomic(path, mode: str = "wb"):
+def open_atomic(path, mode: str = "wb", *, durable: bool = True):
     """Context manager yielding a file object whose content replaces ``path`` on success.
 
     Parameters
@@ -71,6 +77,10 @@ def open_atomic(path, mode: str = "wb"):
         Final file name; missing parent folders are created.
     mode : {"wb", "w"}
         Binary or text (UTF-8, ``\\n`` line ends).
+    durable : bool
+        ``fsync`` the file before the rename and the folder after it.  False
+        skips both (still atomic against a killed process); the caller then
+        calls :func:`sync_files` for the batch.
 
     Notes
     -----
@@ -92,7 +102,8 @@ def open_atomic(path, mode: str = "wb"):
         with os.fdopen(fd, mode, **kw) as fh:
             yield fh
             fh.flush()
-            os.fsync(fh.fileno())
+            if durable:
+                os.fsync(fh.fileno())
         os.chmod(tmp, final_mode)
         os.replace(tmp, path)
         done = True
@@ -100,23 +111,72 @@ def open_atomic(path, mode: str = "wb"):
         if not done:
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
-    _fsync_dir(path.parent)
+    if durable:
+        _fsync_dir(path.parent)
 
 
-def write_atomic(path, writer: Callable[[BinaryIO], None]) -> Path:
+def write_atomic(path, writer: Callable[[BinaryIO], None], *, durable: bool = True) -> Path:
     """Write ``path`` atomically through ``writer(fh)``, which writes bytes to the binary file ``fh``.
 
-    Returns the final path.
+    Returns the final path.  ``durable`` as in :func:`open_atomic`.
     """
     path = Path(os.fspath(path))
-    with open_atomic(path, "wb") as fh:
+    with open_atomic(path, "wb", durable=durable) as fh:
         writer(fh)
     return path
 
 
-def write_bytes(path, data: bytes) -> Path:
+def _syncfs():
+    # libc syncfs(2): flush one file system (Linux); None where absent
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        return libc.syncfs
+    except (OSError, AttributeError):
+        return None
+
+
+def sync_files(paths) -> None:
+    """Make files written with ``durable=False`` (and their renames) durable.
+
+    One ``syncfs`` per file system on Linux, else an ``fsync`` of every file
+    and of every folder holding one.
+    """
+    paths = [Path(os.fspath(p)) for p in paths]
+    if not paths:
+        return
+    fn = _syncfs() if sys.platform.startswith("linux") else None
+    if fn is not None:
+        seen = set()
+        for p in paths:
+            dev = p.parent.stat().st_dev
+            if dev in seen:
+                continue
+            seen.add(dev)
+            fd = os.open(p.parent, os.O_RDONLY)
+            try:
+                if fn(fd) != 0:
+                    fn = None  # fall back below
+                    break
+            finally:
+                os.close(fd)
+        if fn is not None:
+            return
+    for p in paths:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    for d in {p.parent for p in paths}:
+        _fsync_dir(d)
+
+
+def write_bytes(path, data: bytes, *, durable: bool = True) -> Path:
     """Write ``data`` to ``path`` atomically."""
-    return write_atomic(path, lambda fh: fh.write(data))
+    return write_atomic(path, lambda fh: fh.write(data), durable=durable)
 
 
 def write_text(path, text: str) -> Path:
@@ -129,13 +189,13 @@ def write_json(path, obj, *, indent: int | None = 1, sort_keys: bool = True) -> 
     return write_text(path, json.dumps(obj, indent=indent, sort_keys=sort_keys, allow_nan=False) + "\n")
 
 
-def write_npy(path, array) -> Path:
+def write_npy(path, array, *, durable: bool = True) -> Path:
     """Write ``array`` as a ``.npy`` file atomically (no pickled objects)."""
     arr = np.asanyarray(array)
-    return write_atomic(path, lambda fh: np.save(fh, arr, allow_pickle=False))
+    return write_atomic(path, lambda fh: np.save(fh, arr, allow_pickle=False), durable=durable)
 
 
-def write_image(path, image, format: str) -> Path:
+def write_image(path, image, format: str, *, durable: bool = True) -> Path:
     """Write a 2-D array with Pillow (``format`` "PNG" or "TIFF") atomically.
 
     ``image`` is passed to ``PIL.Image.fromarray`` unchanged (uint8 for an
@@ -146,7 +206,7 @@ def write_image(path, image, format: str) -> Path:
     img = Image.fromarray(np.ascontiguousarray(image))
     buf = io.BytesIO()
     img.save(buf, format=format)  # encode first: an encoder error never touches the folder
-    return write_bytes(path, buf.getvalue())
+    return write_bytes(path, buf.getvalue(), durable=durable)
 
 
 def sweep_temporaries(folder, recursive: bool = True) -> int:

@@ -777,7 +777,7 @@ def check_output_path(path) -> Path:
     return path
 
 
-def save_image(path, image, *, invert: bool = False) -> Path:
+def save_image(path, image, *, invert: bool = False, durable: bool = True) -> Path:
     """Write one rendered view atomically (:mod:`synxray.atomic`; the mode follows the umask).
 
     Parameters
@@ -790,6 +790,9 @@ def save_image(path, image, *, invert: bool = False) -> Path:
     invert : bool
         Fluoroscopy look ``255 - clip(I, 0, 255)`` (bone dark); float outputs
         are clipped and inverted the same way, otherwise they keep ``I`` raw.
+    durable : bool
+        ``fsync`` before the rename (:func:`synxray.atomic.open_atomic`);
+        batch writers pass False and call :func:`synxray.atomic.sync_files`.
 
     Raises
     ------
@@ -807,11 +810,11 @@ def save_image(path, image, *, invert: bool = False) -> Path:
     suffix = path.suffix.lower()
     try:
         if suffix == ".npy":
-            atomic.write_npy(path, img)
+            atomic.write_npy(path, img, durable=durable)
         elif suffix == ".png":
-            atomic.write_image(path, np.clip(img, 0, 255).astype(np.uint8), "PNG")
+            atomic.write_image(path, np.clip(img, 0, 255).astype(np.uint8), "PNG", durable=durable)
         else:
-            atomic.write_image(path, img, "TIFF")
+            atomic.write_image(path, img, "TIFF", durable=durable)
     except OSError as exc:
         raise ValueError(f"cannot write {path}: {exc.strerror or exc}; choose a writable output path") from None
     return path

@@ -155,3 +155,18 @@ def test_fsync_is_called_before_rename(tmp_path, monkeypatch):
     atomic.write_bytes(tmp_path / "s.bin", b"abc")
     assert calls[:2] == ["fsync", "replace"]
     assert calls.count("fsync") >= 1
+
+
+def test_batch_writes_skip_fsync_until_sync_files(tmp_path, monkeypatch):
+    calls = []
+    real = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (calls.append(fd), real(fd))[1])
+    paths = [atomic.write_bytes(tmp_path / "b" / f"{i}.bin", bytes([i]) * 10, durable=False) for i in range(5)]
+    assert calls == []  # no per-file flush
+    atomic.sync_files(paths)
+    assert [p.read_bytes() for p in paths] == [bytes([i]) * 10 for i in range(5)]
+    # on Linux one syncfs covers the batch; elsewhere every file and the folder are fsync-ed
+    if atomic._syncfs() is None or not sys.platform.startswith("linux"):
+        assert len(calls) == 6
+    else:
+        assert calls == []

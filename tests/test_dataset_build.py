@@ -20,7 +20,9 @@ from PIL import Image
 
 import synxray
 from synxray.cli import main
+from synxray.datasets.lock import process_alive
 from synxray.datasets.sources import fit_volume
+from tests.test_dataset_lock import _children
 
 ARGS = ["--ct", "phantom:48", "phantom:40", "--patient", "a", "b", "--image-size", "64", "--crop-size", "16",
         "--limit", "6", "--test-groups", "3", "--seed", "7", "--quiet"]
@@ -201,33 +203,40 @@ def test_refuses_foreign_nonempty_folder_and_verify_of_non_dataset(tmp_path, cap
 
 
 def test_kill_and_resume(tmp_path):
-    """A build killed mid-run leaves no truncated file; rerunning completes it, identical to a clean build."""
+    """SIGKILL of a --workers 2 build: no worker survives it, no truncated file, the resumed folder equals a clean build."""
     out = tmp_path / "killed"
-    args = ["--ct", "phantom:64", "phantom:40", "--patient", "a", "b", "--image-size", "96", "--crop-size", "16",
-            "--limit", "150", "--block", "1", "--test-groups", "2", "--workers", "1", "--seed", "3", "--quiet"]
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "synxray.cli", "dataset", "refsr", *args, "-o", str(out)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    args = ["--ct", "phantom:48", "phantom:40", "--patient", "a", "b", "--image-size", "64", "--crop-size", "16",
+            "--limit", "40", "--block", "1", "--test-groups", "2", "--seed", "3", "--quiet"]
+    proc = subprocess.Popen([sys.executable, "-m", "synxray.cli", "dataset", "refsr", *args, "--workers", "2",
+                             "-o", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     parts = out / ".work" / "parts"
-    deadline = time.time() + 120
+    deadline = time.time() + 240
+    kids = []
     try:
         while time.time() < deadline and proc.poll() is None:
-            if parts.is_dir() and len(list(parts.glob("*.jsonl"))) >= 10:
+            kids = _children(proc.pid)
+            if parts.is_dir() and len(list(parts.glob("*.jsonl"))) >= 4:
                 break
-            time.sleep(0.01)
+            time.sleep(0.02)
+        kids = _children(proc.pid)  # the two spawn workers (and multiprocessing's resource tracker)
         proc.send_signal(signal.SIGKILL)
     finally:
         proc.wait()
     done = len(list(parts.glob("*.jsonl")))
-    assert proc.returncode == -signal.SIGKILL
-    assert not (out / "dataset.json").exists() and 10 <= done < 152, f"kill was not mid-run ({done} parts)"
+    assert proc.returncode == -signal.SIGKILL and 4 <= done < 42, f"kill was not mid-run ({done} parts)"
+    assert len(kids) >= 2, f"expected the worker processes as children, found {kids}"
     for p in out.rglob("*.png"):  # every final name is a whole image
         Image.open(p).load()
-    assert main(["dataset", "refsr", *args, "-o", str(out)]) == 0
+    time.sleep(5.0)
+    alive = [k for k in kids if process_alive(k)]
+    assert not alive, f"processes of the killed build still run 5 s later: {alive}"
+    # the lock names the dead driver: the resumed build takes it over and finishes
+    assert json.loads((out / ".work" / "lock").read_text())["pid"] == proc.pid
+    assert main(["dataset", "refsr", *args, "--workers", "1", "-o", str(out)]) == 0
     assert main(["dataset", "verify", str(out)]) == 0
     assert not list(out.rglob("*.part"))
     clean = tmp_path / "clean"
-    assert main(["dataset", "refsr", *args, "-o", str(clean)]) == 0
+    assert main(["dataset", "refsr", *args, "--workers", "1", "-o", str(clean)]) == 0
     assert _tree(out) == _tree(clean)
 
 

@@ -48,7 +48,7 @@ def _tag(a: float) -> str:
 def run(args) -> int:
     from tqdm import tqdm
 
-    from synxray.atomic import deferred_interrupt, write_text
+    from synxray.atomic import deferred_interrupt, sync_files, write_text
     from synxray.io import save_image
 
     xs, ys = grid(*args.x, "x"), grid(*args.y, "y")
@@ -77,7 +77,9 @@ def run(args) -> int:
             views = proj.sweep(angles[b : b + args.block]).cpu().numpy()
             with deferred_interrupt():  # a Ctrl-C lands between blocks, never between a view and its row
                 for v, img in enumerate(views):
-                    save_image(out / names[b + v], img, invert=args.invert)
+                    save_image(out / names[b + v], img, invert=args.invert, durable=False)
+                sync_files([out / names[b + v] for v in range(len(views))])  # one flush per block
+                for v in range(len(views)):
                     tx, ty = angles[b + v]
                     rows.append(f"{names[b + v]},{tx:g},{ty:g}\n")
                 index()

@@ -50,6 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
+from synxray.atomic import sync_files
 from synxray.datasets.lock import BuildLock, orphaned, start_orphan_watch
 from synxray.datasets.manifest import (FORMAT, TMP_SUFFIX, dumps_record, read_header, sha256_bytes,
                                        write_bytes_atomic, write_json_atomic, write_png)
@@ -137,7 +138,8 @@ def run_task(task: dict, ctx: dict) -> list[dict]:
                 img = downscale(np.ascontiguousarray(img), f["lr"], 4)
             if orphaned():  # the driver died: its successor may own the folder now
                 raise SystemExit("synxray dataset worker: the build that started me is gone; stopping")
-            sums[f["path"]] = write_png(root / f["path"], np.ascontiguousarray(img))
+            sums[f["path"]] = write_png(root / f["path"], np.ascontiguousarray(img), durable=False)
+        sync_files([root / f["path"] for f in task["files"]])  # one flush per task, before the driver records it
     out = []
     for r in task["records"]:
         r = dict(r)

@@ -67,10 +67,13 @@ def sha256_bytes(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def write_png(path, img8: np.ndarray) -> str:
-    """Write ``img8`` as PNG atomically; returns the sha256 of the bytes written."""
+def write_png(path, img8: np.ndarray, *, durable: bool = True) -> str:
+    """Write ``img8`` as PNG atomically; returns the sha256 of the bytes written.
+
+    ``durable=False``: no ``fsync`` (call :func:`synxray.atomic.sync_files` for the batch).
+    """
     data = png_bytes(img8)
-    write_bytes_atomic(path, data)
+    atomic.write_bytes(path, data, durable=durable)
     return sha256_bytes(data)
 
 
