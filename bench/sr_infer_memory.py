@@ -4,7 +4,7 @@ Run::
 
     nice -n 10 python bench/sr_infer_memory.py            # both forms, prints a Markdown table
 
-Each form runs in its own Python process (so peak RSS is that form's alone,
+The views are rendered in the parent; each form runs in its own Python process (so peak RSS is that form's alone,
 ``resource.getrusage(RUSAGE_SELF).ru_maxrss`` at exit; it includes the
 interpreter with torch and synxray imported, measured separately as
 *baseline*):
@@ -33,16 +33,11 @@ CHILD = textwrap.dedent('''
     import synxray.sr.archs as archs
     from synxray.sr.archs import build_network
     from synxray.sr.evaluate import infer
-    from synxray.sr.data import render_views
-    from synxray.degrade import downscale
     mode = sys.argv[1]
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     if mode == "baseline":
         print(json.dumps({"rss_kib": base})); sys.exit()
-    vol = __import__("synxray").head_phantom(512)
-    hr, ref = render_views(vol, [(20.0, -10.0), (35.0, 5.0)], 512)
-    lr = downscale(hr, "pil_bicubic")
-    del vol
+    lr, ref = np.load(sys.argv[3]), np.load(sys.argv[4])
     torch.manual_seed(0)
     net = build_network({"type": "TTSR"}).eval()
     if mode == "dense":
@@ -57,8 +52,9 @@ CHILD = textwrap.dedent('''
 ''')
 
 
-def run(mode, out):
-    p = subprocess.run([sys.executable, "-c", CHILD, mode, out], capture_output=True, text=True, check=True)
+def run(mode, out, lr_path="", ref_path=""):
+    p = subprocess.run([sys.executable, "-c", CHILD, mode, out, lr_path, ref_path], capture_output=True, text=True,
+                       check=True)
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
@@ -67,8 +63,16 @@ def main() -> int:
 
     import numpy as np
 
+    import synxray
+    from synxray.degrade import downscale
+    from synxray.sr.data import render_views
+
+    hr, ref = render_views(synxray.head_phantom(512), [(20.0, -10.0), (35.0, 5.0)], 512)  # rendered here, not in the children
     with tempfile.TemporaryDirectory() as d:
-        res = {m: run(m, os.path.join(d, f"{m}.npy")) for m in ("baseline", "chunked", "dense")}
+        lr_p, ref_p = os.path.join(d, "lr.npy"), os.path.join(d, "ref.npy")
+        np.save(lr_p, downscale(hr, "pil_bicubic"))
+        np.save(ref_p, ref)
+        res = {m: run(m, os.path.join(d, f"{m}.npy"), lr_p, ref_p) for m in ("baseline", "chunked", "dense")}
         diff = int(np.abs(np.load(os.path.join(d, "chunked.npy")).astype(int) - np.load(os.path.join(d, "dense.npy"))).max())
     print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}; torch threads {res['chunked']['threads']}; "
           f"baseline process (imports only) {res['baseline']['rss_kib'] / 2**20:.2f} GiB")
