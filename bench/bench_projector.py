@@ -1,58 +1,82 @@
-"""Projector run time: Warp (each device present), Numba, and the dictionary reference.
+"""Projector run time, one view at (20, -10): Warp on 1 thread, Warp on all cores, Numba, the dictionary.
 
 Run with::
 
-    python -m pytest bench/bench_projector.py --benchmark-columns=median,min,max,rounds
+    python -m pytest bench/bench_projector.py --benchmark-columns=median,min,max,rounds \
+        --benchmark-json=bench_projector.json
+    python bench/report.py bench_projector.json
 
-One view of the embedded head phantom (air included, as in real CT) at angles
-(20, -10), detector = (h, w).  The first call (compilation, upload) is outside
-the timed region: the Projector is built once, as a view loop would.
+Volumes: ``random`` (uniform uint8, nothing to skip: the issue-10 anchor) and
+the embedded head ``phantom`` (78% air, as real CT has), at 128^3, 256^3 and
+512^3, detector = (h, w).  Compilation and the first call are outside the timed
+region; the Projector is built once, as a view loop would.
 
-``test_warp`` / ``test_numba`` ``[full]`` time a full view (S and D, count
-cache off): what every new angle of a sweep costs.  ``[cached]`` times a
-repeat of a geometry whose counts D are cached: only the S pass over the
-non-air box.
+``counts`` says what each round computes:
+
+- ``cold``: the count cache is off, every round computes S and D: what every
+  new angle costs (the issue's "counts cold").
+- ``warm``: D is cached and the projector has found its per-line extents, so a
+  round is the S pass over the non-air voxels: a repeated geometry.
+
+``extra_info`` has the G voxel updates per second per core (voxels of the
+volume / median / threads), the thread count, and the load average before and
+after, since this machine is shared.
 """
+
+import os
 
 import numpy as np
 import pytest
 
 import synxray
+from synxray.geometry import rotation_matrix
 from synxray.kernels import project_dict
-from synxray.geometry import fixed_matrix, rotation_matrix
+from synxray.kernels.threads import cpu_count
+from synxray.projector import COUNT_CACHE
 
 ANGLES = (20.0, -10.0)
-SIZES = (64, 128, 256, 512)
+SIZES = (128, 256, 512)
+CORES = cpu_count()
+CONFIGS = {  # name: (backend, threads)
+    "warp-1thread": ("warp", 1),
+    "warp-allcores": ("warp", CORES),
+    "numba-allcores": ("numba", CORES),
+}
 
 
-@pytest.fixture(scope="module", params=SIZES, ids=lambda s: f"{s}^3")
+@pytest.fixture(scope="module", params=[(k, s) for k in ("random", "phantom") for s in SIZES],
+                ids=lambda p: f"{p[0]}-{p[1]}^3")
 def volume(request):
-    return synxray.head_phantom(request.param)
+    kind, n = request.param
+    if kind == "random":
+        return kind, np.random.default_rng(0).integers(0, 256, (n, n, n), dtype=np.uint8)
+    return kind, synxray.head_phantom(n)
 
 
-def _bench(benchmark, proj):
-    proj.render(ANGLES)  # compile and warm up
-    rounds = 5 if proj.shape[0] >= 512 else 20
+@pytest.mark.parametrize("counts", ["cold", "warm"])
+@pytest.mark.parametrize("config", list(CONFIGS))
+def test_render(benchmark, volume, config, counts):
+    kind, vol = volume
+    backend, threads = CONFIGS[config]
+    n = vol.shape[0]
+    benchmark.group = f"one view (20, -10), {kind} {n}^3 -> {n}^2, counts {counts}"
+    COUNT_CACHE.clear()
+    proj = synxray.Projector(vol, backend=backend, device="cpu", threads=threads, cache_counts=(counts == "warm"))
+    proj.render(ANGLES)  # compile, fill the count cache
+    proj.render(ANGLES)  # second pass: finds the per-line extents
+    load0 = os.getloadavg()
+    rounds = 5 if n >= 512 else 15
     benchmark.pedantic(proj.render, args=(ANGLES,), rounds=rounds, iterations=1, warmup_rounds=1)
+    med = benchmark.stats.stats.median
+    benchmark.extra_info.update({
+        "threads": threads, "counts": counts, "volume": kind,
+        "G_voxel_updates_per_s_per_core": round(vol.size / med / threads / 1e9, 3),
+        "loadavg_before": [round(v, 2) for v in load0], "loadavg_after": [round(v, 2) for v in os.getloadavg()],
+    })
 
 
-@pytest.mark.parametrize("cached", [False, True], ids=["full", "cached"])
-def test_warp(benchmark, volume, device, cached):
-    benchmark.group = f"render {volume.shape[0]}^3"
-    _bench(benchmark, synxray.Projector(volume, backend="warp", device=device, cache_counts=cached))
-
-
-@pytest.mark.parametrize("cached", [False, True], ids=["full", "cached"])
-def test_numba(benchmark, volume, cached):
-    benchmark.group = f"render {volume.shape[0]}^3"
-    _bench(benchmark, synxray.Projector(volume, backend="numba", cache_counts=cached))
-
-
-def test_dictionary(benchmark, volume):
-    if volume.shape[0] > 128:
-        pytest.skip("the dictionary reference takes minutes and GBs beyond 128^3")
-    benchmark.group = f"render {volume.shape[0]}^3"
-    m = rotation_matrix(*ANGLES)
-    lut = synxray.LUT()
-    det = volume.shape[1:]
-    benchmark.pedantic(project_dict.project, args=(volume, m, det, lut, 3.6), rounds=1, iterations=1)
+def test_dictionary(benchmark):
+    vol = synxray.head_phantom(64)
+    benchmark.group = "dictionary reference (thesis Algorithm 1 and 2), phantom 64^3"
+    benchmark.pedantic(project_dict.project, args=(vol, rotation_matrix(*ANGLES), vol.shape[1:], synxray.LUT(), 3.6),
+                       rounds=1, iterations=1)

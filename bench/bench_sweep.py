@@ -1,16 +1,26 @@
-"""The thesis's C-arm grid sweep: 637 views of the 256^3 head phantom at 256x256, Numba backend.
+"""Many views of one resident volume: the thesis's C-arm grid, 512^3 sweeps, and the SynXray-L view rate.
 
 Run with::
 
-    nice -n 10 python -m pytest bench/bench_sweep.py --benchmark-columns=min,rounds --benchmark-json=sweep.json
+    python -m pytest bench/bench_sweep.py --benchmark-columns=median,min,rounds --benchmark-json=sweep.json
 
-Grid tx in [-120, 120], ty in [-30, 30], 5 degree steps, stops inclusive:
-49 x 13 = 637 views (thesis 4.4, its C-arm simulator's pre-generated set).
-``test_sweep_command`` times ``synxray sweep`` end to end (phantom, upload,
-637 renders, 637 PNG files); ``test_projector_sweep`` times the rendering
-alone in blocks of 16 views, as the command does.  Kernels are compiled
-before the timed region.  ``extra_info`` records the process CPU seconds
-and the load average, since wall time on a shared machine says little alone.
+- ``test_carm_grid``: 637 views (tx in [-120, 120], ty in [-30, 30], 5 degree
+  steps, stops inclusive: 49 x 13, thesis 4.4) of the 256^3 head phantom at
+  256 x 256, rendering only, in blocks of 16 views as ``synxray sweep`` does.
+  ``cold``: the count cache is cleared and a new Projector built before the
+  round (counts computed for every view); ``warm``: the same projector again
+  (counts cached, extents found).
+- ``test_sweep_512``: the first 64 views of that grid, 512^3 phantom at 512 x 512.
+- ``test_sweep_command``: ``synxray sweep`` end to end (phantom, 637 renders,
+  637 PNG files), cold counts.
+- ``test_dataset_view``: one SynXray-L style view, 512 x 512 from a volume whose
+  box diagonal spans the detector (phantom 280 x 300 x 300, the shape the
+  fetched chest CT gets), nearest and bilinear, cold counts (dataset views
+  never repeat an angle).  SynXray-L is 1350 pairs x 2 views + 30 test groups
+  x 5 views = 2850 views; ``extra_info`` gives that projection.
+
+Kernels are compiled before every timed region.  ``extra_info`` records
+views/s, process CPU seconds and the load average before and after.
 """
 
 import os
@@ -22,47 +32,87 @@ import pytest
 import synxray
 from synxray.cli import main
 from synxray.commands.sweep import grid
-from synxray.io import phantom_volume
+from synxray.kernels.threads import cpu_count
+from synxray.projector import COUNT_CACHE
 
-SIZE = 256
-ANGLES = [(x, y) for x in grid(-120, 120, 5, "x") for y in grid(-30, 30, 5, "y")]
+GRID = [(x, y) for x in grid(-120, 120, 5, "x") for y in grid(-30, 30, 5, "y")]
+BACKENDS = ["warp", "numba"]
+L_VIEWS = 2 * 1350 + 30 * 5
 
 
-def _timed(benchmark, fn, *args):
-    """One round; also records CPU seconds (all threads) and the load average, for a shared machine."""
-    load0 = os.getloadavg()[0]
+def _timed(benchmark, fn, views):
+    load0 = os.getloadavg()
     cpu0 = time.process_time()
-    out = benchmark.pedantic(fn, args=args, rounds=1, iterations=1)
-    benchmark.extra_info["cpu_s"] = round(time.process_time() - cpu0, 2)
-    benchmark.extra_info["loadavg_1min_before_after"] = (round(load0, 2), round(os.getloadavg()[0], 2))
-    benchmark.extra_info["cpus"] = os.cpu_count()
+    out = benchmark.pedantic(fn, rounds=1, iterations=1)
+    sec = benchmark.stats.stats.median
+    benchmark.extra_info.update({
+        "views": views, "views_per_s": round(views / sec, 1), "ms_per_view": round(1e3 * sec / views, 2),
+        "cpu_s": round(time.process_time() - cpu0, 2), "threads": cpu_count(),
+        "loadavg_before": [round(v, 2) for v in load0], "loadavg_after": [round(v, 2) for v in os.getloadavg()],
+    })
     return out
 
 
-@pytest.fixture(scope="module")
-def warm():
-    """Compile the Numba kernels once, outside the timed region."""
-    synxray.Projector(synxray.head_phantom(16), backend="numba").render((20.0, -10.0))
+def _warm_kernels(backend, **kw):
+    synxray.Projector(synxray.head_phantom(16), backend=backend, device="cpu", **kw).sweep([(20.0, -10.0)] * 3)
 
 
-def test_sweep_command(benchmark, tmp_path, warm, capsys):
-    assert len(ANGLES) == 637
-    benchmark.group = "C-arm grid 637 views, 256^3 phantom, 256x256"
-    argv = ["sweep", f"phantom:{SIZE}", "-o", str(tmp_path / "carm"), "--x", "-120", "120", "5",
-            "--y", "-30", "30", "5", "--backend", "numba"]
-    rc = _timed(benchmark, main, argv)
+def _blocks(proj, angles, block=16):
+    for b in range(0, len(angles), block):
+        views = proj.sweep(angles[b:b + block])
+    return views
+
+
+@pytest.mark.parametrize("counts", ["cold", "warm"])
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_carm_grid(benchmark, backend, counts):
+    assert len(GRID) == 637
+    benchmark.group = f"C-arm grid 637 views, 256^3 phantom -> 256^2, counts {counts}"
+    vol = synxray.head_phantom(256)
+    _warm_kernels(backend)
+    COUNT_CACHE.clear()
+    proj = synxray.Projector(vol, backend=backend, device="cpu")
+    if counts == "warm":
+        _blocks(proj, GRID)
+    last = _timed(benchmark, lambda: _blocks(proj, GRID), len(GRID))
+    assert last.shape[1:] == (256, 256) and np.isfinite(last.numpy()).all()
+
+
+@pytest.mark.parametrize("counts", ["cold", "warm"])
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_sweep_512(benchmark, backend, counts):
+    views = GRID[::10][:64]
+    benchmark.group = f"{len(views)} grid views, 512^3 phantom -> 512^2, counts {counts}"
+    vol = synxray.head_phantom(512)
+    _warm_kernels(backend)
+    COUNT_CACHE.clear()
+    proj = synxray.Projector(vol, backend=backend, device="cpu")
+    if counts == "warm":
+        _blocks(proj, views)
+    _timed(benchmark, lambda: _blocks(proj, views), len(views))
+
+
+def test_sweep_command(benchmark, tmp_path):
+    benchmark.group = "synxray sweep: 637 views, 256^3 phantom, 256x256 PNGs, counts cold"
+    _warm_kernels("numba")
+    COUNT_CACHE.clear()
+    argv = ["sweep", "phantom:256", "-o", str(tmp_path / "carm"), "--x", "-120", "120", "5",
+            "--y", "-30", "30", "5"]
+    rc = _timed(benchmark, lambda: main(argv), len(GRID))
     assert rc == 0
     assert len(list((tmp_path / "carm").glob("view_*.png"))) == 637
 
 
-def test_projector_sweep(benchmark, warm):
-    benchmark.group = "C-arm grid 637 views, 256^3 phantom, 256x256"
-    proj = synxray.Projector(phantom_volume(SIZE), backend="numba")
-
-    def run():
-        for b in range(0, len(ANGLES), 16):
-            views = proj.sweep(ANGLES[b : b + 16])
-        return views
-
-    last = _timed(benchmark, run)
-    assert last.shape[1:] == (SIZE, SIZE) and np.isfinite(last.numpy()).all()
+@pytest.mark.parametrize("splat", ["nearest", "bilinear"])
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_dataset_view(benchmark, backend, splat):
+    benchmark.group = f"SynXray-L view: 280x300x300 -> 512^2, {splat}, counts cold"
+    vol = synxray.head_phantom((280, 300, 300))
+    rng = np.random.default_rng(0)
+    angles = [tuple(float(a) for a in rng.uniform(-180, 180, 2)) for _ in range(16)]
+    _warm_kernels(backend, splat=splat)
+    COUNT_CACHE.clear()
+    proj = synxray.Projector(vol, backend=backend, device="cpu", detector_shape=(512, 512), splat=splat)
+    _timed(benchmark, lambda: _blocks(proj, angles, block=2), len(angles))
+    per_view = benchmark.stats.stats.median / len(angles)
+    benchmark.extra_info["synxray_L_render_minutes"] = round(L_VIEWS * per_view / 60, 2)
