@@ -17,17 +17,13 @@ import math
 import numba as nb
 import numpy as np
 
-__all__ = ["PAD", "accumulate_counts", "accumulate_weights", "accumulate_attenuation", "finish_lut",
+__all__ = ["PAD", "MAX_FOOTPRINT", "accumulate_counts", "accumulate_weights", "accumulate_attenuation", "finish_lut",
            "finish_attenuation", "accumulator_size", "upload_tables"]
 
-#: Pixels of padding per side of the private accumulators (the area splat reaches 1.5 pixels out).
+#: Pixels of padding per side of the private accumulators (bilinear reaches one pixel out).
 PAD = 2
-
-
-@nb.njit(inline="always", nogil=True)
-def _frac(t, lo, inv):
-    # fraction of the footprint [lo, lo + width] left of t
-    return min(max((t - lo) * inv, 0.0), 1.0)
+#: Largest area footprint (pixels per axis) the area splat spreads a sub-voxel over; wider ones are clipped.
+MAX_FOOTPRINT = 4.0
 
 
 @nb.njit(inline="always", nogil=True)
@@ -55,31 +51,24 @@ def _splat(out, r, c, inv, val, H, W, mode, ar, ac):
             out[b + Wp] += bot * (one - fc)
             out[b + Wp + 1] += bot * fc
         return
-    # area: the sub-voxel's footprint, a box of wr x wc pixels (at most 2 x 2), integrated over the
-    # pixels q - 1, q, q + 1 of each axis (q = the pixel holding the centre)
-    qr = math.floor(r + 0.5)
-    qc = math.floor(c + 0.5)
-    if qr < -1.0 or qc < -1.0 or qr > H or qc > W:
+    # area: the sub-voxel's footprint, a box of wr x wc pixels (at most MAX_FOOTPRINT), integrated
+    # over every pixel it covers (no padding needed: the range is clipped to the detector)
+    wr = min(max(ar * inv, 1e-6), MAX_FOOTPRINT)
+    wc = min(max(ac * inv, 1e-6), MAX_FOOTPRINT)
+    lr, hr = r - 0.5 * wr, r + 0.5 * wr
+    lc, hc = c - 0.5 * wc, c + 0.5 * wc
+    p0 = max(math.floor(lr + 0.5), 0.0)
+    p1 = min(math.floor(hr + 0.5), H - 1.0)
+    q0 = max(math.floor(lc + 0.5), 0.0)
+    q1 = min(math.floor(hc + 0.5), W - 1.0)
+    if p0 > p1 or q0 > q1:
         return
-    wr = min(max(ar * inv, 1e-6), 2.0)
-    wc = min(max(ac * inv, 1e-6), 2.0)
-    lr = r - 0.5 * wr
-    lc = c - 0.5 * wc
-    r0 = _frac(qr - 0.5, lr, 1.0 / wr)
-    r1 = _frac(qr + 0.5, lr, 1.0 / wr)
-    c0 = _frac(qc - 0.5, lc, 1.0 / wc)
-    c1 = _frac(qc + 0.5, lc, 1.0 / wc)
-    b = (int(qr) + PAD) * Wp + int(qc) + PAD
-    for dr in range(3):
-        a = r0 if dr == 0 else (r1 - r0 if dr == 1 else 1.0 - r1)
-        if a > 0.0:
-            row = b + (dr - 1) * Wp
-            if c0 > 0.0:
-                out[row - 1] += np.float32(val * (a * c0))
-            if c1 > c0:
-                out[row] += np.float32(val * (a * (c1 - c0)))
-            if c1 < 1.0:
-                out[row + 1] += np.float32(val * (a * (1.0 - c1)))
+    sr = val / (wr * wc)
+    for pr in range(int(p0), int(p1) + 1):
+        a = (min(hr, pr + 0.5) - max(lr, pr - 0.5)) * sr
+        row = (pr + PAD) * Wp + PAD
+        for pc in range(int(q0), int(q1) + 1):
+            out[row + pc] += np.float32(a * (min(hc, pc + 0.5) - max(lc, pc - 0.5)))
 
 
 @nb.njit(cache=True, nogil=True)

@@ -23,7 +23,8 @@ attenuation
 Splat modes (``mode``): 0 ``nearest`` (the bin ``floor(row + 0.5)``, the
 thesis), 1 ``bilinear`` (weights over the 4 nearest pixels: a one-pixel
 tent), 2 ``area`` (the sub-voxel's footprint, a box ``ar / d`` by ``ac / d``
-pixels, at most 2 x 2, integrated over the pixels it covers).  The area
+pixels, at most :data:`MAX_FOOTPRINT` per axis, integrated over the pixels it
+covers).  The area
 footprints of a lattice of sub-voxels tile the detector without gaps or
 overlaps at every depth, so, unlike a tent whose width does not match the
 projected voxel pitch, it draws no beat pattern (the cross through the
@@ -47,13 +48,15 @@ import warp as wp
 
 from synxray.kernels import threads as _threads
 
-__all__ = ["PAD", "ConePlan", "plan", "accumulate_counts", "accumulate_weights", "accumulate_attenuation",
+__all__ = ["PAD", "MAX_FOOTPRINT", "ConePlan", "plan", "accumulate_counts", "accumulate_weights", "accumulate_attenuation",
            "finish_lut", "finish_attenuation", "accumulator_size", "upload_tables"]
 
 wp.set_module_options({"enable_backward": False})
 
-#: Pixels of padding per side of the accumulators (the area splat reaches 1.5 pixels out).
+#: Pixels of padding per side of the accumulators (bilinear reaches one pixel out).
 PAD = wp.constant(2)
+#: Largest area footprint (pixels per axis) the area splat spreads a sub-voxel over; wider ones are clipped.
+MAX_FOOTPRINT = wp.constant(4.0)
 
 
 @wp.struct
@@ -97,27 +100,6 @@ def plan(shape, supersample, detector_shape, mode, footprint=(1.0, 1.0), wscale=
 
 
 @wp.func
-def _frac(t: wp.float64, lo: wp.float64, inv: wp.float64):
-    # fraction of the footprint [lo, lo + width] left of t
-    return wp.min(wp.max((t - lo) * inv, wp.float64(0.0)), wp.float64(1.0))
-
-
-@wp.func
-def _tap(out: wp.array(dtype=wp.float32), i: int, val: wp.float32, wgt: wp.float64):
-    if wgt > wp.float64(0.0):
-        wp.atomic_add(out, i, val * wp.float32(wgt))
-
-
-@wp.func
-def _row(out: wp.array(dtype=wp.float32), row: int, val: wp.float32, a: wp.float64, c0: wp.float64, c1: wp.float64):
-    # one detector row of the area splat: weight a times the column fractions
-    if a > wp.float64(0.0):
-        _tap(out, row - 1, val, a * c0)
-        _tap(out, row, val, a * (c1 - c0))
-        _tap(out, row + 1, val, a * (wp.float64(1.0) - c1))
-
-
-@wp.func
 def _splat(out: wp.array(dtype=wp.float32), r: wp.float64, c: wp.float64, inv: wp.float64, val: wp.float32,
            p: ConePlan):
     rows = p.rows
@@ -143,24 +125,27 @@ def _splat(out: wp.array(dtype=wp.float32), r: wp.float64, c: wp.float64, inv: w
             wp.atomic_add(out, b + wpad, bot * (one - fc))
             wp.atomic_add(out, b + wpad + 1, bot * fc)
     else:
-        # area: the footprint box integrated over pixels q - 1, q, q + 1 per axis
-        qr = wp.floor(r + wp.float64(0.5))
-        qc = wp.floor(c + wp.float64(0.5))
-        if qr >= wp.float64(-1.0) and qc >= wp.float64(-1.0) and qr <= wp.float64(rows) and qc <= wp.float64(cols):
-            wr = wp.min(wp.max(p.ar * inv, wp.float64(1e-6)), wp.float64(2.0))
-            wc = wp.min(wp.max(p.ac * inv, wp.float64(1e-6)), wp.float64(2.0))
-            lr = r - wp.float64(0.5) * wr
-            lc = c - wp.float64(0.5) * wc
-            ir = wp.float64(1.0) / wr
-            ic = wp.float64(1.0) / wc
-            r0 = _frac(qr - wp.float64(0.5), lr, ir)
-            r1 = _frac(qr + wp.float64(0.5), lr, ir)
-            c0 = _frac(qc - wp.float64(0.5), lc, ic)
-            c1 = _frac(qc + wp.float64(0.5), lc, ic)
-            q = (int(qr) + PAD) * wpad + int(qc) + PAD
-            _row(out, q - wpad, val, r0, c0, c1)
-            _row(out, q, val, r1 - r0, c0, c1)
-            _row(out, q + wpad, val, wp.float64(1.0) - r1, c0, c1)
+        # area: the footprint box (at most MAX_FOOTPRINT pixels per axis) integrated over every
+        # pixel it covers, the range clipped to the detector
+        wr = wp.min(wp.max(p.ar * inv, wp.float64(1e-6)), wp.float64(MAX_FOOTPRINT))
+        wc = wp.min(wp.max(p.ac * inv, wp.float64(1e-6)), wp.float64(MAX_FOOTPRINT))
+        half = wp.float64(0.5)
+        lr = r - half * wr
+        hr = r + half * wr
+        lc = c - half * wc
+        hc = c + half * wc
+        p0 = wp.max(int(wp.floor(lr + half)), 0)
+        p1 = wp.min(int(wp.floor(hr + half)), rows - 1)
+        q0 = wp.max(int(wp.floor(lc + half)), 0)
+        q1 = wp.min(int(wp.floor(hc + half)), cols - 1)
+        sr = wp.float64(val) / (wr * wc)
+        for pr in range(p0, p1 + 1):
+            xr = wp.float64(pr)
+            a = (wp.min(hr, xr + half) - wp.max(lr, xr - half)) * sr
+            row = (pr + PAD) * wpad + PAD
+            for pc in range(q0, q1 + 1):
+                xc = wp.float64(pc)
+                wp.atomic_add(out, row + pc, wp.float32(a * (wp.min(hc, xc + half) - wp.max(lc, xc - half))))
 
 
 @wp.kernel

@@ -75,7 +75,7 @@ MODELS = ("lut", "attenuation")
 #: Accepted values of ``splat`` (kernel mode numbers 0, 1, 2).
 SPLATS = ("nearest", "bilinear", "area")
 #: Largest projected sub-voxel (pixels) each splat takes without gaps or beating: ``auto_supersample``'s bound.
-_FOOTPRINT_LIMIT = {"nearest": 1.0, "bilinear": 1.0, "area": 2.0}
+_FOOTPRINT_LIMIT = {"nearest": 1.0, "bilinear": 1.0, "area": 4.0}
 #: Geometries whose counts ``D`` a projector keeps (lut model).
 _COUNT_CACHE = 64
 #: Linear attenuation of water at about 70 keV (1/mm), SPEC 5.
@@ -171,9 +171,10 @@ def auto_supersample(geometry: Geometry, spacing, shape=None, splat="area") -> t
     The bound is the sub-voxel's extent times the largest magnification over
     the volume (:func:`max_magnification`; the isocentre's ``sdd / sid`` when
     ``shape`` is None) over the smaller pixel pitch, for any orientation (each
-    axis on its own, a conservative rule).  The limit is 2 pixels for
-    ``area`` (its footprint box reaches 3 pixels per axis) and 1 pixel for
-    ``nearest`` and ``bilinear``.  Capped at 8 per axis.
+    axis on its own, a conservative rule).  The limit is 4 pixels for
+    ``area`` (the widest footprint box its kernels spread, so a voxel up to
+    4 pixels wide needs no split) and 1 pixel for ``nearest`` and
+    ``bilinear``.  Capped at 8 per axis.
     """
     m = geometry.magnification if shape is None else max_magnification(geometry, shape, spacing)
     limit = min(geometry.pixel_pitch) * _FOOTPRINT_LIMIT[splat]

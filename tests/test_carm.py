@@ -362,7 +362,7 @@ def _weights_1d(x, width, mode, n):
     lo, hi = x - width / 2, x + width / 2
     q = np.floor(x + 0.5)
     return [(q + o, np.clip(np.minimum(hi, q + o + 0.5) - np.maximum(lo, q + o - 0.5), 0, None) / width)
-            for o in (-1, 0, 1)]
+            for o in range(-3, 4)]
 
 
 def cone_reference(values, geometry, spacing, supersample=(1, 1, 1), splat="nearest", model="lut", lam=3.6):
@@ -386,7 +386,7 @@ def cone_reference(values, geometry, spacing, supersample=(1, 1, 1), splat="near
     row = (g.sdd * x / d + g.principal_point[0]) / pr + (H - 1) / 2
     col = (g.sdd * y / d + g.principal_point[1]) / pc + (W - 1) / 2
     ext = _edge_on_detector(g, [sp / S for sp, S in zip(spacing, s)])
-    wr, wc = ext[0] * g.sdd / (d * pr), ext[1] * g.sdd / (d * pc)
+    wr, wc = (np.minimum(e * g.sdd / (d * p), 4.0) for e, p in zip(ext, (pr, pc)))  # clipped at 4 pixels
     if model == "lut":
         f = (g.sid / d) ** 2
         fields = [synxray.LUT().weights()[src] * f, f]
@@ -419,12 +419,14 @@ def _ref_volume(seed=3, shape=(14, 17, 15)):
 
 
 @pytest.mark.parametrize("splat, supersample", [("nearest", (1, 1, 1)), ("bilinear", (1, 2, 1)), ("area", (1, 1, 1)),
-                                                ("area", (2, 1, 3))])
+                                                ("area", (2, 1, 3)), ("area", "wide")])
 @pytest.mark.parametrize("model", ["lut", "attenuation"])
 def test_cone_kernels_match_the_float64_reference(backend_device, model, splat, supersample):
     backend, device = backend_device
     gray = _ref_volume()
     spacing = (1.3, 0.9, 1.1)
+    if supersample == "wide":  # voxels of 2.4 to 3.3 pixels: the area splat spreads each over up to 4 x 4 pixels
+        spacing, supersample = (2.0, 1.9, 2.1), (1, 1, 1)
     vol = gray if model == "lut" else gray.astype(np.float32) * np.float32(2000 / 255) - np.float32(1000)
     mu = np.maximum(0.02 * (1 + vol.astype(np.float64) / 1000), 0) if model == "attenuation" else gray
     want = cone_reference(mu, _REF_GEOM, spacing, supersample, splat, model)
@@ -491,8 +493,8 @@ def test_auto_supersample_bounds_the_footprint_at_the_depth_nearest_the_source()
     shape = (40, 40, 40)
     # nearest corner: depth sid - 40 * 4 / 2 = 120 mm, magnification 300 / 120 = 2.5
     assert max_magnification(_RAMP_GEOM, shape, _RAMP_SPACING) == pytest.approx(2.5)
-    # edge * 2.5 / (2 mm * limit): area limit 2 px -> 4 mm: 2.5 -> 3, 1 mm: 0.625 -> 1; bilinear limit 1 px
-    assert auto_supersample(_RAMP_GEOM, _RAMP_SPACING, shape, "area") == (3, 1, 1)
+    # edge * 2.5 / (2 mm * limit): area limit 4 px -> 4 mm: 1.25 -> 2, 1 mm: 0.31 -> 1; bilinear limit 1 px
+    assert auto_supersample(_RAMP_GEOM, _RAMP_SPACING, shape, "area") == (2, 1, 1)
     assert auto_supersample(_RAMP_GEOM, _RAMP_SPACING, shape, "bilinear") == (5, 2, 2)
     # the isocentre's magnification 1.5 alone (the old rule) would allow (3, 1, 1) for bilinear
     assert auto_supersample(_RAMP_GEOM, _RAMP_SPACING, None, "bilinear") == (3, 1, 1)
