@@ -39,7 +39,8 @@ def chest256():
     vol = synxray.load_ct(str(synxray.fetch_example("chest-ct-dicom")), view="ap")
     f = [256 / n for n in vol.hu.shape]
     hu = zoom(vol.hu, f, order=1).astype(np.float32)
-    return hu, tuple(s * n / 256 for s, n in zip(vol.spacing, vol.hu.shape))
+    # zoom maps the corner voxels onto each other: output voxel i sits at input i (n - 1) / 255
+    return hu, tuple(s * (n - 1) / 255 for s, n in zip(vol.spacing, vol.hu.shape))
 
 
 @pytest.fixture(scope="module")

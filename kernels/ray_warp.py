@@ -100,6 +100,27 @@ def lerp_index(q: wp.float64, n: int):
     return i0, qc - wp.float64(i0), inside
 
 
+@wp.func
+def lerp_index32(q: float, n: int):
+    # as lerp_index in float32, for n >= 2 (no slope needed: forward only)
+    qc = wp.clamp(q, 0.0, float(n - 1))
+    i0 = wp.min(int(qc), n - 2)
+    return i0, qc - float(i0)
+
+
+@wp.func
+def sample32(mu: wp.array3d(dtype=wp.float32), q: wp.vec3):
+    # trilinear value at voxel-centre index coordinates q (float32)
+    i, fi = lerp_index32(q[0], mu.shape[0])
+    j, fj = lerp_index32(q[1], mu.shape[1])
+    k, fk = lerp_index32(q[2], mu.shape[2])
+    c00 = wp.lerp(mu[i, j, k], mu[i, j, k + 1], fk)
+    c01 = wp.lerp(mu[i, j + 1, k], mu[i, j + 1, k + 1], fk)
+    c10 = wp.lerp(mu[i + 1, j, k], mu[i + 1, j, k + 1], fk)
+    c11 = wp.lerp(mu[i + 1, j + 1, k], mu[i + 1, j + 1, k + 1], fk)
+    return wp.lerp(wp.lerp(c00, c01, fj), wp.lerp(c10, c11, fj), fi)
+
+
 def _make(dtype):
     """Forward and backward kernels for one volume dtype (float32 or float64)."""
 
@@ -383,7 +404,35 @@ def _make(dtype):
         go[r] = g * wp.cw_mul(guo, inv_s)
         gd[r] = g * wp.cw_mul(gud, inv_s)
 
-    return {"siddon": (siddon_forward, siddon_backward), "trilinear": (trilinear_forward, trilinear_backward)}
+    @wp.kernel(module="unique")
+    def trilinear_forward_fast(mu: wp.array3d(dtype=wp.float32), inv_s: wp.vec3d, orig: wp.array(dtype=wp.vec3d),
+                               dirs: wp.array(dtype=wp.vec3d), lo: wp.vec3d, hi: wp.vec3d, step: wp.float64,
+                               out: wp.array(dtype=wp.float64)):
+        # trilinear_forward with float32 sample positions and interpolation (about 1.6x faster on
+        # the CPU, 3e-7 relative on the chest CT); the entry, exit and step stay float64
+        r = wp.tid()
+        uo, ud = edge_ray(orig[r], dirs[r], inv_s)
+        full = wp.vec3d(wp.float64(mu.shape[0]), wp.float64(mu.shape[1]), wp.float64(mu.shape[2]))
+        t0, t1, _a0, _a1 = ray_box(uo, ud, wp.vec3d(), full)
+        acc = wp.float64(0.0)
+        dt = wp.float64(0.0)
+        if t1 > t0:
+            n, dt = steps_of(t0, t1, step)
+            k0, k1 = sample_range(uo, ud, lo, hi, t0, dt, n)
+            half = wp.vec3d(wp.float64(0.5), wp.float64(0.5), wp.float64(0.5))
+            q0d = uo + (t0 + wp.float64(0.5) * dt) * ud - half
+            q0 = wp.vec3(float(q0d[0]), float(q0d[1]), float(q0d[2]))
+            dq = wp.vec3(float(dt * ud[0]), float(dt * ud[1]), float(dt * ud[2]))
+            s = float(0.0)
+            for k in range(k0, k1):
+                s += sample32(mu, q0 + float(k) * dq)
+            acc = wp.float64(s)
+        out[r] = acc * dt
+
+    kernels = {"siddon": (siddon_forward, siddon_backward), "trilinear": (trilinear_forward, trilinear_backward)}
+    if dtype == wp.float32:
+        kernels["trilinear-fast"] = (trilinear_forward_fast, None)
+    return kernels
 
 
 _KERNELS = {}
@@ -436,7 +485,7 @@ def support_box(mu: np.ndarray, method: str) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def integrate(mu, spacing, origins, directions, method, step, box, out, threads=None):
+def integrate(mu, spacing, origins, directions, method, step, box, out, threads=None, fast=False):
     """Line integral of ``mu`` along each ray into ``out`` (float64, one per ray).
 
     Parameters
@@ -456,7 +505,13 @@ def integrate(mu, spacing, origins, directions, method, step, box, out, threads=
     out : warp.array of float64, (R,)
     threads : int, optional
         CPU threads (default :func:`default_threads`); ignored on CUDA.
+    fast : bool
+        Trilinear with a float32 volume of at least 2 voxels per axis: float32
+        sample positions and interpolation (not what the backward pass
+        differentiates; about 3e-7 relative difference).
     """
+    if fast and method == "trilinear" and mu.dtype == wp.float32 and min(mu.shape) >= 2:
+        method = "trilinear-fast"
     fwd, _ = _kernels(_np_dtype(mu), method)
     inv_s = wp.vec3d(*(1.0 / float(s) for s in spacing))
     lo, hi = (wp.vec3d(*(float(v) for v in b)) for b in box)

@@ -11,7 +11,10 @@ through the centres of the pixel's ``s x s`` sub-squares.
 rule at ``step`` mm; ``method="siddon"`` gives the exact integral of the
 piecewise-constant volume (each voxel's ``mu`` times its chord), the other
 renderer DiffDRR offers.  Kernels: :mod:`synxray.kernels.ray_warp` (Warp, CPU
-on all cores and CUDA), reference :mod:`synxray.kernels.ray_numpy`.
+on all cores and CUDA), reference :mod:`synxray.kernels.ray_numpy`.  Rendering
+(:meth:`RayProjector.integral`) samples a float32 volume at float32 positions
+(entry, exit and step in float64; 3e-7 relative on the chest CT); the
+differentiable path (:mod:`synxray.diff`) is float64 throughout.
 """
 
 from __future__ import annotations
@@ -217,7 +220,8 @@ class RayProjector:
         o = wp.array(origins.detach().cpu().numpy().astype(np.float64), dtype=wp.vec3d, device=self.device)
         d = wp.array(directions.detach().cpu().numpy().astype(np.float64), dtype=wp.vec3d, device=self.device)
         out = wp.empty(len(o), dtype=wp.float64, device=self.device)
-        self._k.integrate(self._mu, self.spacing, o, d, self.method, self.step, self.box, out, self.threads)
+        self._k.integrate(self._mu, self.spacing, o, d, self.method, self.step, self.box, out, self.threads,
+                          fast=True)
         return torch.from_numpy(out.numpy())
 
     def integral(self, geometry: Geometry) -> torch.Tensor:
