@@ -39,6 +39,14 @@ Detector
     detector coordinate ``u`` maps to the continuous pixel coordinate
     ``row = (u + ur) / pr + (H - 1) / 2`` (pixel centres at integers), and
     likewise ``col``.  The nearest-bin rule is ``floor(row + 0.5)``, as SPEC 2.
+Attenuation pixel (the one definition, SPEC 5)
+    The line integral of ``mu`` along the ray from the source (parallel: along
+    the central-ray direction) through the pixel centre, ``mu`` trilinear
+    between voxel centres (the edge value held in the outer half voxel, 0
+    outside the volume box); with ``pixel_samples=s``, the mean of that
+    integral over the ``s x s`` rays through the centres of the pixel's
+    ``s x s`` sub-squares.  :mod:`synxray.raycast` computes it;
+    :func:`pixel_rays` gives the rays.
 
 With ``sid = sdd`` (detector through the isocentre), pitch = spacing and a
 very large ``sid``, the cone beam reduces to the parallel projector of SPEC 2
