@@ -22,6 +22,10 @@ Commands: the README's ``bash`` blocks are extracted and checked by these rules.
    ``synxray dataset verify``.  ``sr train`` must leave ``best.pt`` and ``last.pt``, and
    ``sr eval`` its result tables.  ``--write-geometry`` files must load with the pose that
    was asked for.
+5. Read in order, every input of a command (README, then each docs page) must be a repository
+   file, the phantom, the user's own data named in :data:`USER_DATA`, or an output of an
+   earlier command.  The ``bash`` blocks of docs/*.md are parsed and checked this way too, never
+   run.
 """
 
 from __future__ import annotations
@@ -82,6 +86,10 @@ def commands(body: str):
 
 def synxray_argv(cmd):
     """The ``synxray`` arguments of a command, or None when it is not a synxray command."""
+    while cmd and re.fullmatch(r"[A-Z_][A-Z0-9_]*=.*", cmd[0]):  # VAR=value prefixes
+        cmd = cmd[1:]
+    if cmd[:2] == ["nice", "-n"]:
+        cmd = cmd[3:]
     if cmd[0] == "synxray":
         return cmd[1:]
     if cmd[0] == "torchrun" and "synxray.cli" in cmd:
@@ -142,10 +150,13 @@ def test_two_setup_commands_and_the_torch_pin():
 # ------------------------------------------------------------------ every command parses
 
 def _all_commands():
+    """Commands of the README's blocks and of the docs' blocks (the docs' are never run)."""
     out = []
-    for n, (quick, cmds) in enumerate(bash_blocks(README.read_text())):
-        for cmd in cmds:
-            out.append(pytest.param(quick, cmd, id=f"block{n}-" + "-".join(cmd[:3])))
+    for md in _md_files():
+        stem = "README" if md == README else md.stem
+        for n, (quick, cmds) in enumerate(bash_blocks(md.read_text())):
+            for cmd in cmds:
+                out.append(pytest.param(quick and md == README, cmd, id=f"{stem}-block{n}-" + "-".join(cmd[:3])))
     return out
 
 
@@ -166,7 +177,11 @@ def test_every_readme_command_parses(quick, cmd):
     if cmd[:3] == ["python", "-m", "pytest"]:
         return
     argv = synxray_argv(cmd)
-    assert argv is not None, f"README shows a command the test does not know: {' '.join(cmd)}"
+    if argv is None:  # another program: its repository paths must exist
+        for tok in cmd:
+            if tok.split("/")[0] in REPO_DIRS and "/" in tok:
+                assert (ROOT / tok).exists(), f"{tok} (in: {' '.join(cmd)}) is not in the repository"
+        return
     args = _parse(argv)
     for tok in argv:
         if tok.split("/")[0] in ("sr", "docs") and "/" in tok:
@@ -223,18 +238,23 @@ def test_every_input_exists_before_a_command_reads_it():
     """Read in order, each command's inputs are repository files, the phantom, the user's own data
     (:data:`USER_DATA`) or the output of an earlier README command: ``--data synxray_s`` with
     nothing building ``synxray_s`` fails here."""
-    made = []
-    for _, cmds in bash_blocks(README.read_text()):
-        for cmd in cmds:
-            argv = synxray_argv(cmd)
-            if argv is None:
-                continue
-            ins, outs = _io(argv, _parse(argv))
-            for p in ins:
-                ok = (re.fullmatch(r"phantom(:\d+)?", p) or p in USER_DATA or (ROOT / p).exists()
-                      or any(p == m or p.startswith(m.rstrip("/") + "/") for m in made))
-                assert ok, f"synxray {' '.join(argv)}: nothing in the README makes {p!r} first"
-            made += outs
+    def walk(md, made):
+        for _, cmds in bash_blocks(md.read_text()):
+            for cmd in cmds:
+                argv = synxray_argv(cmd)
+                if argv is None:
+                    continue
+                ins, outs = _io(argv, _parse(argv))
+                for p in ins:
+                    ok = (re.fullmatch(r"phantom(:\d+)?", p) or p in USER_DATA or (ROOT / p).exists()
+                          or any(p == m or p.startswith(m.rstrip("/") + "/") for m in made))
+                    assert ok, f"{md.name}: synxray {' '.join(argv)}: nothing makes {p!r} first"
+                made = made + outs
+        return made
+
+    made = walk(README, [])
+    for md in DOCS:  # a docs page may use what the README made
+        walk(md, made)
 
 
 # ------------------------------------------------------------------ quick commands run
