@@ -63,7 +63,7 @@ def cases(n, seed, shape, spacing):
 
 def study(n=20, seed=0, out=None, similarity="ncc", optimizer="lbfgs"):
     from synxray.raycast import RayProjector
-    from synxray.register import pose_error, register
+    from synxray.registration import pose_error, register
 
     (hu, sp), (small, sp_small) = volumes()
     render = RayProjector(hu, spacing=sp, pixel_samples=2)
@@ -111,7 +111,7 @@ def setup():
 
 
 def test_register_one(benchmark, setup):
-    from synxray.register import register
+    from synxray.registration import register
 
     reg, target, start = setup
     register(None, target, start, projector=reg, max_iters=3)

@@ -16,6 +16,9 @@ from synxray.phantom import head_phantom
 from synxray.projector import Projector, project, render
 from synxray.carm import Geometry, Needle
 from synxray.carm_render import CarmProjector, render_carm
+from synxray.raycast import RayProjector
+from synxray.diff import Pose
+from synxray.registration import Registration, register
 
 __all__ = [
     "render",
@@ -23,6 +26,10 @@ __all__ = [
     "Projector",
     "render_carm",
     "CarmProjector",
+    "RayProjector",
+    "Pose",
+    "register",
+    "Registration",
     "Geometry",
     "Needle",
     "LUT",

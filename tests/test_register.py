@@ -10,7 +10,7 @@ import synxray
 from synxray.carm import Geometry
 from synxray.cli import main
 from synxray.raycast import RayProjector
-from synxray.register import gradient_ncc, ncc, pose_error, register
+from synxray.registration import gradient_ncc, ncc, pose_error, register
 
 SHAPE = (40, 40, 40)
 SPACING = (2.0, 2.0, 2.0)

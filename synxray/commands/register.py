@@ -58,7 +58,7 @@ def _read_xray(path: Path, kind: str) -> np.ndarray:
 
 def run(args) -> int:
     from synxray.atomic import write_text
-    from synxray.register import pose_error, register
+    from synxray.registration import pose_error, register
 
     out = Path(args.output)
     if out.suffix.lower() != ".json":
