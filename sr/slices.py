@@ -23,7 +23,36 @@ import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["run_slices", "subprocess_runner", "main"]
+__all__ = ["run_slices", "subprocess_runner", "checkpoint_mb", "main"]
+
+
+def checkpoint_mb(config, overrides=()) -> dict:
+    """Size in MB (10^6 bytes) of the ``last.pt`` a config's training writes, without training or data.
+
+    Builds the networks and optimizers, gives every parameter a zero gradient and
+    takes one optimizer step (so Adam's moments exist, as after any real step),
+    then serialises :meth:`Trainer.state` in memory.
+    """
+    import io
+
+    import torch
+
+    from synxray.sr.config import load_config
+    from synxray.sr.train import Trainer
+
+    cfg = load_config(config, [*overrides, "train.resume=null"])
+    tr = Trainer(cfg, {"train": [None], "val": None})
+    for opt in (tr.opt_g, tr.opt_d):
+        if opt is not None:
+            for g in opt.param_groups:
+                for p in g["params"]:
+                    p.grad = torch.zeros_like(p)
+            opt.step()
+    buf = io.BytesIO()
+    torch.save(tr.state(), buf)
+    n_g = sum(p.numel() for p in tr.gen_params)
+    n_d = sum(p.numel() for p in tr.critic.parameters()) if tr.critic is not None else 0
+    return {"last_pt_mb": buf.tell() / 1e6, "generator_params": n_g, "critic_params": n_d}
 
 
 def subprocess_runner(config, overrides) -> dict:
@@ -69,7 +98,11 @@ def main(argv=None) -> int:
     p.add_argument("--slice-s", type=float, default=480.0, help="seconds per slice (default 480: 8 minutes)")
     p.add_argument("--max-mb", type=float, default=60.0, help="largest last.pt carried between slices (MB)")
     p.add_argument("--slices", type=int, default=None, help="stop after this many slices (default: until finished)")
+    p.add_argument("--checkpoint-size", action="store_true", help="only print the size of last.pt for this config")
     a = p.parse_args(argv)
+    if a.checkpoint_size:
+        print(json.dumps(checkpoint_mb(a.config, a.overrides)))
+        return 0
     try:
         s = run_slices(a.config, a.overrides, a.slice_s, a.max_mb, a.slices)
     except (ValueError, OSError, RuntimeError) as exc:

@@ -231,3 +231,16 @@ def test_two_time_slices_equal_one_uninterrupted_run(tmp_path):
     assert "opt_g" not in best and "critic" not in best  # weights only: nothing stored twice
     with pytest.raises(ValueError, match="above --max-mb"):
         run_slices(cfg_file, [f"train.out_dir={tmp_path / 'sliced'}"], max_mb=1e-3, runner=runner, log=lambda m: None)
+
+
+def test_checkpoint_size_estimate_matches_a_real_last_pt(tmp_path):
+    import yaml
+
+    from synxray.sr.slices import checkpoint_mb
+
+    cfg = _cfg(tmp_path / "run", max_steps=1, warmup_epochs=0)
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
+    Trainer(cfg, _sets()).fit()
+    real = (tmp_path / "run" / "last.pt").stat().st_size / 1e6
+    est = checkpoint_mb(tmp_path / "c.yaml")
+    assert est["last_pt_mb"] == pytest.approx(real, rel=0.02)
