@@ -355,3 +355,82 @@ def test_fit_axis_fills_the_frame(tmp_path):
         hr = [_png(out / r["files"]["HR"]) for r in _records(out) if r["split"] == "test"]
         body[fit] = np.mean([(h < 250).mean() for h in hr])
     assert body["axis"] > 1.8 * body["diagonal"]  # area scales by about (64 / (62 / sqrt(3)))^2 = 3.2
+
+
+def test_crops_are_inside_the_body(tmp_path):
+    """--min-body F: every training crop's input patch is at least F body (I > 4), measured here on the PNGs."""
+    common = ["--ct", "phantom:48", "--image-size", "64", "--crop-size", "24", "--limit", "8", "--test-groups", "1",
+              "--workers", "1", "--seed", "2", "--quiet"]
+    fracs = {}
+    for mb in ("0.6", "0"):
+        out = tmp_path / f"mb{mb}"
+        assert main(["dataset", "refsr", *common, "--min-body", mb, "-o", str(out)]) == 0
+        cfg = json.loads((out / "dataset.json").read_text())["config"]
+        train = [r for r in _records(out) if r["split"] == "train"]
+        got = [float((_png(out / r["files"]["input"]) < 251).mean()) for r in train]
+        if mb == "0":
+            assert "crop_body" not in cfg and all("body_fraction" not in r for r in train)
+        else:
+            assert cfg["crop_body"] == {"min_fraction": 0.6, "level": 4, "candidates": 16,
+                                        "measured_on": "input patch"}
+            assert [r["body_fraction"] for r in train] == pytest.approx(got, abs=1e-6)
+            for r in train:  # reference patch cut from the same box as the input
+                top, left, h, w = r["box"]
+                assert (h, w) == (24, 24) and 0 <= top <= 40 and 0 <= left <= 40
+        fracs[mb] = got
+    assert min(fracs["0.6"]) >= 0.6
+    assert min(fracs["0"]) < 0.6  # drawn anywhere, some crops are mostly air: the threshold did something
+    assert main(["dataset", "verify", str(tmp_path / "mb0.6")]) == 0
+
+
+def test_splat_is_a_recorded_recipe_option(tmp_path):
+    common = ["--ct", "phantom:40", "--image-size", "64", "--crop-size", "16", "--limit", "1", "--test-groups", "1",
+              "--workers", "1", "--quiet", "--min-body", "0"]
+    hr = {}
+    for splat in ("nearest", "bilinear"):
+        out = tmp_path / splat
+        assert main(["dataset", "refsr", *common, "--splat", splat, "-o", str(out)]) == 0
+        assert json.loads((out / "dataset.json").read_text())["config"]["splat"] == splat
+        g = next(r for r in _records(out) if r["split"] == "test")
+        hr[splat] = _png(out / g["files"]["HR"])
+        vol = fit_volume(synxray.head_phantom(40), (1, 1, 1), 64)
+        want = synxray.Projector(vol, backend="numba", detector_shape=(64, 64), splat=splat).render(g["hr_angles"])
+        want8 = (255 - np.rint(np.clip(want.numpy(), 0, 255))).astype(np.uint8)
+        assert np.abs(hr[splat].astype(int) - want8.astype(int)).max() <= 1
+    assert np.abs(hr["nearest"].astype(int) - hr["bilinear"].astype(int)).max() > 1
+
+
+def test_limit_caps_test_groups_and_says_so(tmp_path, capsys):
+    from synxray.devices import resolve
+
+    args = [a for a in ARGS if a not in ("--test-groups", "3")]
+    out = tmp_path / "lim"
+    assert main(["dataset", "refsr", *args, "--workers", "1", "-o", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "--limit 6: at most 6 training pairs and 6 of 30 test groups (pass --test-groups to choose)" in err
+    recs = _records(out)
+    assert sum(r["split"] == "test" for r in recs) == 6 and sum(r["split"] == "train" for r in recs) == 30
+    cfg = json.loads((out / "dataset.json").read_text())["config"]
+    assert cfg["test_groups"] == 6
+    # --device defaults to the best device present, as in render (here: the CPU)
+    assert cfg["device"] == resolve("warp", None)[1]
+
+
+def test_choose_box_against_brute_force():
+    from synxray.datasets.generate import choose_box
+
+    view = np.full((30, 40), 255, np.uint8)
+    view[18:27, 25:37] = 100  # a 9 x 12 body blob in the lower right
+    view[20, 30] = 252  # within 4 levels of air: not body
+    air = [[0, 0, 8, 8], [2, 3, 8, 8]]
+
+    def frac(t, l, h=8, w=8):
+        return float((view[t:t + h, l:l + w] < 251).mean())
+
+    box, f = choose_box(view, air, 0.9, 4)
+    passing = [(t, l) for t in range(23) for l in range(33) if frac(t, l) >= 0.9]
+    best = min(passing, key=lambda p: ((p[0] - 0) ** 2 + (p[1] - 0) ** 2, p[0], p[1]))
+    assert box == [*best, 8, 8] and f == pytest.approx(frac(*best))
+    assert choose_box(view, [[19, 27, 8, 8], *air], 0.9, 4)[0] == [19, 27, 8, 8]  # a passing candidate wins
+    box, f = choose_box(view, air, 1.01, 4)  # nothing passes: the most body
+    assert f == pytest.approx(max(frac(t, l) for t in range(23) for l in range(33)))

@@ -27,8 +27,9 @@ safe too.
 Crops inside the body: a planned crop has candidate boxes (the first is the
 seeded box of old); the worker takes the first whose input patch is at least
 ``min_body`` body (pixels darker than ``255 - body_level`` in the fluoroscopy
-look, i.e. ``I > body_level``), else the candidate with the most body, and
-records the box and its ``body_fraction``.  The choice depends only on the
+look, i.e. ``I > body_level``), else the passing box nearest the first
+candidate found by an exhaustive search (:func:`choose_box`), and records the
+box and its ``body_fraction``.  The choice depends only on the
 plan and the rendered view, so it is as reproducible as the pixels.
 
 Reproducibility: the bytes depend only on the plan and the renderer.  With
@@ -158,19 +159,34 @@ def body_fraction(patch, level: int) -> float:
 
 
 def choose_box(view, candidates, min_fraction: float, level: int):
-    """The first candidate box of ``view`` with body fraction >= ``min_fraction``, else the one with the most.
+    """A box of ``view`` whose body fraction is at least ``min_fraction``.
+
+    The first such candidate (seeded, in order); if none passes, the box of
+    that size anywhere in the view that passes and lies nearest the first
+    candidate (ties: smaller top, then left); if no box passes, the one with
+    the most body, nearest the first candidate.  So a crop is below the
+    threshold only when every box of its size is.
 
     Returns ``(box, fraction)``; the fraction is rounded to 6 decimals (as recorded).
     """
-    best = None
     for box in candidates:
         top, left, h, w = box
         frac = round(body_fraction(view[top:top + h, left:left + w], level), 6)
         if frac >= min_fraction:
             return list(box), frac
-        if best is None or frac > best[1]:
-            best = (list(box), frac)
-    return best
+    top0, left0, h, w = candidates[0]
+    body = (np.asarray(view) < 255 - int(level)).astype(np.int64)
+    ii = np.zeros((body.shape[0] + 1, body.shape[1] + 1), dtype=np.int64)
+    ii[1:, 1:] = body.cumsum(0).cumsum(1)  # integral image: box sums in O(1)
+    sums = ii[h:, w:] - ii[:-h, w:] - ii[h:, :-w] + ii[:-h, :-w]  # [top, left] -> body pixels of the box
+    frac = np.round(sums / float(h * w), 6)
+    ok = frac >= min_fraction
+    pick = ok if ok.any() else frac == frac.max()
+    tops, lefts = np.nonzero(pick)
+    d = (tops - top0) ** 2 + (lefts - left0) ** 2
+    k = int(np.lexsort((lefts, tops, d))[0])
+    t, l = int(tops[k]), int(lefts[k])
+    return [t, l, h, w], float(frac[t, l])
 
 
 def prepare_volumes(cts, work: Path, image_size: int, log=None, view: str = "slice",

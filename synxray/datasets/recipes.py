@@ -28,9 +28,11 @@ SynXray RefSR (``refsr``)
 - Crops: 5 boxes ``crop x crop`` per pair, top-left uniform over the image,
   the same box on input and reference.  Inside the body: each crop has
   ``crop_candidates`` seeded boxes (the first is the box above); the first
-  whose input patch is at least ``min_body`` body is taken, else the one with
-  the most body (:func:`synxray.datasets.generate.choose_box`; the manifest
-  records the box and its ``body_fraction``, the config the threshold).
+  whose input patch is at least ``min_body`` body is taken, else the passing
+  box nearest the first one, found by exhaustive search, so a crop is below
+  the threshold only when every box of its size in the view is
+  (:func:`synxray.datasets.generate.choose_box`; the manifest records the box
+  and its ``body_fraction``, the config the threshold).
 - Splatting: ``splat="bilinear"`` by default (anti-aliased; bench/RESULTS.md
   recommends it for datasets: nearest leaves grid streaks in oblique views),
   ``"nearest"`` for the thesis-exact bins; recorded in the config.
