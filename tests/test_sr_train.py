@@ -244,3 +244,19 @@ def test_checkpoint_size_estimate_matches_a_real_last_pt(tmp_path):
     real = (tmp_path / "run" / "last.pt").stat().st_size / 1e6
     est = checkpoint_mb(tmp_path / "c.yaml")
     assert est["last_pt_mb"] == pytest.approx(real, rel=0.02)
+
+
+def test_best_fp16_weights_load_for_evaluation(tmp_path):
+    from synxray.sr.evaluate import load_model
+
+    tr = Trainer(_cfg(tmp_path, max_steps=3, epochs=1, best_fp16=True), _sets())
+    tr.fit()
+    ck = load_checkpoint(tmp_path / "best.pt")
+    assert all(v.dtype == torch.float16 for v in ck["model"].values() if v.is_floating_point())
+    net, _ = load_model(tmp_path / "best.pt")
+    s = _sets()["val"][0]
+    b = {k: s[k][None] for k in ("LR", "LR_sr", "Ref", "Ref_sr")}
+    with torch.no_grad():
+        want = tr.net.eval()(b["LR"], b["LR_sr"], b["Ref"], b["Ref_sr"])["sr"]
+        got = net(b["LR"], b["LR_sr"], b["Ref"], b["Ref_sr"])["sr"]
+    assert (got - want).abs().max() < 2e-2 and not torch.equal(got, want)  # fp16 rounding, nothing more
