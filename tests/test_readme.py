@@ -124,6 +124,19 @@ def test_links_resolve_inside_the_repository(md):
     assert not re.search(r"(?<![\w-])(\.\./)*shared/", text), f"{md.name} refers to shared/, which a clone lacks"
 
 
+def test_no_file_points_outside_the_repository():
+    """No source, doc or config names the session's shared folder, the seed thesis file or SPEC.md."""
+    bad = re.compile(r"SPEC\.md|seed/thesis|/work/shared|\.\./shared/")
+    hits = []
+    files = [p for p in ROOT.iterdir() if p.is_file()]
+    files += [p for d in REPO_DIRS for p in (ROOT / d).rglob("*") if p.is_file() and "__pycache__" not in p.parts]
+    for p in files:
+        if p.suffix in (".py", ".md", ".yaml", ".toml", ".json") and p != Path(__file__).resolve():
+            if bad.search(p.read_text(errors="replace")):
+                hits.append(str(p.relative_to(ROOT)))
+    assert not hits, f"files refer to paths a clone lacks: {hits}"
+
+
 def test_readme_links_the_docs():
     text = README.read_text()
     assert "docs/README.md" in LINK.findall(text) or "docs/" in LINK.findall(text)
