@@ -145,9 +145,10 @@ def test_keyboard_turns_the_carm(page):
     assert np.abs(_frame_png(page).astype(np.int64) - before).mean() > 1
 
 
-@pytest.mark.parametrize("model, transport", [("lut", "png"), ("attenuation", "jpeg")])
-def test_saved_view_and_geometry_render_the_same_image_through_carm(page, tmp_path, model, transport):
+@pytest.mark.parametrize("model, transport, splat", [("lut", "png", "nearest"), ("attenuation", "jpeg", "area")])
+def test_saved_view_and_geometry_render_the_same_image_through_carm(page, tmp_path, model, transport, splat):
     page.select_option('select[name="model"]', model)
+    page.select_option('select[name="splat"]', splat)
     page.select_option('select[name="format"]', transport)
     page.check('input[name="invert"]')
     page.check('input[name="needle"]')
@@ -155,7 +156,8 @@ def test_saved_view_and_geometry_render_the_same_image_through_carm(page, tmp_pa
     page.locator('input[type=range][name="primary"]').fill("-40")
     _wait_pose(page, "primary", -40)
     header = page.evaluate("() => window.synxraySim.last.header")
-    assert header["model"] == model and header["format"] == transport and header["needle"] is not None
+    assert (header["model"], header["format"], header["splat"]) == (model, transport, splat)
+    assert header["needle"] is not None
     with page.expect_download() as dl:
         page.click("#save-png")  # a JPEG view is rendered again as PNG for the file
     dl.value.save_as(tmp_path / "view.png")

@@ -52,6 +52,7 @@ def test_missing_fields_take_the_defaults():
     ('{"size": 8}', "size 8 is out of range"),
     ('{"model": "dict"}', "model must be one of lut, attenuation"),
     ('{"projection": "fan"}', "projection must be one of cone, parallel"),
+    ('{"splat": "cubic"}', "splat must be one of nearest, bilinear, area"),
     ('{"format": "gif"}', "format must be one of png, jpeg"),
     ('{"quality": 5}', "quality 5 is out of range"),
     ('{"invert": 1}', "invert must be true or false"),

@@ -63,18 +63,20 @@ def test_frame_is_the_library_render(vol, backend_device):
         assert header["id"] == 5 and Geometry.from_dict(header["geometry"]) == g
         assert header["needle"] == {"hub": [23.25, 0.0, 23.25], "tip": [23.25, 30.0, 23.25]}
         # reference: the library's one-call render and the fluoroscopy look of SPEC 4
-        ref = render_carm(vol, g, needle=Needle((23.25, 0.0, 23.25), (23.25, 30.0, 23.25)), backend=backend,
-                          device=device).image.cpu().numpy()
+        ref = render_carm(vol, g, needle=Needle((23.25, 0.0, 23.25), (23.25, 30.0, 23.25)), splat="nearest",
+                          backend=backend, device=device).image.cpu().numpy()
         expect = (255.0 - np.clip(ref.astype(np.float64), 0, 255)).astype(np.uint8)
         assert expect.std() > 10
         np.testing.assert_array_equal(_png(data), expect)
         assert header["render_ms"] > 0 and "--needle 23.25 0.0 23.25 23.25 30.0 23.25" in header["command"]
 
-        ws.send(json.dumps({"id": 6, "model": "attenuation", "format": "jpeg", "quality": 95}))
+        ws.send(json.dumps({"id": 6, "model": "attenuation", "splat": "area", "format": "jpeg", "quality": 95}))
         header, data = _recv(ws, "frame")
         assert header["id"] == 6 and header["format"] == "jpeg" and data[:2] == b"\xff\xd8"
+        assert header["splat"] == "area" and "--splat area" in header["command"]
         g = Geometry(detector_shape=(32, 32), pixel_pitch=(sim.defaults.pitch,) * 2)
-        p = render_carm(vol, g, model="attenuation", backend=backend, device=device).integral.cpu().numpy()
+        p = render_carm(vol, g, model="attenuation", splat="area", backend=backend,
+                        device=device).integral.cpu().numpy()
         ref = np.clip(p.astype(np.float64) * 255.0 / np.percentile(p, 99.5), 0, 255)
         assert np.abs(_png(data).astype(np.float64) - ref).mean() < 3.0  # JPEG q95 on a 32^2 image
 

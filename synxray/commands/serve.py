@@ -21,6 +21,9 @@ def add_parser(sub) -> None:
     c.add_argument("--max-size", type=int, default=1024,
                    help="largest detector size the page may ask for (default 1024)")
     c.add_argument("--model", default="lut", choices=("lut", "attenuation"), help="initial model (default lut)")
+    c.add_argument("--splat", default="nearest", choices=("nearest", "area", "bilinear"),
+                   help="initial voxel splat (default nearest: the thesis, and several times faster than area for "
+                        "a new pose; area is free of grid artefacts)")
     c.add_argument("--backend", default="auto",
                    help="auto (default: warp on a CUDA device, else numba, the faster CPU path), warp or numba")
     c.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: best present)")
@@ -65,7 +68,7 @@ def run(args) -> int:
     sock = bind_socket(args.host, args.port)  # a busy port fails before the CT loads
     try:
         vol = load_input(args)
-        sim = Simulator(vol, model=args.model, size=args.size, max_size=args.max_size, backend=args.backend,
+        sim = Simulator(vol, model=args.model, splat=args.splat, size=args.size, max_size=args.max_size, backend=args.backend,
                         device=args.device, input_args=_input_args(args))
         sim.render(sim.defaults)  # compile the kernels before the first page asks
         server = make_server(create_app(sim))

@@ -18,6 +18,7 @@ Fields (units, ranges)
 ``size``            detector pixels per side, 16 .. the server's ``max_size``
 ``projection``      "cone" or "parallel"
 ``model``           "lut" (thesis) or "attenuation" (exp(-line integral))
+``splat``           "nearest" (the thesis; fastest), "area" or "bilinear" (:class:`synxray.CarmProjector`)
 ``level``, ``width`` display window on the 8-bit scale of ``synxray carm``'s PNG:
                     level -255 .. 510, width 1 .. 1020 (127.5 / 255 = unchanged)
 ``invert``          bool, fluoroscopy look (bone dark)
@@ -38,7 +39,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from synxray.carm import PROJECTIONS, Geometry, Needle
-from synxray.carm_render import MODELS
+from synxray.carm_render import MODELS, SPLATS
 
 __all__ = ["RequestError", "ViewRequest", "Limits", "parse_request", "MAX_MESSAGE_BYTES", "FORMATS"]
 
@@ -86,6 +87,7 @@ class ViewRequest:
     size: int = 256
     projection: str = "cone"
     model: str = "lut"
+    splat: str = "nearest"
     level: float = 127.5
     width: float = 255.0
     invert: bool = False
@@ -259,6 +261,8 @@ def parse_request(text, limits: Limits = Limits(), defaults: ViewRequest = ViewR
             out[key] = _choice(key, v, PROJECTIONS, rid)
         elif key == "model":
             out[key] = _choice(key, v, MODELS, rid)
+        elif key == "splat":
+            out[key] = _choice(key, v, SPLATS, rid)
         elif key == "format":
             out[key] = _choice(key, v, FORMATS, rid)
         elif key in ("invert", "save"):

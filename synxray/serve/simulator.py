@@ -96,7 +96,10 @@ class Simulator:
     volume : synxray.Volume
         The CT (``gray`` for ``lut``, ``hu`` for ``attenuation``), axes (slice, row, column).
     model : {"lut", "attenuation"}
-        Initial model of the page; the other is built on first use and kept.
+        Initial model of the page; the other is built on first use.
+    splat : {"nearest", "area", "bilinear"}
+        Initial voxel splat (:class:`synxray.CarmProjector`).  Default ``nearest``: the thesis, and
+        several times faster than ``area`` for a pose not seen before (``bench/RESULTS.md``).
     size : int
         Initial detector pixels per side.
     max_size : int
@@ -108,7 +111,7 @@ class Simulator:
         command line shown on the page.
     """
 
-    def __init__(self, volume, *, model="lut", size=256, max_size=1024, backend="auto", device=None,
+    def __init__(self, volume, *, model="lut", splat="nearest", size=256, max_size=1024, backend="auto", device=None,
                  input_args=("INPUT",)):
         if isinstance(size, bool) or not isinstance(size, int) or not 16 <= size <= max_size:
             raise ValueError(f"size must be an int in 16..{max_size}, got {size!r}")
@@ -121,16 +124,20 @@ class Simulator:
         box = tuple((n - 1) * s for n, s in zip(self.shape, self.spacing))
         self.limits = Limits(max_size=max_size, box_mm=box)
         g = ViewRequest()
-        self.defaults = ViewRequest(model=model, size=size,
+        self.defaults = ViewRequest(model=model, splat=splat, size=size,
                                     pitch=round(default_pitch(self.shape, self.spacing, size, g.sid, g.sdd), 3))
-        self.projector(model)  # load the initial model now: a bad volume fails before the server starts
+        self.projector(model, splat)  # load the initial model now: a bad volume fails before the server starts
 
-    def projector(self, model: str) -> CarmProjector:
-        """The resident projector of ``model`` (built on first use)."""
-        if model not in self._projectors:
-            self._projectors[model] = CarmProjector(self.volume, model=model, backend=self.backend,
-                                                    device=self.device)
-        return self._projectors[model]
+    def projector(self, model: str, splat: str) -> CarmProjector:
+        """The resident projector of ``(model, splat)``, built on first use; the two used last are kept."""
+        key = (model, splat)
+        proj = self._projectors.pop(key, None)
+        if proj is None:
+            proj = CarmProjector(self.volume, model=model, splat=splat, backend=self.backend, device=self.device)
+        self._projectors[key] = proj  # most recent last
+        while len(self._projectors) > 2:
+            self._projectors.pop(next(iter(self._projectors)))
+        return proj
 
     def info(self) -> dict:
         """The ``hello`` message: volume, defaults and limits for the page."""
@@ -142,7 +149,7 @@ class Simulator:
     def command_line(self, req: ViewRequest) -> str:
         """The ``synxray carm`` call that renders this view's image (default window) from the saved files."""
         args = ["synxray", "carm", *self._input_args, "--geometry", "geometry.json", "--model", req.model,
-                "--backend", self.backend]
+                "--splat", req.splat, "--backend", self.backend]
         if self.backend == "warp":
             args += ["--device", self.device]
         if req.invert:
@@ -159,7 +166,7 @@ class Simulator:
 
         g = req.geometry()
         t0 = time.perf_counter()
-        res = self.projector(req.model).render(g, needle=req.make_needle())
+        res = self.projector(req.model, req.splat).render(g, needle=req.make_needle())
         img = res.image.detach().cpu().numpy()
         integ = None if res.integral is None else res.integral.detach().cpu().numpy()
         t1 = time.perf_counter()
@@ -172,6 +179,7 @@ class Simulator:
         t2 = time.perf_counter()
         pts = req.needle_points()
         header = {"type": "frame", "id": req.id, "save": req.save, "geometry": g.to_dict(), "model": req.model,
+                  "splat": req.splat,
                   "level": req.level, "width": req.width, "invert": req.invert, "format": req.format,
                   "needle": None if pts is None else {"hub": list(pts[0]), "tip": list(pts[1])},
                   "render_ms": round(1e3 * (t1 - t0), 2), "encode_ms": round(1e3 * (t2 - t1), 2),

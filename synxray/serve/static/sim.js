@@ -33,6 +33,7 @@
     for (const k of NUMERIC) if (k !== "depth") m[k] = num(k);
     m.projection = form.elements.projection.value;
     m.model = form.elements.model.value;
+    m.splat = form.elements.splat.value;
     m.format = form.elements.format.value;
     m.invert = form.elements.invert.checked;
     m.needle = form.elements.needle.checked ? {
@@ -68,7 +69,7 @@
     const [H, W] = g.detector_shape;
     let t = `LAO/RAO ${g.primary.toFixed(1)}\u00b0  cranial/caudal ${g.secondary.toFixed(1)}\u00b0  ` +
       `in-plane ${g.inplane.toFixed(1)}\u00b0\n${g.projection}  SID ${g.sid} mm  SDD ${g.sdd} mm  ` +
-      `${H}x${W} px of ${g.pixel_pitch[0]} mm\nmodel ${h.model}  window ${h.level}/${h.width}` +
+      `${H}x${W} px of ${g.pixel_pitch[0]} mm\nmodel ${h.model} (${h.splat})  window ${h.level}/${h.width}` +
       `${h.invert ? "  inverted" : ""}  ${h.format}`;
     if (h.needle) t += `\nneedle hub ${h.needle.hub.map((v) => v.toFixed(1)).join(", ")} ` +
       `tip ${h.needle.tip.map((v) => v.toFixed(1)).join(", ")} mm`;
@@ -130,7 +131,7 @@
     sim.hello = h;
     const d = h.defaults;
     for (const k of NUMERIC) if (k !== "depth") setField(k, d[k]);
-    for (const k of ["projection", "model", "format"]) setField(k, d[k]);
+    for (const k of ["projection", "model", "splat", "format"]) setField(k, d[k]);
     setField("invert", d.invert);
     for (const el of fields("size")) el.max = h.max_size;
     // needle default: from the middle of the first row face, straight along axis 1, to the centre
