@@ -7,11 +7,13 @@ Each level of a coarse-to-fine pyramid renders the CT through a detector of
 ``f``-times larger pixels (``f`` = 4, 2, 1 by default) and compares it with
 the target averaged over ``f x f`` blocks; the similarity is normalised
 cross-correlation (NCC), gradient NCC (the NCC of the row and column
-differences, after Penney et al. 1998) or their mean.  The optimiser is Adam
-(degrees and mm move by about the learning rate per step, so the units need
-no scaling), with the learning rate halved whenever the loss stops falling;
-a level ends when the loss has not improved by ``tol`` for ``patience``
-iterations, or after ``max_iters``.
+differences, after Penney et al. 1998) or their mean.  The optimiser is
+L-BFGS with a strong-Wolfe line search (default) or Adam, on the angles in
+degrees and the isocentre in units of 2 mm.  Stopping rule per level: at most
+``max_iters`` evaluations; L-BFGS also stops when the loss or the
+directional derivative changes by less than ``tol``; Adam when the loss has
+not improved by ``tol`` for ``patience`` iterations (its learning rate is
+halved at half that).  Each level starts from the best pose of the previous.
 """
 
 from __future__ import annotations
@@ -154,17 +156,18 @@ def register(volume, target, geometry0: Geometry, *, kind="integral", similarity
         SID, SDD, projection), which stay fixed.
     similarity : {"ncc", "gncc", "ncc+gncc"}
     scales : sequence of int
-        Pyramid factors, coarse to fine (levels whose detector would be
-        under 8 pixels are dropped).
+        Pyramid factors, coarse to fine; levels whose detector would have
+        under 16 pixels a side are dropped (too coarse to steer: on a
+        48 x 48 phantom view a 12 x 12 level led the fit astray).
     method, step
         Ray integration, as :class:`synxray.raycast.RayProjector`; ``step``
         (mm) grows with the level factor by default.
+    optimizer : {"lbfgs", "adam"}
     lr, max_iters : float or sequence, int or sequence
-        Adam learning rate (degrees and mm per step) and the iteration cap,
-        per level.
+        Adam learning rate (degrees, 2 mm per step) and the cap on loss
+        evaluations (forward + backward), per level.
     tol, patience
-        A level ends when ``1 - similarity`` has not fallen by ``tol`` for
-        ``patience`` iterations (the learning rate is halved at half that).
+        Stopping rule (module docstring).
     projector : synxray.raycast.RayProjector, optional
         A resident volume to reuse across registrations.
     callback : callable, optional
@@ -185,9 +188,9 @@ def register(volume, target, geometry0: Geometry, *, kind="integral", similarity
     if projector is None:
         projector = RayProjector(volume, spacing=spacing, mu_water=mu_water, method=method, device=device,
                                  threads=threads)
-    levels_f = [int(f) for f in scales if min(geometry0.detector_shape) // int(f) >= 8]
+    levels_f = [int(f) for f in scales if min(geometry0.detector_shape) // int(f) >= 16 or int(f) == 1]
     if not levels_f or any(f < 1 for f in levels_f):
-        raise ValueError(f"scales {tuple(scales)} leave no level with at least 8x8 pixels")
+        raise ValueError(f"scales {tuple(scales)} leave no level with at least 16x16 pixels; include 1")
     per = lambda v, i: v[min(i, len(v) - 1)] if isinstance(v, (list, tuple)) else v  # noqa: E731
     sim = _similarity(similarity)
     base_step = projector.step
