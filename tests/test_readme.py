@@ -225,6 +225,10 @@ def _io(argv, args):
         ins.append(args.input)
         if args.geometry:
             ins.append(args.geometry)
+    elif sub == "register":
+        ins += [args.input, args.xray, args.geometry]
+    elif sub == "serve":
+        ins.append(args.input)
     elif sub in ("dataset refsr", "dataset sisr"):
         ins += args.ct
     elif sub == "dataset xray":

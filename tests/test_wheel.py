@@ -163,6 +163,44 @@ def test_wheel_has_only_the_synxray_namespace(installed):
     assert "synxray = synxray.cli:main" in z.read(ep).decode()
 
 
+#: Where each installed package's source lives in the repository.
+_SOURCE_DIRS = {"synxray": ROOT / "synxray", "synxray/kernels": ROOT / "kernels", "synxray/sr": ROOT / "sr"}
+
+
+def test_wheel_carries_every_module_and_package_data(installed):
+    """The explicit package list of pyproject.toml misses nothing: every module of every package
+    folder, and every package-data file, is in the wheel byte for byte."""
+    import tomllib
+
+    wheel, _ = installed
+    z = zipfile.ZipFile(wheel)
+    names = set(z.namelist())
+    expected = {}
+    for prefix, src in _SOURCE_DIRS.items():
+        for py in src.rglob("*.py"):
+            rel = py.relative_to(src)
+            if "__pycache__" in rel.parts or not all((src / Path(*rel.parts[:i]) / "__init__.py").is_file()
+                                                     for i in range(len(rel.parts))):
+                continue
+            inner = "/".join(rel.parts)
+            if prefix == "synxray" and rel.parts[0] in ("kernels", "sr"):
+                continue
+            expected[f"{prefix}/{inner}"] = py
+    missing = sorted(set(expected) - names)
+    assert not missing, f"modules missing from the wheel (add their package to pyproject.toml): {missing}"
+    data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"].get("package-data", {})
+    assert "synxray.sr" in data
+    for pkg, patterns in data.items():
+        prefix = pkg.replace(".", "/")
+        src = _SOURCE_DIRS.get(prefix, ROOT / prefix)
+        for pat in patterns:
+            files = sorted(src.glob(pat))
+            assert files, f"package-data {pkg}: {pat} matches nothing in {src}"
+            for f in files:
+                arc = f"{prefix}/{f.relative_to(src).as_posix()}"
+                assert arc in names and z.read(arc) == f.read_bytes(), f"{arc} missing or different in the wheel"
+
+
 def test_both_packages_import_from_the_fresh_env(installed, tmp_path):
     _, venv = installed
     sp = site_packages(venv).resolve()
