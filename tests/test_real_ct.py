@@ -122,8 +122,8 @@ def test_cli_renders_real_chest_ap(chest_dicom, tmp_path, capsys):
 
 def test_fetched_radiographs():
     folder = _fetch("radiographs")
-    names = sorted(p.name for p in folder.iterdir())
-    assert names == ["RG1_UNCR.dcm", "RG3_UNCR.dcm"]
+    names = sorted(p.name for p in folder.iterdir() if not p.name.startswith("."))
+    assert names == ["RG1_UNCR.dcm", "RG3_UNCR.dcm"] and (folder / ".complete").is_file()
     for n in names:
         ds = pydicom.dcmread(folder / n)
         assert ds.Modality == "CR" and ds.pixel_array.ndim == 2 and ds.pixel_array.std() > 10
