@@ -1,19 +1,32 @@
-"""C-arm sweep frame rate: 256 x 256 cone-beam views of a 256^3 volume (real-time target 30 fps).
+"""C-arm frame rate: 256 x 256 cone-beam views of a 256^3 volume (real-time target 30 fps), and the air table.
 
-Run with::
+Run the frame-rate benchmarks with::
 
-    nice -n 10 python -m pytest bench/bench_carm.py --benchmark-columns=median,min,max,rounds
+    synxray fetch-example chest-ct-dicom          # once: the real chest CT (~/.cache/synxray)
+    python -m pytest bench/bench_carm.py --benchmark-columns=median,min,max,rounds --benchmark-json=carm.json
 
-The volume is the embedded head phantom in HU (air -1000 HU around the
-head, as in real CT; 22 % of the voxels are not air), 1 mm voxels.  The
+and the air-threshold / body-mask error table (bench/RESULTS.md) with::
+
+    python bench/bench_carm.py --air-table
+
+Volumes: the embedded head phantom in HU (1 mm voxels, 22 % not air) and the
+fetched chest CT (``load_ct(..., view="ap")``, 512 x 470 x 512 at 0.703 mm,
+resampled by linear interpolation to 256^3: 1.41 x 1.29 x 1.41 mm).  The
 C-arm orbits -60..+60 degrees LAO/RAO at 10 degrees cranial, SID 750 mm,
-SDD 1200 mm, 256 x 256 pixels of 1.6 mm, so a voxel at the isocentre
-projects to one pixel (``supersample=1``) and the head fills the detector.  The projector is built once (volume resident, kernels
-compiled) outside the timed region; a round renders the whole sweep.
-``extra_info["fps"]`` is frames per second of the median round.
+SDD 1200 mm, 256 x 256 pixels of 1.6 mm.  A round renders the 13-view sweep
+with a resident ``CarmProjector`` built outside the timed region (volume
+uploaded, kernels compiled).  ``lut`` rows are timed with the counts ``D``
+cold (cleared before every round: every view computes them) and warm (kept
+from the previous round: the same 13 geometries again).
+``extra_info``: ``fps`` of the median round, CPU seconds per view over all
+threads, the split, the cropped box.
 """
 
+from __future__ import annotations
+
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,35 +38,138 @@ from synxray.carm_render import CarmProjector
 VIEWS = 13
 BASE = Geometry(detector_shape=(256, 256), pixel_pitch=(1.6, 1.6), sid=750.0, sdd=1200.0, secondary=10.0)
 SWEEP = [BASE.with_pose(float(a), 10.0) for a in np.linspace(-60.0, 60.0, VIEWS)]
+#: The scene-skipping setting recommended by the air table (bench/RESULTS.md).
+SKIP = dict(air_hu=-900.0, body=True)
+
+
+def chest_ct_256():
+    """The fetched chest CT as a Volume resampled to 256^3 (HU and gray), or None if it is not fetched."""
+    from scipy import ndimage
+
+    from synxray.fetch import cache_dir
+    from synxray.io import Volume
+
+    folder = Path(cache_dir()) / "chest-ct-dicom"
+    if not folder.is_dir():
+        return None
+    v = synxray.load_ct(folder, view="ap")
+    hu = ndimage.zoom(v.hu, [256 / s for s in v.hu.shape], order=1).astype(np.float32)
+    spacing = tuple(float(s * n / 256) for s, n in zip(v.spacing, v.hu.shape))
+    return Volume(gray=synxray.volume.hu_to_gray(hu), hu=hu, spacing=spacing)
 
 
 @pytest.fixture(scope="module")
-def hu256():
-    return synxray.head_phantom(256, hu=True)
+def volumes():
+    out = {"phantom": synxray.head_phantom(256, hu=True)}
+    chest = chest_ct_256()
+    if chest is not None:
+        out["chest"] = chest
+    return out
 
 
-def _bench(benchmark, proj, model):
-    benchmark.group = f"carm sweep {VIEWS} x 256^2 from 256^3 ({model})"
+def _bench(benchmark, proj, label, cold):
+    benchmark.group = f"carm sweep {VIEWS} x 256^2 from 256^3: {label}"
     proj.sweep(SWEEP[:2])  # compile and warm up
-    benchmark.pedantic(proj.sweep, args=(SWEEP,), rounds=3, iterations=1, warmup_rounds=0)
+    setup = proj.clear_cache if cold else (lambda: None)
+    if not cold:
+        proj.sweep(SWEEP)
+
+    def run():
+        setup()
+        proj.sweep(SWEEP)
+
+    benchmark.pedantic(run, rounds=3, iterations=1, warmup_rounds=0)
     benchmark.extra_info["fps"] = VIEWS / benchmark.stats.stats.median
-    # CPU seconds per view over all threads (the wall time above depends on what else runs)
     c = time.process_time()
-    proj.sweep(SWEEP)
+    run()
     benchmark.extra_info["cpu_s_per_view"] = (time.process_time() - c) / VIEWS
-    benchmark.extra_info["views"] = VIEWS
+    benchmark.extra_info["supersample"] = list(proj.supersample_for(SWEEP[0]))
+    benchmark.extra_info["crop"] = list(proj.crop_shape)
+    benchmark.extra_info["counts"] = "cold" if cold else "warm"
 
 
-@pytest.mark.parametrize("model", ["attenuation", "lut"])
-def test_carm_numba(benchmark, hu256, model):
-    _bench(benchmark, CarmProjector(hu256, model=model, supersample=1, backend="numba"), model)
+CASES = [  # (model, splat, skip air, counts cold)
+    ("attenuation", "area", False, False), ("attenuation", "area", True, False),
+    ("attenuation", "bilinear", True, False), ("attenuation", "nearest", True, False),
+    ("lut", "area", False, True), ("lut", "area", False, False), ("lut", "area", True, False),
+    ("lut", "nearest", True, False),
+]
 
 
-@pytest.mark.parametrize("model", ["attenuation", "lut"])
-def test_carm_warp(benchmark, hu256, device, model):
-    _bench(benchmark, CarmProjector(hu256, model=model, supersample=1, backend="warp", device=device), model)
+def _case_id(c):
+    model, splat, skip, cold = c
+    return f"{model}-{splat}-{'skip' if skip else 'all'}" + (f"-{'cold' if cold else 'warm'}" if model == "lut" else "")
 
 
-def test_carm_attenuation_nearest_numba(benchmark, hu256):
-    _bench(benchmark, CarmProjector(hu256, model="attenuation", splat="nearest", supersample=1, backend="numba"),
-           "attenuation, nearest")
+@pytest.mark.parametrize("volume", ["phantom", "chest"])
+@pytest.mark.parametrize("case", CASES, ids=_case_id)
+@pytest.mark.parametrize("backend", ["numba", "warp"])
+def test_carm(benchmark, volumes, device, backend, volume, case):
+    if volume not in volumes:
+        pytest.skip("chest CT not fetched: run `synxray fetch-example chest-ct-dicom` first")
+    if backend == "numba" and device != "cpu":
+        pytest.skip("Numba runs on the CPU only")
+    model, splat, skip, cold = case
+    kw = dict(SKIP) if skip else {}
+    proj = CarmProjector(volumes[volume], model=model, splat=splat, backend=backend, device=device, **kw)
+    _bench(benchmark, proj, f"{volume}, {_case_id(case)}, {backend}", cold)
+
+
+# -- air-threshold / body-mask error table ------------------------------------------------------------
+
+TABLE_VIEWS = {"AP": (0.0, 0.0), "LAO30 CRA10": (30.0, 10.0), "lateral": (90.0, 0.0)}
+TABLE_SETTINGS = [(None, False), (-990.0, False), (-950.0, False), (-900.0, False), (-800.0, False), (-700.0, False),
+                  (-500.0, False), (-990.0, True), (-950.0, True), (-900.0, True), (-800.0, True), (-500.0, True)]
+
+
+def air_table(vol, model="attenuation", settings=TABLE_SETTINGS, backend="numba"):
+    """Rows: effect of ``air_hu``/``body`` on each view against keeping every voxel (same splat, same kernels)."""
+    ref_proj = CarmProjector(vol, model=model, backend=backend)
+    refs = {}
+    for name, (p, s) in TABLE_VIEWS.items():
+        out = ref_proj.render(BASE.with_pose(p, s))
+        refs[name] = (out.integral if model == "attenuation" else out.image).numpy().astype(np.float64)
+    rows = []
+    for air, body in settings:
+        proj = CarmProjector(vol, model=model, backend=backend, air_hu=air, body=body)
+        kept = proj.voxels_kept / float(np.prod(proj.shape))
+        errs, cpu = [], 0.0
+        for name, (p, s) in TABLE_VIEWS.items():
+            g = BASE.with_pose(p, s)
+            proj.render(g)  # warm (counts, compile)
+            c = time.process_time()
+            out = proj.render(g)
+            cpu += time.process_time() - c
+            got = (out.integral if model == "attenuation" else out.image).numpy().astype(np.float64)
+            ref = refs[name]
+            body_px = ref > (0.05 if model == "attenuation" else 1.0)
+            rel = np.abs(got - ref)[body_px] / ref[body_px]
+            errs.append((100 * np.linalg.norm(got - ref) / np.linalg.norm(ref), 100 * float(rel.mean()),
+                         100 * float(rel.max()), 100 * float((got - ref).sum() / ref.sum())))
+        rows.append(dict(air_hu=air, body=body, kept=kept, crop=proj.crop_shape, cpu_s_per_view=cpu / len(TABLE_VIEWS),
+                         errors={n: e for n, e in zip(TABLE_VIEWS, errs)}))
+    return rows
+
+
+def _print_table(rows, model):
+    print(f"\n### {model}: effect against keeping every voxel (relative L2 % / mean |rel| % over the body / "
+          f"max |rel| % / total %)\n")
+    print("| air_hu | body | voxels kept | crop | " + " | ".join(TABLE_VIEWS) + " | CPU s/view |")
+    print("|---|---|---|---|" + "---|" * len(TABLE_VIEWS) + "---|")
+    for r in rows:
+        cells = [" / ".join(f"{x:.3f}" for x in r["errors"][n]) for n in TABLE_VIEWS]
+        print(f"| {r['air_hu'] if r['air_hu'] is not None else 'none'} | {'yes' if r['body'] else 'no'} | "
+              f"{100 * r['kept']:.1f} % | {'x'.join(map(str, r['crop']))} | " + " | ".join(cells)
+              + f" | {r['cpu_s_per_view']:.3f} |")
+
+
+if __name__ == "__main__":
+    if "--air-table" not in sys.argv:
+        sys.exit("usage: python bench/bench_carm.py --air-table   (the benchmarks run under pytest)")
+    chest = chest_ct_256()
+    if chest is None:
+        sys.exit("the chest CT is not fetched: run `synxray fetch-example chest-ct-dicom` first")
+    print(f"chest CT 256^3, spacing {chest.spacing} mm; geometry {BASE}")
+    _print_table(air_table(chest, "attenuation"), "attenuation (line integral)")
+    lut_settings = [(None, False), (-950.0, False), (-900.0, False), (-900.0, True), (-800.0, True)]
+    _print_table(air_table(chest, "lut", lut_settings), "lut (I)")

@@ -68,7 +68,7 @@ from synxray.lut import DEFAULT_LAM, as_lut
 from synxray.volume import MAX_VOXELS, as_gray, hu_to_gray
 
 __all__ = ["CarmProjector", "CarmImage", "render_carm", "auto_supersample", "body_mask", "MODELS", "SPLATS",
-           "MU_WATER"]
+           "MU_WATER", "AUTO_AIR_HU"]
 
 #: Accepted values of ``model``.
 MODELS = ("lut", "attenuation")
@@ -230,10 +230,22 @@ def _crop_box(nonzero: np.ndarray):
     return tuple(lo for lo, _ in idx), tuple(slice(lo, hi) for lo, hi in idx)
 
 
-def _check_air(air_hu, body):
+#: ``air_hu="auto"``: the lut model's threshold from the error table in bench/RESULTS.md (<= 0.06 % relative L2
+#: on the chest CT, a quarter less work); the attenuation model keeps every voxel (-950 HU already costs 0.75 %).
+AUTO_AIR_HU = {"lut": -900.0, "attenuation": None}
+
+
+def _check_air(air_hu, body, model="lut", splat="area"):
+    if isinstance(air_hu, str):
+        if air_hu != "auto":
+            raise ValueError(f"air_hu must be None, 'auto' or a finite HU value, got {air_hu!r}")
+        # the thesis's nearest mode stays exact
+        air_hu = None if splat == "nearest" else AUTO_AIR_HU[model]
+        if body and air_hu is None:
+            raise ValueError(f"body=True needs an explicit air_hu for model {model!r} with splat {splat!r}")
     if air_hu is not None and (isinstance(air_hu, bool) or not isinstance(air_hu, (Real, np.floating, np.integer))
                                or not math.isfinite(float(air_hu))):
-        raise ValueError(f"air_hu must be None or a finite HU value, got {air_hu!r}")
+        raise ValueError(f"air_hu must be None, 'auto' or a finite HU value, got {air_hu!r}")
     if not isinstance(body, bool):
         raise TypeError(f"body must be True or False, got {body!r}")
     if body and air_hu is None:
@@ -265,12 +277,14 @@ class CarmProjector:
         Sub-voxels per voxel along axes 0, 1, 2 (``"auto"``: see
         :func:`auto_supersample`, decided per geometry).  None (default):
         1 for ``nearest`` (thesis-exact counts), ``"auto"`` otherwise.
-    air_hu : float, optional
+    air_hu : float, "auto" or None
         Voxels below this HU are air: no weight (``lut``) or ``mu = 0``
         (``attenuation``), so the kernels skip them.  An approximation (its
-        effect on the line integral is tabulated in ``bench/RESULTS.md``);
-        None keeps every voxel.  ``lut`` counts ``D`` over the whole box
-        either way.
+        effect on the image is tabulated in ``bench/RESULTS.md``); None keeps
+        every voxel.  ``"auto"`` (default): :data:`AUTO_AIR_HU` of the model
+        (-900 HU for ``lut``, None for ``attenuation``), None for
+        ``splat="nearest"``.  ``lut`` counts ``D`` over the whole box either
+        way.
     body : bool
         Keep only the largest connected component above ``air_hu``
         (:func:`body_mask`): drops the couch and the padding; an approximation.
@@ -288,7 +302,7 @@ class CarmProjector:
     """
 
     def __init__(self, volume, *, model="lut", spacing=None, lam=DEFAULT_LAM, lut=None, mu_water=MU_WATER,
-                 splat=None, supersample=None, device=None, backend="warp", air_hu=None, body=False, threads=None):
+                 splat=None, supersample=None, device=None, backend="warp", air_hu="auto", body=False, threads=None):
         from synxray.kernels import threads as _threads
 
         self.model = _check_choice("model", model, MODELS)
@@ -303,7 +317,7 @@ class CarmProjector:
                 or not math.isfinite(float(mu_water)) or mu_water <= 0:
             raise ValueError(f"mu_water must be a finite positive number (1/mm), got {mu_water!r}")
         self.mu_water = float(mu_water)
-        self.air_hu = _check_air(air_hu, body)
+        self.air_hu = _check_air(air_hu, body, self.model, self.splat)
         self.body = body
         self.threads = _threads.resolve_threads(threads)
         if supersample is None:
@@ -329,6 +343,8 @@ class CarmProjector:
         self.shape = tuple(int(v) for v in host.shape)
         # the box of the voxels that add anything
         nonzero = (self.lut.weights() != 0)[host] if self.model == "lut" else host != 0
+        #: voxels that add to the image (after ``air_hu`` and ``body``)
+        self.voxels_kept = int(np.count_nonzero(nonzero))
         self._offset, box = _crop_box(nonzero)
         host = np.ascontiguousarray(host[box])
         self.crop_shape = tuple(int(v) for v in host.shape)
@@ -508,7 +524,7 @@ class _Stack(CarmImage):
 
 def render_carm(volume, geometry: Geometry, *, model="lut", needle: Needle | None = None, spacing=None,
                 lam=DEFAULT_LAM, lut=None, mu_water=MU_WATER, splat=None, supersample=None, device=None,
-                backend="warp", air_hu=None, body=False, threads=None) -> CarmImage:
+                backend="warp", air_hu="auto", body=False, threads=None) -> CarmImage:
     """Render one C-arm view of a CT volume, with an optional needle, in one call.
 
     Parameters

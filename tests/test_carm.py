@@ -431,7 +431,7 @@ def test_cone_kernels_match_the_float64_reference(backend_device, model, splat, 
     mu = np.maximum(0.02 * (1 + vol.astype(np.float64) / 1000), 0) if model == "attenuation" else gray
     want = cone_reference(mu, _REF_GEOM, spacing, supersample, splat, model)
     out = render_carm(vol, _REF_GEOM, model=model, spacing=spacing, splat=splat, supersample=supersample,
-                      device=device, backend=backend)
+                      air_hu=None, device=device, backend=backend)
     got = (out.image if model == "lut" else out.integral).cpu().numpy()
     assert np.count_nonzero(want) > 0.5 * want.size  # the volume covers most of the detector
     # float32 accumulation against float64: relative 1e-5 of the image scale
@@ -443,7 +443,7 @@ def test_resident_sweep_matches_the_reference_with_cold_and_warm_counts(backend_
     gray = _ref_volume(seed=8)
     spacing = (1.3, 0.9, 1.1)
     geoms = [_REF_GEOM.with_pose(a, 10.0) for a in (-30.0, 0.0, 45.0)]
-    proj = CarmProjector(gray, spacing=spacing, supersample=(1, 2, 1), device=device, backend=backend)
+    proj = CarmProjector(gray, spacing=spacing, supersample=(1, 2, 1), air_hu=None, device=device, backend=backend)
     want = np.stack([cone_reference(gray, gv, spacing, (1, 2, 1), "area") for gv in geoms])
     assert np.abs(want[0] - want[2]).max() > 1.0  # the views differ
     for _ in range(2):  # counts computed, then taken from the cache
@@ -451,6 +451,52 @@ def test_resident_sweep_matches_the_reference_with_cold_and_warm_counts(backend_
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * want.max())
     # a single render is the sweep's view, through the same cache
     np.testing.assert_allclose(proj.render(geoms[1]).image.cpu().numpy(), want[1], rtol=1e-5, atol=1e-5 * want.max())
+
+
+def _scene(seed=4):
+    """A textured body block, a couch slab apart from it, and faint air noise (gray 1..12) around both."""
+    rng = np.random.default_rng(seed)
+    gray = rng.integers(1, 13, (16, 18, 20)).astype(np.uint8)  # air noise, just above -1000 HU
+    gray[rng.random(gray.shape) < 0.5] = 0
+    gray[3:12, 4:13, 5:16] = rng.integers(60, 240, (9, 9, 11))  # body
+    gray[6:8, 7:9, 8:10] = 0  # enclosed air
+    gray[3:12, 15:17, 2:18] = 150  # couch: a slab two rows below the body
+    body = np.zeros(gray.shape, bool)
+    body[3:12, 4:13, 5:16] = True
+    return gray, body
+
+
+@pytest.mark.parametrize("model", ["lut", "attenuation"])
+def test_air_threshold_body_mask_and_crop_match_the_reference(backend_device, model):
+    backend, device = backend_device
+    gray, body = _scene()
+    spacing = (1.3, 0.9, 1.1)
+    hu = gray.astype(np.float32) * np.float32(2000 / 255) - np.float32(1000)
+    # -900 HU is gray 12.75 (SPEC 1): gray 1..12 is air, the couch is not body
+    kept = np.where(body & (gray >= 13), gray, 0).astype(np.uint8)
+    mu = np.maximum(0.02 * (1 + hu.astype(np.float64) / 1000), 0) * (body & (gray >= 13))
+    want = cone_reference(kept if model == "lut" else mu, _REF_GEOM, spacing, (1, 1, 1), "area", model)
+    src = gray if model == "lut" else hu
+    proj = CarmProjector(src, model=model, spacing=spacing, air_hu=-900.0, body=True, device=device, backend=backend)
+    out = proj.render(_REF_GEOM)
+    got = (out.image if model == "lut" else out.integral).cpu().numpy()
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+    assert proj.crop_shape == (9, 9, 11) and proj.voxels_kept == int(np.count_nonzero(kept))
+    # without the mask the couch and the noise are there (lut: D counts the whole box in both)
+    full = CarmProjector(src, model=model, spacing=spacing, air_hu=None, device=device, backend=backend).render(_REF_GEOM)
+    full = (full.image if model == "lut" else full.integral).cpu().numpy()
+    assert np.abs(full - got).max() > 0.05 * np.abs(want).max()
+
+
+def test_auto_air_threshold_follows_the_model_and_splat():
+    gray, _ = _scene()
+    assert CarmProjector(gray, backend="numba").air_hu == -900.0  # lut, area
+    assert CarmProjector(gray, splat="nearest", backend="numba").air_hu is None  # the thesis stays exact
+    assert CarmProjector(gray, model="attenuation", backend="numba").air_hu is None
+    with pytest.raises(ValueError, match="body=True needs air_hu"):
+        CarmProjector(gray, air_hu=None, body=True, backend="numba")
+    with pytest.raises(ValueError, match="air_hu must be None, 'auto' or a finite HU value"):
+        CarmProjector(gray, air_hu="skip", backend="numba")
 
 
 def _depth_ramp(n=40):

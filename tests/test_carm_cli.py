@@ -70,7 +70,15 @@ def test_carm_default_is_the_area_splat_and_nearest_is_the_thesis(tmp_path, geom
     np.testing.assert_array_equal(np.load(outs["nearest"]), thesis)
     assert np.abs(np.load(outs["default"]) - thesis).max() > 1.0
     capsys.readouterr()
-    assert main(["carm", "phantom:8", "-o", str(tmp_path / "x.png"), "--body"]) == 2
+    assert main(["carm", "phantom:8", "-o", str(tmp_path / "x.png"), "--model", "attenuation", "--body"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--body needs --air-hu" in err[0]
+    assert main(["carm", "phantom:8", "-o", str(tmp_path / "x.png"), "--air-hu", "lots"]) == 2
+    assert "--air-hu must be a number (HU), 'auto' or 'none'" in capsys.readouterr().err
     assert not (tmp_path / "x.png").exists()
+    # an explicit threshold and the body mask reach the projector
+    out = tmp_path / "b.npy"
+    assert main(["carm", "phantom:24", "-o", str(out), "--geometry", str(geom), "--backend", "numba",
+                 "--model", "attenuation", "--integral", "--air-hu", "-500", "--body"]) == 0
+    want = render_carm(vol, g, model="attenuation", air_hu=-500.0, body=True, backend="numba").integral.numpy()
+    np.testing.assert_array_equal(np.load(out), want)

@@ -32,11 +32,12 @@ def add_parser(sub) -> None:
                         "pixel) or bilinear")
     c.add_argument("--supersample", default=None,
                    help="sub-voxels per voxel: N, or 'auto' (default 1 for nearest, auto otherwise)")
-    c.add_argument("--air-hu", type=float, default=None, metavar="HU",
+    c.add_argument("--air-hu", default="auto", metavar="HU",
                    help="voxels below HU count as air and are skipped (faster; an approximation, see "
-                        "bench/RESULTS.md); default: keep every voxel")
+                        "bench/RESULTS.md); 'none' keeps every voxel; default auto: -900 for the lut model "
+                        "(area/bilinear), none for nearest and for attenuation")
     c.add_argument("--body", action="store_true",
-                   help="with --air-hu: keep only the largest connected body part (drops couch and padding)")
+                   help="keep only the largest connected body part above --air-hu (drops couch and padding)")
     c.add_argument("--integral", action="store_true", help="attenuation: write the line integral, not the image")
     c.add_argument("--invert", action="store_true",
                    help="fluoroscopy look (bone dark) for .png: 255 - the 8-bit image")
@@ -58,6 +59,15 @@ def _supersample(text):
         raise UsageError(f"--supersample must be an integer or 'auto', got {text!r}") from None
 
 
+def _air_hu(text):
+    if text in ("auto", "none"):
+        return None if text == "none" else "auto"
+    try:
+        return float(text)
+    except ValueError:
+        raise UsageError(f"--air-hu must be a number (HU), 'auto' or 'none', got {text!r}") from None
+
+
 def run(args) -> int:
     from synxray.carm import Geometry, Needle
     from synxray.carm_render import render_carm
@@ -77,11 +87,13 @@ def run(args) -> int:
         needle = Needle.from_points(args.needle, radius=args.needle_radius, mu=args.needle_mu,
                                     tip_length=args.needle_tip)
     sub = _supersample(args.supersample)
-    if args.body and args.air_hu is None:
+    air = _air_hu(args.air_hu)
+    if args.body and air in (None, "auto") and (args.model == "attenuation" or args.splat == "nearest"
+                                                 or air is None):
         raise UsageError("--body needs --air-hu (the HU threshold of the body mask), e.g. --air-hu -900")
     vol = load_input(args)
     res = render_carm(vol, g, model=args.model, needle=needle, lam=args.lam, splat=args.splat, supersample=sub,
-                      device=args.device, backend=args.backend, air_hu=args.air_hu, body=args.body)
+                      device=args.device, backend=args.backend, air_hu=air, body=args.body)
     if args.model == "lut":
         img = res.image  # save_image clips (and inverts) I
         invert = args.invert
