@@ -74,3 +74,59 @@ def test_ctrl_c_during_sweep_exits_130_with_complete_outputs(tmp_path):
         with Image.open(out / name) as im:
             assert im.size == (24, 24)
     assert not [x for x in out.iterdir() if x.name.endswith(".part")]
+
+
+def test_ctrl_c_during_a_dataset_build_stops_workers_and_keeps_it_resumable(tmp_path):
+    import os
+    import signal
+    import time
+
+    from synxray.cli import main as cli_main
+    from synxray.datasets.lock import process_alive
+    from tests.test_dataset_lock import _children
+
+    out = tmp_path / "ds"
+    args = ["dataset", "refsr", "--ct", "phantom:48", "phantom:40", "--patient", "a", "b", "--image-size", "64",
+            "--crop-size", "16", "--limit", "40", "--block", "1", "--test-groups", "2", "--quiet"]
+    p = subprocess.Popen(_synxray_cmd() + args + ["--workers", "2", "-o", str(out)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+    parts = out / ".work" / "parts"
+    deadline = time.time() + 240
+    while time.time() < deadline and p.poll() is None and not (parts.is_dir() and len(list(parts.iterdir())) >= 3):
+        time.sleep(0.02)
+    kids = _children(p.pid)
+    os.killpg(p.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole foreground group
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("synxray dataset: interrupted")
+    assert len(kids) >= 2
+    time.sleep(1.0)
+    assert not [k for k in kids if process_alive(k)]
+    assert not (out / "dataset.json").exists() and not list(out.rglob("*.part"))
+    for png in out.rglob("*.png"):
+        Image.open(png).load()
+    assert cli_main(args + ["--workers", "1", "-o", str(out)]) == 0
+    assert cli_main(["dataset", "verify", str(out)]) == 0
+
+
+def test_every_output_honours_the_umask(tmp_path):
+    import os
+
+    old = os.umask(0o027)
+    try:
+        assert main(["render", "phantom:12", "-o", str(tmp_path / "r" / "v.png"), "--backend", "numba"]) == 0
+        assert main(["render", "phantom:12", "-o", str(tmp_path / "r" / "v.tif"), "--backend", "numba"]) == 0
+        assert main(["render", "phantom:12", "-o", str(tmp_path / "r" / "v.npy"), "--backend", "numba"]) == 0
+        assert main(["demo", "-o", str(tmp_path / "demo"), "--size", "12", "--backend", "numba"]) == 0
+        assert main(["sweep", "phantom:12", "-o", str(tmp_path / "sw"), "--x", "0", "10", "10", "--y", "0", "0",
+                     "1", "--backend", "numba"]) == 0
+        assert main(["dataset", "refsr", "--ct", "phantom:24", "--image-size", "32", "--crop-size", "8",
+                     "--limit", "1", "--test-groups", "1", "--workers", "1", "--quiet", "-o",
+                     str(tmp_path / "ds")]) == 0
+    finally:
+        os.umask(old)
+    files = [p for p in tmp_path.rglob("*") if p.is_file()]
+    assert len(files) > 30
+    bad = {str(p.relative_to(tmp_path)): oct(p.stat().st_mode & 0o777) for p in files
+           if p.stat().st_mode & 0o777 != 0o640}
+    assert not bad  # 0o666 & ~0o027, as a plain open() would give
