@@ -201,3 +201,26 @@ def test_nonzero_box_matches_numpy(seed):
                     int(np.flatnonzero(nz.any(axis=tuple(b for b in range(3) if b != a)))[-1]) + 1) for a in range(3))
     assert got == expect
     assert nonzero_box(np.zeros((3, 3, 3), np.uint8), w) == ((0, 0), (0, 0), (0, 0))
+
+
+@pytest.mark.parametrize("backend", ["warp", "numba"])
+def test_one_call_render_does_no_extra_pass_and_projector_finds_extents_once(backend, monkeypatch):
+    # issue 10 item 4: a count-cache hit must not cost a pass over the volume to find the non-air
+    # voxels; a resident projector finds them once (second pass) and keeps them
+    from synxray.kernels import project_numba, project_warp
+
+    calls = []
+    for mod in (project_numba, project_warp):
+        real = mod.line_extents
+        monkeypatch.setattr(mod, "line_extents", lambda *a, _r=real, **k: calls.append(1) or _r(*a, **k))
+    vol = synxray.head_phantom((20, 24, 22))
+    COUNT_CACHE.clear()
+    first = synxray.render(vol, (27.0, -13.0), backend=backend, device="cpu")  # fills the count cache
+    again = synxray.render(vol, (27.0, -13.0), backend=backend, device="cpu")  # cache hit, new projector
+    assert COUNT_CACHE.hits == 1 and calls == []
+    assert np.array_equal(first.numpy(), again.numpy())
+    proj = synxray.Projector(vol, backend=backend, device="cpu")
+    views = [proj.render((27.0, -13.0)).numpy() for _ in range(4)]
+    assert len(calls) == 1  # found on the second pass, kept for the others
+    for v in views:
+        assert np.array_equal(v, first.numpy())
