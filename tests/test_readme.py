@@ -385,3 +385,67 @@ def test_example_geometry_file():
     cols = np.flatnonzero((flat > 1e-3).any(axis=0))
     width_mm = (cols[-1] - cols[0] + 1) * 1.2
     assert 37.4 * 1.6 * 0.9 < width_mm < 37.4 * 1.6 * 1.15, width_mm
+
+
+# ------------------------------------------------------------------ docs/orientation.md's claims
+
+def _chest_ct():
+    import socket
+
+    import synxray
+
+    try:
+        return synxray.fetch_example("chest-ct-dicom")
+    except OSError as exc:
+        try:
+            socket.create_connection(("pypi.org", 443), timeout=10).close()
+        except OSError:
+            pytest.skip(f"the package index is unreachable, cannot fetch the example chest CT: {exc}")
+        raise
+
+
+def _spine_column(img, rows):
+    """Column of the brightest smoothed column mean over ``rows`` (the spine in these views)."""
+    prof = img[rows].mean(axis=0)
+    prof = np.convolve(prof, np.ones(9) / 9, mode="same")
+    return int(np.argmax(prof[8:-8])) + 8
+
+
+@pytest.mark.slow
+def test_orientation_claims_on_the_chest_ct():
+    """What docs/orientation.md says each view shows, checked on the real chest CT (half size)."""
+    import synxray
+    from synxray.io import load_ct
+
+    path = _chest_ct()
+    ap_full = load_ct(path, view="ap", resample="none").gray  # 2.5 mm rows: cheaper, same anatomy
+    ap = ap_full[::2, ::2, ::2]
+    img = synxray.render(ap, backend="numba").numpy()
+    h, w = img.shape
+    # heart on the image right (the patient's left): the band beside the spine at heart level
+    rows, c = slice(int(0.38 * h), int(0.55 * h)), w // 2
+    left = img[rows, c - int(0.22 * w) : c - int(0.06 * w)].mean()
+    right = img[rows, c + int(0.06 * w) : c + int(0.22 * w)].mean()
+    assert right > left + 15, (left, right)
+    # pa is ap turned 180 degrees about the head-feet axis (axes A, L reversed), so its parallel
+    # mean projection is ap mirrored left-right: the heart on the image left
+    pa_full = load_ct(path, view="pa", resample="none").gray
+    assert np.array_equal(pa_full, ap_full[::-1, :, ::-1])
+    img_pa = synxray.render(pa_full[::2, ::2, ::2], backend="numba").numpy()
+    assert img_pa[rows, c - int(0.22 * w) : c - int(0.06 * w)].mean() > \
+        img_pa[rows, c + int(0.06 * w) : c + int(0.22 * w)].mean() + 15
+    # tx = +30 (LAO) moves the spine right of the centre, -30 (RAO) left of it
+    low = slice(int(0.64 * h), int(0.9 * h))
+    lao = synxray.render(ap, angles=(30.0, 0.0), backend="numba").numpy()
+    rao = synxray.render(ap, angles=(-30.0, 0.0), backend="numba").numpy()
+    assert _spine_column(lao, low) > w // 2 + 5 > w // 2 - 5 > _spine_column(rao, low)
+    # head up: the patient's right lung (image left) lies above the liver
+    side = slice(c - int(0.3 * w), c - int(0.1 * w))
+    assert img[int(0.7 * h) : int(0.85 * h), side].mean() > img[int(0.3 * h) : int(0.45 * h), side].mean() + 30
+    # lateral (L, I, P) and axial (I, P, L) are proper rotations of the checked ap volume (A, I, L):
+    # the lateral's columns run anterior -> posterior (face left, spine right), the axial's rows
+    # anterior -> posterior (anterior up) with the patient's right on the image left
+    lat = load_ct(path, view="lateral", resample="none").gray
+    assert np.array_equal(lat, ap_full.transpose(2, 1, 0)[:, :, ::-1])
+    axial = load_ct(path, view="axial", resample="none").gray
+    assert np.array_equal(axial, ap_full.transpose(1, 0, 2)[:, ::-1, :])
