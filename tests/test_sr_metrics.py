@@ -111,10 +111,20 @@ def test_magnitude_spectrum_of_cosine_has_two_peaks():
 
 
 def test_write_table_markdown_and_csv(tmp_path):
-    table = {k: {"Bicubic": {"psnr": 30.0 + i, "ssim": 0.9, "n": 3}, "TTSR": {"psnr": 31.5 + i, "ssim": 0.95, "n": 3}}
-             for i, k in enumerate(("pil_bicubic", "cv_cubic"))}
-    md, cv = write_table(table, tmp_path, "t", "demo")
+    def res(p, n=3):
+        per = [{"psnr": p + d, "ssim": 0.9, "psnr_y": p + d + 1.322, "ssim_y": 0.92} for d in (-0.5, 0.0, 0.5)][:n]
+        return {"psnr": p, "ssim": 0.9, "psnr_y": p + 1.322, "ssim_y": 0.92, "n": n, "per_image": per}
+
+    levels = {lv: {k: {"Bicubic": res(30.0 + i), "TTSR": res(31.5 + i + j)} for i, k in enumerate(("pil_bicubic", "cv_cubic"))}
+              for j, lv in enumerate(("L1", "L2"))}
+    md, cv = write_table({}, tmp_path, "t", "demo", levels=levels)
     text = md.read_text()
-    assert "| Method | pil_bicubic | cv_cubic |" in text and "| TTSR | 31.500/0.9500 | 32.500/0.9500 |" in text
+    assert "| Method | pil_bicubic | cv_cubic |" in text and "| TTSR | 31.500/0.9000 | 32.500/0.9000 |" in text
+    assert "| TTSR | 32.822/0.9200 | 33.822/0.9200 |" in text  # the Y-channel table
+    assert text.index("Reference level L1 (headline)") < text.index("Reference level L2")
     rows = list(csv.DictReader(open(cv)))
-    assert len(rows) == 4 and {r["method"] for r in rows} == {"Bicubic", "TTSR"}
+    assert len(rows) == 2 * 2 * 2 and {r["method"] for r in rows} == {"Bicubic", "TTSR"}
+    assert {r["level"] for r in rows} == {"L1", "L2"}
+    per = list(csv.DictReader(open(tmp_path / "t_per_image.csv")))
+    assert len(per) == 2 * 2 * 2 * 3 and float(per[0]["psnr"]) == 29.5
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".part")]
