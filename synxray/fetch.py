@@ -96,7 +96,8 @@ def _pip_url(requirement: str) -> str:
         try:
             r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
         except subprocess.TimeoutExpired:
-            raise OSError(f"pip could not resolve {requirement} in 300 s; check the network connection and retry") from None
+            raise OSError(f"pip could not resolve {requirement} in 300 s; check the network connection "
+                          "and retry") from None
         if r.returncode != 0 or not report.is_file():
             lines = [ln.strip() for ln in (r.stderr or r.stdout or "").splitlines() if ln.strip()]
             reason = lines[-1] if lines else f"exit code {r.returncode}"

@@ -203,7 +203,7 @@ def test_refuses_foreign_nonempty_folder_and_verify_of_non_dataset(tmp_path, cap
 
 
 def test_kill_and_resume(tmp_path):
-    """SIGKILL of a --workers 2 build: no worker survives it, no truncated file, the resumed folder equals a clean build."""
+    """SIGKILL of a --workers 2 build: no worker survives it, no truncated file, resumed = clean build."""
     out = tmp_path / "killed"
     args = ["--ct", "phantom:48", "phantom:40", "--patient", "a", "b", "--image-size", "64", "--crop-size", "16",
             "--limit", "40", "--block", "1", "--test-groups", "2", "--seed", "3", "--quiet"]

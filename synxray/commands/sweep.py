@@ -85,6 +85,7 @@ def run(args) -> int:
                 index()
             bar.update(len(views))
     h, w = proj.detector_shape
-    print(f"wrote {len(angles)} views ({len(xs)} x {len(ys)}, {h} rows x {w} columns, {args.format}) and angles.csv to {out} "
+    print(f"wrote {len(angles)} views ({len(xs)} x {len(ys)}, {h} rows x {w} columns, {args.format}) and "
+          f"angles.csv to {out} "
           f"[view {args.view}, backend {proj.backend}, device {proj.device}]")
     return 0

@@ -58,7 +58,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SPLATS", "DEFAULT_SPLAT", "SIZES", "INPUT_STEP", "INPUT_COUNT", "TEST_STEP", "REF_RANGE", "LEVELS", "input_grid", "test_grid",
+__all__ = ["SPLATS", "DEFAULT_SPLAT",
+           "SIZES", "INPUT_STEP", "INPUT_COUNT", "TEST_STEP", "REF_RANGE", "LEVELS", "input_grid", "test_grid",
            "rotation_between", "resolve_patients", "plan_refsr", "plan_sisr", "plan_xray", "Plan"]
 
 #: Pair counts of SynXray-S and SynXray-L.
