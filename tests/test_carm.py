@@ -568,3 +568,20 @@ def test_geometry_save_is_atomic(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["g.json"]  # no temporary left behind
     Geometry(sid=900.0).save(path)
     assert Geometry.load(path).sid == 900.0
+
+
+def test_warp_cpu_threads_are_deterministic_and_match_the_reference():
+    if "cpu" not in synxray.warp_devices():
+        pytest.skip("no Warp CPU device")
+    gray = _ref_volume(seed=11, shape=(23, 17, 15))  # 23 slices: parts of unequal length
+    spacing = (1.3, 0.9, 1.1)
+    want = cone_reference(gray, _REF_GEOM, spacing, (1, 1, 1), "area")
+    imgs = {}
+    for t in (1, 3, 3, 4):
+        proj = CarmProjector(gray, spacing=spacing, air_hu=None, threads=t, device="cpu", backend="warp")
+        assert len(proj._setup(_REF_GEOM)[1]) == t  # one private accumulator per thread
+        img = proj.render(_REF_GEOM).image.numpy()
+        np.testing.assert_allclose(img, want, rtol=1e-5, atol=1e-5 * want.max())
+        if t in imgs:
+            np.testing.assert_array_equal(img, imgs[t])  # the same partition gives the same bits
+        imgs[t] = img
