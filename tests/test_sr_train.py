@@ -260,3 +260,11 @@ def test_best_fp16_weights_load_for_evaluation(tmp_path):
         want = tr.net.eval()(b["LR"], b["LR_sr"], b["Ref"], b["Ref_sr"])["sr"]
         got = net(b["LR"], b["LR_sr"], b["Ref"], b["Ref_sr"])["sr"]
     assert (got - want).abs().max() < 2e-2 and not torch.equal(got, want)  # fp16 rounding, nothing more
+
+
+def test_validation_shows_progress_even_when_training_progress_is_off(tmp_path, capsys):
+    Trainer(_cfg(tmp_path, max_steps=3, epochs=1, val_progress=True), _sets()).fit()
+    err = capsys.readouterr().err
+    assert "validation (epoch 1)" in err and "1/1" in err
+    Trainer(_cfg(tmp_path / "quiet", max_steps=3, epochs=1, val_progress=False), _sets()).fit()
+    assert "validation" not in capsys.readouterr().err
