@@ -5,5 +5,8 @@
                   independent cross-check of the Warp kernels.
 ``project_dict``  the thesis's Algorithm 1 and 2, literally, for small volumes.
 
-All three share the integer binning of :mod:`synxray.geometry` (SPEC 2).
+Warp and Numba bin in the exact integer fixed point of :mod:`synxray.geometry`
+(SPEC 2), each by its own formulation; the dictionary reference bins in plain
+float64 and reports the voxels at a bin edge.  ``threads`` runs CPU kernels over
+fixed partitions on several threads.
 """

@@ -1,18 +1,25 @@
 """Warp kernels: voxel binning into (S, D) and the intensity pass (SPEC 2, 4).
 
-One thread walks one line of voxels along the volume axis most aligned with
-the rays.  Coordinates are exact int64 fixed point (see
-:mod:`synxray.geometry`), stepped incrementally, so no (N, 4) coordinate
-array exists anywhere.  The thread keeps the running weight sum and count of
-the bin it is in and flushes them with one atomic add when the bin changes;
-at (0, 0) a whole line is one flush.  That is the form for GPUs (few atomics,
-coalesced loads when the walk is along axis 0 or 1).
+Coordinates are exact int64 fixed point (see :mod:`synxray.geometry`),
+stepped incrementally along a line of voxels, so no (N, 4) coordinate array
+exists anywhere.
 
-On the CPU, where Warp runs the threads one after another on one core, the
-fastest form measured (``bench/RESULTS.md``) walks the contiguous column axis
-and adds every voxel straight into its bin (``method="direct"``): no run
-bookkeeping, and memory is read in order.  Both methods give identical ``D``;
-``S`` differs only by float32 summation order.
+On the CPU (:func:`accumulate_cpu`) the default nearest mode bins line by
+line (:func:`accumulate_rows`, issue 10): with ``M = Rx(tx) Ry(ty)`` the
+detector row ``x' = x cos(ty) + z sin(ty)`` does not depend on the column
+index, so each line ``vol[i, j, :]`` falls in one detector row; its column
+advances by a fixed-point step per voxel, the running sum stays in a register
+and is written once per column bin (its count is the run's length), and the
+voxels whose column misses the detector are never read.  Warp runs a CPU
+launch on one core, so the slices are split into fixed partitions launched
+from Python threads (:mod:`synxray.kernels.threads`), each into private
+float64 sums added up in partition order.  Bilinear, supersampled and fixed
+modes use the general kernels over the same partitions.
+
+On a GPU one thread walks one line along the volume axis most aligned with
+the rays (``accumulate_lines``), keeps the running sum of its bin and
+flushes it with one atomic add when the bin changes; float32 sums are formed
+in 64-voxel slabs (:func:`accumulate_blocked`).
 """
 
 from __future__ import annotations
