@@ -121,6 +121,12 @@ def validate(cfg: dict) -> dict:
         if not isinstance(opt, dict) or "type" not in opt:
             raise ValueError(f"config key 'losses[{i}]' needs a 'type'")
         _check_kwargs(LOSSES.get(opt["type"]), opt, f"losses[{i}]")
+        w = opt.get("weight", 1.0)
+        if isinstance(w, bool) or not isinstance(w, (int, float)):
+            raise ValueError(f"config key 'losses[{i}].weight' must be a number, got {w!r} (YAML reads 3e-3 as text: write 3.0e-3)")
+        if opt["type"] == "FDLoss" and opt.get("norm", "backward") not in ("backward", "ortho"):
+            raise ValueError(f"config key 'losses[{i}].norm': FDLoss norm must be backward (thesis) or ortho, "
+                             f"got {opt['norm']!r}")
     t, d = cfg["train"], cfg["data"]
     for k in ("epochs", "batch_size", "critic_steps", "val_every", "log_every"):
         if not isinstance(t[k], int) or t[k] < (0 if k == "epochs" else 1):

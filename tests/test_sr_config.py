@@ -41,6 +41,10 @@ def test_unknown_key_is_named(cfg, key):
     ({"train": {"batch_size": 0}}, "train.batch_size"),
     ({"scale": 2}, "only x4"),
     ({"losses": []}, "non-empty list"),
+    ({"losses": [{"type": "FDLoss", "weight": "3e-3"}]}, r"losses\[0\].weight' must be a number"),
+    ({"losses": [{"type": "FDLoss", "norm": "forward"}]}, "FDLoss norm"),
+    ({"train": {"lr_lte": 0}}, "train.lr_lte"),
+    ({"train": {"time_limit_s": -1}}, "train.time_limit_s"),
 ])
 def test_bad_values_rejected(cfg, match):
     with pytest.raises(ValueError, match=match):

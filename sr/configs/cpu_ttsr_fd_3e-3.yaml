@@ -1,0 +1,16 @@
+# CPU experiment (sr/RESULTS.md section 0): the lambda_fd sweep of issue 13 item 11, TTSR-FD with FD weight 3e-3.
+#   nice -n 10 synxray sr train sr/configs/cpu_ttsr_fd_3e-3.yaml
+# Budget: train.max_steps generator steps, batch 4, 48x48 HR crops (12x12 LR) from 128x128 views
+# of the real chest CT; adversarial/perceptual terms omitted (no pretrained VGG19 here, and the
+# budget is shorter than the thesis's 2 warm-up epochs of reconstruction loss alone).
+name: TTSR-FD-3e-3
+seed: 0
+device: cpu
+network: {type: TTSR, n_feats: 32, n_res_blocks: [2, 2, 1, 1], in_channels: 3, global_residual: true}
+losses:
+  - {type: L1Loss, weight: 1.0}
+  - {type: FDLoss, weight: 3.0e-3, norm: backward}
+data: {source: chest_ct, volume_size: 128, image_size: 128, n_train: 60, n_val: 4, n_test: 12, crop: 48,
+       crops_per_pair: 5, kernels: [pil_bicubic], cache_dir: .cache/sr}
+train: {epochs: 1000, max_steps: 200, batch_size: 4, lr: 1.0e-4, val_every: 5, log_every: 10,
+        out_dir: runs/cpu_ttsr_fd_3e-3, threads: 1, progress: false}
