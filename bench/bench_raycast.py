@@ -124,8 +124,10 @@ def study(det=128, out=None, ref_step=0.1):
         "ray trilinear (step 0.5 voxel)": RayProjector(hu, spacing=sp, method="trilinear"),
         "ray trilinear (step 1 voxel)": RayProjector(hu, spacing=sp, method="trilinear", step=min(sp)),
         "ray siddon": RayProjector(hu, spacing=sp, method="siddon"),
-        "splat bilinear, supersample auto": CarmProjector(hu, model="attenuation", spacing=sp),
-        "splat bilinear, supersample 2": CarmProjector(hu, model="attenuation", spacing=sp, supersample=2),
+        "splat (render_carm default)": CarmProjector(hu, model="attenuation", spacing=sp),
+        "splat bilinear, supersample auto": CarmProjector(hu, model="attenuation", spacing=sp, splat="bilinear"),
+        "splat bilinear, supersample 2": CarmProjector(hu, model="attenuation", spacing=sp, splat="bilinear",
+                                                       supersample=2),
     }
     rows = []
     for name, kw in POSES.items():
@@ -134,7 +136,12 @@ def study(det=128, out=None, ref_step=0.1):
         o, d = geometry_rays(g, hu.shape, sp)
         mu = renderers["ray siddon"].mu_host
         t = time.perf_counter()
-        ref = ray_numpy.integrate(mu, sp, o.numpy(), d.numpy(), "trilinear", ref_step * min(sp)).reshape(det, det)
+        cache = f"/tmp/synxray_raycast_ref_{det}_{ref_step}_{name.replace(' ', '_').replace('/', '-')}.npy"
+        if os.path.exists(cache):  # the reference takes 15-60 s per pose; reuse it between runs
+            ref = np.load(cache)
+        else:
+            ref = ray_numpy.integrate(mu, sp, o.numpy(), d.numpy(), "trilinear", ref_step * min(sp)).reshape(det, det)
+            np.save(cache, ref)
         t_ref = time.perf_counter() - t
         for rname, r in renderers.items():
             if isinstance(r, RayProjector):
@@ -144,7 +151,9 @@ def study(det=128, out=None, ref_step=0.1):
             rows.append(dict(pose=name, renderer=rname, rel_l2=_rel(img, ref), seconds=sec))
             print(f"{name:24s} {rname:34s} rel L2 {100 * rows[-1]['rel_l2']:.3f} %  {sec * 1e3:8.1f} ms", flush=True)
         print(f"{name:24s} float64 reference {t_ref:.1f} s", flush=True)
-    info = dict(detector=det, volume="chest CT resampled to 256^3", spacing=sp, reference_step_mm=ref_step * min(sp),
+    from synxray.carm_render import CarmProjector as _CP
+
+    info = dict(splat_default=_CP(np.zeros((2, 2, 2), np.float32), model="attenuation").splat, detector=det, volume="chest CT resampled to 256^3", spacing=sp, reference_step_mm=ref_step * min(sp),
                 load_before=load, load_after=os.getloadavg(), machine=subprocess.run(
                     ["uname", "-a"], capture_output=True, text=True).stdout.strip(), rows=rows)
     if out:

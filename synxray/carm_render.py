@@ -253,6 +253,21 @@ def _check_air(air_hu, body, model="lut", splat="area"):
     return None if air_hu is None else float(air_hu)
 
 
+#: Accepted values of ``method``.
+METHODS = ("ray", "splat")
+
+
+def _check_method(method, model, backend):
+    if method is None:
+        return "splat"
+    _check_choice("method", method, METHODS)
+    if method == "ray" and model != "attenuation":
+        raise ValueError("method='ray' renders model='attenuation' only; use method='splat' for the lut model")
+    if method == "ray" and backend != "warp":
+        raise ValueError("method='ray' runs on the Warp backend; pass backend='warp' or method='splat'")
+    return method
+
+
 class CarmProjector:
     """A CT volume resident on one device, rendered through any number of C-arm geometries.
 
@@ -290,6 +305,13 @@ class CarmProjector:
         (:func:`body_mask`): drops the couch and the padding; an approximation.
     device, backend
         As :class:`synxray.Projector`.
+    method : {"ray", "splat"}, optional
+        ``"splat"`` (default; the only one for ``lut``): the voxel-driven
+        splat described above.  ``"ray"`` (``attenuation`` with
+        ``backend="warp"``): one ray per pixel (:mod:`synxray.raycast`: the
+        documented pixel, trilinear ``mu``, step half the smallest spacing;
+        ``splat`` and ``supersample`` do not apply).  ``bench/RESULTS.md`` (issue 11)
+        has both methods' error and speed on the chest CT.
     threads : int, optional
         Warp on the CPU: threads per view, each filling a private accumulator
         over a fixed range of slices (:mod:`synxray.kernels.threads`; default
@@ -302,10 +324,12 @@ class CarmProjector:
     """
 
     def __init__(self, volume, *, model="lut", spacing=None, lam=DEFAULT_LAM, lut=None, mu_water=MU_WATER,
-                 splat=None, supersample=None, device=None, backend="warp", air_hu="auto", body=False, threads=None):
+                 splat=None, supersample=None, device=None, backend="warp", air_hu="auto", body=False, threads=None,
+                 method=None):
         from synxray.kernels import threads as _threads
 
         self.model = _check_choice("model", model, MODELS)
+        self.method = _check_method(method, self.model, backend)
         self.splat = _check_choice("splat", "area" if splat is None else splat, SPLATS)
         self.backend, self.device = devices.resolve(backend, device)
         self.spacing = _spacing(spacing, volume)
@@ -341,6 +365,11 @@ class CarmProjector:
                 host = np.where(keep, host, np.float32(0.0))
             host = np.ascontiguousarray(host, dtype=np.float32)
         self.shape = tuple(int(v) for v in host.shape)
+        self._ray = None
+        if self.method == "ray":
+            from synxray.raycast import RayProjector
+
+            self._ray = RayProjector(mu=host, spacing=self.spacing, device=self.device, threads=threads)
         # the box of the voxels that add anything
         nonzero = (self.lut.weights() != 0)[host] if self.model == "lut" else host != 0
         #: voxels that add to the image (after ``air_hu`` and ``body``)
@@ -508,6 +537,8 @@ class CarmProjector:
         if any(g.detector_shape != det for g in geoms):
             raise ValueError(f"all geometries of a sweep need the same detector_shape, got "
                              f"{sorted({g.detector_shape for g in geoms})}")
+        if self._ray is not None:
+            return self._sweep_ray(geoms, needle)
         V, HW = len(geoms), det[0] * det[1]
         img = self._zeros(V * HW)
         integ = self._zeros(V * HW) if self.model == "attenuation" else None
@@ -515,6 +546,19 @@ class CarmProjector:
             sl = slice(v * HW, (v + 1) * HW)
             self._view(g, needle, img[sl], integ[sl] if integ is not None else None)
         return _Stack(self._torch(img, (V,) + det), None if integ is None else self._torch(integ, (V,) + det))
+
+    def _sweep_ray(self, geoms, needle):
+        """Attenuation by the ray-driven kernel (:mod:`synxray.raycast`), the needle's ``mu * chord`` added."""
+        integ = self._ray.sweep(geoms)
+        if needle is not None:
+            if not isinstance(needle, Needle):
+                raise TypeError(f"needle must be a synxray.carm.Needle or None, got {type(needle).__name__}")
+            for v, g in enumerate(geoms):
+                o, d = pixel_rays(g, self.shape, self.spacing)
+                integ[v] += torch.from_numpy((needle.mu * needle_chord(needle, o, d)).astype(np.float32))
+        dev = "cpu" if self._cpu else self.device
+        integ = integ.to(dev)
+        return _Stack(torch.exp(-integ), integ)
 
 
 class _Stack(CarmImage):
@@ -524,7 +568,7 @@ class _Stack(CarmImage):
 
 def render_carm(volume, geometry: Geometry, *, model="lut", needle: Needle | None = None, spacing=None,
                 lam=DEFAULT_LAM, lut=None, mu_water=MU_WATER, splat=None, supersample=None, device=None,
-                backend="warp", air_hu="auto", body=False, threads=None) -> CarmImage:
+                backend="warp", air_hu="auto", body=False, threads=None, method=None) -> CarmImage:
     """Render one C-arm view of a CT volume, with an optional needle, in one call.
 
     Parameters
@@ -537,7 +581,7 @@ def render_carm(volume, geometry: Geometry, *, model="lut", needle: Needle | Non
         Thesis LUT model or physical line integral.
     needle : synxray.carm.Needle, optional
         Composited into the same image.
-    spacing, lam, lut, mu_water, splat, supersample, device, backend, air_hu, body, threads
+    spacing, lam, lut, mu_water, splat, supersample, device, backend, air_hu, body, threads, method
         See :class:`CarmProjector`.
 
     Returns
@@ -557,5 +601,5 @@ def render_carm(volume, geometry: Geometry, *, model="lut", needle: Needle | Non
     """
     proj = CarmProjector(volume, model=model, spacing=spacing, lam=lam, lut=lut, mu_water=mu_water, splat=splat,
                          supersample=supersample, device=device, backend=backend, air_hu=air_hu, body=body,
-                         threads=threads)
+                         threads=threads, method=method)
     return proj.render(geometry, needle=needle)

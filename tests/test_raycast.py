@@ -196,3 +196,38 @@ def test_bad_pose_tensors_rejected():
 def test_bad_options_rejected(kw, match):
     with pytest.raises(ValueError, match=match):
         RayProjector(mu=np.ones((3, 3, 3), np.float32), device="cpu", **kw)
+
+
+def test_render_carm_method_ray(device):
+    """render_carm(model='attenuation', method='ray') is the ray-driven pixel, needle added, exp(-p) the image."""
+    from synxray.carm import Needle, needle_chord, pixel_rays
+    from synxray.carm_render import render_carm
+
+    rng = np.random.default_rng(11)
+    hu = rng.uniform(-1000, 1500, (10, 12, 11)).astype(np.float32)
+    g = Geometry(detector_shape=(9, 10), pixel_pitch=(2.0, 2.0), sid=60.0, sdd=100.0, primary=25.0)
+    mu = np.maximum(0.02 * (1 + hu.astype(np.float64) / 1000), 0)
+    o, d = geometry_rays(g, hu.shape, SPACING)
+    ref = ray_numpy.integrate(mu, SPACING, o.numpy(), d.numpy(), "trilinear", 0.5 * min(SPACING)).reshape(9, 10)
+    out = render_carm(hu, g, model="attenuation", method="ray", spacing=SPACING, device=device, air_hu=None)
+    assert _rel(out.integral.cpu().numpy(), ref) < 1e-4
+    np.testing.assert_allclose(out.image.cpu().numpy(), np.exp(-out.integral.cpu().numpy()), rtol=1e-6)
+    needle = Needle((2.0, 1.0, 3.0), (9.0, 12.0, 10.0), radius=1.5)
+    with_needle = render_carm(hu, g, model="attenuation", method="ray", spacing=SPACING, device=device,
+                              air_hu=None, needle=needle)
+    po, pd = pixel_rays(g, hu.shape, SPACING)
+    chord = needle.mu * needle_chord(needle, po, pd)
+    assert chord.max() > 0.1
+    np.testing.assert_allclose((with_needle.integral - out.integral).cpu().numpy(), chord, atol=1e-5)
+
+
+def test_render_carm_method_ray_rejections():
+    from synxray.carm_render import CarmProjector
+
+    hu = np.zeros((4, 4, 4), np.float32)
+    with pytest.raises(ValueError, match="attenuation' only"):
+        CarmProjector(hu, model="lut", method="ray")
+    with pytest.raises(ValueError, match="Warp backend"):
+        CarmProjector(hu, model="attenuation", method="ray", backend="numba")
+    with pytest.raises(ValueError, match="unknown method"):
+        CarmProjector(hu, model="attenuation", method="siddon")
