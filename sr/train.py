@@ -190,6 +190,8 @@ class Trainer:
         if resume == "auto" and not path.is_file():
             return
         ck = load_checkpoint(path, self.device)
+        if "opt_g" not in ck or "rng" not in ck:
+            raise ValueError(f"{path} holds weights only (a best.pt); resume from the run's last.pt")
         self.net.load_state_dict(ck["model"])
         for i, sd in ck["aux"].items():
             self.losses[int(i)].load_state_dict(sd)

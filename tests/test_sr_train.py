@@ -229,6 +229,8 @@ def test_two_time_slices_equal_one_uninterrupted_run(tmp_path):
     assert [strip(r) for r in rows(tmp_path / "sliced")] == [strip(r) for r in rows(tmp_path / "full")]
     best = load_checkpoint(tmp_path / "sliced" / "best.pt")
     assert "opt_g" not in best and "critic" not in best  # weights only: nothing stored twice
+    with pytest.raises(ValueError, match="weights only"):
+        Trainer(_cfg(tmp_path / "other", resume=str(tmp_path / "sliced" / "best.pt")), _sets())
     with pytest.raises(ValueError, match="above --max-mb"):
         run_slices(cfg_file, [f"train.out_dir={tmp_path / 'sliced'}"], max_mb=1e-3, runner=runner, log=lambda m: None)
 
