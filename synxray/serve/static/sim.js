@@ -12,7 +12,7 @@
 
   const sim = {
     ws: null, hello: null, nextId: 1, sent: new Map(), last: null, frames: 0, errors: 0,
-    lastError: null, errorAfter: -1, shown: [], orbiting: false, url: null,
+    lastError: null, errorAfter: -1, shown: [], frameTimes: [], orbiting: false, url: null,
   };
   window.synxraySim = sim;  // for tests and the console: sim.sendRaw(text), sim.last, sim.frames
 
@@ -85,7 +85,7 @@
     setTimeout(() => { URL.revokeObjectURL(a.href); a.remove(); }, 1000);
   }
 
-  async function onFrame(buf) {
+  async function onFrame(buf, arrived) {
     const dv = new DataView(buf);
     const magic = String.fromCharCode(...new Uint8Array(buf, 0, 4));
     if (magic !== "SXF1") { showError("server sent a message that is not a frame", null); return; }
@@ -104,13 +104,17 @@
     sim.frames += 1;
     sim.last = { header, bytes, blob };
     sim.shown.push(now);
+    sim.frameTimes.push(now);  // every frame's display time, for benchmarks
+    if (sim.frameTimes.length > 4096) sim.frameTimes.splice(0, 2048);
     while (sim.shown.length && now - sim.shown[0] > 1000) sim.shown.shift();
     const span = sim.shown.length > 1 ? (now - sim.shown[0]) / 1000 : 0;
     $("fps").textContent = span > 0 ? ((sim.shown.length - 1) / span).toFixed(1) : "0.0";
     $("render-ms").textContent = `${header.render_ms.toFixed(1)} (+${header.encode_ms.toFixed(1)} encode)`;
+    sim.lastDecodeMs = now - arrived;  // message in to image decoded
     if (sim.sent.has(header.id)) {
       const lat = now - sim.sent.get(header.id);
       sim.lastLatency = lat;
+      sim.lastWireMs = arrived - sim.sent.get(header.id);  // request out to frame in
       $("latency-ms").textContent = lat.toFixed(1);
     }
     $("dropped").textContent = String(header.dropped || 0);
@@ -150,7 +154,7 @@
     sim.ws = ws;
     ws.onopen = () => { $("status").textContent = "connected"; };
     ws.onmessage = (ev) => {
-      if (typeof ev.data !== "string") { onFrame(ev.data); return; }
+      if (typeof ev.data !== "string") { onFrame(ev.data, performance.now()); return; }
       const m = JSON.parse(ev.data);
       if (m.type === "hello") onHello(m);
       else if (m.type === "error") showError(m.message, m.id);
