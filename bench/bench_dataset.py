@@ -59,11 +59,11 @@ def prepare(ct: str, work: Path, image_size: int = 512):
 
 
 def run_once(ct: str, volumes, workers: int, pairs: int, out: Path, image_size: int = 512,
-             backend: str = "warp") -> dict:
+             backend: str = "warp", splat: str = "bilinear", min_body: float = 0.5) -> dict:
     """Build ``pairs`` RefSR pairs with ``workers`` processes; returns the rates."""
     view = "ap" if not ct.startswith("phantom") else "slice"
     plan = plan_refsr([ct], size="L", limit=pairs, test_groups=0, image_size=image_size, block=2, view=view,
-                      backend=backend)
+                      backend=backend, splat=splat, min_body=min_body)
     marks = []
     ru0 = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
     summary = build(plan, out, volumes=volumes, workers=workers, progress=False,
@@ -97,15 +97,19 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pairs", type=int, default=30, help="pairs per run (default 30)")
     ap.add_argument("--ct", default=None, help="CT spec (default: the fetched chest CT)")
+    ap.add_argument("--splat", default="bilinear", help="recipe splat mode (default bilinear, the recipe default)")
+    ap.add_argument("--min-body", type=float, default=0.5, help="recipe crop body fraction (default 0.5)")
     a = ap.parse_args()
     ct = a.ct or _ct()
     tmp = Path(tempfile.mkdtemp(prefix="bench_dataset_"))
     try:
         vols, load_s = prepare(ct, tmp / "work")
         print(f"CT {ct}: loaded and fitted in {load_s:.1f} s, fitted volume {vols[0]['fitted_shape']}, "
-              f"load average {os.getloadavg()[0]:.2f}, {os.cpu_count()} CPUs")
-        rows = [run_once(ct, vols, w, a.pairs, tmp / f"out{w}") for w in (1, 2)]
-        rows.append(run_once(ct, vols, 1, a.pairs, tmp / "numba", backend="numba"))
+              f"load average {os.getloadavg()[0]:.2f}, {os.cpu_count()} CPUs; splat {a.splat}, min body {a.min_body}")
+        mode = dict(splat=a.splat, min_body=a.min_body)
+        rows = [run_once(ct, vols, w, a.pairs, tmp / f"out{w}", **mode) for w in (1, 2)]
+        rows.append(run_once(ct, vols, 1, a.pairs, tmp / "numba", backend="numba", **mode))
+        print(f"load average after: {os.getloadavg()[0]:.2f}")
         print("\n| backend, workers | views | patches | time (s) | images/s wall | images/s steady | first task done (s) "
               "| CPU s per view |")
         print("|---|---|---|---|---|---|---|---|")
