@@ -171,3 +171,25 @@ def test_foreign_origin_refused_and_page_served(vol):
         with urlopen(f"http://{addr}/", timeout=TIMEOUT) as r:
             assert r.status == 200 and b'id="view"' in r.read()
             assert "script-src 'self'" in r.headers["Content-Security-Policy"]
+
+
+class _FailingOnce(Simulator):
+    failed = False
+
+    def render(self, req, extra=None):
+        if not self.failed:
+            self.failed = True
+            raise RuntimeError("kernel launch failed")
+        return super().render(req, extra)
+
+
+def test_a_failed_render_is_reported_and_the_session_goes_on(vol, capfd):
+    sim = _FailingOnce(vol, size=16, max_size=64, backend="numba")
+    with serve_in_thread(sim) as addr, connect(f"ws://{addr}/ws") as ws:
+        _recv(ws, "hello")
+        ws.send('{"id": 1}')
+        err, _ = _recv(ws, "error")
+        assert err["id"] == 1 and "RuntimeError: kernel launch failed" in err["message"]
+        ws.send('{"id": 2, "primary": 10}')
+        assert _recv(ws, "frame")[0]["id"] == 2
+    assert "kernel launch failed" in capfd.readouterr().err  # the traceback goes to the server's log

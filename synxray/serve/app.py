@@ -23,8 +23,10 @@ from __future__ import annotations
 import asyncio
 import json
 import socket
+import sys
 import threading
 import time
+import traceback
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from importlib import resources
@@ -105,6 +107,10 @@ class _Session:
                 frame = await self.renderer.render(req, {"dropped": self.dropped})
             except (ValueError, TypeError) as exc:  # e.g. a geometry the projector refuses
                 await self.error(f"cannot render this view: {exc}", req.id)
+                continue
+            except Exception as exc:  # noqa: BLE001 -- a failed render must not end the session
+                traceback.print_exc(file=sys.stderr)
+                await self.error(f"render failed ({type(exc).__name__}: {exc}); see the server's log", req.id)
                 continue
             async with self._send_lock:
                 await self.ws.send_bytes(frame)
