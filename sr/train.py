@@ -9,7 +9,8 @@ uninterrupted run's losses exactly.
 
 Outputs in ``train.out_dir``: ``last.pt`` and ``best.pt`` (best validation
 PSNR), ``log.jsonl`` and ``log.csv`` (train rows every ``log_every`` steps, a
-val row per validation), ``curves.png`` (loss and validation PSNR).
+val row per validation), ``val_per_image.csv`` (every validation image's PSNR/SSIM),
+``config.json`` (the full config), ``curves.png`` (loss and validation PSNR).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ __all__ = ["Trainer", "train", "save_checkpoint", "load_checkpoint", "resolve_de
 log = logging.getLogger("sr")
 
 _TENSOR_KEYS = ("LR", "LR_sr", "HR", "Ref", "Ref_sr")
+_VAL_COLUMNS = ("epoch", "step", "index", "psnr", "ssim")
 
 
 def resolve_device(name: str, local_rank: int = 0) -> torch.device:
@@ -252,6 +254,13 @@ class Trainer:
         w.writerows(rows)
         write_text(self.out / "log.csv", buf.getvalue())
         write_text(p, "".join(json.dumps(r) + "\n" for r in rows))
+        v = self.out / "val_per_image.csv"
+        if v.exists():
+            keep = [r for r in csv.reader(io.StringIO(v.read_text())) if len(r) == len(_VAL_COLUMNS)]
+            keep = keep[:1] + [r for r in keep[1:] if r[1].isdigit() and int(r[1]) <= step]
+            b2 = io.StringIO()
+            csv.writer(b2, lineterminator="\n").writerows(keep)
+            write_text(v, b2.getvalue())
 
     def _log_csv_only(self, row):
         # appends one line; a crash mid-line is repaired by the atomic rewrite on resume
@@ -352,6 +361,7 @@ class Trainer:
             bar.update(1)
         bar.close()
         self.net.train()
+        self.val_per_image = list(zip(ps, ss))
         return float(np.mean(ps)), float(np.mean(ss))
 
     def _val_and_log(self) -> None:
@@ -363,6 +373,14 @@ class Trainer:
             self.best = {"psnr": p, "epoch": self.epoch, "step": self.step}
         self._log({"kind": "val", "epoch": self.epoch, "step": self.step, "time_s": round(self.elapsed, 3),
                    "val_psnr": p, "val_ssim": s})
+        if self.rank == 0:  # every validation image, for paired comparisons between runs
+            path = self.out / "val_per_image.csv"
+            new = not path.exists()
+            with open(path, "a", newline="") as f:
+                w = csv.writer(f, lineterminator="\n")
+                if new:
+                    w.writerow(_VAL_COLUMNS)
+                w.writerows([self.epoch, self.step, i, f"{a:.5f}", f"{b:.5f}"] for i, (a, b) in enumerate(self.val_per_image))
         log.info("epoch %d step %d: val PSNR %.3f dB SSIM %.4f%s", self.epoch, self.step, p, s, " (best)" if best else "")
         return best
 

@@ -93,6 +93,16 @@ def test_resume_repeats_the_uninterrupted_losses_exactly(tmp_path):
     rows = [json.loads(l) for l in (tmp_path / "part" / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows if r["kind"] == "train"] == list(range(1, 8))
     assert not list((tmp_path / "part").glob("*.part*"))
+    # per-image validation rows: the same as the uninterrupted run's, and their means are the logged val PSNR
+    import csv
+
+    per = [list(csv.DictReader(open(tmp_path / d / "val_per_image.csv"))) for d in ("full", "part")]
+    key = lambda r: (r["epoch"], r["step"], r["index"], r["psnr"])  # noqa: E731
+    # (the interrupted run also validated where it stopped, at step 4: max_steps ends with a validation)
+    assert [key(r) for r in per[1] if int(r["step"]) > 4] == [key(r) for r in per[0] if int(r["step"]) > 4] != []
+    for v in (r for r in rows if r["kind"] == "val"):
+        vals = [float(r["psnr"]) for r in per[1] if int(r["step"]) == v["step"]]
+        assert np.mean(vals) == pytest.approx(v["val_psnr"], abs=1e-4)
 
 
 def test_warmup_uses_reconstruction_losses_only(tmp_path):
