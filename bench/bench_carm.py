@@ -5,9 +5,13 @@ Run the frame-rate benchmarks with::
     synxray fetch-example chest-ct-dicom          # once: the real chest CT (~/.cache/synxray)
     python -m pytest bench/bench_carm.py --benchmark-columns=median,min,max,rounds --benchmark-json=carm.json
 
-and the air-threshold / body-mask error table (bench/RESULTS.md) with::
+the air-threshold / body-mask error table (bench/RESULTS.md) with::
 
     python bench/bench_carm.py --air-table
+
+and a quick table of rates (5 views per case, one sweep each, printed as it goes) with::
+
+    python bench/bench_carm.py --rates
 
 Volumes: the embedded head phantom in HU (1 mm voxels, 22 % not air) and the
 fetched chest CT (``load_ct(..., view="ap")``, 512 x 470 x 512 at 0.703 mm,
@@ -163,9 +167,50 @@ def _print_table(rows, model):
               + f" | {r['cpu_s_per_view']:.3f} |")
 
 
+RATE_CASES = [  # label, backend, projector keywords, counts cold
+    ("numba attenuation area", "numba", dict(model="attenuation"), False),
+    ("numba attenuation area, air -950 + body", "numba", dict(model="attenuation", air_hu=-950.0, body=True), False),
+    ("numba attenuation nearest", "numba", dict(model="attenuation", splat="nearest"), False),
+    ("numba attenuation bilinear s=1", "numba", dict(model="attenuation", splat="bilinear", supersample=1), False),
+    ("numba lut area (air auto), counts warm", "numba", dict(model="lut"), False),
+    ("numba lut area (air auto), counts cold", "numba", dict(model="lut"), True),
+    ("numba lut nearest (thesis), counts warm", "numba", dict(model="lut", splat="nearest"), False),
+    ("warp-cpu attenuation area", "warp", dict(model="attenuation"), False),
+    ("warp-cpu lut area (air auto), counts warm", "warp", dict(model="lut"), False),
+]
+
+
+def rates(volumes, views=5, cases=RATE_CASES):
+    """Wall fps and CPU s per view of a resident projector over ``views`` poses (one sweep after a warm sweep)."""
+    sweep = [BASE.with_pose(float(a), 10.0) for a in np.linspace(-60.0, 60.0, views)]
+    print("| volume | case | split | crop | fps (wall) | CPU s/view | load (1 min) |")
+    print("|---|---|---|---|---|---|---|")
+    for vname, vol in volumes.items():
+        for label, backend, kw, cold in cases:
+            proj = CarmProjector(vol, backend=backend, **kw)
+            proj.sweep(sweep)  # compile, counts
+            if cold:
+                proj.clear_cache()
+            w, c = time.perf_counter(), time.process_time()
+            proj.sweep(sweep)
+            w, c = time.perf_counter() - w, time.process_time() - c
+            import os
+
+            print(f"| {vname} | {label} | {'x'.join(map(str, proj.supersample_for(sweep[0])))} | "
+                  f"{'x'.join(map(str, proj.crop_shape))} | {views / w:.2f} | {c / views:.3f} | "
+                  f"{os.getloadavg()[0]:.1f} |", flush=True)
+
+
 if __name__ == "__main__":
+    if "--rates" in sys.argv:
+        vols = {"phantom": synxray.head_phantom(256, hu=True)}
+        chest = chest_ct_256()
+        if chest is not None:
+            vols["chest"] = chest
+        rates(vols)
+        sys.exit(0)
     if "--air-table" not in sys.argv:
-        sys.exit("usage: python bench/bench_carm.py --air-table   (the benchmarks run under pytest)")
+        sys.exit("usage: python bench/bench_carm.py --air-table | --rates   (the benchmarks run under pytest)")
     chest = chest_ct_256()
     if chest is None:
         sys.exit("the chest CT is not fetched: run `synxray fetch-example chest-ct-dicom` first")

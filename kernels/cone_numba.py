@@ -55,6 +55,36 @@ def _splat(out, r, c, inv, val, H, W, mode, ar, ac):
     # over every pixel it covers (no padding needed: the range is clipped to the detector)
     wr = min(max(ar * inv, 1e-6), MAX_FOOTPRINT)
     wc = min(max(ac * inv, 1e-6), MAX_FOOTPRINT)
+    if wr <= 2.0 and wc <= 2.0:
+        # common case: the footprint lies in pixels q - 1, q, q + 1 of each axis (q holds the
+        # centre); nine unconditional taps, zero weights and the padding absorb the rest
+        qr = math.floor(r + 0.5)
+        qc = math.floor(c + 0.5)
+        if qr < -1.0 or qc < -1.0 or qr > H or qc > W:
+            return
+        ir = 1.0 / wr
+        ic = 1.0 / wc
+        lr = r - 0.5 * wr
+        lc = c - 0.5 * wc
+        r0 = min(max((qr - 0.5 - lr) * ir, 0.0), 1.0)
+        r1 = min(max((qr + 0.5 - lr) * ir, 0.0), 1.0)
+        c0 = min(max((qc - 0.5 - lc) * ic, 0.0), 1.0)
+        c1 = min(max((qc + 0.5 - lc) * ic, 0.0), 1.0)
+        b = (int(qr) + PAD) * Wp + int(qc) + PAD
+        v0 = val * r0
+        v1 = val * (r1 - r0)
+        v2 = val * (1.0 - r1)
+        k0, k1, k2 = c0, c1 - c0, 1.0 - c1
+        out[b - Wp - 1] += np.float32(v0 * k0)
+        out[b - Wp] += np.float32(v0 * k1)
+        out[b - Wp + 1] += np.float32(v0 * k2)
+        out[b - 1] += np.float32(v1 * k0)
+        out[b] += np.float32(v1 * k1)
+        out[b + 1] += np.float32(v1 * k2)
+        out[b + Wp - 1] += np.float32(v2 * k0)
+        out[b + Wp] += np.float32(v2 * k1)
+        out[b + Wp + 1] += np.float32(v2 * k2)
+        return
     lr, hr = r - 0.5 * wr, r + 0.5 * wr
     lc, hc = c - 0.5 * wc, c + 0.5 * wc
     p0 = max(math.floor(lr + 0.5), 0.0)

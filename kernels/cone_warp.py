@@ -100,6 +100,47 @@ def plan(shape, supersample, detector_shape, mode, footprint=(1.0, 1.0), wscale=
 
 
 @wp.func
+def _cl(x: wp.float64):
+    return wp.min(wp.max(x, wp.float64(0.0)), wp.float64(1.0))
+
+
+@wp.func
+def _area3(out: wp.array(dtype=wp.float32), r: wp.float64, c: wp.float64, wr: wp.float64, wc: wp.float64,
+           val: wp.float32, p: ConePlan):
+    # footprint of at most 2 x 2 pixels: it lies in pixels q - 1, q, q + 1 of each axis (q holds
+    # the centre); nine taps, zero weights and the padding absorb the rest
+    half = wp.float64(0.5)
+    one = wp.float64(1.0)
+    qr = wp.floor(r + half)
+    qc = wp.floor(c + half)
+    if qr >= wp.float64(-1.0) and qc >= wp.float64(-1.0) and qr <= wp.float64(p.rows) and qc <= wp.float64(p.cols):
+        lr = r - half * wr
+        lc = c - half * wc
+        r0 = _cl((qr - half - lr) / wr)
+        r1 = _cl((qr + half - lr) / wr)
+        c0 = _cl((qc - half - lc) / wc)
+        c1 = _cl((qc + half - lc) / wc)
+        wpad = p.cols + 2 * PAD
+        b = (int(qr) + PAD) * wpad + int(qc) + PAD
+        v = wp.float64(val)
+        v0 = v * r0
+        v1 = v * (r1 - r0)
+        v2 = v * (one - r1)
+        k0 = c0
+        k1 = c1 - c0
+        k2 = one - c1
+        wp.atomic_add(out, b - wpad - 1, wp.float32(v0 * k0))
+        wp.atomic_add(out, b - wpad, wp.float32(v0 * k1))
+        wp.atomic_add(out, b - wpad + 1, wp.float32(v0 * k2))
+        wp.atomic_add(out, b - 1, wp.float32(v1 * k0))
+        wp.atomic_add(out, b, wp.float32(v1 * k1))
+        wp.atomic_add(out, b + 1, wp.float32(v1 * k2))
+        wp.atomic_add(out, b + wpad - 1, wp.float32(v2 * k0))
+        wp.atomic_add(out, b + wpad, wp.float32(v2 * k1))
+        wp.atomic_add(out, b + wpad + 1, wp.float32(v2 * k2))
+
+
+@wp.func
 def _splat(out: wp.array(dtype=wp.float32), r: wp.float64, c: wp.float64, inv: wp.float64, val: wp.float32,
            p: ConePlan):
     rows = p.rows
@@ -130,6 +171,9 @@ def _splat(out: wp.array(dtype=wp.float32), r: wp.float64, c: wp.float64, inv: w
         wr = wp.min(wp.max(p.ar * inv, wp.float64(1e-6)), wp.float64(MAX_FOOTPRINT))
         wc = wp.min(wp.max(p.ac * inv, wp.float64(1e-6)), wp.float64(MAX_FOOTPRINT))
         half = wp.float64(0.5)
+        if wr <= wp.float64(2.0) and wc <= wp.float64(2.0):
+            _area3(out, r, c, wr, wc, val, p)
+            return
         lr = r - half * wr
         hr = r + half * wr
         lc = c - half * wc
