@@ -72,7 +72,7 @@ def test_radiographs_rg1_rg3_xray(tmp_path, capsys):
     from synxray.datasets.sources import read_radiograph
 
     folder = _fetch("radiographs")
-    names = sorted(p.name for p in folder.iterdir())
+    names = sorted(p.name for p in folder.iterdir() if not p.name.startswith("."))  # .complete: fetch marker
     assert names == ["RG1_UNCR.dcm", "RG3_UNCR.dcm"]
     for name in names:  # both are MONOCHROME1: the image we read runs opposite to the stored values
         ds = pydicom.dcmread(folder / name)
