@@ -68,18 +68,21 @@ def test_sigkill_at_random_times_never_tears(tmp_path):
     n = 8
     new = _new_content(n)
     seen = set()
-    for delay in (0.0, 0.15, 3.0):
+    for delay in (0.0, 0.15, None):  # None: after the child reports the write done
         target = tmp_path / f"f{delay}.bin"
         target.write_bytes(OLD)
         child = _run_child(target, n, 0.04)
         assert child.stdout.readline().strip() == "writing"
-        time.sleep(delay)
+        if delay is None:
+            assert child.stdout.readline().strip() == "done"
+        else:
+            time.sleep(delay)
         child.send_signal(signal.SIGKILL)
         child.wait(timeout=30)
         got = target.read_bytes()
         assert got in (OLD, new), f"torn file after kill at +{delay}s: {len(got)} bytes"
         seen.add(got == new)
-    assert True in seen and False in seen  # both outcomes happened, so the kills straddled the rename
+    assert seen == {True, False}  # a kill during the write kept the old bytes; after it, the new ones
 
 
 @pytest.mark.parametrize("exc", [KeyboardInterrupt, RuntimeError])
