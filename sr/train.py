@@ -351,7 +351,7 @@ class Trainer:
         self.net.eval()
         ps, ss = [], []
         bar = tqdm(total=len(self.val_set), desc=f"validation (epoch {self.epoch})", unit="img", leave=False,
-                   disable=not self.cfg["train"]["val_progress"] or self.rank != 0)
+                   mininterval=0, disable=not self.cfg["train"]["val_progress"] or self.rank != 0)  # each image shown
         for i in range(len(self.val_set)):
             b = self._to_device(default_collate([self.val_set[i]]))
             sr = self.net(b["LR"], b["LR_sr"], b["Ref"], b["Ref_sr"])["sr"]
