@@ -126,6 +126,59 @@ def _rows(vol, wtab, xi, yi, xj, yj, dy, y0, H, W, box, ext, use_ext, count, S, 
 
 
 @nb.njit(cache=True, nogil=True)
+def _rows_bilinear(vol, wtab, xi, yi, xj, yj, dy, y0, H, W, box, count, S, D):
+    # bilinear, s = 1: the row fraction is constant along a line vol[i, j, :], so each voxel splats
+    # into a line buffer over columns (weights 1 - fc, fc), and the buffer goes to rows r0 and r0 + 1
+    # with weights 1 - fr, fr.  Positions in units of 2**-(F+1) voxel; bin centres at integers.
+    i0, i1, j0, j1, k0, k1 = box
+    one = np.int64(1) << _SHIFT
+    mask = one - 1
+    scale = 1.0 / np.float64(one)
+    xoff = np.int64(H - 1) << FRAC_BITS
+    yoff = (np.int64(W - 1) << FRAC_BITS) + y0
+    ls = np.zeros(W + 1)
+    ld = np.zeros(W + 1)
+    for i in range(i0, i1):
+        for j in range(j0, j1):
+            px = xi[i] + xj[j] + xoff
+            r0 = px >> _SHIFT
+            if r0 < -1 or r0 >= H:
+                continue
+            fr = np.float64(px & mask) * scale
+            t = yi[i] + yj[j] + yoff + k0 * dy
+            lo = W + 1
+            hi = -1
+            line = vol[i, j]
+            for k in range(k0, k1):
+                wv = wtab[line[k]]
+                c0 = t >> _SHIFT
+                t += dy
+                if c0 < -1 or c0 >= W or (count == 0 and wv == 0.0):
+                    continue
+                fc = np.float64((t - dy) & mask) * scale
+                # buffer slot c + 1 holds column c (c0 may be -1)
+                ls[c0 + 1] += (1.0 - fc) * wv
+                ls[c0 + 2] += fc * wv
+                if count:
+                    ld[c0 + 1] += 1.0 - fc
+                    ld[c0 + 2] += fc
+                lo = min(lo, c0 + 1)
+                hi = max(hi, c0 + 2)
+            for b in range(max(lo, 1), min(hi, W) + 1):
+                for dr in range(2):
+                    r = r0 + dr
+                    a = (1.0 - fr) if dr == 0 else fr
+                    if r < 0 or r >= H or a <= 0.0:
+                        continue
+                    S[r * W + b - 1] += a * ls[b]
+                    if count:
+                        D[r * W + b - 1] += a * ld[b]
+            for b in range(max(lo, 0), min(hi, W) + 1):
+                ls[b] = 0.0
+                ld[b] = 0.0
+
+
+@nb.njit(cache=True, nogil=True)
 def _extents(vol, nonzero, i0, i1, ext):
     # first and one-past-last column of non-zero weight per line; (0, 0) when none
     h, w = vol.shape[1], vol.shape[2]
@@ -326,6 +379,21 @@ def accumulate(vol: np.ndarray, wtab: np.ndarray, q: np.ndarray, detector_shape:
         return S, D
     if method not in ("splat", "fixed"):
         raise ValueError(f"unknown method {method!r}; choose one of direct, lines, splat, fixed")
+    if method == "splat" and splat == "bilinear" and int(supersample) == 1 and q[0, 1] == 0:
+        w64 = np.asarray(wtab, dtype=np.float64)
+        dy = np.int64(2 * int(q[1, 1]))
+        y0 = np.int64(-int(q[1, 1]) * (w - 1))
+
+        def one(p, lo, hi):
+            sp = np.zeros(H * W)
+            dp = np.zeros(H * W if count else 1)
+            _rows_bilinear(vol, w64, xi, yi, xj, yj, dy, y0, H, W, sub_box(lo, hi), int(count), sp, dp)
+            return sp, dp
+
+        res = run_parts(one, parts)
+        S = reduce_in_order([r[0] for r in res], out=np.empty(H * W, dtype))
+        D = reduce_in_order([r[1] for r in res], out=np.empty(H * W, dtype)) if count else np.zeros(H * W, dtype)
+        return S, D
     fixed = method == "fixed"
     acc = np.int64 if fixed else np.float64
     out_dtype = np.int64 if fixed else dtype
