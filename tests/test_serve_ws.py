@@ -3,6 +3,7 @@ one render at a time, errors answered while the connection keeps serving, foreig
 
 import io
 import json
+import socket
 import threading
 import time
 
@@ -159,7 +160,8 @@ def test_bad_messages_answered_and_the_next_request_renders(vol):
 
 
 def test_foreign_origin_refused_and_page_served(vol):
-    from urllib.request import urlopen
+    from urllib.error import HTTPError
+    from urllib.request import Request, urlopen
 
     sim = Simulator(vol, size=16, max_size=64, backend="numba")
     with serve_in_thread(sim) as addr:
@@ -171,6 +173,16 @@ def test_foreign_origin_refused_and_page_served(vol):
         with urlopen(f"http://{addr}/", timeout=TIMEOUT) as r:
             assert r.status == 200 and b'id="view"' in r.read()
             assert "script-src 'self'" in r.headers["Content-Security-Policy"]
+        # a page reached under another host name (DNS rebinding to 127.0.0.1) gets nothing
+        port = addr.rsplit(":", 1)[1]
+        with pytest.raises(HTTPError) as exc:
+            urlopen(Request(f"http://{addr}/", headers={"Host": f"evil.example:{port}"}), timeout=TIMEOUT)
+        assert exc.value.code == 400
+        with socket.create_connection(("127.0.0.1", int(port)), timeout=TIMEOUT) as sock:
+            with pytest.raises(InvalidStatus) as exc:  # same origin as its Host, but not a name we answer to
+                connect(f"ws://evil.example:{port}/ws", sock=sock, origin=f"http://evil.example:{port}",
+                        open_timeout=TIMEOUT)
+            assert exc.value.response.status_code == 400
 
 
 class _FailingOnce(Simulator):

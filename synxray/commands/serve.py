@@ -56,7 +56,7 @@ def run(args) -> int:
     except ImportError as exc:
         raise UsageError(f"synxray serve needs the serve extra ({exc.name} is missing): "
                          "pip install torch==2.13.0 -e '.[serve]'") from None
-    from synxray.serve.app import bind_socket, create_app, make_server
+    from synxray.serve.app import LOOPBACK_HOSTS, bind_socket, create_app, make_server
     from synxray.serve.simulator import Simulator
 
     if not 0 <= args.port <= 65535:
@@ -71,7 +71,9 @@ def run(args) -> int:
         sim = Simulator(vol, model=args.model, splat=args.splat, size=args.size, max_size=args.max_size, backend=args.backend,
                         device=args.device, input_args=_input_args(args))
         sim.render(sim.defaults)  # compile the kernels before the first page asks
-        server = make_server(create_app(sim))
+        # answer to the loopback names and the address asked for; a wildcard bind answers to any name
+        hosts = ["*"] if args.host in ("0.0.0.0", "::", "") else [*LOOPBACK_HOSTS, args.host.strip("[]")]
+        server = make_server(create_app(sim, allowed_hosts=hosts))
         host, port = sock.getsockname()[:2]
         shown = f"[{host}]" if ":" in host else host
         if args.host not in _LOOPBACK:

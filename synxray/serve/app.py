@@ -12,8 +12,10 @@ A bad message gets ``{"type": "error", "id": ..., "message": ...}`` and the
 connection keeps going.
 
 Safety: the page can name no file (the CT is fixed when the server starts);
-WebSocket connections from another origin (a web page elsewhere trying to
-reach this local server) are refused; requests are capped at
+requests under a host name other than the loopback names (or the address
+the server was started on) are refused, and so are WebSocket connections
+from another origin (a web page elsewhere trying to reach this local
+server); requests are capped at
 :data:`synxray.serve.request.MAX_MESSAGE_BYTES` (answered with an error) and
 the WebSocket layer closes a connection on messages over 1 MiB.
 """
@@ -35,7 +37,7 @@ from urllib.parse import urlsplit
 from synxray.serve.request import RequestError, parse_request
 from synxray.serve.simulator import Simulator
 
-__all__ = ["create_app", "make_server", "bind_socket", "serve_in_thread", "WS_MAX_BYTES"]
+__all__ = ["create_app", "make_server", "bind_socket", "serve_in_thread", "WS_MAX_BYTES", "LOOPBACK_HOSTS"]
 
 #: Transport-level cap (the WebSocket layer closes the connection above it).
 WS_MAX_BYTES = 1 << 20
@@ -123,11 +125,21 @@ def _same_origin(ws) -> bool:
     return urlsplit(origin).netloc == ws.headers.get("host", "")
 
 
-def create_app(sim: Simulator):
-    """The Starlette app serving the page, its static files and the ``/ws`` WebSocket for ``sim``."""
+#: Host names the app answers to by default (a page reached under any other name, e.g. through
+#: DNS rebinding of an attacker's domain to 127.0.0.1, gets 400).
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+
+def create_app(sim: Simulator, allowed_hosts=LOOPBACK_HOSTS):
+    """The Starlette app serving the page, its static files and the ``/ws`` WebSocket for ``sim``.
+
+    ``allowed_hosts``: the names the ``Host`` header may carry (``["*"]``: any).
+    """
     from contextlib import asynccontextmanager
 
     from starlette.applications import Starlette
+    from starlette.middleware import Middleware
+    from starlette.middleware.trustedhost import TrustedHostMiddleware
     from starlette.responses import Response
     from starlette.routing import Route, WebSocketRoute
 
@@ -170,7 +182,8 @@ def create_app(sim: Simulator):
 
     routes = [Route("/", page("index.html")), Route("/sim.js", page("sim.js")), Route("/sim.css", page("sim.css")),
               Route("/favicon.ico", no_icon), WebSocketRoute("/ws", ws_endpoint)]
-    return Starlette(routes=routes, lifespan=lifespan)
+    return Starlette(routes=routes, lifespan=lifespan,
+                     middleware=[Middleware(TrustedHostMiddleware, allowed_hosts=list(allowed_hosts))])
 
 
 def bind_socket(host: str, port: int) -> socket.socket:
