@@ -192,13 +192,19 @@ def test_malformed_messages_show_an_error_and_the_next_request_renders(page):
         page.locator('input[type=range][name="primary"]').fill(str(angle))
         _wait_pose(page, "primary", angle)
         page.wait_for_selector("#error", state="hidden", timeout=WAIT_MS)
-    # a message over the transport cap closes the socket; the page says so, reconnects, renders on
+    # a message over the transport cap closes the socket; the page says so, reconnects with the
+    # view it had, and renders on
+    old_ws = page.evaluate_handle("() => window.synxraySim.ws")
     page.evaluate("() => window.synxraySim.sendRaw('x'.repeat((1 << 20) + 10))")
     page.wait_for_function("() => document.getElementById('error').textContent.includes('too large')",
                            timeout=WAIT_MS)
-    page.wait_for_function("() => window.synxraySim.ws.readyState === 1 && window.synxraySim.hello", timeout=WAIT_MS)
+    page.wait_for_function("(old) => window.synxraySim.ws !== old && window.synxraySim.ws.readyState === 1",
+                           arg=old_ws, timeout=WAIT_MS)
+    assert page.input_value('input[type=number][name="primary"]') == str(20 + len(cases) - 1)
     page.locator('input[type=range][name="primary"]').fill("55")
     _wait_pose(page, "primary", 55)
+    page.click("#reset")
+    _wait_pose(page, "primary", 0)
 
 
 def test_orbit_shows_frame_rate_and_render_time(page):

@@ -132,7 +132,13 @@
   }
 
   function onHello(h) {
+    const first = sim.hello === null;
     sim.hello = h;
+    if (first) applyDefaults(h);  // a reconnect keeps the view the user had
+    sim.request();
+  }
+
+  function applyDefaults(h) {
     const d = h.defaults;
     for (const k of NUMERIC) if (k !== "depth") setField(k, d[k]);
     for (const k of ["projection", "model", "splat", "format"]) setField(k, d[k]);
@@ -145,7 +151,6 @@
     $("volume-info").textContent = `CT ${h.input}: ${h.shape.join(" x ")} voxels of ` +
       `${h.spacing.map((s) => s.toFixed(3)).join(" x ")} mm; backend ${h.backend}` +
       `${h.device ? " " + h.device : ""}. CT frame: mm from voxel [0, 0, 0] along axes 0, 1, 2.`;
-    sim.request();
   }
 
   function connect() {
@@ -208,7 +213,7 @@
     $("orbit").setAttribute("aria-pressed", String(sim.orbiting));
     if (sim.orbiting) { sim.request(); sim.request(); }  // two in flight: render overlaps transfer
   });
-  $("reset").addEventListener("click", () => { if (sim.hello) onHello(sim.hello); });
+  $("reset").addEventListener("click", () => { if (sim.hello) { applyDefaults(sim.hello); sim.request(); } });
 
   connect();
 })();
