@@ -68,8 +68,8 @@ def run(args) -> int:
     sock = bind_socket(args.host, args.port)  # a busy port fails before the CT loads
     try:
         vol = load_input(args)
-        sim = Simulator(vol, model=args.model, splat=args.splat, size=args.size, max_size=args.max_size, backend=args.backend,
-                        device=args.device, input_args=_input_args(args))
+        sim = Simulator(vol, model=args.model, splat=args.splat, size=args.size, max_size=args.max_size,
+                        backend=args.backend, device=args.device, input_args=_input_args(args))
         sim.render(sim.defaults)  # compile the kernels before the first page asks
         # answer to the loopback names and the address asked for; a wildcard bind answers to any name
         hosts = ["*"] if args.host in ("0.0.0.0", "::", "") else [*LOOPBACK_HOSTS, args.host.strip("[]")]
