@@ -153,7 +153,8 @@ def study(det=128, out=None, ref_step=0.1):
         print(f"{name:24s} float64 reference {t_ref:.1f} s", flush=True)
     from synxray.carm_render import CarmProjector as _CP
 
-    info = dict(splat_default=_CP(np.zeros((2, 2, 2), np.float32), model="attenuation").splat, detector=det, volume="chest CT resampled to 256^3", spacing=sp, reference_step_mm=ref_step * min(sp),
+    info = dict(splat_default=_CP(np.zeros((2, 2, 2), np.float32), model="attenuation").splat, detector=det,
+                volume="chest CT resampled to 256^3", spacing=sp, reference_step_mm=ref_step * min(sp),
                 load_before=load, load_after=os.getloadavg(), machine=subprocess.run(
                     ["uname", "-a"], capture_output=True, text=True).stdout.strip(), rows=rows)
     if out:

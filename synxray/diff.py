@@ -53,7 +53,8 @@ class Pose:
         self.primary, self.secondary, self.inplane = t(primary), t(secondary), t(inplane)
         self.isocenter, self.sid, self.sdd = t(isocenter), t(sid), t(sdd)
         if self.isocenter.shape != (3,):
-            raise ValueError(f"isocenter must have shape (3,) (mm along axes 0, 1, 2), got {tuple(self.isocenter.shape)}")
+            raise ValueError(f"isocenter must have shape (3,) (mm along axes 0, 1, 2), "
+                             f"got {tuple(self.isocenter.shape)}")
 
     @classmethod
     def from_geometry(cls, geometry: Geometry, shape, spacing, *, requires_grad=False) -> "Pose":
@@ -80,7 +81,7 @@ class Pose:
                                    isocenter=tuple(float(x) for x in self.isocenter.detach()))
 
     def check(self) -> None:
-        """Raise ``ValueError`` for NaN/inf values or ``sid``/``sdd`` <= 0 (see :func:`synxray.raycast.check_pose_values`)."""
+        """Raise ``ValueError`` for NaN/inf values or ``sid``/``sdd`` <= 0 (see ``check_pose_values``)."""
         check_pose_values(**self.tensors())
 
 

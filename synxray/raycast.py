@@ -130,7 +130,10 @@ def _check_samples(s):
 
 
 def check_pose_values(**values):
-    """Reject a pose that cannot be rendered: NaN/inf anywhere, ``sid <= 0`` or ``sdd <= 0`` (detector behind the source)."""
+    """Reject a pose that cannot be rendered.
+
+    NaN/inf anywhere, ``sid <= 0``, or ``sdd <= 0`` (the detector at or behind the source) raise ``ValueError``.
+    """
     for name, v in values.items():
         a = v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else np.asarray(v, dtype=np.float64)
         if not np.isfinite(a).all():
