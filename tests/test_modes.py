@@ -224,3 +224,26 @@ def test_one_call_render_does_no_extra_pass_and_projector_finds_extents_once(bac
     assert len(calls) == 1  # found on the second pass, kept for the others
     for v in views:
         assert np.array_equal(v, first.numpy())
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_line_extents_of_both_backends_match_numpy(device, seed):
+    # each backend finds the non-air voxels of every line with its own kernel; NumPy decides
+    import warp as wp
+
+    from synxray.kernels import project_numba, project_warp
+
+    rng = np.random.default_rng(seed)
+    vol = rng.integers(0, 256, (7, 9, 13), dtype=np.uint8)
+    vol[rng.random(vol.shape) < 0.7] = 0
+    vol[2] = 0  # whole empty slice
+    nz = W[vol] != 0
+    expect = np.zeros(vol.shape[:2] + (2,), np.int32)
+    for i, j in np.ndindex(*vol.shape[:2]):
+        k = np.flatnonzero(nz[i, j])
+        if k.size:
+            expect[i, j] = (k[0], k[-1] + 1)
+    got_numba = project_numba.line_extents(vol, W, threads=3)
+    got_warp = project_warp.line_extents(wp.array(vol.ravel(), dtype=wp.uint8, device=device), W, vol.shape)
+    np.testing.assert_array_equal(got_numba, expect)
+    np.testing.assert_array_equal(got_warp.numpy().reshape(expect.shape), expect)
