@@ -102,7 +102,7 @@ CASES = [  # (model, splat, skip air, counts cold)
 
 def _case_id(c):
     model, splat, skip, cold = c
-    return f"{model}-{splat}-{'skip' if skip else 'all'}" + (f"-{'cold' if cold else 'warm'}" if model == "lut" else "")
+    return f"{model}-{splat}-{'skip' if skip else 'default'}" + (f"-{'cold' if cold else 'warm'}" if model == "lut" else "")
 
 
 @pytest.mark.parametrize("volume", ["phantom", "chest"])
