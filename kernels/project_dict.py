@@ -57,6 +57,9 @@ def build_dict(vol: np.ndarray, m: np.ndarray, detector_shape: tuple):
         Voxels whose bin misses the detector.
     ties : int
         Voxels within :func:`tie_window` of a bin edge in row or column.
+    near_ties : ndarray (H, W) bool
+        Bins within one bin of a tie voxel's bin: the only bins where the
+        fixed-point kernels may hold other voxels than this reference.
     """
     n, h, w = vol.shape
     H, W = detector_shape
@@ -65,6 +68,7 @@ def build_dict(vol: np.ndarray, m: np.ndarray, detector_shape: tuple):
     table: dict = {}
     dropped = 0
     ties = 0
+    near = np.zeros((H, W), dtype=bool)
     for i in range(n):
         z = i - (n - 1) / 2.0
         for j in range(h):
@@ -78,6 +82,7 @@ def build_dict(vol: np.ndarray, m: np.ndarray, detector_shape: tuple):
                 c = math.floor(cc)
                 if min(cr - r, r + 1 - cr, cc - c, c + 1 - cc) < eps:
                     ties += 1
+                    near[max(0, r - 1):max(0, r + 2), max(0, c - 1):max(0, c + 2)] = True
                 if not (0 <= r < H and 0 <= c < W):
                     dropped += 1
                     continue
@@ -87,7 +92,7 @@ def build_dict(vol: np.ndarray, m: np.ndarray, detector_shape: tuple):
                     table[key] = [val]
                 else:
                     table[key].append(val)
-    return table, dropped, ties
+    return table, dropped, ties, near
 
 
 def pixel_values(values: list, lut, lam: float) -> float:
@@ -113,18 +118,19 @@ def project(vol: np.ndarray, m: np.ndarray, detector_shape: tuple, lut, lam: flo
     S : ndarray (H, W) float64
         ``sum(val * LUT_1[val])`` per key, so that ``I = lam * S / D``.
     info : dict, only with ``info=True``
-        ``{"dropped": voxels off the detector, "ties": voxels at a bin edge}``.
+        ``{"dropped": voxels off the detector, "ties": voxels at a bin edge,
+        "near_ties": (H, W) bool mask of the bins those voxels may fall in}``.
     """
     H, W = detector_shape
     I = np.zeros((H, W), dtype=np.float64)
     D = np.zeros((H, W), dtype=np.int64)
     S = np.zeros((H, W), dtype=np.float64)
     lut1 = lut.table(1.0)
-    table, dropped, ties = build_dict(vol, m, detector_shape)
+    table, dropped, ties, near = build_dict(vol, m, detector_shape)
     for (r, c), values in table.items():
         I[r, c] = pixel_values(values, lut, lam)
         D[r, c] = len(values)
         S[r, c] = sum(val * lut1[val] for val in values)
     if info:
-        return I, D, S, {"dropped": dropped, "ties": ties}
+        return I, D, S, {"dropped": dropped, "ties": ties, "near_ties": near}
     return I, D, S

@@ -634,6 +634,17 @@ def intensity(S: wp.array, D: wp.array, lam: float, out: wp.array, scale: float 
         wp.launch(evaluate_intensity_ratio, dim=out.shape, inputs=[S, D, wp.float64(sc), out], device=out.device)
 
 
+# Every concrete type of the generic kernels, declared up front: an overload added at a first launch
+# changes the module and reloads it, which must not happen while another thread runs its kernels.
+for _t in (wp.float32, wp.float64):
+    wp.overload(accumulate_splat, {"S": wp.array(dtype=_t), "D": wp.array(dtype=_t)})
+    wp.overload(add_into, {"dst": wp.array(dtype=_t), "src": wp.array(dtype=_t)})
+wp.overload(add_into, {"dst": wp.array(dtype=wp.int32), "src": wp.array(dtype=wp.int32)})
+for _t in (wp.float32, wp.float64, wp.int64):
+    wp.overload(evaluate_intensity_ratio, {"S": wp.array(dtype=_t), "D": wp.array(dtype=_t)})
+wp.overload(evaluate_intensity_ratio, {"S": wp.array(dtype=wp.float32), "D": wp.array(dtype=wp.int32)})
+
+
 # -- CPU: partitions on threads --------------------------------------------------------------------
 
 _warm = set()

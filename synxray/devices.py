@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import os
+import threading
 import sys
 import tempfile
 
@@ -18,8 +19,16 @@ _NO_DRIVER = "Could not find or load the NVIDIA CUDA driver"
 _held_notes: list[str] = []
 
 
-@functools.lru_cache(maxsize=1)
+_init_lock = threading.Lock()
+
+
 def _wp():
+    with _init_lock:  # the first call may come from several threads at once
+        return _wp_init()
+
+
+@functools.lru_cache(maxsize=1)
+def _wp_init():
     import warp as wp
 
     wp.config.quiet = True

@@ -27,11 +27,14 @@ def _dict_ref(vol, ang, det, lut=None, lam=LAM):
 
 
 def _assert_bins(D, D_ref, info):
-    """D equals the float64 reference except for voxels the reference reports at a bin edge (each moves <= 2 counts)."""
+    """D equals the float64 reference outside the bins next to a voxel at a bin edge; there, at most
+    2 counts per such voxel differ.  Returns the mask of bins whose contents must agree exactly."""
     D = np.asarray(D)
     moved = int(np.abs(D.astype(np.int64) - D_ref).sum())
-    assert moved <= 2 * info["ties"], (moved, info)
-    return moved
+    assert moved <= 2 * info["ties"], (moved, info["ties"])
+    exact = ~info["near_ties"]
+    np.testing.assert_array_equal(D[exact], D_ref[exact])
+    return exact
 
 
 def _rel(a, b):
@@ -52,8 +55,7 @@ def test_counts_and_sums_match_dictionary_reference(backend_device, shape, ang, 
     I_ref, D_ref, S_ref, info = _dict_ref(vol, ang, det)
     S, D = synxray.project(vol, ang, backend=backend, device=device, detector_shape=det)
     S, D = S.cpu().numpy(), D.cpu().numpy()
-    same = D == D_ref
-    _assert_bins(D, D_ref, info)
+    same = _assert_bins(D, D_ref, info)
     np.testing.assert_allclose(S[same], S_ref[same], rtol=1e-5, atol=1e-5)
     img = synxray.render(vol, ang, backend=backend, device=device, detector_shape=det, lam=LAM).cpu().numpy()
     np.testing.assert_allclose(img[same], I_ref[same], rtol=1e-5, atol=1e-5)
@@ -87,8 +89,7 @@ def test_deep_and_cropped_volumes_match_dictionary_reference(backend_device, sha
     COUNT_CACHE.clear()
     for _ in range(3):
         S, D = (a.cpu().numpy() for a in proj.project(ang))
-        same = D == D_ref
-        _assert_bins(D, D_ref, info)
+        same = _assert_bins(D, D_ref, info)
         np.testing.assert_allclose(S[same], S_ref[same], rtol=1e-5, atol=1e-5)
     assert proj._ext is not None  # the last pass was the cropped one
 
