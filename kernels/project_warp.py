@@ -294,6 +294,61 @@ def accumulate_rows(
 
 
 @wp.kernel
+def accumulate_rows_bilinear(
+    vol: wp.array(dtype=wp.uint8),
+    wtab: wp.array(dtype=wp.float64),
+    p: LinePlan,
+    count: int,
+    buf: wp.array(dtype=wp.float64),
+    S: wp.array(dtype=wp.float64),
+    D: wp.array(dtype=wp.float64),
+):
+    # CPU only (a launch runs its threads one after another, so one scratch line serves them all):
+    # bilinear, s = 1, walk axis 2; the row fraction is constant along the line, the voxels splat
+    # into the scratch line over columns, which then goes to rows r0 and r0 + 1
+    x, y, idx = _line_start(wp.tid(), p)
+    one = wp.int64(1) << _SHIFT
+    mask = one - wp.int64(1)
+    scale = wp.float64(1.0) / wp.float64(one)
+    # bilinear bin centres at integers: offsets (H - 1) * 2**F, not H * 2**F
+    px = x + p.xoff - (one >> wp.int64(1))
+    r0 = int(px >> _SHIFT)
+    if r0 < -1 or r0 >= p.rows:
+        return
+    fr = wp.float64(px & mask) * scale
+    t = y + p.yoff - (one >> wp.int64(1))
+    cols = p.cols
+    lo = cols + 1
+    hi = int(-1)
+    for k in range(p.la):
+        wv = wtab[int(vol[idx])]
+        c0 = int(t >> _SHIFT)
+        fc = wp.float64(t & mask) * scale
+        t += p.dya
+        idx += 1
+        if c0 >= -1 and c0 < cols and (count != 0 or wv != wp.float64(0.0)):
+            # slot c + 1 holds column c; the second half of buf holds the counts
+            buf[c0 + 1] += (wp.float64(1.0) - fc) * wv
+            buf[c0 + 2] += fc * wv
+            if count != 0:
+                buf[cols + 2 + c0 + 1] += wp.float64(1.0) - fc
+                buf[cols + 2 + c0 + 2] += fc
+            lo = wp.min(lo, c0 + 1)
+            hi = wp.max(hi, c0 + 2)
+    for b in range(wp.max(lo, 1), wp.min(hi, cols) + 1):
+        for dr in range(2):
+            r = r0 + dr
+            a = wp.where(dr == 0, wp.float64(1.0) - fr, fr)
+            if r >= 0 and r < p.rows and a > wp.float64(0.0):
+                wp.atomic_add(S, r * cols + b - 1, a * buf[b])
+                if count != 0:
+                    wp.atomic_add(D, r * cols + b - 1, a * buf[cols + 2 + b])
+    for b in range(wp.max(lo, 0), wp.min(hi, cols) + 1):
+        buf[b] = wp.float64(0.0)
+        buf[cols + 2 + b] = wp.float64(0.0)
+
+
+@wp.kernel
 def find_extents(vol: wp.array(dtype=wp.uint8), nonzero: wp.array(dtype=wp.int32), w: int,
                  ext: wp.array(dtype=wp.int32)):
     # first and one-past-last column of non-zero weight of line tid = i * h + j; (0, 0) when none
@@ -769,6 +824,22 @@ def accumulate_cpu(vol: wp.array, wtab: wp.array, q: np.ndarray, shape: tuple, d
         if q[0, 1] != 0:
             raise ValueError("line-wise binning needs q[0, 1] == 0 (every M = Rx(tx) @ Ry(ty) has it)")
         res = _rows_parts(vol, wtab, q, shape, detector_shape, box, ext, count, parts)
+    elif method == "splat" and splat == "bilinear" and int(supersample) == 1 and q[0, 1] == 0:
+        H, W = detector_shape
+        n, h, w = shape
+        full = box or ((0, n), (0, h), (0, w))
+
+        def one(p, lo, hi):
+            Sp = wp.zeros(H * W, dtype=wp.float64, device=dev)
+            Dp = wp.zeros(H * W if count else 1, dtype=wp.float64, device=dev)
+            buf = wp.zeros(2 * (W + 2), dtype=wp.float64, device=dev)
+            plan, lines = line_plan(q, shape, detector_shape, 2, _part_box(full, lo, hi))
+            if lines > 0 and plan.la > 0:
+                wp.launch(accumulate_rows_bilinear, dim=lines, inputs=[vol, wtab, plan, int(count), buf, Sp, Dp],
+                          device=dev)
+            return Sp.numpy(), Dp.numpy()
+
+        res = _launch_parts(("rows_bilinear", str(dev)), one, parts)
     elif method in ("splat", "fixed"):
         acc = wp.int64 if method == "fixed" else wp.float64
         kernel = accumulate_fixed if method == "fixed" else accumulate_splat
