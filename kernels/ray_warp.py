@@ -38,6 +38,7 @@ the result does not depend on the thread count).
 
 import functools
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -436,12 +437,15 @@ def _make(dtype):
 
 
 _KERNELS = {}
+_LOADED = set()
+_LOAD_LOCK = threading.Lock()
 
 
 def _kernels(dtype, method):
     key = np.dtype(dtype).name
-    if key not in _KERNELS:
-        _KERNELS[key] = _make(wp.float32 if key == "float32" else wp.float64)
+    with _LOAD_LOCK:
+        if key not in _KERNELS:
+            _KERNELS[key] = _make(wp.float32 if key == "float32" else wp.float64)
     return _KERNELS[key][method]
 
 
@@ -513,6 +517,7 @@ def integrate(mu, spacing, origins, directions, method, step, box, out, threads=
     if fast and method == "trilinear" and mu.dtype == wp.float32 and min(mu.shape) >= 2:
         method = "trilinear-fast"
     fwd, _ = _kernels(_np_dtype(mu), method)
+    _ensure_loaded(fwd, mu.device)
     inv_s = wp.vec3d(*(1.0 / float(s) for s in spacing))
     lo, hi = (wp.vec3d(*(float(v) for v in b)) for b in box)
 
@@ -530,6 +535,17 @@ def _np_dtype(mu):
 
 def _parts(count, device, threads):
     return _split(count, threads or default_threads()) if wp.get_device(device).is_cpu else [(0, count)]
+
+
+def _ensure_loaded(kernel, device):
+    """Compile/load a kernel's module once, before any thread launches it (a module must not load concurrently)."""
+    key = (id(kernel), str(device))
+    if key in _LOADED:
+        return
+    with _LOAD_LOCK:
+        if key not in _LOADED:
+            wp.load_module(kernel.module, device=device)
+            _LOADED.add(key)
 
 
 def _run_parts(parts, run):
@@ -552,6 +568,7 @@ def integrate_backward(mu, spacing, origins, directions, method, step, box, grad
     no two threads write one voxel.
     """
     _, bwd = _kernels(_np_dtype(mu), method)
+    _ensure_loaded(bwd, mu.device)
     inv_s = wp.vec3d(*(1.0 / float(s) for s in spacing))
     lo, hi = (wp.vec3d(*(float(v) for v in b)) for b in box)
     parts = _parts(len(grad_out), mu.device, threads)
