@@ -26,6 +26,8 @@ Commands: the README's ``bash`` blocks are extracted and checked by these rules.
    file, the phantom, the user's own data named in :data:`USER_DATA`, or an output of an
    earlier command.  The ``bash`` blocks of docs/*.md are parsed and checked this way too, never
    run.
+6. ``python`` snippets (README and docs) are fragments and are not run.  They must parse, and
+   every synxray name they import or use (``from synxray import X``, ``synxray.X``) must exist.
 """
 
 from __future__ import annotations
@@ -449,3 +451,44 @@ def test_orientation_claims_on_the_chest_ct():
     assert np.array_equal(lat, ap_full.transpose(2, 1, 0)[:, :, ::-1])
     axial = load_ct(path, view="axial", resample="none").gray
     assert np.array_equal(axial, ap_full.transpose(1, 0, 2)[:, ::-1, :])
+
+
+# ------------------------------------------------------------------ python snippets name real API
+
+def _python_blocks(text):
+    blocks, lines, i = [], text.splitlines(), 0
+    while i < len(lines):
+        if lines[i].strip() == "```python":
+            j = i + 1
+            while lines[j].strip() != "```":
+                j += 1
+            blocks.append("\n".join(lines[i + 1 : j]))
+            i = j
+        i += 1
+    return blocks
+
+
+@pytest.mark.parametrize("md", _md_files(), ids=lambda p: str(p.relative_to(ROOT)))
+def test_python_snippets_name_real_api(md):
+    """README/docs ``python`` snippets parse, and every synxray name they import or use exists
+    (they are fragments, not run: they use each other's variables and full-size volumes)."""
+    import ast
+    import importlib
+    import importlib.util
+
+    for src in _python_blocks(md.read_text()):
+        tree = ast.parse(src)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "synxray":
+                mod = importlib.import_module(node.module)
+                for alias in node.names:
+                    assert hasattr(mod, alias.name) or importlib.util.find_spec(f"{node.module}.{alias.name}"), \
+                        f"{md.name}: from {node.module} import {alias.name}: no such name"
+            elif isinstance(node, ast.Import):
+                for alias in node.names:
+                    if alias.name.split(".")[0] == "synxray":
+                        importlib.import_module(alias.name)
+            elif isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id == "synxray":
+                import synxray
+
+                assert hasattr(synxray, node.attr), f"{md.name}: synxray.{node.attr} does not exist"
