@@ -257,14 +257,17 @@ def _check_air(air_hu, body, model="lut", splat="area"):
 METHODS = ("ray", "splat")
 
 
-def _check_method(method, model, backend):
+def _check_method(method, model, backend, splat, supersample):
     if method is None:
-        return "splat"
+        # attenuation: the ray-driven kernel is the documented pixel, 8-14x more accurate and faster than the
+        # area splat on the chest CT (bench/RESULTS.md, issue 11); asking for a splat mode selects the splat
+        ray = model == "attenuation" and splat is None and supersample is None and backend != "numba"
+        return "ray" if ray else "splat"
     _check_choice("method", method, METHODS)
     if method == "ray" and model != "attenuation":
         raise ValueError("method='ray' renders model='attenuation' only; use method='splat' for the lut model")
-    if method == "ray" and backend != "warp":
-        raise ValueError("method='ray' runs on the Warp backend; pass backend='warp' or method='splat'")
+    if method == "ray" and backend == "numba":
+        raise ValueError("method='ray' runs on Warp; pass backend='warp' or 'auto', or method='splat'")
     return method
 
 
@@ -306,9 +309,11 @@ class CarmProjector:
     device, backend
         As :class:`synxray.Projector`.
     method : {"ray", "splat"}, optional
-        ``"splat"`` (default; the only one for ``lut``): the voxel-driven
-        splat described above.  ``"ray"`` (``attenuation`` with
-        ``backend="warp"``): one ray per pixel (:mod:`synxray.raycast`: the
+        Default: ``"ray"`` for ``attenuation`` unless ``splat`` or
+        ``supersample`` is given (or ``backend="numba"``), else ``"splat"``.
+        ``"splat"`` (the only one for ``lut``): the voxel-driven
+        splat described above.  ``"ray"`` (``attenuation``, Warp on the
+        projector's device): one ray per pixel (:mod:`synxray.raycast`: the
         documented pixel, trilinear ``mu``, step half the smallest spacing;
         ``splat`` and ``supersample`` do not apply).  ``bench/RESULTS.md`` (issue 11)
         has both methods' error and speed on the chest CT.
@@ -329,7 +334,7 @@ class CarmProjector:
         from synxray.kernels import threads as _threads
 
         self.model = _check_choice("model", model, MODELS)
-        self.method = _check_method(method, self.model, backend)
+        self.method = _check_method(method, self.model, backend, splat, supersample)
         self.splat = _check_choice("splat", "area" if splat is None else splat, SPLATS)
         self.backend, self.device = devices.resolve(backend, device)
         self.spacing = _spacing(spacing, volume)

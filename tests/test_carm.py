@@ -477,7 +477,9 @@ def test_air_threshold_body_mask_and_crop_match_the_reference(backend_device, mo
     mu = np.maximum(0.02 * (1 + hu.astype(np.float64) / 1000), 0) * (body & (gray >= 13))
     want = cone_reference(kept if model == "lut" else mu, _REF_GEOM, spacing, (1, 1, 1), "area", model)
     src = gray if model == "lut" else hu
-    proj = CarmProjector(src, model=model, spacing=spacing, air_hu=-900.0, body=True, device=device, backend=backend)
+    # the splat's area reference: attenuation would default to the ray-driven kernel
+    proj = CarmProjector(src, model=model, spacing=spacing, air_hu=-900.0, body=True, device=device, backend=backend,
+                         method="splat")
     out = proj.render(_REF_GEOM)
     got = (out.image if model == "lut" else out.integral).cpu().numpy()
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())

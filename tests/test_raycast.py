@@ -227,7 +227,12 @@ def test_render_carm_method_ray_rejections():
     hu = np.zeros((4, 4, 4), np.float32)
     with pytest.raises(ValueError, match="attenuation' only"):
         CarmProjector(hu, model="lut", method="ray")
-    with pytest.raises(ValueError, match="Warp backend"):
+    with pytest.raises(ValueError, match="runs on Warp"):
         CarmProjector(hu, model="attenuation", method="ray", backend="numba")
+    # the default: ray for attenuation, the splat as soon as a splat mode or the numba backend is asked for
+    assert CarmProjector(hu, model="attenuation").method == "ray"
+    assert CarmProjector(hu, model="attenuation", splat="area").method == "splat"
+    assert CarmProjector(hu, model="attenuation", backend="numba").method == "splat"
+    assert CarmProjector(hu, model="lut").method == "splat"
     with pytest.raises(ValueError, match="unknown method"):
         CarmProjector(hu, model="attenuation", method="siddon")

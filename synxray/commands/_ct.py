@@ -28,7 +28,7 @@ def add_projector_args(p) -> None:
     p.add_argument("--lam", type=float, default=3.6, help="brightness lambda (default 3.6; thesis 2.5 to 4.5)")
     p.add_argument("--invert", action="store_true", help="fluoroscopy look 255 - clip(I, 0, 255), bone dark")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: best present)")
-    p.add_argument("--backend", default="warp", help="warp or numba (default warp)")
+    p.add_argument("--backend", default="auto", help="auto, warp or numba (default auto: Warp on CUDA, else the faster CPU backend)")
     p.add_argument("--detector", nargs=2, type=int, default=None, metavar=("H", "W"),
                    help="detector bins (default: the volume's rows x columns)")
     p.add_argument("--splat", default="nearest", help="nearest (thesis, default) or bilinear (anti-aliased)")

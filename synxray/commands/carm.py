@@ -30,6 +30,9 @@ def add_parser(sub) -> None:
                    help="voxel splatting: area (default: each voxel's footprint, no grid artefacts), nearest "
                         "(the thesis, with supersample 1: shows a cross and banding where a voxel is not one "
                         "pixel) or bilinear")
+    c.add_argument("--method", default=None, choices=("ray", "splat"),
+                   help="attenuation renderer: ray (default unless --splat/--supersample is given: one ray per "
+                        "pixel, trilinear mu) or splat (voxel-driven); lut always splats")
     c.add_argument("--supersample", default=None,
                    help="sub-voxels per voxel: N, or 'auto' (default 1 for nearest, auto otherwise)")
     c.add_argument("--air-hu", default="auto", metavar="HU",
@@ -43,7 +46,7 @@ def add_parser(sub) -> None:
                    help="fluoroscopy look (bone dark) for .png: 255 - the 8-bit image")
     c.add_argument("--lam", type=float, default=3.6, help="brightness lambda of the lut model (default 3.6)")
     c.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: best present)")
-    c.add_argument("--backend", default="warp", help="warp or numba (default warp)")
+    c.add_argument("--backend", default="auto", help="auto, warp or numba (default auto: Warp on CUDA, else the faster CPU backend)")
     c.add_argument("--write-geometry", default=None, metavar="G.json", help="also save the geometry used")
     c.set_defaults(func=run)
 
@@ -93,7 +96,7 @@ def run(args) -> int:
         raise UsageError("--body needs --air-hu (the HU threshold of the body mask), e.g. --air-hu -900")
     vol = load_input(args)
     res = render_carm(vol, g, model=args.model, needle=needle, lam=args.lam, splat=args.splat, supersample=sub,
-                      device=args.device, backend=args.backend, air_hu=air, body=args.body)
+                      device=args.device, backend=args.backend, air_hu=air, body=args.body, method=args.method)
     if args.model == "lut":
         img = res.image  # save_image clips (and inverts) I
         invert = args.invert

@@ -14,7 +14,7 @@ def add_parser(sub) -> None:
     d.add_argument("-o", "--output", required=True, help="output folder")
     d.add_argument("--size", type=int, default=128, help="phantom size in voxels per axis (default 128)")
     d.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: best present)")
-    d.add_argument("--backend", default="warp", help="warp or numba (default warp)")
+    d.add_argument("--backend", default="auto", help="auto, warp or numba (default auto: Warp on CUDA, else the faster CPU backend)")
     d.set_defaults(func=run)
 
 
