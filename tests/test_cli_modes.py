@@ -39,7 +39,8 @@ def test_render_and_sweep_through_a_geometry_file(tmp_path):
     assert main(["render", "phantom:32", "-o", str(out), "--geometry", str(gfile), "--angles", "25", "-5",
                  "--device", "cpu"]) == 0
     v = phantom_volume(32)
-    expect = render_carm(v, g.with_pose(25.0, -5.0), model="lut", splat="nearest", device="cpu").image.numpy()
+    expect = render_carm(v, g.with_pose(25.0, -5.0), model="lut", splat="nearest", device="cpu",
+                         backend="auto").image.numpy()  # the CLI default
     got = np.load(out)
     assert got.shape == (40, 36)
     np.testing.assert_array_equal(got, expect)
