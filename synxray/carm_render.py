@@ -542,9 +542,15 @@ class CarmProjector:
         if any(g.detector_shape != det for g in geoms):
             raise ValueError(f"all geometries of a sweep need the same detector_shape, got "
                              f"{sorted({g.detector_shape for g in geoms})}")
+        V, HW = len(geoms), det[0] * det[1]
+        # before any allocation: outputs (image, integral), accumulators (S/A, D, one private part per
+        # thread) and the ray path's per-view buffers, 4 to 8 bytes a pixel each
+        from synxray.projector import _check_memory
+
+        _check_memory(8 * (3 * V * HW + (self.threads + 4) * (det[0] + 8) * (det[1] + 8)),
+                      f"a C-arm sweep of {V} view(s) at {det[0]} rows x {det[1]} columns")
         if self._ray is not None:
             return self._sweep_ray(geoms, needle)
-        V, HW = len(geoms), det[0] * det[1]
         img = self._zeros(V * HW)
         integ = self._zeros(V * HW) if self.model == "attenuation" else None
         for v, g in enumerate(geoms):

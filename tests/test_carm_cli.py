@@ -82,3 +82,24 @@ def test_carm_default_is_the_area_splat_and_nearest_is_the_thesis(tmp_path, geom
                  "--model", "attenuation", "--integral", "--air-hu", "-500", "--body"]) == 0
     want = render_carm(vol, g, model="attenuation", air_hu=-500.0, body=True, backend="numba").integral.numpy()
     np.testing.assert_array_equal(np.load(out), want)
+
+
+def test_missing_geometry_file_and_oversized_detector_are_one_line(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "x.png"
+    assert main(["carm", "phantom:8", "-o", str(out), "--geometry", str(tmp_path / "nope.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no such file" in err[0] and "Errno" not in err[0]
+    # a legal but huge detector is refused before anything is allocated (limit lowered to 64 MiB here)
+    monkeypatch.setenv("SYNXRAY_MEMORY_LIMIT", str(64 * 2**20))
+    big = tmp_path / "big.json"
+    Geometry(detector_shape=(4000, 4000), pixel_pitch=(0.1, 0.1)).save(big)
+    for model in ("lut", "attenuation"):
+        assert main(["carm", "phantom:8", "-o", str(out), "--geometry", str(big), "--model", model]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "4000 rows x 4000 columns needs about" in err[0] and "limit" in err[0]
+    assert not out.exists()
+    # the same detector renders when the limit allows it (the check is an estimate, not a refusal)
+    monkeypatch.setenv("SYNXRAY_MEMORY_LIMIT", str(2**40))
+    small = tmp_path / "small.json"
+    Geometry(detector_shape=(16, 16), pixel_pitch=(2.0, 2.0)).save(small)
+    assert main(["carm", "phantom:8", "-o", str(out), "--geometry", str(small)]) == 0 and out.exists()

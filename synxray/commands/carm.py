@@ -79,7 +79,9 @@ def run(args) -> int:
     out = check_output_path(args.output)  # fail before loading anything
     if args.integral and args.model != "attenuation":
         raise UsageError("--integral needs --model attenuation")
-    g = Geometry.load(args.geometry) if args.geometry else Geometry(detector_shape=(256, 256),
+    from synxray.commands._ct import load_geometry
+
+    g = load_geometry(args.geometry) if args.geometry else Geometry(detector_shape=(256, 256),
                                                                      pixel_pitch=(1.5, 1.5))
     if args.pose is not None:
         if not 1 <= len(args.pose) <= 3:
