@@ -17,7 +17,7 @@ doubled coordinates ``2x = 2j - (h-1)``, and the bin with one shift.  So bins
 agree bit for bit between Warp (CPU and CUDA), Numba and the dictionary
 reference, and an incremental walk along a line is exact.  The price is a
 coordinate error of at most ``3 * 2**-(FRAC_BITS+1) * max(n, h, w)`` voxels
-(7e-7 voxel for 512^3), far below anything the floor can see except at
+(1.8e-7 voxel for 512^3), far below anything the floor can see except at
 angles that put a voxel within that distance of a bin edge.
 """
 
