@@ -63,18 +63,23 @@ def _blocks(proj, angles, block=16):
     return views
 
 
+def _sweep_case(benchmark, backend, counts, n, views):
+    """Time ``views`` of the ``n``^3 phantom; cold counts: the cache is cleared first."""
+    vol = synxray.head_phantom(n)
+    _warm_kernels(backend)
+    COUNT_CACHE.clear()
+    proj = synxray.Projector(vol, backend=backend, device="cpu")
+    if counts == "warm":
+        _blocks(proj, views)
+    return _timed(benchmark, lambda: _blocks(proj, views), len(views))
+
+
 @pytest.mark.parametrize("counts", ["cold", "warm"])
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_carm_grid(benchmark, backend, counts):
     assert len(GRID) == 637
     benchmark.group = f"C-arm grid 637 views, 256^3 phantom -> 256^2, counts {counts}"
-    vol = synxray.head_phantom(256)
-    _warm_kernels(backend)
-    COUNT_CACHE.clear()
-    proj = synxray.Projector(vol, backend=backend, device="cpu")
-    if counts == "warm":
-        _blocks(proj, GRID)
-    last = _timed(benchmark, lambda: _blocks(proj, GRID), len(GRID))
+    last = _sweep_case(benchmark, backend, counts, 256, GRID)
     assert last.shape[1:] == (256, 256) and np.isfinite(last.numpy()).all()
 
 
@@ -83,13 +88,7 @@ def test_carm_grid(benchmark, backend, counts):
 def test_sweep_512(benchmark, backend, counts):
     views = GRID[::10][:64]
     benchmark.group = f"{len(views)} grid views, 512^3 phantom -> 512^2, counts {counts}"
-    vol = synxray.head_phantom(512)
-    _warm_kernels(backend)
-    COUNT_CACHE.clear()
-    proj = synxray.Projector(vol, backend=backend, device="cpu")
-    if counts == "warm":
-        _blocks(proj, views)
-    _timed(benchmark, lambda: _blocks(proj, views), len(views))
+    _sweep_case(benchmark, backend, counts, 512, views)
 
 
 def test_sweep_command(benchmark, tmp_path):

@@ -30,3 +30,15 @@ def backend_device(request):
     """Every (backend, device) pair that can run here."""
     backend, device = request.param
     return backend, _require(device)
+
+
+@pytest.fixture
+def one_torch_thread():
+    """One intra-op torch thread for the SR tests: on the shared 2-core machine two spinning
+    OpenMP threads made tiny convolutions 15x slower (1.5 s against 0.1 s per tiny TTSR step)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

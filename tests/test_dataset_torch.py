@@ -10,14 +10,7 @@ from synxray.datasets import ChestXrayRef, SynXrayRefSR, SynXraySISR
 from synxray.degrade import TRAINING_KERNELS
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One intra-op thread: on the shared 2-core machine two spinning OpenMP threads made
-    tiny convolutions 15x slower (1.5 s against 0.1 s per tiny TTSR step, load 5)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 KEYS = {"LR", "LR_sr", "HR", "Ref", "Ref_sr"}

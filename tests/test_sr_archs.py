@@ -5,18 +5,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from synxray.sr.archs import (ARCHS, LTE, DualModel, VGG19, _transfer_dense, _transfer_offsets, _vgg19_features, build_network,
+from synxray.sr.archs import (ARCHS, LTE, DualModel, VGG19, _vgg19_features, build_network,
                       relevance, search_transfer, transfer)
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One intra-op thread: on the shared 2-core machine two spinning OpenMP threads made
-    tiny convolutions 15x slower (1.5 s against 0.1 s per tiny TTSR step, load 5)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 TINY = {

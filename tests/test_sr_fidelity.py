@@ -21,14 +21,7 @@ from synxray.sr.losses import AdversarialLoss, FDLoss, L1Loss, TransferalPercept
 from synxray.sr.train import Trainer
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One intra-op thread: on the shared 2-core machine two spinning OpenMP threads made
-    tiny convolutions 15x slower (1.5 s against 0.1 s per tiny TTSR step, load 5)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 TINY = {"type": "TTSR", "n_feats": 8, "n_res_blocks": [1, 1, 1, 1]}

@@ -2,19 +2,12 @@
 
 import numpy as np
 import pytest
-import torch
 from scipy import stats as sps
 
 import synxray.sr.multiseed as ms
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One intra-op thread (see tests/test_sr_train.py)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_t_quantiles_are_scipy_s():
