@@ -272,7 +272,7 @@ class Projector:
         # a cached D copy (<= 12 B) per bin; a sweep adds 4 B per bin and view
         per_bin = 16 + 16 * self.threads + 12
         need = H * W * per_bin + 4 * H * W * max(0, views - 1)
-        what = f"a {H}x{W} (H x W) detector" + (f" over {views} views" if views > 1 else "")
+        what = f"a detector of {H} rows x {W} columns" + (f" over {views} views" if views > 1 else "")
         _check_memory(need, what)
 
     # -- internals ------------------------------------------------------------
@@ -364,7 +364,6 @@ class Projector:
                 COUNT_CACHE.put(key, self._wp.clone(self._D), self._D.capacity)
             return self._S, self._D
         return self._S, cached
-
 
     def _scale(self):
         # fixed point: S / D carries 2**-32 / 2**-16; sub-voxel counts cancel in the ratio

@@ -84,7 +84,7 @@ def _maxrss_mib():
 def test_huge_detector_refused_before_allocating(backend):
     # 40000 x 40000 bins is legal for the kernels' indices but needs tens of GiB
     before = _maxrss_mib()
-    with pytest.raises(ValueError, match=r"40000x40000 \(H x W\) detector needs about \d+\.\d GiB, more than the limit"):
+    with pytest.raises(ValueError, match=r"detector of 40000 rows x 40000 columns needs about \d+\.\d GiB, more than the limit"):
         synxray.Projector(np.zeros((2, 2, 2), np.uint8), backend=backend, device="cpu", detector_shape=(40000, 40000))
     assert _maxrss_mib() - before < 200  # nothing of that size was touched
 
