@@ -104,16 +104,12 @@ def rays_from_pose(geometry: Geometry, shape, spacing, *, primary, secondary, in
     return o.contiguous(), d.contiguous()
 
 
-def _iso_of(geometry: Geometry, shape, spacing):
-    return geometry._iso(shape, spacing)
-
-
 def geometry_rays(geometry: Geometry, shape, spacing, pixel_samples: int = 1):
     """:func:`rays_from_pose` at the pose of ``geometry`` (no gradients), float64 tensors (R, 3)."""
     t = lambda x: torch.tensor(float(x), dtype=torch.float64)  # noqa: E731
     return rays_from_pose(geometry, shape, spacing, primary=t(geometry.primary), secondary=t(geometry.secondary),
                           inplane=t(geometry.inplane),
-                          isocenter=torch.as_tensor(_iso_of(geometry, shape, spacing), dtype=torch.float64),
+                          isocenter=torch.as_tensor(geometry._iso(shape, spacing), dtype=torch.float64),
                           sid=t(geometry.sid), sdd=t(geometry.sdd), pixel_samples=pixel_samples)
 
 

@@ -207,15 +207,16 @@ def test_render_carm_method_ray(device):
     hu = rng.uniform(-1000, 1500, (10, 12, 11)).astype(np.float32)
     g = Geometry(detector_shape=(9, 10), pixel_pitch=(2.0, 2.0), sid=60.0, sdd=100.0, primary=25.0)
     mu = np.maximum(0.02 * (1 + hu.astype(np.float64) / 1000), 0)
-    o, d = geometry_rays(g, hu.shape, SPACING)
-    ref = ray_numpy.integrate(mu, SPACING, o.numpy(), d.numpy(), "trilinear", 0.5 * min(SPACING)).reshape(9, 10)
+    # the reference rays are the documented pixel rays (NumPy), not the renderer's own torch mapping
+    po, pd = pixel_rays(g, hu.shape, SPACING)
+    ref = ray_numpy.integrate(mu, SPACING, po.reshape(-1, 3), pd.reshape(-1, 3), "trilinear",
+                              0.5 * min(SPACING)).reshape(9, 10)
     out = render_carm(hu, g, model="attenuation", method="ray", spacing=SPACING, device=device, air_hu=None)
     assert _rel(out.integral.cpu().numpy(), ref) < 1e-4
     np.testing.assert_allclose(out.image.cpu().numpy(), np.exp(-out.integral.cpu().numpy()), rtol=1e-6)
     needle = Needle((2.0, 1.0, 3.0), (9.0, 12.0, 10.0), radius=1.5)
     with_needle = render_carm(hu, g, model="attenuation", method="ray", spacing=SPACING, device=device,
                               air_hu=None, needle=needle)
-    po, pd = pixel_rays(g, hu.shape, SPACING)
     chord = needle.mu * needle_chord(needle, po, pd)
     assert chord.max() > 0.1
     np.testing.assert_allclose((with_needle.integral - out.integral).cpu().numpy(), chord, atol=1e-5)
@@ -236,3 +237,25 @@ def test_render_carm_method_ray_rejections():
     assert CarmProjector(hu, model="lut").method == "splat"
     with pytest.raises(ValueError, match="unknown method"):
         CarmProjector(hu, model="attenuation", method="siddon")
+
+
+@pytest.mark.parametrize("projection", ["cone", "parallel"])
+def test_geometry_rays_are_the_documented_pixel_rays(projection):
+    """The torch pose -> ray mapping (what the ray kernels and the gradients use) against the NumPy
+    :func:`synxray.carm.pixel_rays` built from ``Geometry.pixel_points``/``source``: an independent
+    formulation of the same pose, principal point, in-plane rotation and isocentre."""
+    from synxray.carm import pixel_rays
+
+    shape = (10, 12, 11)
+    kw = dict(detector_shape=(7, 9), pixel_pitch=(1.7, 2.3), primary=31.0, secondary=-17.0, inplane=12.0,
+              principal_point=(1.5, -2.0), projection=projection)
+    for g in (Geometry(sid=70.0, sdd=110.0, **kw), Geometry(sid=70.0, sdd=110.0, isocenter=(4.0, 6.5, 5.0), **kw)):
+        o, d = (x.numpy() for x in geometry_rays(g, shape, SPACING))
+        po, pd = pixel_rays(g, shape, SPACING)
+        np.testing.assert_allclose(d, pd.reshape(-1, 3), atol=1e-12)
+        if projection == "cone":
+            np.testing.assert_allclose(o, po.reshape(-1, 3), atol=1e-9)
+        else:  # origins anywhere on the same line
+            off = o - po.reshape(-1, 3)
+            np.testing.assert_allclose(off - (off * pd.reshape(-1, 3)).sum(-1, keepdims=True) * pd.reshape(-1, 3),
+                                       0.0, atol=1e-9)
