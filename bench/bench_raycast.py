@@ -116,7 +116,8 @@ def _timed(fn, reps=3):
 def study(det=128, out=None, ref_step=0.1):
     from synxray.carm_render import CarmProjector
     from synxray.kernels import ray_numpy
-    from synxray.raycast import RayProjector, geometry_rays
+    from synxray.carm import pixel_rays
+    from synxray.raycast import RayProjector
 
     hu, sp = chest256()
     load = os.getloadavg()
@@ -124,7 +125,7 @@ def study(det=128, out=None, ref_step=0.1):
         "ray trilinear (step 0.5 voxel)": RayProjector(hu, spacing=sp, method="trilinear"),
         "ray trilinear (step 1 voxel)": RayProjector(hu, spacing=sp, method="trilinear", step=min(sp)),
         "ray siddon": RayProjector(hu, spacing=sp, method="siddon"),
-        "splat (render_carm default)": CarmProjector(hu, model="attenuation", spacing=sp),
+        "splat area (the splat's default)": CarmProjector(hu, model="attenuation", spacing=sp, method="splat"),
         "splat bilinear, supersample auto": CarmProjector(hu, model="attenuation", spacing=sp, splat="bilinear"),
         "splat bilinear, supersample 2": CarmProjector(hu, model="attenuation", spacing=sp, splat="bilinear",
                                                        supersample=2),
@@ -133,14 +134,14 @@ def study(det=128, out=None, ref_step=0.1):
     for name, kw in POSES.items():
         pitch = 3.2 if kw["projection"] == "cone" else 2.0
         g = Geometry(detector_shape=(det, det), pixel_pitch=(pitch, pitch), sid=750.0, sdd=1200.0, **kw)
-        o, d = geometry_rays(g, hu.shape, sp)
+        o, d = (x.reshape(-1, 3) for x in pixel_rays(g, hu.shape, sp))  # the documented rays
         mu = renderers["ray siddon"].mu_host
         t = time.perf_counter()
         cache = f"/tmp/synxray_raycast_ref_{det}_{ref_step}_{name.replace(' ', '_').replace('/', '-')}.npy"
         if os.path.exists(cache):  # the reference takes 15-60 s per pose; reuse it between runs
             ref = np.load(cache)
         else:
-            ref = ray_numpy.integrate(mu, sp, o.numpy(), d.numpy(), "trilinear", ref_step * min(sp)).reshape(det, det)
+            ref = ray_numpy.integrate(mu, sp, o, d, "trilinear", ref_step * min(sp)).reshape(det, det)
             np.save(cache, ref)
         t_ref = time.perf_counter() - t
         for rname, r in renderers.items():
