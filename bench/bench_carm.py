@@ -168,14 +168,16 @@ def _print_table(rows, model):
 
 
 RATE_CASES = [  # label, backend, projector keywords, counts cold
-    ("numba attenuation area", "numba", dict(model="attenuation"), False),
-    ("numba attenuation area, air -950 + body", "numba", dict(model="attenuation", air_hu=-950.0, body=True), False),
+    ("numba attenuation area", "numba", dict(model="attenuation", splat="area"), False),
+    ("numba attenuation area, air -950 + body", "numba", dict(model="attenuation", splat="area", air_hu=-950.0,
+                                                            body=True), False),
     ("numba attenuation nearest", "numba", dict(model="attenuation", splat="nearest"), False),
     ("numba attenuation bilinear s=1", "numba", dict(model="attenuation", splat="bilinear", supersample=1), False),
     ("numba lut area (air auto), counts warm", "numba", dict(model="lut"), False),
     ("numba lut area (air auto), counts cold", "numba", dict(model="lut"), True),
     ("numba lut nearest (thesis), counts warm", "numba", dict(model="lut", splat="nearest"), False),
-    ("warp-cpu attenuation area", "warp", dict(model="attenuation"), False),
+    ("warp-cpu attenuation area", "warp", dict(model="attenuation", splat="area"), False),
+    ("warp-cpu attenuation ray (the attenuation default)", "warp", dict(model="attenuation"), False),
     ("warp-cpu lut area (air auto), counts warm", "warp", dict(model="lut"), False),
 ]
 
