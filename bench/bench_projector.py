@@ -20,11 +20,10 @@ region; the Projector is built once, as a view loop would.
   round is the S pass over the non-air voxels: a repeated geometry.
 
 ``extra_info`` has the G voxel updates per second per core (voxels of the
-volume / median / threads), the thread count, and the load average before and
-after, since this machine is shared.
+volume / median / threads), the thread count, the load average before and
+after and the hypervisor steal share during the rounds (:mod:`bench.machine`),
+since this machine is a shared VM.
 """
-
-import os
 
 import numpy as np
 import pytest
@@ -34,6 +33,8 @@ from synxray.geometry import rotation_matrix
 from synxray.kernels import project_dict
 from synxray.kernels.threads import cpu_count
 from synxray.projector import COUNT_CACHE
+
+from bench import machine
 
 ANGLES = (20.0, -10.0)
 SIZES = (128, 256, 512)
@@ -72,14 +73,14 @@ def test_render(benchmark, volume, config, counts):
     proj = synxray.Projector(vol, backend=backend, device="cpu", threads=threads, cache_counts=(counts == "warm"))
     proj.render(ANGLES)  # compile, fill the count cache
     proj.render(ANGLES)  # second pass: finds the per-line extents
-    load0 = os.getloadavg()
+    snap = machine.snapshot()
     rounds = 5 if n >= 512 else 15
     benchmark.pedantic(proj.render, args=(ANGLES,), rounds=rounds, iterations=1, warmup_rounds=1)
     med = benchmark.stats.stats.median
     benchmark.extra_info.update({
         "threads": threads, "counts": counts, "volume": kind,
         "G_voxel_updates_per_s_per_core": round(vol.size / med / threads / 1e9, 3),
-        "loadavg_before": [round(v, 2) for v in load0], "loadavg_after": [round(v, 2) for v in os.getloadavg()],
+        "min_ms": round(benchmark.stats.stats.min * 1e3, 2), **machine.since(snap),
     })
 
 

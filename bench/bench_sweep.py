@@ -35,20 +35,22 @@ from synxray.commands.sweep import grid
 from synxray.kernels.threads import cpu_count
 from synxray.projector import COUNT_CACHE
 
+from bench import machine
+
 GRID = [(x, y) for x in grid(-120, 120, 5, "x") for y in grid(-30, 30, 5, "y")]
 BACKENDS = ["warp", "numba"]
 L_VIEWS = 2 * 1350 + 30 * 5
 
 
 def _timed(benchmark, fn, views):
-    load0 = os.getloadavg()
+    snap = machine.snapshot()
     cpu0 = time.process_time()
     out = benchmark.pedantic(fn, rounds=1, iterations=1)
     sec = benchmark.stats.stats.median
     benchmark.extra_info.update({
         "views": views, "views_per_s": round(views / sec, 1), "ms_per_view": round(1e3 * sec / views, 2),
         "cpu_s": round(time.process_time() - cpu0, 2), "threads": cpu_count(),
-        "loadavg_before": [round(v, 2) for v in load0], "loadavg_after": [round(v, 2) for v in os.getloadavg()],
+        **machine.since(snap),
     })
     return out
 

@@ -34,7 +34,7 @@ def _splat(out, r, c, inv, val, H, W, mode, ar, ac):
         rf = math.floor(r + 0.5)
         cf = math.floor(c + 0.5)
         if rf >= 0.0 and cf >= 0.0 and rf < H and cf < W:
-            out[(int(rf) + PAD) * Wp + int(cf) + PAD] += val
+            out[np.uint64((int(rf) + PAD) * Wp + int(cf) + PAD)] += val
         return
     if mode == 1:
         rf = math.floor(r)
@@ -42,14 +42,16 @@ def _splat(out, r, c, inv, val, H, W, mode, ar, ac):
         if rf >= -1.0 and cf >= -1.0 and rf < H and cf < W:
             fr = np.float32(r - rf)
             fc = np.float32(c - cf)
-            b = (int(rf) + PAD) * Wp + int(cf) + PAD
+            b = np.uint64((int(rf) + PAD) * Wp + int(cf) + PAD)
+            u1 = np.uint64(1)
+            uw = np.uint64(Wp)
             one = np.float32(1.0)
             top = val * (one - fr)
             bot = val * fr
             out[b] += top * (one - fc)
-            out[b + 1] += top * fc
-            out[b + Wp] += bot * (one - fc)
-            out[b + Wp + 1] += bot * fc
+            out[b + u1] += top * fc
+            out[b + uw] += bot * (one - fc)
+            out[b + uw + u1] += bot * fc
         return
     # area: the sub-voxel's footprint, a box of wr x wc pixels (at most MAX_FOOTPRINT), integrated
     # over every pixel it covers (no padding needed: the range is clipped to the detector)
@@ -70,20 +72,26 @@ def _splat(out, r, c, inv, val, H, W, mode, ar, ac):
         r1 = min(max((qr + 0.5 - lr) * ir, 0.0), 1.0)
         c0 = min(max((qc - 0.5 - lc) * ic, 0.0), 1.0)
         c1 = min(max((qc + 0.5 - lc) * ic, 0.0), 1.0)
-        b = (int(qr) + PAD) * Wp + int(qc) + PAD
+        # top-left tap of the 3 x 3 block; >= 0 since qr, qc >= -1 and PAD = 2
+        b = np.uint64((int(qr) + PAD - 1) * Wp + int(qc) + PAD - 1)
+        u1 = np.uint64(1)
+        u2 = np.uint64(2)
+        uw = np.uint64(Wp)
         v0 = val * r0
         v1 = val * (r1 - r0)
         v2 = val * (1.0 - r1)
         k0, k1, k2 = c0, c1 - c0, 1.0 - c1
-        out[b - Wp - 1] += np.float32(v0 * k0)
-        out[b - Wp] += np.float32(v0 * k1)
-        out[b - Wp + 1] += np.float32(v0 * k2)
-        out[b - 1] += np.float32(v1 * k0)
-        out[b] += np.float32(v1 * k1)
-        out[b + 1] += np.float32(v1 * k2)
-        out[b + Wp - 1] += np.float32(v2 * k0)
-        out[b + Wp] += np.float32(v2 * k1)
-        out[b + Wp + 1] += np.float32(v2 * k2)
+        out[b] += np.float32(v0 * k0)
+        out[b + u1] += np.float32(v0 * k1)
+        out[b + u2] += np.float32(v0 * k2)
+        b += uw
+        out[b] += np.float32(v1 * k0)
+        out[b + u1] += np.float32(v1 * k1)
+        out[b + u2] += np.float32(v1 * k2)
+        b += uw
+        out[b] += np.float32(v2 * k0)
+        out[b + u1] += np.float32(v2 * k1)
+        out[b + u2] += np.float32(v2 * k2)
         return
     lr, hr = r - 0.5 * wr, r + 0.5 * wr
     lc, hc = c - 0.5 * wc, c + 0.5 * wc
@@ -98,7 +106,7 @@ def _splat(out, r, c, inv, val, H, W, mode, ar, ac):
         a = (min(hr, pr + 0.5) - max(lr, pr - 0.5)) * sr
         row = (pr + PAD) * Wp + PAD
         for pc in range(int(q0), int(q1) + 1):
-            out[row + pc] += np.float32(a * (min(hc, pc + 0.5) - max(lc, pc - 0.5)))
+            out[np.uint64(row + pc)] += np.float32(a * (min(hc, pc + 0.5) - max(lc, pc - 0.5)))
 
 
 @nb.njit(cache=True, nogil=True)
@@ -136,11 +144,58 @@ def _counts(shape, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, wscale, nchunks):
     return _crop_sum(dp, H, W)
 
 
+# Nearest without sub-voxels (the thesis mode and the fastest C-arm view) runs each line in a small
+# function with unsigned indices: Numba emits negative-index wraparound code for every signed
+# index, and in the big loop nest the array pointers were reloaded per voxel (the fix of the
+# parallel line kernel, kernels/project_numba.py).  Same voxels, order and float operations, so the
+# sums are unchanged bit for bit.  The general splat keeps the inline loops: moved into a line
+# function it ran 10-30% slower with sub-voxels (bench/RESULTS.md, C-arm rates).
+@nb.njit(cache=True, nogil=True, inline="never")
+def _line_weights_nearest(line, wtab, out, t2x, t2y, t2z, b0, b1, b2, ka, kb, H, W, wscale):
+    # _line_weights for mode 0 without sub-voxels: the bin test and the store written out (a third
+    # faster than the general splat call, which LLVM did not specialise here)
+    Hf, Wf = np.float64(H), np.float64(W)
+    Wp = W + 2 * PAD
+    for k in range(np.uint64(ka), np.uint64(kb)):
+        g = wtab[line[k]]
+        if g == 0.0:
+            continue
+        d = b2 + t2z[k]
+        if d <= 0.0:
+            continue
+        inv = 1.0 / d
+        rf = math.floor((b0 + t2x[k]) * inv + 0.5)
+        cf = math.floor((b1 + t2y[k]) * inv + 0.5)
+        if rf >= 0.0 and cf >= 0.0 and rf < Hf and cf < Wf:
+            out[np.uint64((int(rf) + PAD) * Wp + int(cf) + PAD)] += g * np.float32(wscale * inv * inv)
+
+
+@nb.njit(cache=True, nogil=True, inline="never")
+def _line_attenuation_nearest(line, out, t2x, t2y, t2z, b0, b1, b2, ka, kb, H, W):
+    # _line_attenuation for mode 0 without sub-voxels (see _line_weights_nearest)
+    Hf, Wf = np.float64(H), np.float64(W)
+    Wp = W + 2 * PAD
+    for k in range(np.uint64(ka), np.uint64(kb)):
+        v = line[k]
+        if v == 0.0:
+            continue
+        d = b2 + t2z[k]
+        if d <= 0.0:
+            continue
+        inv = 1.0 / d
+        rf = math.floor((b0 + t2x[k]) * inv + 0.5)
+        cf = math.floor((b1 + t2y[k]) * inv + 0.5)
+        if rf >= 0.0 and cf >= 0.0 and rf < Hf and cf < Wf:
+            out[np.uint64((int(rf) + PAD) * Wp + int(cf) + PAD)] += v * np.float32(inv * inv)
+
+
 @nb.njit(parallel=True, cache=True, nogil=True)
 def _weights(gray, extents, wtab, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, wscale, nchunks):
     n, h, w = gray.shape
     ns, hs = n * s0, h * s1
     sp = np.zeros((nchunks, (H + 2 * PAD) * (W + 2 * PAD)), dtype=np.float32)
+    t2x, t2y, t2z = t2[:, 0].copy(), t2[:, 1].copy(), t2[:, 2].copy()
+    nearest = mode == 0 and s2 == 1
     per = (ns + nchunks - 1) // nchunks
     for ch in nb.prange(nchunks):
         S = sp[ch]
@@ -149,20 +204,24 @@ def _weights(gray, extents, wtab, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, ws
             for J in range(hs):
                 j = J // s1
                 line = i * h + j
-                b0 = t0[I, 0] + t1[J, 0]
-                b1 = t0[I, 1] + t1[J, 1]
-                b2 = t0[I, 2] + t1[J, 2]
-                for k in range(extents[line, 0], extents[line, 1]):
+                ka, kb = extents[line, 0], extents[line, 1]
+                if ka >= kb:
+                    continue
+                b0, b1, b2 = t0[I, 0] + t1[J, 0], t0[I, 1] + t1[J, 1], t0[I, 2] + t1[J, 2]
+                if nearest:
+                    _line_weights_nearest(gray[i, j], wtab, S, t2x, t2y, t2z, b0, b1, b2, ka, kb, H, W, wscale)
+                    continue
+                for k in range(ka, kb):
                     g = wtab[gray[i, j, k]]
                     if g == 0.0:
                         continue
                     for K in range(k * s2, (k + 1) * s2):
-                        d = b2 + t2[K, 2]
+                        d = b2 + t2z[K]
                         if d <= 0.0:
                             continue
                         inv = 1.0 / d
                         fw = np.float32(wscale * inv * inv)
-                        _splat(S, (b0 + t2[K, 0]) * inv, (b1 + t2[K, 1]) * inv, inv, g * fw, H, W, mode, ar, ac)
+                        _splat(S, (b0 + t2x[K]) * inv, (b1 + t2y[K]) * inv, inv, g * fw, H, W, mode, ar, ac)
     return _crop_sum(sp, H, W)
 
 
@@ -171,6 +230,8 @@ def _attenuation(mu, extents, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, nchunk
     n, h, w = mu.shape
     ns, hs = n * s0, h * s1
     ap = np.zeros((nchunks, (H + 2 * PAD) * (W + 2 * PAD)), dtype=np.float32)
+    t2x, t2y, t2z = t2[:, 0].copy(), t2[:, 1].copy(), t2[:, 2].copy()
+    nearest = mode == 0 and s2 == 1
     per = (ns + nchunks - 1) // nchunks
     for ch in nb.prange(nchunks):
         A = ap[ch]
@@ -179,20 +240,24 @@ def _attenuation(mu, extents, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, nchunk
             for J in range(hs):
                 j = J // s1
                 line = i * h + j
-                b0 = t0[I, 0] + t1[J, 0]
-                b1 = t0[I, 1] + t1[J, 1]
-                b2 = t0[I, 2] + t1[J, 2]
-                for k in range(extents[line, 0], extents[line, 1]):
+                ka, kb = extents[line, 0], extents[line, 1]
+                if ka >= kb:
+                    continue
+                b0, b1, b2 = t0[I, 0] + t1[J, 0], t0[I, 1] + t1[J, 1], t0[I, 2] + t1[J, 2]
+                if nearest:
+                    _line_attenuation_nearest(mu[i, j], A, t2x, t2y, t2z, b0, b1, b2, ka, kb, H, W)
+                    continue
+                for k in range(ka, kb):
                     v = mu[i, j, k]
                     if v == 0.0:
                         continue
                     for K in range(k * s2, (k + 1) * s2):
-                        d = b2 + t2[K, 2]
+                        d = b2 + t2z[K]
                         if d <= 0.0:
                             continue
                         inv = 1.0 / d
-                        _splat(A, (b0 + t2[K, 0]) * inv, (b1 + t2[K, 1]) * inv, inv, v * np.float32(inv * inv), H,
-                               W, mode, ar, ac)
+                        _splat(A, (b0 + t2x[K]) * inv, (b1 + t2y[K]) * inv, inv, v * np.float32(inv * inv), H, W,
+                               mode, ar, ac)
     return _crop_sum(ap, H, W)
 
 
