@@ -112,19 +112,59 @@ def _check_mode(splat, supersample, accumulate, air_threshold, shape):
     return splat, int(supersample), accumulate, air_threshold
 
 
+#: Environment variable: the count cache's size in MiB (default 256).
+COUNT_CACHE_ENV = "SYNXRAY_COUNT_CACHE_MB"
+_COUNT_CACHE_DEFAULT_MB = 256
+
+
+def _count_cache_limit() -> int:
+    env = os.environ.get(COUNT_CACHE_ENV, "").strip()
+    if not env:
+        return _COUNT_CACHE_DEFAULT_MB * 2**20
+    try:
+        mb = float(env)
+    except ValueError:
+        mb = float("nan")
+    if not (math.isfinite(mb) and mb >= 0):
+        raise ValueError(f"${COUNT_CACHE_ENV} must be a size in MiB >= 0 (e.g. 1024; 0 caches nothing), got {env!r}")
+    return int(mb * 2**20)
+
+
 class _CountCache:
     """Counts D keyed by geometry: they depend on shape, angles, detector and mode only.
 
     Shared by every Projector in the process, so D is reused across volumes
-    of one shape and across LUT or lambda changes.  Bounded in bytes (LRU).
+    of one shape and across LUT or lambda changes.  Bounded in bytes (LRU):
+    ``max_bytes`` defaults to ``$SYNXRAY_COUNT_CACHE_MB`` MiB, else 256 MiB,
+    which holds the thesis's 637-view grid at 256^2 (167 MB of int32
+    counts); a 512^2 grid needs 668 MB.
     """
 
-    def __init__(self, max_bytes=256 * 2**20):
-        self.max_bytes = max_bytes
+    def __init__(self, max_bytes=None):
+        self._max_bytes = max_bytes
         self._items: dict = {}
         self._bytes = 0
         self.hits = 0
         self.misses = 0
+
+    @property
+    def max_bytes(self) -> int:
+        if self._max_bytes is None:
+            self._max_bytes = _count_cache_limit()  # read once, at first use (a bad value fails a render)
+        return self._max_bytes
+
+    @max_bytes.setter
+    def max_bytes(self, value):
+        self._max_bytes = None if value is None else int(value)
+        self._evict()
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held now."""
+        return self._bytes
+
+    def __len__(self):
+        return len(self._items)
 
     def get(self, key):
         item = self._items.pop(key, None)
@@ -140,8 +180,11 @@ class _CountCache:
             return
         self._items[key] = (arr, nbytes)
         self._bytes += nbytes
-        while self._bytes > self.max_bytes:
-            _, (_, nb) = self._items.pop(next(iter(self._items)))
+        self._evict()
+
+    def _evict(self):
+        while self._items and self._bytes > self.max_bytes:
+            _, nb = self._items.pop(next(iter(self._items)))
             self._bytes -= nb
 
     def clear(self):
