@@ -134,9 +134,6 @@ def _hu_of(volume) -> np.ndarray:
     if type(volume).__module__.startswith("torch"):
         volume = volume.detach().cpu().numpy()
     arr = np.asarray(volume)
-    if arr.dtype == np.uint8:
-        # gray to HU by the inverse of the thesis window (SPEC 1)
-        return (arr.astype(np.float32) * np.float32(2000.0 / 255.0) - np.float32(1000.0))
     if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
         raise TypeError(f"volume dtype {arr.dtype} is not supported; pass HU as float or gray as uint8")
     if arr.ndim != 3:
@@ -145,6 +142,9 @@ def _hu_of(volume) -> np.ndarray:
         raise ValueError(f"volume is empty (shape {arr.shape}); every axis needs at least one voxel")
     if arr.size > MAX_VOXELS:
         raise ValueError(f"volume has {arr.size} voxels, more than the {MAX_VOXELS} the kernels index")
+    if arr.dtype == np.uint8:
+        # gray to HU by the inverse of the thesis window (SPEC 1)
+        return (arr.astype(np.float32) * np.float32(2000.0 / 255.0) - np.float32(1000.0))
     if not np.isfinite(arr).all():
         raise ValueError("HU volume holds NaN/inf values; replace them before rendering")
     return np.ascontiguousarray(arr, dtype=np.float32)
