@@ -640,7 +640,9 @@ class Trainer:
             return self.summary()
         max_steps = t["max_steps"]
         self.net.train()
-        stopped = sliced = False
+        # a run resumed after it reached max_steps is finished: no further step, checkpoint or validation
+        stopped = max_steps is not None and self.step >= max_steps
+        sliced = False
         fit_start = time.perf_counter()
         while self.epoch < t["epochs"] and not stopped and not sliced:
             if hasattr(self.train_set, "set_epoch"):
