@@ -138,10 +138,18 @@ def _reject_constant(name):
     raise ValueError(f"{name} is not allowed in JSON; send finite numbers only")
 
 
+def _float(v) -> float:
+    # a JSON integer beyond float range (e.g. 400 digits) is +-inf, refused as not finite, not an OverflowError
+    try:
+        return float(v)
+    except OverflowError:
+        return math.inf if v > 0 else -math.inf
+
+
 def _number(key, v, rid):
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise RequestError(f"{key} must be a number, got {json.dumps(v)[:40]}", rid)
-    v = float(v)
+    v = _float(v)
     if not math.isfinite(v):
         raise RequestError(f"{key} must be finite, got {v!r}", rid)
     lo, hi = _RANGES[key]
@@ -178,7 +186,7 @@ def _vector(key, v, rid):
                            rid)
     out = []
     for x in v:
-        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(float(x)):
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(_float(x)):
             raise RequestError(f"{key} must hold 3 finite numbers, got {json.dumps(v)[:60]}", rid)
         out.append(float(x))
     return out
@@ -204,7 +212,7 @@ def _needle(v, limits: Limits, rid):
     if not norm > 1e-9:
         raise RequestError("needle direction must not be zero", rid)
     depth = v["depth"]
-    if isinstance(depth, bool) or not isinstance(depth, (int, float)) or not math.isfinite(float(depth)):
+    if isinstance(depth, bool) or not isinstance(depth, (int, float)) or not math.isfinite(_float(depth)):
         raise RequestError(f"needle depth must be a finite number (mm), got {json.dumps(depth)[:40]}", rid)
     if not 0.5 <= float(depth) <= 2000.0:
         raise RequestError(f"needle depth {float(depth):g} mm is out of range; allowed 0.5 .. 2000 mm", rid)
