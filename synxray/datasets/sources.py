@@ -192,6 +192,10 @@ def fitted_shape(shape, spacing, image_size: int, fit: str = "diagonal") -> tupl
     """
     if fit not in FITS:
         raise ValueError(f"unknown fit {fit!r}; choose one of {', '.join(FITS)}")
+    # below 4 no volume of >= 2 voxels per axis fits the diagonal rule (sqrt(3) > size - 2): the search never ended
+    least = 4 if fit == "diagonal" else 1
+    if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or image_size < least:
+        raise ValueError(f"image_size must be an integer >= {least} for fit={fit!r}, got {image_size!r}")
     ext = np.asarray(shape, dtype=np.float64) * np.asarray(spacing, dtype=np.float64)
     if fit == "axis":
         pitch = float(ext.max()) / image_size
