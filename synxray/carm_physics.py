@@ -280,6 +280,16 @@ class PhysicsProjector:
         from synxray.kernels.material_warp import path_lengths
         from synxray.raycast import geometry_rays
 
+        geoms = list(geoms)
+        if not geoms:
+            raise ValueError("a physics sweep needs at least one geometry")
+        for g in geoms:
+            if not isinstance(g, Geometry):
+                raise TypeError(f"geometries must be synxray.carm.Geometry objects, got {type(g).__name__}")
+        # the rays of all views are reshaped together: (4, 6) and (6, 4) detectors would pass a reshape garbled
+        if any(g.detector_shape != geoms[0].detector_shape for g in geoms):
+            raise ValueError(f"all geometries of a sweep need the same detector_shape, got "
+                             f"{sorted({g.detector_shape for g in geoms})}")
         H, W = geoms[0].detector_shape
         rays = [geometry_rays(g, self.shape, self.spacing) for g in geoms]
         o = torch.cat([r[0] for r in rays]).numpy()
