@@ -156,14 +156,19 @@ def run_campaign(configs, seeds, out, kernels=_KERNELS, overrides=(), device="cp
             run = out / name / f"seed{seed}"
             cfg = load_config(cpath, [*overrides, f"seed={int(seed)}", f"train.out_dir={run}", "train.resume=auto"])
             per_csv = run / "eval_per_image.csv"
-            if not per_csv.is_file():
+            done = per_csv.is_file()
+            rows = list(csv.DictReader(open(per_csv))) if done else []
+            if not done:
                 summary = train(cfg)
                 log.info("%s seed %d trained: %s", name, seed, json.dumps(summary))
-                ev = _eval_run(run / "best.pt", cfg, kernels, device)
+            # a campaign resumed with more kernels evaluates only those (else their PSNR lists were empty: NaN stats)
+            todo = [k for k in kernels if not any(r["kernel"] == k for r in rows)]
+            if todo:
+                ev = _eval_run(run / "best.pt", cfg, todo, device)
+                rows += [{"kernel": k, "index": str(i), "psnr": f"{p:.6f}", "bicubic_psnr": f"{b:.6f}"} for k in todo
+                         for i, (p, b) in enumerate(zip(ev[k]["net"], ev[k]["Bicubic"]))]
                 _write_csv(per_csv, [["kernel", "index", "psnr", "bicubic_psnr"]]
-                           + [[k, i, f"{p:.6f}", f"{b:.6f}"] for k in kernels for i, (p, b) in
-                              enumerate(zip(ev[k]["net"], ev[k]["Bicubic"]))])
-            rows = list(csv.DictReader(open(per_csv)))
+                           + [[r["kernel"], r["index"], r["psnr"], r["bicubic_psnr"]] for r in rows])
             for k in kernels:
                 psnr[k].setdefault(name, []).append([float(r["psnr"]) for r in rows if r["kernel"] == k])
                 psnr[k].setdefault("Bicubic", []).append([float(r["bicubic_psnr"]) for r in rows if r["kernel"] == k])
