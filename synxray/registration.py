@@ -188,9 +188,15 @@ def register(volume, target, geometry0: Geometry, *, kind="integral", similarity
     if projector is None:
         projector = RayProjector(volume, spacing=spacing, mu_water=mu_water, method=method, device=device,
                                  threads=threads)
+    if any(isinstance(f, bool) or not isinstance(f, (int, np.integer)) or f < 1 for f in scales):
+        raise ValueError(f"scales must be integers >= 1 (pixel block sizes, coarse to fine), got {tuple(scales)}")
     levels_f = [int(f) for f in scales if min(geometry0.detector_shape) // int(f) >= 16 or int(f) == 1]
-    if not levels_f or any(f < 1 for f in levels_f):
+    if not levels_f:
         raise ValueError(f"scales {tuple(scales)} leave no level with at least 16x16 pixels; include 1")
+    if step is not None and (isinstance(step, bool) or not isinstance(step, (int, float, np.integer, np.floating))
+                             or not 1e-3 * min(projector.spacing) <= float(step) <= 1e3):
+        # the kernels take any step: 0 or a negative one gave one sample per ray, silently
+        raise ValueError(f"step must be a number of mm in [{1e-3 * min(projector.spacing):g}, 1000], got {step!r}")
     per = lambda v, i: v[min(i, len(v) - 1)] if isinstance(v, (list, tuple)) else v  # noqa: E731
     sim = _similarity(similarity)
     base_step = projector.step
@@ -201,60 +207,62 @@ def register(volume, target, geometry0: Geometry, *, kind="integral", similarity
     scale = {k: _UNIT[k] for k in _FIT}
     # optimise in units of about one degree / two mm, so that L-BFGS's first step is sensible
     x = {k: (params[k].detach() / scale[k]).clone().requires_grad_(True) for k in _FIT}
-    for li, f in enumerate(levels_f):
-        g = _coarse(geometry0, f)
-        t = _pool(tgt, f)
-        projector.step = base_step * f if step is None else float(step)
-        best = [math.inf, None]
-        n0 = len(losses)
+    try:
+        for li, f in enumerate(levels_f):
+            g = _coarse(geometry0, f)
+            t = _pool(tgt, f)
+            projector.step = base_step * f if step is None else float(step)
+            best = [math.inf, None]
+            n0 = len(losses)
 
-        def evaluate():
-            cur = Pose(g, **{k: v * scale[k] for k, v in x.items()}, **fixed)
-            loss = 1.0 - sim(render(projector, cur), t)
-            val = float(loss.detach())
-            losses.append(val)
-            if val < best[0]:
-                best[0], best[1] = val, {k: v.detach().clone() for k, v in x.items()}
-            if callback is not None:
-                callback(f, len(losses) - n0 - 1, val, cur)
-            return loss
-
-        cap = int(per(max_iters, li))
-        if optimizer == "lbfgs":
-            opt = torch.optim.LBFGS(list(x.values()), lr=1.0, max_iter=cap, max_eval=cap, history_size=10,
-                                    line_search_fn="strong_wolfe", tolerance_change=tol, tolerance_grad=1e-12)
-
-            def closure():
-                opt.zero_grad()
-                loss = evaluate()
-                loss.backward()
+            def evaluate():
+                cur = Pose(g, **{k: v * scale[k] for k, v in x.items()}, **fixed)
+                loss = 1.0 - sim(render(projector, cur), t)
+                val = float(loss.detach())
+                losses.append(val)
+                if val < best[0]:
+                    best[0], best[1] = val, {k: v.detach().clone() for k, v in x.items()}
+                if callback is not None:
+                    callback(f, len(losses) - n0 - 1, val, cur)
                 return loss
 
-            opt.step(closure)
-        else:
-            opt = torch.optim.Adam(list(x.values()), lr=float(per(lr, li)))
-            since, last_best = 0, math.inf
-            for _ in range(cap):
-                opt.zero_grad()
-                loss = evaluate()
-                loss.backward()
-                if best[0] < last_best - tol:
-                    last_best, since = best[0], 0
-                else:
-                    since += 1
-                    if since == max(1, patience // 2):
-                        for grp in opt.param_groups:
-                            grp["lr"] *= 0.5
-                if since >= patience:
-                    break
-                opt.step()
-        if best[1] is not None:
-            with torch.no_grad():
-                for k, v in x.items():
-                    v.copy_(best[1][k])
-        levels.append((f, len(losses) - n0))
+            cap = int(per(max_iters, li))
+            if optimizer == "lbfgs":
+                opt = torch.optim.LBFGS(list(x.values()), lr=1.0, max_iter=cap, max_eval=cap, history_size=10,
+                                        line_search_fn="strong_wolfe", tolerance_change=tol, tolerance_grad=1e-12)
+
+                def closure():
+                    opt.zero_grad()
+                    loss = evaluate()
+                    loss.backward()
+                    return loss
+
+                opt.step(closure)
+            else:
+                opt = torch.optim.Adam(list(x.values()), lr=float(per(lr, li)))
+                since, last_best = 0, math.inf
+                for _ in range(cap):
+                    opt.zero_grad()
+                    loss = evaluate()
+                    loss.backward()
+                    if best[0] < last_best - tol:
+                        last_best, since = best[0], 0
+                    else:
+                        since += 1
+                        if since == max(1, patience // 2):
+                            for grp in opt.param_groups:
+                                grp["lr"] *= 0.5
+                    if since >= patience:
+                        break
+                    opt.step()
+            if best[1] is not None:
+                with torch.no_grad():
+                    for k, v in x.items():
+                        v.copy_(best[1][k])
+            levels.append((f, len(losses) - n0))
+    finally:  # a caller's resident projector gets its own step back, also after an error or Ctrl-C
+        projector.step = base_step
     params = {k: v.detach() * scale[k] for k, v in x.items()}
-    projector.step = base_step
     out = Pose(geometry0, **params, **fixed).to_geometry()
     return Registration(geometry=out, losses=losses, seconds=time.perf_counter() - t_start,
                         iterations=len(losses), levels=levels)
