@@ -67,9 +67,12 @@ def memory_limit() -> int:
     env = os.environ.get("SYNXRAY_MEMORY_LIMIT", "").strip()
     if env:
         try:
-            return int(float(env))
+            value = float(env)
         except ValueError:
-            raise ValueError(f"$SYNXRAY_MEMORY_LIMIT must be a number of bytes, got {env!r}") from None
+            value = float("nan")
+        if not (math.isfinite(value) and value > 0):  # inf used to overflow int() with a traceback
+            raise ValueError(f"$SYNXRAY_MEMORY_LIMIT must be a number of bytes > 0 (e.g. 8e9), got {env!r}")
+        return int(value)
     try:
         return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
     except (ValueError, OSError, AttributeError):

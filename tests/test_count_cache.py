@@ -71,3 +71,13 @@ def test_cli_names_a_bad_budget_and_exits_2(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "SYNXRAY_COUNT_CACHE_MB" in err[0] and "Traceback" not in err[0]
     assert not (tmp_path / "a.png").exists()
+
+
+@pytest.mark.parametrize("bad", ["inf", "-1", "0", "nan", "lots"])
+def test_a_bad_memory_limit_is_one_clear_line_in_the_cli(tmp_path, monkeypatch, capsys, bad):
+    # "inf" used to overflow int() and end the CLI with a traceback; a negative limit refused every render
+    monkeypatch.setenv("SYNXRAY_MEMORY_LIMIT", bad)
+    code = main(["render", "phantom:32", "-o", str(tmp_path / "a.png"), "--backend", "numba"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "SYNXRAY_MEMORY_LIMIT must be a number of bytes > 0" in err[0]
+    assert not (tmp_path / "a.png").exists()
