@@ -9,26 +9,16 @@ took step ``max_steps + 1``, validated again and overwrote ``last.pt`` and
 import hashlib
 import json
 
-import numpy as np
 import pytest
-import torch
-import torch.nn.functional as F
-
 from synxray.sr.config import validate
 from synxray.sr.data import PairDataset
 from synxray.sr.train import Trainer, load_checkpoint
 
+from tests.test_sr_train import _views
+
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def _views(n, size=32, seed=0):
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(n):
-        x = torch.from_numpy(rng.random((1, 1, size // 4, size // 4))).float()
-        x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False)[0, 0].numpy()
-        out.append(np.clip(x * 255, 0, 255).astype(np.uint8))
-    return out
 
 
 def _cfg(out, **train):
