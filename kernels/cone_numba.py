@@ -150,43 +150,45 @@ def _counts(shape, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, wscale, nchunks):
 # parallel line kernel, kernels/project_numba.py).  Same voxels, order and float operations, so the
 # sums are unchanged bit for bit.  The general splat keeps the inline loops: moved into a line
 # function it ran 10-30% slower with sub-voxels (bench/RESULTS.md, C-arm rates).
+@nb.njit(inline="always", nogil=True)
+def _nearest_bin(b0, b1, b2, x, y, z, Hf, Wf, Wp):
+    # mode 0 of _splat for one sub-voxel at line offset (x, y, z): (flat padded index or -1, 1 / depth)
+    d = b2 + z
+    if d <= 0.0:
+        return -1, 0.0
+    inv = 1.0 / d
+    rf = math.floor((b0 + x) * inv + 0.5)
+    cf = math.floor((b1 + y) * inv + 0.5)
+    if rf >= 0.0 and cf >= 0.0 and rf < Hf and cf < Wf:
+        return (int(rf) + PAD) * Wp + int(cf) + PAD, inv
+    return -1, inv
+
+
 @nb.njit(cache=True, nogil=True, inline="never")
 def _line_weights_nearest(line, wtab, out, t2x, t2y, t2z, b0, b1, b2, ka, kb, H, W, wscale):
-    # _line_weights for mode 0 without sub-voxels: the bin test and the store written out (a third
-    # faster than the general splat call, which LLVM did not specialise here)
-    Hf, Wf = np.float64(H), np.float64(W)
-    Wp = W + 2 * PAD
+    # the weights loop of one line for mode 0 without sub-voxels, the bin test and store written out
+    # (a third faster than the general splat call, which LLVM did not specialise here)
+    Hf, Wf, Wp = np.float64(H), np.float64(W), W + 2 * PAD
     for k in range(np.uint64(ka), np.uint64(kb)):
         g = wtab[line[k]]
         if g == 0.0:
             continue
-        d = b2 + t2z[k]
-        if d <= 0.0:
-            continue
-        inv = 1.0 / d
-        rf = math.floor((b0 + t2x[k]) * inv + 0.5)
-        cf = math.floor((b1 + t2y[k]) * inv + 0.5)
-        if rf >= 0.0 and cf >= 0.0 and rf < Hf and cf < Wf:
-            out[np.uint64((int(rf) + PAD) * Wp + int(cf) + PAD)] += g * np.float32(wscale * inv * inv)
+        idx, inv = _nearest_bin(b0, b1, b2, t2x[k], t2y[k], t2z[k], Hf, Wf, Wp)
+        if idx >= 0:
+            out[np.uint64(idx)] += g * np.float32(wscale * inv * inv)
 
 
 @nb.njit(cache=True, nogil=True, inline="never")
 def _line_attenuation_nearest(line, out, t2x, t2y, t2z, b0, b1, b2, ka, kb, H, W):
-    # _line_attenuation for mode 0 without sub-voxels (see _line_weights_nearest)
-    Hf, Wf = np.float64(H), np.float64(W)
-    Wp = W + 2 * PAD
+    # the attenuation loop of one line, as _line_weights_nearest
+    Hf, Wf, Wp = np.float64(H), np.float64(W), W + 2 * PAD
     for k in range(np.uint64(ka), np.uint64(kb)):
         v = line[k]
         if v == 0.0:
             continue
-        d = b2 + t2z[k]
-        if d <= 0.0:
-            continue
-        inv = 1.0 / d
-        rf = math.floor((b0 + t2x[k]) * inv + 0.5)
-        cf = math.floor((b1 + t2y[k]) * inv + 0.5)
-        if rf >= 0.0 and cf >= 0.0 and rf < Hf and cf < Wf:
-            out[np.uint64((int(rf) + PAD) * Wp + int(cf) + PAD)] += v * np.float32(inv * inv)
+        idx, inv = _nearest_bin(b0, b1, b2, t2x[k], t2y[k], t2z[k], Hf, Wf, Wp)
+        if idx >= 0:
+            out[np.uint64(idx)] += v * np.float32(inv * inv)
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
