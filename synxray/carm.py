@@ -66,7 +66,8 @@ import numpy as np
 
 from synxray.geometry import rotation_matrix
 
-__all__ = ["Geometry", "Needle", "PROJECTIONS", "needle_chord", "pixel_rays", "axis_tables", "line_extents"]
+__all__ = ["Geometry", "Needle", "PROJECTIONS", "needle_chord", "pixel_rays", "axis_tables", "line_extents",
+           "sweep_geometries"]
 
 #: Accepted values of ``Geometry.projection``.
 PROJECTIONS = ("cone", "parallel")
@@ -335,6 +336,25 @@ class Geometry:
         v = (np.arange(W) - (W - 1) / 2.0) * pc - self.principal_point[1]
         cos = self.sdd / np.sqrt(self.sdd**2 + u[:, None] ** 2 + v[None, :] ** 2)
         return pr * pc * cos / self.sdd**2
+
+
+def sweep_geometries(geometries, what: str = "sweep") -> list:
+    """The geometries of one sweep as a list: at least one, every item a :class:`Geometry`, one detector shape.
+
+    Views of a sweep are rendered and reshaped together, so detectors of (4, 6)
+    and (6, 4) pixels would pass a reshape garbled; ``what`` names the caller
+    in the errors.
+    """
+    geoms = list(geometries)
+    if not geoms:
+        raise ValueError(f"{what} needs at least one geometry")
+    for g in geoms:
+        if not isinstance(g, Geometry):
+            raise TypeError(f"geometries must be synxray.carm.Geometry objects, got {type(g).__name__}")
+    shapes = {g.detector_shape for g in geoms}
+    if len(shapes) > 1:
+        raise ValueError(f"all geometries of a {what} need the same detector_shape, got {sorted(shapes)}")
+    return geoms
 
 
 def pixel_rays(geometry: Geometry, shape, spacing) -> tuple[np.ndarray, np.ndarray]:

@@ -57,7 +57,7 @@ from numbers import Integral, Real
 import numpy as np
 import torch
 
-from synxray.carm import Geometry, Needle, needle_chord, pixel_rays
+from synxray.carm import Needle, needle_chord, pixel_rays, sweep_geometries
 
 __all__ = ["PhysicsProjector", "default_spectrum", "LOOKS", "DETECTORS", "DEFAULT_KVP", "DEFAULT_FILTRATION",
            "DEFAULT_SCATTER_SIGMA_MM", "MONO_FLUENCE"]
@@ -280,16 +280,7 @@ class PhysicsProjector:
         from synxray.kernels.material_warp import path_lengths
         from synxray.raycast import geometry_rays
 
-        geoms = list(geoms)
-        if not geoms:
-            raise ValueError("a physics sweep needs at least one geometry")
-        for g in geoms:
-            if not isinstance(g, Geometry):
-                raise TypeError(f"geometries must be synxray.carm.Geometry objects, got {type(g).__name__}")
-        # the rays of all views are reshaped together: (4, 6) and (6, 4) detectors would pass a reshape garbled
-        if any(g.detector_shape != geoms[0].detector_shape for g in geoms):
-            raise ValueError(f"all geometries of a sweep need the same detector_shape, got "
-                             f"{sorted({g.detector_shape for g in geoms})}")
+        geoms = sweep_geometries(geoms, "physics sweep")  # the rays of all views are reshaped together
         H, W = geoms[0].detector_shape
         rays = [geometry_rays(g, self.shape, self.spacing) for g in geoms]
         o = torch.cat([r[0] for r in rays]).numpy()
@@ -317,12 +308,11 @@ class PhysicsProjector:
         from synxray import physics as ph
 
         seed = self.seed if seed is None else _seed(seed)
+        geoms = sweep_geometries(geoms, "physics sweep")  # a list: an iterator would be spent by path_lengths
         L, names = self.path_lengths(geoms, needle)
         mu = self._mass_mu(names)
         images, integrals = [], []
         for v, g in enumerate(geoms):
-            if not isinstance(g, Geometry):
-                raise TypeError(f"geometries must be synxray.carm.Geometry objects, got {type(g).__name__}")
             area = float(g.pixel_pitch[0] * g.pixel_pitch[1])
             sig, flat = ph.detect(L[v], mu, self.spectrum, mode=self.detector, mas=self.mas, sdd_mm=g.sdd,
                                   pixel_area_mm2=area)

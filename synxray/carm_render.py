@@ -69,7 +69,7 @@ import numpy as np
 import torch
 
 from synxray import devices
-from synxray.carm import Geometry, Needle, axis_tables, line_extents, needle_chord, pixel_rays
+from synxray.carm import Geometry, Needle, axis_tables, line_extents, needle_chord, pixel_rays, sweep_geometries
 from synxray.lut import DEFAULT_LAM, as_lut
 from synxray.volume import MAX_VOXELS, as_gray, hu_to_gray
 
@@ -607,16 +607,8 @@ class CarmProjector:
         """
         if seed is not None and self._physics is None:
             raise ValueError("seed applies to model='physics' (the noise); the other models are deterministic")
-        geoms = list(geometries)
-        if not geoms:
-            raise ValueError("sweep needs at least one geometry")
-        for g in geoms:
-            if not isinstance(g, Geometry):
-                raise TypeError(f"geometries must be synxray.carm.Geometry objects, got {type(g).__name__}")
+        geoms = sweep_geometries(geometries)
         det = geoms[0].detector_shape
-        if any(g.detector_shape != det for g in geoms):
-            raise ValueError(f"all geometries of a sweep need the same detector_shape, got "
-                             f"{sorted({g.detector_shape for g in geoms})}")
         V, HW = len(geoms), det[0] * det[1]
         # before any allocation: outputs (image, integral), accumulators (S/A, D, one private part per
         # thread) and the ray path's per-view buffers, 4 to 8 bytes a pixel each
