@@ -48,3 +48,14 @@ def test_views_of_a_sweep_equal_the_views_alone(proj):
         one = proj.sweep([g])
         assert np.array_equal(integ[v].numpy(), one[1][0].numpy())
         assert np.array_equal(L[v].numpy(), one[2][0].numpy())
+
+
+def test_a_sweep_takes_an_iterator_of_geometries(proj):
+    # path_lengths used to turn the iterator into a list of its own, so sweep's loop over the views
+    # met a spent iterator
+    a, b = _g((6, 4), -30.0), _g((6, 4), 25.0)
+    ref = proj.sweep([a, b])
+    got = proj.sweep(iter([a, b]))
+    assert got[0].shape == (2, 6, 4)
+    for x, y in zip(got[:3], ref[:3]):
+        assert np.array_equal(x.numpy(), y.numpy())
