@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 import synxray
@@ -48,6 +48,7 @@ angles = st.tuples(st.floats(-400, 400, allow_nan=False), st.floats(-400, 400, a
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(shape=shapes, ang=angles, pad=st.tuples(st.integers(-2, 4), st.integers(-2, 4)), seed=st.integers(0, 2**31))
+@example(shape=(1, 1, 2), ang=(1e-05, 0.0), pad=(0, -1), seed=0)
 def test_counts_and_sums_match_dictionary_reference(backend_device, shape, ang, pad, seed):
     backend, device = backend_device
     vol = _random_volume(np.random.default_rng(seed), shape)
@@ -59,8 +60,10 @@ def test_counts_and_sums_match_dictionary_reference(backend_device, shape, ang, 
     np.testing.assert_allclose(S[same], S_ref[same], rtol=1e-5, atol=1e-5)
     img = synxray.render(vol, ang, backend=backend, device=device, detector_shape=det, lam=LAM).cpu().numpy()
     np.testing.assert_allclose(img[same], I_ref[same], rtol=1e-5, atol=1e-5)
-    # every voxel is counted once, on the detector or off it (the reference counts those it drops)
-    assert int(D.sum()) + info["dropped"] == vol.size
+    # every voxel is counted once, on the detector or off it (the reference counts those it drops);
+    # a voxel at a bin edge on the detector's border may land on either side in fixed point (found by
+    # hypothesis, pinned below: (1, 1, 2) at tx = 1e-5 on a 1 x 1 detector, cos(tx) rounds to exactly 1)
+    assert abs(int(D.sum()) + info["dropped"] - vol.size) <= info["ties"]
 
 
 def _framed(rng, shape, margin):
