@@ -62,16 +62,25 @@ def _check_lam(lam) -> float:
     return float(lam)
 
 
+def _env_number(name: str, what: str, *, zero_ok: bool):
+    """A finite number from ``$name`` (``None`` when unset or blank); anything else is one clear error."""
+    env = os.environ.get(name, "").strip()
+    if not env:
+        return None
+    try:
+        value = float(env)
+    except ValueError:
+        value = float("nan")
+    # non-finite values are refused: inf used to overflow int() with a traceback
+    if not (math.isfinite(value) and (value >= 0 if zero_ok else value > 0)):
+        raise ValueError(f"${name} must be {what}, got {env!r}")
+    return value
+
+
 def memory_limit() -> int:
     """Bytes a projector may allocate: ``$SYNXRAY_MEMORY_LIMIT`` (bytes) or half of physical memory."""
-    env = os.environ.get("SYNXRAY_MEMORY_LIMIT", "").strip()
-    if env:
-        try:
-            value = float(env)
-        except ValueError:
-            value = float("nan")
-        if not (math.isfinite(value) and value > 0):  # inf used to overflow int() with a traceback
-            raise ValueError(f"$SYNXRAY_MEMORY_LIMIT must be a number of bytes > 0 (e.g. 8e9), got {env!r}")
+    value = _env_number("SYNXRAY_MEMORY_LIMIT", "a number of bytes > 0 (e.g. 8e9)", zero_ok=False)
+    if value is not None:
         return int(value)
     try:
         return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
@@ -121,16 +130,8 @@ _COUNT_CACHE_DEFAULT_MB = 256
 
 
 def _count_cache_limit() -> int:
-    env = os.environ.get(COUNT_CACHE_ENV, "").strip()
-    if not env:
-        return _COUNT_CACHE_DEFAULT_MB * 2**20
-    try:
-        mb = float(env)
-    except ValueError:
-        mb = float("nan")
-    if not (math.isfinite(mb) and mb >= 0):
-        raise ValueError(f"${COUNT_CACHE_ENV} must be a size in MiB >= 0 (e.g. 1024; 0 caches nothing), got {env!r}")
-    return int(mb * 2**20)
+    mb = _env_number(COUNT_CACHE_ENV, "a size in MiB >= 0 (e.g. 1024; 0 caches nothing)", zero_ok=True)
+    return int((_COUNT_CACHE_DEFAULT_MB if mb is None else mb) * 2**20)
 
 
 class _CountCache:
