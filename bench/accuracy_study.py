@@ -7,7 +7,7 @@ Run::
 For each mode and backend: the median wall time of one view (``Projector.render``
 after a warm-up render at the same angles, so compilation and uploads are
 excluded) and the error of ``clip(I, 0, 255)`` against ``clip(I*, 0, 255)``,
-the exact continuous reference of :func:`synxray.analytic.reference_image`,
+the exact continuous reference of :func:`synxray.parallel.analytic.reference_image`,
 in gray levels: RMSE over the bins whose ray meets the volume box, and the
 largest absolute error over the same bins.  Writes ``bench/accuracy.md`` (the
 tables), ``bench/accuracy.json`` (raw numbers) and ``bench/pareto.png``.
@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 import synxray
-from synxray import analytic as an
+from synxray.parallel import analytic as an
 
 HERE = Path(__file__).resolve().parent
 LAM = 3.6
@@ -94,7 +94,9 @@ def machine() -> str:
                 break
     except OSError:
         pass
-    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, Python {platform.python_version()}"
+    return (
+        f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, Python {platform.python_version()}"
+    )
 
 
 def run(size: int, repeats: int, backends, det: int | None = None, log=print):
@@ -141,13 +143,22 @@ def run(size: int, repeats: int, backends, det: int | None = None, log=print):
                     view(a)
                     times.append(time.perf_counter() - t)
             errs = {f"{a[0]:g},{a[1]:g}": errors(outs[a], *refs[a]) for a in ANGLES}
-            row = dict(mode=label, backend=backend, median_s=statistics.median(times), n_times=len(times),
-                       rmse={k: e[0] for k, e in errs.items()}, maxabs={k: e[1] for k, e in errs.items()},
-                       mean_rmse=float(np.mean([e[0] for e in errs.values()])),
-                       max_abs=float(np.max([e[1] for e in errs.values()])), outputs=outs)
+            row = dict(
+                mode=label,
+                backend=backend,
+                median_s=statistics.median(times),
+                n_times=len(times),
+                rmse={k: e[0] for k, e in errs.items()},
+                maxabs={k: e[1] for k, e in errs.items()},
+                mean_rmse=float(np.mean([e[0] for e in errs.values()])),
+                max_abs=float(np.max([e[1] for e in errs.values()])),
+                outputs=outs,
+            )
             rows.append(row)
-            log(f"{label:28s} {backend:5s} {row['median_s']:8.3f} s  mean RMSE {row['mean_rmse']:.3f}  "
-                f"max {row['max_abs']:.1f}")
+            log(
+                f"{label:28s} {backend:5s} {row['median_s']:8.3f} s  mean RMSE {row['mean_rmse']:.3f}  "
+                f"max {row['max_abs']:.1f}"
+            )
     return dict(shape=shape, detector=full, angles=ANGLES, rows=rows)
 
 
@@ -173,22 +184,27 @@ def write_markdown(res, path: Path, command: str, machine_line: str, load: tuple
     for r in rows:
         by.setdefault(r["mode"], {})[r["backend"]] = r
     lines = [
-        f"Shepp-Logan head (synxray.analytic.shepp_logan_head), volume {res['shape']}, detector "
+        f"Shepp-Logan head (synxray.parallel.analytic.shepp_logan_head), volume {res['shape']}, detector "
         f"{res['detector']}, lam {LAM}, thesis LUT; views {', '.join('(' + k + ')' for k in keys)}.",
         f"Machine: {machine_line}; load average {load[0]:.2f} at start, {load[1]:.2f} at end.",
         f"Command: `{command}`",
         "",
-        "| mode | " + " | ".join(f"median s/view ({b})" for b in backends)
-        + " | mean RMSE | max abs | " + " | ".join(f"RMSE ({k})" for k in keys) + " | max abs warp-numba |",
+        "| mode | "
+        + " | ".join(f"median s/view ({b})" for b in backends)
+        + " | mean RMSE | max abs | "
+        + " | ".join(f"RMSE ({k})" for k in keys)
+        + " | max abs warp-numba |",
         "|---|" + "---:|" * (len(backends) + 3 + len(keys)),
     ]
     for mode, d in by.items():
         ref = d.get("numba") or next(iter(d.values()))
         lines.append(
-            f"| {mode} | " + " | ".join(f"{d[b]['median_s']:.3f}" if b in d else "-" for b in backends)
+            f"| {mode} | "
+            + " | ".join(f"{d[b]['median_s']:.3f}" if b in d else "-" for b in backends)
             + f" | {ref['mean_rmse']:.3f} | {ref['max_abs']:.1f} | "
             + " | ".join(f"{ref['rmse'][k]:.3f}" for k in keys)
-            + f" | {agree.get(mode, float('nan')):.2g} |")
+            + f" | {agree.get(mode, float('nan')):.2g} |"
+        )
     lines += [
         "",
         "Errors in gray levels of `clip(I, 0, 255)` against the exact `clip(I*, 0, 255)`, over bins whose ray "
@@ -217,9 +233,16 @@ def pareto_plot(res, path: Path):
             if r["mode"] != mode:
                 continue
             filled = r["backend"] == "warp"
-            ax.scatter(r["median_s"], r["mean_rmse"], marker=markers[i % len(markers)], s=70,
-                       facecolors=cmap(i) if filled else "none", edgecolors=cmap(i), linewidths=1.5,
-                       label=mode if filled else None)
+            ax.scatter(
+                r["median_s"],
+                r["mean_rmse"],
+                marker=markers[i % len(markers)],
+                s=70,
+                facecolors=cmap(i) if filled else "none",
+                edgecolors=cmap(i),
+                linewidths=1.5,
+                label=mode if filled else None,
+            )
     ax.set_xscale("log")
     ax.set_xlabel("median time per view (s, log scale): filled = warp cpu, hollow = numba")
     ax.set_ylabel("mean RMSE vs analytic reference (gray levels)")
@@ -249,11 +272,15 @@ def main(argv=None):
     res = run(args.size, args.repeats, args.backends, args.detector)
     load1 = os.getloadavg()[0]
     command = "nice -n 10 python bench/accuracy_study.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    table = write_markdown(res, out / "accuracy.md", command.strip(), machine(), (load0, load1),
-                           args.repeats)
+    table = write_markdown(res, out / "accuracy.md", command.strip(), machine(), (load0, load1), args.repeats)
     pareto_plot(res, out / "pareto.png")
-    raw = dict(res, rows=[{k: v for k, v in r.items() if k != "outputs"} for r in res["rows"]],
-               agreement=backend_agreement(res["rows"]), machine=machine(), load=(load0, load1))
+    raw = dict(
+        res,
+        rows=[{k: v for k, v in r.items() if k != "outputs"} for r in res["rows"]],
+        agreement=backend_agreement(res["rows"]),
+        machine=machine(),
+        load=(load0, load1),
+    )
     (out / "accuracy.json").write_text(json.dumps(raw, indent=1))
     print(table)
 

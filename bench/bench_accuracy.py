@@ -8,7 +8,7 @@ One view at (30, 15) of the analytic Shepp-Logan head voxelised at 128^3 on a
 184^2 detector (oblique views uncropped), for every mode of issue 4 on every
 (backend, device) pair present.  ``benchmark.extra_info`` carries the RMSE and
 the max abs error (gray levels, ``clip(I, 0, 255)`` against the exact
-``clip(I*, 0, 255)`` of :func:`synxray.analytic.reference_image`, over bins
+``clip(I*, 0, 255)`` of :func:`synxray.parallel.analytic.reference_image`, over bins
 whose ray meets the box), so ``--benchmark-json`` keeps both axes of the
 run-time/error trade-off.  ``bench/accuracy_study.py`` is the full study
 (256^3, five views, the table in ``bench/RESULTS.md``).
@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import synxray
-from synxray import analytic as an
+from synxray.parallel import analytic as an
 
 SIZE = 128
 DET = (184, 184)

@@ -36,8 +36,8 @@ import numpy as np
 import pytest
 
 import synxray
-from synxray.carm import Geometry
-from synxray.carm_render import CarmProjector
+from synxray.carm.geometry import Geometry
+from synxray.carm.projector import CarmProjector
 
 VIEWS = 13
 BASE = Geometry(detector_shape=(256, 256), pixel_pitch=(1.6, 1.6), sid=750.0, sdd=1200.0, secondary=10.0)
@@ -50,8 +50,8 @@ def chest_ct_256():
     """The fetched chest CT as a Volume resampled to 256^3 (HU and gray), or None if it is not fetched."""
     from scipy import ndimage
 
-    from synxray.fetch import cache_dir
-    from synxray.io import Volume
+    from synxray.ct.examples import cache_dir
+    from synxray.ct.volume import Volume
 
     folder = Path(cache_dir()) / "chest-ct-dicom"
     if not folder.is_dir():
@@ -59,7 +59,7 @@ def chest_ct_256():
     v = synxray.load_ct(folder, view="ap")
     hu = ndimage.zoom(v.hu, [256 / s for s in v.hu.shape], order=1).astype(np.float32)
     spacing = tuple(float(s * n / 256) for s, n in zip(v.spacing, v.hu.shape))
-    return Volume(gray=synxray.volume.hu_to_gray(hu), hu=hu, spacing=spacing)
+    return Volume(gray=synxray.ct.volume.hu_to_gray(hu), hu=hu, spacing=spacing)
 
 
 @pytest.fixture(scope="module")
@@ -93,16 +93,22 @@ def _bench(benchmark, proj, label, cold):
 
 
 CASES = [  # (model, splat, skip air, counts cold)
-    ("attenuation", "area", False, False), ("attenuation", "area", True, False),
-    ("attenuation", "bilinear", True, False), ("attenuation", "nearest", True, False),
-    ("lut", "area", False, True), ("lut", "area", False, False), ("lut", "area", True, False),
+    ("attenuation", "area", False, False),
+    ("attenuation", "area", True, False),
+    ("attenuation", "bilinear", True, False),
+    ("attenuation", "nearest", True, False),
+    ("lut", "area", False, True),
+    ("lut", "area", False, False),
+    ("lut", "area", True, False),
     ("lut", "nearest", True, False),
 ]
 
 
 def _case_id(c):
     model, splat, skip, cold = c
-    return f"{model}-{splat}-{'skip' if skip else 'default'}" + (f"-{'cold' if cold else 'warm'}" if model == "lut" else "")
+    return f"{model}-{splat}-{'skip' if skip else 'default'}" + (
+        f"-{'cold' if cold else 'warm'}" if model == "lut" else ""
+    )
 
 
 @pytest.mark.parametrize("volume", ["phantom", "chest"])
@@ -122,8 +128,20 @@ def test_carm(benchmark, volumes, device, backend, volume, case):
 # -- air-threshold / body-mask error table ------------------------------------------------------------
 
 TABLE_VIEWS = {"AP": (0.0, 0.0), "LAO30 CRA10": (30.0, 10.0), "lateral": (90.0, 0.0)}
-TABLE_SETTINGS = [(None, False), (-990.0, False), (-950.0, False), (-900.0, False), (-800.0, False), (-700.0, False),
-                  (-500.0, False), (-990.0, True), (-950.0, True), (-900.0, True), (-800.0, True), (-500.0, True)]
+TABLE_SETTINGS = [
+    (None, False),
+    (-990.0, False),
+    (-950.0, False),
+    (-900.0, False),
+    (-800.0, False),
+    (-700.0, False),
+    (-500.0, False),
+    (-990.0, True),
+    (-950.0, True),
+    (-900.0, True),
+    (-800.0, True),
+    (-500.0, True),
+]
 
 
 def air_table(vol, model="attenuation", settings=TABLE_SETTINGS, backend="numba"):
@@ -148,29 +166,52 @@ def air_table(vol, model="attenuation", settings=TABLE_SETTINGS, backend="numba"
             ref = refs[name]
             body_px = ref > (0.05 if model == "attenuation" else 1.0)
             rel = np.abs(got - ref)[body_px] / ref[body_px]
-            errs.append((100 * np.linalg.norm(got - ref) / np.linalg.norm(ref), 100 * float(rel.mean()),
-                         100 * float(rel.max()), 100 * float((got - ref).sum() / ref.sum())))
-        rows.append(dict(air_hu=air, body=body, kept=kept, crop=proj.crop_shape, cpu_s_per_view=cpu / len(TABLE_VIEWS),
-                         errors={n: e for n, e in zip(TABLE_VIEWS, errs)}))
+            errs.append(
+                (
+                    100 * np.linalg.norm(got - ref) / np.linalg.norm(ref),
+                    100 * float(rel.mean()),
+                    100 * float(rel.max()),
+                    100 * float((got - ref).sum() / ref.sum()),
+                )
+            )
+        rows.append(
+            dict(
+                air_hu=air,
+                body=body,
+                kept=kept,
+                crop=proj.crop_shape,
+                cpu_s_per_view=cpu / len(TABLE_VIEWS),
+                errors={n: e for n, e in zip(TABLE_VIEWS, errs)},
+            )
+        )
     return rows
 
 
 def _print_table(rows, model):
-    print(f"\n### {model}: effect against keeping every voxel (relative L2 % / mean |rel| % over the body / "
-          f"max |rel| % / total %)\n")
+    print(
+        f"\n### {model}: effect against keeping every voxel (relative L2 % / mean |rel| % over the body / "
+        f"max |rel| % / total %)\n"
+    )
     print("| air_hu | body | voxels kept | crop | " + " | ".join(TABLE_VIEWS) + " | CPU s/view |")
     print("|---|---|---|---|" + "---|" * len(TABLE_VIEWS) + "---|")
     for r in rows:
         cells = [" / ".join(f"{x:.3f}" for x in r["errors"][n]) for n in TABLE_VIEWS]
-        print(f"| {r['air_hu'] if r['air_hu'] is not None else 'none'} | {'yes' if r['body'] else 'no'} | "
-              f"{100 * r['kept']:.1f} % | {'x'.join(map(str, r['crop']))} | " + " | ".join(cells)
-              + f" | {r['cpu_s_per_view']:.3f} |")
+        print(
+            f"| {r['air_hu'] if r['air_hu'] is not None else 'none'} | {'yes' if r['body'] else 'no'} | "
+            f"{100 * r['kept']:.1f} % | {'x'.join(map(str, r['crop']))} | "
+            + " | ".join(cells)
+            + f" | {r['cpu_s_per_view']:.3f} |"
+        )
 
 
 RATE_CASES = [  # label, backend, projector keywords, counts cold
     ("numba attenuation area", "numba", dict(model="attenuation", splat="area"), False),
-    ("numba attenuation area, air -950 + body", "numba", dict(model="attenuation", splat="area", air_hu=-950.0,
-                                                            body=True), False),
+    (
+        "numba attenuation area, air -950 + body",
+        "numba",
+        dict(model="attenuation", splat="area", air_hu=-950.0, body=True),
+        False,
+    ),
     ("numba attenuation nearest", "numba", dict(model="attenuation", splat="nearest"), False),
     ("numba attenuation bilinear s=1", "numba", dict(model="attenuation", splat="bilinear", supersample=1), False),
     ("numba lut area (air auto), counts warm", "numba", dict(model="lut"), False),
@@ -198,9 +239,12 @@ def rates(volumes, views=5, cases=RATE_CASES):
             w, c = time.perf_counter() - w, time.process_time() - c
             import os
 
-            print(f"| {vname} | {label} | {'x'.join(map(str, proj.supersample_for(sweep[0])))} | "
-                  f"{'x'.join(map(str, proj.crop_shape))} | {views / w:.2f} | {c / views:.3f} | "
-                  f"{os.getloadavg()[0]:.1f} |", flush=True)
+            print(
+                f"| {vname} | {label} | {'x'.join(map(str, proj.supersample_for(sweep[0])))} | "
+                f"{'x'.join(map(str, proj.crop_shape))} | {views / w:.2f} | {c / views:.3f} | "
+                f"{os.getloadavg()[0]:.1f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -44,7 +44,7 @@ N_SERIES = 6
 def _ct() -> str:
     """The fetched chest CT when available, else the head phantom at 320^3."""
     try:
-        from synxray.fetch import fetch_example
+        from synxray.ct.examples import fetch_example
 
         return str(fetch_example("chest-ct-dicom"))
     except (ImportError, OSError):
@@ -58,25 +58,53 @@ def prepare(ct: str, work: Path, image_size: int = 512):
     return vols, time.perf_counter() - t0
 
 
-def run_once(ct: str, volumes, workers: int, pairs: int, out: Path, image_size: int = 512,
-             backend: str = "warp", splat: str = "bilinear", min_body: float = 0.5) -> dict:
+def run_once(
+    ct: str,
+    volumes,
+    workers: int,
+    pairs: int,
+    out: Path,
+    image_size: int = 512,
+    backend: str = "warp",
+    splat: str = "bilinear",
+    min_body: float = 0.5,
+) -> dict:
     """Build ``pairs`` RefSR pairs with ``workers`` processes; returns the rates."""
     view = "ap" if not ct.startswith("phantom") else "slice"
-    plan = plan_refsr([ct], size="L", limit=pairs, test_groups=0, image_size=image_size, block=2, view=view,
-                      backend=backend, splat=splat, min_body=min_body)
+    plan = plan_refsr(
+        [ct],
+        size="L",
+        limit=pairs,
+        test_groups=0,
+        image_size=image_size,
+        block=2,
+        view=view,
+        backend=backend,
+        splat=splat,
+        min_body=min_body,
+    )
     marks = []
     ru0 = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
-    summary = build(plan, out, volumes=volumes, workers=workers, progress=False,
-                    on_task=lambda t, n: marks.append((t, n)))
+    summary = build(
+        plan, out, volumes=volumes, workers=workers, progress=False, on_task=lambda t, n: marks.append((t, n))
+    )
     ru1 = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
     cpu = sum((b.ru_utime + b.ru_stime) - (a.ru_utime + a.ru_stime) for a, b in zip(ru0, ru1))
     steady = float("nan")
     if len(marks) >= 3:
         marks.sort()
         steady = sum(n for _, n in marks[1:]) / (marks[-1][0] - marks[0][0])
-    return {"workers": workers, "backend": backend, "views": summary["views"], "files": summary["files"], "seconds": summary["seconds"],
-            "wall": summary["images_per_s"], "steady": steady, "startup": marks[0][0] if marks else float("nan"),
-            "cpu_per_view": cpu / max(1, summary["views"])}
+    return {
+        "workers": workers,
+        "backend": backend,
+        "views": summary["views"],
+        "files": summary["files"],
+        "seconds": summary["seconds"],
+        "wall": summary["images_per_s"],
+        "steady": steady,
+        "startup": marks[0][0] if marks else float("nan"),
+        "cpu_per_view": cpu / max(1, summary["views"]),
+    }
 
 
 @pytest.mark.parametrize("workers", [1, 2])
@@ -104,27 +132,37 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="bench_dataset_"))
     try:
         vols, load_s = prepare(ct, tmp / "work")
-        print(f"CT {ct}: loaded and fitted in {load_s:.1f} s, fitted volume {vols[0]['fitted_shape']}, "
-              f"load average {os.getloadavg()[0]:.2f}, {os.cpu_count()} CPUs; splat {a.splat}, min body {a.min_body}")
+        print(
+            f"CT {ct}: loaded and fitted in {load_s:.1f} s, fitted volume {vols[0]['fitted_shape']}, "
+            f"load average {os.getloadavg()[0]:.2f}, {os.cpu_count()} CPUs; splat {a.splat}, min body {a.min_body}"
+        )
         mode = dict(splat=a.splat, min_body=a.min_body)
         rows = [run_once(ct, vols, w, a.pairs, tmp / f"out{w}", **mode) for w in (1, 2)]
         rows.append(run_once(ct, vols, 1, a.pairs, tmp / "numba", backend="numba", **mode))
         print(f"load average after: {os.getloadavg()[0]:.2f}")
-        print("\n| backend, workers | views | patches | time (s) | images/s wall | images/s steady | first task done (s) "
-              "| CPU s per view |")
+        print(
+            "\n| backend, workers | views | patches | time (s) | images/s wall | images/s steady | first task done (s) "
+            "| CPU s per view |"
+        )
         print("|---|---|---|---|---|---|---|---|")
         for r in rows:
-            print(f"| {r['backend']}, {r['workers']} | {r['views']} | {r['files']} | {r['seconds']:.1f} | {r['wall']:.2f} | "
-                  f"{r['steady']:.2f} | {r['startup']:.1f} | {r['cpu_per_view']:.3f} |")
+            print(
+                f"| {r['backend']}, {r['workers']} | {r['views']} | {r['files']} | {r['seconds']:.1f} | {r['wall']:.2f} | "
+                f"{r['steady']:.2f} | {r['startup']:.1f} | {r['cpu_per_view']:.3f} |"
+            )
         two = rows[1]
         proj = L_VIEWS / two["steady"] + N_SERIES * load_s + two["startup"]
-        print(f"\nSynXray-L ({L_VIEWS} views from {N_SERIES} series) at the steady 2-worker rate: "
-              f"{proj / 60:.1f} min ({L_VIEWS / two['steady'] / 60:.1f} min rendering and writing, "
-              f"{N_SERIES * load_s / 60:.1f} min loading {N_SERIES} CTs)")
+        print(
+            f"\nSynXray-L ({L_VIEWS} views from {N_SERIES} series) at the steady 2-worker rate: "
+            f"{proj / 60:.1f} min ({L_VIEWS / two['steady'] / 60:.1f} min rendering and writing, "
+            f"{N_SERIES * load_s / 60:.1f} min loading {N_SERIES} CTs)"
+        )
         cpu = rows[0]["cpu_per_view"]
-        print(f"From CPU time ({cpu:.3f} s per view, 1 worker), an otherwise idle {os.cpu_count()}-core machine "
-              f"would render SynXray-L in about {L_VIEWS * cpu / min(2, os.cpu_count() or 1) / 60:.1f} min "
-              f"with 2 workers ({min(2, os.cpu_count() or 1) / cpu:.2f} images/s)")
+        print(
+            f"From CPU time ({cpu:.3f} s per view, 1 worker), an otherwise idle {os.cpu_count()}-core machine "
+            f"would render SynXray-L in about {L_VIEWS * cpu / min(2, os.cpu_count() or 1) / 60:.1f} min "
+            f"with 2 workers ({min(2, os.cpu_count() or 1) / cpu:.2f} images/s)"
+        )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -10,6 +10,7 @@ or the script, which prints medians with the load average beside them::
 
     python bench/bench_physics.py [--sizes 256 512] [--rounds 5]
 """
+
 import argparse
 import os
 import time
@@ -26,6 +27,7 @@ from synxray.physics import (
     detect,
     detector_blur,
     log_image,
+    mass_attenuation,
     scatter,
 )
 
@@ -34,7 +36,7 @@ NAMES = ("air", "lung", "soft_tissue", "bone")
 
 def _inputs(n, kvp=80.0):
     spec = Spectrum.from_spekpy(kvp, {"Al": 2.5})
-    mu = MaterialModel.default().mass_attenuation(spec.energies_kev)
+    mu = mass_attenuation(MaterialModel.default().names, spec.energies_kev)
     rng = np.random.default_rng(0)
     L = rng.uniform(0.0, 1.0, (4, n, n)) * np.array([0.03, 5.0, 20.0, 4.0])[:, None, None]
     return L, mu, spec
@@ -68,6 +70,7 @@ def test_noise_blur_scatter(benchmark, n):
         s = add_quantum_noise(s, seed=1, photons_per_pixel=spec.photons_per_pixel(mas=2.0), flat=I0 * 1.5)
         s = add_electronic_noise(s, 0.001 * I0, seed=1)
         return log_image(s, I0 * 1.5)
+
     benchmark(chain)
 
 
@@ -98,13 +101,16 @@ def main():
             "scatter (sigma 40 mm at 0.8 mm)": lambda: scatter(I, spr=0.5, kernel_sigma_mm=40.0, pixel_pitch=0.8),
             "detector_blur (sigma 1 px)": lambda: detector_blur(I, sigma_px=1.0),
             "quantum + electronic noise": lambda: add_electronic_noise(
-                add_quantum_noise(I, seed=1, photons_per_pixel=pp, flat=I0), 1e-3 * I0, seed=1),
+                add_quantum_noise(I, seed=1, photons_per_pixel=pp, flat=I0), 1e-3 * I0, seed=1
+            ),
         }
         for name, fn in rows.items():
             load0 = os.getloadavg()[0]
             med, best = _median(fn, a.rounds)
-            print(f"{n}^2 x {spec.energies_kev.size} bins x 4 materials | {name} | median {med * 1e3:.0f} ms "
-                  f"| min {best * 1e3:.0f} ms | load {load0:.1f}->{os.getloadavg()[0]:.1f}")
+            print(
+                f"{n}^2 x {spec.energies_kev.size} bins x 4 materials | {name} | median {med * 1e3:.0f} ms "
+                f"| min {best * 1e3:.0f} ms | load {load0:.1f}->{os.getloadavg()[0]:.1f}"
+            )
 
 
 if __name__ == "__main__":

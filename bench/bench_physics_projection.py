@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from synxray.carm import Geometry
+from synxray.carm.geometry import Geometry
 
 #: 256^2 at 1.6 mm; 512^2 at 0.8 mm covers the same field.
 BASE = Geometry(detector_shape=(256, 256), pixel_pitch=(1.6, 1.6), sid=750.0, sdd=1200.0, secondary=10.0)
@@ -48,7 +48,7 @@ def chest_256():
     from scipy import ndimage
 
     import synxray
-    from synxray.fetch import cache_dir
+    from synxray.ct.examples import cache_dir
 
     path = Path(cache_dir()) / "chest-ct-nifti" / "cxr.nii.gz"
     if not path.is_file():
@@ -61,17 +61,28 @@ def chest_256():
 
 def projectors(hu, spacing, device="cpu"):
     """The four cases' callables ``f(geometry)`` (resident projectors), by name."""
-    from synxray.carm_physics import default_spectrum
-    from synxray.carm_render import CarmProjector
+    from synxray.carm.physics import default_spectrum
+    from synxray.carm.projector import CarmProjector
 
     step = 0.5 * min(spacing)
     att = CarmProjector(hu, model="attenuation", method="ray", spacing=spacing, device=device)
     assert abs(att._ray.step - step) < 1e-12
-    phys = CarmProjector(hu, model="physics", spacing=spacing, device=device, step=step,
-                         spectrum=default_spectrum(120.0))
-    fancy = CarmProjector(hu, model="physics", spacing=spacing, device=device, step=step,
-                          spectrum=default_spectrum(120.0).rebin(2.0), mas=0.05,
-                          noise={"quantum": True, "electronic": 5.0}, seed=1, blur=1.0, scatter=0.3)
+    phys = CarmProjector(
+        hu, model="physics", spacing=spacing, device=device, step=step, spectrum=default_spectrum(120.0)
+    )
+    fancy = CarmProjector(
+        hu,
+        model="physics",
+        spacing=spacing,
+        device=device,
+        step=step,
+        spectrum=default_spectrum(120.0).rebin(2.0),
+        mas=0.05,
+        noise={"quantum": True, "electronic": 5.0},
+        seed=1,
+        blur=1.0,
+        scatter=0.3,
+    )
     return {
         "attenuation (1 channel)": att.render,
         "path lengths (4 materials)": lambda g: phys._physics.path_lengths([g]),
@@ -85,15 +96,21 @@ def kernels_only(att, phys):
     """The two Warp passes alone on rays computed once per geometry (no ray set-up, no exp, no detector)."""
     import warp as wp
 
+    from synxray.carm.rays import geometry_rays
     from synxray.kernels import material_warp, ray_warp
-    from synxray.raycast import geometry_rays
 
     rays = {}
 
     def _rays(g):
         if g not in rays:
             o, d = (t.numpy() for t in geometry_rays(g, att.shape, att.spacing))
-            rays[g] = (o, d, wp.array(o, dtype=wp.vec3d), wp.array(d, dtype=wp.vec3d), wp.empty(len(o), dtype=wp.float64))
+            rays[g] = (
+                o,
+                d,
+                wp.array(o, dtype=wp.vec3d),
+                wp.array(d, dtype=wp.vec3d),
+                wp.empty(len(o), dtype=wp.float64),
+            )
         return rays[g]
 
     def one(g):
@@ -123,10 +140,12 @@ def main(argv=None):
     if data is None:
         raise SystemExit("fetch the chest CT first: synxray fetch-example chest-ct-nifti")
     hu, spacing = data
-    print(f"chest CT 256^3, spacing {' x '.join(f'{s:.3f}' for s in spacing)} mm, step {0.5 * min(spacing):.3f} mm, "
-          f"threads {os.environ.get('SYNXRAY_THREADS', 'all')} of {os.cpu_count()} CPUs")
+    print(
+        f"chest CT 256^3, spacing {' x '.join(f'{s:.3f}' for s in spacing)} mm, step {0.5 * min(spacing):.3f} mm, "
+        f"threads {os.environ.get('SYNXRAY_THREADS', 'all')} of {os.cpu_count()} CPUs"
+    )
     if args.cold:
-        from synxray.carm_physics import default_spectrum
+        from synxray.carm.physics import default_spectrum
 
         default_spectrum(120.0)  # SpekPy's own start-up is not the renderer's
         for name in ("attenuation (1 channel)", "physics, 120 kVp, 236 bins"):
@@ -134,8 +153,10 @@ def main(argv=None):
             t = time.perf_counter()
             f = projectors(hu, spacing)[name]
             f(geometry(args.sizes[0]))
-            print(f"cold {name} {args.sizes[0]}^2 (projector built + first render): "
-                  f"{1e3 * (time.perf_counter() - t):.0f} ms, load {l0:.1f} -> {_load():.1f}")
+            print(
+                f"cold {name} {args.sizes[0]}^2 (projector built + first render): "
+                f"{1e3 * (time.perf_counter() - t):.0f} ms, load {l0:.1f} -> {_load():.1f}"
+            )
     cases = projectors(hu, spacing)
     for n in args.sizes:
         g = geometry(n)
@@ -167,9 +188,17 @@ def cases():
     return projectors(*data)
 
 
-@pytest.mark.parametrize("name", ["attenuation (1 channel)", "path lengths (4 materials)",
-                                  "physics, 120 kVp, 236 bins", "physics, 2 keV bins + noise, blur, scatter",
-                                  "kernel only: attenuation", "kernel only: path lengths (4 materials)"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "attenuation (1 channel)",
+        "path lengths (4 materials)",
+        "physics, 120 kVp, 236 bins",
+        "physics, 2 keV bins + noise, blur, scatter",
+        "kernel only: attenuation",
+        "kernel only: path lengths (4 materials)",
+    ],
+)
 def test_render(benchmark, cases, name):
     g = geometry(256)
     cases[name](g)

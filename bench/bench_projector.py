@@ -29,12 +29,11 @@ import numpy as np
 import pytest
 
 import synxray
-from synxray.geometry import rotation_matrix
+from bench import machine
 from synxray.kernels import project_dict
 from synxray.kernels.threads import cpu_count
-from synxray.projector import COUNT_CACHE
-
-from bench import machine
+from synxray.parallel.projector import COUNT_CACHE
+from synxray.parallel.rotation import rotation_matrix
 
 ANGLES = (20.0, -10.0)
 SIZES = (128, 256, 512)
@@ -46,8 +45,11 @@ CONFIGS = {  # name: (backend, threads)
 }
 
 
-@pytest.fixture(scope="module", params=[(k, s) for k in ("random", "phantom") for s in SIZES] + [("chest", 256)],
-                ids=lambda p: f"{p[0]}-{p[1]}^3")
+@pytest.fixture(
+    scope="module",
+    params=[(k, s) for k in ("random", "phantom") for s in SIZES] + [("chest", 256)],
+    ids=lambda p: f"{p[0]}-{p[1]}^3",
+)
 def volume(request):
     kind, n = request.param
     if kind == "chest":
@@ -77,15 +79,24 @@ def test_render(benchmark, volume, config, counts):
     rounds = 5 if n >= 512 else 15
     benchmark.pedantic(proj.render, args=(ANGLES,), rounds=rounds, iterations=1, warmup_rounds=1)
     med = benchmark.stats.stats.median
-    benchmark.extra_info.update({
-        "threads": threads, "counts": counts, "volume": kind,
-        "G_voxel_updates_per_s_per_core": round(vol.size / med / threads / 1e9, 3),
-        "min_ms": round(benchmark.stats.stats.min * 1e3, 2), **machine.since(snap),
-    })
+    benchmark.extra_info.update(
+        {
+            "threads": threads,
+            "counts": counts,
+            "volume": kind,
+            "G_voxel_updates_per_s_per_core": round(vol.size / med / threads / 1e9, 3),
+            "min_ms": round(benchmark.stats.stats.min * 1e3, 2),
+            **machine.since(snap),
+        }
+    )
 
 
 def test_dictionary(benchmark):
     vol = synxray.head_phantom(64)
     benchmark.group = "dictionary reference (thesis Algorithm 1 and 2), phantom 64^3"
-    benchmark.pedantic(project_dict.project, args=(vol, rotation_matrix(*ANGLES), vol.shape[1:], synxray.LUT(), 3.6),
-                       rounds=1, iterations=1)
+    benchmark.pedantic(
+        project_dict.project,
+        args=(vol, rotation_matrix(*ANGLES), vol.shape[1:], synxray.LUT(), 3.6),
+        rounds=1,
+        iterations=1,
+    )

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from synxray.carm import Geometry
+from synxray.carm.geometry import Geometry
 
 BASE = Geometry(detector_shape=(128, 128), pixel_pitch=(3.2, 3.2), sid=750.0, sdd=1200.0)
 
@@ -51,19 +51,28 @@ def cases(n, seed, shape, spacing):
     centre = (np.asarray(shape) - 1) / 2 * np.asarray(spacing)
     out = []
     for _ in range(n):
-        true = dataclasses.replace(BASE, primary=rng.uniform(-45, 45), secondary=rng.uniform(-20, 20),
-                                   inplane=rng.uniform(-10, 10), isocenter=tuple(centre + rng.uniform(-10, 10, 3)))
+        true = dataclasses.replace(
+            BASE,
+            primary=rng.uniform(-45, 45),
+            secondary=rng.uniform(-20, 20),
+            inplane=rng.uniform(-10, 10),
+            isocenter=tuple(centre + rng.uniform(-10, 10, 3)),
+        )
         d = rng.uniform(-10, 10, 3)
-        start = dataclasses.replace(true, primary=true.primary + d[0], secondary=true.secondary + d[1],
-                                    inplane=true.inplane + d[2],
-                                    isocenter=tuple(np.asarray(true.isocenter) + rng.uniform(-20, 20, 3)))
+        start = dataclasses.replace(
+            true,
+            primary=true.primary + d[0],
+            secondary=true.secondary + d[1],
+            inplane=true.inplane + d[2],
+            isocenter=tuple(np.asarray(true.isocenter) + rng.uniform(-20, 20, 3)),
+        )
         out.append((true, start))
     return out
 
 
 def study(n=20, seed=0, out=None, similarity="ncc", optimizer="lbfgs"):
-    from synxray.raycast import RayProjector
-    from synxray.registration import pose_error, register
+    from synxray.carm.rays import RayProjector
+    from synxray.carm.registration import pose_error, register
 
     (hu, sp), (small, sp_small) = volumes()
     render = RayProjector(hu, spacing=sp, pixel_samples=2)
@@ -72,28 +81,49 @@ def study(n=20, seed=0, out=None, similarity="ncc", optimizer="lbfgs"):
     # both volumes share the CT frame (voxel [0, 0, 0] and the far corner voxel coincide); isocentres
     # are compared in it
     targets = [render.integral(t) for t, _ in pairs]
-    register(None, targets[0], pairs[0][1], projector=reg, similarity=similarity, optimizer=optimizer,
-             max_iters=3)  # warm-up, not counted
+    register(
+        None, targets[0], pairs[0][1], projector=reg, similarity=similarity, optimizer=optimizer, max_iters=3
+    )  # warm-up, not counted
     load = os.getloadavg()
     rows = []
     for (true, start), tgt in zip(pairs, targets):
         res = register(None, tgt, start, projector=reg, similarity=similarity, optimizer=optimizer)
         rot0, d0 = pose_error(true, start)
         rot, dist = pose_error(true, res.geometry)
-        rows.append(dict(start_rot_deg=rot0, start_mm=d0, rot_deg=rot, mm=dist, seconds=res.seconds,
-                         iterations=res.iterations, levels=res.levels, final_loss=res.losses[-1],
-                         success=bool(rot < 1.0 and dist < 2.0)))
-        print(f"start {rot0:5.2f} deg {d0:5.1f} mm -> {rot:6.3f} deg {dist:6.2f} mm  {res.seconds:5.1f} s "
-              f"{res.iterations:3d} it {res.levels}", flush=True)
+        rows.append(
+            dict(
+                start_rot_deg=rot0,
+                start_mm=d0,
+                rot_deg=rot,
+                mm=dist,
+                seconds=res.seconds,
+                iterations=res.iterations,
+                levels=res.levels,
+                final_loss=res.losses[-1],
+                success=bool(rot < 1.0 and dist < 2.0),
+            )
+        )
+        print(
+            f"start {rot0:5.2f} deg {d0:5.1f} mm -> {rot:6.3f} deg {dist:6.2f} mm  {res.seconds:5.1f} s "
+            f"{res.iterations:3d} it {res.levels}",
+            flush=True,
+        )
     secs = np.array([r["seconds"] for r in rows])
     its = np.array([r["iterations"] for r in rows])
-    summary = dict(n=n, seed=seed, similarity=similarity, optimizer=optimizer,
-                   success_rate=float(np.mean([r["success"] for r in rows])),
-                   median_seconds=float(np.median(secs)), median_seconds_per_iteration=float(np.median(secs / its)),
-                   median_rot_deg=float(np.median([r["rot_deg"] for r in rows])),
-                   median_mm=float(np.median([r["mm"] for r in rows])),
-                   load_before=load, load_after=os.getloadavg(),
-                   machine=subprocess.run(["uname", "-a"], capture_output=True, text=True).stdout.strip())
+    summary = dict(
+        n=n,
+        seed=seed,
+        similarity=similarity,
+        optimizer=optimizer,
+        success_rate=float(np.mean([r["success"] for r in rows])),
+        median_seconds=float(np.median(secs)),
+        median_seconds_per_iteration=float(np.median(secs / its)),
+        median_rot_deg=float(np.median([r["rot_deg"] for r in rows])),
+        median_mm=float(np.median([r["mm"] for r in rows])),
+        load_before=load,
+        load_after=os.getloadavg(),
+        machine=subprocess.run(["uname", "-a"], capture_output=True, text=True).stdout.strip(),
+    )
     print(json.dumps(summary, indent=1))
     if out:
         with open(out, "w") as fh:
@@ -103,7 +133,7 @@ def study(n=20, seed=0, out=None, similarity="ncc", optimizer="lbfgs"):
 
 @pytest.fixture(scope="module")
 def setup():
-    from synxray.raycast import RayProjector
+    from synxray.carm.rays import RayProjector
 
     (hu, sp), (small, sp_small) = volumes()
     true, start = cases(1, 0, hu.shape, sp)[0]
@@ -111,7 +141,7 @@ def setup():
 
 
 def test_register_one(benchmark, setup):
-    from synxray.registration import register
+    from synxray.carm.registration import register
 
     reg, target, start = setup
     register(None, target, start, projector=reg, max_iters=3)

@@ -34,7 +34,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
 from torch.utils.data import default_collate
 
@@ -50,12 +49,21 @@ class _Timer:
     def hook_module(self, module, key):
         start = {}
         module.register_forward_pre_hook(lambda m, a: start.__setitem__("t", time.perf_counter()))
-        module.register_forward_hook(lambda m, a, o: self.t.__setitem__(key, self.t[key] + time.perf_counter() - start["t"]))
+        module.register_forward_hook(
+            lambda m, a, o: self.t.__setitem__(key, self.t[key] + time.perf_counter() - start["t"])
+        )
 
 
 def _trainer(config, overrides):
-    cfg = load_config(config, [*overrides, "train.progress=false", "train.val_progress=false",
-                               f"train.out_dir={tempfile.mkdtemp(prefix='sr_speed_')}"])
+    cfg = load_config(
+        config,
+        [
+            *overrides,
+            "train.progress=false",
+            "train.val_progress=false",
+            f"train.out_dir={tempfile.mkdtemp(prefix='sr_speed_')}",
+        ],
+    )
     return Trainer(cfg), cfg
 
 
@@ -105,9 +113,16 @@ def measure(config, steps=20, overrides=()) -> dict:
     total = sum(walls)
     shares = {k: v / total for k, v in timer.t.items()}
     med = statistics.median(walls)
-    return {"steps": steps, "median_step_s": med, "steps_per_s": 1.0 / med, "gflop_per_step": flops / 1e9,
-            "gflop_per_s": flops / 1e9 / med, "shares": shares, "threads": torch.get_num_threads(),
-            "params": sum(p.numel() for p in tr.net.parameters())}
+    return {
+        "steps": steps,
+        "median_step_s": med,
+        "steps_per_s": 1.0 / med,
+        "gflop_per_step": flops / 1e9,
+        "gflop_per_s": flops / 1e9 / med,
+        "shares": shares,
+        "threads": torch.get_num_threads(),
+        "params": sum(p.numel() for p in tr.net.parameters()),
+    }
 
 
 def sample_sources(n=10, size=128, crop=48) -> dict:
@@ -119,9 +134,34 @@ def sample_sources(n=10, size=128, crop=48) -> dict:
 
     with tempfile.TemporaryDirectory() as d:
         root = Path(d) / "ds"
-        assert main(["dataset", "refsr", "--ct", f"phantom:{size}", "--patient", "a", "--image-size", str(size),
-                     "--crop-size", str(crop), "--limit", "2", "--test-groups", "0", "--quiet", "--workers", "1",
-                     "--backend", "numba", "-o", str(root)]) == 0
+        assert (
+            main(
+                [
+                    "dataset",
+                    "refsr",
+                    "--ct",
+                    f"phantom:{size}",
+                    "--patient",
+                    "a",
+                    "--image-size",
+                    str(size),
+                    "--crop-size",
+                    str(crop),
+                    "--limit",
+                    "2",
+                    "--test-groups",
+                    "0",
+                    "--quiet",
+                    "--workers",
+                    "1",
+                    "--backend",
+                    "numba",
+                    "-o",
+                    str(root),
+                ]
+            )
+            == 0
+        )
         ds = SynXrayRefSR(root, "train", kernel="pil_bicubic")
         ds[0]
         t0 = time.perf_counter()
@@ -164,18 +204,26 @@ def main(argv=None) -> int:
 
     r = measure(a.config, a.steps, a.overrides)
     s = sample_sources(a.samples)
-    print(f"config {a.config} {' '.join(a.overrides)}; {r['params'] / 1e6:.2f} M parameters; torch threads {r['threads']}; "
-          f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(
+        f"config {a.config} {' '.join(a.overrides)}; {r['params'] / 1e6:.2f} M parameters; torch threads {r['threads']}; "
+        f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}"
+    )
     print("")
-    print("| steps | median s/step | steps/s | GFLOP/step | GFLOP/s | data | LTE (fwd) | search (fwd) | VGG (fwd) | rest |")
+    print(
+        "| steps | median s/step | steps/s | GFLOP/step | GFLOP/s | data | LTE (fwd) | search (fwd) | VGG (fwd) | rest |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     sh = r["shares"]
     rest = 1.0 - sum(sh.values())
-    print(f"| {r['steps']} | {r['median_step_s']:.3f} | {r['steps_per_s']:.2f} | {r['gflop_per_step']:.2f} | "
-          f"{r['gflop_per_s']:.2f} | {sh['data']:.1%} | {sh['LTE']:.1%} | {sh['search']:.1%} | {sh['VGG']:.1%} | {rest:.1%} |")
+    print(
+        f"| {r['steps']} | {r['median_step_s']:.3f} | {r['steps_per_s']:.2f} | {r['gflop_per_step']:.2f} | "
+        f"{r['gflop_per_s']:.2f} | {sh['data']:.1%} | {sh['LTE']:.1%} | {sh['search']:.1%} | {sh['VGG']:.1%} | {rest:.1%} |"
+    )
     print("")
-    print(f"one training sample: PNG patches {s['png_s'] * 1e3:.1f} ms, rendered from a resident projector "
-          f"{s['rendered_s'] * 1e3:.1f} ms")
+    print(
+        f"one training sample: PNG patches {s['png_s'] * 1e3:.1f} ms, rendered from a resident projector "
+        f"{s['rendered_s'] * 1e3:.1f} ms"
+    )
     return 0
 
 

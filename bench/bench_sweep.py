@@ -23,19 +23,17 @@ Kernels are compiled before every timed region.  ``extra_info`` records
 views/s, process CPU seconds and the load average before and after.
 """
 
-import os
 import time
 
 import numpy as np
 import pytest
 
 import synxray
+from bench import machine
 from synxray.cli import main
 from synxray.commands.sweep import grid
 from synxray.kernels.threads import cpu_count
-from synxray.projector import COUNT_CACHE
-
-from bench import machine
+from synxray.parallel.projector import COUNT_CACHE
 
 GRID = [(x, y) for x in grid(-120, 120, 5, "x") for y in grid(-30, 30, 5, "y")]
 BACKENDS = ["warp", "numba"]
@@ -47,11 +45,16 @@ def _timed(benchmark, fn, views):
     cpu0 = time.process_time()
     out = benchmark.pedantic(fn, rounds=1, iterations=1)
     sec = benchmark.stats.stats.median
-    benchmark.extra_info.update({
-        "views": views, "views_per_s": round(views / sec, 1), "ms_per_view": round(1e3 * sec / views, 2),
-        "cpu_s": round(time.process_time() - cpu0, 2), "threads": cpu_count(),
-        **machine.since(snap),
-    })
+    benchmark.extra_info.update(
+        {
+            "views": views,
+            "views_per_s": round(views / sec, 1),
+            "ms_per_view": round(1e3 * sec / views, 2),
+            "cpu_s": round(time.process_time() - cpu0, 2),
+            "threads": cpu_count(),
+            **machine.since(snap),
+        }
+    )
     return out
 
 
@@ -61,7 +64,7 @@ def _warm_kernels(backend, **kw):
 
 def _blocks(proj, angles, block=16):
     for b in range(0, len(angles), block):
-        views = proj.sweep(angles[b:b + block])
+        views = proj.sweep(angles[b : b + block])
     return views
 
 
@@ -97,8 +100,7 @@ def test_sweep_command(benchmark, tmp_path):
     benchmark.group = "synxray sweep: 637 views, 256^3 phantom, 256x256 PNGs, counts cold"
     _warm_kernels("numba")
     COUNT_CACHE.clear()
-    argv = ["sweep", "phantom:256", "-o", str(tmp_path / "carm"), "--x", "-120", "120", "5",
-            "--y", "-30", "30", "5"]
+    argv = ["sweep", "phantom:256", "-o", str(tmp_path / "carm"), "--x", "-120", "120", "5", "--y", "-30", "30", "5"]
     rc = _timed(benchmark, lambda: main(argv), len(GRID))
     assert rc == 0
     assert len(list((tmp_path / "carm").glob("view_*.png"))) == 637

@@ -36,10 +36,17 @@ from PIL import Image, ImageDraw, ImageFont
 
 import synxray
 
-VIEWS = (((0.0, 0.0), "(0, 0) lateral"), ((90.0, 0.0), "(90, 0) coronal"), ((0.0, 90.0), "(0, 90) axial"),
-         ((88.0, 3.0), "(88, 3) near-coronal"))
-MODES = (("nearest", dict(splat="nearest")), ("bilinear", dict(splat="bilinear")),
-         ("supersample 2", dict(supersample=2)))
+VIEWS = (
+    ((0.0, 0.0), "(0, 0) lateral"),
+    ((90.0, 0.0), "(90, 0) coronal"),
+    ((0.0, 90.0), "(0, 90) axial"),
+    ((88.0, 3.0), "(88, 3) near-coronal"),
+)
+MODES = (
+    ("nearest", dict(splat="nearest")),
+    ("bilinear", dict(splat="bilinear")),
+    ("supersample 2", dict(supersample=2)),
+)
 DIFF_GAIN = 8.0
 
 
@@ -93,11 +100,13 @@ def main(argv=None):
     images, times = render_grid(args.size, args.backend)
     compose(images, args.size).save(args.out)
     print(f"wrote {args.out}")
-    for (_, vname) in VIEWS:
+    for _, vname in VIEWS:
         a, b = images["bilinear", vname], images["nearest", vname]
         s2 = images["supersample 2", vname]
-        print(f"{vname:22s} max|bil-near| {np.abs(a - b).max():8.4f}  max|ss2-near| {np.abs(s2 - b).max():8.4f}  "
-              f"nonfinite {int((~np.isfinite(a)).sum() + (~np.isfinite(b)).sum() + (~np.isfinite(s2)).sum())}")
+        print(
+            f"{vname:22s} max|bil-near| {np.abs(a - b).max():8.4f}  max|ss2-near| {np.abs(s2 - b).max():8.4f}  "
+            f"nonfinite {int((~np.isfinite(a)).sum() + (~np.isfinite(b)).sum() + (~np.isfinite(s2)).sum())}"
+        )
     return images
 
 

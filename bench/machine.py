@@ -30,7 +30,7 @@ def cpu_ticks() -> dict | None:
     except OSError:
         return None
     names = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
-    vals = [int(v) for v in fields[1:1 + len(names)]]
+    vals = [int(v) for v in fields[1 : 1 + len(names)]]
     vals += [0] * (len(names) - len(vals))
     return dict(zip(names, vals))
 
@@ -47,8 +47,10 @@ def since(snap: dict) -> dict:
     (100% would mean no vCPU ran at all); ``busy_pct`` is user + nice + system.
     Intervals shorter than a few ticks (10 ms each) give coarse shares.
     """
-    out = {"loadavg_before": [round(v, 2) for v in snap["load"]],
-           "loadavg_after": [round(v, 2) for v in os.getloadavg()]}
+    out = {
+        "loadavg_before": [round(v, 2) for v in snap["load"]],
+        "loadavg_after": [round(v, 2) for v in os.getloadavg()],
+    }
     t0, t1 = snap["ticks"], cpu_ticks()
     if t0 is None or t1 is None:
         return out

@@ -20,11 +20,9 @@ The volume is not copied on the CPU (both backends read the caller's array).
 import sys
 import tracemalloc
 
-import numpy as np
-
 import synxray
 from synxray.kernels import project_warp
-from synxray.projector import COUNT_CACHE
+from synxray.parallel.projector import COUNT_CACHE
 
 MiB = 2**20
 
@@ -57,8 +55,9 @@ class _WarpBytes:
 
 def measure(vol, backend, threads, counts, splat="nearest"):
     COUNT_CACHE.clear()
-    proj = synxray.Projector(vol, backend=backend, device="cpu", threads=threads, cache_counts=counts == "cached",
-                             splat=splat)
+    proj = synxray.Projector(
+        vol, backend=backend, device="cpu", threads=threads, cache_counts=counts == "cached", splat=splat
+    )
     proj.render((20.0, -10.0))  # compiles, fills the count cache
     if counts == "cached":
         proj.render((20.0, -10.0))  # finds the per-line extents (kept with the projector)
@@ -71,23 +70,31 @@ def measure(vol, backend, threads, counts, splat="nearest"):
     tracemalloc.stop()
     H, W = proj.detector_shape
     per_bin = 12 if splat == "nearest" else 16
-    return {"numpy_peak": peak - base, "warp_arrays": wb.total, "private_formula": threads * H * W * per_bin,
-            "output": img.numel() * 4}
+    return {
+        "numpy_peak": peak - base,
+        "warp_arrays": wb.total,
+        "private_formula": threads * H * W * per_bin,
+        "output": img.numel() * 4,
+    }
 
 
 def main(size=512):
     vol = synxray.head_phantom(size)
     print(f"volume {size}^3: {vol.nbytes / MiB:.0f} MiB, read in place (no copy); detector {size}x{size}")
-    print("| backend | splat | threads | counts | NumPy peak (MiB, tracemalloc) | Warp arrays made (MiB) | "
-          "private sums, formula (MiB) |")
+    print(
+        "| backend | splat | threads | counts | NumPy peak (MiB, tracemalloc) | Warp arrays made (MiB) | "
+        "private sums, formula (MiB) |"
+    )
     print("|---|---|---:|---|---:|---:|---:|")
     for backend in ("numba", "warp"):
         for splat in ("nearest", "bilinear"):
             for threads in (1, 2, 4, 8):
                 for counts in ("new angle", "cached"):
                     r = measure(vol, backend, threads, counts, splat)
-                    print(f"| {backend} | {splat} | {threads} | {counts} | {r['numpy_peak'] / MiB:.1f} | "
-                          f"{r['warp_arrays'] / MiB:.1f} | {r['private_formula'] / MiB:.1f} |")
+                    print(
+                        f"| {backend} | {splat} | {threads} | {counts} | {r['numpy_peak'] / MiB:.1f} | "
+                        f"{r['warp_arrays'] / MiB:.1f} | {r['private_formula'] / MiB:.1f} |"
+                    )
 
 
 if __name__ == "__main__":

@@ -10,16 +10,20 @@ import sys
 def table(path) -> str:
     data = json.load(open(path))
     cpu = data["machine_info"].get("cpu", {})
-    lines = [f"Machine: {cpu.get('brand_raw', '?')}, {cpu.get('count', '?')} logical cores; "
-             f"{data['machine_info'].get('python_implementation', '')} {data['machine_info'].get('python_version', '')}; "
-             f"{data.get('datetime', '')[:16]}",
-             "",
-             "| benchmark | group | median (ms) | min (ms) | max (ms) | rounds |",
-             "|---|---|---:|---:|---:|---:|"]
+    lines = [
+        f"Machine: {cpu.get('brand_raw', '?')}, {cpu.get('count', '?')} logical cores; "
+        f"{data['machine_info'].get('python_implementation', '')} {data['machine_info'].get('python_version', '')}; "
+        f"{data.get('datetime', '')[:16]}",
+        "",
+        "| benchmark | group | median (ms) | min (ms) | max (ms) | rounds |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
     for b in sorted(data["benchmarks"], key=lambda b: (b.get("group") or "", b["stats"]["median"])):
         st = b["stats"]
-        lines.append(f"| {b['name']} | {b.get('group') or ''} | {st['median'] * 1e3:.2f} | {st['min'] * 1e3:.2f} | "
-                     f"{st['max'] * 1e3:.2f} | {st['rounds']} |")
+        lines.append(
+            f"| {b['name']} | {b.get('group') or ''} | {st['median'] * 1e3:.2f} | {st['min'] * 1e3:.2f} | "
+            f"{st['max'] * 1e3:.2f} | {st['rounds']} |"
+        )
     return "\n".join(lines)
 
 

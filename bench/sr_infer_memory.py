@@ -27,7 +27,7 @@ import subprocess
 import sys
 import textwrap
 
-CHILD = textwrap.dedent('''
+CHILD = textwrap.dedent("""
     import json, resource, sys, time
     import numpy as np, torch
     import synxray.sr.archs as archs
@@ -49,12 +49,13 @@ CHILD = textwrap.dedent('''
     np.save(sys.argv[2], sr)
     print(json.dumps({"forward_s": dt, "rss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                       "threads": torch.get_num_threads()}))
-''')
+""")
 
 
 def run(mode, out, lr_path="", ref_path=""):
-    p = subprocess.run([sys.executable, "-c", CHILD, mode, out, lr_path, ref_path], capture_output=True, text=True,
-                       check=True)
+    p = subprocess.run(
+        [sys.executable, "-c", CHILD, mode, out, lr_path, ref_path], capture_output=True, text=True, check=True
+    )
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
@@ -67,15 +68,21 @@ def main() -> int:
     from synxray.degrade import downscale
     from synxray.sr.data import render_views
 
-    hr, ref = render_views(synxray.head_phantom(512), [(20.0, -10.0), (35.0, 5.0)], 512)  # rendered here, not in the children
+    hr, ref = render_views(
+        synxray.head_phantom(512), [(20.0, -10.0), (35.0, 5.0)], 512
+    )  # rendered here, not in the children
     with tempfile.TemporaryDirectory() as d:
         lr_p, ref_p = os.path.join(d, "lr.npy"), os.path.join(d, "ref.npy")
         np.save(lr_p, downscale(hr, "pil_bicubic"))
         np.save(ref_p, ref)
         res = {m: run(m, os.path.join(d, f"{m}.npy"), lr_p, ref_p) for m in ("baseline", "chunked", "dense")}
-        diff = int(np.abs(np.load(os.path.join(d, "chunked.npy")).astype(int) - np.load(os.path.join(d, "dense.npy"))).max())
-    print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}; torch threads {res['chunked']['threads']}; "
-          f"baseline process (imports only) {res['baseline']['rss_kib'] / 2**20:.2f} GiB")
+        diff = int(
+            np.abs(np.load(os.path.join(d, "chunked.npy")).astype(int) - np.load(os.path.join(d, "dense.npy"))).max()
+        )
+    print(
+        f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}; torch threads {res['chunked']['threads']}; "
+        f"baseline process (imports only) {res['baseline']['rss_kib'] / 2**20:.2f} GiB"
+    )
     print("")
     print("| form | forward (s) | peak RSS (GiB) |")
     print("|---|---|---|")

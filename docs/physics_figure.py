@@ -24,7 +24,7 @@ from PIL import Image, ImageDraw
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.bench_physics_projection import chest_256  # noqa: E402
-from synxray.carm import Geometry  # noqa: E402
+from synxray.carm.geometry import Geometry  # noqa: E402
 
 GEOM = Geometry(detector_shape=(256, 256), pixel_pitch=(2.2, 2.2), sid=750.0, sdd=1200.0)
 MAS_NOISY = 0.005
@@ -35,9 +35,9 @@ def _u8(x, lo, hi):
 
 
 def panels():
-    from synxray.carm_physics import default_spectrum
-    from synxray.carm_render import render_carm
-    from synxray.volume import hu_to_gray
+    from synxray.carm.physics import default_spectrum
+    from synxray.carm.projector import render_carm
+    from synxray.ct.volume import hu_to_gray
 
     data = chest_256()
     if data is None:
@@ -45,8 +45,10 @@ def panels():
     hu, sp = data
     lut = render_carm(hu_to_gray(hu), GEOM, model="lut", spacing=sp, device="cpu").image.numpy()
     att = render_carm(hu, GEOM, model="attenuation", spacing=sp, device="cpu").integral.numpy()
-    clean, noisy = [("lut (thesis)", np.clip(lut, 0, 255).astype(np.uint8))], \
-        [("attenuation", _u8(att, *np.percentile(att, [0.5, 99.5])))]
+    clean, noisy = (
+        [("lut (thesis)", np.clip(lut, 0, 255).astype(np.uint8))],
+        [("attenuation", _u8(att, *np.percentile(att, [0.5, 99.5])))],
+    )
     for kvp in (70.0, 120.0):
         kw = dict(model="physics", spacing=sp, device="cpu", spectrum=default_spectrum(kvp), look="log")
         p = render_carm(hu, GEOM, **kw).integral.numpy()

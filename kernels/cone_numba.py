@@ -17,8 +17,17 @@ import math
 import numba as nb
 import numpy as np
 
-__all__ = ["PAD", "MAX_FOOTPRINT", "accumulate_counts", "accumulate_weights", "accumulate_attenuation", "finish_lut",
-           "finish_attenuation", "accumulator_size", "upload_tables"]
+__all__ = [
+    "PAD",
+    "MAX_FOOTPRINT",
+    "accumulate_counts",
+    "accumulate_weights",
+    "accumulate_attenuation",
+    "finish_lut",
+    "finish_attenuation",
+    "accumulator_size",
+    "upload_tables",
+]
 
 #: Pixels of padding per side of the private accumulators (bilinear reaches one pixel out).
 PAD = 2
@@ -258,8 +267,18 @@ def _attenuation(mu, extents, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, nchunk
                         if d <= 0.0:
                             continue
                         inv = 1.0 / d
-                        _splat(A, (b0 + t2x[K]) * inv, (b1 + t2y[K]) * inv, inv, v * np.float32(inv * inv), H, W,
-                               mode, ar, ac)
+                        _splat(
+                            A,
+                            (b0 + t2x[K]) * inv,
+                            (b1 + t2y[K]) * inv,
+                            inv,
+                            v * np.float32(inv * inv),
+                            H,
+                            W,
+                            mode,
+                            ar,
+                            ac,
+                        )
     return _crop_sum(ap, H, W)
 
 
@@ -289,24 +308,40 @@ def accumulate_counts(tables, supersample, shape, detector_shape, mode, footprin
     D[:] = _counts((n, h, w), *tables, s0, s1, s2, H, W, int(mode), ar, ac, float(wscale), _chunks(n * s0))
 
 
-def accumulate_weights(gray, extents, wtab, tables, supersample, shape, detector_shape, mode, footprint, wscale,
-                       S) -> None:
+def accumulate_weights(
+    gray, extents, wtab, tables, supersample, shape, detector_shape, mode, footprint, wscale, S
+) -> None:
     """Fill flat float32 ``S`` (H * W,) with one view's ``w(g) f`` (overwritten); see :mod:`.cone_warp`.
 
     ``gray`` may be flat or (n, h, w) uint8; ``tables`` NumPy float64 (L, 3).
     """
     s0, s1, s2, H, W, ar, ac = _args(supersample, detector_shape, footprint)
     n, h, w = shape
-    S[:] = _weights(np.asarray(gray).reshape(n, h, w), extents, wtab, *tables, s0, s1, s2, H, W, int(mode), ar, ac,
-                    float(wscale), _chunks(n * s0))
+    S[:] = _weights(
+        np.asarray(gray).reshape(n, h, w),
+        extents,
+        wtab,
+        *tables,
+        s0,
+        s1,
+        s2,
+        H,
+        W,
+        int(mode),
+        ar,
+        ac,
+        float(wscale),
+        _chunks(n * s0),
+    )
 
 
 def accumulate_attenuation(mu, extents, tables, supersample, shape, detector_shape, mode, footprint, A) -> None:
     """Fill flat float32 ``A`` with one view's ``mu / d**2`` (overwritten); see :mod:`.cone_warp`."""
     s0, s1, s2, H, W, ar, ac = _args(supersample, detector_shape, footprint)
     n, h, w = shape
-    A[:] = _attenuation(np.asarray(mu).reshape(n, h, w), extents, *tables, s0, s1, s2, H, W, int(mode), ar, ac,
-                        _chunks(n * s0))
+    A[:] = _attenuation(
+        np.asarray(mu).reshape(n, h, w), extents, *tables, s0, s1, s2, H, W, int(mode), ar, ac, _chunks(n * s0)
+    )
 
 
 @nb.njit(cache=True, nogil=True)

@@ -2,7 +2,7 @@
 
 Every (sub-)voxel centre is mapped by the 3x4 projective matrix of
 :meth:`synxray.carm.Geometry.matrix`, evaluated as the sum of three per-axis
-float64 terms (:func:`synxray.carm.axis_tables`), then divided by its depth
+float64 terms (:func:`synxray.carm.splat.axis_tables`), then divided by its depth
 ``d``.  One thread walks one line of sub-voxels along the contiguous column
 axis.  Passes:
 
@@ -48,8 +48,19 @@ import warp as wp
 
 from synxray.kernels import threads as _threads
 
-__all__ = ["PAD", "MAX_FOOTPRINT", "ConePlan", "plan", "accumulate_counts", "accumulate_weights", "accumulate_attenuation",
-           "finish_lut", "finish_attenuation", "accumulator_size", "upload_tables"]
+__all__ = [
+    "PAD",
+    "MAX_FOOTPRINT",
+    "ConePlan",
+    "plan",
+    "accumulate_counts",
+    "accumulate_weights",
+    "accumulate_attenuation",
+    "finish_lut",
+    "finish_attenuation",
+    "accumulator_size",
+    "upload_tables",
+]
 
 wp.set_module_options({"enable_backward": False})
 
@@ -105,8 +116,15 @@ def _cl(x: wp.float64):
 
 
 @wp.func
-def _area3(out: wp.array(dtype=wp.float32), r: wp.float64, c: wp.float64, wr: wp.float64, wc: wp.float64,
-           val: wp.float32, p: ConePlan):
+def _area3(
+    out: wp.array(dtype=wp.float32),
+    r: wp.float64,
+    c: wp.float64,
+    wr: wp.float64,
+    wc: wp.float64,
+    val: wp.float32,
+    p: ConePlan,
+):
     # footprint of at most 2 x 2 pixels: it lies in pixels q - 1, q, q + 1 of each axis (q holds
     # the centre); nine taps, zero weights and the padding absorb the rest
     half = wp.float64(0.5)
@@ -141,8 +159,9 @@ def _area3(out: wp.array(dtype=wp.float32), r: wp.float64, c: wp.float64, wr: wp
 
 
 @wp.func
-def _splat(out: wp.array(dtype=wp.float32), r: wp.float64, c: wp.float64, inv: wp.float64, val: wp.float32,
-           p: ConePlan):
+def _splat(
+    out: wp.array(dtype=wp.float32), r: wp.float64, c: wp.float64, inv: wp.float64, val: wp.float32, p: ConePlan
+):
     rows = p.rows
     cols = p.cols
     wpad = cols + 2 * PAD
@@ -334,7 +353,7 @@ def _launch(kernel, inputs_of, shape, supersample, detector_shape, mode, footpri
             p, lines = plan(shape, supersample, detector_shape, mode, footprint, wscale)
             wp.launch(kernel, dim=lines, inputs=[*inputs_of, p, out], device=dev)
         return
-    accs = [out] + list(scratch[:len(parts) - 1])
+    accs = [out] + list(scratch[: len(parts) - 1])
     for a in accs:
         _check("scratch", a, wp.float32, dev)
         if a.shape != out.shape:
@@ -361,7 +380,7 @@ def accumulate_counts(tables, supersample, shape, detector_shape, mode, footprin
     Parameters
     ----------
     tables : (T0, T1, T2) warp.array of vec3d
-        From :func:`synxray.carm.axis_tables`, on the accumulator's device.
+        From :func:`synxray.carm.splat.axis_tables`, on the accumulator's device.
     supersample : (int, int, int)
     shape, detector_shape : (n, h, w), (H, W)
     mode : int
@@ -379,23 +398,36 @@ def accumulate_counts(tables, supersample, shape, detector_shape, mode, footprin
     _launch(counts_kernel, list(tables), shape, supersample, detector_shape, mode, footprint, wscale, D, scratch, dev)
 
 
-def accumulate_weights(gray, extents, wtab, tables, supersample, shape, detector_shape, mode, footprint, wscale, S,
-                       scratch=()) -> None:
+def accumulate_weights(
+    gray, extents, wtab, tables, supersample, shape, detector_shape, mode, footprint, wscale, S, scratch=()
+) -> None:
     """Overwrite the flat float32 ``S`` with one view's ``sum w(g) f`` over the non-air voxels.
 
     ``gray`` is the flat uint8 volume (C order) of ``shape``, ``extents`` the
-    int32 ``(n * h, 2)`` array of :func:`synxray.carm.line_extents`, ``wtab``
+    int32 ``(n * h, 2)`` array of :func:`synxray.carm.splat.line_extents`, ``wtab``
     the float32 (256,) weight table; the rest as :func:`accumulate_counts`.
     """
     dev = gray.device
     for name, arr, dt in (("wtab", wtab, wp.float32), ("S", S, wp.float32), ("extents", extents, wp.int32)):
         _check(name, arr, dt, dev)
-    _launch(weights_kernel, [gray, extents, wtab, *tables], shape, supersample, detector_shape, mode, footprint,
-            wscale, S, scratch, dev)
+    _launch(
+        weights_kernel,
+        [gray, extents, wtab, *tables],
+        shape,
+        supersample,
+        detector_shape,
+        mode,
+        footprint,
+        wscale,
+        S,
+        scratch,
+        dev,
+    )
 
 
-def accumulate_attenuation(mu, extents, tables, supersample, shape, detector_shape, mode, footprint, A,
-                           scratch=()) -> None:
+def accumulate_attenuation(
+    mu, extents, tables, supersample, shape, detector_shape, mode, footprint, A, scratch=()
+) -> None:
     """Overwrite the flat float32 ``A`` with one view's ``sum mu / d**2``.
 
     ``mu`` is the flat float32 volume (1/mm); the rest as :func:`accumulate_weights`.
@@ -403,8 +435,19 @@ def accumulate_attenuation(mu, extents, tables, supersample, shape, detector_sha
     dev = mu.device
     _check("A", A, wp.float32, dev)
     _check("extents", extents, wp.int32, dev)
-    _launch(attenuation_kernel, [mu, extents, *tables], shape, supersample, detector_shape, mode, footprint, 1.0, A,
-            scratch, dev)
+    _launch(
+        attenuation_kernel,
+        [mu, extents, *tables],
+        shape,
+        supersample,
+        detector_shape,
+        mode,
+        footprint,
+        1.0,
+        A,
+        scratch,
+        dev,
+    )
 
 
 def finish_lut(S, D, lam, detector_shape, extra, image) -> None:
@@ -412,14 +455,22 @@ def finish_lut(S, D, lam, detector_shape, extra, image) -> None:
 
     ``S`` and ``D`` are the padded accumulators, ``extra`` and ``image`` flat (H * W,) float32.
     """
-    wp.launch(finish_lut_kernel, dim=image.shape[0],
-              inputs=[S, D, wp.float32(lam), int(detector_shape[1]), extra, image], device=image.device)
+    wp.launch(
+        finish_lut_kernel,
+        dim=image.shape[0],
+        inputs=[S, D, wp.float32(lam), int(detector_shape[1]), extra, image],
+        device=image.device,
+    )
 
 
 def finish_attenuation(A, scale, detector_shape, extra, image, integral) -> None:
     """``integral = A * scale + extra`` and ``image = exp(-integral)``; ``A`` padded, the rest flat (H * W,)."""
-    wp.launch(finish_attenuation_kernel, dim=image.shape[0],
-              inputs=[A, scale, int(detector_shape[1]), extra, image, integral], device=image.device)
+    wp.launch(
+        finish_attenuation_kernel,
+        dim=image.shape[0],
+        inputs=[A, scale, int(detector_shape[1]), extra, image, integral],
+        device=image.device,
+    )
 
 
 def accumulator_size(detector_shape) -> int:

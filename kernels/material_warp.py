@@ -49,9 +49,17 @@ import numpy as np
 import warp as wp
 
 from synxray.kernels import threads as _threads
+from synxray.kernels.ray_warp import (
+    _ensure_loaded,
+    edge_ray,
+    lerp_index,
+    lerp_index32,
+    ray_box,
+    sample32,
+    sample_range,
+    steps_of,
+)
 from synxray.kernels.ray_warp import _kernels as _ray_kernels
-from synxray.kernels.ray_warp import (_ensure_loaded, edge_ray, lerp_index, lerp_index32, ray_box, sample32,
-                                      sample_range, steps_of)
 
 __all__ = ["MaterialVolume", "path_lengths", "support_box", "MAX_MATERIALS"]
 
@@ -83,12 +91,23 @@ def _make(m: int, fast: bool, labelled: bool):
     sample64 = _ray_kernels("float32", "sample")  # float64 trilinear of a float32 volume, edge-space position
 
     if fast:
+
         @wp.kernel(module="unique")
-        def material_fast(hu: wp.array3d(dtype=wp.float32), labels: wp.array3d(dtype=wp.uint8),
-                          table: wp.array(dtype=vec2), table_rows: wp.array2d(dtype=wp.float32),
-                          hu_min: float, inv_hstep: float, inv_s: wp.vec3d,
-                          orig: wp.array(dtype=wp.vec3d), dirs: wp.array(dtype=wp.vec3d), lo: wp.vec3d,
-                          hi: wp.vec3d, step: wp.float64, out: wp.array(dtype=vec)):
+        def material_fast(
+            hu: wp.array3d(dtype=wp.float32),
+            labels: wp.array3d(dtype=wp.uint8),
+            table: wp.array(dtype=vec2),
+            table_rows: wp.array2d(dtype=wp.float32),
+            hu_min: float,
+            inv_hstep: float,
+            inv_s: wp.vec3d,
+            orig: wp.array(dtype=wp.vec3d),
+            dirs: wp.array(dtype=wp.vec3d),
+            lo: wp.vec3d,
+            hi: wp.vec3d,
+            step: wp.float64,
+            out: wp.array(dtype=vec),
+        ):
             r = wp.tid()
             uo, ud = edge_ray(orig[r], dirs[r], inv_s)
             full = wp.vec3d(wp.float64(hu.shape[0]), wp.float64(hu.shape[1]), wp.float64(hu.shape[2]))
@@ -109,8 +128,16 @@ def _make(m: int, fast: bool, labelled: bool):
                     i, f = lerp_index32(h, nt)
                     i = i & _NONNEG  # >= 0 after the clamp
                     if wp.static(labelled):
-                        lab = int(labels[_nearest(q[0], hu.shape[0]) & _NONNEG, _nearest(q[1], hu.shape[1]) & _NONNEG,
-                                         _nearest(q[2], hu.shape[2]) & _NONNEG]) & _NONNEG
+                        lab = (
+                            int(
+                                labels[
+                                    _nearest(q[0], hu.shape[0]) & _NONNEG,
+                                    _nearest(q[1], hu.shape[1]) & _NONNEG,
+                                    _nearest(q[2], hu.shape[2]) & _NONNEG,
+                                ]
+                            )
+                            & _NONNEG
+                        )
                         acc[lab] = acc[lab] + wp.lerp(table_rows[lab, i], table_rows[lab, i + 1], f)
                     else:
                         # one load: the M values at entry i and the M slopes to entry i + 1
@@ -122,11 +149,21 @@ def _make(m: int, fast: bool, labelled: bool):
         return material_fast
 
     @wp.kernel(module="unique")
-    def material_exact(hu: wp.array3d(dtype=wp.float32), labels: wp.array3d(dtype=wp.uint8),
-                       table: wp.array(dtype=vec), table_rows: wp.array2d(dtype=wp.float32),
-                       hu_min: wp.float64, inv_hstep: wp.float64, inv_s: wp.vec3d,
-                       orig: wp.array(dtype=wp.vec3d), dirs: wp.array(dtype=wp.vec3d), lo: wp.vec3d,
-                       hi: wp.vec3d, step: wp.float64, out: wp.array(dtype=vecd)):
+    def material_exact(
+        hu: wp.array3d(dtype=wp.float32),
+        labels: wp.array3d(dtype=wp.uint8),
+        table: wp.array(dtype=vec),
+        table_rows: wp.array2d(dtype=wp.float32),
+        hu_min: wp.float64,
+        inv_hstep: wp.float64,
+        inv_s: wp.vec3d,
+        orig: wp.array(dtype=wp.vec3d),
+        dirs: wp.array(dtype=wp.vec3d),
+        lo: wp.vec3d,
+        hi: wp.vec3d,
+        step: wp.float64,
+        out: wp.array(dtype=vecd),
+    ):
         r = wp.tid()
         uo, ud = edge_ray(orig[r], dirs[r], inv_s)
         full = wp.vec3d(wp.float64(hu.shape[0]), wp.float64(hu.shape[1]), wp.float64(hu.shape[2]))
@@ -145,10 +182,14 @@ def _make(m: int, fast: bool, labelled: bool):
                 h = (sample64(hu, u) - hu_min) * inv_hstep
                 i, f, _g = lerp_index(h, nt)
                 if wp.static(labelled):
-                    lab = int(labels[_nearest64(q[0], hu.shape[0]), _nearest64(q[1], hu.shape[1]),
-                                     _nearest64(q[2], hu.shape[2])])
-                    acc[lab] = acc[lab] + wp.float64(table_rows[lab, i]) * (one - f) \
-                        + wp.float64(table_rows[lab, i + 1]) * f
+                    lab = int(
+                        labels[
+                            _nearest64(q[0], hu.shape[0]), _nearest64(q[1], hu.shape[1]), _nearest64(q[2], hu.shape[2])
+                        ]
+                    )
+                    acc[lab] = (
+                        acc[lab] + wp.float64(table_rows[lab, i]) * (one - f) + wp.float64(table_rows[lab, i + 1]) * f
+                    )
                 else:
                     a = table[i]
                     b = table[i + 1]
@@ -278,7 +319,9 @@ class MaterialVolume:
         self.box = support_box(hu, self.table_host, self.hu_min, self.hu_step, self.labelled)
 
 
-def path_lengths(res: MaterialVolume, spacing, origins, directions, step, *, box=None, threads=None, fast=True):
+def path_lengths(
+    res: MaterialVolume, spacing, origins, directions, step, *, box=None, threads=None, fast=True, on_device=False
+):
     """Per-material path lengths ``L_m`` (g/cm^2) along each ray, one pass over the samples.
 
     Parameters
@@ -298,11 +341,15 @@ def path_lengths(res: MaterialVolume, spacing, origins, directions, step, *, box
         CPU threads (default ``$SYNXRAY_THREADS`` or all CPUs); ignored on CUDA.
     fast : bool
         float32 sampling and sums (default) or float64 throughout.
+    on_device : bool
+        Return the Warp array (R,) of M-vectors on ``res``'s device instead of
+        a NumPy copy (``wp.to_torch`` views it as (R, M) without a copy; on
+        CUDA the copy would be a device-to-host transfer of every path length).
 
     Returns
     -------
     numpy.ndarray, float32 (fast) or float64, (R, M)
-        g/cm^2 per ray and channel.
+        g/cm^2 per ray and channel (a Warp array with ``on_device=True``).
     """
     o = np.ascontiguousarray(origins, dtype=np.float64).reshape(-1, 3)
     d = np.ascontiguousarray(directions, dtype=np.float64).reshape(-1, 3)
@@ -317,7 +364,7 @@ def path_lengths(res: MaterialVolume, spacing, origins, directions, step, *, box
     vec = wp.types.vector(length=res.m, dtype=ftype)
     out = wp.zeros(R, dtype=vec, device=dev)
     if R == 0:
-        return out.numpy().reshape(0, res.m)
+        return out if on_device else out.numpy().reshape(0, res.m)
     wo = wp.array(o, dtype=wp.vec3d, device=dev)
     wd = wp.array(d, dtype=wp.vec3d, device=dev)
     lo, hi = (wp.vec3d(*(float(v) for v in b)) for b in (res.box if box is None else box))
@@ -328,10 +375,26 @@ def path_lengths(res: MaterialVolume, spacing, origins, directions, step, *, box
         hmin, ihs = wp.float64(res.hu_min), wp.float64(1.0 / res.hu_step)
 
     def run(_p, a, b):
-        wp.launch(kern, dim=b - a, device=dev,
-                  inputs=[res.hu, res.labels, res.packed if fast else res.table, res.rows, hmin, ihs, inv_s, wo[a:b],
-                          wd[a:b], lo, hi,
-                          wp.float64(step), out[a:b]])
+        wp.launch(
+            kern,
+            dim=b - a,
+            device=dev,
+            inputs=[
+                res.hu,
+                res.labels,
+                res.packed if fast else res.table,
+                res.rows,
+                hmin,
+                ihs,
+                inv_s,
+                wo[a:b],
+                wd[a:b],
+                lo,
+                hi,
+                wp.float64(step),
+                out[a:b],
+            ],
+        )
 
     if wp.get_device(dev).is_cpu:
         n = _threads.resolve_threads(threads)
@@ -339,4 +402,4 @@ def path_lengths(res: MaterialVolume, spacing, origins, directions, step, *, box
     else:
         parts = [(0, R)]
     _threads.run_parts(run, parts)
-    return out.numpy().reshape(R, res.m)
+    return out if on_device else out.numpy().reshape(R, res.m)

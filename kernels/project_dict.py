@@ -7,7 +7,7 @@ kernels, in its own formulation: plain float64 ``M @ coords`` and
 registering every voxel's value under its bin key, Algorithm 2 building
 ``LUT_p`` with ``p = lam / d`` for each key and summing ``val * LUT_p[val]``.
 
-The kernels bin in exact int64 fixed point (:mod:`synxray.geometry`); the two
+The kernels bin in exact int64 fixed point (:mod:`synxray.parallel.rotation`); the two
 can disagree only for a voxel whose coordinate lies within the fixed-point
 error of a bin edge.  Those voxels are counted (``ties``), so a test can
 accept the fixed-point bins there and report how many there were.
@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from synxray.geometry import FRAC_BITS
+from synxray.kernels.fixed_point import FRAC_BITS
 
 __all__ = ["build_dict", "pixel_values", "project", "tie_window"]
 
@@ -28,7 +28,7 @@ def tie_window(shape) -> float:
     """Distance to a bin edge (voxels) within which float64 and fixed-point bins may differ.
 
     The fixed-point coordinate is off by at most ``3 * 2**-(FRAC_BITS+1) * max(shape)``
-    voxels (:mod:`synxray.geometry`); float64 adds about 1e-13.  Twice that, plus 1e-12.
+    voxels (:mod:`synxray.parallel.rotation`); float64 adds about 1e-13.  Twice that, plus 1e-12.
     """
     return 2 * 3 * 2.0 ** -(FRAC_BITS + 1) * max(shape) + 1e-12
 
@@ -47,7 +47,7 @@ def build_dict(vol: np.ndarray, m: np.ndarray, detector_shape: tuple):
     ----------
     vol : ndarray (n, h, w) uint8
     m : ndarray (3, 3) or (4, 4) float64
-        ``M = Rx(tx) @ Ry(ty)`` (:func:`synxray.geometry.rotation_matrix`).
+        ``M = Rx(tx) @ Ry(ty)`` (:func:`synxray.parallel.rotation.rotation_matrix`).
     detector_shape : (H, W)
 
     Returns
@@ -82,7 +82,7 @@ def build_dict(vol: np.ndarray, m: np.ndarray, detector_shape: tuple):
                 c = math.floor(cc)
                 if min(cr - r, r + 1 - cr, cc - c, c + 1 - cc) < eps:
                     ties += 1
-                    near[max(0, r - 1):max(0, r + 2), max(0, c - 1):max(0, c + 2)] = True
+                    near[max(0, r - 1) : max(0, r + 2), max(0, c - 1) : max(0, c + 2)] = True
                 if not (0 <= r < H and 0 <= c < W):
                     dropped += 1
                     continue

@@ -27,7 +27,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from synxray.geometry import FRAC_BITS
+from synxray.kernels.fixed_point import FRAC_BITS
 from synxray.kernels.threads import partition, reduce_in_order, resolve_threads, run_parts
 
 __all__ = ["axis_terms", "sub_terms", "accumulate", "intensity", "line_extents", "extents_box", "nonzero_box"]
@@ -81,7 +81,7 @@ def _on_detector(t0, dy, ka, kb, W):
 # The line loops index with unsigned integers: Numba emits negative-index wraparound code for every
 # signed index (3 extra instructions per access), and in one big loop nest the array pointers and
 # lengths were spilled to the stack and reloaded per run.  A separate small function per line keeps
-# them in registers.  Together this halved the time per voxel (bench/probe_linewise.py).
+# them in registers.  Together this halved the time per voxel (bench/RESULTS.md, "Concluded probes").
 @nb.njit(cache=True, nogil=True, inline="never")
 def _line_sd(line, wtab, srow, drow, t, dy, ka, kb):
     # voxels ka..kb-1 of one line into its detector row: the run sum of a column bin stays in a
@@ -146,9 +146,9 @@ def _rows(vol, wtab, xi, yi, xj, yj, dy, y0, H, W, box, ext, use_ext, count, S, 
                 continue
             base = r * W
             if count:
-                _line_sd(vol[i, j], wtab, S[base:base + W], D[base:base + W], t0 + ka * dy, dy, ka, kb)
+                _line_sd(vol[i, j], wtab, S[base : base + W], D[base : base + W], t0 + ka * dy, dy, ka, kb)
             else:
-                _line_s(vol[i, j], wtab, S[base:base + W], t0 + ka * dy, dy, ka, kb)
+                _line_s(vol[i, j], wtab, S[base : base + W], t0 + ka * dy, dy, ka, kb)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -348,10 +348,27 @@ def _general(vol, wtab, xi, yi, xj, yj, xk, yk, subx, suby, s, bilinear, fixed, 
                                             dp[b] += a
 
 
-def accumulate(vol: np.ndarray, wtab: np.ndarray, q: np.ndarray, detector_shape: tuple,
-               nchunks: int | None = None, *, method: str = "direct", count: bool = True, box=None,
-               splat: str = "nearest", supersample: int = 1, dtype=np.float32,
-               ext: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+#: Sub-voxel visits per partition and round of the general path of :func:`accumulate` (about 0.1 to 0.3 s
+#: of work on one core), so that Ctrl-C lands between rounds.
+ROUND_VISITS = 4_000_000
+
+
+def accumulate(
+    vol: np.ndarray,
+    wtab: np.ndarray,
+    q: np.ndarray,
+    detector_shape: tuple,
+    nchunks: int | None = None,
+    *,
+    method: str = "direct",
+    count: bool = True,
+    box=None,
+    splat: str = "nearest",
+    supersample: int = 1,
+    dtype=np.float32,
+    ext: np.ndarray | None = None,
+    round_visits: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Flat ``S`` and ``D`` of one view; see :func:`synxray.kernels.project_warp.accumulate`.
 
     Parameters
@@ -360,7 +377,7 @@ def accumulate(vol: np.ndarray, wtab: np.ndarray, q: np.ndarray, detector_shape:
     wtab : ndarray (256,)
         float32/float64 ``w(g)``, or int64 ``round(w * 2**16)`` for ``fixed``.
     q : ndarray (2, 3) int64
-        :func:`synxray.geometry.fixed_matrix`; nearest mode needs ``q[0, 1] == 0``
+        :func:`synxray.kernels.fixed_point.fixed_matrix`; nearest mode needs ``q[0, 1] == 0``
         (true for every ``M = Rx Ry``).
     detector_shape : (H, W)
     nchunks : int, optional
@@ -376,6 +393,12 @@ def accumulate(vol: np.ndarray, wtab: np.ndarray, q: np.ndarray, detector_shape:
     ext : ndarray (n, h, 2) int32, optional
         Per-line extents from :func:`line_extents`; a nearest S-only pass reads
         only inside them.
+    round_visits : int, optional
+        ``splat``/``fixed`` (the general path): sub-voxel visits per partition
+        and round (default :data:`ROUND_VISITS`; 0 = one call).  Each round adds
+        the next slices of every partition into the same sums in the same
+        order, so the result is bit for bit the one-call one; between rounds
+        control returns to Python, so Ctrl-C takes effect within a round.
 
     Float sums are formed in float64 per partition and rounded to ``dtype``
     once, at the end.
@@ -431,17 +454,39 @@ def accumulate(vol: np.ndarray, wtab: np.ndarray, q: np.ndarray, detector_shape:
     acc = np.int64 if fixed else np.float64
     out_dtype = np.int64 if fixed else dtype
     subx, suby = sub_terms(q, int(supersample))
+    sums = [(np.zeros(H * W, dtype=acc), np.zeros(H * W, dtype=acc)) for _ in parts]
+    longest = max(hi - lo for lo, hi in parts)
+    visits = ROUND_VISITS if round_visits is None else int(round_visits)
+    step = longest if visits <= 0 else max(1, visits // max(1, (j1 - j0) * (k1 - k0) * int(supersample) ** 3))
+    for r0 in range(0, max(longest, 1), step):
 
-    def one(p, lo, hi):
-        sp = np.zeros(H * W, dtype=acc)
-        dp = np.zeros(H * W, dtype=acc)
-        _general(vol, wtab, xi, yi, xj, yj, xk, yk, subx, suby, np.int64(supersample), int(splat == "bilinear"),
-                 fixed, H, W, sub_box(lo, hi), int(count), sp, dp)
-        return sp, dp
+        def one(p, lo, hi, r0=r0):
+            a, b = max(i0, lo + r0), min(i1, hi, lo + r0 + step)
+            if a < b:
+                _general(
+                    vol,
+                    wtab,
+                    xi,
+                    yi,
+                    xj,
+                    yj,
+                    xk,
+                    yk,
+                    subx,
+                    suby,
+                    np.int64(supersample),
+                    int(splat == "bilinear"),
+                    fixed,
+                    H,
+                    W,
+                    np.array([a, b, j0, j1, k0, k1], dtype=np.int64),
+                    int(count),
+                    *sums[p],
+                )
 
-    res = run_parts(one, parts)
-    S = reduce_in_order([r[0] for r in res], out=np.empty(H * W, out_dtype))
-    D = reduce_in_order([r[1] for r in res], out=np.empty(H * W, out_dtype))
+        run_parts(one, parts)  # a KeyboardInterrupt pending since the last round is raised on return
+    S = reduce_in_order([s[0] for s in sums], out=np.empty(H * W, out_dtype))
+    D = reduce_in_order([s[1] for s in sums], out=np.empty(H * W, out_dtype))
     return S, D
 
 

@@ -1,6 +1,6 @@
 """Warp kernels: voxel binning into (S, D) and the intensity pass (SPEC 2, 4).
 
-Coordinates are exact int64 fixed point (see :mod:`synxray.geometry`),
+Coordinates are exact int64 fixed point (see :mod:`synxray.parallel.rotation`),
 stepped incrementally along a line of voxels, so no (N, 4) coordinate array
 exists anywhere.
 
@@ -31,13 +31,27 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from synxray.geometry import FRAC_BITS, fixed_matrix, rotation_matrix
+from synxray.kernels.fixed_point import FRAC_BITS, fixed_matrix
 from synxray.kernels.threads import partition, reduce_in_order, resolve_threads, run_parts
 
 log = logging.getLogger("synxray.kernels")
 
-__all__ = ["LinePlan", "SplatPlan", "line_plan", "splat_plan", "sub_offsets", "slabs", "accumulate",
-           "accumulate_blocked", "accumulate_cpu", "line_extents", "threads_ok", "intensity", "METHODS", "BLOCK"]
+__all__ = [
+    "LinePlan",
+    "SplatPlan",
+    "line_plan",
+    "splat_plan",
+    "sub_offsets",
+    "slabs",
+    "accumulate",
+    "accumulate_blocked",
+    "accumulate_cpu",
+    "line_extents",
+    "threads_ok",
+    "intensity",
+    "METHODS",
+    "BLOCK",
+]
 
 METHODS = ("lines", "direct", "splat", "fixed")
 
@@ -82,7 +96,7 @@ def line_plan(q: np.ndarray, shape: tuple, detector_shape: tuple, axis: int, box
     Parameters
     ----------
     q : ndarray (2, 3) int64
-        Fixed-point matrix rows from :func:`synxray.geometry.fixed_matrix`.
+        Fixed-point matrix rows from :func:`synxray.kernels.fixed_point.fixed_matrix`.
     shape : (n, h, w)
         Volume shape (the centre of the coordinates is the centre of this box).
     detector_shape : (H, W)
@@ -387,8 +401,9 @@ def accumulate_rows_bilinear(
 
 
 @wp.kernel
-def find_extents(vol: wp.array(dtype=wp.uint8), nonzero: wp.array(dtype=wp.int32), w: int,
-                 ext: wp.array(dtype=wp.int32)):
+def find_extents(
+    vol: wp.array(dtype=wp.uint8), nonzero: wp.array(dtype=wp.int32), w: int, ext: wp.array(dtype=wp.int32)
+):
     # first and one-past-last column of non-zero weight of line tid = i * h + j; (0, 0) when none
     li = wp.tid()
     base = li * w
@@ -640,9 +655,23 @@ def add_into(dst: wp.array(dtype=Any), src: wp.array(dtype=Any)):
     dst[t] = dst[t] + src[t]
 
 
-def accumulate_blocked(vol: wp.array, wtab: wp.array, q: np.ndarray, shape: tuple, detector_shape: tuple,
-                       axis: int, S: wp.array, D: wp.array, method: str, *, ray_axis: int, count: bool = True,
-                       box=None, scratch=None, **mode) -> None:
+def accumulate_blocked(
+    vol: wp.array,
+    wtab: wp.array,
+    q: np.ndarray,
+    shape: tuple,
+    detector_shape: tuple,
+    axis: int,
+    S: wp.array,
+    D: wp.array,
+    method: str,
+    *,
+    ray_axis: int,
+    count: bool = True,
+    box=None,
+    scratch=None,
+    **mode,
+) -> None:
     """:func:`accumulate` in slabs of :data:`BLOCK` along ``ray_axis`` for float32 sums.
 
     ``scratch`` is an optional pair of zeroable block arrays shaped like ``S``
@@ -660,16 +689,30 @@ def accumulate_blocked(vol: wp.array, wtab: wp.array, q: np.ndarray, shape: tupl
         Sb.zero_()
         if block_d:
             Db.zero_()
-        accumulate(vol, wtab, q, shape, detector_shape, axis, Sb, Db if block_d else D, method,
-                   count=count, box=sub, **mode)
+        accumulate(
+            vol, wtab, q, shape, detector_shape, axis, Sb, Db if block_d else D, method, count=count, box=sub, **mode
+        )
         wp.launch(add_into, dim=S.shape[0], inputs=[S, Sb], device=dev)
         if block_d:
             wp.launch(add_into, dim=D.shape[0], inputs=[D, Db], device=dev)
 
 
-def accumulate(vol: wp.array, wtab: wp.array, q: np.ndarray, shape: tuple, detector_shape: tuple,
-               axis: int, S: wp.array, D: wp.array, method: str = "lines", *, count: bool = True,
-               box=None, splat: str = "nearest", supersample: int = 1) -> None:
+def accumulate(
+    vol: wp.array,
+    wtab: wp.array,
+    q: np.ndarray,
+    shape: tuple,
+    detector_shape: tuple,
+    axis: int,
+    S: wp.array,
+    D: wp.array,
+    method: str = "lines",
+    *,
+    count: bool = True,
+    box=None,
+    splat: str = "nearest",
+    supersample: int = 1,
+) -> None:
     """Add one view's voxels into flat accumulation arrays ``S`` and ``D`` (zeroed by the caller).
 
     Parameters
@@ -772,7 +815,8 @@ def threads_ok(device="cpu") -> bool:
     shape = (16, 12, 40)
     vol = wp.array(rng.integers(0, 256, shape, dtype=np.uint8).ravel(), dtype=wp.uint8, device=device)
     wtab = wp.array(rng.random(256), dtype=wp.float64, device=device)
-    q = fixed_matrix(rotation_matrix(23.0, -31.0))
+    # any rotation will do for the self-check; an orthonormal Q of a fixed random matrix
+    q = fixed_matrix(np.linalg.qr(rng.normal(size=(3, 3)))[0])
     det = (20, 44)
     parts = partition(shape[0], 4)
 
@@ -789,12 +833,17 @@ def threads_ok(device="cpu") -> bool:
             S1, D1 = run(True)
             ok = ok and np.array_equal(S0, S1) and np.array_equal(D0, D1)
     except Exception as exc:  # noqa: BLE001 - any failure means: do not thread
-        log.warning("Warp %s: CPU launches from several threads failed (%s); running on one thread", wp.__version__, exc)
+        log.warning(
+            "Warp %s: CPU launches from several threads failed (%s); running on one thread", wp.__version__, exc
+        )
         ok = False
     else:
         if not ok:
-            log.warning("Warp %s: CPU launches from several threads gave a result different from one thread; "
-                        "running on one thread", wp.__version__)
+            log.warning(
+                "Warp %s: CPU launches from several threads gave a result different from one thread; "
+                "running on one thread",
+                wp.__version__,
+            )
     _threads_state[device] = ok
     return ok
 
@@ -828,9 +877,23 @@ def _rows_parts(vol, wtab, q, shape, detector_shape, box, ext, count, parts, par
     return _launch_parts(("rows", str(dev)), one, parts)
 
 
-def accumulate_cpu(vol: wp.array, wtab: wp.array, q: np.ndarray, shape: tuple, detector_shape: tuple,
-                   S: np.ndarray, D: np.ndarray | None, method: str, *, threads=None, count: bool = True, box=None,
-                   ext: wp.array | None = None, splat: str = "nearest", supersample: int = 1) -> None:
+def accumulate_cpu(
+    vol: wp.array,
+    wtab: wp.array,
+    q: np.ndarray,
+    shape: tuple,
+    detector_shape: tuple,
+    S: np.ndarray,
+    D: np.ndarray | None,
+    method: str,
+    *,
+    threads=None,
+    count: bool = True,
+    box=None,
+    ext: wp.array | None = None,
+    splat: str = "nearest",
+    supersample: int = 1,
+) -> None:
     """One view on the CPU: partitions of absolute slice index on threads, private sums, fixed-order reduction.
 
     Parameters
@@ -875,8 +938,9 @@ def accumulate_cpu(vol: wp.array, wtab: wp.array, q: np.ndarray, shape: tuple, d
             buf = wp.zeros(2 * (W + 2), dtype=wp.float64, device=dev)
             plan, lines = line_plan(q, shape, detector_shape, 2, _part_box(full, lo, hi))
             if lines > 0 and plan.la > 0:
-                wp.launch(accumulate_rows_bilinear, dim=lines, inputs=[vol, wtab, plan, int(count), buf, Sp, Dp],
-                          device=dev)
+                wp.launch(
+                    accumulate_rows_bilinear, dim=lines, inputs=[vol, wtab, plan, int(count), buf, Sp, Dp], device=dev
+                )
             return Sp.numpy(), Dp.numpy()
 
         res = _launch_parts(("rows_bilinear", str(dev)), one, parts)

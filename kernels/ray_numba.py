@@ -35,7 +35,7 @@ import math
 import numba as nb
 import numpy as np
 
-__all__ = ["METHODS", "integrate", "default_threads"]
+__all__ = ["METHODS", "integrate", "integrate_poses", "default_threads"]
 
 #: Accepted integration methods.
 METHODS = ("siddon", "trilinear")
@@ -142,10 +142,16 @@ def _sample(mu, q0, q1, q2):
     j0, j1, fj = _axis(q1, mu.shape[1])
     k0, k1, fk = _axis(q2, mu.shape[2])
     gi, gj, gk = 1.0 - fi, 1.0 - fj, 1.0 - fk
-    return (gi * gj * gk * np.float64(mu[i0, j0, k0]) + gi * gj * fk * np.float64(mu[i0, j0, k1])
-            + gi * fj * gk * np.float64(mu[i0, j1, k0]) + gi * fj * fk * np.float64(mu[i0, j1, k1])
-            + fi * gj * gk * np.float64(mu[i1, j0, k0]) + fi * gj * fk * np.float64(mu[i1, j0, k1])
-            + fi * fj * gk * np.float64(mu[i1, j1, k0]) + fi * fj * fk * np.float64(mu[i1, j1, k1]))
+    return (
+        gi * gj * gk * np.float64(mu[i0, j0, k0])
+        + gi * gj * fk * np.float64(mu[i0, j0, k1])
+        + gi * fj * gk * np.float64(mu[i0, j1, k0])
+        + gi * fj * fk * np.float64(mu[i0, j1, k1])
+        + fi * gj * gk * np.float64(mu[i1, j0, k0])
+        + fi * gj * fk * np.float64(mu[i1, j0, k1])
+        + fi * fj * gk * np.float64(mu[i1, j1, k0])
+        + fi * fj * fk * np.float64(mu[i1, j1, k1])
+    )
 
 
 @nb.njit(inline="always", nogil=True, cache=True)
@@ -223,6 +229,219 @@ def _integrate(mu, inv_s, origins, directions, method, step, lo, hi, fast, out):
             out[r] = _trilinear_ray(mu, u0, u1, u2, d0, d1, d2, lo, hi, zero, full, step, fast)
 
 
+@nb.njit(inline="always", nogil=True, cache=True)
+def _kcut(t, t0, dt, n):
+    # the first sample k whose position t0 + (k + 1/2) dt is >= t, clamped to 0..n
+    return min(max(int(math.ceil((t - t0) / dt - 0.5)), 0), n)
+
+
+@nb.njit(inline="always", nogil=True, cache=True)
+def _plane(u, d, i, gb):
+    # parameter where the ray leaves block i along one axis (from the index: no accumulated rounding)
+    if d > 0.0:
+        return ((i + 1) * gb - u) / d
+    if d < 0.0:
+        return (i * gb - u) / d
+    return np.inf
+
+
+@nb.njit(inline="always", nogil=True, cache=True)
+def _block0(u, d, t, gb, g):
+    return min(max(int(math.floor((u + t * d) / gb)), 0), g - 1)
+
+
+@nb.njit(inline="always", nogil=True, cache=True)
+def _sum_samples(mu, u0, u1, u2, d0, d1, d2, t0, dt, ka, kb, fast, q, e, s, acc):
+    # add samples ka..kb-1 to the float32 sum s (fast) or the float64 sum acc
+    if fast:
+        for k in range(ka, kb):
+            fk = np.float32(k)
+            s += _sample32(mu, q[0] + fk * e[0], q[1] + fk * e[1], q[2] + fk * e[2])
+    else:
+        for k in range(ka, kb):
+            t = t0 + (k + 0.5) * dt
+            acc += _sample(mu, u0 + t * d0 - 0.5, u1 + t * d1 - 0.5, u2 + t * d2 - 0.5)
+    return s, acc
+
+
+@nb.njit(inline="always", nogil=True, cache=True)
+def _trilinear_skip(mu, grid, gb, u0, u1, u2, d0, d1, d2, lo, hi, zero, full, step, fast):
+    """:func:`_trilinear_ray` walking the max-mu grid (blocks of ``gb`` voxels): samples are taken only
+    in blocks whose max (apron included) is > 0, the others read exact zeros."""
+    t0, t1 = _chord(u0, u1, u2, d0, d1, d2, zero, full)
+    if not t1 > t0:
+        return 0.0
+    m0, m1 = _chord(u0, u1, u2, d0, d1, d2, lo, hi)
+    if not m1 > m0:
+        return 0.0  # misses the non-zero box: every sample reads zeros (as _trilinear_ray)
+    n = max(1, int(math.ceil((t1 - t0) / step)))
+    dt = (t1 - t0) / n
+    a = t0 + 0.5 * dt
+    q = (np.float32(u0 + a * d0 - 0.5), np.float32(u1 + a * d1 - 0.5), np.float32(u2 + a * d2 - 0.5))
+    e = (np.float32(dt * d0), np.float32(dt * d1), np.float32(dt * d2))
+    g0, g1, g2 = grid.shape
+    fgb = float(gb)
+    i = _block0(u0, d0, t0, fgb, g0)
+    j = _block0(u1, d1, t0, fgb, g1)
+    k = _block0(u2, d2, t0, fgb, g2)
+    si, sj, sk = (1 if d0 > 0 else -1), (1 if d1 > 0 else -1), (1 if d2 > 0 else -1)
+    ti, tj, tk = _plane(u0, d0, i, fgb), _plane(u1, d1, j, fgb), _plane(u2, d2, k, fgb)
+    s = np.float32(0.0)
+    acc = 0.0
+    ka = 0
+    for _ in range(g0 + g1 + g2 + 3):
+        # the nearest block plane (ties: the lowest axis first, as the Warp kernel)
+        if ti <= tj and ti <= tk:
+            t, ni, nj, nk = ti, i + si, j, k
+            leave = ni < 0 or ni >= g0
+        elif tj <= tk:
+            t, ni, nj, nk = tj, i, j + sj, k
+            leave = nj < 0 or nj >= g1
+        else:
+            t, ni, nj, nk = tk, i, j, k + sk
+            leave = nk < 0 or nk >= g2
+        last = leave or t >= t1
+        kb = n if last else _kcut(t, t0, dt, n)
+        if kb > ka:
+            if grid[i, j, k] > 0.0:
+                s, acc = _sum_samples(mu, u0, u1, u2, d0, d1, d2, t0, dt, ka, kb, fast, q, e, s, acc)
+            ka = kb
+        if last:
+            break
+        if ni != i:
+            i = ni
+            ti = _plane(u0, d0, i, fgb)
+        elif nj != j:
+            j = nj
+            tj = _plane(u1, d1, j, fgb)
+        else:
+            k = nk
+            tk = _plane(u2, d2, k, fgb)
+    if fast:
+        return np.float64(s) * dt
+    return acc * dt
+
+
+@nb.njit(parallel=True, nogil=True, cache=True)
+def _integrate_poses(mu, inv_s, poses, H, W, ns, method, step, lo, hi, grid, gb, fast, out):
+    zero = np.zeros(3)
+    full = np.array([float(mu.shape[0]), float(mu.shape[1]), float(mu.shape[2])])
+    hw = H * W
+    fs = float(ns)
+    for p in nb.prange(out.shape[0]):
+        v = p // hw
+        r = (p - v * hw) // W
+        c = p - v * hw - r * W
+        acc = 0.0
+        for a in range(ns):
+            rr = r + (a + 0.5) / fs - 0.5
+            for b in range(ns):
+                cc = c + (b + 0.5) / fs - 0.5
+                o0 = poses[v, 0, 0] + rr * poses[v, 1, 0] + cc * poses[v, 2, 0]
+                o1 = poses[v, 0, 1] + rr * poses[v, 1, 1] + cc * poses[v, 2, 1]
+                o2 = poses[v, 0, 2] + rr * poses[v, 1, 2] + cc * poses[v, 2, 2]
+                e0 = poses[v, 3, 0] + rr * poses[v, 4, 0] + cc * poses[v, 5, 0]
+                e1 = poses[v, 3, 1] + rr * poses[v, 4, 1] + cc * poses[v, 5, 1]
+                e2 = poses[v, 3, 2] + rr * poses[v, 4, 2] + cc * poses[v, 5, 2]
+                norm = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+                u0 = o0 * inv_s[0] + 0.5
+                u1 = o1 * inv_s[1] + 0.5
+                u2 = o2 * inv_s[2] + 0.5
+                d0 = e0 / norm * inv_s[0]
+                d1 = e1 / norm * inv_s[1]
+                d2 = e2 / norm * inv_s[2]
+                if method == 0:
+                    acc += _siddon_ray(mu, u0, u1, u2, d0, d1, d2, lo, hi)
+                elif gb > 0:
+                    acc += _trilinear_skip(mu, grid, gb, u0, u1, u2, d0, d1, d2, lo, hi, zero, full, step, fast)
+                else:
+                    acc += _trilinear_ray(mu, u0, u1, u2, d0, d1, d2, lo, hi, zero, full, step, fast)
+        out[p] = np.float32(acc / (fs * fs))
+
+
+def integrate_poses(
+    mu,
+    spacing,
+    poses,
+    detector_shape,
+    pixel_samples,
+    method,
+    step,
+    box,
+    out,
+    grid=None,
+    block=0,
+    threads=None,
+    fast=False,
+):
+    """Line-integral images of ``V`` views in one call, rays made per pixel from a pose table.
+
+    Same arguments as :func:`synxray.kernels.ray_warp.integrate_poses` with NumPy
+    arrays: ``mu`` float32/float64 (n, h, w); ``poses`` float64 (V, 6, 3);
+    ``out`` float32 (V * H * W,), written in place; ``grid`` float32 from
+    :func:`synxray.kernels.ray_warp.skip_grid` with edge ``block`` (0: no
+    skipping).  One pixel per iteration of a ``prange`` loop (``threads``
+    cores); the result does not depend on the thread count.
+
+    Raises
+    ------
+    ValueError
+        For an unknown method or arrays of the wrong type or shape.
+    """
+    if not isinstance(mu, np.ndarray) or mu.ndim != 3 or mu.dtype not in (np.float32, np.float64) or mu.size == 0:
+        raise ValueError(
+            f"mu must be a non-empty float32/float64 NumPy array (n, h, w), got "
+            f"{type(mu).__name__} {getattr(mu, 'dtype', '')} {getattr(mu, 'shape', '')}"
+        )
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    poses = np.ascontiguousarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (6, 3):
+        raise ValueError(f"poses must be (V, 6, 3) float64 (o0, ob, oc, d0, db, dc per view), got {poses.shape}")
+    H, W = (int(x) for x in detector_shape)
+    if (
+        not isinstance(out, np.ndarray)
+        or out.dtype != np.float32
+        or out.shape != (len(poses) * H * W,)
+        or not out.flags.c_contiguous
+    ):
+        raise ValueError(
+            f"out must be a contiguous float32 NumPy array ({len(poses) * H * W},), got "
+            f"{getattr(out, 'dtype', type(out).__name__)} {getattr(out, 'shape', '')}"
+        )
+    sp = np.asarray(spacing, dtype=np.float64)
+    lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in box)
+    fast = bool(fast and method == "trilinear" and mu.dtype == np.float32 and min(mu.shape) >= 2)
+    gb = int(block) if (grid is not None and method == "trilinear") else 0
+    grid = np.zeros((1, 1, 1), np.float32) if grid is None else np.ascontiguousarray(grid, dtype=np.float32)
+    n = default_threads() if threads is None else min(max(1, int(threads)), nb.config.NUMBA_NUM_THREADS)
+    if len(out) == 0:
+        return
+    mu = np.ascontiguousarray(mu)
+    before = nb.get_num_threads()
+    nb.set_num_threads(n)
+    try:
+        with nb.parallel_chunksize(CHUNK):
+            _integrate_poses(
+                mu,
+                1.0 / sp,
+                poses,
+                H,
+                W,
+                int(pixel_samples),
+                METHODS.index(method),
+                float(step),
+                lo,
+                hi,
+                grid,
+                gb,
+                fast,
+                out,
+            )
+    finally:
+        nb.set_num_threads(before)
+
+
 def default_threads() -> int:
     """CPU threads for a call: ``SYNXRAY_THREADS`` if set, else the cores this process may use (Numba's at most)."""
     from synxray.kernels.threads import resolve_threads
@@ -271,8 +490,10 @@ def integrate(mu, spacing, origins, directions, method, step, box, out, threads=
         or spacing that is not a positive finite number.
     """
     if not isinstance(mu, np.ndarray) or mu.ndim != 3 or mu.dtype not in (np.float32, np.float64) or mu.size == 0:
-        raise ValueError(f"mu must be a non-empty float32/float64 NumPy array (n, h, w), got "
-                         f"{type(mu).__name__} {getattr(mu, 'dtype', '')} {getattr(mu, 'shape', '')}")
+        raise ValueError(
+            f"mu must be a non-empty float32/float64 NumPy array (n, h, w), got "
+            f"{type(mu).__name__} {getattr(mu, 'dtype', '')} {getattr(mu, 'shape', '')}"
+        )
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     sp = np.asarray(spacing, dtype=np.float64)
@@ -283,10 +504,16 @@ def integrate(mu, spacing, origins, directions, method, step, box, out, threads=
         raise ValueError(f"step must be a positive finite number of mm for trilinear, got {step!r}")
     origins = _rays("origins", origins)
     directions = _rays("directions", directions, len(origins))
-    if not isinstance(out, np.ndarray) or out.shape != (len(origins),) or out.dtype != np.float64 \
-            or not out.flags.c_contiguous:
-        raise ValueError(f"out must be a contiguous float64 NumPy array ({len(origins)},), got "
-                         f"{getattr(out, 'dtype', type(out).__name__)} {getattr(out, 'shape', '')}")
+    if (
+        not isinstance(out, np.ndarray)
+        or out.shape != (len(origins),)
+        or out.dtype != np.float64
+        or not out.flags.c_contiguous
+    ):
+        raise ValueError(
+            f"out must be a contiguous float64 NumPy array ({len(origins)},), got "
+            f"{getattr(out, 'dtype', type(out).__name__)} {getattr(out, 'shape', '')}"
+        )
     lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in box)
     fast = bool(fast and method == "trilinear" and mu.dtype == np.float32 and min(mu.shape) >= 2)
     n = default_threads() if threads is None else min(max(1, int(threads)), nb.config.NUMBA_NUM_THREADS)

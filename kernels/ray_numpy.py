@@ -55,20 +55,23 @@ def _siddon(mu, uo, ud):
     for a in range(3):
         idx = np.arange(mu.shape[a], dtype=np.float64)
         with np.errstate(divide="ignore", invalid="ignore"):
-            ta = (idx[None, :] - uo[:, a:a + 1]) / ud[:, a:a + 1]
-            tb = (idx[None, :] + 1.0 - uo[:, a:a + 1]) / ud[:, a:a + 1]
-        par = ud[:, a:a + 1] == 0
-        ins = (uo[:, a:a + 1] >= idx[None, :]) & (uo[:, a:a + 1] < idx[None, :] + 1.0)
+            ta = (idx[None, :] - uo[:, a : a + 1]) / ud[:, a : a + 1]
+            tb = (idx[None, :] + 1.0 - uo[:, a : a + 1]) / ud[:, a : a + 1]
+        par = ud[:, a : a + 1] == 0
+        ins = (uo[:, a : a + 1] >= idx[None, :]) & (uo[:, a : a + 1] < idx[None, :] + 1.0)
         lo = np.where(par, np.where(ins, -np.inf, np.inf), np.minimum(ta, tb))
         hi = np.where(par, np.where(ins, np.inf, -np.inf), np.maximum(ta, tb))
         lims.append((lo, hi))
     chunk = max(1, int(2e7 // mu.size))
     for r0 in range(0, len(uo), chunk):
         sl = slice(r0, r0 + chunk)
-        t_lo = np.maximum(np.maximum(lims[0][0][sl, :, None, None], lims[1][0][sl, None, :, None]),
-                          np.maximum(lims[2][0][sl, None, None, :], 0.0))
-        t_hi = np.minimum(np.minimum(lims[0][1][sl, :, None, None], lims[1][1][sl, None, :, None]),
-                          lims[2][1][sl, None, None, :])
+        t_lo = np.maximum(
+            np.maximum(lims[0][0][sl, :, None, None], lims[1][0][sl, None, :, None]),
+            np.maximum(lims[2][0][sl, None, None, :], 0.0),
+        )
+        t_hi = np.minimum(
+            np.minimum(lims[0][1][sl, :, None, None], lims[1][1][sl, None, :, None]), lims[2][1][sl, None, None, :]
+        )
         chord = np.clip(t_hi - t_lo, 0.0, None)
         out[sl] = np.einsum("rijk,ijk->r", chord, mu)
     return out

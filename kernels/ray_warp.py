@@ -26,6 +26,22 @@ the ray, which leaves the result unchanged (trilinear samples keep the
 positions of the full box).  Geometry is float64, ``mu`` float32 or float64,
 sums float64.
 
+In-kernel rays and batched views (``pose_forward``, :func:`integrate_poses`)
+    The rendering path takes no ray arrays: one thread per pixel of ``V``
+    views builds its ray (and its ``s x s`` sub-rays) from a per-view pose
+    table ``(o0, ob, oc, d0, db, dc)`` (origin ``o0 + r ob + c oc``,
+    direction ``d0 + r db + c dc`` normalised, at continuous pixel ``(r,
+    c)``), clips it to the volume box and marches; the pixel mean is written
+    as float32 ``(V, H, W)``.  One launch covers every view.
+Empty-space skipping
+    A coarse max-mu grid (:func:`skip_grid`: blocks of ``b^3`` voxels plus a
+    one-voxel apron, the trilinear stencil's reach) is walked block by block
+    along the ray (the block planes' parameters recomputed from the block
+    index each step, so nothing drifts); the midpoint samples are dealt to
+    the blocks by ``t`` (each sample to exactly one block) and only those in
+    blocks with max > 0 are taken.  A skipped sample would read eight zero
+    voxels, so the sum is the same, bit for bit (float32 ``s + 0 = s``).
+
 The backward kernels give the gradient of each ray's integral with respect to
 its origin and direction (the chain rule through the plane crossings and the
 sample positions, by hand) and, optionally, scatter it into the volume
@@ -35,7 +51,6 @@ threads, each launching on its own slice (a ray reads only its own inputs, so
 the result does not depend on the thread count).
 """
 
-
 import functools
 import os
 import threading
@@ -44,7 +59,16 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import warp as wp
 
-__all__ = ["METHODS", "integrate", "integrate_backward", "support_box", "default_threads"]
+__all__ = [
+    "METHODS",
+    "integrate",
+    "integrate_backward",
+    "integrate_poses",
+    "support_box",
+    "skip_grid",
+    "default_threads",
+    "SKIP_BLOCK",
+]
 
 wp.set_module_options({"enable_backward": False})
 
@@ -138,8 +162,7 @@ def steps_of(t0: wp.float64, t1: wp.float64, step: wp.float64):
 
 
 @wp.func
-def sample_range(uo: wp.vec3d, ud: wp.vec3d, lo: wp.vec3d, hi: wp.vec3d, t0: wp.float64, dt: wp.float64,
-                 n: int):
+def sample_range(uo: wp.vec3d, ud: wp.vec3d, lo: wp.vec3d, hi: wp.vec3d, t0: wp.float64, dt: wp.float64, n: int):
     # samples k0..k1-1 whose positions can lie inside the march box
     m0, m1, _b0, _b1 = ray_box(uo, ud, lo, hi)
     k0 = int(0)
@@ -148,6 +171,115 @@ def sample_range(uo: wp.vec3d, ud: wp.vec3d, lo: wp.vec3d, hi: wp.vec3d, t0: wp.
         k0 = wp.max(0, int(wp.floor((m0 - t0) / dt - wp.float64(0.5))))
         k1 = wp.min(n, int(wp.ceil((m1 - t0) / dt - wp.float64(0.5))) + 1)
     return k0, k1
+
+
+@wp.func
+def kcut(t: wp.float64, t0: wp.float64, dt: wp.float64, n: int):
+    # the first sample k whose position t0 + (k + 1/2) dt is >= t, clamped to 0..n
+    return wp.clamp(int(wp.ceil((t - t0) / dt - wp.float64(0.5))), 0, n)
+
+
+@wp.func
+def block_plane(uo: wp.float64, ud: wp.float64, i: int, gb: wp.float64):
+    # parameter where the ray leaves block i along one axis (from the block index: no accumulated rounding)
+    if ud > wp.float64(0.0):
+        return (wp.float64(i + 1) * gb - uo) / ud
+    if ud < wp.float64(0.0):
+        return (wp.float64(i) * gb - uo) / ud
+    return wp.float64(_BIG)
+
+
+@wp.func
+def block_init(uo: wp.vec3d, ud: wp.vec3d, t: wp.float64, gb: wp.float64, g: wp.vec3i):
+    # block of the coarse grid holding the ray point at t, the parameters of its exit planes, the index steps
+    i = wp.clamp(int(wp.floor((uo[0] + t * ud[0]) / gb)), 0, g[0] - 1)
+    j = wp.clamp(int(wp.floor((uo[1] + t * ud[1]) / gb)), 0, g[1] - 1)
+    k = wp.clamp(int(wp.floor((uo[2] + t * ud[2]) / gb)), 0, g[2] - 1)
+    tn = wp.vec3d(block_plane(uo[0], ud[0], i, gb), block_plane(uo[1], ud[1], j, gb), block_plane(uo[2], ud[2], k, gb))
+    st = wp.vec3i(int(wp.sign(ud[0])), int(wp.sign(ud[1])), int(wp.sign(ud[2])))
+    return wp.vec3i(i, j, k), tn, st
+
+
+@wp.func
+def block_step(uo: wp.vec3d, ud: wp.vec3d, gb: wp.float64, g: wp.vec3i, idx: wp.vec3i, tn: wp.vec3d, st: wp.vec3i):
+    # the nearest block plane: its parameter, the next block, its exit planes, whether it leaves the grid
+    a = wp.int32(0)
+    if tn[1] < tn[a]:
+        a = 1
+    if tn[2] < tn[a]:
+        a = 2
+    t = tn[a]
+    nidx = wp.vec3i(idx[0], idx[1], idx[2])
+    ntn = wp.vec3d(tn[0], tn[1], tn[2])
+    nidx[a] = idx[a] + st[a]
+    ntn[a] = block_plane(uo[a], ud[a], nidx[a], gb)
+    leave = nidx[a] < 0 or nidx[a] >= g[a]
+    return t, nidx, ntn, leave
+
+
+@wp.func
+def march_fast(
+    mu: wp.array3d(dtype=wp.float32),
+    grid: wp.array3d(dtype=wp.float32),
+    gb: int,
+    uo: wp.vec3d,
+    ud: wp.vec3d,
+    lo: wp.vec3d,
+    hi: wp.vec3d,
+    step: wp.float64,
+):
+    # trilinear_forward_fast's integral of one edge-space ray; gb > 0: walk the max-mu grid of gb^3 blocks
+    # and take only the samples inside blocks whose max (apron included) is > 0 (the others read exact zeros)
+    full = wp.vec3d(wp.float64(mu.shape[0]), wp.float64(mu.shape[1]), wp.float64(mu.shape[2]))
+    t0, t1, _a0, _a1 = ray_box(uo, ud, wp.vec3d(), full)
+    res = wp.float64(0.0)
+    if t1 > t0:
+        n, dt = steps_of(t0, t1, step)
+        half = wp.vec3d(wp.float64(0.5), wp.float64(0.5), wp.float64(0.5))
+        q0d = uo + (t0 + wp.float64(0.5) * dt) * ud - half
+        q0 = wp.vec3(float(q0d[0]), float(q0d[1]), float(q0d[2]))
+        dq = wp.vec3(float(dt * ud[0]), float(dt * ud[1]), float(dt * ud[2]))
+        s = wp.float32(0.0)
+        if gb == 0:
+            k0, k1 = sample_range(uo, ud, lo, hi, t0, dt, n)
+            for k in range(k0, k1):
+                s += sample32(mu, q0 + float(k) * dq)
+        else:
+            gbf = wp.float64(gb)
+            g = wp.vec3i(grid.shape[0], grid.shape[1], grid.shape[2])
+            idx, tn, st = block_init(uo, ud, t0, gbf, g)
+            ka = wp.int32(0)
+            m0, m1, _b0, _b1 = ray_box(uo, ud, lo, hi)
+            if not m1 > m0:
+                ka = n  # misses the non-zero box: every sample reads zeros (as sample_range's empty range)
+            for _it in range(g[0] + g[1] + g[2] + 3):
+                if ka >= n:
+                    break
+                t, nidx, ntn, leave = block_step(uo, ud, gbf, g, idx, tn, st)
+                last = leave or t >= t1
+                kb = n
+                if not last:
+                    kb = kcut(t, t0, dt, n)
+                if kb > ka:
+                    if grid[idx[0], idx[1], idx[2]] > wp.float32(0.0):
+                        for k in range(ka, kb):
+                            s += sample32(mu, q0 + float(k) * dq)
+                    ka = kb
+                if last:
+                    break
+                idx = nidx
+                tn = ntn
+        res = wp.float64(s) * dt
+    return res
+
+
+@wp.func
+def pose_ray(poses: wp.array2d(dtype=wp.vec3d), v: int, rr: wp.float64, cc: wp.float64):
+    # the ray through continuous pixel (rr, cc) of view v: origin o0 + rr ob + cc oc, direction normalised
+    # d0 + rr db + cc dc (cone: ob = oc = 0, the source; parallel: db = dc = 0)
+    o = poses[v, 0] + rr * poses[v, 1] + cc * poses[v, 2]
+    d = poses[v, 3] + rr * poses[v, 4] + cc * poses[v, 5]
+    return o, d / wp.length(d)
 
 
 def _make(dtype):
@@ -171,8 +303,9 @@ def _make(dtype):
         return c0 * (one - fi) + c1 * fi
 
     @wp.func
-    def sample_grad(mu: wp.array3d(dtype=dtype), u: wp.vec3d, gmu: wp.array3d(dtype=dtype), scatter: int,
-                    w: wp.float64):
+    def sample_grad(
+        mu: wp.array3d(dtype=dtype), u: wp.vec3d, gmu: wp.array3d(dtype=dtype), scatter: int, w: wp.float64
+    ):
         # value and gradient (per unit of u) at u; with scatter, adds w * weight to gmu at the 8 corners
         i, fi, gi = lerp_index(u[0] - wp.float64(0.5), mu.shape[0])
         j, fj, gj = lerp_index(u[1] - wp.float64(0.5), mu.shape[1])
@@ -214,10 +347,66 @@ def _make(dtype):
             wp.atomic_add(gmu, i1, j1, k1, dtype(wi1 * fj * fk))
         return val, wp.vec3d(di, dj, dk)
 
+    @wp.func
+    def trilinear_ray(
+        mu: wp.array3d(dtype=dtype),
+        grid: wp.array3d(dtype=wp.float32),
+        gb: int,
+        uo: wp.vec3d,
+        ud: wp.vec3d,
+        lo: wp.vec3d,
+        hi: wp.vec3d,
+        step: wp.float64,
+    ):
+        # trilinear_forward's integral of one edge-space ray (float64 positions), with march_fast's skipping
+        full = wp.vec3d(wp.float64(mu.shape[0]), wp.float64(mu.shape[1]), wp.float64(mu.shape[2]))
+        t0, t1, _a0, _a1 = ray_box(uo, ud, wp.vec3d(), full)
+        acc = wp.float64(0.0)
+        dt = wp.float64(0.0)
+        if t1 > t0:
+            n, dt = steps_of(t0, t1, step)
+            if gb == 0:
+                k0, k1 = sample_range(uo, ud, lo, hi, t0, dt, n)
+                for k in range(k0, k1):
+                    acc += sample(mu, uo + (t0 + (wp.float64(k) + wp.float64(0.5)) * dt) * ud)
+            else:
+                gbf = wp.float64(gb)
+                g = wp.vec3i(grid.shape[0], grid.shape[1], grid.shape[2])
+                idx, tn, st = block_init(uo, ud, t0, gbf, g)
+                ka = wp.int32(0)
+                m0, m1, _b0, _b1 = ray_box(uo, ud, lo, hi)
+                if not m1 > m0:
+                    ka = n  # misses the non-zero box: every sample reads zeros
+                for _it in range(g[0] + g[1] + g[2] + 3):
+                    if ka >= n:
+                        break
+                    t, nidx, ntn, leave = block_step(uo, ud, gbf, g, idx, tn, st)
+                    last = leave or t >= t1
+                    kb = n
+                    if not last:
+                        kb = kcut(t, t0, dt, n)
+                    if kb > ka:
+                        if grid[idx[0], idx[1], idx[2]] > wp.float32(0.0):
+                            for k in range(ka, kb):
+                                acc += sample(mu, uo + (t0 + (wp.float64(k) + wp.float64(0.5)) * dt) * ud)
+                        ka = kb
+                    if last:
+                        break
+                    idx = nidx
+                    tn = ntn
+        return acc * dt
+
     @wp.kernel(module="unique")
-    def trilinear_forward(mu: wp.array3d(dtype=dtype), inv_s: wp.vec3d, orig: wp.array(dtype=wp.vec3d),
-                          dirs: wp.array(dtype=wp.vec3d), lo: wp.vec3d, hi: wp.vec3d, step: wp.float64,
-                          out: wp.array(dtype=wp.float64)):
+    def trilinear_forward(
+        mu: wp.array3d(dtype=dtype),
+        inv_s: wp.vec3d,
+        orig: wp.array(dtype=wp.vec3d),
+        dirs: wp.array(dtype=wp.vec3d),
+        lo: wp.vec3d,
+        hi: wp.vec3d,
+        step: wp.float64,
+        out: wp.array(dtype=wp.float64),
+    ):
         r = wp.tid()
         uo, ud = edge_ray(orig[r], dirs[r], inv_s)
         full = wp.vec3d(wp.float64(mu.shape[0]), wp.float64(mu.shape[1]), wp.float64(mu.shape[2]))
@@ -232,10 +421,20 @@ def _make(dtype):
         out[r] = acc * dt
 
     @wp.kernel(module="unique")
-    def trilinear_backward(mu: wp.array3d(dtype=dtype), inv_s: wp.vec3d, orig: wp.array(dtype=wp.vec3d),
-                           dirs: wp.array(dtype=wp.vec3d), lo: wp.vec3d, hi: wp.vec3d, step: wp.float64,
-                           gout: wp.array(dtype=wp.float64), go: wp.array(dtype=wp.vec3d),
-                           gd: wp.array(dtype=wp.vec3d), gmu: wp.array3d(dtype=dtype), scatter: int):
+    def trilinear_backward(
+        mu: wp.array3d(dtype=dtype),
+        inv_s: wp.vec3d,
+        orig: wp.array(dtype=wp.vec3d),
+        dirs: wp.array(dtype=wp.vec3d),
+        lo: wp.vec3d,
+        hi: wp.vec3d,
+        step: wp.float64,
+        gout: wp.array(dtype=wp.float64),
+        go: wp.array(dtype=wp.vec3d),
+        gd: wp.array(dtype=wp.vec3d),
+        gmu: wp.array3d(dtype=dtype),
+        scatter: int,
+    ):
         r = wp.tid()
         uo, ud = edge_ray(orig[r], dirs[r], inv_s)
         full = wp.vec3d(wp.float64(mu.shape[0]), wp.float64(mu.shape[1]), wp.float64(mu.shape[2]))
@@ -299,12 +498,9 @@ def _make(dtype):
             return (wp.float64(i) - uo) / ud, -wp.float64(1.0) / ud, int(-1)
         return wp.float64(_BIG), wp.float64(_BIG), int(0)
 
-    @wp.kernel(module="unique")
-    def siddon_forward(mu: wp.array3d(dtype=dtype), inv_s: wp.vec3d, orig: wp.array(dtype=wp.vec3d),
-                       dirs: wp.array(dtype=wp.vec3d), lo: wp.vec3d, hi: wp.vec3d, step: wp.float64,
-                       out: wp.array(dtype=wp.float64)):
-        r = wp.tid()
-        uo, ud = edge_ray(orig[r], dirs[r], inv_s)
+    @wp.func
+    def siddon_ray(mu: wp.array3d(dtype=dtype), uo: wp.vec3d, ud: wp.vec3d, lo: wp.vec3d, hi: wp.vec3d):
+        # exact integral of the piecewise-constant volume inside the march box (voxel-edge space ray)
         t0, t1, a0, _a1 = ray_box(uo, ud, lo, hi)
         acc = wp.float64(0.0)
         if t1 > t0:
@@ -339,13 +535,38 @@ def _make(dtype):
                     tk += dtk
                 if i < lo0 or i >= hi0 or j < lo1 or j >= hi1 or k < lo2 or k >= hi2:
                     break
-        out[r] = acc
+        return acc
 
     @wp.kernel(module="unique")
-    def siddon_backward(mu: wp.array3d(dtype=dtype), inv_s: wp.vec3d, orig: wp.array(dtype=wp.vec3d),
-                        dirs: wp.array(dtype=wp.vec3d), lo: wp.vec3d, hi: wp.vec3d, step: wp.float64,
-                        gout: wp.array(dtype=wp.float64), go: wp.array(dtype=wp.vec3d),
-                        gd: wp.array(dtype=wp.vec3d), gmu: wp.array3d(dtype=dtype), scatter: int):
+    def siddon_forward(
+        mu: wp.array3d(dtype=dtype),
+        inv_s: wp.vec3d,
+        orig: wp.array(dtype=wp.vec3d),
+        dirs: wp.array(dtype=wp.vec3d),
+        lo: wp.vec3d,
+        hi: wp.vec3d,
+        step: wp.float64,
+        out: wp.array(dtype=wp.float64),
+    ):
+        r = wp.tid()
+        uo, ud = edge_ray(orig[r], dirs[r], inv_s)
+        out[r] = siddon_ray(mu, uo, ud, lo, hi)
+
+    @wp.kernel(module="unique")
+    def siddon_backward(
+        mu: wp.array3d(dtype=dtype),
+        inv_s: wp.vec3d,
+        orig: wp.array(dtype=wp.vec3d),
+        dirs: wp.array(dtype=wp.vec3d),
+        lo: wp.vec3d,
+        hi: wp.vec3d,
+        step: wp.float64,
+        gout: wp.array(dtype=wp.float64),
+        go: wp.array(dtype=wp.vec3d),
+        gd: wp.array(dtype=wp.vec3d),
+        gmu: wp.array3d(dtype=dtype),
+        scatter: int,
+    ):
         # each plane crossed at t_c = (c - uo_a) / ud_a moves the integral by
         # (mu before - mu after) dt_c, with dt_c/duo_a = -1/ud_a, dt_c/dud_a = -t_c/ud_a
         r = wp.tid()
@@ -410,9 +631,16 @@ def _make(dtype):
         gd[r] = g * wp.cw_mul(gud, inv_s)
 
     @wp.kernel(module="unique")
-    def trilinear_forward_fast(mu: wp.array3d(dtype=wp.float32), inv_s: wp.vec3d, orig: wp.array(dtype=wp.vec3d),
-                               dirs: wp.array(dtype=wp.vec3d), lo: wp.vec3d, hi: wp.vec3d, step: wp.float64,
-                               out: wp.array(dtype=wp.float64)):
+    def trilinear_forward_fast(
+        mu: wp.array3d(dtype=wp.float32),
+        inv_s: wp.vec3d,
+        orig: wp.array(dtype=wp.vec3d),
+        dirs: wp.array(dtype=wp.vec3d),
+        lo: wp.vec3d,
+        hi: wp.vec3d,
+        step: wp.float64,
+        out: wp.array(dtype=wp.float64),
+    ):
         # trilinear_forward with float32 sample positions and interpolation (about 1.6x faster on
         # the CPU, 3e-7 relative on the chest CT); the entry, exit and step stay float64
         r = wp.tid()
@@ -434,9 +662,52 @@ def _make(dtype):
             acc = wp.float64(s)
         out[r] = acc * dt
 
+    fast_ray = march_fast if dtype == wp.float32 else trilinear_ray  # float32 positions need a float32 volume
+
+    @wp.kernel(module="unique")
+    def pose_forward(
+        mu: wp.array3d(dtype=dtype),
+        inv_s: wp.vec3d,
+        poses: wp.array2d(dtype=wp.vec3d),
+        H: int,
+        W: int,
+        s: int,
+        method: int,
+        lo: wp.vec3d,
+        hi: wp.vec3d,
+        step: wp.float64,
+        grid: wp.array3d(dtype=wp.float32),
+        gb: int,
+        first: int,
+        out: wp.array(dtype=wp.float32),
+    ):
+        # one thread per pixel p = (view, row, column) of V views, rays made here from the pose table;
+        # the pixel is the mean of its s x s sub-rays (method 0 siddon, 1 trilinear, 2 trilinear float32)
+        p = first + wp.tid()
+        hw = H * W
+        v = p / hw
+        r = (p - v * hw) / W
+        c = p - v * hw - r * W
+        fs = wp.float64(s)
+        acc = wp.float64(0.0)
+        for a in range(s):
+            rr = wp.float64(r) + (wp.float64(a) + wp.float64(0.5)) / fs - wp.float64(0.5)
+            for b in range(s):
+                cc = wp.float64(c) + (wp.float64(b) + wp.float64(0.5)) / fs - wp.float64(0.5)
+                o, d = pose_ray(poses, v, rr, cc)
+                uo, ud = edge_ray(o, d, inv_s)
+                if method == 0:
+                    acc += siddon_ray(mu, uo, ud, lo, hi)
+                elif method == 1:
+                    acc += trilinear_ray(mu, grid, gb, uo, ud, lo, hi, step)
+                else:
+                    acc += fast_ray(mu, grid, gb, uo, ud, lo, hi, step)
+        out[p] = wp.float32(acc / (fs * fs))
+
     kernels = {"siddon": (siddon_forward, siddon_backward), "trilinear": (trilinear_forward, trilinear_backward)}
     if dtype == wp.float32:
         kernels["trilinear-fast"] = (trilinear_forward_fast, None)
+    kernels["pose"] = (pose_forward, None)  # in-kernel rays, batched views, optional skipping
     kernels["sample"] = sample  # the trilinear sampler itself (edge-space position), for other ray kernels
     return kernels
 
@@ -494,6 +765,132 @@ def support_box(mu: np.ndarray, method: str) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+#: Default edge of the blocks of the empty-space grid (voxels); 0 turns skipping off.
+SKIP_BLOCK = 8
+
+
+def skip_grid(mu: np.ndarray, block: int = SKIP_BLOCK) -> np.ndarray:
+    """Coarse max-mu grid for empty-space skipping, float32 ``(ceil(n/b), ceil(h/b), ceil(w/b))``.
+
+    Cell ``[I, J, K]`` holds the max of ``mu`` over voxels ``I b - 1 .. (I + 1) b``
+    (and likewise along axes 1, 2, clipped to the volume): the block's own
+    ``b^3`` voxels and a one-voxel apron.  A trilinear sample at voxel-centre
+    index ``q`` reads voxels ``floor(q)`` and ``floor(q) + 1`` (clamped), so any
+    sample within half a voxel of block ``[I, J, K]``'s edge-space cube ``[I b,
+    (I + 1) b)^3`` reads only voxels in that range: where the cell is 0 the
+    sample is exactly 0, and the marchers skip it (also safe for Siddon, whose
+    voxels lie inside the block).  Memory: 4 bytes per block, 1/512 of a
+    float32 volume at ``b = 8`` (about 1 MB for 512^3).
+    """
+    a = np.asarray(mu, dtype=np.float32)
+    b = int(block)
+    for axis in range(3):
+        n = a.shape[axis]
+        starts = np.arange(0, n, b)
+        m = np.maximum.reduceat(a, starts, axis=axis)
+        # the apron: the voxel before and the voxel after the block (clipped indices fall inside the block)
+        m = np.maximum(m, np.take(a, np.clip(starts - 1, 0, n - 1), axis=axis))
+        a = np.maximum(m, np.take(a, np.clip(starts + b, 0, n - 1), axis=axis))
+    return np.ascontiguousarray(a, dtype=np.float32)
+
+
+#: CPU parts per thread of a pose launch (dynamically balanced over the threads).
+POSE_PARTS_PER_THREAD = 16
+
+#: Method codes of the pose kernels.
+POSE_METHODS = {"siddon": 0, "trilinear": 1, "trilinear-fast": 2}
+
+
+def integrate_poses(
+    mu,
+    spacing,
+    poses,
+    detector_shape,
+    pixel_samples,
+    method,
+    step,
+    box,
+    out,
+    grid=None,
+    block=0,
+    threads=None,
+    fast=False,
+):
+    """Line-integral images of ``V`` views in one launch, rays made in the kernel from a pose table.
+
+    Parameters
+    ----------
+    mu : warp.array3d, float32 or float64, (n, h, w)
+        Attenuation per voxel (1/mm), axes (slice, row, column).
+    spacing : (float, float, float)
+        mm per voxel along axes 0, 1, 2.
+    poses : warp.array2d of vec3d, (V, 6)
+        Per view ``(o0, ob, oc, d0, db, dc)``, CT frame mm: the ray through the
+        continuous pixel ``(r, c)`` (pixel centres at integers) starts at ``o0 + r
+        ob + c oc`` with direction ``d0 + r db + c dc`` (normalised in the
+        kernel); see :func:`synxray.carm.rays.pose_table`.
+    detector_shape : (int, int)
+        ``(H, W)`` pixels.
+    pixel_samples : int
+        ``s``: each pixel is the mean over the rays through the centres of its
+        ``s x s`` sub-squares, ``r + (a + 1/2) / s - 1/2``.
+    method : {"siddon", "trilinear"}
+    step : float
+        Trilinear step (mm).
+    box : (lo, hi)
+        March box in voxel-edge space (:func:`support_box`); used where the
+        skip grid is not (Siddon, or ``block=0``).
+    out : warp.array of float32, (V * H * W,)
+        Ordered (view, row, column).
+    grid : warp.array3d of float32, optional
+        :func:`skip_grid` of ``mu`` with edge ``block``; required when ``block > 0``.
+    block : int
+        Block edge of ``grid``; 0: no skipping (trilinear then clips to ``box``).
+        The result is the same either way (skipped samples are exact zeros).
+    threads : int, optional
+        CPU threads (default :func:`default_threads`); ignored on CUDA.
+    fast : bool
+        Trilinear with float32 sample positions (float32 volume, >= 2 voxels per axis).
+    """
+    if fast and method == "trilinear" and mu.dtype == wp.float32 and min(mu.shape) >= 2:
+        method = "trilinear-fast"
+    code = POSE_METHODS[method]
+    fwd, _ = _kernels(_np_dtype(mu), "pose")
+    _ensure_loaded(fwd, mu.device)
+    inv_s = wp.vec3d(*(1.0 / float(s) for s in spacing))
+    lo, hi = (wp.vec3d(*(float(v) for v in b)) for b in box)
+    H, W = (int(x) for x in detector_shape)
+    gb = int(block) if (grid is not None and code != 0) else 0
+    if grid is None:
+        grid = wp.zeros((1, 1, 1), dtype=wp.float32, device=mu.device)
+
+    def run(a, b):
+        wp.launch(
+            fwd,
+            dim=b - a,
+            device=mu.device,
+            inputs=[mu, inv_s, poses, H, W, int(pixel_samples), code, lo, hi, wp.float64(step), grid, gb, int(a), out],
+        )
+
+    if not len(out):
+        return
+    if wp.get_device(mu.device).is_cpu:
+        # pixels through the body cost far more than pixels through air: many small parts taken by
+        # `threads` workers as they come free (dynamic balance, as Numba's chunks) instead of one part each
+        n = threads or default_threads()
+        # (a Warp CPU launch costs about 0.1 ms: one part per 16384 pixels at most, at least one per thread)
+        parts = (
+            _split(len(out), min(n * POSE_PARTS_PER_THREAD, max(n, len(out) // 16384))) if n > 1 else [(0, len(out))]
+        )
+        if len(parts) == 1:
+            run(*parts[0])
+        else:
+            for f in [_pool(n).submit(run, a, b) for a, b in parts]:
+                f.result()
+    else:
+        run(0, len(out))
+
+
 def integrate(mu, spacing, origins, directions, method, step, box, out, threads=None, fast=False):
     """Line integral of ``mu`` along each ray into ``out`` (float64, one per ray).
 
@@ -527,8 +924,12 @@ def integrate(mu, spacing, origins, directions, method, step, box, out, threads=
     lo, hi = (wp.vec3d(*(float(v) for v in b)) for b in box)
 
     def run(a, b):
-        wp.launch(fwd, dim=b - a, device=mu.device,
-                  inputs=[mu, inv_s, origins[a:b], directions[a:b], lo, hi, wp.float64(step), out[a:b]])
+        wp.launch(
+            fwd,
+            dim=b - a,
+            device=mu.device,
+            inputs=[mu, inv_s, origins[a:b], directions[a:b], lo, hi, wp.float64(step), out[a:b]],
+        )
 
     if len(out):
         _run_parts(_parts(len(out), mu.device, threads), run)
@@ -562,8 +963,20 @@ def _run_parts(parts, run):
         f.result()
 
 
-def integrate_backward(mu, spacing, origins, directions, method, step, box, grad_out, grad_origins,
-                       grad_directions, grad_mu=None, threads=None):
+def integrate_backward(
+    mu,
+    spacing,
+    origins,
+    directions,
+    method,
+    step,
+    box,
+    grad_out,
+    grad_origins,
+    grad_directions,
+    grad_mu=None,
+    threads=None,
+):
     """Gradients of :func:`integrate`: ``grad_out`` (float64, per ray) times d(integral)/d(origin, direction).
 
     Writes ``grad_origins`` and ``grad_directions`` (vec3d per ray).  With
@@ -585,9 +998,25 @@ def integrate_backward(mu, spacing, origins, directions, method, step, box, grad
         bufs = [grad_mu if scatter else dummy] * len(parts)
 
     def run(a, b, buf):
-        wp.launch(bwd, dim=b - a, device=mu.device,
-                  inputs=[mu, inv_s, origins[a:b], directions[a:b], lo, hi, wp.float64(step), grad_out[a:b],
-                          grad_origins[a:b], grad_directions[a:b], buf, int(scatter)])
+        wp.launch(
+            bwd,
+            dim=b - a,
+            device=mu.device,
+            inputs=[
+                mu,
+                inv_s,
+                origins[a:b],
+                directions[a:b],
+                lo,
+                hi,
+                wp.float64(step),
+                grad_out[a:b],
+                grad_origins[a:b],
+                grad_directions[a:b],
+                buf,
+                int(scatter),
+            ],
+        )
 
     if len(grad_out) == 0:
         return

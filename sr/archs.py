@@ -30,8 +30,20 @@ import torch.nn.functional as F
 from synxray.sr.registry import ARCHS
 
 __all__ = [
-    "ARCHS", "build_network", "VGG19", "LTE", "TTSR", "DualModel", "RCAN", "RRDBNet", "Bicubic",
-    "Discriminator", "relevance", "transfer", "search_transfer", "VGG19_LAYERS",
+    "ARCHS",
+    "build_network",
+    "VGG19",
+    "LTE",
+    "TTSR",
+    "DualModel",
+    "RCAN",
+    "RRDBNet",
+    "Bicubic",
+    "Discriminator",
+    "relevance",
+    "transfer",
+    "search_transfer",
+    "VGG19_LAYERS",
 ]
 
 log = logging.getLogger("sr")
@@ -89,13 +101,16 @@ def load_vgg19_weights(features: nn.Sequential, path, what: str = "VGG19") -> No
         (or bare ``N.weight``).  ``None`` keeps the random initialisation, logged as a warning.
     """
     if path is None:
-        log.warning("%s: no VGG19 weights file given -> RANDOM initialisation (features are not ImageNet "
-                    "features; pass vgg19_weights=PATH to load torchvision's vgg19 state dict)", what)
+        log.warning(
+            "%s: no VGG19 weights file given -> RANDOM initialisation (features are not ImageNet "
+            "features; pass vgg19_weights=PATH to load torchvision's vgg19 state dict)",
+            what,
+        )
         return
     if not os.path.isfile(path):
         raise OSError(f"VGG19 weights file {path} not found")
     state = torch.load(path, map_location="cpu", weights_only=True)
-    state = {k[len("features."):] if k.startswith("features.") else k: v for k, v in state.items()}
+    state = {k[len("features.") :] if k.startswith("features.") else k: v for k, v in state.items()}
     own = features.state_dict()
     for k in own:
         if k not in state:
@@ -185,6 +200,7 @@ class LTE(nn.Module):
 
 # ---------------------------------------------------------------- helpers
 
+
 def _gray_to(x, channels: int):
     """(B, 1, H, W) -> (B, channels, H, W) by repetition (3-channel input passes through)."""
     if x.shape[1] == channels:
@@ -250,6 +266,7 @@ def _upsampler(nf: int, scale: int) -> nn.Sequential:
 
 # ---------------------------------------------------------------- relevance search
 
+
 def _unfold_norm(x):
     """3x3 patches (pad 1), L2-normalised: (B, C, h, w) -> (B, 9C, h*w)."""
     return F.normalize(F.unfold(x, 3, padding=1), dim=1)
@@ -277,8 +294,8 @@ def relevance(q, k, chunk: int | None = None):
     """
     if q.dim() != 4 or k.dim() != 4 or q.shape[:2] != k.shape[:2]:
         raise ValueError(f"q and k must be (B, C, h, w) with equal B and C, got {tuple(q.shape)} vs {tuple(k.shape)}")
-    qu = _unfold_norm(q)                    # (B, 9C, L)
-    ku = _unfold_norm(k).transpose(1, 2)    # (B, Lr, 9C)
+    qu = _unfold_norm(q)  # (B, 9C, L)
+    ku = _unfold_norm(k).transpose(1, 2)  # (B, Lr, 9C)
     L = qu.shape[-1]
     if chunk is None or chunk >= L:
         return torch.bmm(ku, qu).max(dim=1)
@@ -290,28 +307,42 @@ def relevance(q, k, chunk: int | None = None):
     return torch.cat(stars, 1), torch.cat(idxs, 1)
 
 
-def _transfer_dense(v, index, out_hw, ksize, stride, pad):
-    """Reference transfer: unfold V, gather patches, fold, average overlaps."""
+#: Texture border normalisations of :func:`transfer`: the official constant 9, or the true overlap count.
+TEXTURE_NORMS = ("official", "overlap")
+
+
+def _check_norm(norm: str) -> None:
+    if norm not in TEXTURE_NORMS:
+        raise ValueError(
+            f"texture_norm must be official (fold / 9, the official TTSR) or overlap (fold / patch-overlap "
+            f"count), got {norm!r}"
+        )
+
+
+def _transfer_dense(v, index, out_hw, ksize, stride, pad, norm="official"):
+    """Reference transfer: unfold V, gather patches, fold, divide by 9 (``official``) or the overlap count."""
     B, C = v.shape[:2]
-    vu = F.unfold(v, ksize, padding=pad, stride=stride)                    # (B, C*k*k, Lr)
+    vu = F.unfold(v, ksize, padding=pad, stride=stride)  # (B, C*k*k, Lr)
     t = torch.gather(vu, 2, index.unsqueeze(1).expand(-1, vu.shape[1], -1))  # (B, C*k*k, L)
     t = F.fold(t, out_hw, ksize, padding=pad, stride=stride)
+    if norm == "official":
+        return t / float((ksize // stride) ** 2)  # 9 at every level: the interior overlap count
     ones = torch.ones(1, ksize * ksize, index.shape[1], dtype=v.dtype, device=v.device)
     return t / F.fold(ones, out_hw, ksize, padding=pad, stride=stride)
 
 
-def _transfer_offsets(v, index, out_hw, ksize, stride, pad, q_hw, r_hw):
+def _transfer_offsets(v, index, out_hw, ksize, stride, pad, q_hw, r_hw, norm="official"):
     """Same result as :func:`_transfer_dense` without unfolded tensors: one gather per patch offset.
 
     Query patch (qy, qx) covers output pixels ``(s*qy - p + dy, s*qx - p + dx)``
     and takes V at ``(s*ry - p + dy, s*rx - p + dx)`` for its best match (ry, rx).
     """
     B, C, Hv, Wv = v.shape
-    (h, w), (hr, wr) = q_hw, r_hw
+    (h, w), (_, wr) = q_hw, r_hw
     Ho, Wo = out_hw
     vp = F.pad(v, (pad, pad, pad, pad)).reshape(B, C, -1)
     Wp = Wv + 2 * pad
-    base = (stride * (index // wr)) * Wp + stride * (index % wr)           # (B, L) top-left in padded V
+    base = (stride * (index // wr)) * Wp + stride * (index % wr)  # (B, L) top-left in padded V
     out = v.new_zeros(B, C, Ho + 2 * pad + stride, Wo + 2 * pad + stride)
     cnt = v.new_zeros(1, 1, Ho + 2 * pad + stride, Wo + 2 * pad + stride)
     for dy in range(ksize):
@@ -321,6 +352,8 @@ def _transfer_offsets(v, index, out_hw, ksize, stride, pad, q_hw, r_hw):
             out[:, :, dy : dy + stride * h : stride, dx : dx + stride * w : stride] += vals
             cnt[:, :, dy : dy + stride * h : stride, dx : dx + stride * w : stride] += 1
     out = out[:, :, pad : pad + Ho, pad : pad + Wo]
+    if norm == "official":
+        return out / float((ksize // stride) ** 2)
     return out / cnt[:, :, pad : pad + Ho, pad : pad + Wo]
 
 
@@ -328,7 +361,7 @@ def _transfer_offsets(v, index, out_hw, ksize, stride, pad, q_hw, r_hw):
 _DENSE_TRANSFER_BYTES = 256 * 2**20
 
 
-def transfer(v, index, q_hw, r_hw, level: int, dense: bool | None = None):
+def transfer(v, index, q_hw, r_hw, level: int, dense: bool | None = None, norm: str = "official"):
     """Transferred texture ``T`` at one level from hard-attention indices.
 
     Parameters
@@ -343,12 +376,19 @@ def transfer(v, index, q_hw, r_hw, level: int, dense: bool | None = None):
         ``True``: the unfold/fold form (memory grows with k*k*C*h*w); ``False``: one gather
         per patch offset (memory of the output only); ``None``: unfold/fold under autograd
         while its tensor stays below 256 MiB (its backward is cheaper), offsets otherwise.
+    norm : {"official", "overlap"}
+        ``"official"`` (default): the folded patches divided by the constant 9, as the official
+        TTSR ``SearchTransfer`` (``F.fold(...) / (3. * 3.)``), so positions within one patch of
+        the border (fewer than 9 overlapping patches) are damped: 4/9 at the corners, 6/9 along
+        the edges.  ``"overlap"``: divided by the true overlap count (a plain average everywhere;
+        this project's form before issue 25).  The interior is the same in both.
 
     Returns
     -------
     Tensor (B, C, f*h, f*w)
-        Patches of ``3f x 3f`` (stride f), overlaps averaged.
+        Patches of ``3f x 3f`` (stride f), folded and normalised by ``norm``.
     """
+    _check_norm(norm)
     f = {3: 1, 2: 2, 1: 4}[level]
     ksize, stride, pad = 3 * f, f, f
     out_hw = (q_hw[0] * f, q_hw[1] * f)
@@ -358,11 +398,11 @@ def transfer(v, index, q_hw, r_hw, level: int, dense: bool | None = None):
         big = v.shape[0] * v.shape[1] * ksize * ksize * index.shape[1] * v.element_size() > _DENSE_TRANSFER_BYTES
         dense = torch.is_grad_enabled() and v.requires_grad and not big
     if dense:
-        return _transfer_dense(v, index, out_hw, ksize, stride, pad)
-    return _transfer_offsets(v, index, out_hw, ksize, stride, pad, q_hw, r_hw)
+        return _transfer_dense(v, index, out_hw, ksize, stride, pad, norm)
+    return _transfer_offsets(v, index, out_hw, ksize, stride, pad, q_hw, r_hw, norm)
 
 
-def search_transfer(q, k, values, chunk: int | None = 1024, dense: bool = False):
+def search_transfer(q, k, values, chunk: int | None = 1024, dense: bool = False, norm: str = "official"):
     """Relevance search and texture transfer at the three LTE levels.
 
     Parameters
@@ -375,6 +415,8 @@ def search_transfer(q, k, values, chunk: int | None = 1024, dense: bool = False)
     dense : bool
         Dense relevance and unfold/fold transfer (the original form, for tests);
         otherwise chunked relevance and :func:`transfer`'s automatic choice.
+    norm : {"official", "overlap"}
+        Texture border normalisation (see :func:`transfer`).
 
     Returns
     -------
@@ -385,11 +427,12 @@ def search_transfer(q, k, values, chunk: int | None = 1024, dense: bool = False)
     """
     star, index = relevance(q, k, None if dense else chunk)
     q_hw, r_hw = tuple(q.shape[-2:]), tuple(k.shape[-2:])
-    T = tuple(transfer(v, index, q_hw, r_hw, lvl, True if dense else None) for v, lvl in zip(values, (1, 2, 3)))
+    T = tuple(transfer(v, index, q_hw, r_hw, lvl, True if dense else None, norm) for v, lvl in zip(values, (1, 2, 3)))
     return star.view(q.shape[0], 1, *q_hw), T
 
 
 # ---------------------------------------------------------------- TTSR
+
 
 def _up(x, f):
     return F.interpolate(x, scale_factor=f, mode="bicubic", align_corners=False)
@@ -458,6 +501,11 @@ class TTSR(nn.Module):
         Queries per relevance block, bounding memory (see :func:`relevance`).
     global_residual : bool
         Add ``lr_sr`` to the output.
+    texture_norm : {"official", "overlap"}
+        Border normalisation of the transferred textures ``T`` (see :func:`transfer`):
+        ``official`` (fold / 9, the official TTSR) or ``overlap`` (fold / overlap count).
+        Configs validated before issue 25 lack the key and were trained with ``overlap``;
+        :func:`sr.config.stored_config` restores it for their checkpoints.
 
     Forward: ``lr`` (B, 1, h, w), ``lr_sr`` (B, 1, 4h, 4w), ``ref``/``ref_sr`` (B, 1, Hr, Wr),
     all in [0, 1], sizes multiples of 4 for the reference.  Returns ``{"sr": (B, 1, 4h, 4w),
@@ -467,9 +515,19 @@ class TTSR(nn.Module):
     scale = 4
     uses_ref = True
 
-    def __init__(self, n_feats: int = 64, n_res_blocks=(16, 16, 8, 4), in_channels: int = 3,
-                 vgg19_weights: str | None = None, chunk: int = 1024, global_residual: bool = False):
+    def __init__(
+        self,
+        n_feats: int = 64,
+        n_res_blocks=(16, 16, 8, 4),
+        in_channels: int = 3,
+        vgg19_weights: str | None = None,
+        chunk: int = 1024,
+        global_residual: bool = False,
+        texture_norm: str = "official",
+    ):
         super().__init__()
+        _check_norm(texture_norm)
+        self.texture_norm = texture_norm
         nf, (n0, n1, n2, n3) = int(n_feats), (int(n) for n in n_res_blocks)
         self.in_channels, self.chunk, self.global_residual = int(in_channels), int(chunk), bool(global_residual)
         self.lte = LTE(self.in_channels, vgg19_weights)
@@ -493,11 +551,13 @@ class TTSR(nn.Module):
         if ref is None or ref_sr is None:
             raise ValueError("TTSR needs ref and ref_sr")
         if ref.shape != ref_sr.shape or ref.shape[-1] % 4 or ref.shape[-2] % 4:
-            raise ValueError(f"ref and ref_sr must match with sides multiples of 4, got {tuple(ref.shape)} vs {tuple(ref_sr.shape)}")
+            raise ValueError(
+                f"ref and ref_sr must match with sides multiples of 4, got {tuple(ref.shape)} vs {tuple(ref_sr.shape)}"
+            )
         lr_sr = _upsampled(lr, lr_sr, 4)
         _, _, q = self.lte(lr_sr)
         _, _, k = self.lte(ref_sr)
-        S, (T1, T2, T3) = search_transfer(q, k, self.lte(ref), self.chunk)
+        S, (T1, T2, T3) = search_transfer(q, k, self.lte(ref), self.chunk, norm=self.texture_norm)
         x = self.head(_to_net(lr, self.in_channels))
         x = x + self.sfe(x)
         x1 = x + self.fuse11(torch.cat([x, T3], 1)) * S
@@ -520,6 +580,7 @@ class TTSR(nn.Module):
 
 # ---------------------------------------------------------------- dual model (DMK)
 
+
 @ARCHS.register
 class DualModel(nn.Module):
     """Dual (closed-loop) model of TTSR-DMK: SR (B, C, H, W) -> LR estimate (B, C, H/s, W/s).
@@ -535,8 +596,12 @@ class DualModel(nn.Module):
             raise ValueError(f"scale must be a power of 2, got {scale}")
         layers = [_conv(in_channels, n_feats), nn.LeakyReLU(0.2, inplace=True)]
         for _ in range(n):
-            layers += [_conv(n_feats, n_feats, 3, 2), nn.LeakyReLU(0.2, inplace=True),
-                       _conv(n_feats, n_feats), nn.LeakyReLU(0.2, inplace=True)]
+            layers += [
+                _conv(n_feats, n_feats, 3, 2),
+                nn.LeakyReLU(0.2, inplace=True),
+                _conv(n_feats, n_feats),
+                nn.LeakyReLU(0.2, inplace=True),
+            ]
         layers.append(_conv(n_feats, in_channels))
         self.body = nn.Sequential(*layers)
 
@@ -546,12 +611,18 @@ class DualModel(nn.Module):
 
 # ---------------------------------------------------------------- RCAN
 
+
 class _RCAB(nn.Module):
     def __init__(self, nf, reduction):
         super().__init__()
         self.body = nn.Sequential(_conv(nf, nf), nn.ReLU(inplace=True), _conv(nf, nf))
-        self.ca = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Conv2d(nf, max(1, nf // reduction), 1), nn.ReLU(inplace=True),
-                                nn.Conv2d(max(1, nf // reduction), nf, 1), nn.Sigmoid())
+        self.ca = nn.Sequential(
+            nn.AdaptiveAvgPool2d(1),
+            nn.Conv2d(nf, max(1, nf // reduction), 1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(max(1, nf // reduction), nf, 1),
+            nn.Sigmoid(),
+        )
 
     def forward(self, x):
         r = self.body(x)
@@ -576,13 +647,22 @@ class RCAN(nn.Module):
 
     uses_ref = False
 
-    def __init__(self, n_feats: int = 64, n_resgroups: int = 10, n_resblocks: int = 20, reduction: int = 16,
-                 in_channels: int = 3, scale: int = 4, global_residual: bool = False):
+    def __init__(
+        self,
+        n_feats: int = 64,
+        n_resgroups: int = 10,
+        n_resblocks: int = 20,
+        reduction: int = 16,
+        in_channels: int = 3,
+        scale: int = 4,
+        global_residual: bool = False,
+    ):
         super().__init__()
         self.scale, self.in_channels, self.global_residual = int(scale), int(in_channels), bool(global_residual)
         self.head = _conv(self.in_channels, n_feats)
-        self.body = nn.Sequential(*[_ResidualGroup(n_feats, n_resblocks, reduction) for _ in range(n_resgroups)],
-                                  _conv(n_feats, n_feats))
+        self.body = nn.Sequential(
+            *[_ResidualGroup(n_feats, n_resblocks, reduction) for _ in range(n_resgroups)], _conv(n_feats, n_feats)
+        )
         self.up = _upsampler(n_feats, self.scale)
         self.tail = _conv(n_feats, self.in_channels)
 
@@ -596,6 +676,7 @@ class RCAN(nn.Module):
 
 
 # ---------------------------------------------------------------- ESRGAN generator
+
 
 class _DenseBlock(nn.Module):
     def __init__(self, nf, gc):
@@ -630,8 +711,14 @@ class RRDBNet(nn.Module):
     uses_ref = False
     scale = 4
 
-    def __init__(self, n_feats: int = 64, n_blocks: int = 23, growth: int = 32, in_channels: int = 3,
-                 global_residual: bool = False):
+    def __init__(
+        self,
+        n_feats: int = 64,
+        n_blocks: int = 23,
+        growth: int = 32,
+        in_channels: int = 3,
+        global_residual: bool = False,
+    ):
         super().__init__()
         self.in_channels, self.global_residual = int(in_channels), bool(global_residual)
         nf = int(n_feats)
@@ -670,23 +757,93 @@ class Bicubic(nn.Module):
 
 # ---------------------------------------------------------------- discriminator
 
+#: Critic heads: the official TTSR's flatten + Linear(512*(s/32)^2, 1024), or the pre-issue-25 average pool.
+CRITIC_HEADS = ("flatten", "avgpool")
+
+
+def _stage_side(side: int, n_stages: int) -> int:
+    """Side after ``n_stages`` stride-2 3x3 convs with padding 1: ``ceil(side / 2)`` each (``side / 32`` for 5 at multiples of 32)."""
+    for _ in range(n_stages):
+        side = (side - 1) // 2 + 1
+    return side
+
+
 @ARCHS.register
 class Discriminator(nn.Module):
-    """WGAN-GP critic: strided convs + LeakyReLU, global average pool, linear; no normalisation.
+    """WGAN-GP critic: strided conv stages + LeakyReLU, then a head; no normalisation.
 
-    Input (B, 1, H, W) in [-1, 1] (:class:`sr.losses.AdversarialLoss` maps to it), any H, W >= 32;
-    output (B,) critic scores.
+    The body is the official TTSR discriminator's (``model/discriminator.py``): ``n_stages``
+    stages of conv 3x3 + LeakyReLU(0.2) and stride-2 conv 3x3 + LeakyReLU(0.2), with
+    ``min(n_feats * 2**i, 512)`` channels (32, 64, 128, 256, 512 at the defaults).
+
+    Parameters
+    ----------
+    in_channels : int
+        1 (gray SR images; the official critic takes RGB).
+    n_feats, n_stages : int
+        Width of the first stage (32) and number of stages (5).
+    head : {"flatten", "avgpool"}
+        ``"flatten"`` (default, the official head): the (B, C, s', s') features flattened into
+        ``Linear(C * s'^2, 1024)`` + LeakyReLU(0.2) + ``Linear(1024, 1)``, where ``s'`` is
+        ``input_size`` after the stride-2 stages (``s / 32`` for 5 stages when ``s`` is a
+        multiple of 32: 12800 inputs at the official 160, 2048 = 512 * 2 * 2 at 48); the critic then
+        takes only ``input_size`` x ``input_size`` images.  ``"avgpool"``: this project's head
+        before issue 25, global average pool + ``Linear(C, 256)`` + LeakyReLU + ``Linear(256, 1)``,
+        any input size; needed to load critics saved before issue 25.
+    input_size : int
+        Side of the (square) critic input for the flatten head: the training crop
+        (:func:`sr.config.validate` fills it from ``data.crop`` when not given; official 160).
+
+    Input (B, in_channels, H, W) in [-1, 1] (:class:`sr.losses.AdversarialLoss` maps to it),
+    H = W = ``input_size`` (flatten) or any H, W >= 32 (avgpool); output (B,) critic scores.
     """
 
-    def __init__(self, in_channels: int = 1, n_feats: int = 32, n_stages: int = 5):
+    def __init__(
+        self, in_channels: int = 1, n_feats: int = 32, n_stages: int = 5, head: str = "flatten", input_size: int = 160
+    ):
         super().__init__()
+        if head not in CRITIC_HEADS:
+            raise ValueError(
+                f"discriminator head must be flatten (official TTSR) or avgpool (before issue 25), got {head!r}"
+            )
+        if isinstance(input_size, bool) or not isinstance(input_size, int) or input_size < 1:
+            raise ValueError(
+                f"discriminator input_size must be a positive integer (the training crop side), got {input_size!r}"
+            )
+        self.head, self.input_size = head, int(input_size)
         layers, c = [], in_channels
         for i in range(n_stages):
             o = min(n_feats * 2**i, 512)
             layers += [_conv(c, o), nn.LeakyReLU(0.2, inplace=True), _conv(o, o, 3, 2), nn.LeakyReLU(0.2, inplace=True)]
             c = o
         self.body = nn.Sequential(*layers)
-        self.fc = nn.Sequential(nn.Linear(c, 256), nn.LeakyReLU(0.2, inplace=True), nn.Linear(256, 1))
+        if head == "flatten":
+            n_in = c * _stage_side(self.input_size, n_stages) ** 2
+            self.fc = nn.Sequential(nn.Linear(n_in, 1024), nn.LeakyReLU(0.2, inplace=True), nn.Linear(1024, 1))
+        else:
+            self.fc = nn.Sequential(nn.Linear(c, 256), nn.LeakyReLU(0.2, inplace=True), nn.Linear(256, 1))
 
     def forward(self, x):
-        return self.fc(self.body(x).mean(dim=(2, 3))).squeeze(1)
+        if self.head == "avgpool":
+            return self.fc(self.body(x).mean(dim=(2, 3))).squeeze(1)
+        if tuple(x.shape[-2:]) != (self.input_size, self.input_size):
+            raise ValueError(
+                f"the critic's flatten head takes {self.input_size}x{self.input_size} images "
+                f"(discriminator.input_size), got {tuple(x.shape[-2:])}: set discriminator.input_size "
+                "to the training crop side"
+            )
+        return self.fc(self.body(x).flatten(1)).squeeze(1)
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """As :meth:`torch.nn.Module.load_state_dict`; a critic of the other head is refused in one line."""
+        w = state_dict.get("fc.0.weight")
+        if w is not None and tuple(w.shape) != tuple(self.fc[0].weight.shape):
+            pooled = tuple(w.shape) == (256, self.body[-2].out_channels)  # the avgpool head's first layer
+            saved = "avgpool" if pooled else "flatten"
+            fix = "" if pooled else f" and discriminator.input_size to its crop ({w.shape[1]} flattened features)"
+            raise ValueError(
+                f"the saved critic has the {saved} head (fc.0 {tuple(w.shape)}) but this critic has the "
+                f"{self.head} head (fc.0 {tuple(self.fc[0].weight.shape)}): set discriminator.head={saved}{fix} "
+                "to load it (critics saved before issue 25 have the avgpool head)"
+            )
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)

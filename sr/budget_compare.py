@@ -51,8 +51,19 @@ def compare(short, long, arms, seeds, kernels=_KERNELS) -> list[dict]:
                 raise ValueError(f"{arm} {k}: the two campaigns have different test sets ({a.shape} vs {b.shape})")
             m, lo, hi = _t_interval(b.mean(axis=1) - a.mean(axis=1))
             blo, bhi = _bootstrap((b - a).mean(axis=0))
-            rows.append(dict(kernel=k, arm=arm, short=float(a.mean()), long=float(b.mean()), diff=m, ci_lo=lo,
-                             ci_hi=hi, boot_lo=blo, boot_hi=bhi))
+            rows.append(
+                dict(
+                    kernel=k,
+                    arm=arm,
+                    short=float(a.mean()),
+                    long=float(b.mean()),
+                    diff=m,
+                    ci_lo=lo,
+                    ci_hi=hi,
+                    boot_lo=blo,
+                    boot_hi=bhi,
+                )
+            )
     return rows
 
 
@@ -69,13 +80,17 @@ def main(argv=None) -> int:
     except (OSError, ValueError) as exc:
         print(f"budget_compare: {exc}", file=sys.stderr)
         return 2
-    print(f"PSNR (dB, gray), {a.long} minus {a.short}, seeds {' '.join(map(str, a.seeds))}; 95% t interval "
-          "across seeds and per-image bootstrap.\n")
+    print(
+        f"PSNR (dB, gray), {a.long} minus {a.short}, seeds {' '.join(map(str, a.seeds))}; 95% t interval "
+        "across seeds and per-image bootstrap.\n"
+    )
     print("| kernel | arm | short budget | long budget | diff | 95% CI (seeds) | 95% CI (bootstrap) |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['kernel']} | {r['arm']} | {r['short']:.3f} | {r['long']:.3f} | {r['diff']:+.3f} | "
-              f"{r['ci_lo']:+.3f} to {r['ci_hi']:+.3f} | {r['boot_lo']:+.3f} to {r['boot_hi']:+.3f} |")
+        print(
+            f"| {r['kernel']} | {r['arm']} | {r['short']:.3f} | {r['long']:.3f} | {r['diff']:+.3f} | "
+            f"{r['ci_lo']:+.3f} to {r['ci_hi']:+.3f} | {r['boot_lo']:+.3f} to {r['boot_hi']:+.3f} |"
+        )
     return 0
 
 

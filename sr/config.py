@@ -18,7 +18,7 @@ import yaml
 
 from synxray.sr.registry import ARCHS, LOSSES
 
-__all__ = ["DEFAULTS", "load_config", "validate", "apply_overrides"]
+__all__ = ["DEFAULTS", "LEGACY", "load_config", "validate", "apply_overrides", "stored_config", "form_conflicts"]
 
 #: Every accepted key and its default (``None`` where there is no default).
 DEFAULTS = {
@@ -30,46 +30,113 @@ DEFAULTS = {
     "losses": [{"type": "L1Loss", "weight": 1.0}],
     "discriminator": {"type": "Discriminator"},
     "data": {
-        "source": "phantom",      # phantom | chest_ct | folder
-        "volume_size": 128,       # phantom voxels per axis
-        "image_size": None,       # resize views to this side (None: volume size)
-        "n_train": 40, "n_val": 6, "n_test": 12,
-        "seed": 0,
-        "crop": 64,               # training crop side (HR pixels)
+        "source": "phantom",  # phantom | chest_ct | folder
+        "volume_size": 128,  # phantom voxels per axis
+        "image_size": None,  # resize views to this side (None: volume size)
+        "n_train": 40,
+        "n_val": 6,
+        "n_test": 12,
+        "seed": 0,  # the split: angles and references (rendered sources)
+        "sample_seed": None,  # training crop boxes, flips, per-sample kernels; null: data.seed
+        "min_test_angle": 10.0,  # degrees between any test view's axis and every train/val view and reference
+        "test_source": None,  # render the test views from another CT (phantom | chest_ct | CT path)
+        "crop": 64,  # training crop side (HR pixels)
         "crops_per_pair": 5,
         "kernels": ["pil_bicubic"],  # >1: random per sample (multi-kernel, DMK)
         "kernel": "pil_bicubic",  # validation kernel
-        "augment": True,          # random flip / transpose of training crops (both paths)
-        "val_fraction": 0.1,      # folder datasets: share of training angles held out for validation
+        "augment": True,  # random flip / transpose of training crops (both paths)
+        "val_fraction": 0.1,  # folder datasets: share of training angles held out for validation
         "cache_dir": ".cache/sr",
-        "train_path": None, "val_path": None, "test_path": None,
+        "train_path": None,
+        "val_path": None,
+        "test_path": None,
     },
     "train": {
         "epochs": 10,
-        "max_steps": None,        # stop after this many generator steps (a fixed budget)
+        "max_steps": None,  # stop after this many generator steps (a fixed budget)
         "batch_size": 4,
         "lr": 1.0e-4,
-        "lr_lte": 1.0e-5,         # texture extractor's own group (official lr_rate_lte); null: same as lr
+        "lr_lte": 1.0e-5,  # texture extractor's own group (official lr_rate_lte); null: same as lr
         "betas": [0.9, 0.999],
         "eps": 1.0e-8,
-        "warmup_epochs": 0,       # TTSR warm-up: reconstruction loss only
-        "critic_steps": 2,        # WGAN-GP critic steps per generator step (official GAN_k)
+        "warmup_epochs": 0,  # TTSR warm-up: reconstruction loss only
+        "critic_steps": 2,  # WGAN-GP critic steps per generator step (official GAN_k)
         "critic_lr": 1.0e-4,
         "critic_betas": [0.0, 0.9],
-        "val_every": 1,           # epochs
-        "log_every": 10,          # steps
+        "val_every": 1,  # epochs
+        "log_every": 10,  # steps
         "checkpoint_every": None,  # steps (also at every epoch end)
-        "time_limit_s": None,     # end this process after this many wall seconds (a slice; resume=auto continues)
-        "best_fp16": False,       # best.pt weights in float16 (evaluation only; last.pt stays exact float32)
+        "time_limit_s": None,  # end this process after this many wall seconds (a slice; resume=auto continues)
+        "best_fp16": False,  # best.pt weights in float16 (evaluation only; last.pt stays exact float32)
         "checkpoint_precision": "fp32",  # last.pt: fp32 exact resume, fp16 half the size (approximate resume)
-        "out_dir": None,          # default runs/<name>
-        "resume": None,           # checkpoint path, or "auto" (out_dir/last.pt if present)
-        "progress": True,         # training progress bar
-        "val_progress": True,     # validation progress bar (shown even when progress is off)
-        "threads": None,          # torch.set_num_threads
+        "out_dir": None,  # default runs/<name>
+        "resume": None,  # checkpoint path, or "auto" (out_dir/last.pt if present)
+        "progress": True,  # training progress bar
+        "val_progress": True,  # validation progress bar (shown even when progress is off)
+        "threads": None,  # torch.set_num_threads
         "deterministic": True,
     },
 }
+
+
+#: The forms in use before issue 25, for configs stored without these keys (:func:`stored_config`):
+#: (section, key, value, only for this ``type``).
+LEGACY = (
+    ("network", "texture_norm", "overlap", "TTSR"),
+    ("discriminator", "head", "avgpool", "Discriminator"),
+    ("data", "min_test_angle", 0.0, None),
+    ("data", "sample_seed", None, None),
+    ("data", "test_source", None, None),
+)
+
+
+def _accepts(cls, key: str) -> bool:
+    return key in inspect.signature(cls.__init__).parameters
+
+
+def stored_config(cfg: dict) -> dict:
+    """A config stored in a checkpoint or ``config.json``, with the pre-issue-25 forms where its keys are absent.
+
+    :func:`validate` writes every one of these keys since issue 25, so a stored
+    config without one was trained before it: with the overlap-count texture
+    normalisation, the average-pool critic head, no test-angle rule and ``data.seed`` for
+    the training samples.  Returns a new dict; a config that has the keys is unchanged.
+    """
+    cfg = copy.deepcopy(cfg)
+    for sect, key, value, typ in LEGACY:
+        node = cfg.get(sect)
+        if isinstance(node, dict) and key not in node and (typ is None or node.get("type") == typ):
+            node[key] = value
+    return cfg
+
+
+def form_conflicts(stored: dict, cfg: dict) -> str:
+    """'' if ``cfg`` may resume a run written with ``stored`` (a checkpoint's config), else a one-line reason.
+
+    Compares the keys of :data:`LEGACY` (the stored side read by :func:`stored_config`), which
+    change what is trained but not the shapes a state dict checks; the critic head is left to
+    :meth:`sr.archs.Discriminator.load_state_dict` (its shape differs, and runs without an
+    adversarial loss have no critic).
+    """
+    stored = stored_config(stored or {})
+    bad = []
+    for sect, key, _, typ in LEGACY:
+        if sect == "discriminator":
+            continue
+        a, b = stored.get(sect) or {}, cfg.get(sect) or {}
+        if typ is not None and (a.get("type") != typ or b.get("type") != typ):
+            continue
+        va, vb = a.get(key), b.get(key)
+        if (sect, key) == ("data", "sample_seed"):  # null means data.seed: compare the seeds actually used
+            va, vb = (a.get("seed") if va is None else va), (b.get("seed") if vb is None else vb)
+        if va != vb:
+            bad.append(f"{sect}.{key}={va!r}" + ("" if vb is None else f" (this config: {vb!r})"))
+    if not bad:
+        return ""
+    return (
+        f"it was trained with {', '.join(bad)}: resume with these overrides (forms before issue 25 "
+        "where the run is older), or start again (train.resume=null)"
+    )
 
 
 def _check_kwargs(cls, opt: dict, where: str) -> None:
@@ -78,8 +145,10 @@ def _check_kwargs(cls, opt: dict, where: str) -> None:
         return
     for k in opt:
         if k != "type" and k not in params:
-            raise ValueError(f"unknown config key '{where}.{k}' for {cls.__name__}; "
-                             f"accepted: {', '.join(p for p in params if p != 'self')}")
+            raise ValueError(
+                f"unknown config key '{where}.{k}' for {cls.__name__}; "
+                f"accepted: {', '.join(p for p in params if p != 'self')}"
+            )
 
 
 def _merge(defaults: dict, given: dict, where: str) -> dict:
@@ -95,6 +164,28 @@ def _merge(defaults: dict, given: dict, where: str) -> dict:
         else:
             out[k] = v
     return out
+
+
+def _fill_forms(cfg: dict) -> None:
+    """Write the issue-25 defaults into ``network`` / ``discriminator`` so stored configs name them.
+
+    ``texture_norm`` official; critic ``head`` flatten with ``input_size`` the training crop
+    (``data.crop`` for the rendered sources; the class default 160, the folder patch size
+    ``synxray dataset --crop-size`` ships, for folders).
+    """
+    net, disc = cfg["network"], cfg["discriminator"]
+    if _accepts(ARCHS.get(net["type"]), "texture_norm"):
+        net.setdefault("texture_norm", "official")
+    dcls = ARCHS.get(disc["type"])
+    if _accepts(dcls, "head"):
+        disc.setdefault("head", "flatten")
+        if (
+            disc["head"] == "flatten"
+            and "input_size" not in disc
+            and cfg["data"]["source"] != "folder"
+            and isinstance(cfg["data"]["crop"], int)
+        ):
+            disc["input_size"] = cfg["data"]["crop"]
 
 
 def validate(cfg: dict) -> dict:
@@ -116,6 +207,7 @@ def validate(cfg: dict) -> dict:
         if not isinstance(opt, dict) or "type" not in opt:
             raise ValueError(f"config key '{sect}' needs a 'type'")
         _check_kwargs(reg.get(opt["type"]), opt, sect)
+    _fill_forms(cfg)
     if not isinstance(cfg["losses"], list) or not cfg["losses"]:
         raise ValueError("config key 'losses' must be a non-empty list of {type, weight, ...}")
     for i, opt in enumerate(cfg["losses"]):
@@ -124,19 +216,26 @@ def validate(cfg: dict) -> dict:
         _check_kwargs(LOSSES.get(opt["type"]), opt, f"losses[{i}]")
         w = opt.get("weight", 1.0)
         if isinstance(w, bool) or not isinstance(w, (int, float)):
-            raise ValueError(f"config key 'losses[{i}].weight' must be a number, got {w!r} (YAML reads 3e-3 as text: write 3.0e-3)")
+            raise ValueError(
+                f"config key 'losses[{i}].weight' must be a number, got {w!r} (YAML reads 3e-3 as text: write 3.0e-3)"
+            )
         if opt["type"] == "FDLoss" and opt.get("norm", "backward") not in ("backward", "ortho"):
-            raise ValueError(f"config key 'losses[{i}].norm': FDLoss norm must be backward (thesis) or ortho, "
-                             f"got {opt['norm']!r}")
+            raise ValueError(
+                f"config key 'losses[{i}].norm': FDLoss norm must be backward (thesis) or ortho, got {opt['norm']!r}"
+            )
     t, d = cfg["train"], cfg["data"]
     for k in ("epochs", "batch_size", "critic_steps", "val_every", "log_every"):
         if not isinstance(t[k], int) or t[k] < (0 if k == "epochs" else 1):
             raise ValueError(f"config key 'train.{k}' must be a positive integer, got {t[k]!r}")
     if t["time_limit_s"] is not None and not (isinstance(t["time_limit_s"], (int, float)) and t["time_limit_s"] >= 0):
-        raise ValueError(f"config key 'train.time_limit_s' must be a number of seconds >= 0 or null, got {t['time_limit_s']!r}")
+        raise ValueError(
+            f"config key 'train.time_limit_s' must be a number of seconds >= 0 or null, got {t['time_limit_s']!r}"
+        )
     if t["checkpoint_precision"] not in ("fp32", "fp16"):
-        raise ValueError("config key 'train.checkpoint_precision' must be fp32 (exact resume) or fp16 (approximate, "
-                         f"half the size), got {t['checkpoint_precision']!r}")
+        raise ValueError(
+            "config key 'train.checkpoint_precision' must be fp32 (exact resume) or fp16 (approximate, "
+            f"half the size), got {t['checkpoint_precision']!r}"
+        )
     for k in ("max_steps", "checkpoint_every"):
         if t[k] is not None and (not isinstance(t[k], int) or t[k] < 1):
             raise ValueError(f"config key 'train.{k}' must be a positive integer or null, got {t[k]!r}")
@@ -154,6 +253,23 @@ def validate(cfg: dict) -> dict:
     for k in list(d["kernels"]) + [d["kernel"]]:
         if k not in KERNELS:
             raise ValueError(f"config key 'data.kernels' has unknown kernel {k!r}; choose from {', '.join(KERNELS)}")
+    if d["sample_seed"] is not None and (isinstance(d["sample_seed"], bool) or not isinstance(d["sample_seed"], int)):
+        raise ValueError(
+            f"config key 'data.sample_seed' must be an integer or null (data.seed), got {d['sample_seed']!r}"
+        )
+    m = d["min_test_angle"]
+    if isinstance(m, bool) or not isinstance(m, (int, float)) or not 0 <= m <= 90:
+        raise ValueError(f"config key 'data.min_test_angle' must be degrees in [0, 90], got {m!r}")
+    if d["test_source"] is not None and d["source"] == "folder":
+        raise ValueError("config key 'data.test_source' applies to rendered sources (phantom, chest_ct), not folder")
+    if (
+        d["test_source"] is not None
+        and d["test_source"] not in ("phantom", "chest_ct")
+        and not Path(str(d["test_source"])).exists()
+    ):
+        raise ValueError(
+            f"config key 'data.test_source' must be phantom, chest_ct or an existing CT path, got {d['test_source']!r}"
+        )
     if cfg["scale"] != 4:
         raise ValueError(f"config key 'scale': only x4 is implemented, got {cfg['scale']!r}")
     if t["out_dir"] is None:

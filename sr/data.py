@@ -30,7 +30,21 @@ from torch.utils.data import Dataset
 
 from synxray.degrade import KERNELS, downscale, resize
 
-__all__ = ["PairDataset", "FolderDataset", "open_folder", "test_levels", "synxray_s", "render_views", "load_volume", "build_datasets", "to_tensor"]
+__all__ = [
+    "PairDataset",
+    "FolderDataset",
+    "open_folder",
+    "test_levels",
+    "synxray_s",
+    "rendered_views",
+    "render_views",
+    "view_distance",
+    "view_axis",
+    "MIN_TEST_ANGLE",
+    "load_volume",
+    "build_datasets",
+    "to_tensor",
+]
 
 log = logging.getLogger("sr")
 
@@ -48,8 +62,14 @@ def make_sample(hr8: np.ndarray, ref8: np.ndarray, kernel: str = "pil_bicubic", 
     if lr8 is None:
         lr8 = downscale(hr8, kernel, scale)
     ref_sr8 = resize(downscale(ref8, "pil_bicubic", scale), ref8.shape, "pil_bicubic")
-    return {"LR": to_tensor(lr8), "LR_sr": to_tensor(resize(lr8, hr8.shape, "pil_bicubic")), "HR": to_tensor(hr8),
-            "Ref": to_tensor(ref8), "Ref_sr": to_tensor(ref_sr8), "kernel": kernel}
+    return {
+        "LR": to_tensor(lr8),
+        "LR_sr": to_tensor(resize(lr8, hr8.shape, "pil_bicubic")),
+        "HR": to_tensor(hr8),
+        "Ref": to_tensor(ref8),
+        "Ref_sr": to_tensor(ref_sr8),
+        "kernel": kernel,
+    }
 
 
 def _flip_transpose(hr, ref, rng):
@@ -81,8 +101,17 @@ class PairDataset(Dataset):
         All randomness derives from ``(seed, epoch, index)``, so resumed runs see the same samples.
     """
 
-    def __init__(self, hr, ref, crop: int | None = None, crops_per_pair: int = 1, kernels=("pil_bicubic",),
-                 scale: int = 4, augment: bool = False, seed: int = 0):
+    def __init__(
+        self,
+        hr,
+        ref,
+        crop: int | None = None,
+        crops_per_pair: int = 1,
+        kernels=("pil_bicubic",),
+        scale: int = 4,
+        augment: bool = False,
+        seed: int = 0,
+    ):
         if len(hr) != len(ref) or len(hr) == 0:
             raise ValueError(f"need equally many HR and Ref views (>0), got {len(hr)} and {len(ref)}")
         for k in kernels:
@@ -134,7 +163,11 @@ class FolderDataset(Dataset):
     (lines with their own LR are not augmented).
     """
 
-    _HR, _REF, _LR = ("HR", "hr", "input", "hr_path", "input_path"), ("Ref", "ref", "reference", "ref_path"), ("LR", "lr", "lr_path")
+    _HR, _REF, _LR = (
+        ("HR", "hr", "input", "hr_path", "input_path"),
+        ("Ref", "ref", "reference", "ref_path"),
+        ("LR", "lr", "lr_path"),
+    )
 
     def __init__(self, root, kernel: str | None = None, scale: int = 4, augment: bool = False, seed: int = 0):
         from PIL import Image
@@ -144,6 +177,11 @@ class FolderDataset(Dataset):
         self.augment, self.seed, self.epoch = bool(augment), int(seed), 0
         man = self.root / "manifest.jsonl"
         if not man.is_file():
+            if (self.root / ".work").is_dir():  # a 'synxray dataset' build that has not finished
+                raise OSError(
+                    f"{root}: the dataset build has not finished (no manifest.jsonl yet); rerun the same "
+                    f"'synxray dataset' command to resume it, 'synxray dataset verify {root}' says what is missing"
+                )
             raise OSError(f"{root}: no manifest.jsonl (expected a dataset folder)")
         self.rows = []
         for n, line in enumerate(man.read_text().splitlines(), 1):
@@ -152,7 +190,9 @@ class FolderDataset(Dataset):
             row = json.loads(line)
             hr, ref = self._pick(row, self._HR), self._pick(row, self._REF)
             if hr is None or ref is None:
-                raise ValueError(f"{man}:{n}: a line needs an HR ({'/'.join(self._HR)}) and a Ref ({'/'.join(self._REF)}) image")
+                raise ValueError(
+                    f"{man}:{n}: a line needs an HR ({'/'.join(self._HR)}) and a Ref ({'/'.join(self._REF)}) image"
+                )
             self.rows.append((hr, ref, self._pick(row, self._LR), row.get("kernel")))
         if not self.rows:
             raise ValueError(f"{man} lists no samples")
@@ -165,7 +205,11 @@ class FolderDataset(Dataset):
         return None
 
     def _read(self, rel):
-        im = np.asarray(self._Image.open(self.root / rel).convert("L"))
+        from synxray._shared.images import read_image
+        from synxray.datasets.manifest import contained_path
+
+        # the manifest may not name files outside the folder; the size is checked before decoding
+        im = read_image(contained_path(self.root, rel), "dataset image", gray=True)
         return im
 
     def __len__(self):
@@ -184,8 +228,15 @@ class FolderDataset(Dataset):
         self.epoch = int(epoch)
 
 
-def open_folder(root, split: str = "test", kernel: str | None = None, *, val_fraction: float = 0.0,
-                augment: bool = False, level: int | None = None) -> Dataset:
+def open_folder(
+    root,
+    split: str = "test",
+    kernel: str | None = None,
+    *,
+    val_fraction: float = 0.0,
+    augment: bool = False,
+    level: int | None = None,
+) -> Dataset:
     """A dataset folder: one built by ``synxray dataset`` (``dataset.json`` present; its
     ``SynXrayRefSR`` / ``ChestXrayRef`` / ``SynXraySISR`` class), else a :class:`FolderDataset`.
 
@@ -211,8 +262,9 @@ def open_folder(root, split: str = "test", kernel: str | None = None, *, val_fra
         if cls is None:
             raise ValueError(f"{root}: unknown dataset recipe {recipe!r}")
         kw = {"level": level} if (level is not None and cls is not SynXraySISR) else {}
-        return cls(root, split, kernel=kernel, val_fraction=val_fraction if split != "test" else 0.0,
-                   augment=augment, **kw)
+        return cls(
+            root, split, kernel=kernel, val_fraction=val_fraction if split != "test" else 0.0, augment=augment, **kw
+        )
     return FolderDataset(root, None if kernel == "random" else kernel, augment=augment)
 
 
@@ -233,6 +285,7 @@ def test_levels(root) -> list:
 
 # ---------------------------------------------------------------- rendering a small SynXray-S-style set
 
+
 def _downsample(gray: np.ndarray, size: int) -> np.ndarray:
     """Block-mean the volume by the integer factor that brings its largest axis nearest ``size``."""
     f = max(1, int(round(max(gray.shape) / float(size))))
@@ -249,7 +302,9 @@ def load_volume(source: str = "phantom", size: int = 128):
     ``"phantom"``: :func:`synxray.head_phantom`.  ``"chest_ct"``: the real chest CT
     (``synxray.fetch_example("chest-ct-nifti")``, ``load_ct(view="ap")``, so angles
     (0, 0) give a frontal radiograph), block-mean downsampled; if it cannot be
-    fetched the phantom is used and a warning logged.
+    fetched the phantom is used and a warning logged.  Any other string is a CT path
+    that :func:`synxray.load_ct` reads (DICOM folder, NIfTI, ``.npy``, slice folder),
+    block-mean downsampled; the source used is then the resolved path.
     """
     import synxray
 
@@ -258,9 +313,14 @@ def load_volume(source: str = "phantom", size: int = 128):
             vol = synxray.load_ct(synxray.fetch_example("chest-ct-nifti"), view="ap")
             return _downsample(np.asarray(vol.gray), size), "chest_ct"
         except Exception as exc:  # no network / no wheel: fall back, loudly
-            log.warning("chest CT unavailable (%s); using the head phantom", str(exc).splitlines()[0] if str(exc) else exc)
+            log.warning(
+                "chest CT unavailable (%s); using the head phantom", str(exc).splitlines()[0] if str(exc) else exc
+            )
     elif source != "phantom":
-        raise ValueError(f"data source must be 'phantom' or 'chest_ct', got {source!r}")
+        if not isinstance(source, (str, os.PathLike)) or not Path(source).exists():
+            raise ValueError(f"data source must be 'phantom', 'chest_ct' or an existing CT path, got {source!r}")
+        vol = synxray.load_ct(source)
+        return _downsample(np.asarray(vol.gray), size), str(Path(source).resolve())
     return synxray.head_phantom(size), "phantom"
 
 
@@ -282,30 +342,102 @@ def _ref_angles(rng, angles, spread=45.0):
     return [(tx + float(rng.uniform(-spread, spread)), ty + float(rng.uniform(-spread, spread))) for tx, ty in angles]
 
 
-def synxray_s(source: str = "phantom", volume_size: int = 128, image_size: int | None = None, n_train: int = 40,
-              n_val: int = 6, n_test: int = 12, seed: int = 0, cache_dir=None, backend: str = "numba") -> dict:
+#: Default least angle (degrees) between a test view's projection axis and every view training saw.
+MIN_TEST_ANGLE = 10.0
+
+
+def view_axis(angles) -> np.ndarray:
+    """Unit projection (ray) directions (N, 3) in volume (x, y, z) coordinates of views ``(tx, ty)`` degrees (N, 2).
+
+    The parallel projector rotates by ``M = Rx(tx) @ Ry(ty)`` and integrates along its z'
+    axis, so the ray direction is row 2 of ``M``: ``(-cos tx sin ty, sin tx, cos tx cos ty)``.
+    """
+    a = np.radians(np.asarray(angles, np.float64).reshape(-1, 2))
+    cx, sx, cy, sy = np.cos(a[:, 0]), np.sin(a[:, 0]), np.cos(a[:, 1]), np.sin(a[:, 1])
+    return np.stack([-cx * sy, sx, cx * cy], axis=1)
+
+
+def view_distance(a, b) -> np.ndarray:
+    """Angles (degrees, 0..90) between the projection axes of views ``a`` (N, 2) and ``b`` (M, 2): (N, M).
+
+    The axes are compared as unoriented lines: a parallel projection along ``-d`` is the
+    mirror image of the one along ``d`` (training flips its crops), and a roll about the
+    axis only rotates the image, so both count as the same view (distance 0).
+    """
+    c = np.abs(view_axis(a) @ view_axis(b).T)
+    return np.degrees(np.arccos(np.clip(c, 0.0, 1.0)))
+
+
+def synxray_s(
+    source: str = "phantom",
+    volume_size: int = 128,
+    image_size: int | None = None,
+    n_train: int = 40,
+    n_val: int = 6,
+    n_test: int = 12,
+    seed: int = 0,
+    cache_dir=None,
+    backend: str = "numba",
+    *,
+    min_test_angle: float = MIN_TEST_ANGLE,
+    test_source: str | None = None,
+) -> dict:
     """A small SynXray-S-style set: train/val inputs on the 24-degree grid, test on the 20-degree grid.
 
     Validation inputs and then train inputs are drawn from the 15x15 grid of
     24-degree steps, disjoint (train reuses its angles, with new references,
     beyond 225 - n_val pairs); test inputs from a 20-degree grid, excluding angles on the
-    24-degree grid.  Each input's reference is drawn uniformly within +-45 degrees
-    per axis (SPEC 6).  All views come from one volume, so the test set is held
-    out by viewing angle, not by patient.
+    24-degree grid and, in a random order, every angle whose projection axis lies within
+    ``min_test_angle`` degrees (:func:`view_distance`) of any train or validation input or
+    reference.  Each input's reference is drawn uniformly within +-45 degrees per axis
+    (SPEC 6).  The train and validation views do not depend on ``min_test_angle`` or
+    ``test_source``; with ``min_test_angle=0`` the test views are those of the form
+    before issue 25.
+
+    Parameters
+    ----------
+    min_test_angle : float
+        Least angle (degrees) between a test input's axis and every training view (10).
+        ``ValueError`` when fewer than ``n_test`` grid angles qualify.
+    test_source : str, optional
+        Render the test inputs and their references from this other CT (``"phantom"``,
+        ``"chest_ct"`` or a CT path, see :func:`load_volume`) at the same test angles: a test
+        on a CT that training never saw.  ``ValueError`` if it resolves to the training CT.
 
     Returns
     -------
     dict
-        ``{"train"|"val"|"test": (hr uint8 (N, S, S), ref uint8 (N, S, S), angles list)}``, ``"source"``.
+        ``{"train"|"val"|"test": (hr uint8 (N, S, S), ref uint8 (N, S, S), angles list)}``,
+        ``"source"`` (training CT), ``"test_source"`` (the test views' CT) and ``"ref_angles"``
+        (``{split: [(tx, ty), ...]}``, each input's reference angles).
     """
-    key = json.dumps([source, volume_size, image_size, n_train, n_val, n_test, seed, 2])
+    if not (isinstance(min_test_angle, (int, float)) and 0.0 <= float(min_test_angle) <= 90.0):
+        raise ValueError(f"min_test_angle must be a number of degrees in [0, 90], got {min_test_angle!r}")
+    key = json.dumps(
+        [
+            source,
+            volume_size,
+            image_size,
+            n_train,
+            n_val,
+            n_test,
+            seed,
+            3,
+            float(min_test_angle),
+            None if test_source is None else str(test_source),
+        ]
+    )
     cache = None
     if cache_dir is not None:
         cache = Path(cache_dir) / f"synxray_s_{hashlib.sha1(key.encode()).hexdigest()[:12]}.npz"
         if cache.is_file():
             z = np.load(cache, allow_pickle=False)
-            out = {s: (z[f"{s}_hr"], z[f"{s}_ref"], [tuple(a) for a in z[f"{s}_ang"].tolist()]) for s in ("train", "val", "test")}
-            out["source"] = str(z["source"])
+            out = {
+                s: (z[f"{s}_hr"], z[f"{s}_ref"], [tuple(a) for a in z[f"{s}_ang"].tolist()])
+                for s in ("train", "val", "test")
+            }
+            out["source"], out["test_source"] = str(z["source"]), str(z["test_source"])
+            out["ref_angles"] = {s: [tuple(a) for a in z[f"{s}_refang"].tolist()] for s in ("train", "val", "test")}
             return out
     rng = np.random.default_rng(seed)
     grid24 = [(24.0 * i, 24.0 * j) for i in range(-7, 8) for j in range(-7, 8)]
@@ -316,20 +448,77 @@ def synxray_s(source: str = "phantom", volume_size: int = 128, image_size: int |
     trval = [grid24[i] for i in np.concatenate([pool[:n_train], perm[:n_val]])]
     on24 = set(grid24)
     grid20 = [(20.0 * i, 20.0 * j) for i in range(-8, 9) for j in range(-8, 9) if (20.0 * i, 20.0 * j) not in on24]
-    test = [grid20[i] for i in rng.permutation(len(grid20))[:n_test]]
+    order = rng.permutation(len(grid20))
+    # references in the pre-issue-25 draw order (train, val, test), so train/val never depend on the test rule
+    angles = {"train": trval[:n_train], "val": trval[n_train:]}
+    refs = {s: _ref_angles(rng, angles[s]) for s in ("train", "val")}
+    seen = np.array(angles["train"] + refs["train"] + angles["val"] + refs["val"], np.float64).reshape(-1, 2)
+    cand = [grid20[i] for i in order]
+    if min_test_angle > 0 and len(seen):
+        far = view_distance(cand, seen).min(axis=1) >= float(min_test_angle)
+        cand = [a for a, ok in zip(cand, far) if ok]
+    if len(cand) < n_test:
+        raise ValueError(
+            f"only {len(cand)} test-grid angles lie {min_test_angle:g} degrees or more from every training "
+            f"view (n_train={n_train}, n_val={n_val}), {n_test} asked: lower data.n_test, data.n_train or "
+            "data.min_test_angle, or test on another CT (data.test_source)"
+        )
+    angles["test"] = cand[:n_test]
+    refs["test"] = _ref_angles(rng, angles["test"])
     vol, used = load_volume(source, volume_size)
-    out = {"source": used}
-    for name, ang in (("train", trval[:n_train]), ("val", trval[n_train:]), ("test", test)):
-        refs = _ref_angles(rng, ang)
-        views = render_views(vol, list(ang) + refs, image_size, backend)
-        out[name] = (views[: len(ang)], views[len(ang):], list(ang))
+    tvol, tused = vol, used
+    if test_source is not None:
+        tvol, tused = load_volume(test_source, volume_size)
+        if tused == used:
+            raise ValueError(
+                f"data.test_source {test_source!r} resolves to the training CT ({used}): "
+                "name a CT that training never saw"
+            )
+    out = {"source": used, "test_source": tused, "ref_angles": {k: list(v) for k, v in refs.items()}}
+    for name in ("train", "val", "test"):
+        ang = angles[name]
+        views = render_views(tvol if name == "test" else vol, list(ang) + refs[name], image_size, backend)
+        out[name] = (views[: len(ang)], views[len(ang) :], list(ang))
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
         tmp = cache.with_name(f"{cache.stem}.part{os.getpid()}.npz")
-        np.savez(tmp, source=used, **{f"{s}_{k}": v for s in ("train", "val", "test")
-                                      for k, v in zip(("hr", "ref", "ang"), (out[s][0], out[s][1], np.array(out[s][2])))})
+        np.savez(
+            tmp,
+            source=used,
+            test_source=tused,
+            **{
+                f"{s}_{k}": v
+                for s in ("train", "val", "test")
+                for k, v in zip(
+                    ("hr", "ref", "ang", "refang"),
+                    (out[s][0], out[s][1], np.array(out[s][2]).reshape(-1, 2), np.array(refs[s]).reshape(-1, 2)),
+                )
+            },
+        )
         os.replace(tmp, cache)
     return out
+
+
+def rendered_views(opt: dict, test_source: str | None = None, backend: str = "numba") -> dict:
+    """:func:`synxray_s` from a config's ``data`` section; ``test_source`` overrides ``data.test_source``.
+
+    Keys missing from a section (configs stored before issue 25) take the pre-issue-25
+    values: ``min_test_angle`` 0, no ``test_source``.
+    """
+    ts = test_source if test_source is not None else opt.get("test_source")
+    return synxray_s(
+        opt["source"],
+        opt["volume_size"],
+        opt["image_size"],
+        opt["n_train"],
+        opt["n_val"],
+        opt["n_test"],
+        opt["seed"],
+        opt.get("cache_dir"),
+        backend,
+        min_test_angle=float(opt.get("min_test_angle", 0.0)),
+        test_source=ts,
+    )
 
 
 def build_datasets(opt: dict, splits=("train", "val")) -> dict:
@@ -340,7 +529,8 @@ def build_datasets(opt: dict, splits=("train", "val")) -> dict:
     :func:`open_folder`; a ``synxray dataset`` folder's ``val`` split, ``data.val_fraction`` of its
     training angles, serves validation: never its test split).
     Training crops and kernels come from the section; val/test use whole views and
-    ``pil_bicubic`` (or ``kernel``).
+    ``pil_bicubic`` (or ``kernel``).  ``data.seed`` draws the split (angles, references);
+    ``data.sample_seed`` (null: ``data.seed``) the training crop boxes, flips and per-sample kernels.
     """
     out = {}
     if opt["source"] == "folder":
@@ -349,21 +539,34 @@ def build_datasets(opt: dict, splits=("train", "val")) -> dict:
             path = paths[s]
             if path is None:
                 raise ValueError(f"data.source=folder needs data.{s}_path")
-            if s == "val" and paths["test"] is not None and Path(path).resolve() == Path(paths["test"]).resolve() \
-                    and not (Path(path) / "dataset.json").is_file():
+            if (
+                s == "val"
+                and paths["test"] is not None
+                and Path(path).resolve() == Path(paths["test"]).resolve()
+                and not (Path(path) / "dataset.json").is_file()
+            ):
                 raise ValueError("data.val_path is data.test_path: validation must not select on the test set")
             multi = s == "train" and len(opt["kernels"]) > 1
             kern = "random" if multi else (opt["kernels"][0] if s == "train" else opt["kernel"])
-            out[s] = open_folder(path, s, kern, val_fraction=float(opt["val_fraction"]),
-                                 augment=bool(opt["augment"]) and s == "train")
+            out[s] = open_folder(
+                path, s, kern, val_fraction=float(opt["val_fraction"]), augment=bool(opt["augment"]) and s == "train"
+            )
         return out
-    sets = synxray_s(opt["source"], opt["volume_size"], opt["image_size"], opt["n_train"], opt["n_val"], opt["n_test"],
-                     opt["seed"], opt["cache_dir"])
+    sets = rendered_views(opt)
+    sample_seed = opt.get("sample_seed")
     for s in splits:
         hr, ref, _ = sets[s]
-        if s == "train":
-            out[s] = PairDataset(hr, ref, opt["crop"], opt["crops_per_pair"], opt["kernels"], augment=opt["augment"], seed=opt["seed"])
+        if s == "train":  # crop boxes, flips, per-sample kernels: data.sample_seed (null: data.seed, the split's)
+            out[s] = PairDataset(
+                hr,
+                ref,
+                opt["crop"],
+                opt["crops_per_pair"],
+                opt["kernels"],
+                augment=opt["augment"],
+                seed=opt["seed"] if sample_seed is None else int(sample_seed),
+            )
         else:
             out[s] = PairDataset(hr, ref, None, 1, (opt.get("kernel") or "pil_bicubic",), seed=opt["seed"])
-    out["source"] = sets["source"]
+    out["source"], out["test_source"] = sets["source"], sets["test_source"]
     return out

@@ -10,7 +10,6 @@ from __future__ import annotations
 import csv
 import io
 import logging
-import time
 from pathlib import Path
 
 import numpy as np
@@ -22,20 +21,83 @@ from synxray.sr.data import PairDataset, make_sample
 from synxray.sr.metrics import METRICS, all_metrics, to_uint8
 from synxray.sr.train import load_checkpoint, resolve_device
 
-__all__ = ["load_model", "evaluate", "kernel_table", "write_table", "save_panels", "infer"]
+__all__ = ["load_model", "evaluate", "kernel_table", "write_table", "save_panels", "infer", "infer_memory"]
+
+
+def _checkpoint_network(path, ck) -> dict:
+    """The network options of a checkpoint's config, checked; file paths in it are dropped.
+
+    A checkpoint must not choose which files are read: its weights travel in
+    ``ck["model"]``, so ``vgg19_weights`` (a path in the config) is removed
+    (the LTE's weights are part of the state dict and overwrite any init).
+    """
+    cfg = ck.get("config")
+    net = cfg.get("network") if isinstance(cfg, dict) else None
+    if not isinstance(net, dict) or not isinstance(net.get("type"), str):
+        raise ValueError(
+            f"{path}: the checkpoint's config has no network section with a 'type'; "
+            "use a last.pt or best.pt written by 'synxray sr train'"
+        )
+    return net
+
+
+def _check_state(path, meta_net, state) -> None:
+    """Compare a checkpoint's state dict with the network its config describes (built on the meta device)."""
+    from synxray._shared.memory import _check_memory
+
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ValueError(f"{path}: the checkpoint's model is not a state dict of tensors; the file is damaged")
+    want = meta_net.state_dict()
+    missing, extra = sorted(set(want) - set(state)), sorted(set(state) - set(want))
+    if missing or extra:
+        first = (missing or extra)[0]
+        raise ValueError(
+            f"{path}: the checkpoint's weights do not match its network config ({len(missing)} missing, "
+            f"{len(extra)} unexpected, first {first!r}); the file is damaged or edited"
+        )
+    for k, t in want.items():
+        if tuple(state[k].shape) != tuple(t.shape):
+            raise ValueError(
+                f"{path}: weight {k!r} has shape {tuple(state[k].shape)} but the config needs "
+                f"{tuple(t.shape)}; the file is damaged or edited"
+            )
+    _check_memory(
+        float(sum(t.numel() * t.element_size() for t in want.values())) * 2,
+        f"{path}: the network",
+        "the checkpoint's config describes a network too large to build",
+    )
 
 
 def load_model(path, device="cpu"):
-    """Network from a training checkpoint, in eval mode on ``device``; returns ``(net, config)``."""
+    """Network from a training checkpoint, in eval mode on ``device``; returns ``(net, config)``.
+
+    The config is checked before anything is allocated: the network is first
+    built on PyTorch's ``meta`` device (no memory) and its parameter names and
+    shapes compared with the stored weights.  Paths inside the config
+    (``network.vgg19_weights``) are ignored: a checkpoint never picks the files
+    that are read.
+    """
     device = resolve_device(device) if isinstance(device, str) else device
     ck = load_checkpoint(path, "cpu")
     if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
         raise ValueError(f"{path} is not an sr training checkpoint (no model/config)")
+    from synxray.sr.config import stored_config
+
+    _checkpoint_network(path, ck)
+    ck["config"] = stored_config(ck["config"])  # runs from before issue 25: the forms they were trained with
+    ck["config"]["network"].pop("vgg19_weights", None)  # a path the checkpoint names is never opened
     lg = logging.getLogger("sr")
     level = lg.level
     lg.setLevel(logging.ERROR)  # the random-init notice does not apply: weights come from the checkpoint
     try:
-        net = build_network(ck["config"]["network"])
+        try:
+            with torch.device("meta"):
+                meta_net = build_network(dict(ck["config"]["network"]))
+        except (TypeError, ValueError, RuntimeError, OverflowError) as exc:
+            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ValueError(f"{path}: the checkpoint's network config is invalid ({msg})") from None
+        _check_state(path, meta_net, ck["model"])
+        net = build_network(dict(ck["config"]["network"]))
     finally:
         lg.setLevel(level)
     net.load_state_dict(ck["model"])
@@ -98,7 +160,9 @@ def _fmt(v, digits):
     return "inf" if v == float("inf") else f"{v:.{digits}f}"
 
 
-def write_table(table: dict, out_dir, stem: str = "results", title: str = "", levels: dict | None = None) -> tuple[Path, Path]:
+def write_table(
+    table: dict, out_dir, stem: str = "results", title: str = "", levels: dict | None = None
+) -> tuple[Path, Path]:
     """Write evaluation tables as ``stem.md``, ``stem.csv`` and the per-image ``stem_per_image.csv`` (atomically).
 
     Parameters
@@ -113,7 +177,7 @@ def write_table(table: dict, out_dir, stem: str = "results", title: str = "", le
     TTSR code's Y-channel PSNR/SSIM.  The CSV has one row per (method, kernel, level) with
     every metric; the per-image CSV one row per (method, kernel, level, image index).
     """
-    from synxray.atomic import write_text
+    from synxray._shared.atomic import write_text
 
     levels = levels if levels is not None else {"all": table}
     out = Path(out_dir)
@@ -126,12 +190,20 @@ def write_table(table: dict, out_dir, stem: str = "results", title: str = "", le
         n = tab[kernels[0]][methods[0]]["n"]
         if len(levels) > 1 or lev != "all":
             lines += [f"#### Reference level {lev}" + (" (headline)" if li == 0 else ""), ""]
-        for what, (a, b) in (("gray PSNR (dB) / SSIM, data range 255 (SPEC 7)", ("psnr", "ssim")),
-                             ("Y-channel PSNR (dB) / SSIM as the TTSR code (11x11 Gaussian SSIM)", ("psnr_y", "ssim_y"))):
-            lines += [f"{what}, mean over {n} test images:", "",
-                      "| Method | " + " | ".join(kernels) + " |", "|---|" + "---|" * len(kernels)]
+        for what, (a, b) in (
+            ("gray PSNR (dB) / SSIM, data range 255 (SPEC 7)", ("psnr", "ssim")),
+            ("Y-channel PSNR (dB) / SSIM as the TTSR code (11x11 Gaussian SSIM)", ("psnr_y", "ssim_y")),
+        ):
+            lines += [
+                f"{what}, mean over {n} test images:",
+                "",
+                "| Method | " + " | ".join(kernels) + " |",
+                "|---|" + "---|" * len(kernels),
+            ]
             for m in methods:
-                lines.append(f"| {m} | " + " | ".join(f"{_fmt(tab[k][m][a], 3)}/{_fmt(tab[k][m][b], 4)}" for k in kernels) + " |")
+                lines.append(
+                    f"| {m} | " + " | ".join(f"{_fmt(tab[k][m][a], 3)}/{_fmt(tab[k][m][b], 4)}" for k in kernels) + " |"
+                )
             lines.append("")
         for k in kernels:
             for m in methods:
@@ -163,16 +235,45 @@ def save_panels(result: dict, dataset, out_dir, stem: str = "panel") -> list[Pat
         s = dataset[i]
         hr8, lr8 = to_uint8(s["HR"]), to_uint8(s["LR"])
         lr_big = np.kron(lr8, np.ones((hr8.shape[0] // lr8.shape[0], hr8.shape[1] // lr8.shape[1]), np.uint8))
-        row = [("GT", hr8), ("LR", lr_big)] + [(n, result[n]["images"][i]) for n in names] + [("Ref", to_uint8(s["Ref"]))]
+        row = (
+            [("GT", hr8), ("LR", lr_big)] + [(n, result[n]["images"][i]) for n in names] + [("Ref", to_uint8(s["Ref"]))]
+        )
         rows.append(row)
         f = hr8.shape[0] // lr8.shape[0], hr8.shape[1] // lr8.shape[1]
         lr_ms = np.kron(magnitude_spectrum(lr8), np.ones(f, np.uint8))  # the LR's own spectrum, enlarged
-        specs.append([("GT MS", magnitude_spectrum(hr8)), ("LR MS", lr_ms)]
-                     + [(f"{lab} MS", magnitude_spectrum(im)) for lab, im in row[2:-1]])
+        specs.append(
+            [("GT MS", magnitude_spectrum(hr8)), ("LR MS", lr_ms)]
+            + [(f"{lab} MS", magnitude_spectrum(im)) for lab, im in row[2:-1]]
+        )
     paths = [out / f"{stem}_sr.png", out / f"{stem}_spectrum.png"]
     panel(paths[0], rows)
     panel(paths[1], specs)
     return paths
+
+
+def infer_memory(lr_shape, ref_shape, chunk: int | None = 1024) -> float:
+    """Estimated peak bytes of :func:`infer` for full-size TTSR (an upper bound for the smaller models).
+
+    Float32 terms, with ``P = 16 h w`` output pixels, ``Pr = Hr Wr`` reference
+    pixels, ``L = h w`` query and ``Lr = Pr / 16`` key positions of the search:
+
+    - ``3072 P``: about 12 live 64-channel maps at the output size (LTE level 1
+      of ``LR_sr``, the x4 trunk, the transferred texture ``T1``);
+    - ``768 Pr``: the reference's level-1 LTE maps;
+    - ``9216 (L + Lr)``: the unfolded, normalised 3x3 x 256-channel patches of
+      the relevance search (queries and keys);
+    - ``4 Lr chunk``: one block of the relevance matrix (``L`` columns when
+      ``chunk`` is None: the dense search).
+
+    For a 128 x 128 LR with a 512 x 512 reference this gives 1.28 GiB; the
+    measured peak is 1.16 GiB resident (bench/sr_infer_memory.py, chunk 1024).
+    """
+    h, w = (float(v) for v in lr_shape)
+    hr_, wr_ = (float(v) for v in ref_shape)
+    P, Pr, L = 16.0 * h * w, hr_ * wr_, h * w
+    Lr = Pr / 16.0
+    block = L if chunk is None else min(float(chunk), L)
+    return 3072.0 * P + 768.0 * Pr + 9216.0 * (L + Lr) + 4.0 * Lr * block
 
 
 @torch.no_grad()
@@ -183,6 +284,14 @@ def infer(net, lr8: np.ndarray, ref8: np.ndarray, device="cpu") -> np.ndarray:
     """
     if ref8.shape[0] % 4 or ref8.shape[1] % 4:
         raise ValueError(f"reference sides must be multiples of 4, got {ref8.shape}")
+    from synxray._shared.memory import _check_memory
+
+    h, w = lr8.shape[:2]
+    _check_memory(
+        infer_memory(lr8.shape[:2], ref8.shape[:2], getattr(net, "chunk", 1024)),
+        f"super-resolving a {h} rows x {w} columns LR image with a {ref8.shape[0]} x {ref8.shape[1]} reference",
+        "crop the LR image (and the reference) into smaller tiles, or set SYNXRAY_MEMORY_LIMIT",
+    )
     hr_shape = (lr8.shape[0] * 4, lr8.shape[1] * 4)
     dummy = np.zeros(hr_shape, np.uint8)
     s = make_sample(dummy, ref8, lr8=lr8)  # HR unused; LR_sr = PIL bicubic of lr8

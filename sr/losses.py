@@ -14,8 +14,18 @@ import torch.nn.functional as F
 from synxray.sr.archs import VGG19, DualModel
 from synxray.sr.registry import LOSSES
 
-__all__ = ["LOSSES", "build_loss", "fd_loss", "gradient_penalty", "L1Loss", "FDLoss", "PerceptualLoss",
-           "TransferalPerceptualLoss", "AdversarialLoss", "DualLoss"]
+__all__ = [
+    "LOSSES",
+    "build_loss",
+    "fd_loss",
+    "gradient_penalty",
+    "L1Loss",
+    "FDLoss",
+    "PerceptualLoss",
+    "TransferalPerceptualLoss",
+    "AdversarialLoss",
+    "DualLoss",
+]
 
 
 def build_loss(opt: dict) -> nn.Module:
@@ -58,7 +68,7 @@ def gradient_penalty(critic: nn.Module, real, fake):
     """WGAN-GP penalty ``E[(||grad D(x_hat)||_2 - 1)^2]`` on random interpolates (B, C, H, W)."""
     a = torch.rand(real.shape[0], 1, 1, 1, device=real.device, dtype=real.dtype)
     x = (a * real + (1 - a) * fake).requires_grad_(True)
-    g, = torch.autograd.grad(critic(x).sum(), x, create_graph=True)
+    (g,) = torch.autograd.grad(critic(x).sum(), x, create_graph=True)
     return ((g.flatten(1).norm(dim=1) - 1) ** 2).mean()
 
 
@@ -126,7 +136,9 @@ class PerceptualLoss(_Weighted):
         Local weights file; random init, logged, without.
     """
 
-    def __init__(self, weight: float = 1e-2, layer: str = "relu5_1", vgg19_weights: str | None = None, in_channels: int = 3):
+    def __init__(
+        self, weight: float = 1e-2, layer: str = "relu5_1", vgg19_weights: str | None = None, in_channels: int = 3
+    ):
         super().__init__(weight)
         self.vgg = VGG19(layer, vgg19_weights, in_channels)
 
@@ -198,7 +210,9 @@ class DualLoss(_Weighted):
     has_params = True
     reconstruction = True
 
-    def __init__(self, weight: float = 1e-3, n_feats: int = 64, in_channels: int = 1, scale: int = 4, signed: bool = True):
+    def __init__(
+        self, weight: float = 1e-3, n_feats: int = 64, in_channels: int = 1, scale: int = 4, signed: bool = True
+    ):
         super().__init__(weight)
         self.dual = DualModel(in_channels, n_feats, scale)
         self.signed = bool(signed)

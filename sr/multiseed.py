@@ -6,8 +6,23 @@ stopped when run again; a finished run's evaluation is kept in
 ``<out>/<arm>/seed<k>/eval_per_image.csv`` and not redone.  The test set is
 the configs' held-out rendered views (``sr.data.synxray_s``; the arms must
 share their ``data`` section except the training-only keys ``kernels``,
-``crop``, ``crops_per_pair`` and ``augment``: TTSR-DMK trains on several
+``crop``, ``crops_per_pair``, ``augment`` and ``sample_seed``: TTSR-DMK trains on several
 kernels) for every kernel asked.
+
+Seeds.  Run seed ``k`` sets ``seed`` (initialisation, batch order) and, by default
+(``data_seed="run"``, ``--data-seed run``), ``data.sample_seed = k``: the training crop
+boxes, flips and TTSR-DMK's per-sample kernels differ between seeds too.  ``"fixed"``
+keeps the config's ``data.sample_seed`` (null: ``data.seed``, 0 in the shipped configs), the
+campaigns before issue 25, where only initialisation and batch order varied.  The split
+(``data.seed``: angles and references, hence the test views) is the same for every seed, so
+test images pair across seeds and arms.  Each run records its seeds in ``seeds.json``
+and its ``config.json``; a finished run whose stored seeds or forms differ from what is asked
+is refused (use another ``--out``).  To reproduce a campaign from before issue 25 exactly, add
+``--data-seed fixed --set network.texture_norm=overlap --set data.min_test_angle=0``.
+
+Second CT.  ``test_source`` (``--test-source phantom``, ``chest_ct`` or a CT path) also
+evaluates every run on the same test angles rendered from that CT, which training never saw
+(:func:`sr.data.synxray_s`): ``eval_per_image_<tag>.csv`` per run and ``stats_<tag>.{md,csv}``.
 
 Statistics (``<out>/stats.md``, ``stats.csv``), for each arm against the
 reference arm and against bicubic, per kernel, on PSNR (gray, SPEC 7):
@@ -36,13 +51,15 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["run_campaign", "paired_stats", "main"]
+__all__ = ["run_campaign", "paired_stats", "main", "DATA_SEEDS"]
 
 log = logging.getLogger("sr")
 
 _KERNELS = ("pil_bicubic", "pil_nearest", "pil_bilinear", "cv_cubic", "cv_linear")
 #: Data keys that shape only the training samples (DMK trains on several kernels): arms may differ in these.
-_TRAIN_ONLY = ("kernels", "crop", "crops_per_pair", "augment")
+_TRAIN_ONLY = ("kernels", "crop", "crops_per_pair", "augment", "sample_seed")
+#: ``data_seed`` modes of :func:`run_campaign`.
+DATA_SEEDS = ("run", "fixed")
 # two-sided 95% Student-t quantiles by degrees of freedom (scipy.stats.t.ppf(0.975, df))
 _T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
 
@@ -96,32 +113,44 @@ def paired_stats(psnr: dict, reference: str) -> list[dict]:
                     raise ValueError(f"{kernel}: {arm} {a.shape} and {base} {b.shape} are not paired")
                 diff, lo, hi = _t_interval(seed_means - b.mean(axis=1))
                 blo, bhi = _bootstrap((a - b).mean(axis=0))
-                rows.append({"kernel": kernel, "arm": arm, "baseline": base, "mean": float(seed_means.mean()),
-                             "sd": float(seed_means.std(ddof=1)) if a.shape[0] > 1 else float("nan"),
-                             "diff": diff, "ci_lo": lo, "ci_hi": hi, "boot_lo": blo, "boot_hi": bhi,
-                             "n_seeds": a.shape[0], "n_images": a.shape[1]})
+                rows.append(
+                    {
+                        "kernel": kernel,
+                        "arm": arm,
+                        "baseline": base,
+                        "mean": float(seed_means.mean()),
+                        "sd": float(seed_means.std(ddof=1)) if a.shape[0] > 1 else float("nan"),
+                        "diff": diff,
+                        "ci_lo": lo,
+                        "ci_hi": hi,
+                        "boot_lo": blo,
+                        "boot_hi": bhi,
+                        "n_seeds": a.shape[0],
+                        "n_images": a.shape[1],
+                    }
+                )
     return rows
 
 
-def _eval_run(ck_path, cfg, kernels, device):
+def _eval_run(ck_path, cfg, kernels, device, test_source=None):
     from synxray.sr.archs import Bicubic
-    from synxray.sr.data import PairDataset, synxray_s
+    from synxray.sr.data import PairDataset, rendered_views
     from synxray.sr.evaluate import evaluate, load_model
 
     net, _ = load_model(ck_path, device)
-    d = cfg["data"]
-    views = synxray_s(d["source"], d["volume_size"], d["image_size"], d["n_train"], d["n_val"], d["n_test"], d["seed"],
-                      d["cache_dir"])
-    hr, ref, _ = views["test"]
+    hr, ref, _ = rendered_views(cfg["data"], test_source)["test"]
     out = {}
     for k in kernels:
         r = evaluate({"net": net, "Bicubic": Bicubic()}, PairDataset(hr, ref, None, 1, (k,)), device)
-        out[k] = {"net": [x["psnr"] for x in r["net"]["per_image"]], "Bicubic": [x["psnr"] for x in r["Bicubic"]["per_image"]]}
+        out[k] = {
+            "net": [x["psnr"] for x in r["net"]["per_image"]],
+            "Bicubic": [x["psnr"] for x in r["Bicubic"]["per_image"]],
+        }
     return out
 
 
 def _write_csv(path, rows):
-    from synxray.atomic import write_text
+    from synxray._shared.atomic import write_text
 
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
@@ -129,17 +158,99 @@ def _write_csv(path, rows):
     write_text(path, buf.getvalue())
 
 
-def run_campaign(configs, seeds, out, kernels=_KERNELS, overrides=(), device="cpu", reference=None) -> list[dict]:
+def _source_tag(source) -> str:
+    """File-name tag of a test CT: ``phantom``, ``chest_ct`` or a path's stem (alphanumerics, ``-`` and ``_``)."""
+    name = str(source)
+    if name not in ("phantom", "chest_ct"):
+        name = Path(name).name.split(".")[0] or "ct"
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
+
+
+def _check_done_run(run: Path, cfg: dict) -> None:
+    """Refuse a finished run trained with other seeds or pre-issue-25 forms than this campaign asks."""
+    from synxray.sr.config import form_conflicts
+
+    stored = run / "config.json"
+    if not stored.is_file():
+        return
+    why = form_conflicts(json.loads(stored.read_text()), cfg)
+    if why:
+        raise ValueError(f"{run} is a finished run that does not match this campaign: {why}; or use another --out")
+
+
+def _write_stats(out: Path, stem: str, psnr, seeds, reference, note: str) -> list[dict]:
+    from synxray._shared.atomic import write_text
+
+    stats = paired_stats(psnr, reference)
+    cols = [
+        "kernel",
+        "arm",
+        "baseline",
+        "mean",
+        "sd",
+        "diff",
+        "ci_lo",
+        "ci_hi",
+        "boot_lo",
+        "boot_hi",
+        "n_seeds",
+        "n_images",
+    ]
+    _write_csv(
+        out / f"{stem}.csv",
+        [cols] + [[r[c] if isinstance(r[c], (str, int)) else f"{r[c]:.4f}" for c in cols] for r in stats],
+    )
+    lines = [
+        f"Paired PSNR differences (dB, gray), seeds {', '.join(map(str, seeds))}; 95% t interval across seeds "
+        f"and per-image bootstrap. {note}",
+        "",
+        "| kernel | arm | vs | arm mean +- SD | mean diff | 95% CI (seeds) | 95% CI (bootstrap) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in stats:
+        lines.append(
+            f"| {r['kernel']} | {r['arm']} | {r['baseline']} | {r['mean']:.3f} +- {r['sd']:.3f} | {r['diff']:+.3f} | "
+            f"{r['ci_lo']:+.3f} to {r['ci_hi']:+.3f} | {r['boot_lo']:+.3f} to {r['boot_hi']:+.3f} |"
+        )
+    write_text(out / f"{stem}.md", "\n".join(lines) + "\n")
+    return stats
+
+
+def run_campaign(
+    configs,
+    seeds,
+    out,
+    kernels=_KERNELS,
+    overrides=(),
+    device="cpu",
+    reference=None,
+    data_seed: str = "run",
+    test_source=None,
+) -> list[dict]:
     """Train (or resume) and evaluate every config with every seed; write and return the paired statistics.
 
-    ``overrides`` (dotted ``key=value``) apply to every arm (e.g. toy sizes in tests).
-    The reference arm defaults to the first config's ``name``.
+    Parameters
+    ----------
+    overrides : sequence of str
+        Dotted ``key=value`` for every arm (e.g. toy sizes in tests).
+    reference : str, optional
+        The arm the others are compared with; default the first config's ``name``.
+    data_seed : {"run", "fixed"}
+        ``"run"``: ``data.sample_seed`` = the run seed (crops, flips, kernels vary with the seed);
+        ``"fixed"``: the config's (the campaigns before issue 25).  See the module docstring.
+    test_source : str, optional
+        Also evaluate on this other CT (``stats_<tag>``); the returned statistics stay the
+        training CT's.
     """
     from synxray.sr.config import load_config
     from synxray.sr.train import train
 
+    if data_seed not in DATA_SEEDS:
+        raise ValueError(f"data_seed must be run (the data seed follows the run seed) or fixed, got {data_seed!r}")
     out = Path(out)
-    psnr, names, data = {k: {} for k in kernels}, [], None
+    sources = [None] + ([test_source] if test_source is not None else [])
+    psnr = {src: {k: {} for k in kernels} for src in sources}
+    names, data = [], None
     bases = [(cpath, load_config(cpath, overrides)) for cpath in configs]
     for cpath, base in bases:  # all arms checked before any training
         shared = {k: v for k, v in base["data"].items() if k not in _TRAIN_ONLY}
@@ -147,47 +258,81 @@ def run_campaign(configs, seeds, out, kernels=_KERNELS, overrides=(), device="cp
             data = shared
         elif shared != data:
             diff = sorted(k for k in set(shared) | set(data) if shared.get(k) != data.get(k))
-            raise ValueError(f"{cpath}: its data section differs from the first config's in {diff}; arms must share "
-                             f"the test set (only {', '.join(_TRAIN_ONLY)} may differ)")
+            raise ValueError(
+                f"{cpath}: its data section differs from the first config's in {diff}; arms must share "
+                f"the test set (only {', '.join(_TRAIN_ONLY)} may differ)"
+            )
     for cpath, base in bases:
         name = str(base["name"])
         names.append(name)
         for seed in seeds:
             run = out / name / f"seed{seed}"
-            cfg = load_config(cpath, [*overrides, f"seed={int(seed)}", f"train.out_dir={run}", "train.resume=auto"])
-            per_csv = run / "eval_per_image.csv"
-            done = per_csv.is_file()
-            rows = list(csv.DictReader(open(per_csv))) if done else []
-            if not done:
-                summary = train(cfg)
-                log.info("%s seed %d trained: %s", name, seed, json.dumps(summary))
-            # a campaign resumed with more kernels evaluates only those (else their PSNR lists were empty: NaN stats)
-            todo = [k for k in kernels if not any(r["kernel"] == k for r in rows)]
-            if todo:
-                ev = _eval_run(run / "best.pt", cfg, todo, device)
-                rows += [{"kernel": k, "index": str(i), "psnr": f"{p:.6f}", "bicubic_psnr": f"{b:.6f}"} for k in todo
-                         for i, (p, b) in enumerate(zip(ev[k]["net"], ev[k]["Bicubic"]))]
-                _write_csv(per_csv, [["kernel", "index", "psnr", "bicubic_psnr"]]
-                           + [[r["kernel"], r["index"], r["psnr"], r["bicubic_psnr"]] for r in rows])
-            for k in kernels:
-                psnr[k].setdefault(name, []).append([float(r["psnr"]) for r in rows if r["kernel"] == k])
-                psnr[k].setdefault("Bicubic", []).append([float(r["bicubic_psnr"]) for r in rows if r["kernel"] == k])
-    for k in kernels:  # bicubic is deterministic: one row per seed of the first arm, for pairing
-        psnr[k]["Bicubic"] = psnr[k]["Bicubic"][: len(seeds)]
-    stats = paired_stats(psnr, reference or names[0])
-    cols = ["kernel", "arm", "baseline", "mean", "sd", "diff", "ci_lo", "ci_hi", "boot_lo", "boot_hi", "n_seeds", "n_images"]
-    _write_csv(out / "stats.csv", [cols] + [[r[c] if isinstance(r[c], (str, int)) else f"{r[c]:.4f}" for c in cols]
-                                            for r in stats])
-    lines = [f"Paired PSNR differences (dB, gray), seeds {', '.join(map(str, seeds))}; 95% t interval across seeds "
-             "and per-image bootstrap.", "",
-             "| kernel | arm | vs | arm mean +- SD | mean diff | 95% CI (seeds) | 95% CI (bootstrap) |", "|---|---|---|---|---|---|---|"]
-    for r in stats:
-        lines.append(f"| {r['kernel']} | {r['arm']} | {r['baseline']} | {r['mean']:.3f} +- {r['sd']:.3f} | {r['diff']:+.3f} | "
-                     f"{r['ci_lo']:+.3f} to {r['ci_hi']:+.3f} | {r['boot_lo']:+.3f} to {r['boot_hi']:+.3f} |")
-    from synxray.atomic import write_text
+            per_seed = [f"seed={int(seed)}"] + ([f"data.sample_seed={int(seed)}"] if data_seed == "run" else [])
+            cfg = load_config(cpath, [*overrides, *per_seed, f"train.out_dir={run}", "train.resume=auto"])
+            d = cfg["data"]
+            sample_seed = d["seed"] if d["sample_seed"] is None else int(d["sample_seed"])
+            for src in sources:
+                per_csv = run / ("eval_per_image.csv" if src is None else f"eval_per_image_{_source_tag(src)}.csv")
+                rows = list(csv.DictReader(open(per_csv))) if per_csv.is_file() else []
+                if not (run / "best.pt").is_file() or (src is None and not rows):
+                    summary = train(cfg)  # resumes (train.resume=auto), or returns at once when finished
+                    log.info(
+                        "%s seed %d (data sample seed %d, split seed %d) trained: %s",
+                        name,
+                        seed,
+                        sample_seed,
+                        d["seed"],
+                        json.dumps(summary),
+                    )
+                else:
+                    _check_done_run(run, cfg)
+                from synxray._shared.atomic import write_text
 
-    write_text(out / "stats.md", "\n".join(lines) + "\n")
-    return stats
+                write_text(
+                    run / "seeds.json",
+                    json.dumps(
+                        {
+                            "seed": int(seed),
+                            "data_sample_seed": sample_seed,
+                            "data_split_seed": int(d["seed"]),
+                            "data_seed_mode": data_seed,
+                        }
+                    )
+                    + "\n",
+                )
+                # a campaign resumed with more kernels evaluates only those (else their PSNR lists were empty: NaN stats)
+                todo = [k for k in kernels if not any(r["kernel"] == k for r in rows)]
+                if todo:
+                    ev = _eval_run(run / "best.pt", cfg, todo, device, *(() if src is None else (src,)))
+                    rows += [
+                        {"kernel": k, "index": str(i), "psnr": f"{p:.6f}", "bicubic_psnr": f"{b:.6f}"}
+                        for k in todo
+                        for i, (p, b) in enumerate(zip(ev[k]["net"], ev[k]["Bicubic"]))
+                    ]
+                    _write_csv(
+                        per_csv,
+                        [["kernel", "index", "psnr", "bicubic_psnr"]]
+                        + [[r["kernel"], r["index"], r["psnr"], r["bicubic_psnr"]] for r in rows],
+                    )
+                for k in kernels:
+                    psnr[src][k].setdefault(name, []).append([float(r["psnr"]) for r in rows if r["kernel"] == k])
+                    psnr[src][k].setdefault("Bicubic", []).append(
+                        [float(r["bicubic_psnr"]) for r in rows if r["kernel"] == k]
+                    )
+    note = (
+        "Data sample seed = run seed (crops, flips, kernels vary)."
+        if data_seed == "run"
+        else "Data sample seed fixed (crops, flips, kernels identical across seeds)."
+    )
+    result = None
+    for src in sources:
+        for k in kernels:  # bicubic is deterministic: one row per seed of the first arm, for pairing
+            psnr[src][k]["Bicubic"] = psnr[src][k]["Bicubic"][: len(seeds)]
+        stem = "stats" if src is None else f"stats_{_source_tag(src)}"
+        where = "" if src is None else f" Test views rendered from {src}, a CT training never saw."
+        stats = _write_stats(out, stem, psnr[src], seeds, reference or names[0], note + where)
+        result = stats if src is None else result
+    return result
 
 
 def main(argv=None) -> int:
@@ -198,10 +343,30 @@ def main(argv=None) -> int:
     p.add_argument("--kernels", default=",".join(_KERNELS))
     p.add_argument("--set", dest="overrides", action="append", default=[], help="dotted override for every arm")
     p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--data-seed",
+        choices=DATA_SEEDS,
+        default="run",
+        help="run: data.sample_seed = run seed (default); fixed: the config's (campaigns before issue 25)",
+    )
+    p.add_argument(
+        "--test-source",
+        default=None,
+        help="also evaluate on the test angles rendered from this CT (phantom, chest_ct or a CT path)",
+    )
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s", stream=sys.stderr)
     try:
-        run_campaign(a.configs, a.seeds, a.out, [k for k in a.kernels.split(",") if k], a.overrides, a.device)
+        run_campaign(
+            a.configs,
+            a.seeds,
+            a.out,
+            [k for k in a.kernels.split(",") if k],
+            a.overrides,
+            a.device,
+            data_seed=a.data_seed,
+            test_source=a.test_source,
+        )
     except (ValueError, OSError) as exc:
         print(f"multiseed: error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2

@@ -13,10 +13,10 @@ _COLOURS = ((31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255,
 
 
 def save_png(path, img: Image.Image) -> None:
-    """Atomic PNG write through :mod:`synxray.atomic` (encoded first, fsync, rename; mode from the umask)."""
+    """Atomic PNG write through :mod:`synxray._shared.atomic` (encoded first, fsync, rename; mode from the umask)."""
     import io
 
-    from synxray.atomic import write_bytes
+    from synxray._shared.atomic import write_bytes
 
     buf = io.BytesIO()
     img.save(buf, format="PNG")
@@ -27,7 +27,7 @@ def _axes(draw, box, title, xr, yr, logy):
     x0, y0, x1, y1 = box
     draw.rectangle(box, outline=(0, 0, 0))
     draw.text((x0 + 4, y0 - 14), title, fill=(0, 0, 0))
-    fmt = (lambda v: f"{10 ** v:.3g}") if logy else (lambda v: f"{v:.3g}")
+    fmt = (lambda v: f"{10**v:.3g}") if logy else (lambda v: f"{v:.3g}")
     for i in range(5):
         yv = yr[0] + (yr[1] - yr[0]) * i / 4
         yy = y1 - (y1 - y0) * i / 4
@@ -53,8 +53,14 @@ def line_plot(path, panels, width: int = 900, height: int = 330) -> None:
     pw = width // max(1, len(panels))
     for p, (title, series, logy) in enumerate(panels):
         box = (p * pw + 60, 25, (p + 1) * pw - 15, height - 30)
-        pts = {k: [(float(x), float(y)) for x, y in zip(*v) if y is not None and math.isfinite(float(y)) and (not logy or y > 0)]
-               for k, v in series.items()}
+        pts = {
+            k: [
+                (float(x), float(y))
+                for x, y in zip(*v)
+                if y is not None and math.isfinite(float(y)) and (not logy or y > 0)
+            ]
+            for k, v in series.items()
+        }
         allp = [q for v in pts.values() for q in v]
         if not allp:
             _axes(draw, box, title + " (no data)", (0, 1), (0, 1), False)
@@ -67,7 +73,10 @@ def line_plot(path, panels, width: int = 900, height: int = 330) -> None:
         x0, y0, x1, y1 = box
         for c, (label, v) in enumerate(pts.items()):
             col = _COLOURS[c % len(_COLOURS)]
-            xy = [(x0 + (x - xr[0]) / (xr[1] - xr[0]) * (x1 - x0), y1 - (tf(y) - yr[0]) / (yr[1] - yr[0]) * (y1 - y0)) for x, y in v]
+            xy = [
+                (x0 + (x - xr[0]) / (xr[1] - xr[0]) * (x1 - x0), y1 - (tf(y) - yr[0]) / (yr[1] - yr[0]) * (y1 - y0))
+                for x, y in v
+            ]
             if len(xy) > 1:
                 draw.line(xy, fill=col, width=2)
             for q in xy if len(xy) < 40 else ():

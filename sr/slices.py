@@ -96,8 +96,11 @@ def checkpoint_mb(config, overrides=(), precision: str | None = None) -> dict:
         return buf.tell() / 1e6
 
     mb, groups = {"v1": size(st)}, {}
-    opt_groups = {n: {pid: g.get("name", "main") for g in sd["param_groups"] for pid in g["params"]}
-                  for n, sd in (("opt_g", st["opt_g"]), ("opt_d", st["opt_d"])) if sd is not None}
+    opt_groups = {
+        n: {pid: g.get("name", "main") for g in sd["param_groups"] for pid in g["params"]}
+        for n, sd in (("opt_g", st["opt_g"]), ("opt_d", st["opt_d"]))
+        if sd is not None
+    }
     for p in PRECISIONS:
         ck = pack_state(st, p)
         mb[p] = size(ck)
@@ -114,14 +117,23 @@ def checkpoint_mb(config, overrides=(), precision: str | None = None) -> dict:
     groups["RNG states"] = {k: rng for k in ("v1", *PRECISIONS)}
     for k in ("v1", *PRECISIONS):
         groups.setdefault("config, index, file overhead", {})[k] = mb[k] - sum(
-            r[k] for n, r in groups.items() if n != "config, index, file overhead")
+            r[k] for n, r in groups.items() if n != "config, index, file overhead"
+        )
     n_g = sum(p.numel() for p in tr.gen_params)
     n_d = sum(p.numel() for p in tr.critic.parameters()) if tr.critic is not None else 0
-    return {"last_pt_mb": mb[prec], "precision": prec, "mb": mb, "groups": groups,
-            "generator_params": n_g, "critic_params": n_d}
+    return {
+        "last_pt_mb": mb[prec],
+        "precision": prec,
+        "mb": mb,
+        "groups": groups,
+        "generator_params": n_g,
+        "critic_params": n_d,
+    }
 
 
-def choose_precision(config, overrides=(), max_mb: float = 60.0, precision: str = "auto", sizes=None) -> tuple[str, dict]:
+def choose_precision(
+    config, overrides=(), max_mb: float = 60.0, precision: str = "auto", sizes=None
+) -> tuple[str, dict]:
     """``(precision, sizes)`` for a sliced run: ``auto`` picks ``fp32`` if it fits ``max_mb``, else ``fp16``.
 
     Raises
@@ -140,8 +152,9 @@ def choose_precision(config, overrides=(), max_mb: float = 60.0, precision: str 
     pick = precision if precision != "auto" else (fits[0] if fits else None)
     if pick is None or mb[pick] > max_mb:
         got = ", ".join(f"{p} {mb[p]:.1f} MB" for p in PRECISIONS)
-        raise ValueError(f"last.pt would be above --max-mb {max_mb:g} ({got}): use smaller networks "
-                         "or carry a larger checkpoint")
+        raise ValueError(
+            f"last.pt would be above --max-mb {max_mb:g} ({got}): use smaller networks or carry a larger checkpoint"
+        )
     return pick, sizes
 
 
@@ -154,8 +167,16 @@ def subprocess_runner(config, overrides) -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def run_slices(config, overrides=(), slice_s: float = 480.0, max_mb: float = 60.0, slices: int | None = None,
-               runner=subprocess_runner, log=print, precision: str | None = None) -> dict:
+def run_slices(
+    config,
+    overrides=(),
+    slice_s: float = 480.0,
+    max_mb: float = 60.0,
+    slices: int | None = None,
+    runner=subprocess_runner,
+    log=print,
+    precision: str | None = None,
+) -> dict:
     """Run slices until the training finishes (or ``slices`` slices ran); returns the last summary.
 
     Parameters
@@ -177,8 +198,11 @@ def run_slices(config, overrides=(), slice_s: float = 480.0, max_mb: float = 60.
     extra = []
     if precision is not None:
         pick, sizes = choose_precision(config, overrides, max_mb, precision)
-        exact = "exact resume" if pick == "fp32" else (
-            f"APPROXIMATE resume: the fp32 last.pt ({sizes['mb']['fp32']:.1f} MB) is above --max-mb {max_mb:g}")
+        exact = (
+            "exact resume"
+            if pick == "fp32"
+            else (f"APPROXIMATE resume: the fp32 last.pt ({sizes['mb']['fp32']:.1f} MB) is above --max-mb {max_mb:g}")
+        )
         log(f"checkpoint precision {pick}: last.pt {sizes['mb'][pick]:.1f} MB ({exact})")
         if pick != cfg["train"].get("checkpoint_precision", "fp32"):
             extra = [f"train.checkpoint_precision={pick}"]
@@ -187,11 +211,15 @@ def run_slices(config, overrides=(), slice_s: float = 480.0, max_mb: float = 60.
         summary = runner(config, [*overrides, *extra, "train.resume=auto", f"train.time_limit_s={float(slice_s)}"])
         n += 1
         mb = (out / "last.pt").stat().st_size / 1e6
-        log(f"slice {n}: step {summary['step']} epoch {summary['epoch']}, last.pt {mb:.1f} MB"
-            + (", finished" if summary["finished"] else ""))
+        log(
+            f"slice {n}: step {summary['step']} epoch {summary['epoch']}, last.pt {mb:.1f} MB"
+            + (", finished" if summary["finished"] else "")
+        )
         if mb > max_mb:
-            raise ValueError(f"{out / 'last.pt'} is {mb:.1f} MB, above --max-mb {max_mb:g}: use smaller networks, "
-                             "--precision fp16 (approximate resume) or carry a larger checkpoint")
+            raise ValueError(
+                f"{out / 'last.pt'} is {mb:.1f} MB, above --max-mb {max_mb:g}: use smaller networks, "
+                "--precision fp16 (approximate resume) or carry a larger checkpoint"
+            )
         if summary["finished"]:
             break
     return summary
@@ -204,10 +232,17 @@ def main(argv=None) -> int:
     p.add_argument("--slice-s", type=float, default=480.0, help="seconds per slice (default 480: 8 minutes)")
     p.add_argument("--max-mb", type=float, default=60.0, help="largest last.pt carried between slices (MB)")
     p.add_argument("--slices", type=int, default=None, help="stop after this many slices (default: until finished)")
-    p.add_argument("--precision", choices=("auto", "fp32", "fp16"), default="auto",
-                   help="last.pt precision: fp32 exact, fp16 approximate; auto: fp32 if it fits --max-mb (default)")
-    p.add_argument("--checkpoint-size", action="store_true",
-                   help="only print the sizes of last.pt for this config (JSON: per precision and tensor group)")
+    p.add_argument(
+        "--precision",
+        choices=("auto", "fp32", "fp16"),
+        default="auto",
+        help="last.pt precision: fp32 exact, fp16 approximate; auto: fp32 if it fits --max-mb (default)",
+    )
+    p.add_argument(
+        "--checkpoint-size",
+        action="store_true",
+        help="only print the sizes of last.pt for this config (JSON: per precision and tensor group)",
+    )
     a = p.parse_args(argv)
     try:
         if a.checkpoint_size:

@@ -35,8 +35,18 @@ from synxray.sr.data import build_datasets
 from synxray.sr.losses import build_loss
 from synxray.sr.metrics import psnr_ssim
 
-__all__ = ["Trainer", "train", "save_checkpoint", "load_checkpoint", "pack_state", "unpack_state", "resolve_device",
-           "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "PRECISIONS"]
+__all__ = [
+    "Trainer",
+    "train",
+    "save_checkpoint",
+    "load_checkpoint",
+    "pack_state",
+    "unpack_state",
+    "resolve_device",
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_VERSION",
+    "PRECISIONS",
+]
 
 log = logging.getLogger("sr")
 
@@ -48,7 +58,10 @@ def resolve_device(name: str, local_rank: int = 0) -> torch.device:
     """``"auto"`` -> ``cuda:<local_rank>`` when CUDA is present, else ``cpu``; other strings as given."""
     if name == "auto":
         return torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(name)
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"unknown torch device {name!r}; use auto, cpu, cuda or cuda:N") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {name!r} requested but CUDA is not available")
     return dev
@@ -62,8 +75,10 @@ CHECKPOINT_VERSION = 2
 #: ``train.checkpoint_precision`` values: ``fp32`` resumes bit for bit; ``fp16`` halves the file, approximately.
 PRECISIONS = ("fp32", "fp16")
 _FP16_MAX = 65504.0
-_DTYPES = {n: getattr(torch, n) for n in ("float32", "float64", "float16", "bfloat16", "int64", "int32", "int16",
-                                          "int8", "uint8", "bool")}
+_DTYPES = {
+    n: getattr(torch, n)
+    for n in ("float32", "float64", "float16", "bfloat16", "int64", "int32", "int16", "int8", "uint8", "bool")
+}
 _TOP = ("config", "epoch", "batch", "step", "best", "elapsed_s", "cpu_s", "rng")
 
 
@@ -120,8 +135,10 @@ def pack_state(state: dict, precision: str = "fp32") -> dict:
         Tensors, numbers, strings, lists and dicts only (``torch.load(weights_only=True)``).
     """
     if precision not in PRECISIONS:
-        raise ValueError(f"checkpoint precision must be one of {', '.join(PRECISIONS)}, got {precision!r} "
-                         "(train.checkpoint_precision)")
+        raise ValueError(
+            f"checkpoint precision must be one of {', '.join(PRECISIONS)}, got {precision!r} "
+            "(train.checkpoint_precision)"
+        )
     missing = [k for k in (*_TOP, "model", "aux", "critic", "opt_g", "opt_d") if k not in state]
     if missing:
         raise ValueError(f"a resume state needs the keys {', '.join(missing)} (use Trainer.state())")
@@ -162,13 +179,21 @@ def pack_state(state: dict, precision: str = "fp32") -> dict:
     data = {st: torch.cat(p) for st, p in parts.items()}
     if signs:
         data["signbit"] = torch.from_numpy(np.packbits(torch.cat(signs).numpy()))
-    return {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "precision": precision,
-            **{k: state[k] for k in _TOP}, "aux": [int(i) for i in state["aux"]],
-            "critic": state["critic"] is not None,
-            "opt_g": state["opt_g"]["param_groups"] if state["opt_g"] is not None else None,
-            "opt_d": state["opt_d"]["param_groups"] if state["opt_d"] is not None else None,
-            "opt_plain": plain, "index": index, "data": data, "n_sign": n_sign,
-            "sha256": {st: _sha256(t) for st, t in data.items()}}
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "precision": precision,
+        **{k: state[k] for k in _TOP},
+        "aux": [int(i) for i in state["aux"]],
+        "critic": state["critic"] is not None,
+        "opt_g": state["opt_g"]["param_groups"] if state["opt_g"] is not None else None,
+        "opt_d": state["opt_d"]["param_groups"] if state["opt_d"] is not None else None,
+        "opt_plain": plain,
+        "index": index,
+        "data": data,
+        "n_sign": n_sign,
+        "sha256": {st: _sha256(t) for st, t in data.items()},
+    }
 
 
 def _sha256(t: torch.Tensor) -> str:
@@ -196,12 +221,19 @@ def unpack_state(ck: dict, path="checkpoint") -> dict:
         if _sha256(t) != sha[st]:
             raise ValueError(f"{path} is corrupted: the {st} tensor data does not match its SHA-256; {fix}")
     out = {k: ck[k] for k in _TOP} | {
-        "precision": ck["precision"], "model": {}, "aux": {i: {} for i in ck["aux"]}, "critic": {} if ck["critic"] else None,
+        "precision": ck["precision"],
+        "model": {},
+        "aux": {i: {} for i in ck["aux"]},
+        "critic": {} if ck["critic"] else None,
         "opt_g": {"state": {}, "param_groups": ck["opt_g"]} if ck["opt_g"] is not None else None,
-        "opt_d": {"state": {}, "param_groups": ck["opt_d"]} if ck["opt_d"] is not None else None}
+        "opt_d": {"state": {}, "param_groups": ck["opt_d"]} if ck["opt_d"] is not None else None,
+    }
     try:
-        bits = (np.unpackbits(data["signbit"].numpy(), count=int(ck["n_sign"])).astype(bool)
-                if "signbit" in data else np.zeros(0, bool))
+        bits = (
+            np.unpackbits(data["signbit"].numpy(), count=int(ck["n_sign"])).astype(bool)
+            if "signbit" in data
+            else np.zeros(0, bool)
+        )
         for key, shape, dtype, stored, off in ck["index"]:
             n, dt = math.prod(shape), _DTYPES[dtype]
             if stored == "zeros":
@@ -209,12 +241,12 @@ def unpack_state(ck: dict, path="checkpoint") -> dict:
             elif stored == "signbit":
                 if off + n > bits.size:
                     raise IndexError(f"{key} beyond the sign bits")
-                t = torch.zeros(n, dtype=dt).masked_fill_(torch.from_numpy(bits[off:off + n].copy()), -0.0)
+                t = torch.zeros(n, dtype=dt).masked_fill_(torch.from_numpy(bits[off : off + n].copy()), -0.0)
             else:
                 flat = data[stored]
                 if flat.dtype != _DTYPES[stored] or off + n > flat.numel():
                     raise IndexError(f"{key} beyond its {stored} buffer")
-                t = flat[off:off + n].to(dt, copy=True)  # each tensor owns its storage, as after torch.load
+                t = flat[off : off + n].to(dt, copy=True)  # each tensor owns its storage, as after torch.load
             t = t.reshape(shape)
             if key[0] in ("model", "critic"):
                 out[key[0]][key[1]] = t
@@ -231,14 +263,14 @@ def unpack_state(ck: dict, path="checkpoint") -> dict:
 
 
 def save_checkpoint(path, state: dict, precision: str = "fp32") -> None:
-    """Write a checkpoint through :func:`synxray.atomic.write_atomic` (temporary file, fsync, ``os.replace``).
+    """Write a checkpoint through :func:`synxray._shared.atomic.write_atomic` (temporary file, fsync, ``os.replace``).
 
     A resume state (:meth:`Trainer.state`: it has ``opt_g`` and ``rng``) is written in layout
     version 2 (:func:`pack_state` with ``precision``); any other dict (``best.pt``: weights
     only) as given.  A killed writer leaves the previous file untouched and at most a
     ``.NAME.*.part`` temporary that is never read as a checkpoint.
     """
-    from synxray.atomic import write_atomic
+    from synxray._shared.atomic import write_atomic
 
     obj = pack_state(state, precision) if ("opt_g" in state and "rng" in state) else state
     write_atomic(path, lambda fh: torch.save(obj, fh))
@@ -269,20 +301,28 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
-        raise ValueError(f"{path} holds pickled objects other than tensors and plain types; refused "
-                         "(loading it could run code): use a checkpoint written by 'synxray sr train'") from None
+        raise ValueError(
+            f"{path} holds pickled objects other than tensors and plain types; refused "
+            "(loading it could run code): use a checkpoint written by 'synxray sr train'"
+        ) from None
     except Exception as exc:
-        raise ValueError(f"{path} is not a readable checkpoint: truncated or corrupted ({type(exc).__name__}); "
-                         "checkpoints are written atomically, so it was damaged later or is not one") from None
+        raise ValueError(
+            f"{path} is not a readable checkpoint: truncated or corrupted ({type(exc).__name__}); "
+            "checkpoints are written atomically, so it was damaged later or is not one"
+        ) from None
     if not isinstance(ck, dict) or ("format" not in ck and not ("model" in ck and "config" in ck)):
-        raise ValueError(f"{path} is not an sr training checkpoint (no model/config): "
-                         "use a last.pt or best.pt written by 'synxray sr train'")
+        raise ValueError(
+            f"{path} is not an sr training checkpoint (no model/config): "
+            "use a last.pt or best.pt written by 'synxray sr train'"
+        )
     if "format" in ck:
         if ck["format"] != CHECKPOINT_FORMAT or not isinstance(ck.get("version"), int):
             raise ValueError(f"{path} is not an sr training checkpoint (format {ck['format']!r})")
         if ck["version"] > CHECKPOINT_VERSION or ck["version"] < 2:
-            raise ValueError(f"{path} has checkpoint layout version {ck['version']}; this synxray reads versions "
-                             f"1 to {CHECKPOINT_VERSION}: use the synxray that wrote it")
+            raise ValueError(
+                f"{path} has checkpoint layout version {ck['version']}; this synxray reads versions "
+                f"1 to {CHECKPOINT_VERSION}: use the synxray that wrote it"
+            )
         ck = unpack_state(ck, path)
     dev = torch.device(map_location) if map_location is not None else None
     if dev is not None and dev.type != "cpu":
@@ -304,10 +344,17 @@ def _rng_state(device) -> dict:
     """RNG states as tensors and plain lists (loadable with ``weights_only=True``)."""
     name, keys, pos, has_gauss, gauss = np.random.get_state()
     version, mt, gauss_next = random.getstate()
-    st = {"torch": torch.get_rng_state(),
-          "numpy": {"name": str(name), "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)), "pos": int(pos),
-                    "has_gauss": int(has_gauss), "gauss": float(gauss)},
-          "python": [int(version), [int(v) for v in mt], gauss_next]}
+    st = {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "name": str(name),
+            "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "gauss": float(gauss),
+        },
+        "python": [int(version), [int(v) for v in mt], gauss_next],
+    }
     if device.type == "cuda":
         st["cuda"] = torch.cuda.get_rng_state(device)
     return st
@@ -321,6 +368,22 @@ def _set_rng_state(st: dict, device) -> None:
     random.setstate((version, tuple(mt), gauss_next))
     if "cuda" in st and device.type == "cuda":
         torch.cuda.set_rng_state(st["cuda"].cpu(), device)
+
+
+def _floats(rows: list[dict]) -> list[dict]:
+    """Dicts of 0-d loss tensors as dicts of Python floats, read from the device in one transfer.
+
+    float64 holds every float32/bfloat16/float16 value exactly, so each float equals ``float(tensor)``.
+    """
+    if not rows:
+        return []
+    keys = [list(r) for r in rows]
+    flat = torch.stack([r[k].to(torch.float64) for r, ks in zip(rows, keys) for k in ks]).tolist()
+    out, i = [], 0
+    for ks in keys:
+        out.append(dict(zip(ks, flat[i : i + len(ks)])))
+        i += len(ks)
+    return out
 
 
 def _param_groups(net, aux, lr: float, lr_lte) -> list[dict]:
@@ -379,8 +442,13 @@ class Trainer:
         adam = dict(betas=tuple(t["betas"]), eps=float(t["eps"]))
         self.opt_g = torch.optim.Adam(groups, lr=float(t["lr"]), **adam) if self.trainable else None
         # the official TTSR critic: Adam betas (0, 0.9), its own lr (option.py lr_rate_dis)
-        self.opt_d = (torch.optim.Adam(self.critic.parameters(), lr=float(t["critic_lr"]), betas=tuple(t["critic_betas"]),
-                                       eps=float(t["eps"])) if self.critic is not None else None)
+        self.opt_d = (
+            torch.optim.Adam(
+                self.critic.parameters(), lr=float(t["critic_lr"]), betas=tuple(t["critic_betas"]), eps=float(t["eps"])
+            )
+            if self.critic is not None
+            else None
+        )
         self.model = self.net
         if self.world > 1 and self.trainable:
             from torch.nn.parallel import DistributedDataParallel as DDP
@@ -390,26 +458,34 @@ class Trainer:
         self.best = {"psnr": -float("inf"), "epoch": None, "step": None}
         self.step_losses: list[tuple[int, float]] = []
         self.elapsed = 0.0  # wall seconds in training steps
-        self.cpu = 0.0      # process CPU seconds in training steps (all threads)
+        self.cpu = 0.0  # process CPU seconds in training steps (all threads)
         self._resume(t["resume"])
 
     # ---------------------------------------------------------------- state
 
     def state(self) -> dict:
         return {
-            "config": self.cfg, "model": self.net.state_dict(),
+            "config": self.cfg,
+            "model": self.net.state_dict(),
             "aux": {i: l.state_dict() for i, l in enumerate(self.losses) if getattr(l, "has_params", False)},
             "critic": self.critic.state_dict() if self.critic is not None else None,
             "opt_g": self.opt_g.state_dict() if self.opt_g else None,
             "opt_d": self.opt_d.state_dict() if self.opt_d else None,
-            "epoch": self.epoch, "batch": self.batch_pos, "step": self.step, "best": dict(self.best),
-            "elapsed_s": self.elapsed, "cpu_s": self.cpu, "rng": _rng_state(self.device),
+            "epoch": self.epoch,
+            "batch": self.batch_pos,
+            "step": self.step,
+            "best": dict(self.best),
+            "elapsed_s": self.elapsed,
+            "cpu_s": self.cpu,
+            "rng": _rng_state(self.device),
         }
 
     def _precision(self) -> str:
         p = self.cfg["train"].get("checkpoint_precision", "fp32")
         if p not in PRECISIONS:
-            raise ValueError(f"config key 'train.checkpoint_precision' must be one of {', '.join(PRECISIONS)}, got {p!r}")
+            raise ValueError(
+                f"config key 'train.checkpoint_precision' must be one of {', '.join(PRECISIONS)}, got {p!r}"
+            )
         return p
 
     def _resume(self, resume) -> None:
@@ -423,9 +499,17 @@ class Trainer:
         if "opt_g" not in ck or "rng" not in ck:
             if not any(k in ck for k in ("opt_g", "opt_d", "rng", "critic")):
                 raise ValueError(f"{path} holds weights only (a best.pt); resume from the run's last.pt")
-            missing = [k for k in ("model", "aux", "critic", "opt_g", "opt_d", "epoch", "batch", "step", "rng") if k not in ck]
-            raise ValueError(f"{path} is an old or incomplete checkpoint layout (no {', '.join(missing)}): it cannot "
-                             "resume exactly; start again (train.resume=null) or resume from a last.pt of this synxray")
+            missing = [
+                k for k in ("model", "aux", "critic", "opt_g", "opt_d", "epoch", "batch", "step", "rng") if k not in ck
+            ]
+            raise ValueError(
+                f"{path} is an old or incomplete checkpoint layout (no {', '.join(missing)}): it cannot "
+                "resume exactly; start again (train.resume=null) or resume from a last.pt of this synxray"
+            )
+        from synxray.sr.config import form_conflicts
+
+        if why := form_conflicts(ck.get("config"), self.cfg):  # forms that no state-dict shape would catch
+            raise ValueError(f"{path}: {why}")
         try:
             self.net.load_state_dict(ck["model"])
             for i, sd in ck["aux"].items():
@@ -437,9 +521,11 @@ class Trainer:
             if self.opt_d and ck["opt_d"]:
                 self.opt_d.load_state_dict(ck["opt_d"])
         except (RuntimeError, ValueError, KeyError, IndexError) as exc:
-            raise ValueError(f"{path} does not fit this config's networks or optimizers "
-                             f"({str(exc).strip().splitlines()[0]}): resume with the config it was written with "
-                             "(its config.json), or start again (train.resume=null)") from None
+            raise ValueError(
+                f"{path} does not fit this config's networks or optimizers "
+                f"({str(exc).strip().splitlines()[0]}): resume with the config it was written with "
+                "(its config.json), or start again (train.resume=null)"
+            ) from None
         self.epoch, self.batch_pos, self.step = ck["epoch"], ck["batch"], ck["step"]
         self.best, self.elapsed, self.cpu = ck["best"], ck["elapsed_s"], ck.get("cpu_s", 0.0)
         _set_rng_state(ck["rng"], self.device)
@@ -447,8 +533,12 @@ class Trainer:
             self._trim_logs(self.step)
         log.info("resumed from %s at epoch %d batch %d step %d", path, self.epoch, self.batch_pos, self.step)
         if ck.get("precision", "fp32") != "fp32":
-            log.warning("%s was written with checkpoint precision %s: this continuation is close to, not equal to, "
-                        "the uninterrupted run", path, ck["precision"])
+            log.warning(
+                "%s was written with checkpoint precision %s: this continuation is close to, not equal to, "
+                "the uninterrupted run",
+                path,
+                ck["precision"],
+            )
 
     def _save(self, best: bool = False) -> None:
         if self.rank != 0:
@@ -458,8 +548,11 @@ class Trainer:
         if best:  # for evaluation only: no optimizer or critic state (never duplicated), fp16 weights if asked
             half = self.cfg["train"]["best_fp16"]
             model = {k: (v.half() if half and v.is_floating_point() else v) for k, v in st["model"].items()}
-            save_checkpoint(self.out / "best.pt", {k: st[k] for k in ("config", "epoch", "batch", "step", "best",
-                                                                       "elapsed_s", "cpu_s")} | {"model": model})
+            save_checkpoint(
+                self.out / "best.pt",
+                {k: st[k] for k in ("config", "epoch", "batch", "step", "best", "elapsed_s", "cpu_s")}
+                | {"model": model},
+            )
 
     # ---------------------------------------------------------------- logs
 
@@ -476,7 +569,7 @@ class Trainer:
 
     def _trim_logs(self, step: int) -> None:
         """Drop log rows written after the checkpoint we resume from (both logs rewritten atomically)."""
-        from synxray.atomic import write_text
+        from synxray._shared.atomic import write_text
 
         p = self.out / "log.jsonl"
         if not p.exists():
@@ -521,10 +614,17 @@ class Trainer:
         rows = [json.loads(l) for l in (self.out / "log.jsonl").read_text().splitlines() if l.strip()]
         tr = [r for r in rows if r["kind"] == "train"]
         va = [r for r in rows if r["kind"] == "val"]
-        line_plot(self.out / "curves.png", [
-            ("training loss (total) vs step", {"loss": ([r["step"] for r in tr], [r["loss"] for r in tr])}, True),
-            ("validation PSNR (dB) vs step", {"val PSNR": ([r["step"] for r in va], [r["val_psnr"] for r in va])}, False),
-        ])
+        line_plot(
+            self.out / "curves.png",
+            [
+                ("training loss (total) vs step", {"loss": ([r["step"] for r in tr], [r["loss"] for r in tr])}, True),
+                (
+                    "validation PSNR (dB) vs step",
+                    {"val PSNR": ([r["step"] for r in va], [r["val_psnr"] for r in va])},
+                    False,
+                ),
+            ],
+        )
 
     # ---------------------------------------------------------------- steps
 
@@ -551,13 +651,24 @@ class Trainer:
     def train_step(self, batch: dict, epoch: int) -> dict:
         """One generator step, preceded by ``train.critic_steps`` critic steps after the warm-up.
 
+        Returns the losses as Python floats (one device synchronisation);
+        :meth:`fit` uses :meth:`_step`, which keeps them on the device until
+        a logging interval.
+        """
+        return _floats([self._step(batch, epoch)])[0]
+
+    def _step(self, batch: dict, epoch: int) -> dict:
+        """:meth:`train_step` with the losses as detached 0-d tensors on the training device (no host read).
+
         As the official TTSR (loss/loss.py ``AdversarialLoss.forward``): the critic
         is updated first on the detached SR of this step, then the generator's
         adversarial term uses the updated critic.  During ``train.warmup_epochs``
         only the losses marked ``reconstruction`` (L1, FD, dual) are active.
         """
         warm = epoch < self.cfg["train"]["warmup_epochs"]
-        active = [(n, l) for n, l in zip(self.loss_names, self.losses) if not warm or getattr(l, "reconstruction", False)]
+        active = [
+            (n, l) for n, l in zip(self.loss_names, self.losses) if not warm or getattr(l, "reconstruction", False)
+        ]
         out = self.model(batch["LR"], batch["LR_sr"], batch["Ref"], batch["Ref_sr"])
         res = {}
         adv_on = self.critic is not None and any(l is self.adv for _, l in active)
@@ -570,7 +681,7 @@ class Trainer:
                 ld.backward()
                 self._sync_grads(list(self.critic.parameters()))
                 self.opt_d.step()
-            res["critic"] = float(ld.detach())
+            res["critic"] = ld.detach()
         if self.critic is not None:
             self.critic.requires_grad_(False)
         terms = {}
@@ -581,7 +692,7 @@ class Trainer:
         total.backward()
         self._sync_grads(self.aux_params)
         self.opt_g.step()
-        return {"loss": float(total.detach())} | {n: float(v.detach()) for n, v in terms.items()} | res
+        return {"loss": total.detach()} | {n: v.detach() for n, v in terms.items()} | res
 
     @torch.no_grad()
     def validate(self) -> tuple[float, float]:
@@ -590,8 +701,14 @@ class Trainer:
 
         self.net.eval()
         ps, ss = [], []
-        bar = tqdm(total=len(self.val_set), desc=f"validation (epoch {self.epoch})", unit="img", leave=False,
-                   mininterval=0, disable=not self.cfg["train"]["val_progress"] or self.rank != 0)  # each image shown
+        bar = tqdm(
+            total=len(self.val_set),
+            desc=f"validation (epoch {self.epoch})",
+            unit="img",
+            leave=False,
+            mininterval=0,
+            disable=not self.cfg["train"]["val_progress"] or self.rank != 0,
+        )  # each image shown
         for i in range(len(self.val_set)):
             b = self._to_device(default_collate([self.val_set[i]]))
             sr = self.net(b["LR"], b["LR_sr"], b["Ref"], b["Ref_sr"])["sr"]
@@ -611,8 +728,16 @@ class Trainer:
         best = p > self.best["psnr"]
         if best:
             self.best = {"psnr": p, "epoch": self.epoch, "step": self.step}
-        self._log({"kind": "val", "epoch": self.epoch, "step": self.step, "time_s": round(self.elapsed, 3),
-                   "val_psnr": p, "val_ssim": s})
+        self._log(
+            {
+                "kind": "val",
+                "epoch": self.epoch,
+                "step": self.step,
+                "time_s": round(self.elapsed, 3),
+                "val_psnr": p,
+                "val_ssim": s,
+            }
+        )
         if self.rank == 0:  # every validation image, for paired comparisons between runs
             path = self.out / "val_per_image.csv"
             new = not path.exists()
@@ -620,17 +745,21 @@ class Trainer:
                 w = csv.writer(f, lineterminator="\n")
                 if new:
                     w.writerow(_VAL_COLUMNS)
-                w.writerows([self.epoch, self.step, i, f"{a:.5f}", f"{b:.5f}"] for i, (a, b) in enumerate(self.val_per_image))
-        log.info("epoch %d step %d: val PSNR %.3f dB SSIM %.4f%s", self.epoch, self.step, p, s, " (best)" if best else "")
+                w.writerows(
+                    [self.epoch, self.step, i, f"{a:.5f}", f"{b:.5f}"] for i, (a, b) in enumerate(self.val_per_image)
+                )
+        log.info(
+            "epoch %d step %d: val PSNR %.3f dB SSIM %.4f%s", self.epoch, self.step, p, s, " (best)" if best else ""
+        )
         return best
 
     def fit(self) -> dict:
         """Train until ``train.epochs`` or ``train.max_steps``; returns a summary dict."""
-        from tqdm import tqdm
+        from synxray._shared.progress import Progress
 
         t = self.cfg["train"]
         if self.rank == 0:  # the run's full config (loss forms, FD norm, ranges) beside its logs
-            from synxray.atomic import write_json
+            from synxray._shared.atomic import write_json
 
             write_json(self.out / "config.json", self.cfg)
         if not self.trainable:
@@ -648,30 +777,67 @@ class Trainer:
             if hasattr(self.train_set, "set_epoch"):
                 self.train_set.set_epoch(self.epoch)
             batches = self._batches(self.epoch)
-            bar = tqdm(total=len(batches), initial=self.batch_pos, desc=f"epoch {self.epoch + 1}/{t['epochs']}",
-                       disable=not t["progress"] or self.rank != 0, leave=False)
+            # a bar on a terminal, else a line every 2 s, ETA to the end of this epoch (or of max_steps)
+            left = len(batches) if max_steps is None else min(len(batches), self.batch_pos + max_steps - self.step)
+            bar = Progress(
+                left,
+                f"sr train epoch {self.epoch + 1}/{t['epochs']}",
+                "step",
+                initial=self.batch_pos,
+                enabled=t["progress"] and self.rank == 0,
+            )
+            # the losses stay on the device between logging intervals: one host read (a synchronisation) per
+            # interval, checkpoint, stop or epoch end instead of one per loss term and step
+            pending = []
+
+            def flush():
+                t1, c1 = time.perf_counter(), time.process_time()
+                rows = _floats([r for _, r in pending])
+                self.elapsed += time.perf_counter() - t1  # the device catching up belongs to the steps
+                self.cpu += time.process_time() - c1
+                self.step_losses.extend((s, r["loss"]) for (s, _), r in zip(pending, rows))
+                if rows:
+                    bar.set_postfix(f"loss {rows[-1]['loss']:.4g}")
+                pending.clear()
+                return rows
+
             for b in range(self.batch_pos, len(batches)):
                 t0, c0 = time.perf_counter(), time.process_time()
                 batch = self._to_device(default_collate([self.train_set[i] for i in batches[b]]))
-                res = self.train_step(batch, self.epoch)
+                res = self._step(batch, self.epoch)
                 self.elapsed += time.perf_counter() - t0
                 self.cpu += time.process_time() - c0
                 self.step += 1
                 self.batch_pos = b + 1
-                self.step_losses.append((self.step, res["loss"]))
+                pending.append((self.step, res))
                 bar.update(1)
-                bar.set_postfix(loss=f"{res['loss']:.4g}")
-                if self.step % t["log_every"] == 0:
-                    self._log({"kind": "train", "epoch": self.epoch, "step": self.step, "time_s": round(self.elapsed, 3),
-                               "cpu_s": round(self.cpu, 3)} | res)
-                if max_steps is not None and self.step >= max_steps:
+                stop_now = max_steps is not None and self.step >= max_steps
+                ckpt = bool(t["checkpoint_every"]) and self.step % t["checkpoint_every"] == 0
+                if self.step % t["log_every"] == 0 or stop_now or ckpt or b == len(batches) - 1:
+                    res = flush()[-1]
+                    if self.step % t["log_every"] == 0:
+                        self._log(
+                            {
+                                "kind": "train",
+                                "epoch": self.epoch,
+                                "step": self.step,
+                                "time_s": round(self.elapsed, 3),
+                                "cpu_s": round(self.cpu, 3),
+                            }
+                            | res
+                        )
+                if stop_now:
                     stopped = True
                     break
-                if t["checkpoint_every"] and self.step % t["checkpoint_every"] == 0:
+                if ckpt:
                     self._save()
-                if t["time_limit_s"] is not None and self._time_up(time.perf_counter() - fit_start >= t["time_limit_s"]):
+                if t["time_limit_s"] is not None and self._time_up(
+                    time.perf_counter() - fit_start >= t["time_limit_s"]
+                ):
+                    flush()
                     sliced = True  # a slice ends: checkpoint and exit; the next process resumes exactly here
                     break
+            flush()  # nothing is pending here unless the loop was left early
             bar.close()
             if stopped and self.batch_pos < len(batches):
                 self._save(best=bool(self._val_and_log()))
@@ -680,7 +846,11 @@ class Trainer:
                 self._save()  # no validation mid-epoch: the sliced run logs what the uninterrupted one does
                 break
             self.epoch, self.batch_pos = self.epoch + 1, 0
-            best = self._val_and_log() if (self.epoch % t["val_every"] == 0 or self.epoch == t["epochs"] or stopped) else False
+            best = (
+                self._val_and_log()
+                if (self.epoch % t["val_every"] == 0 or self.epoch == t["epochs"] or stopped)
+                else False
+            )
             self._save(best=bool(best))
         self.plot()
         return self.summary()
@@ -696,10 +866,17 @@ class Trainer:
     def summary(self) -> dict:
         t = self.cfg["train"]
         done = self.epoch >= t["epochs"] or (t["max_steps"] is not None and self.step >= t["max_steps"])
-        return {"out_dir": str(self.out), "finished": bool(done or not self.trainable), "epoch": self.epoch, "step": self.step,
-                "train_time_s": round(self.elapsed, 2),
-                "train_cpu_s": round(self.cpu, 2),
-                "best_val_psnr": self.best["psnr"], "best_epoch": self.best["epoch"], "best_step": self.best["step"]}
+        return {
+            "out_dir": str(self.out),
+            "finished": bool(done or not self.trainable),
+            "epoch": self.epoch,
+            "step": self.step,
+            "train_time_s": round(self.elapsed, 2),
+            "train_cpu_s": round(self.cpu, 2),
+            "best_val_psnr": self.best["psnr"],
+            "best_epoch": self.best["epoch"],
+            "best_step": self.best["step"],
+        }
 
 
 def train(cfg: dict, datasets: dict | None = None) -> dict:

@@ -7,18 +7,46 @@ Public API::
     views = synxray.Projector(vol).sweep([(0, 0), (5, 0)])
 """
 
-from synxray.devices import BACKENDS, warp_devices
-from synxray.geometry import rotation_matrix
-from synxray.lut import DEFAULT_LAM, LUT
-from synxray.fetch import fetch_example
-from synxray.io import Volume, load_ct
-from synxray.phantom import head_phantom
-from synxray.projector import Projector, project, render
-from synxray.carm import Geometry, Needle
-from synxray.carm_render import CarmProjector, render_carm
-from synxray.raycast import RayProjector
-from synxray.diff import Pose
-from synxray.registration import Registration, register
+import importlib
+
+# Public names and the module that owns each.  They load on first use (PEP 562), so that
+# ``synxray --help`` and ``import synxray.cli`` pay for no torch, Warp or Numba import.
+_OWNERS = {
+    "BACKENDS": "synxray._shared.devices",
+    "warp_devices": "synxray._shared.devices",
+    "rotation_matrix": "synxray.parallel.rotation",
+    "DEFAULT_LAM": "synxray.parallel.lut",
+    "LUT": "synxray.parallel.lut",
+    "fetch_example": "synxray.ct.examples",
+    "Volume": "synxray.ct.volume",
+    "load_ct": "synxray.ct.load",
+    "head_phantom": "synxray.ct.phantom",
+    "Projector": "synxray.parallel.projector",
+    "project": "synxray.parallel.projector",
+    "render": "synxray.parallel.projector",
+    "Geometry": "synxray.carm.geometry",
+    "Needle": "synxray.carm.needle",
+    "CarmProjector": "synxray.carm.projector",
+    "render_carm": "synxray.carm.projector",
+    "RayProjector": "synxray.carm.rays",
+    "Pose": "synxray.carm.pose",
+    "Registration": "synxray.carm.registration",
+    "register": "synxray.carm.registration",
+}
+
+
+def __getattr__(name):
+    owner = _OWNERS.get(name)
+    if owner is None:
+        raise AttributeError(f"module 'synxray' has no attribute {name!r}")
+    value = getattr(importlib.import_module(owner), name)
+    globals()[name] = value  # later lookups skip __getattr__
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_OWNERS))
+
 
 __all__ = [
     "render",

@@ -5,15 +5,25 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pydicom
 from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
 
 AXIAL = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)  # rows run toward patient left, columns toward posterior
 
 
-def ct_slice(hu, *, position, orientation=AXIAL, pixel_spacing=(0.5, 0.75), series_uid="1.2.826.0.1.3680043.10.1",
-             instance=1, slope=1.0, intercept=-1024.0, thickness=None, geometry=True) -> Dataset:
+def ct_slice(
+    hu,
+    *,
+    position,
+    orientation=AXIAL,
+    pixel_spacing=(0.5, 0.75),
+    series_uid="1.2.826.0.1.3680043.10.1",
+    instance=1,
+    slope=1.0,
+    intercept=-1024.0,
+    thickness=None,
+    geometry=True,
+) -> Dataset:
     """One CT Image Storage slice whose stored values are ``(hu - intercept) / slope``."""
     hu = np.asarray(hu, dtype=np.float64)
     stored = np.rint((hu - intercept) / slope)

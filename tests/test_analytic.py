@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import synxray
-from synxray import analytic as an
-from synxray.lut import LUT
+from synxray.parallel import analytic as an
+from synxray.parallel.lut import LUT
 
 LAM = 3.6
 W_TAB = LUT().weights()
@@ -21,6 +21,7 @@ def _sphere(radius_vox, n, value, centre=(0.0, 0.0, 0.0)):
 
 
 # -- closed forms ------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("n", [32, 33])
 def test_sphere_chord_along_axis0(n):
@@ -46,8 +47,9 @@ def test_sphere_and_box_chord_on_the_45_degree_diagonal():
     yp = np.arange(det[1]) - (det[1] - 1) / 2.0
     d2 = xp[:, None] ** 2 + yp[None, :] ** 2
     hit = chord > 0
-    np.testing.assert_allclose((img * chord)[hit], (LAM * W_TAB[g] * 2 * np.sqrt(np.maximum(R * R - d2, 0)))[hit],
-                               rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(
+        (img * chord)[hit], (LAM * W_TAB[g] * 2 * np.sqrt(np.maximum(R * R - d2, 0)))[hit], rtol=1e-10, atol=1e-9
+    )
 
 
 @pytest.mark.parametrize("angles", [(0.0, 0.0), (0.0, 90.0), (90.0, 0.0)])
@@ -64,7 +66,11 @@ def test_axis_aligned_ellipsoid_on_a_non_cubic_box(angles):
     r, c = np.meshgrid(u, u, indexing="ij")
     az, ax, ay = semi_vox
     if angles == (0.0, 0.0):
-        t2, L, box = (r / ax) ** 2 + (c / ay) ** 2, az, (np.abs(r) <= h / 2) & (np.abs(c) <= w / 2), 
+        t2, L, box = (
+            (r / ax) ** 2 + (c / ay) ** 2,
+            az,
+            (np.abs(r) <= h / 2) & (np.abs(c) <= w / 2),
+        )
         depth = n
     elif angles == (0.0, 90.0):
         t2, L, box = (r / az) ** 2 + (c / ay) ** 2, ax, (np.abs(r) <= n / 2) & (np.abs(c) <= w / 2)
@@ -87,6 +93,7 @@ def test_box_chords_integrate_to_the_box_volume(angles):
 
 
 # -- brute force -------------------------------------------------------------------
+
 
 def _brute_force(phantom, shape, angles, det, bins, samples=300_000):
     """Midpoint-rule line integrals of w(g) and of the box indicator, with an error bound per ray.
@@ -150,6 +157,7 @@ def test_uniform_box_gives_lam_w_everywhere_at_any_angle():
 
 # -- voxelisation --------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("shape", [(64, 64, 64), (40, 56, 48)])
 def test_embedded_head_voxelizes_to_head_phantom(shape):
     vol = an.voxelize(an.embedded_head(), shape)
@@ -196,13 +204,19 @@ def test_invalid_inputs_raise():
 
 # -- the projector against the reference ---------------------------------------------
 
+
 def _lopsided():
     """Off-centre ellipsoids on every axis, no mirror symmetry: a wrong sign shows."""
     E = an.Ellipsoid
-    return an.Phantom((E((0.1, -0.05, 0.08), (0.7, 0.6, 0.75), 130, 20.0, 0),
-                       E((0.35, 0.2, -0.3), (0.25, 0.15, 0.2), 100, 35.0, 2),
-                       E((-0.3, -0.35, 0.25), (0.12, 0.3, 0.1), 120, 0.0, 0),
-                       E((0.0, 0.3, 0.4), (0.5, 0.08, 0.12), -80, -15.0, 1)), rule="add")
+    return an.Phantom(
+        (
+            E((0.1, -0.05, 0.08), (0.7, 0.6, 0.75), 130, 20.0, 0),
+            E((0.35, 0.2, -0.3), (0.25, 0.15, 0.2), 100, 35.0, 2),
+            E((-0.3, -0.35, 0.25), (0.12, 0.3, 0.1), 120, 0.0, 0),
+            E((0.0, 0.3, 0.4), (0.5, 0.08, 0.12), -80, -15.0, 1),
+        ),
+        rule="add",
+    )
 
 
 N = 64

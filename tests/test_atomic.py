@@ -1,4 +1,4 @@
-"""synxray.atomic: killed writers leave the old or the new file, modes follow the umask."""
+"""synxray._shared.atomic: killed writers leave the old or the new file, modes follow the umask."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from synxray import atomic
+from synxray._shared import atomic
 
 OLD = b"old content\n"
 
@@ -43,8 +43,11 @@ def _new_content(n_chunks):
 
 
 def _run_child(path, n_chunks, pause):
-    return subprocess.Popen([sys.executable, "-c", _CHILD, str(path), str(n_chunks), str(pause), atomic.__file__],
-                            stdout=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-c", _CHILD, str(path), str(n_chunks), str(pause), atomic.__file__],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
 
 
 def test_sigkill_mid_write_leaves_old_file(tmp_path):
@@ -107,11 +110,13 @@ def test_new_files_honour_umask(tmp_path, mask):
         ref = tmp_path / "plain.txt"
         with open(ref, "w") as fh:  # what the OS gives a plain new file
             fh.write("x")
-        outs = [atomic.write_bytes(tmp_path / "a.bin", b"1"),
-                atomic.write_text(tmp_path / "b.txt", "t"),
-                atomic.write_json(tmp_path / "c.json", {"a": 1}),
-                atomic.write_npy(tmp_path / "d.npy", np.zeros(3)),
-                atomic.write_image(tmp_path / "e.png", np.zeros((4, 5), np.uint8), "PNG")]
+        outs = [
+            atomic.write_bytes(tmp_path / "a.bin", b"1"),
+            atomic.write_text(tmp_path / "b.txt", "t"),
+            atomic.write_json(tmp_path / "c.json", {"a": 1}),
+            atomic.write_npy(tmp_path / "d.npy", np.zeros(3)),
+            atomic.write_image(tmp_path / "e.png", np.zeros((4, 5), np.uint8), "PNG"),
+        ]
     finally:
         os.umask(old)
     want = ref.stat().st_mode & 0o777

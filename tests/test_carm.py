@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 import synxray
-from synxray.carm import Geometry, Needle, needle_chord, pixel_rays
-from synxray.carm_render import CarmProjector, render_carm
+from synxray.carm.geometry import Geometry, pixel_rays
+from synxray.carm.needle import Needle, needle_chord
+from synxray.carm.projector import CarmProjector, render_carm
 
 AIR = -1000.0
 
@@ -57,12 +58,29 @@ def test_point_voxel_lands_where_the_pinhole_model_predicts(backend_device, pose
     c = [i * s for i, s in zip(ijk, spacing)]
     want = _pinhole(c, iso, sid, sdd, pitch, pp, det, rot)
     # bilinear splatting keeps the centroid exactly at the projected centre
-    img = render_carm(vol, g, model="attenuation", spacing=spacing, splat="bilinear", supersample=1, device=device,
-                      backend=backend).integral.cpu().numpy()
+    img = (
+        render_carm(
+            vol,
+            g,
+            model="attenuation",
+            spacing=spacing,
+            splat="bilinear",
+            supersample=1,
+            device=device,
+            backend=backend,
+        )
+        .integral.cpu()
+        .numpy()
+    )
     np.testing.assert_allclose(_centroid(img), want, atol=1e-4)
     # nearest splatting: the one pixel floor(row + 0.5), floor(col + 0.5)
-    img = render_carm(vol, g, model="attenuation", spacing=spacing, splat="nearest", supersample=1, device=device,
-                      backend=backend).integral.cpu().numpy()
+    img = (
+        render_carm(
+            vol, g, model="attenuation", spacing=spacing, splat="nearest", supersample=1, device=device, backend=backend
+        )
+        .integral.cpu()
+        .numpy()
+    )
     assert np.count_nonzero(img) == 1
     assert np.unravel_index(np.argmax(img), img.shape) == tuple(int(math.floor(w + 0.5)) for w in want)
 
@@ -74,8 +92,9 @@ def test_magnification_is_sdd_over_sid_at_the_isocentre(backend_device):
     vol = _point_volume(shape, [(5, 5, 10), (5, 15, 10)])
     sid, sdd, pitch = 500.0, 1250.0, 0.25
     g = Geometry(detector_shape=(128, 32), pixel_pitch=(pitch, pitch), sid=sid, sdd=sdd)
-    img = render_carm(vol, g, model="attenuation", spacing=(1.0, 1.0, 1.0), supersample=1, device=device,
-                      backend=backend).integral
+    img = render_carm(
+        vol, g, model="attenuation", spacing=(1.0, 1.0, 1.0), supersample=1, device=device, backend=backend
+    ).integral
     img = img.cpu().numpy()
     top, bottom = _centroid(img[:64]), _centroid(img[64:])
     sep_px = bottom[0] + 64 - top[0]
@@ -89,8 +108,9 @@ def test_large_source_distance_converges_to_the_parallel_projector(backend_devic
     ref = synxray.render(vol, angles=angles, device=device, backend=backend).cpu().numpy()
 
     def cone(sid):
-        g = Geometry(detector_shape=(40, 40), pixel_pitch=(1.0, 1.0), sid=sid, sdd=sid, primary=angles[0],
-                     secondary=angles[1])
+        g = Geometry(
+            detector_shape=(40, 40), pixel_pitch=(1.0, 1.0), sid=sid, sdd=sid, primary=angles[0], secondary=angles[1]
+        )
         return render_carm(vol, g, splat="nearest", device=device, backend=backend).image.cpu().numpy()
 
     # the thesis's nearest splat on both sides; perspective shift at sid = 1e8 is below 20 * 20 / 1e8 voxel: bins equal the parallel ones
@@ -106,8 +126,9 @@ def test_parallel_attenuation_of_a_uniform_box_is_mu_times_thickness(backend_dev
     hu = np.full((10, 6, 7), 500.0, np.float32)  # mu = 0.02 * 1.5
     g = Geometry(detector_shape=(6, 7), pixel_pitch=(0.8, 1.2), projection="parallel")
     # voxel centres project onto pixel centres (pitch = spacing), so every bilinear weight is 1
-    out = render_carm(hu, g, model="attenuation", spacing=(1.5, 0.8, 1.2), supersample=1, device=device,
-                      backend=backend)
+    out = render_carm(
+        hu, g, model="attenuation", spacing=(1.5, 0.8, 1.2), supersample=1, device=device, backend=backend
+    )
     integral = out.integral.cpu().numpy()
     np.testing.assert_allclose(integral, 0.03 * 10 * 1.5, rtol=1e-5)  # 10 slices of 1.5 mm
     np.testing.assert_allclose(out.image.cpu().numpy(), np.exp(-integral), rtol=1e-6)
@@ -172,8 +193,9 @@ def test_needle_chord_matches_dense_sampling():
     got = needle_chord(ndl, origins, dirs)
     step = 0.002
     ts = np.arange(-60, 60, step)  # about each target, which lies on its ray within ~30 mm of the needle
-    want = np.array([_needle_inside(x + ts[:, None] * d, hub, tip, 1.5, 4.0).sum() * step
-                     for x, d in zip(targets, dirs)])
+    want = np.array(
+        [_needle_inside(x + ts[:, None] * d, hub, tip, 1.5, 4.0).sum() * step for x, d in zip(targets, dirs)]
+    )
     assert (want > 0).sum() > 150
     np.testing.assert_allclose(got, want, atol=3 * step)
 
@@ -220,9 +242,18 @@ def test_needle_composites_into_the_lut_image(backend_device):
 
 @pytest.mark.parametrize("projection", ["cone", "parallel"])
 def test_geometry_json_round_trips(tmp_path, projection):
-    g = Geometry(detector_shape=(300, 200), pixel_pitch=(0.31, 0.29), sid=812.5, sdd=1234.0, primary=-33.3,
-                 secondary=17.0, inplane=5.5, principal_point=(1.25, -0.5), isocenter=(10.0, 20.5, 30.25),
-                 projection=projection)
+    g = Geometry(
+        detector_shape=(300, 200),
+        pixel_pitch=(0.31, 0.29),
+        sid=812.5,
+        sdd=1234.0,
+        primary=-33.3,
+        secondary=17.0,
+        inplane=5.5,
+        principal_point=(1.25, -0.5),
+        isocenter=(10.0, 20.5, 30.25),
+        projection=projection,
+    )
     path = tmp_path / "g.json"
     g.save(path)
     assert Geometry.load(path) == g
@@ -235,18 +266,28 @@ def test_inplane_rotation_turns_the_image_about_the_principal_point(backend_devi
     backend, device = backend_device
     vol = _point_volume((9, 21, 21), [(4, 4, 10)])  # 6 mm above the isocentre along the rows
     g = Geometry(detector_shape=(64, 64), pixel_pitch=(0.5, 0.5), sid=300.0, sdd=600.0, inplane=90.0)
-    img = render_carm(vol, g, model="attenuation", supersample=1, device=device,
-                      backend=backend).integral.cpu().numpy()
+    img = render_carm(vol, g, model="attenuation", supersample=1, device=device, backend=backend).integral.cpu().numpy()
     # x'' = -y' = 0, y'' = x' = -6 mm; magnification 2 -> col 31.5 - 24
     np.testing.assert_allclose(_centroid(img), (31.5, 31.5 - 24.0), atol=1e-4)
 
 
 def test_warp_and_numba_agree(device):
     hu = synxray.head_phantom(48, hu=True)
-    g = Geometry(detector_shape=(50, 44), pixel_pitch=(1.7, 1.9), sid=200.0, sdd=380.0, primary=35.0,
-                 secondary=-12.0, inplane=7.0, principal_point=(2.0, -3.0))
-    for kw in (dict(model="lut"), dict(model="lut", splat="bilinear"),
-               dict(model="attenuation", supersample=(1, 2, 1))):
+    g = Geometry(
+        detector_shape=(50, 44),
+        pixel_pitch=(1.7, 1.9),
+        sid=200.0,
+        sdd=380.0,
+        primary=35.0,
+        secondary=-12.0,
+        inplane=7.0,
+        principal_point=(2.0, -3.0),
+    )
+    for kw in (
+        dict(model="lut"),
+        dict(model="lut", splat="bilinear"),
+        dict(model="attenuation", supersample=(1, 2, 1)),
+    ):
         a = render_carm(hu, g, spacing=(1.0, 0.9, 1.1), device=device, backend="warp", **kw)
         b = render_carm(hu, g, spacing=(1.0, 0.9, 1.1), backend="numba", **kw)
         np.testing.assert_allclose(a.image.cpu().numpy(), b.image.numpy(), rtol=2e-5, atol=2e-4)
@@ -254,14 +295,17 @@ def test_warp_and_numba_agree(device):
             np.testing.assert_allclose(a.integral.cpu().numpy(), b.integral.numpy(), rtol=2e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(sid=0.0), "sid must be > 0"),
-    (dict(sdd=-1.0), "sdd must be > 0"),
-    (dict(detector_shape=(0, 10)), "detector_shape entries must be >= 1"),
-    (dict(pixel_pitch=(1.0, float("nan"))), "pixel_pitch must be finite"),
-    (dict(projection="fan"), "unknown projection 'fan'"),
-    (dict(isocenter=(1.0, 2.0)), "isocenter must have 3 coordinates"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(sid=0.0), "sid must be > 0"),
+        (dict(sdd=-1.0), "sdd must be > 0"),
+        (dict(detector_shape=(0, 10)), "detector_shape entries must be >= 1"),
+        (dict(pixel_pitch=(1.0, float("nan"))), "pixel_pitch must be finite"),
+        (dict(projection="fan"), "unknown projection 'fan'"),
+        (dict(isocenter=(1.0, 2.0)), "isocenter must have 3 coordinates"),
+    ],
+)
 def test_bad_geometry_raises_clear_value_errors(kwargs, match):
     with pytest.raises(ValueError, match=match):
         Geometry(**kwargs)
@@ -300,10 +344,10 @@ def test_bad_inputs_raise_clear_errors(tmp_path):
 
 
 def test_volume_input_uses_its_hu_gray_and_spacing():
-    from synxray.io import Volume
+    from synxray.ct.volume import Volume
 
     hu = np.full((6, 5, 4), 1000.0, np.float32)  # mu = 0.04 /mm
-    vol = Volume(gray=synxray.volume.hu_to_gray(hu), hu=hu, spacing=(2.0, 1.0, 1.0))
+    vol = Volume(gray=synxray.ct.volume.hu_to_gray(hu), hu=hu, spacing=(2.0, 1.0, 1.0))
     g = Geometry(detector_shape=(5, 4), pixel_pitch=(1.0, 1.0), projection="parallel")
     li = render_carm(vol, g, model="attenuation", backend="numba").integral.numpy()
     np.testing.assert_allclose(li, 0.04 * 6 * 2.0, rtol=1e-5)  # 6 slices of 2 mm
@@ -326,7 +370,7 @@ def test_cone_lut_is_the_path_length_mean_along_the_ray(backend_device):
 
 
 # -- independent float64 reference of the voxel-driven cone beam (issue 15.8) ------------------------
-# Written from the conventions in the synxray.carm and synxray.carm_render docstrings only: no
+# Written from the conventions in the synxray.carm and synxray.carm.projector docstrings only: no
 # Geometry.matrix, no axis_tables, no kernel code.  Per (sub-)voxel centre in CT-frame mm: centre on
 # the isocentre, rotate (Ry, then Rx, then the in-plane turn, each written out), pinhole divide,
 # then splat in float64 with np.add.at.
@@ -361,8 +405,10 @@ def _weights_1d(x, width, mode, n):
     # area: overlap of [x - width/2, x + width/2] with pixel [p - 1/2, p + 1/2], over the width
     lo, hi = x - width / 2, x + width / 2
     q = np.floor(x + 0.5)
-    return [(q + o, np.clip(np.minimum(hi, q + o + 0.5) - np.maximum(lo, q + o - 0.5), 0, None) / width)
-            for o in range(-3, 4)]
+    return [
+        (q + o, np.clip(np.minimum(hi, q + o + 0.5) - np.maximum(lo, q + o - 0.5), 0, None) / width)
+        for o in range(-3, 4)
+    ]
 
 
 def cone_reference(values, geometry, spacing, supersample=(1, 1, 1), splat="nearest", model="lut", lam=3.6):
@@ -407,8 +453,16 @@ def cone_reference(values, geometry, spacing, supersample=(1, 1, 1), splat="near
     return out[0] * (np.prod(spacing) / np.prod(s)) / (pr * pc * cos / g.sdd**2)
 
 
-_REF_GEOM = Geometry(detector_shape=(30, 26), pixel_pitch=(1.2, 1.4), sid=160.0, sdd=290.0, primary=27.0,
-                     secondary=-14.0, inplane=8.0, principal_point=(1.7, -2.6))
+_REF_GEOM = Geometry(
+    detector_shape=(30, 26),
+    pixel_pitch=(1.2, 1.4),
+    sid=160.0,
+    sdd=290.0,
+    primary=27.0,
+    secondary=-14.0,
+    inplane=8.0,
+    principal_point=(1.7, -2.6),
+)
 
 
 def _ref_volume(seed=3, shape=(14, 17, 15)):
@@ -418,8 +472,10 @@ def _ref_volume(seed=3, shape=(14, 17, 15)):
     return gray
 
 
-@pytest.mark.parametrize("splat, supersample", [("nearest", (1, 1, 1)), ("bilinear", (1, 2, 1)), ("area", (1, 1, 1)),
-                                                ("area", (2, 1, 3)), ("area", "wide")])
+@pytest.mark.parametrize(
+    "splat, supersample",
+    [("nearest", (1, 1, 1)), ("bilinear", (1, 2, 1)), ("area", (1, 1, 1)), ("area", (2, 1, 3)), ("area", "wide")],
+)
 @pytest.mark.parametrize("model", ["lut", "attenuation"])
 def test_cone_kernels_match_the_float64_reference(backend_device, model, splat, supersample):
     backend, device = backend_device
@@ -430,8 +486,17 @@ def test_cone_kernels_match_the_float64_reference(backend_device, model, splat, 
     vol = gray if model == "lut" else gray.astype(np.float32) * np.float32(2000 / 255) - np.float32(1000)
     mu = np.maximum(0.02 * (1 + vol.astype(np.float64) / 1000), 0) if model == "attenuation" else gray
     want = cone_reference(mu, _REF_GEOM, spacing, supersample, splat, model)
-    out = render_carm(vol, _REF_GEOM, model=model, spacing=spacing, splat=splat, supersample=supersample,
-                      air_hu=None, device=device, backend=backend)
+    out = render_carm(
+        vol,
+        _REF_GEOM,
+        model=model,
+        spacing=spacing,
+        splat=splat,
+        supersample=supersample,
+        air_hu=None,
+        device=device,
+        backend=backend,
+    )
     got = (out.image if model == "lut" else out.integral).cpu().numpy()
     assert np.count_nonzero(want) > 0.5 * want.size  # the volume covers most of the detector
     # float32 accumulation against float64: relative 1e-5 of the image scale
@@ -478,14 +543,17 @@ def test_air_threshold_body_mask_and_crop_match_the_reference(backend_device, mo
     want = cone_reference(kept if model == "lut" else mu, _REF_GEOM, spacing, (1, 1, 1), "area", model)
     src = gray if model == "lut" else hu
     # the splat's area reference: attenuation would default to the ray-driven kernel
-    proj = CarmProjector(src, model=model, spacing=spacing, air_hu=-900.0, body=True, device=device, backend=backend,
-                         method="splat")
+    proj = CarmProjector(
+        src, model=model, spacing=spacing, air_hu=-900.0, body=True, device=device, backend=backend, method="splat"
+    )
     out = proj.render(_REF_GEOM)
     got = (out.image if model == "lut" else out.integral).cpu().numpy()
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
     assert proj.crop_shape == (9, 9, 11) and proj.voxels_kept == int(np.count_nonzero(kept))
     # without the mask the couch and the noise are there (lut: D counts the whole box in both)
-    full = CarmProjector(src, model=model, spacing=spacing, air_hu=None, device=device, backend=backend).render(_REF_GEOM)
+    full = CarmProjector(src, model=model, spacing=spacing, air_hu=None, device=device, backend=backend).render(
+        _REF_GEOM
+    )
     full = (full.image if model == "lut" else full.integral).cpu().numpy()
     assert np.abs(full - got).max() > 0.05 * np.abs(want).max()
 
@@ -536,7 +604,7 @@ def test_default_view_has_no_cross_or_banding(backend_device, model):
 
 
 def test_auto_supersample_bounds_the_footprint_at_the_depth_nearest_the_source():
-    from synxray.carm_render import auto_supersample, max_magnification
+    from synxray.carm.splat import auto_supersample, max_magnification
 
     shape = (40, 40, 40)
     # nearest corner: depth sid - 40 * 4 / 2 = 120 mm, magnification 300 / 120 = 2.5

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from synxray.carm import Geometry
+from synxray.carm.geometry import Geometry
 from synxray.cli import main
 
 
@@ -17,8 +17,26 @@ def geom(tmp_path):
 
 def test_carm_writes_png_and_geometry(tmp_path, geom, capsys):
     out, used = tmp_path / "v.png", tmp_path / "used.json"
-    assert main(["carm", "phantom:24", "-o", str(out), "--geometry", str(geom), "--pose", "20", "-5",
-                 "--write-geometry", str(used), "--device", "cpu"]) == 0
+    assert (
+        main(
+            [
+                "carm",
+                "phantom:24",
+                "-o",
+                str(out),
+                "--geometry",
+                str(geom),
+                "--pose",
+                "20",
+                "-5",
+                "--write-geometry",
+                str(used),
+                "--device",
+                "cpu",
+            ]
+        )
+        == 0
+    )
     img = np.asarray(Image.open(out))
     assert img.shape == (40, 36) and img.dtype == np.uint8 and img.std() > 3
     g = Geometry.load(used)
@@ -27,11 +45,10 @@ def test_carm_writes_png_and_geometry(tmp_path, geom, capsys):
 
 
 def test_carm_attenuation_integral_with_needle(tmp_path, geom):
-    from synxray.io import phantom_volume
+    from synxray.ct.load import phantom_volume
 
     base, both = tmp_path / "a.npy", tmp_path / "b.npy"
-    args = ["carm", "phantom:24", "--geometry", str(geom), "--model", "attenuation", "--integral",
-            "--backend", "numba"]
+    args = ["carm", "phantom:24", "--geometry", str(geom), "--model", "attenuation", "--integral", "--backend", "numba"]
     assert main(args + ["-o", str(base)]) == 0
     # a needle through the phantom centre along the columns, in mm of the phantom's own spacing
     s0, s1, s2 = phantom_volume(24).spacing
@@ -55,15 +72,17 @@ def test_carm_bad_geometry_file_exits_2(tmp_path, capsys):
 
 
 def test_carm_default_is_the_area_splat_and_nearest_is_the_thesis(tmp_path, geom, capsys):
-    from synxray.carm_render import render_carm
-    from synxray.io import phantom_volume
+    from synxray.carm.projector import render_carm
+    from synxray.ct.load import phantom_volume
 
     g, vol = Geometry.load(geom), phantom_volume(24)
     outs = {}
     for name, extra in (("default", []), ("nearest", ["--splat", "nearest"])):
         outs[name] = tmp_path / f"{name}.npy"
-        assert main(["carm", "phantom:24", "-o", str(outs[name]), "--geometry", str(geom), "--backend", "numba"]
-                    + extra) == 0
+        assert (
+            main(["carm", "phantom:24", "-o", str(outs[name]), "--geometry", str(geom), "--backend", "numba"] + extra)
+            == 0
+        )
     # the default view is the artefact-free area splat (tests/test_carm.py); nearest is the thesis: 1 sub-voxel
     np.testing.assert_array_equal(np.load(outs["default"]), render_carm(vol, g, splat="area", backend="numba").image)
     thesis = render_carm(vol, g, splat="nearest", supersample=1, backend="numba").image.numpy()
@@ -78,8 +97,27 @@ def test_carm_default_is_the_area_splat_and_nearest_is_the_thesis(tmp_path, geom
     assert not (tmp_path / "x.png").exists()
     # an explicit threshold and the body mask reach the projector
     out = tmp_path / "b.npy"
-    assert main(["carm", "phantom:24", "-o", str(out), "--geometry", str(geom), "--backend", "numba",
-                 "--model", "attenuation", "--integral", "--air-hu", "-500", "--body"]) == 0
+    assert (
+        main(
+            [
+                "carm",
+                "phantom:24",
+                "-o",
+                str(out),
+                "--geometry",
+                str(geom),
+                "--backend",
+                "numba",
+                "--model",
+                "attenuation",
+                "--integral",
+                "--air-hu",
+                "-500",
+                "--body",
+            ]
+        )
+        == 0
+    )
     want = render_carm(vol, g, model="attenuation", air_hu=-500.0, body=True, backend="numba").integral.numpy()
     np.testing.assert_array_equal(np.load(out), want)
 

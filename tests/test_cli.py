@@ -22,9 +22,14 @@ def test_demo_writes_contact_sheet_and_views(tmp_path):
 
 
 def test_demo_bad_backend_exits_2(tmp_path, capsys):
-    assert main(["demo", "-o", str(tmp_path / "x"), "--backend", "nope"]) == 2
+    import pytest
+
+    with pytest.raises(SystemExit) as exc:  # --backend takes choices: argparse refuses it with demo's usage
+        main(["demo", "-o", str(tmp_path / "x"), "--backend", "nope"])
+    assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "unknown backend" in err[0] and "Traceback" not in err[0]
+    assert err[0].startswith("usage: synxray demo") and "invalid choice: 'nope'" in err[-1], err
+    assert "Traceback" not in "\n".join(err)
     assert not (tmp_path / "x").exists()
 
 
@@ -38,8 +43,12 @@ def test_demo_output_is_a_file_exits_2(tmp_path, capsys):
 def test_installed_entry_point_runs(tmp_path):
     exe = shutil.which("synxray")
     cmd = [exe] if exe else [sys.executable, "-m", "synxray.cli"]
-    r = subprocess.run(cmd + ["demo", "-o", str(tmp_path / "d"), "--size", "16", "--device", "cpu"],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        cmd + ["demo", "-o", str(tmp_path / "d"), "--size", "16", "--device", "cpu"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "d" / "contact_sheet.png").exists()
 
@@ -54,9 +63,30 @@ def test_ctrl_c_during_sweep_exits_130_with_complete_outputs(tmp_path):
     import time
 
     out = tmp_path / "sw"
-    p = subprocess.Popen(_synxray_cmd() + ["sweep", "phantom:24", "-o", str(out), "--x", "-170", "170", "1",
-                                           "--y", "0", "0", "1", "--block", "1", "--device", "cpu"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        _synxray_cmd()
+        + [
+            "sweep",
+            "phantom:24",
+            "-o",
+            str(out),
+            "--x",
+            "-170",
+            "170",
+            "1",
+            "--y",
+            "0",
+            "0",
+            "1",
+            "--block",
+            "1",
+            "--device",
+            "cpu",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 240
     while time.time() < deadline and len(list(out.glob("view_*.png"))) < 3:
         time.sleep(0.05)
@@ -96,10 +126,34 @@ def test_ctrl_c_during_a_dataset_build_stops_workers_and_keeps_it_resumable(tmp_
 
     for limit in ("40", "160"):
         out = tmp_path / f"ds{limit}"
-        args = ["dataset", "refsr", "--ct", "phantom:48", "phantom:40", "--patient", "a", "b", "--image-size", "64",
-                "--crop-size", "16", "--limit", limit, "--block", "1", "--test-groups", "2", "--quiet"]
-        p = subprocess.Popen(_synxray_cmd() + args + ["--workers", "2", "-o", str(out)], stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True, start_new_session=True)
+        args = [
+            "dataset",
+            "refsr",
+            "--ct",
+            "phantom:48",
+            "phantom:40",
+            "--patient",
+            "a",
+            "b",
+            "--image-size",
+            "64",
+            "--crop-size",
+            "16",
+            "--limit",
+            limit,
+            "--block",
+            "1",
+            "--test-groups",
+            "2",
+            "--quiet",
+        ]
+        p = subprocess.Popen(
+            _synxray_cmd() + args + ["--workers", "2", "-o", str(out)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
         parts = out / ".work" / "parts"
         deadline = time.time() + 240
         while time.time() < deadline and p.poll() is None and not (parts.is_dir() and len(list(parts.iterdir())) >= 3):
@@ -134,15 +188,56 @@ def test_every_output_honours_the_umask(tmp_path):
         assert main(["render", "phantom:12", "-o", str(tmp_path / "r" / "v.tif"), "--backend", "numba"]) == 0
         assert main(["render", "phantom:12", "-o", str(tmp_path / "r" / "v.npy"), "--backend", "numba"]) == 0
         assert main(["demo", "-o", str(tmp_path / "demo"), "--size", "12", "--backend", "numba"]) == 0
-        assert main(["sweep", "phantom:12", "-o", str(tmp_path / "sw"), "--x", "0", "10", "10", "--y", "0", "0",
-                     "1", "--backend", "numba"]) == 0
-        assert main(["dataset", "refsr", "--ct", "phantom:24", "--image-size", "32", "--crop-size", "8",
-                     "--limit", "1", "--test-groups", "1", "--workers", "1", "--quiet", "-o",
-                     str(tmp_path / "ds")]) == 0
+        assert (
+            main(
+                [
+                    "sweep",
+                    "phantom:12",
+                    "-o",
+                    str(tmp_path / "sw"),
+                    "--x",
+                    "0",
+                    "10",
+                    "10",
+                    "--y",
+                    "0",
+                    "0",
+                    "1",
+                    "--backend",
+                    "numba",
+                ]
+            )
+            == 0
+        )
+        assert (
+            main(
+                [
+                    "dataset",
+                    "refsr",
+                    "--ct",
+                    "phantom:24",
+                    "--image-size",
+                    "32",
+                    "--crop-size",
+                    "8",
+                    "--limit",
+                    "1",
+                    "--test-groups",
+                    "1",
+                    "--workers",
+                    "1",
+                    "--quiet",
+                    "-o",
+                    str(tmp_path / "ds"),
+                ]
+            )
+            == 0
+        )
     finally:
         os.umask(old)
     files = [p for p in tmp_path.rglob("*") if p.is_file()]
     assert len(files) > 30
-    bad = {str(p.relative_to(tmp_path)): oct(p.stat().st_mode & 0o777) for p in files
-           if p.stat().st_mode & 0o777 != 0o640}
+    bad = {
+        str(p.relative_to(tmp_path)): oct(p.stat().st_mode & 0o777) for p in files if p.stat().st_mode & 0o777 != 0o640
+    }
     assert not bad  # 0o666 & ~0o027, as a plain open() would give

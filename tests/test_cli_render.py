@@ -12,7 +12,7 @@ from PIL import Image
 import synxray
 from synxray.cli import main
 from synxray.commands.sweep import grid
-from synxray.io import load_ct, phantom_volume
+from synxray.ct.load import load_ct, phantom_volume
 from tests.ct_factory import ct_slice, write, write_series
 
 RNG = np.random.default_rng(11)
@@ -40,8 +40,27 @@ def test_render_png_tif_npy_match_the_library(tmp_path, capsys):
 def test_render_invert_lam_detector_and_view(tmp_path):
     vol = phantom_volume(20, view="ap")
     out = tmp_path / "a.png"
-    assert main(["render", "phantom:20", "-o", str(out), "--view", "ap", "--invert", "--lam", "1.8",
-                 "--detector", "30", "26", "--device", "cpu"]) == 0
+    assert (
+        main(
+            [
+                "render",
+                "phantom:20",
+                "-o",
+                str(out),
+                "--view",
+                "ap",
+                "--invert",
+                "--lam",
+                "1.8",
+                "--detector",
+                "30",
+                "26",
+                "--device",
+                "cpu",
+            ]
+        )
+        == 0
+    )
     ref = reference(vol, lam=1.8, detector_shape=(30, 26))
     img = np.asarray(Image.open(out))
     assert img.shape == (30, 26)
@@ -55,8 +74,12 @@ def test_render_dicom_series_ap(tmp_path):
     hu = np.rint(RNG.uniform(-1000, 1500, size=(4, 6, 8)))
     write_series(tmp_path / "ct", hu, order=[1, 3, 0, 2])
     out = tmp_path / "ap.npy"
-    assert main(["render", str(tmp_path / "ct"), "-o", str(out), "--view", "ap", "--resample", "none",
-                 "--backend", "numba"]) == 0
+    assert (
+        main(
+            ["render", str(tmp_path / "ct"), "-o", str(out), "--view", "ap", "--resample", "none", "--backend", "numba"]
+        )
+        == 0
+    )
     vol = load_ct(tmp_path / "ct", view="ap", resample=None)
     assert vol.shape == (6, 4, 8)
     np.testing.assert_array_equal(np.load(out), reference(vol))
@@ -69,8 +92,26 @@ def test_render_npy_with_spacing_and_insert(tmp_path):
     assert main(["render", str(tmp_path / "g.npy"), "-o", str(out), "--insert", "2", "--backend", "numba"]) == 0
     np.testing.assert_array_equal(np.load(out), reference(load_ct(tmp_path / "g.npy", insert=2)))
     out2 = tmp_path / "iso.npy"
-    assert main(["render", str(tmp_path / "g.npy"), "-o", str(out2), "--spacing", "2", "1", "1",
-                 "--backend", "numba", "--angles", "0", "90"]) == 0
+    assert (
+        main(
+            [
+                "render",
+                str(tmp_path / "g.npy"),
+                "-o",
+                str(out2),
+                "--spacing",
+                "2",
+                "1",
+                "1",
+                "--backend",
+                "numba",
+                "--angles",
+                "0",
+                "90",
+            ]
+        )
+        == 0
+    )
     got = np.load(out2)
     # 2 mm slices resampled to 1 mm: 5 slices, so the side view spans 5 bins along the slice axis
     spaced = load_ct(tmp_path / "g.npy", spacing=(2, 1, 1))
@@ -170,13 +211,38 @@ def test_sweep_grid_inclusive():
 
 def test_sweep_writes_every_view_once(tmp_path, capsys):
     out = tmp_path / "sw"
-    assert main(["sweep", "phantom:16", "-o", str(out), "--x", "-10", "10", "5", "--y", "-5", "5", "5",
-                 "--backend", "numba", "--block", "4", "--format", "npy"]) == 0
+    assert (
+        main(
+            [
+                "sweep",
+                "phantom:16",
+                "-o",
+                str(out),
+                "--x",
+                "-10",
+                "10",
+                "5",
+                "--y",
+                "-5",
+                "5",
+                "5",
+                "--backend",
+                "numba",
+                "--block",
+                "4",
+                "--format",
+                "npy",
+            ]
+        )
+        == 0
+    )
     angles = [(x, y) for x in (-10, -5, 0, 5, 10) for y in (-5, 0, 5)]
     rows = list(csv.DictReader(open(out / "angles.csv")))
     assert [(float(r["tx_deg"]), float(r["ty_deg"])) for r in rows] == angles
     assert len(list(out.glob("view_*.npy"))) == 15
-    ref = synxray.Projector(phantom_volume(16), backend="numba").sweep(angles).numpy()
+    ref = (
+        synxray.Projector(phantom_volume(16), backend="numba", splat="bilinear").sweep(angles).numpy()
+    )  # sweep's default
     for r, want in zip(rows, ref):
         np.testing.assert_array_equal(np.load(out / r["file"]), want)
     assert (out / "view_x-010.0_y+005.0.npy").exists()
@@ -186,18 +252,43 @@ def test_sweep_writes_every_view_once(tmp_path, capsys):
 
 def test_sweep_png_invert(tmp_path):
     out = tmp_path / "sw"
-    assert main(["sweep", "phantom:12", "-o", str(out), "--x", "0", "0", "1", "--y", "0", "30", "30",
-                 "--backend", "numba", "--invert"]) == 0
+    assert (
+        main(
+            [
+                "sweep",
+                "phantom:12",
+                "-o",
+                str(out),
+                "--x",
+                "0",
+                "0",
+                "1",
+                "--y",
+                "0",
+                "30",
+                "30",
+                "--backend",
+                "numba",
+                "--invert",
+                "--splat",
+                "nearest",
+            ]
+        )
+        == 0
+    )
     img = np.asarray(Image.open(out / "view_x+000.0_y+030.0.png"))
     ref = reference(phantom_volume(12), (0.0, 30.0))
     np.testing.assert_array_equal(img, (255 - np.clip(ref, 0, 255)).astype(np.uint8))
 
 
-@pytest.mark.parametrize("argv, match", [
-    (["--x", "0", "10", "-5", "--y", "0", "0", "1"], "STEP must be non-zero and point from START to STOP"),
-    (["--x", "0", "10", "0", "--y", "0", "0", "1"], "STEP must be non-zero"),
-    (["--x", "0", "0", "1", "--y", "0", "0", "1", "--block", "0"], "--block"),
-])
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--x", "0", "10", "-5", "--y", "0", "0", "1"], "STEP must be non-zero and point from START to STOP"),
+        (["--x", "0", "10", "0", "--y", "0", "0", "1"], "STEP must be non-zero"),
+        (["--x", "0", "0", "1", "--y", "0", "0", "1", "--block", "0"], "--block"),
+    ],
+)
 def test_sweep_bad_grid_exits_2(tmp_path, capsys, argv, match):
     assert main(["sweep", "phantom:8", "-o", str(tmp_path / "o")] + argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -209,8 +300,12 @@ def test_sweep_output_is_a_file_and_bad_input(tmp_path, capsys):
     (tmp_path / "f").write_text("x")
     assert main(["sweep", "phantom:8", "-o", str(tmp_path / "f"), "--x", "0", "0", "1", "--y", "0", "0", "1"]) == 2
     assert "not a folder" in capsys.readouterr().err
-    assert main(["sweep", str(tmp_path / "missing"), "-o", str(tmp_path / "o"), "--x", "0", "0", "1",
-                 "--y", "0", "0", "1"]) == 2
+    assert (
+        main(
+            ["sweep", str(tmp_path / "missing"), "-o", str(tmp_path / "o"), "--x", "0", "0", "1", "--y", "0", "0", "1"]
+        )
+        == 2
+    )
     assert "does not exist" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
     assert main(["render", "phantom:5000", "-o", str(tmp_path / "p.png")]) == 2
@@ -221,13 +316,22 @@ def test_installed_entry_point_renders(tmp_path):
     exe = shutil.which("synxray")
     cmd = [exe] if exe else [sys.executable, "-m", "synxray.cli"]
     out = tmp_path / "e.png"
-    r = subprocess.run(cmd + ["render", "phantom:16", "-o", str(out), "--view", "lateral", "--backend", "numba"],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        cmd + ["render", "phantom:16", "-o", str(out), "--view", "lateral", "--backend", "numba"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
-    np.testing.assert_array_equal(np.asarray(Image.open(out)),
-                                  np.clip(reference(phantom_volume(16, view="lateral")), 0, 255).astype(np.uint8))
-    bad = subprocess.run(cmd + ["render", str(tmp_path / "none"), "-o", str(tmp_path / "n.png")],
-                         capture_output=True, text=True, timeout=300)
+    np.testing.assert_array_equal(
+        np.asarray(Image.open(out)), np.clip(reference(phantom_volume(16, view="lateral")), 0, 255).astype(np.uint8)
+    )
+    bad = subprocess.run(
+        cmd + ["render", str(tmp_path / "none"), "-o", str(tmp_path / "n.png")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "Traceback" not in bad.stderr
 
 
@@ -245,7 +349,7 @@ def test_render_missing_geometry_file_is_one_clear_line(tmp_path, capsys):
 
 
 def test_render_geometry_without_angles_uses_the_file_pose(tmp_path):
-    from synxray.carm import Geometry
+    from synxray.carm.geometry import Geometry
 
     gpath = tmp_path / "g.json"
     g = Geometry(detector_shape=(20, 22), pixel_pitch=(2.0, 2.0), sid=300.0, sdd=500.0).with_pose(35.0, -15.0)
@@ -261,8 +365,10 @@ def test_render_geometry_without_angles_uses_the_file_pose(tmp_path):
 
 
 def test_render_reports_rows_and_columns(tmp_path, capsys):
-    assert main(["render", "phantom:12", "-o", str(tmp_path / "x.png"), "--detector", "14", "10",
-                 "--backend", "numba"]) == 0
+    assert (
+        main(["render", "phantom:12", "-o", str(tmp_path / "x.png"), "--detector", "14", "10", "--backend", "numba"])
+        == 0
+    )
     out = capsys.readouterr().out
     assert "(14 rows x 10 columns" in out
     with Image.open(tmp_path / "x.png") as im:

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 import synxray
-from synxray.projector import COUNT_CACHE, COUNT_CACHE_ENV, _CountCache
 from synxray.cli import main
+from synxray.parallel.projector import COUNT_CACHE, COUNT_CACHE_ENV, _CountCache
 
 
 def test_budget_comes_from_the_environment_and_evicts_least_recent_first(monkeypatch):

@@ -7,7 +7,6 @@ few seconds.  Patches are checked against renders made here with
 
 import json
 import math
-import os
 import signal
 import subprocess
 import sys
@@ -24,8 +23,25 @@ from synxray.datasets.lock import process_alive
 from synxray.datasets.sources import fit_volume
 from tests.test_dataset_lock import _children
 
-ARGS = ["--ct", "phantom:48", "phantom:40", "--patient", "a", "b", "--image-size", "64", "--crop-size", "16",
-        "--limit", "6", "--test-groups", "3", "--seed", "7", "--quiet"]
+ARGS = [
+    "--ct",
+    "phantom:48",
+    "phantom:40",
+    "--patient",
+    "a",
+    "b",
+    "--image-size",
+    "64",
+    "--crop-size",
+    "16",
+    "--limit",
+    "6",
+    "--test-groups",
+    "3",
+    "--seed",
+    "7",
+    "--quiet",
+]
 
 
 def _build(out, *extra, kind="refsr", args=ARGS):
@@ -77,16 +93,19 @@ def test_patches_are_crops_of_independent_renders(built):
     Float sums in another order may round a pixel by one gray level, no more.
     """
     recs = _records(built)
-    vols = {"phantom:48": fit_volume(synxray.head_phantom(48), (1, 1, 1), 64),
-            "phantom:40": fit_volume(synxray.head_phantom(40), (1, 1, 1), 64)}
+    vols = {
+        "phantom:48": fit_volume(synxray.head_phantom(48), (1, 1, 1), 64),
+        "phantom:40": fit_volume(synxray.head_phantom(40), (1, 1, 1), 64),
+    }
     header = json.loads((built / "dataset.json").read_text())
     assert [s["fitted_shape"] for s in header["sources"]] == [list(v.shape) for v in vols.values()]
     cfg = header["config"]
     assert cfg["backend"] == "warp" and cfg["splat"] == "bilinear"  # the recipe default, recorded
 
     def view(ct, angles):
-        img = synxray.Projector(vols[ct], backend="numba", detector_shape=(64, 64), splat="bilinear",
-                                cache_counts=False).render(angles)
+        img = synxray.Projector(
+            vols[ct], backend="numba", detector_shape=(64, 64), splat="bilinear", cache_counts=False
+        ).render(angles)
         return (255 - np.rint(np.clip(img.numpy(), 0, 255))).astype(np.uint8)
 
     def close(got, want):
@@ -99,15 +118,18 @@ def test_patches_are_crops_of_independent_renders(built):
             continue
         top, left, h, w = r["box"]
         inp, ref = view(r["source"]["ct"], r["input_angles"]), view(r["source"]["ct"], r["ref_angles"])
-        close(_png(built / r["files"]["input"]), inp[top:top + h, left:left + w])
-        close(_png(built / r["files"]["ref"]), ref[top:top + h, left:left + w])
+        close(_png(built / r["files"]["input"]), inp[top : top + h, left : left + w])
+        close(_png(built / r["files"]["ref"]), ref[top : top + h, left : left + w])
         checked += 1
     assert checked == 12
     g = next(r for r in recs if r["split"] == "test")
     close(_png(built / g["files"]["ref_L3"]), view(g["source"]["ct"], g["refs"][2]["angles"]))
     # a nearest-splat render differs visibly: the comparison above can tell the modes apart
-    near = synxray.Projector(vols[g["source"]["ct"]], backend="numba", detector_shape=(64, 64),
-                             splat="nearest").render(g["refs"][2]["angles"]).numpy()
+    near = (
+        synxray.Projector(vols[g["source"]["ct"]], backend="numba", detector_shape=(64, 64), splat="nearest")
+        .render(g["refs"][2]["angles"])
+        .numpy()
+    )
     near8 = (255 - np.rint(np.clip(near, 0, 255))).astype(np.uint8)
     assert np.abs(near8.astype(int) - _png(built / g["files"]["ref_L3"]).astype(int)).max() > 1
 
@@ -118,11 +140,21 @@ def test_fitted_volume_keeps_every_view_on_the_detector():
     n, h, w = vol.shape
     assert abs(n / h - 60 / 56) < 0.06 and abs(w / h - 48 / 56) < 0.06  # spacing honoured, isotropic pitch
     rng = np.random.default_rng(0)
-    corners = np.array([[j - (h - 1) / 2, k - (w - 1) / 2, i - (n - 1) / 2]
-                        for i in (0, n - 1) for j in (0, h - 1) for k in (0, w - 1)])
+    corners = np.array(
+        [
+            [j - (h - 1) / 2, k - (w - 1) / 2, i - (n - 1) / 2]
+            for i in (0, n - 1)
+            for j in (0, h - 1)
+            for k in (0, w - 1)
+        ]
+    )
     for tx, ty in rng.uniform(-180, 180, size=(200, 2)):
-        cx, sx, cy, sy = (math.cos(math.radians(tx)), math.sin(math.radians(tx)),
-                          math.cos(math.radians(ty)), math.sin(math.radians(ty)))
+        cx, sx, cy, sy = (
+            math.cos(math.radians(tx)),
+            math.sin(math.radians(tx)),
+            math.cos(math.radians(ty)),
+            math.sin(math.radians(ty)),
+        )
         rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
         ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
         p = corners @ (rx @ ry).T
@@ -175,17 +207,24 @@ def test_rerun_complete_does_nothing_and_other_settings_refused(built, capsys):
     assert "other settings" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("args, match", [
-    (["--ct", "no/such/ct", "-o", "{out}"], "no such file"),
-    (["--ct", "phantom:x", "-o", "{out}"], "phantom size must be an integer"),
-    (["--ct", "phantom:32", "--image-size", "64", "-o", "{out}"], "crop size 160 exceeds"),
-    (["--ct", "phantom:32", "phantom:32", "--patient", "a", "-o", "{out}"], "give one per series"),
-    (["--ct", "phantom:32", "--image-size", "64", "--crop-size", "16", "--workers", "0", "-o", "{out}"],
-     "--workers must be"),
-    (["--ct", "phantom:32", "--image-size", "64", "--crop-size", "16", "--backend", "cuda", "-o", "{out}"],
-     "unknown backend 'cuda'"),
-    (["--ct", "phantom:32", "--view", "ap", "-o", "{out}"], "phantom and .npy volumes are used as stored"),
-])
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--ct", "no/such/ct", "-o", "{out}"], "no such file"),
+        (["--ct", "phantom:x", "-o", "{out}"], "phantom size must be an integer"),
+        (["--ct", "phantom:32", "--image-size", "64", "-o", "{out}"], "crop size 160 exceeds"),
+        (["--ct", "phantom:32", "phantom:32", "--patient", "a", "-o", "{out}"], "give one per series"),
+        (
+            ["--ct", "phantom:32", "--image-size", "64", "--crop-size", "16", "--workers", "0", "-o", "{out}"],
+            "--workers must be",
+        ),
+        (
+            ["--ct", "phantom:32", "--image-size", "64", "--crop-size", "16", "--backend", "cuda", "-o", "{out}"],
+            "unknown backend 'cuda'",
+        ),
+        (["--ct", "phantom:32", "--view", "ap", "-o", "{out}"], "phantom and .npy volumes are used as stored"),
+    ],
+)
 def test_bad_input_one_line_exit_2(tmp_path, capsys, args, match):
     args = [a.format(out=tmp_path / "o") for a in args]
     assert main(["dataset", "refsr", "--quiet", *args]) == 2
@@ -205,10 +244,32 @@ def test_refuses_foreign_nonempty_folder_and_verify_of_non_dataset(tmp_path, cap
 def test_kill_and_resume(tmp_path):
     """SIGKILL of a --workers 2 build: no worker survives it, no truncated file, resumed = clean build."""
     out = tmp_path / "killed"
-    args = ["--ct", "phantom:48", "phantom:40", "--patient", "a", "b", "--image-size", "64", "--crop-size", "16",
-            "--limit", "40", "--block", "1", "--test-groups", "2", "--seed", "3", "--quiet"]
-    proc = subprocess.Popen([sys.executable, "-m", "synxray.cli", "dataset", "refsr", *args, "--workers", "2",
-                             "-o", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    args = [
+        "--ct",
+        "phantom:48",
+        "phantom:40",
+        "--patient",
+        "a",
+        "b",
+        "--image-size",
+        "64",
+        "--crop-size",
+        "16",
+        "--limit",
+        "40",
+        "--block",
+        "1",
+        "--test-groups",
+        "2",
+        "--seed",
+        "3",
+        "--quiet",
+    ]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "synxray.cli", "dataset", "refsr", *args, "--workers", "2", "-o", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     parts = out / ".work" / "parts"
     deadline = time.time() + 240
     kids = []
@@ -244,8 +305,23 @@ def test_sisr_lr_is_pil_bicubic_of_hr(tmp_path, capsys):
     from synxray.degrade import downscale
 
     out = tmp_path / "sisr"
-    args = ["--ct", "phantom:40", "phantom:40", "--patient", "a", "b", "--image-size", "64", "--limit", "5",
-            "--test-groups", "2", "--workers", "1", "--quiet"]
+    args = [
+        "--ct",
+        "phantom:40",
+        "phantom:40",
+        "--patient",
+        "a",
+        "b",
+        "--image-size",
+        "64",
+        "--limit",
+        "5",
+        "--test-groups",
+        "2",
+        "--workers",
+        "1",
+        "--quiet",
+    ]
     assert main(["dataset", "sisr", *args, "-o", str(out)]) == 0
     recs = _records(out)
     assert [r["split"] for r in recs].count("train") == 5 and [r["split"] for r in recs].count("test") == 2
@@ -292,14 +368,35 @@ def test_xray_folder_png_and_dicom(tmp_path, capsys):
     yy, xx = np.mgrid[0:80, 0:80]
     for i in range(7):
         Image.fromarray(((xx * (i + 1) + yy * 2 + rng.integers(0, 30, (80, 80))) % 256).astype(np.uint8)).save(
-            imgs / f"r{i}.png")
+            imgs / f"r{i}.png"
+        )
     grad = (yy * 50 + xx).astype(np.uint16)  # 0..4029, fits 12 bits
     _dicom(imgs / "m2.dcm", grad, "MONOCHROME2")
     _dicom(imgs / "m1.dcm", grad, "MONOCHROME1")
     (imgs / "readme.txt").write_text("not an image")
     out = tmp_path / "xr"
-    assert main(["dataset", "xray", "--images", str(imgs), "--image-size", "64", "--crop-size", "16",
-                 "--test-groups", "1", "--workers", "1", "--quiet", "-o", str(out)]) == 0
+    assert (
+        main(
+            [
+                "dataset",
+                "xray",
+                "--images",
+                str(imgs),
+                "--image-size",
+                "64",
+                "--crop-size",
+                "16",
+                "--test-groups",
+                "1",
+                "--workers",
+                "1",
+                "--quiet",
+                "-o",
+                str(out),
+            ]
+        )
+        == 0
+    )
     recs = _records(out)
     train = [r for r in recs if r["split"] == "train"]
     test = [r for r in recs if r["split"] == "test"]
@@ -315,8 +412,26 @@ def test_xray_folder_png_and_dicom(tmp_path, capsys):
     assert np.abs(m2.astype(int) - expect).max() <= 1 and m2[0, 0] == 0 and m2[-1, -1] == 255
     capsys.readouterr()
     assert main(["dataset", "verify", str(out)]) == 0
-    assert main(["dataset", "xray", "--images", str(imgs), "--image-size", "64", "--crop-size", "16",
-                 "--test-groups", "2", "--quiet", "-o", str(tmp_path / "x2")]) == 2
+    assert (
+        main(
+            [
+                "dataset",
+                "xray",
+                "--images",
+                str(imgs),
+                "--image-size",
+                "64",
+                "--crop-size",
+                "16",
+                "--test-groups",
+                "2",
+                "--quiet",
+                "-o",
+                str(tmp_path / "x2"),
+            ]
+        )
+        == 2
+    )
     assert "too few for 2 test groups" in capsys.readouterr().err
 
 
@@ -325,8 +440,21 @@ def test_same_folder_rebuilt_from_another_ct_in_one_process(tmp_path):
     import shutil
 
     out = tmp_path / "reuse"
-    args = ["--ct", "phantom:48", "--image-size", "64", "--crop-size", "16", "--limit", "2", "--test-groups", "1",
-            "--workers", "1", "--quiet"]
+    args = [
+        "--ct",
+        "phantom:48",
+        "--image-size",
+        "64",
+        "--crop-size",
+        "16",
+        "--limit",
+        "2",
+        "--test-groups",
+        "1",
+        "--workers",
+        "1",
+        "--quiet",
+    ]
     assert main(["dataset", "refsr", *args, "-o", str(out)]) == 0
     first = _tree(out)
     shutil.rmtree(out)
@@ -342,8 +470,21 @@ def test_fit_axis_fills_the_frame(tmp_path):
     from synxray.datasets.sources import fitted_shape
 
     assert fitted_shape((40, 56, 48), (1.5, 1.0, 1.0), 64, "axis") == (64, 60, 51)  # 60, 56, 48 mm times 64/60
-    common = ["--ct", "phantom:48", "--image-size", "64", "--crop-size", "16", "--limit", "2", "--test-groups", "2",
-              "--workers", "1", "--quiet"]
+    common = [
+        "--ct",
+        "phantom:48",
+        "--image-size",
+        "64",
+        "--crop-size",
+        "16",
+        "--limit",
+        "2",
+        "--test-groups",
+        "2",
+        "--workers",
+        "1",
+        "--quiet",
+    ]
     body = {}
     for fit in ("diagonal", "axis"):
         out = tmp_path / fit
@@ -359,8 +500,23 @@ def test_fit_axis_fills_the_frame(tmp_path):
 
 def test_crops_are_inside_the_body(tmp_path):
     """--min-body F: every training crop's input patch is at least F body (I > 4), measured here on the PNGs."""
-    common = ["--ct", "phantom:48", "--image-size", "64", "--crop-size", "24", "--limit", "8", "--test-groups", "1",
-              "--workers", "1", "--seed", "2", "--quiet"]
+    common = [
+        "--ct",
+        "phantom:48",
+        "--image-size",
+        "64",
+        "--crop-size",
+        "24",
+        "--limit",
+        "8",
+        "--test-groups",
+        "1",
+        "--workers",
+        "1",
+        "--seed",
+        "2",
+        "--quiet",
+    ]
     fracs = {}
     for mb in ("0.6", "0"):
         out = tmp_path / f"mb{mb}"
@@ -371,8 +527,7 @@ def test_crops_are_inside_the_body(tmp_path):
         if mb == "0":
             assert "crop_body" not in cfg and all("body_fraction" not in r for r in train)
         else:
-            assert cfg["crop_body"] == {"min_fraction": 0.6, "level": 4, "candidates": 16,
-                                        "measured_on": "input patch"}
+            assert cfg["crop_body"] == {"min_fraction": 0.6, "level": 4, "candidates": 16, "measured_on": "input patch"}
             assert [r["body_fraction"] for r in train] == pytest.approx(got, abs=1e-6)
             for r in train:  # reference patch cut from the same box as the input
                 top, left, h, w = r["box"]
@@ -384,8 +539,23 @@ def test_crops_are_inside_the_body(tmp_path):
 
 
 def test_splat_is_a_recorded_recipe_option(tmp_path):
-    common = ["--ct", "phantom:40", "--image-size", "64", "--crop-size", "16", "--limit", "1", "--test-groups", "1",
-              "--workers", "1", "--quiet", "--min-body", "0"]
+    common = [
+        "--ct",
+        "phantom:40",
+        "--image-size",
+        "64",
+        "--crop-size",
+        "16",
+        "--limit",
+        "1",
+        "--test-groups",
+        "1",
+        "--workers",
+        "1",
+        "--quiet",
+        "--min-body",
+        "0",
+    ]
     hr = {}
     for splat in ("nearest", "bilinear"):
         out = tmp_path / splat
@@ -401,7 +571,7 @@ def test_splat_is_a_recorded_recipe_option(tmp_path):
 
 
 def test_limit_caps_test_groups_and_says_so(tmp_path, capsys):
-    from synxray.devices import resolve
+    from synxray._shared.devices import resolve
 
     args = [a for a in ARGS if a not in ("--test-groups", "3")]
     out = tmp_path / "lim"
@@ -425,7 +595,7 @@ def test_choose_box_against_brute_force():
     air = [[0, 0, 8, 8], [2, 3, 8, 8]]
 
     def frac(t, l, h=8, w=8):
-        return float((view[t:t + h, l:l + w] < 251).mean())
+        return float((view[t : t + h, l : l + w] < 251).mean())
 
     box, f = choose_box(view, air, 0.9, 4)
     passing = [(t, l) for t in range(23) for l in range(33) if frac(t, l) >= 0.9]

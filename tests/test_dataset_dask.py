@@ -3,14 +3,31 @@
 import json
 from pathlib import Path
 
-import pytest
+import distributed  # a core dependency (pyproject.toml)
 
 from synxray.cli import main
 
-import distributed  # a core dependency (pyproject.toml)
-
-ARGS = ["--ct", "phantom:48", "phantom:40", "--patient", "a", "b", "--image-size", "64", "--crop-size", "16",
-        "--limit", "10", "--block", "2", "--test-groups", "3", "--seed", "11", "--quiet"]
+ARGS = [
+    "--ct",
+    "phantom:48",
+    "phantom:40",
+    "--patient",
+    "a",
+    "b",
+    "--image-size",
+    "64",
+    "--crop-size",
+    "16",
+    "--limit",
+    "10",
+    "--block",
+    "2",
+    "--test-groups",
+    "3",
+    "--seed",
+    "11",
+    "--quiet",
+]
 
 
 def _tree(root):

@@ -5,7 +5,6 @@ import os
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -15,8 +14,25 @@ from synxray.datasets.lock import BuildLock, FolderBusy, _start_time, process_al
 
 pytestmark = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc to list children")
 
-ARGS = ["--ct", "phantom:48", "phantom:40", "--patient", "a", "b", "--image-size", "64", "--crop-size", "16",
-        "--limit", "3", "--test-groups", "1", "--seed", "5", "--quiet"]
+ARGS = [
+    "--ct",
+    "phantom:48",
+    "phantom:40",
+    "--patient",
+    "a",
+    "b",
+    "--image-size",
+    "64",
+    "--crop-size",
+    "16",
+    "--limit",
+    "3",
+    "--test-groups",
+    "1",
+    "--seed",
+    "5",
+    "--quiet",
+]
 
 
 def _tree(root):
@@ -40,8 +56,11 @@ def _children(pid):
 def _write_lock(root, pid, start_time):
     work = Path(root) / ".work"
     work.mkdir(parents=True)
-    (work / "lock").write_text(json.dumps({"host": socket.gethostname(), "pid": pid, "start_time": start_time,
-                                           "since": "2026-01-01T00:00:00Z"}))
+    (work / "lock").write_text(
+        json.dumps(
+            {"host": socket.gethostname(), "pid": pid, "start_time": start_time, "since": "2026-01-01T00:00:00Z"}
+        )
+    )
 
 
 def test_a_running_build_holds_the_folder(tmp_path, capsys):

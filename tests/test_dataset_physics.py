@@ -15,14 +15,33 @@ import pytest
 from PIL import Image
 
 import synxray
-from synxray.carm import Geometry
+from synxray.carm.geometry import Geometry
 from synxray.cli import main
+from synxray.ct.phantom import head_phantom
 from synxray.datasets import plan_refsr, plan_sisr
 from synxray.datasets.sources import fit_hu_volume, fit_volume
-from synxray.phantom import head_phantom
 
-ARGS = ["--ct", "phantom:48", "--image-size", "48", "--crop-size", "16", "--limit", "2", "--test-groups", "1",
-        "--seed", "5", "--quiet", "--model", "physics", "--kvp", "100", "--mas", "1"]
+ARGS = [
+    "--ct",
+    "phantom:48",
+    "--image-size",
+    "48",
+    "--crop-size",
+    "16",
+    "--limit",
+    "2",
+    "--test-groups",
+    "1",
+    "--seed",
+    "5",
+    "--quiet",
+    "--model",
+    "physics",
+    "--kvp",
+    "100",
+    "--mas",
+    "1",
+]
 
 
 def _records(root):
@@ -65,8 +84,10 @@ def test_manifest_records_model_options_and_view_seeds(noisy):
     for r in train:
         assert r["noise_seeds"] == {"input": _seed([5, 3, 1, r["pair"], 0]), "ref": _seed([5, 3, 1, r["pair"], 1])}
     g = test[0]
-    assert g["noise_seeds"] == {"HR": _seed([5, 3, 2, g["group"], 0]),
-                                **{f"ref_L{k}": _seed([5, 3, 2, g["group"], k]) for k in range(1, 5)}}
+    assert g["noise_seeds"] == {
+        "HR": _seed([5, 3, 2, g["group"], 0]),
+        **{f"ref_L{k}": _seed([5, 3, 2, g["group"], k]) for k in range(1, 5)},
+    }
     # every view has its own noise: 2 per pair, 5 per group, all distinct
     seeds = {s for r in recs for s in r["noise_seeds"].values()}
     assert len(seeds) == 2 * 2 + 5
@@ -87,10 +108,21 @@ def test_test_views_equal_render_carm_and_pitch_is_the_fit(noisy):
     g = _records(noisy)[-1]
     p = src["pitch_mm"]
     for key, ang in [("HR", g["hr_angles"])] + [(f"ref_L{r['level']}", r["angles"]) for r in g["refs"]]:
-        geo = Geometry(detector_shape=(48, 48), pixel_pitch=(p, p), primary=ang[0], secondary=ang[1],
-                       projection="parallel")
-        res = synxray.render_carm(hu, geo, model="physics", spacing=(p, p, p), kvp=100.0, mas=1.0, noise=True,
-                                  seed=g["noise_seeds"][key], look="fluoroscopy", device="cpu")
+        geo = Geometry(
+            detector_shape=(48, 48), pixel_pitch=(p, p), primary=ang[0], secondary=ang[1], projection="parallel"
+        )
+        res = synxray.render_carm(
+            hu,
+            geo,
+            model="physics",
+            spacing=(p, p, p),
+            kvp=100.0,
+            mas=1.0,
+            noise=True,
+            seed=g["noise_seeds"][key],
+            look="fluoroscopy",
+            device="cpu",
+        )
         want = np.rint(np.clip(res.image.numpy().astype(np.float64) * 255, 0, 255)).astype(np.uint8)
         assert np.array_equal(_png(noisy / g["files"][key]), want), key
 
@@ -143,23 +175,39 @@ def test_lut_default_records_lut_and_carries_no_physics():
     s = plan_sisr(["phantom:32"], image_size=32, limit=2, test_groups=1, model="physics", noise=True)
     assert s.config["model"] == "physics"
     assert [r["noise_seeds"]["HR"] for r in s.records if r["split"] == "train"] == [
-        _seed([0, 3, 1, r["index"], 0]) for r in s.records if r["split"] == "train"]
+        _seed([0, 3, 1, r["index"], 0]) for r in s.records if r["split"] == "train"
+    ]
 
 
-@pytest.mark.parametrize("extra, match", [
-    (["--kvp", "100"], "kvp applies to model 'physics' only"),
-    (["--noise"], "noise applies to model 'physics' only"),
-    (["--model", "physics", "--kvp", "600"], "outside SpekPy's tables"),
-    (["--model", "physics", "--mas", "0"], "mas must be a finite number > 0"),
-    (["--model", "physics", "--mas", "nan"], "mas must be a finite number > 0"),
-    (["--model", "physics", "--splat", "nearest"], "splat applies to model 'lut' only"),
-    (["--model", "physics", "--backend", "numba"], "casts its rays with Warp"),
-    (["--model", "physics", "--display-window", "2", "1"], "hi > lo"),
-])
+@pytest.mark.parametrize(
+    "extra, match",
+    [
+        (["--kvp", "100"], "kvp applies to model 'physics' only"),
+        (["--noise"], "noise applies to model 'physics' only"),
+        (["--model", "physics", "--kvp", "600"], "outside SpekPy's tables"),
+        (["--model", "physics", "--mas", "0"], "mas must be a finite number > 0"),
+        (["--model", "physics", "--mas", "nan"], "mas must be a finite number > 0"),
+        (["--model", "physics", "--splat", "nearest"], "splat applies to model 'lut' only"),
+        (["--model", "physics", "--backend", "numba"], "casts its rays with Warp"),
+        (["--model", "physics", "--display-window", "2", "1"], "hi > lo"),
+    ],
+)
 def test_bad_options_one_line_exit_2(tmp_path, capsys, extra, match):
     out = tmp_path / "o"
-    args = ["dataset", "refsr", "--quiet", "--ct", "phantom:32", "--image-size", "32", "--crop-size", "16",
-            *extra, "-o", str(out)]
+    args = [
+        "dataset",
+        "refsr",
+        "--quiet",
+        "--ct",
+        "phantom:32",
+        "--image-size",
+        "32",
+        "--crop-size",
+        "16",
+        *extra,
+        "-o",
+        str(out),
+    ]
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and match in err[0] and err[0].startswith("synxray dataset: error:"), err

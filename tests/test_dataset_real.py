@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from synxray import fetch
 from synxray.cli import main
+from synxray.ct import examples as fetch
 
 
 def _fetch(name):
@@ -34,8 +34,32 @@ def _records(root):
 def test_chest_ct_dicom_refsr(tmp_path, capsys):
     ct = _fetch("chest-ct-dicom")
     out = tmp_path / "refsr"
-    assert main(["dataset", "refsr", "--ct", str(ct), "--view", "ap", "--image-size", "64", "--crop-size", "16",
-                 "--limit", "2", "--test-groups", "1", "--workers", "1", "--quiet", "-o", str(out)]) == 0
+    assert (
+        main(
+            [
+                "dataset",
+                "refsr",
+                "--ct",
+                str(ct),
+                "--view",
+                "ap",
+                "--image-size",
+                "64",
+                "--crop-size",
+                "16",
+                "--limit",
+                "2",
+                "--test-groups",
+                "1",
+                "--workers",
+                "1",
+                "--quiet",
+                "-o",
+                str(out),
+            ]
+        )
+        == 0
+    )
     header = json.loads((out / "dataset.json").read_text())
     src = header["sources"][0]
     assert header["config"]["patients"] == ["LIDC-IDRI-0001"]  # the series' DICOM PatientID
@@ -56,8 +80,28 @@ def test_chest_ct_dicom_refsr(tmp_path, capsys):
 def test_chest_ct_nifti_sisr(tmp_path, capsys):
     ct = _fetch("chest-ct-nifti")
     out = tmp_path / "sisr"
-    assert main(["dataset", "sisr", "--ct", str(ct), "--image-size", "64", "--limit", "2", "--test-groups", "1",
-                 "--workers", "1", "--quiet", "-o", str(out)]) == 0
+    assert (
+        main(
+            [
+                "dataset",
+                "sisr",
+                "--ct",
+                str(ct),
+                "--image-size",
+                "64",
+                "--limit",
+                "2",
+                "--test-groups",
+                "1",
+                "--workers",
+                "1",
+                "--quiet",
+                "-o",
+                str(out),
+            ]
+        )
+        == 0
+    )
     recs = _records(out)
     assert len(recs) == 3
     for r in recs:
@@ -81,11 +125,33 @@ def test_radiographs_rg1_rg3_xray(tmp_path, capsys):
         raw = ds.pixel_array.astype(np.float64)
         assert img.shape == raw.shape and np.corrcoef(img.ravel()[::97], raw.ravel()[::97])[0, 1] < -0.9
     out = tmp_path / "xray"
-    assert main(["dataset", "xray", "--images", str(folder), "--image-size", "64", "--crop-size", "16",
-                 "--test-groups", "0", "--workers", "1", "--quiet", "-o", str(out)]) == 0
+    assert (
+        main(
+            [
+                "dataset",
+                "xray",
+                "--images",
+                str(folder),
+                "--image-size",
+                "64",
+                "--crop-size",
+                "16",
+                "--test-groups",
+                "0",
+                "--workers",
+                "1",
+                "--quiet",
+                "-o",
+                str(out),
+            ]
+        )
+        == 0
+    )
     recs = _records(out)
     assert len(recs) == 10
-    assert {(r["source"]["input"], r["source"]["ref"]) for r in recs} == {("RG1_UNCR.dcm", "RG3_UNCR.dcm"),
-                                                                         ("RG3_UNCR.dcm", "RG1_UNCR.dcm")}
+    assert {(r["source"]["input"], r["source"]["ref"]) for r in recs} == {
+        ("RG1_UNCR.dcm", "RG3_UNCR.dcm"),
+        ("RG3_UNCR.dcm", "RG1_UNCR.dcm"),
+    }
     capsys.readouterr()
     assert main(["dataset", "verify", str(out)]) == 0

@@ -197,15 +197,18 @@ def test_xray_refs_are_other_images_and_test_images_disjoint():
     assert {r[0]["source"]["input"] for r in pairs.values()} == set(names) - test_imgs
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(size="M"), "size must be S, L"),
-    (dict(image_size=64, crop=160), "crop size 160 exceeds"),
-    (dict(image_size=66), "multiples of 4"),
-    (dict(kernel="lanczos"), "unknown degradation kernel"),
-    (dict(test_patient="9"), "not among the patients"),
-    (dict(seed=-1), "seed must be"),
-    (dict(limit=0), "limit must be"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(size="M"), "size must be S, L"),
+        (dict(image_size=64, crop=160), "crop size 160 exceeds"),
+        (dict(image_size=66), "multiples of 4"),
+        (dict(kernel="lanczos"), "unknown degradation kernel"),
+        (dict(test_patient="9"), "not among the patients"),
+        (dict(seed=-1), "seed must be"),
+        (dict(limit=0), "limit must be"),
+    ],
+)
 def test_refsr_bad_options(kwargs, match):
     with pytest.raises(ValueError, match=match):
         plan_refsr(["a", "b"], patients=["x", "y"], **kwargs)

@@ -9,13 +9,27 @@ from synxray.cli import main
 from synxray.datasets import ChestXrayRef, SynXrayRefSR, SynXraySISR
 from synxray.degrade import TRAINING_KERNELS
 
-
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 KEYS = {"LR", "LR_sr", "HR", "Ref", "Ref_sr"}
-CT = ["--ct", "phantom:40", "phantom:40", "--patient", "a", "b", "--image-size", "64", "--limit", "3",
-      "--test-groups", "2", "--workers", "1", "--quiet"]
+CT = [
+    "--ct",
+    "phantom:40",
+    "phantom:40",
+    "--patient",
+    "a",
+    "b",
+    "--image-size",
+    "64",
+    "--limit",
+    "3",
+    "--test-groups",
+    "2",
+    "--workers",
+    "1",
+    "--quiet",
+]
 
 
 @pytest.fixture(scope="module")
@@ -28,8 +42,28 @@ def roots(tmp_path_factory):
     rng = np.random.default_rng(0)
     for i in range(3):
         Image.fromarray(rng.integers(0, 256, (70, 90), dtype=np.uint8)).save(imgs / f"x{i}.png")
-    assert main(["dataset", "xray", "--images", str(imgs), "--image-size", "64", "--crop-size", "32",
-                 "--test-groups", "0", "--workers", "1", "--quiet", "-o", str(base / "xray")]) == 0
+    assert (
+        main(
+            [
+                "dataset",
+                "xray",
+                "--images",
+                str(imgs),
+                "--image-size",
+                "64",
+                "--crop-size",
+                "32",
+                "--test-groups",
+                "0",
+                "--workers",
+                "1",
+                "--quiet",
+                "-o",
+                str(base / "xray"),
+            ]
+        )
+        == 0
+    )
     return base
 
 
@@ -135,9 +169,36 @@ def test_ref_sr_ignores_an_unseen_test_kernel(roots):
 
 def test_validation_split_is_disjoint_by_angle_and_patient(tmp_path):
     root = tmp_path / "three"
-    assert main(["dataset", "refsr", "--ct", "phantom:40", "phantom:40", "phantom:40", "--patient", "a", "b", "c",
-                 "--image-size", "64", "--crop-size", "32", "--limit", "12", "--test-groups", "2", "--workers", "1",
-                 "--quiet", "-o", str(root)]) == 0
+    assert (
+        main(
+            [
+                "dataset",
+                "refsr",
+                "--ct",
+                "phantom:40",
+                "phantom:40",
+                "phantom:40",
+                "--patient",
+                "a",
+                "b",
+                "c",
+                "--image-size",
+                "64",
+                "--crop-size",
+                "32",
+                "--limit",
+                "12",
+                "--test-groups",
+                "2",
+                "--workers",
+                "1",
+                "--quiet",
+                "-o",
+                str(root),
+            ]
+        )
+        == 0
+    )
     full = SynXrayRefSR(root, "train").records
     tr = SynXrayRefSR(root, "train", val_fraction=0.25).records
     va = SynXrayRefSR(root, "val", val_fraction=0.25).records

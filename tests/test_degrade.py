@@ -18,7 +18,9 @@ def test_shapes(img, kernel):
 
 
 def test_matches_libraries(img):
-    np.testing.assert_array_equal(downscale(img, "pil_bicubic"), np.asarray(Image.fromarray(img).resize((12, 9), Image.BICUBIC)))
+    np.testing.assert_array_equal(
+        downscale(img, "pil_bicubic"), np.asarray(Image.fromarray(img).resize((12, 9), Image.BICUBIC))
+    )
     np.testing.assert_array_equal(downscale(img, "cv_linear"), cv2.resize(img, (12, 9), interpolation=cv2.INTER_LINEAR))
     # the kernels really differ
     assert not np.array_equal(downscale(img, "pil_nearest"), downscale(img, "pil_bicubic"))

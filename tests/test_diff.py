@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from synxray.carm import Geometry
-from synxray.diff import FIELDS, Pose, render
-from synxray.raycast import RayProjector
+from synxray.carm.geometry import Geometry
+from synxray.carm.pose import FIELDS, Pose, render
+from synxray.carm.rays import RayProjector
 
 SPACING = (1.0, 1.2, 0.9)
 
@@ -18,8 +18,17 @@ def _mu(rng):
 
 
 def _geometry(projection):
-    return Geometry(detector_shape=(4, 5), pixel_pitch=(2.0, 2.0), sid=60.0, sdd=100.0, primary=20.0,
-                    secondary=10.0, inplane=5.0, principal_point=(0.5, -0.3), projection=projection)
+    return Geometry(
+        detector_shape=(4, 5),
+        pixel_pitch=(2.0, 2.0),
+        sid=60.0,
+        sdd=100.0,
+        primary=20.0,
+        secondary=10.0,
+        inplane=5.0,
+        principal_point=(0.5, -0.3),
+        projection=projection,
+    )
 
 
 @pytest.mark.parametrize("projection", ["cone", "parallel"])
@@ -53,14 +62,13 @@ def test_gradcheck_volume(device, method):
     m = torch.tensor(mu, requires_grad=True)
     assert torch.autograd.gradcheck(lambda x: render(proj, pose, mu=x), (m,), eps=1e-6, atol=1e-7)
     # voxels in the outer (zero) shell get gradient too: the march box is the full volume
-    gm, = torch.autograd.grad(render(proj, pose, mu=m).sum(), m)
+    (gm,) = torch.autograd.grad(render(proj, pose, mu=m).sum(), m)
     assert float(gm[0].abs().sum()) > 0 or float(gm[-1].abs().sum()) > 0
 
 
 def _chest():
-    from tests.test_dataset_real import _fetch
-
     import synxray
+    from tests.test_dataset_real import _fetch
 
     vol = synxray.load_ct(str(_fetch("chest-ct-dicom")), view="ap")
     return vol.hu[::4, ::4, ::4].copy(), tuple(4 * s for s in vol.spacing)
@@ -74,8 +82,15 @@ def chest():
 @pytest.mark.parametrize("method", ["trilinear", "siddon"])
 def test_gradient_matches_central_differences_on_chest_ct(chest, method):
     hu, sp = chest
-    g = Geometry(detector_shape=(24, 24), pixel_pitch=(16.0, 16.0), sid=750.0, sdd=1200.0, primary=25.0,
-                 secondary=-12.0, inplane=4.0)
+    g = Geometry(
+        detector_shape=(24, 24),
+        pixel_pitch=(16.0, 16.0),
+        sid=750.0,
+        sdd=1200.0,
+        primary=25.0,
+        secondary=-12.0,
+        inplane=4.0,
+    )
     proj = RayProjector(hu, spacing=sp, method=method, device="cpu")
     w = torch.from_numpy(np.random.default_rng(2).normal(size=g.detector_shape))
     pose = Pose.from_geometry(g, proj.shape, proj.spacing, requires_grad=True)

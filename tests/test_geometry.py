@@ -5,7 +5,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from synxray.geometry import FRAC_BITS, bin_fixed, fixed_matrix, rotation_matrix, walk_axis
+from synxray.kernels.fixed_point import FRAC_BITS, fixed_matrix
+from synxray.parallel.rotation import bin_fixed, rotation_matrix, walk_axis
 
 
 def _rx(t):
@@ -66,7 +67,7 @@ def test_fixed_point_bins_match_float64_formula(tx, ty, shape, seed):
     xr = m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + (H - 1) / 2 + 0.5
     yr = m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + (W - 1) / 2 + 0.5
     row, col = bin_fixed(fixed_matrix(m), shape, (H, W), i, j, k)
-    tie = 3 * max(shape) * 2.0 ** -(FRAC_BITS) + 1e-9
+    tie = 3 * max(shape) * 2.0**-(FRAC_BITS) + 1e-9
     ok = (np.abs(xr - np.round(xr)) > tie) & (np.abs(yr - np.round(yr)) > tie)
     np.testing.assert_array_equal(row[ok], np.floor(xr[ok]))
     np.testing.assert_array_equal(col[ok], np.floor(yr[ok]))

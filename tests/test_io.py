@@ -9,7 +9,8 @@ import pytest
 from PIL import Image
 
 import synxray
-from synxray.io import load_ct, phantom_volume, save_image
+from synxray._shared.images import save_image
+from synxray.ct.load import load_ct, phantom_volume
 from tests.ct_factory import ct_slice, write, write_series
 
 RNG = np.random.default_rng(7)
@@ -86,7 +87,7 @@ def test_dicom_sagittal_normal_and_lateral_view(tmp_path):
 
 # marker at slice 1 of 4 (z up), row 1 of 5 (toward posterior), column 5 of 7 (toward left)
 MARKER_EXPECTED = {
-    # view: (shape, marker index, spacing) worked out by hand from the view table in synxray.io
+    # view: (shape, marker index, spacing) worked out by hand from the view table in synxray.ct
     "slice": ((4, 5, 7), (1, 1, 5), (3.0, 0.5, 0.75)),
     "ap": ((5, 4, 7), (3, 2, 5), (0.5, 3.0, 0.75)),  # (A, I, L): 4-1, 3-1, 5
     "pa": ((5, 4, 7), (1, 2, 1), (0.5, 3.0, 0.75)),  # (P, I, R): 1, 3-1, 6-5
@@ -153,7 +154,9 @@ def test_dicom_two_series_listed_and_picked(tmp_path):
     a, b = np.rint(hu_volume(3, 4, 4)), np.rint(hu_volume(2, 4, 4))
     write_series(tmp_path, a, series_uid="1.2.3.100", names=["a0.dcm", "a1.dcm", "a2.dcm"])
     write_series(tmp_path, b, series_uid="1.2.3.200", names=["b0.dcm", "b1.dcm"])
-    with pytest.raises(ValueError, match=r"2 DICOM series: 1\.2\.3\.100 \(3 files.*1\.2\.3\.200 \(2 files.*series=") as e:
+    with pytest.raises(
+        ValueError, match=r"2 DICOM series: 1\.2\.3\.100 \(3 files.*1\.2\.3\.200 \(2 files.*series="
+    ) as e:
         load_ct(tmp_path)
     assert "\n" not in str(e.value)
     np.testing.assert_array_equal(load_ct(tmp_path, series="1.2.3.200", resample=None).hu, b.astype(np.float32))
@@ -170,21 +173,24 @@ def test_dicom_folder_ignores_other_files(tmp_path):
     assert vol.meta["skipped_files"] == ["notes.xml"]
 
 
-@pytest.mark.parametrize("case, match", [
-    ("empty", "empty folder"),
-    ("nested", r"holds only folders \(series1\)"),
-    ("not_dicom", "no DICOM image files"),
-    ("single_slice", "single image"),
-    ("single_file", "single DICOM image"),
-    ("truncated", r"img001\.dcm.*truncated or corrupt"),
-    ("truncated_header", r"img001\.dcm.*(truncated|not a readable)"),
-    ("unequal", r"unequal slice sizes.*4 rows x 4 columns.*5 rows x 4 columns"),
-    ("duplicate", "same slice position"),
-    ("nan_npy", "NaN"),
-    ("npy_2d", "3-D"),
-    ("one_png", "single slice image"),
-    ("uneven_gaps", "slice gaps vary"),
-])
+@pytest.mark.parametrize(
+    "case, match",
+    [
+        ("empty", "empty folder"),
+        ("nested", r"holds only folders \(series1\)"),
+        ("not_dicom", "no DICOM image files"),
+        ("single_slice", "single image"),
+        ("single_file", "single DICOM image"),
+        ("truncated", r"img001\.dcm.*truncated or corrupt"),
+        ("truncated_header", r"img001\.dcm.*(truncated|not a readable)"),
+        ("unequal", r"unequal slice sizes.*4 rows x 4 columns.*5 rows x 4 columns"),
+        ("duplicate", "same slice position"),
+        ("nan_npy", "NaN"),
+        ("npy_2d", "3-D"),
+        ("one_png", "single slice image"),
+        ("uneven_gaps", "slice gaps vary"),
+    ],
+)
 def test_bad_input_raises_one_line_value_error(tmp_path, case, match):
     hu = np.rint(hu_volume(3, 4, 4))
     path = tmp_path / "in"
@@ -246,8 +252,11 @@ def test_load_ct_phantom_spec_and_resample_none():
     np.testing.assert_array_equal(v.gray, ref.gray)
     assert v.spacing == ref.spacing == (1.0, 1.0, 1.0)
     assert load_ct("phantom").shape == (256, 256, 256)
-    for bad, match in (("phantom:abc", "phantom size must be an integer"), ("phantom:1", "out of range"),
-                       ("phantom:", "must be an integer")):
+    for bad, match in (
+        ("phantom:abc", "phantom size must be an integer"),
+        ("phantom:1", "out of range"),
+        ("phantom:", "must be an integer"),
+    ):
         with pytest.raises(ValueError, match=match) as e:
             load_ct(bad)
         assert "does not exist" not in str(e.value)
@@ -257,7 +266,9 @@ def test_load_ct_phantom_spec_and_resample_none():
 
 def test_resample_none_string_equals_none(tmp_path):
     for i, z in enumerate([0.0, 2.0, 4.0]):
-        write(ct_slice(np.full((3, 3), 100.0 * i), position=(0, 0, z), pixel_spacing=(1.0, 1.0)), tmp_path / f"u{i}.dcm")
+        write(
+            ct_slice(np.full((3, 3), 100.0 * i), position=(0, 0, z), pixel_spacing=(1.0, 1.0)), tmp_path / f"u{i}.dcm"
+        )
     a, b = load_ct(tmp_path, resample="none"), load_ct(tmp_path, resample=None)
     assert a.shape == b.shape == (3, 3, 3) and a.spacing == (2.0, 1.0, 1.0)
     np.testing.assert_array_equal(a.gray, b.gray)
@@ -265,7 +276,7 @@ def test_resample_none_string_equals_none(tmp_path):
 
 
 def test_phantom_spec_and_head_phantom_give_the_same_carm_image():
-    from synxray.carm import Geometry
+    from synxray.carm.geometry import Geometry
 
     g = Geometry(detector_shape=(20, 20), pixel_pitch=(2.0, 2.0), sid=300.0, sdd=500.0).with_pose(25.0, 10.0)
     a = synxray.render_carm(synxray.head_phantom(16), g, model="lut").image
@@ -413,8 +424,9 @@ AFFINES = {
     # LAS storage with 2 mm slices (the usual converter output)
     "las": np.diag([-0.7, 0.7, 2.0, 1.0]),
     # 3 degrees oblique about z
-    "oblique": np.array([[np.cos(0.05), -np.sin(0.05), 0, 0], [np.sin(0.05), np.cos(0.05), 0, 0],
-                         [0, 0, 1.2, 0], [0, 0, 0, 1.0]]),
+    "oblique": np.array(
+        [[np.cos(0.05), -np.sin(0.05), 0, 0], [np.sin(0.05), np.cos(0.05), 0, 0], [0, 0, 1.2, 0], [0, 0, 0, 1.0]]
+    ),
 }
 
 
@@ -549,7 +561,7 @@ def test_save_image_unwritable_leaves_nothing(tmp_path, monkeypatch):
 
 def test_large_volume_windowing_equals_hu_to_gray():
     # above 2**25 voxels load_ct windows with a compiled loop; it must equal the NumPy closed form
-    from synxray.io import _window_chunked
+    from synxray.ct.load import _window_chunked
 
     hu = RNG.uniform(-1500, 2500, size=(129, 512, 512)).astype(np.float32)
     edges = (np.arange(256) - 0.5) * (2000.0 / 255.0) - 1000.0  # gray rounding boundaries in HU

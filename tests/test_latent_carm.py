@@ -14,10 +14,10 @@ projector integrating at 4x the step; ``scales=(0, 1)`` divided by zero, and
 import numpy as np
 import pytest
 
-from synxray.carm import Geometry
-from synxray.carm_render import render_carm
-from synxray.raycast import RayProjector, raycast
-from synxray.registration import register
+from synxray.carm.geometry import Geometry
+from synxray.carm.projector import render_carm
+from synxray.carm.rays import RayProjector, raycast
+from synxray.carm.registration import register
 
 G = Geometry(detector_shape=(4, 4), pixel_pitch=(1.0, 1.0), projection="parallel")
 
@@ -31,8 +31,9 @@ RENDERS = {
 
 
 @pytest.mark.parametrize("how", sorted(RENDERS))
-@pytest.mark.parametrize("shape, match", [((0, 4, 4), "volume is empty"), ((4, 4), "must be 3-D"),
-                                          ((2, 3, 4, 5), "must be 3-D")])
+@pytest.mark.parametrize(
+    "shape, match", [((0, 4, 4), "volume is empty"), ((4, 4), "must be 3-D"), ((2, 3, 4, 5), "must be 3-D")]
+)
 def test_bad_gray_volume_is_refused_by_name(how, shape, match):
     # before the fix: (0, 4, 4) rendered exp(0) = 1 everywhere, (4, 4) raised AxisError, 4-D a broadcast error
     with pytest.raises(ValueError, match=match):
@@ -79,10 +80,15 @@ def test_failed_registration_gives_the_projector_its_step_back():
     np.testing.assert_array_equal(proj.integral(g).numpy(), target)  # later renders are the same as before
 
 
-@pytest.mark.parametrize("kw, match", [(dict(scales=(0, 1)), "scales must be integers >= 1"),
-                                       (dict(scales=(2.5, 1)), "scales must be integers >= 1"),
-                                       (dict(step=0.0), "step must be a number of mm"),
-                                       (dict(step=-1.0), "step must be a number of mm")])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(scales=(0, 1)), "scales must be integers >= 1"),
+        (dict(scales=(2.5, 1)), "scales must be integers >= 1"),
+        (dict(step=0.0), "step must be a number of mm"),
+        (dict(step=-1.0), "step must be a number of mm"),
+    ],
+)
 def test_bad_scales_and_step_are_refused(kw, match):
     # before the fix: ZeroDivisionError for scale 0; step 0 / -1 ran with one sample per ray
     proj, g, target = _registration_case()

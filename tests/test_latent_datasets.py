@@ -18,12 +18,14 @@ from synxray.datasets.sources import fit_volume, fitted_shape
 
 def test_tiny_diagonal_detector_is_refused_not_a_hang():
     # in a child process, so that a regression fails after 60 s instead of hanging the suite
-    code = ("from synxray.datasets.sources import fitted_shape\n"
-            "for s in (1, 2, 3):\n"
-            "    try:\n"
-            "        fitted_shape((4, 4, 4), (1.0, 1.0, 1.0), s)\n"
-            "    except ValueError as e:\n"
-            "        print('refused', s, e)\n")
+    code = (
+        "from synxray.datasets.sources import fitted_shape\n"
+        "for s in (1, 2, 3):\n"
+        "    try:\n"
+        "        fitted_shape((4, 4, 4), (1.0, 1.0, 1.0), s)\n"
+        "    except ValueError as e:\n"
+        "        print('refused', s, e)\n"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     lines = out.stdout.splitlines()
     assert out.returncode == 0, out.stderr[-400:]
@@ -38,8 +40,9 @@ def test_bad_image_size_is_one_clear_error(bad):
 
 
 @pytest.mark.parametrize("size", [4, 5, 6, 9, 16, 64])
-@pytest.mark.parametrize("shape, spacing", [((4, 4, 4), (1, 1, 1)), ((133, 512, 512), (2.5, 0.703, 0.703)),
-                                            ((2, 300, 7), (1, 1, 1))])
+@pytest.mark.parametrize(
+    "shape, spacing", [((4, 4, 4), (1, 1, 1)), ((133, 512, 512), (2.5, 0.703, 0.703)), ((2, 300, 7), (1, 1, 1))]
+)
 def test_smallest_diagonal_fits_obey_the_bound(size, shape, spacing):
     # the documented contract, checked directly: every view fits (diagonal of the voxel centres <= S - 2)
     out = fitted_shape(shape, spacing, size)

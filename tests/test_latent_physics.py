@@ -10,8 +10,8 @@ the shapes itself; the dataset builder and direct users call this class.)
 import numpy as np
 import pytest
 
-from synxray.carm import Geometry
-from synxray.carm_physics import PhysicsProjector
+from synxray.carm.geometry import Geometry
+from synxray.carm.physics import PhysicsProjector
 from synxray.physics import Spectrum
 
 

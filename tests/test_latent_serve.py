@@ -11,7 +11,7 @@ import json
 import pytest
 from websockets.sync.client import connect
 
-from synxray.io import phantom_volume
+from synxray.ct.load import phantom_volume
 from synxray.serve.app import serve_in_thread
 from synxray.serve.request import RequestError, parse_request
 from synxray.serve.simulator import Simulator, decode_frame
@@ -19,16 +19,26 @@ from synxray.serve.simulator import Simulator, decode_frame
 BIG = "1" + "0" * 400  # 1e400 as a JSON integer: beyond float range (max ~1.8e308)
 
 
-@pytest.mark.parametrize("text, needle", [
-    ('{"id": 7, "primary": %s}' % BIG, "primary must be finite, got inf"),
-    ('{"id": 7, "sid": -%s}' % BIG, "sid must be finite, got -inf"),
-    ('{"id": 7, "needle": {"entry": [%s, 0, 0], "direction": [1, 0, 0], "depth": 5}}' % BIG,
-     "needle entry must hold 3 finite numbers"),
-    ('{"id": 7, "needle": {"entry": [0, 0, 0], "direction": [0, %s, 0], "depth": 5}}' % BIG,
-     "needle direction must hold 3 finite numbers"),
-    ('{"id": 7, "needle": {"entry": [0, 0, 0], "direction": [1, 0, 0], "depth": %s}}' % BIG,
-     "needle depth must be a finite number"),
-], ids=["primary", "sid", "needle-entry", "needle-direction", "needle-depth"])
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ('{"id": 7, "primary": %s}' % BIG, "primary must be finite, got inf"),
+        ('{"id": 7, "sid": -%s}' % BIG, "sid must be finite, got -inf"),
+        (
+            '{"id": 7, "needle": {"entry": [%s, 0, 0], "direction": [1, 0, 0], "depth": 5}}' % BIG,
+            "needle entry must hold 3 finite numbers",
+        ),
+        (
+            '{"id": 7, "needle": {"entry": [0, 0, 0], "direction": [0, %s, 0], "depth": 5}}' % BIG,
+            "needle direction must hold 3 finite numbers",
+        ),
+        (
+            '{"id": 7, "needle": {"entry": [0, 0, 0], "direction": [1, 0, 0], "depth": %s}}' % BIG,
+            "needle depth must be a finite number",
+        ),
+    ],
+    ids=["primary", "sid", "needle-entry", "needle-direction", "needle-depth"],
+)
 def test_huge_integer_is_a_request_error(text, needle):
     with pytest.raises(RequestError, match=needle) as exc:
         parse_request(text)

@@ -41,7 +41,9 @@ def test_resumed_campaign_evaluates_only_the_new_kernel(tmp_path, monkeypatch):
     monkeypatch.setattr("synxray.sr.train.train", lambda cfg: pytest.fail("retrained a finished run"))
     asked = []
     real = ms._eval_run
-    monkeypatch.setattr(ms, "_eval_run", lambda ck, c, kernels, dev: asked.append(tuple(kernels)) or real(ck, c, kernels, dev))
+    monkeypatch.setattr(
+        ms, "_eval_run", lambda ck, c, kernels, dev: asked.append(tuple(kernels)) or real(ck, c, kernels, dev)
+    )
     stats = ms.run_campaign([cfg], [0], out, kernels=("pil_bicubic", "cv_linear"))  # before the fix: high <= 0
     assert asked == [("cv_linear",)]
     after = _rows(per)

@@ -10,25 +10,35 @@ import hashlib
 import json
 
 import pytest
+
 from synxray.sr.config import validate
 from synxray.sr.data import PairDataset
 from synxray.sr.train import Trainer, load_checkpoint
-
 from tests.test_sr_train import _views
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-
-
 def _cfg(out, **train):
-    return validate({
-        "name": "tiny", "seed": 3, "device": "cpu",
-        "network": {"type": "TTSR", "n_feats": 4, "n_res_blocks": [1, 1, 1, 1]},
-        "losses": [{"type": "L1Loss", "weight": 1.0}],
-        "train": {"epochs": 3, "batch_size": 2, "warmup_epochs": 0, "log_every": 1, "progress": False,
-                  "val_progress": False, "out_dir": str(out), **train},
-    })
+    return validate(
+        {
+            "name": "tiny",
+            "seed": 3,
+            "device": "cpu",
+            "network": {"type": "TTSR", "n_feats": 4, "n_res_blocks": [1, 1, 1, 1]},
+            "losses": [{"type": "L1Loss", "weight": 1.0}],
+            "train": {
+                "epochs": 3,
+                "batch_size": 2,
+                "warmup_epochs": 0,
+                "log_every": 1,
+                "progress": False,
+                "val_progress": False,
+                "out_dir": str(out),
+                **train,
+            },
+        }
+    )
 
 
 def _sets():

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from synxray.lut import LUT, THESIS_SEGMENTS, THESIS_THRESHOLDS, as_lut
+from synxray.parallel.lut import LUT, THESIS_SEGMENTS, THESIS_THRESHOLDS, as_lut
 
 
 def test_thesis_table_matches_published_segments():

@@ -1,13 +1,11 @@
 """Render modes (SPEC 5): bilinear splat, supersampling, float64 and fixed-point sums, count cache."""
 
-import itertools
-
 import numpy as np
 import pytest
 
 import synxray
-from synxray.lut import LUT
-from synxray.projector import COUNT_CACHE
+from synxray.parallel.lut import LUT
+from synxray.parallel.projector import COUNT_CACHE
 
 LAM = 3.6
 W = LUT().weights()
@@ -45,7 +43,9 @@ def _reference(vol, angles, det, splat, s, contributions=False):
     else:
         r0, c0 = np.floor(xr), np.floor(yr)
         fr, fc = xr - r0, yr - c0
-        corners = [(r0 + dr, c0 + dc, (fr if dr else 1 - fr) * (fc if dc else 1 - fc)) for dr in (0, 1) for dc in (0, 1)]
+        corners = [
+            (r0 + dr, c0 + dc, (fr if dr else 1 - fr) * (fc if dc else 1 - fc)) for dr in (0, 1) for dc in (0, 1)
+        ]
     for r, c, a in corners:
         ok = (r >= 0) & (r < H) & (c >= 0) & (c < Wd)
         np.add.at(S, (r[ok].astype(int), c[ok].astype(int)), a[ok] * wv[ok])
@@ -67,8 +67,17 @@ def test_modes_match_float64_numpy_reference(backend_device, splat, s, accumulat
     vol = _vol(1, (6, 9, 7))
     det = (12, 11)
     S_ref, D_ref, C = _reference(vol, ang, det, splat, s, contributions=True)
-    S, D = synxray.project(vol, ang, backend=backend, device=device, detector_shape=det, splat=splat,
-                           supersample=s, accumulate=accumulate, cache_counts=False)
+    S, D = synxray.project(
+        vol,
+        ang,
+        backend=backend,
+        device=device,
+        detector_shape=det,
+        splat=splat,
+        supersample=s,
+        accumulate=accumulate,
+        cache_counts=False,
+    )
     S, D = S.cpu().numpy(), D.cpu().numpy()
     if accumulate == "fixed":
         # the quantisation bound per bin: each contribution carries w rounded to 2**-16 (error <= 2**-17)
@@ -84,15 +93,32 @@ def test_modes_match_float64_numpy_reference(backend_device, splat, s, accumulat
         tol = {"float32": 2e-5, "float64": 1e-9}[accumulate]
         np.testing.assert_allclose(D, D_ref, rtol=tol, atol=tol)
         np.testing.assert_allclose(S, S_ref, rtol=tol, atol=tol * W.max())
-    img = synxray.render(vol, ang, backend=backend, device=device, detector_shape=det, splat=splat,
-                         supersample=s, accumulate=accumulate, cache_counts=False).cpu().numpy()
+    img = (
+        synxray.render(
+            vol,
+            ang,
+            backend=backend,
+            device=device,
+            detector_shape=det,
+            splat=splat,
+            supersample=s,
+            accumulate=accumulate,
+            cache_counts=False,
+        )
+        .cpu()
+        .numpy()
+    )
     expect = np.where(D_ref > 0, LAM * S_ref / np.where(D_ref > 0, D_ref, 1), 0.0)
     if splat == "bilinear":
         # bins at the rim with a vanishing fraction of one voxel are ill-conditioned ratios
         # (fixed point floors each fraction to 2**-16: relative error ~ contributions / (D * 65536))
         keep = D_ref > (0.1 if accumulate == "fixed" else 1e-3)
-        np.testing.assert_allclose(img[keep], expect[keep], rtol=2e-3 if accumulate == "fixed" else 1e-4,
-                                   atol=2e-3 if accumulate == "fixed" else 0)
+        np.testing.assert_allclose(
+            img[keep],
+            expect[keep],
+            rtol=2e-3 if accumulate == "fixed" else 1e-4,
+            atol=2e-3 if accumulate == "fixed" else 0,
+        )
     else:
         if accumulate == "fixed":  # D exact, S within 2**-17 per voxel: I within lam * 2**-17, plus float32 output
             np.testing.assert_allclose(img, expect, rtol=1e-6, atol=LAM * 2.0**-17)
@@ -103,7 +129,8 @@ def test_modes_match_float64_numpy_reference(backend_device, splat, s, accumulat
 @pytest.mark.parametrize("splat, s", MODES)
 def test_fixed_is_bit_identical_across_runs_backends_and_threads(device, splat, s):
     from synxray.kernels import project_numba
-    from synxray.geometry import fixed_matrix, rotation_matrix
+    from synxray.kernels.fixed_point import fixed_matrix
+    from synxray.parallel.rotation import rotation_matrix
 
     vol = _vol(2, (15, 13, 17))
     kw = dict(splat=splat, supersample=s, accumulate="fixed", cache_counts=False, detector_shape=(19, 21))
@@ -115,8 +142,10 @@ def test_fixed_is_bit_identical_across_runs_backends_and_threads(device, splat, 
         assert np.array_equal(D.cpu().numpy(), runs[0][1].cpu().numpy())
     q = fixed_matrix(rotation_matrix(*ang))
     wq = np.round(W * 65536).astype(np.int64)
-    per_threads = [project_numba.accumulate(vol, wq, q, (19, 21), nchunks=t, method="fixed", splat=splat, supersample=s)
-                   for t in (1, 2, 7)]
+    per_threads = [
+        project_numba.accumulate(vol, wq, q, (19, 21), nchunks=t, method="fixed", splat=splat, supersample=s)
+        for t in (1, 2, 7)
+    ]
     for S, D in per_threads[1:]:
         assert np.array_equal(S, per_threads[0][0]) and np.array_equal(D, per_threads[0][1])
 
@@ -138,8 +167,9 @@ def test_cached_counts_render_is_bit_identical(backend_device, accumulate, splat
     if device.startswith("cuda") and accumulate != "fixed":
         pytest.skip("float atomics on a GPU have no fixed order; bit identity is promised for 'fixed' there")
     vol = synxray.head_phantom((18, 22, 20))  # air around the head: the cached pass crops and skips it
-    kw = dict(backend=backend, device=device, splat=splat, supersample=s, accumulate=accumulate,
-              detector_shape=(26, 24))
+    kw = dict(
+        backend=backend, device=device, splat=splat, supersample=s, accumulate=accumulate, detector_shape=(26, 24)
+    )
     angles = [(0.0, 0.0), (27.0, -13.0), (90.0, 45.0)]
     uncached = synxray.Projector(vol, cache_counts=False, **kw).sweep(angles).cpu().numpy()
     COUNT_CACHE.clear()
@@ -168,13 +198,16 @@ def test_air_threshold_drops_low_values_only(backend_device):
     assert not np.allclose(img.cpu().numpy(), full.cpu().numpy())
 
 
-@pytest.mark.parametrize("kw, match", [
-    (dict(splat="cubic"), "unknown splat"),
-    (dict(accumulate="float16"), "unknown accumulate"),
-    (dict(supersample=0), "supersample"),
-    (dict(supersample=2.0), "supersample"),
-    (dict(air_threshold=-1), "air_threshold"),
-])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(splat="cubic"), "unknown splat"),
+        (dict(accumulate="float16"), "unknown accumulate"),
+        (dict(supersample=0), "supersample"),
+        (dict(supersample=2.0), "supersample"),
+        (dict(air_threshold=-1), "air_threshold"),
+    ],
+)
 def test_bad_modes(kw, match):
     with pytest.raises(ValueError, match=match):
         synxray.render(np.zeros((2, 2, 2), np.uint8), device="cpu", **kw)
@@ -193,12 +226,17 @@ def test_nonzero_box_matches_numpy(seed):
     vol = np.zeros((9, 11, 13), np.uint8)
     lo = rng.integers(0, 4, 3)
     hi = lo + rng.integers(1, 5, 3)
-    vol[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = rng.integers(1, 256, tuple(hi - lo))
+    vol[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] = rng.integers(1, 256, tuple(hi - lo))
     w = W.copy()
     got = nonzero_box(vol, w)
     nz = w[vol] != 0
-    expect = tuple((int(np.flatnonzero(nz.any(axis=tuple(b for b in range(3) if b != a)))[0]),
-                    int(np.flatnonzero(nz.any(axis=tuple(b for b in range(3) if b != a)))[-1]) + 1) for a in range(3))
+    expect = tuple(
+        (
+            int(np.flatnonzero(nz.any(axis=tuple(b for b in range(3) if b != a)))[0]),
+            int(np.flatnonzero(nz.any(axis=tuple(b for b in range(3) if b != a)))[-1]) + 1,
+        )
+        for a in range(3)
+    )
     assert got == expect
     assert nonzero_box(np.zeros((3, 3, 3), np.uint8), w) == ((0, 0), (0, 0), (0, 0))
 

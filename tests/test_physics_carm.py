@@ -4,13 +4,14 @@ import numpy as np
 import pytest
 import torch
 
-from synxray.carm import Geometry, Needle, needle_chord, pixel_rays
-from synxray.carm_render import CarmProjector, render_carm
+from synxray.carm.geometry import Geometry, pixel_rays
+from synxray.carm.needle import Needle, needle_chord
+from synxray.carm.projector import CarmProjector, render_carm
+from synxray.carm.rays import geometry_rays
 from synxray.cli import main
 from synxray.kernels import material_numpy
 from synxray.physics import MaterialModel, Spectrum, mass_attenuation
 from synxray.physics.materials import DensityTable
-from synxray.raycast import geometry_rays
 
 SPACING = (1.2, 0.9, 1.1)
 
@@ -38,10 +39,18 @@ def _volume(rng, shape=(14, 16, 15)):
 
 
 def _geoms():
-    cone = Geometry(detector_shape=(18, 20), pixel_pitch=(1.6, 1.6), sid=120.0, sdd=200.0, primary=25.0,
-                    secondary=-12.0, inplane=5.0)
-    par = Geometry(detector_shape=(18, 20), pixel_pitch=(1.0, 1.0), projection="parallel", primary=-50.0,
-                   secondary=15.0)
+    cone = Geometry(
+        detector_shape=(18, 20),
+        pixel_pitch=(1.6, 1.6),
+        sid=120.0,
+        sdd=200.0,
+        primary=25.0,
+        secondary=-12.0,
+        inplane=5.0,
+    )
+    par = Geometry(
+        detector_shape=(18, 20), pixel_pitch=(1.0, 1.0), projection="parallel", primary=-50.0, secondary=15.0
+    )
     return cone, par
 
 
@@ -57,8 +66,15 @@ def test_monochromatic_limit_equals_attenuation_model(energy):
     hu = _volume(np.random.default_rng(1))
     mu_water = 1.0 * float(mass_attenuation("water", [energy])[0, 0]) / 10.0
     for g in _geoms():
-        phys = render_carm(hu, g, model="physics", spacing=SPACING, materials=LinearWater(),
-                           spectrum=Spectrum.monochromatic(energy), device="cpu")
+        phys = render_carm(
+            hu,
+            g,
+            model="physics",
+            spacing=SPACING,
+            materials=LinearWater(),
+            spectrum=Spectrum.monochromatic(energy),
+            device="cpu",
+        )
         att = render_carm(hu, g, model="attenuation", spacing=SPACING, mu_water=mu_water, method="ray", device="cpu")
         p, a = phys.integral.numpy(), att.integral.numpy()
         assert a.max() > 0.5  # thick enough to matter
@@ -76,19 +92,18 @@ def test_polychromatic_signal_is_the_direct_sum_over_energies():
     for g in _geoms():
         res = render_carm(hu, g, model="physics", spacing=SPACING, spectrum=sp, device="cpu")
         o, d = geometry_rays(g, hu.shape, SPACING)
-        L = material_numpy.path_lengths(hu, SPACING, o.numpy(), d.numpy(), model.partial_density,
-                                        0.5 * min(SPACING), hu_range=(-1024, 3071))  # (R, M)
+        L = material_numpy.path_lengths(
+            hu, SPACING, o.numpy(), d.numpy(), model.partial_density, 0.5 * min(SPACING), hu_range=(-1024, 3071)
+        )  # (R, M)
         mu = mass_attenuation(model.names, sp.energies_kev)  # (M, E)
         w = sp.fluence * sp.energies_kev  # energy-integrating
         I = np.exp(-L @ mu) @ w
         ref = -np.log(I / w.sum()).reshape(g.detector_shape)
         assert res.materials == model.names
-        np.testing.assert_allclose(res.path_lengths.numpy(), L.T.reshape(4, *g.detector_shape), rtol=3e-4,
-                                   atol=1e-6)
+        np.testing.assert_allclose(res.path_lengths.numpy(), L.T.reshape(4, *g.detector_shape), rtol=3e-4, atol=1e-6)
         np.testing.assert_allclose(res.integral.numpy(), ref, rtol=1e-4, atol=1e-5)
         # photon counting weights photons, not energy: a softer effective beam, so more attenuation
-        pc = render_carm(hu, g, model="physics", spacing=SPACING, spectrum=sp, detector="photon_counting",
-                         device="cpu")
+        pc = render_carm(hu, g, model="physics", spacing=SPACING, spectrum=sp, detector="photon_counting", device="cpu")
         refpc = -np.log((np.exp(-L @ mu) @ sp.fluence) / sp.fluence.sum()).reshape(g.detector_shape)
         np.testing.assert_allclose(pc.integral.numpy(), refpc, rtol=1e-4, atol=1e-5)
         thick = ref > 1.0
@@ -108,12 +123,22 @@ def test_needle_is_a_metal_channel():
         assert res.materials == ("air", "lung", "soft_tissue", "bone", metal)
         np.testing.assert_allclose(res.path_lengths[4].numpy(), chord * rho / 10.0, rtol=1e-6, atol=1e-7)
         mu = float(mass_attenuation(metal, [60.0])[0, 0])
-        np.testing.assert_allclose((res.integral - base.integral).numpy(), mu * chord * rho / 10.0, rtol=1e-4,
-                                   atol=2e-5)
+        np.testing.assert_allclose(
+            (res.integral - base.integral).numpy(), mu * chord * rho / 10.0, rtol=1e-4, atol=2e-5
+        )
     # a label model that already holds the metal adds the needle to that channel
     lab = MaterialModel.from_labels(("soft_tissue", "titanium"))
-    res = render_carm(hu, g, model="physics", spectrum=sp, materials=lab, labels=np.zeros(hu.shape, np.uint8),
-                      needle=needle, needle_material="titanium", device="cpu")
+    res = render_carm(
+        hu,
+        g,
+        model="physics",
+        spectrum=sp,
+        materials=lab,
+        labels=np.zeros(hu.shape, np.uint8),
+        needle=needle,
+        needle_material="titanium",
+        device="cpu",
+    )
     assert res.materials == ("soft_tissue", "titanium")
     np.testing.assert_allclose(res.path_lengths[1].numpy(), chord * 0.454, rtol=1e-6, atol=1e-7)
 
@@ -187,8 +212,15 @@ def test_label_map_render():
     labels = np.zeros(hu.shape, np.uint8)
     labels[:, :, 5:] = 1
     g = Geometry(detector_shape=(10, 10), pixel_pitch=(1.0, 1.0), projection="parallel")
-    res = render_carm(hu, g, model="physics", materials=MaterialModel.from_labels(("soft_tissue", "bone")),
-                      labels=labels, spectrum=Spectrum.monochromatic(60.0), device="cpu")
+    res = render_carm(
+        hu,
+        g,
+        model="physics",
+        materials=MaterialModel.from_labels(("soft_tissue", "bone")),
+        labels=labels,
+        spectrum=Spectrum.monochromatic(60.0),
+        device="cpu",
+    )
     L = res.path_lengths.numpy()
     # 10 mm at 1 g/cm^3 (HU 0) in the channel of each half; columns 0-4 soft tissue, 5-9 bone
     np.testing.assert_allclose(L[0][:, :5], 1.0, rtol=1e-5)
@@ -197,27 +229,30 @@ def test_label_map_render():
     np.testing.assert_allclose(L[1][:, :5], 0.0, atol=1e-7)
 
 
-@pytest.mark.parametrize("kw, match", [
-    (dict(kvp=5.0), "outside SpekPy's tables"),
-    (dict(kvp=600.0), "outside SpekPy's tables"),
-    (dict(mas=-1.0), "mas"),
-    (dict(mas=0.0), "mas"),
-    (dict(needle_material="unobtanium"), "unknown material 'unobtanium'"),
-    (dict(look="xray"), "unknown look"),
-    (dict(detector="ccd"), "unknown detector"),
-    (dict(noise="yes"), "noise must be"),
-    (dict(noise={"electronic": -1.0}), "electronic"),
-    (dict(seed=-3), "seed"),
-    (dict(scatter=-0.1), "scatter"),
-    (dict(blur=-1.0), "blur"),
-    (dict(window=(2.0, 1.0)), "window"),
-    (dict(step=0.0), "step"),
-    (dict(spectrum=Spectrum.monochromatic(60.0), kvp=70.0), "not both"),
-    (dict(splat="area"), "splat and supersample do not apply"),
-    (dict(backend="numba"), "runs on Warp"),
-    (dict(air_hu=-900.0), "do not apply to model='physics'"),
-    (dict(materials=MaterialModel.from_labels(("air", "bone"))), "needs labels"),
-])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(kvp=5.0), "outside SpekPy's tables"),
+        (dict(kvp=600.0), "outside SpekPy's tables"),
+        (dict(mas=-1.0), "mas"),
+        (dict(mas=0.0), "mas"),
+        (dict(needle_material="unobtanium"), "unknown material 'unobtanium'"),
+        (dict(look="xray"), "unknown look"),
+        (dict(detector="ccd"), "unknown detector"),
+        (dict(noise="yes"), "noise must be"),
+        (dict(noise={"electronic": -1.0}), "electronic"),
+        (dict(seed=-3), "seed"),
+        (dict(scatter=-0.1), "scatter"),
+        (dict(blur=-1.0), "blur"),
+        (dict(window=(2.0, 1.0)), "window"),
+        (dict(step=0.0), "step"),
+        (dict(spectrum=Spectrum.monochromatic(60.0), kvp=70.0), "not both"),
+        (dict(splat="area"), "splat and supersample do not apply"),
+        (dict(backend="numba"), "runs on Warp"),
+        (dict(air_hu=-900.0), "do not apply to model='physics'"),
+        (dict(materials=MaterialModel.from_labels(("air", "bone"))), "needs labels"),
+    ],
+)
 def test_bad_parameters_rejected(kw, match):
     hu = np.zeros((6, 6, 6), np.float32)
     g = Geometry(detector_shape=(4, 4), pixel_pitch=(1.0, 1.0))
@@ -239,7 +274,7 @@ def test_physics_arguments_refused_by_other_models_and_seed_by_them():
 
 def test_missing_spekpy_names_the_fixes(monkeypatch, tmp_path, capsys):
     import synxray.physics.spectrum as spectrum
-    from synxray import carm_physics
+    from synxray.carm import physics as carm_physics
 
     def absent():
         raise ImportError("No module named 'spekpy'")
@@ -259,7 +294,7 @@ def test_missing_spekpy_names_the_fixes(monkeypatch, tmp_path, capsys):
 
 def test_default_spectrum_is_spekpy_120_kvp():
     pytest.importorskip("spekpy", reason="the default spectrum comes from SpekPy (pip install 'synxray[physics]')")
-    from synxray.carm_physics import DEFAULT_FILTRATION, MONO_FLUENCE, default_spectrum
+    from synxray.carm.physics import DEFAULT_FILTRATION, MONO_FLUENCE, default_spectrum
 
     proj = CarmProjector(np.zeros((6, 6, 6), np.float32), model="physics", device="cpu")
     s = proj._physics.spectrum
@@ -287,11 +322,16 @@ def test_cli_physics_seeded_noise_and_integral(tmp_path, geom, capsys):
     assert "noise seed 3" in capsys.readouterr().out
     clean = tmp_path / "c.npy"
     assert main(args + ["-o", str(clean), "--integral"]) == 0
-    from synxray.carm_physics import MONO_FLUENCE
-    from synxray.io import phantom_volume
+    from synxray.carm.physics import MONO_FLUENCE
+    from synxray.ct.load import phantom_volume
 
-    ref = render_carm(phantom_volume(20), Geometry.load(geom), model="physics",
-                      spectrum=Spectrum.monochromatic(60.0, fluence=MONO_FLUENCE), device="cpu")
+    ref = render_carm(
+        phantom_volume(20),
+        Geometry.load(geom),
+        model="physics",
+        spectrum=Spectrum.monochromatic(60.0, fluence=MONO_FLUENCE),
+        device="cpu",
+    )
     np.testing.assert_allclose(np.load(clean), ref.integral.numpy(), rtol=1e-6)
     png = tmp_path / "r.png"
     assert main(args + ["-o", str(png), "--look", "fluoroscopy", "--blur", "0.8", "--scatter", "0.2"]) == 0
@@ -301,19 +341,32 @@ def test_cli_physics_seeded_noise_and_integral(tmp_path, geom, capsys):
     assert img.shape == (20, 18) and img.dtype == np.uint8 and img.std() > 3
 
 
-@pytest.mark.parametrize("extra, match", [
-    (["--mas", "-1"], "mas (tube current-time product, mAs) must be > 0"),
-    (["--energy", "0.1"], "energies must lie in 1..800 keV"),
-    (["--needle", "1", "1", "1", "9", "9", "9", "--needle-material", "unobtanium"], "unknown material"),
-    (["--seed", "-2", "--noise"], "seed must be an integer >= 0"),
-    (["--splat", "area"], "--splat does not apply to --model physics"),
-    (["--air-hu", "-900"], "--air-hu and --body do not apply"),
-    (["--kvp", "70", "--energy", "60"], "--energy (a monochromatic beam) excludes --kvp"),
-    (["--scatter-sigma", "10"], "--scatter-sigma needs --scatter"),
-])
+@pytest.mark.parametrize(
+    "extra, match",
+    [
+        (["--mas", "-1"], "mas (tube current-time product, mAs) must be > 0"),
+        (["--energy", "0.1"], "energies must lie in 1..800 keV"),
+        (["--needle", "1", "1", "1", "9", "9", "9", "--needle-material", "unobtanium"], "unknown material"),
+        (["--seed", "-2", "--noise"], "seed must be an integer >= 0"),
+        (["--splat", "area"], "--splat does not apply to --model physics"),
+        (["--air-hu", "-900"], "--air-hu and --body do not apply"),
+        (["--kvp", "70", "--energy", "60"], "--energy (a monochromatic beam) excludes --kvp"),
+        (["--scatter-sigma", "10"], "--scatter-sigma needs --scatter"),
+    ],
+)
 def test_cli_bad_physics_parameters_exit_2_with_one_line(tmp_path, geom, capsys, extra, match):
-    args = ["carm", "phantom:8", "-o", str(tmp_path / "x.png"), "--geometry", str(geom), "--model", "physics",
-            "--device", "cpu"]
+    args = [
+        "carm",
+        "phantom:8",
+        "-o",
+        str(tmp_path / "x.png"),
+        "--geometry",
+        str(geom),
+        "--model",
+        "physics",
+        "--device",
+        "cpu",
+    ]
     if "--kvp" not in extra and "--energy" not in extra:
         args += ["--energy", "60"]
     assert main(args + extra) == 2

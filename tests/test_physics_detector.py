@@ -1,4 +1,5 @@
 """synxray.physics detector signal, looks, noise, blur and scatter against independent references."""
+
 import math
 import re
 
@@ -38,7 +39,7 @@ def _loop_reference(L, mu, spec, k, scale):
         expo = np.zeros(L.shape[1:])
         for m in range(L.shape[0]):
             expo += mu[m, j] * L[m]
-        out += phi * scale * e ** k * np.exp(-expo)
+        out += phi * scale * e**k * np.exp(-expo)
     return out
 
 
@@ -49,7 +50,7 @@ def test_monochromatic_limit_is_beer_lambert():
     L = rng.uniform(0.0, 4.0, (4, 9, 7))
     for mode, k in (("energy_integrating", 1), ("photon_counting", 0)):
         I, I0 = detect(L, mu, spec, mode=mode, mas=2.0, sdd_mm=1200.0, pixel_area_mm2=0.25)
-        expect_I0 = 5.0e3 * 2.0 * (1000.0 / 1200.0) ** 2 * 0.25 * 60.0 ** k
+        expect_I0 = 5.0e3 * 2.0 * (1000.0 / 1200.0) ** 2 * 0.25 * 60.0**k
         assert I0 == pytest.approx(expect_I0, rel=1e-14)
         np.testing.assert_allclose(I, I0 * np.exp(-np.tensordot(mu[:, 0], L, axes=1)), rtol=1e-13)
 
@@ -129,7 +130,7 @@ def test_flat_field_quantum_noise_variance_is_poisson(photons):
     Ie, I0e = detect(np.zeros((1,) + N_PIX), np.ones((1, 1)), spec)
     n0 = spec.photons_per_pixel()
     noisy_e = add_quantum_noise(Ie, seed=4, photons_per_pixel=n0, flat=I0e)
-    assert noisy_e.var() == pytest.approx(I0e ** 2 / n0, rel=0.02)
+    assert noisy_e.var() == pytest.approx(I0e**2 / n0, rel=0.02)
     assert noisy_e.mean() == pytest.approx(I0e, rel=0.01)
 
 
@@ -169,7 +170,7 @@ def test_gaussian_blur_mtf_equals_the_analytic_mtf():
     assert psf.sum() == pytest.approx(1.0, abs=1e-12)
     mtf = np.abs(np.fft.fft2(psf))
     f = np.fft.fftfreq(n)
-    analytic = np.exp(-2 * math.pi ** 2 * sigma ** 2 * (f[:, None] ** 2 + f[None, :] ** 2))
+    analytic = np.exp(-2 * math.pi**2 * sigma**2 * (f[:, None] ** 2 + f[None, :] ** 2))
     np.testing.assert_allclose(mtf, analytic, atol=1e-7)
     np.testing.assert_allclose(gaussian_mtf(f, sigma), analytic[0], rtol=1e-14)
     # spatially it is the Gaussian filter of scipy.ndimage (a truncated sampled kernel)
@@ -197,28 +198,40 @@ def test_scatter_keeps_the_spr_on_a_flat_field():
     assert 0.01 < sc.min() < sc.max() < 1.0 and np.abs(np.diff(sc, axis=1)).max() < 0.05
 
 
-@pytest.mark.parametrize("call, msg", [
-    (lambda: detect(np.zeros((4, 2, 2)), np.ones((4, 1)), Spectrum.monochromatic(60), mas=-1), "mas must be >= 0"),
-    (lambda: detect(np.zeros((4, 2, 2)), np.ones((4, 1)), Spectrum.monochromatic(60), mode="film"), "mode must be"),
-    (lambda: detect(np.zeros((3, 2, 2)), np.ones((4, 1)), Spectrum.monochromatic(60)), "M = 4 materials"),
-    (lambda: detect(np.zeros((4, 2, 2)), np.ones((4, 2)), Spectrum.monochromatic(60)), "mass_mu must be"),
-    (lambda: detect(-np.ones((4, 2, 2)), np.ones((4, 1)), Spectrum.monochromatic(60)), "path_lengths must be"),
-    (lambda: detect(np.zeros((4, 2, 2)), np.ones((4, 1)), Spectrum.monochromatic(60), sdd_mm=0), "sdd_mm must be > 0"),
-    (lambda: add_quantum_noise(np.ones(3), seed=1, photons_per_pixel=-5, flat=1.0), "photons_per_pixel must be >= 0"),
-    (lambda: add_quantum_noise(np.ones(3), seed=1, photons_per_pixel=5), "needs flat="),
-    (lambda: add_quantum_noise(-np.ones(3), seed=1), "signal must be finite and >= 0"),
-    (lambda: add_quantum_noise(np.ones(3), seed=-1), "seed must be an integer >= 0"),
-    (lambda: add_quantum_noise(np.ones(3)), "seed is required"),
-    (lambda: add_electronic_noise(np.ones(3), -1.0, seed=1), "sigma must be >= 0"),
-    (lambda: detector_blur(np.ones((4, 4)), sigma_px=-1), "sigma_px must be >= 0"),
-    (lambda: detector_blur(np.ones((4, 4))), "exactly one of"),
-    (lambda: detector_blur(np.ones((4, 4)), mtf=([0, 1], [1, 2])), "values finite in"),
-    (lambda: scatter(np.ones((4, 4)), spr=-0.1, kernel_sigma_mm=10, pixel_pitch=1), "spr must be"),
-    (lambda: scatter(np.ones((4, 4)), spr=0.1, kernel_sigma_mm=0, pixel_pitch=1), "kernel_sigma_mm must be > 0"),
-    (lambda: scatter(np.ones((4, 4)), spr=0.1, kernel_sigma_mm=5), "pixel_pitch (mm, one value or (row, column)) is required"),
-    (lambda: scatter(np.ones((4, 4)), spr=0.1, kernel_sigma_mm=5, pixel_pitch=1, pixel_pitch_mm=1), "not both"),
-    (lambda: log_image(np.ones(2), 0.0), "I0 must be finite and > 0"),
-])
+@pytest.mark.parametrize(
+    "call, msg",
+    [
+        (lambda: detect(np.zeros((4, 2, 2)), np.ones((4, 1)), Spectrum.monochromatic(60), mas=-1), "mas must be >= 0"),
+        (lambda: detect(np.zeros((4, 2, 2)), np.ones((4, 1)), Spectrum.monochromatic(60), mode="film"), "mode must be"),
+        (lambda: detect(np.zeros((3, 2, 2)), np.ones((4, 1)), Spectrum.monochromatic(60)), "M = 4 materials"),
+        (lambda: detect(np.zeros((4, 2, 2)), np.ones((4, 2)), Spectrum.monochromatic(60)), "mass_mu must be"),
+        (lambda: detect(-np.ones((4, 2, 2)), np.ones((4, 1)), Spectrum.monochromatic(60)), "path_lengths must be"),
+        (
+            lambda: detect(np.zeros((4, 2, 2)), np.ones((4, 1)), Spectrum.monochromatic(60), sdd_mm=0),
+            "sdd_mm must be > 0",
+        ),
+        (
+            lambda: add_quantum_noise(np.ones(3), seed=1, photons_per_pixel=-5, flat=1.0),
+            "photons_per_pixel must be >= 0",
+        ),
+        (lambda: add_quantum_noise(np.ones(3), seed=1, photons_per_pixel=5), "needs flat="),
+        (lambda: add_quantum_noise(-np.ones(3), seed=1), "signal must be finite and >= 0"),
+        (lambda: add_quantum_noise(np.ones(3), seed=-1), "seed must be an integer >= 0"),
+        (lambda: add_quantum_noise(np.ones(3)), "seed is required"),
+        (lambda: add_electronic_noise(np.ones(3), -1.0, seed=1), "sigma must be >= 0"),
+        (lambda: detector_blur(np.ones((4, 4)), sigma_px=-1), "sigma_px must be >= 0"),
+        (lambda: detector_blur(np.ones((4, 4))), "exactly one of"),
+        (lambda: detector_blur(np.ones((4, 4)), mtf=([0, 1], [1, 2])), "values finite in"),
+        (lambda: scatter(np.ones((4, 4)), spr=-0.1, kernel_sigma_mm=10, pixel_pitch=1), "spr must be"),
+        (lambda: scatter(np.ones((4, 4)), spr=0.1, kernel_sigma_mm=0, pixel_pitch=1), "kernel_sigma_mm must be > 0"),
+        (
+            lambda: scatter(np.ones((4, 4)), spr=0.1, kernel_sigma_mm=5),
+            "pixel_pitch (mm, one value or (row, column)) is required",
+        ),
+        (lambda: scatter(np.ones((4, 4)), spr=0.1, kernel_sigma_mm=5, pixel_pitch=1, pixel_pitch_mm=1), "not both"),
+        (lambda: log_image(np.ones(2), 0.0), "I0 must be finite and > 0"),
+    ],
+)
 def test_bad_parameters_are_rejected(call, msg):
     with pytest.raises(ValueError, match=re.escape(msg)):
         call()

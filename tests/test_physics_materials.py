@@ -1,4 +1,5 @@
 """synxray.physics materials and attenuation against published tables (NIST SRD 126, Schneider 1996)."""
+
 import re
 
 import numpy as np
@@ -18,10 +19,10 @@ from synxray.physics import (
 # version 1.4, 2004; physics.nist.gov/PhysRefData/XrayMassCoef/ComTab/{water,bone,air}.html),
 # at 30, 60 and 100 keV.
 NIST_MU_RHO = {
-    "water": (0.3756, 0.2059, 0.1707),          # Water, Liquid
-    "cortical_bone": (1.331, 0.3148, 0.1855),   # Bone, Cortical (ICRU-44)
-    "bone": (1.331, 0.3148, 0.1855),            # the default model's bone is the same ICRU-44 tissue
-    "air": (0.3538, 0.1875, 0.1541),            # Air, Dry (near sea level)
+    "water": (0.3756, 0.2059, 0.1707),  # Water, Liquid
+    "cortical_bone": (1.331, 0.3148, 0.1855),  # Bone, Cortical (ICRU-44)
+    "bone": (1.331, 0.3148, 0.1855),  # the default model's bone is the same ICRU-44 tissue
+    "air": (0.3538, 0.1875, 0.1541),  # Air, Dry (near sea level)
 }
 # mu_en/rho of dry air from the same table (the kerma weights of the HVL)
 NIST_MUEN_AIR = {30.0: 0.1537, 60.0: 0.03041, 100.0: 0.02325}
@@ -124,27 +125,35 @@ def test_label_model_one_hot_with_hu_or_nominal_density():
 
 
 def test_metals_and_tools_by_name():
-    for name, rho in [("stainless_steel", 8.0), ("titanium", 4.54), ("aluminium", 2.699), ("water", 1.0),
-                      ("cortical_bone", 1.92)]:
+    for name, rho in [
+        ("stainless_steel", 8.0),
+        ("titanium", 4.54),
+        ("aluminium", 2.699),
+        ("water", 1.0),
+        ("cortical_bone", 1.92),
+    ]:
         assert MATERIALS[name].density == rho
         assert sum(MATERIALS[name].composition.values()) == pytest.approx(1.0)
 
 
-@pytest.mark.parametrize("call, msg", [
-    (lambda: mass_attenuation("unobtainium", [60.0]), "unknown material 'unobtainium'"),
-    (lambda: mass_attenuation("water", [0.5]), "energies must lie in 1..800 keV"),
-    (lambda: mass_attenuation("water", [60.0, 900.0]), "energies must lie in 1..800 keV"),
-    (lambda: mass_attenuation("water", [np.nan]), "NaN"),
-    (lambda: MaterialModel(("air", "bogus")), "unknown material 'bogus'"),
-    (lambda: MaterialModel(("air", "water")), "bands"),
-    (lambda: MaterialModel(("air", "lung", "water"), [(0, 10), (5, 20)]), "not overlapping"),
-    (lambda: MaterialModel.default().partial_density([np.inf]), "NaN/inf"),
-    (lambda: MaterialModel.default().density_table(0, -5), "must exceed"),
-    (lambda: MaterialModel.default().density_table(step=0), "step must be > 0"),
-    (lambda: MaterialModel.from_labels(("air", "water")).partial_density([0.0]), "needs labels"),
-    (lambda: MaterialModel.from_labels(("air", "water")).partial_density([0.0], [2]), "0..1"),
-    (lambda: MaterialModel.from_labels(("air",), density="x"), "'hu' or 'nominal'"),
-])
+@pytest.mark.parametrize(
+    "call, msg",
+    [
+        (lambda: mass_attenuation("unobtainium", [60.0]), "unknown material 'unobtainium'"),
+        (lambda: mass_attenuation("water", [0.5]), "energies must lie in 1..800 keV"),
+        (lambda: mass_attenuation("water", [60.0, 900.0]), "energies must lie in 1..800 keV"),
+        (lambda: mass_attenuation("water", [np.nan]), "NaN"),
+        (lambda: MaterialModel(("air", "bogus")), "unknown material 'bogus'"),
+        (lambda: MaterialModel(("air", "water")), "bands"),
+        (lambda: MaterialModel(("air", "lung", "water"), [(0, 10), (5, 20)]), "not overlapping"),
+        (lambda: MaterialModel.default().partial_density([np.inf]), "NaN/inf"),
+        (lambda: MaterialModel.default().density_table(0, -5), "must exceed"),
+        (lambda: MaterialModel.default().density_table(step=0), "step must be > 0"),
+        (lambda: MaterialModel.from_labels(("air", "water")).partial_density([0.0]), "needs labels"),
+        (lambda: MaterialModel.from_labels(("air", "water")).partial_density([0.0], [2]), "0..1"),
+        (lambda: MaterialModel.from_labels(("air",), density="x"), "'hu' or 'nominal'"),
+    ],
+)
 def test_bad_parameters_are_rejected_with_one_clear_line(call, msg):
     with pytest.raises(ValueError, match=re.escape(msg)):
         call()

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from synxray.carm import Geometry
+from synxray.carm.geometry import Geometry
+from synxray.carm.rays import geometry_rays
 from synxray.kernels import material_numpy, material_warp
 from synxray.kernels.material_warp import MaterialVolume, path_lengths, support_box
 from synxray.physics.materials import MaterialModel
-from synxray.raycast import geometry_rays
 
 SPACING = (1.1, 0.8, 1.3)
 SHAPE = (9, 11, 10)
@@ -21,10 +21,24 @@ def _rays(g, shape=SHAPE, spacing=SPACING):
 def _geoms(shape=SHAPE, spacing=SPACING):
     ext = np.asarray(shape) * np.asarray(spacing)
     pitch = float(ext.max()) * 1.6 / 12
-    cone = Geometry(detector_shape=(12, 14), pixel_pitch=(pitch, pitch), sid=80.0, sdd=130.0, primary=33.0,
-                    secondary=-17.0, inplane=8.0, principal_point=(1.5, -2.0))
-    par = Geometry(detector_shape=(12, 14), pixel_pitch=(pitch * 0.45, pitch * 0.45), primary=-61.0, secondary=22.0,
-                   projection="parallel", isocenter=(5.0, 4.5, 7.0))
+    cone = Geometry(
+        detector_shape=(12, 14),
+        pixel_pitch=(pitch, pitch),
+        sid=80.0,
+        sdd=130.0,
+        primary=33.0,
+        secondary=-17.0,
+        inplane=8.0,
+        principal_point=(1.5, -2.0),
+    )
+    par = Geometry(
+        detector_shape=(12, 14),
+        pixel_pitch=(pitch * 0.45, pitch * 0.45),
+        primary=-61.0,
+        secondary=22.0,
+        projection="parallel",
+        isocenter=(5.0, 4.5, 7.0),
+    )
     axis = Geometry(detector_shape=(12, 14), pixel_pitch=(pitch * 0.45, pitch * 0.45), projection="parallel")
     return [cone, par, axis]
 
@@ -33,8 +47,9 @@ def _ct(rng, shape=SHAPE, pad=0, fill=-1024.0):
     """Random HU spanning air, lung, soft tissue and bone, optionally inside a border of ``fill``."""
     hu = np.full(shape, fill, np.float32)
     inner = tuple(slice(pad, n - pad) for n in shape)
-    hu[inner] = rng.choice([-1000.0, -800.0, -450.0, -50.0, 0.0, 60.0, 400.0, 1200.0, 2500.0],
-                           size=[n - 2 * pad for n in shape]) + rng.uniform(-40, 40, [n - 2 * pad for n in shape])
+    hu[inner] = rng.choice(
+        [-1000.0, -800.0, -450.0, -50.0, 0.0, 60.0, 400.0, 1200.0, 2500.0], size=[n - 2 * pad for n in shape]
+    ) + rng.uniform(-40, 40, [n - 2 * pad for n in shape])
     return hu
 
 
@@ -84,8 +99,7 @@ def test_default_model_matches_reference(device, fast):
         # against the model's own formula: rho * fraction is quadratic in a transition band, so the 1-HU
         # table's linear interpolation is off by at most h^2/8 |f''| = 2.8e-6 g/cm^3 in the air|lung band
         # (f'' = 2 * 0.001 / 90 per HU^2), 1e-4 of the air channel here; elsewhere 2e-6
-        exact = material_numpy.path_lengths(hu, SPACING, o, d, model.partial_density, step,
-                                            hu_range=(-1024, 3071))
+        exact = material_numpy.path_lengths(hu, SPACING, o, d, model.partial_density, step, hu_range=(-1024, 3071))
         for m in range(4):
             assert _rel(got[:, m], exact[:, m]) < (2e-4 if m == 0 else 5e-6), (g.projection, m)
 
@@ -116,8 +130,7 @@ def test_cropped_anisotropic_volume_from_a_larger_ct(device):
     for crop in [big[3:5, 2:13, 1:16], big[5:6, 4:9, 2:14]]:
         sp = (2.5, 0.7, 0.9)
         vol = MaterialVolume.from_model(crop, model, device=device)
-        g = Geometry(detector_shape=(10, 11), pixel_pitch=(1.1, 1.1), sid=60.0, sdd=100.0, primary=20.0,
-                     secondary=70.0)
+        g = Geometry(detector_shape=(10, 11), pixel_pitch=(1.1, 1.1), sid=60.0, sdd=100.0, primary=20.0, secondary=70.0)
         o, d = _rays(g, crop.shape, sp)
         ref = material_numpy.path_lengths(crop, sp, o, d, _tabulated(model), 0.3)
         got = path_lengths(vol, sp, o, d, 0.3)
@@ -168,8 +181,9 @@ def test_label_map_matches_reference(device, fast):
     for g in _geoms()[:2]:
         o, d = _rays(g)
         got = path_lengths(vol, SPACING, o, d, 0.33, fast=fast)
-        ref = material_numpy.path_lengths(hu, SPACING, o, d, model.partial_density, 0.33, labels=labels,
-                                          hu_range=(-1024, 3071))
+        ref = material_numpy.path_lengths(
+            hu, SPACING, o, d, model.partial_density, 0.33, labels=labels, hu_range=(-1024, 3071)
+        )
         assert ref.min(axis=0).max() >= 0 and (ref.max(axis=0) > 1e-3).all()
         # a sample within float32 rounding of a voxel boundary may take the neighbour's label (fast)
         assert _rel(got, ref) < (1e-4 if fast else 5e-6)

@@ -1,4 +1,5 @@
 """synxray.physics.Spectrum: SpekPy spectra, our own HVL against SpekPy's, monochromatic fallback."""
+
 import copy
 import math
 import re
@@ -65,20 +66,23 @@ def test_without_spekpy_the_error_names_the_install_command(monkeypatch):
     assert Spectrum.monochromatic(70.0).mean_energy() == 70.0  # the fallback needs nothing
 
 
-@pytest.mark.parametrize("call, msg", [
-    (lambda: Spectrum.from_spekpy(5), "outside SpekPy's tables"),
-    (lambda: Spectrum.from_spekpy(600), "outside SpekPy's tables"),
-    (lambda: Spectrum.from_spekpy(80, target="Mo"), "outside SpekPy's tables"),
-    (lambda: Spectrum.from_spekpy(80, {"Al": -1.0}), "must be >= 0"),
-    (lambda: Spectrum.from_spekpy(80, anode_angle=95), "anode_angle"),
-    (lambda: Spectrum.from_spekpy(80, {"Kryptonite": 1.0}, dk=DK), "SpekPy refused"),
-    (lambda: Spectrum.monochromatic(-60.0), "energy_kev must be > 0"),
-    (lambda: Spectrum.monochromatic(0.5), "energies must lie in 1..800 keV"),
-    (lambda: Spectrum.monochromatic(60.0, fluence=-1.0), "fluence must be > 0"),
-    (lambda: Spectrum(np.array([50.0, 60.0]), np.array([1.0]), kvp=60.0), "must match"),
-    (lambda: Spectrum.monochromatic(60.0).photons_per_pixel(mas=-1.0), "mas must be >= 0"),
-    (lambda: Spectrum.monochromatic(60.0).hvl("unobtainium"), "unknown material"),
-])
+@pytest.mark.parametrize(
+    "call, msg",
+    [
+        (lambda: Spectrum.from_spekpy(5), "outside SpekPy's tables"),
+        (lambda: Spectrum.from_spekpy(600), "outside SpekPy's tables"),
+        (lambda: Spectrum.from_spekpy(80, target="Mo"), "outside SpekPy's tables"),
+        (lambda: Spectrum.from_spekpy(80, {"Al": -1.0}), "must be >= 0"),
+        (lambda: Spectrum.from_spekpy(80, anode_angle=95), "anode_angle"),
+        (lambda: Spectrum.from_spekpy(80, {"Kryptonite": 1.0}, dk=DK), "SpekPy refused"),
+        (lambda: Spectrum.monochromatic(-60.0), "energy_kev must be > 0"),
+        (lambda: Spectrum.monochromatic(0.5), "energies must lie in 1..800 keV"),
+        (lambda: Spectrum.monochromatic(60.0, fluence=-1.0), "fluence must be > 0"),
+        (lambda: Spectrum(np.array([50.0, 60.0]), np.array([1.0]), kvp=60.0), "must match"),
+        (lambda: Spectrum.monochromatic(60.0).photons_per_pixel(mas=-1.0), "mas must be >= 0"),
+        (lambda: Spectrum.monochromatic(60.0).hvl("unobtainium"), "unknown material"),
+    ],
+)
 def test_bad_parameters_are_rejected(call, msg):
     with pytest.raises(ValueError, match=re.escape(msg)):
         call()

@@ -8,9 +8,10 @@ from hypothesis import strategies as st
 
 import synxray
 from synxray.kernels import project_dict
-from synxray.geometry import fixed_matrix, rotation_matrix
-from synxray.lut import LUT
-from synxray.projector import COUNT_CACHE
+from synxray.kernels.fixed_point import fixed_matrix
+from synxray.parallel.lut import LUT
+from synxray.parallel.projector import COUNT_CACHE
+from synxray.parallel.rotation import rotation_matrix
 
 LAM = 3.6
 
@@ -87,8 +88,9 @@ def test_deep_and_cropped_volumes_match_dictionary_reference(backend_device, sha
     diag = int(np.ceil(np.linalg.norm(shape))) + 2
     det = (min(diag, 60), min(diag, 150))  # some views crop the detector too
     I_ref, D_ref, S_ref, info = _dict_ref(vol, ang, det)
-    proj = synxray.Projector(vol, backend=backend, device=device, detector_shape=det, lam=LAM, cache_counts=True,
-                             threads=3)
+    proj = synxray.Projector(
+        vol, backend=backend, device=device, detector_shape=det, lam=LAM, cache_counts=True, threads=3
+    )
     COUNT_CACHE.clear()
     for _ in range(3):
         S, D = (a.cpu().numpy() for a in proj.project(ang))
@@ -98,7 +100,9 @@ def test_deep_and_cropped_volumes_match_dictionary_reference(backend_device, sha
 
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(shape=st.tuples(st.integers(1, 40), st.integers(1, 48), st.integers(1, 44)), ang=angles, seed=st.integers(0, 2**31))
+@given(
+    shape=st.tuples(st.integers(1, 40), st.integers(1, 48), st.integers(1, 44)), ang=angles, seed=st.integers(0, 2**31)
+)
 def test_warp_matches_numba_on_larger_volumes(device, shape, ang, seed):
     vol = _random_volume(np.random.default_rng(seed), shape)
     det = (shape[1] + 8, shape[2] + 6)
@@ -165,7 +169,7 @@ def test_output_dtype_shape_device(backend_device):
 def test_render_shares_memory_with_warp_array(device, monkeypatch):
     import warp as wp
 
-    from synxray import projector as render_mod
+    from synxray.parallel import projector as render_mod
 
     made = []
     orig = render_mod.Projector._new_output
@@ -191,7 +195,11 @@ def test_sweep_keeps_volume_resident_and_matches_single_views(backend_device, mo
 
     vol = synxray.head_phantom((16, 20, 18))
     seen = []  # data pointer of the volume each kernel call reads
-    for mod, name in [(project_warp, "accumulate_cpu"), (project_warp, "accumulate_blocked"), (project_numba, "accumulate")]:
+    for mod, name in [
+        (project_warp, "accumulate_cpu"),
+        (project_warp, "accumulate_blocked"),
+        (project_numba, "accumulate"),
+    ]:
         real = getattr(mod, name)
 
         def spy(v, *a, _real=real, **k):
@@ -208,7 +216,9 @@ def test_sweep_keeps_volume_resident_and_matches_single_views(backend_device, mo
     if device == "cpu":
         assert seen[0] == vol.ctypes.data
     for v, a in enumerate(pairs):
-        np.testing.assert_array_equal(views[v].cpu().numpy(), synxray.render(vol, a, backend=backend, device=device).cpu().numpy())
+        np.testing.assert_array_equal(
+            views[v].cpu().numpy(), synxray.render(vol, a, backend=backend, device=device).cpu().numpy()
+        )
 
 
 def test_numba_thread_count_does_not_change_counts():
@@ -247,8 +257,17 @@ def test_every_warp_method_and_walk_axis_matches_numba(device, method, axis, ang
     wt = LUT().weights().astype(np.float32)
     S = wp.zeros(det[0] * det[1], dtype=wp.float32, device=device)
     D = wp.zeros(det[0] * det[1], dtype=wp.int32, device=device)
-    project_warp.accumulate(wp.array(vol.ravel(), dtype=wp.uint8, device=device), wp.array(wt, device=device),
-                            q, vol.shape, det, axis, S, D, method)
+    project_warp.accumulate(
+        wp.array(vol.ravel(), dtype=wp.uint8, device=device),
+        wp.array(wt, device=device),
+        q,
+        vol.shape,
+        det,
+        axis,
+        S,
+        D,
+        method,
+    )
     Sn, Dn = project_numba.accumulate(vol, wt, q, det)
     np.testing.assert_array_equal(D.numpy(), Dn)
     assert _rel(S.numpy(), Sn) <= 1e-5

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from synxray.carm import Geometry
+from synxray.carm.geometry import Geometry
+from synxray.carm.rays import RayProjector, geometry_rays, raycast
 from synxray.kernels import ray_numba, ray_numpy, ray_warp
-from synxray.raycast import RayProjector, geometry_rays, raycast
 
 SPACING = (1.1, 0.8, 1.3)
 SHAPE = (9, 11, 10)
@@ -17,12 +17,21 @@ def _rel(a, b):
 
 
 def _warp(mu, o, d, method, step, box, fast=False, device="cpu"):
-    from synxray import devices
+    from synxray._shared import devices
 
     wp = devices._wp()
     out = wp.empty(len(o), dtype=wp.float64, device=device)
-    ray_warp.integrate(wp.array(mu, device=device), SPACING, wp.array(o, dtype=wp.vec3d, device=device),
-                       wp.array(d, dtype=wp.vec3d, device=device), method, step, box, out, fast=fast)
+    ray_warp.integrate(
+        wp.array(mu, device=device),
+        SPACING,
+        wp.array(o, dtype=wp.vec3d, device=device),
+        wp.array(d, dtype=wp.vec3d, device=device),
+        method,
+        step,
+        box,
+        out,
+        fast=fast,
+    )
     return out.numpy()
 
 
@@ -36,17 +45,33 @@ def _poses():
     ext = np.asarray(SHAPE) * np.asarray(SPACING)
     pitch = float(ext.max()) * 1.6 / 12
     return {
-        "cone oblique": Geometry(detector_shape=(12, 14), pixel_pitch=(pitch, pitch), sid=80.0, sdd=130.0,
-                                 primary=33.0, secondary=-17.0, inplane=8.0, principal_point=(1.5, -2.0)),
-        "cone lateral": Geometry(detector_shape=(10, 12), pixel_pitch=(pitch, pitch), sid=60.0, sdd=110.0,
-                                 primary=90.0),
-        "parallel oblique": Geometry(detector_shape=(12, 14), pixel_pitch=(pitch * 0.45, pitch * 0.45),
-                                     primary=-61.0, secondary=22.0, projection="parallel", isocenter=(5.0, 4.5, 7.0)),
+        "cone oblique": Geometry(
+            detector_shape=(12, 14),
+            pixel_pitch=(pitch, pitch),
+            sid=80.0,
+            sdd=130.0,
+            primary=33.0,
+            secondary=-17.0,
+            inplane=8.0,
+            principal_point=(1.5, -2.0),
+        ),
+        "cone lateral": Geometry(
+            detector_shape=(10, 12), pixel_pitch=(pitch, pitch), sid=60.0, sdd=110.0, primary=90.0
+        ),
+        "parallel oblique": Geometry(
+            detector_shape=(12, 14),
+            pixel_pitch=(pitch * 0.45, pitch * 0.45),
+            primary=-61.0,
+            secondary=22.0,
+            projection="parallel",
+            isocenter=(5.0, 4.5, 7.0),
+        ),
         # rays along axis 0, at pixel positions that are not voxel planes
         "parallel along axis": Geometry(detector_shape=(12, 14), pixel_pitch=(0.93, 1.17), projection="parallel"),
         # a wide detector: the outer rays miss the volume box
-        "cone missing": Geometry(detector_shape=(14, 16), pixel_pitch=(pitch, pitch), sid=70.0, sdd=120.0,
-                                 primary=20.0, secondary=5.0),
+        "cone missing": Geometry(
+            detector_shape=(14, 16), pixel_pitch=(pitch, pitch), sid=70.0, sdd=120.0, primary=20.0, secondary=5.0
+        ),
     }
 
 
@@ -135,7 +160,7 @@ def test_threads_bit_identical_and_chunks():
 @pytest.mark.parametrize("method", ["siddon", "trilinear"])
 def test_backend_numba_projector_matches_warp(method):
     """RayProjector(backend="numba"): the same images as Warp (sweep, pixel samples, HU input), and gradients work."""
-    from synxray.diff import Pose, render
+    from synxray.carm.pose import Pose, render
 
     rng = np.random.default_rng(15)
     hu = rng.uniform(-1000.0, 1500.0, size=SHAPE).astype(np.float32)
@@ -147,8 +172,12 @@ def test_backend_numba_projector_matches_warp(method):
     assert a.max() > 0
     np.testing.assert_allclose(a, b, rtol=2e-6, atol=1e-7)
     one = raycast(hu, geoms[0], spacing=SPACING, method=method, backend="numba").numpy()
-    np.testing.assert_allclose(one, RayProjector(hu, spacing=SPACING, method=method, device="cpu").integral(
-        geoms[0]).numpy(), rtol=2e-6, atol=1e-7)
+    np.testing.assert_allclose(
+        one,
+        RayProjector(hu, spacing=SPACING, method=method, device="cpu").integral(geoms[0]).numpy(),
+        rtol=2e-6,
+        atol=1e-7,
+    )
     # the differentiable path runs the Warp kernels for a Numba projector too
     pose = Pose.from_geometry(geoms[0], nb_.shape, nb_.spacing, requires_grad=True)
     render(nb_, pose).sum().backward()
@@ -165,12 +194,21 @@ def test_bad_inputs_rejected():
     d = np.tile([1.0, 0.0, 0.0], (2, 1))
     box = (np.zeros(3), np.full(3, 3.0))
     out = np.empty(2)
-    for kw, match in [(dict(method="cone"), "unknown method"), (dict(step=0.0), "step must be"),
-                      (dict(mu=mu.astype(np.int16)), "mu must be"), (dict(origins=o.astype(np.float32)), "origins"),
-                      (dict(directions=d[:1]), "directions has 1 rays"), (dict(out=np.empty(3)), "out must be"),
-                      (dict(spacing=(1.0, 0.0, 1.0)), "spacing must be")]:
-        args = dict(mu=mu, spacing=(1.0, 1.0, 1.0), origins=o, directions=d, method="trilinear", step=0.5, box=box,
-                    out=out) | kw
+    for kw, match in [
+        (dict(method="cone"), "unknown method"),
+        (dict(step=0.0), "step must be"),
+        (dict(mu=mu.astype(np.int16)), "mu must be"),
+        (dict(origins=o.astype(np.float32)), "origins"),
+        (dict(directions=d[:1]), "directions has 1 rays"),
+        (dict(out=np.empty(3)), "out must be"),
+        (dict(spacing=(1.0, 0.0, 1.0)), "spacing must be"),
+    ]:
+        args = (
+            dict(
+                mu=mu, spacing=(1.0, 1.0, 1.0), origins=o, directions=d, method="trilinear", step=0.5, box=box, out=out
+            )
+            | kw
+        )
         with pytest.raises(ValueError, match=match):
             ray_numba.integrate(**args)
     with pytest.raises(ValueError, match="unknown backend"):

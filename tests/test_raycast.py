@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from synxray.carm import Geometry
+from synxray.carm.geometry import Geometry
+from synxray.carm.rays import RayProjector, geometry_rays, raycast
 from synxray.kernels import ray_numpy
-from synxray.raycast import RayProjector, geometry_rays, raycast
 
 SPACING = (1.1, 0.8, 1.3)
 
@@ -22,10 +22,24 @@ def _rel(a, b):
 def _geoms(shape, spacing):
     ext = np.asarray(shape) * np.asarray(spacing)
     pitch = float(ext.max()) * 1.6 / 12
-    cone = Geometry(detector_shape=(12, 14), pixel_pitch=(pitch, pitch), sid=80.0, sdd=130.0, primary=33.0,
-                    secondary=-17.0, inplane=8.0, principal_point=(1.5, -2.0))
-    par = Geometry(detector_shape=(12, 14), pixel_pitch=(pitch * 0.45, pitch * 0.45), primary=-61.0, secondary=22.0,
-                   projection="parallel", isocenter=(5.0, 4.5, 7.0))
+    cone = Geometry(
+        detector_shape=(12, 14),
+        pixel_pitch=(pitch, pitch),
+        sid=80.0,
+        sdd=130.0,
+        primary=33.0,
+        secondary=-17.0,
+        inplane=8.0,
+        principal_point=(1.5, -2.0),
+    )
+    par = Geometry(
+        detector_shape=(12, 14),
+        pixel_pitch=(pitch * 0.45, pitch * 0.45),
+        primary=-61.0,
+        secondary=22.0,
+        projection="parallel",
+        isocenter=(5.0, 4.5, 7.0),
+    )
     axis = Geometry(detector_shape=(12, 14), pixel_pitch=(pitch * 0.45, pitch * 0.45), projection="parallel")
     return [cone, par, axis]
 
@@ -110,8 +124,7 @@ def test_ellipsoid_physical_chord(device):
     mu = _ellipsoid(shape, sp, mu=0.05)
     ctr = np.array([(n - 1) * s / 2 for n, s in zip(shape, sp)])
     r = np.array([0.4 * n * s for n, s in zip(shape, sp)]) * np.array([1.0, 0.8, 1.0])
-    g = Geometry(detector_shape=(16, 16), pixel_pitch=(1.2, 1.2), projection="parallel", primary=25.0,
-                 secondary=10.0)
+    g = Geometry(detector_shape=(16, 16), pixel_pitch=(1.2, 1.2), projection="parallel", primary=25.0, secondary=10.0)
     got = RayProjector(mu=mu, spacing=sp, method="siddon", device=device).integral(g).numpy().ravel()
     o, d = (x.numpy() for x in geometry_rays(g, shape, sp))
     # analytic chord of the ellipsoid: solve |(o + t d - c) / r|^2 = 1
@@ -128,11 +141,18 @@ def test_pixel_samples_is_the_mean_of_a_finer_detector(device):
     rng = np.random.default_rng(5)
     shape = (8, 9, 10)
     mu = _random(shape, rng, pad=1)
-    g = Geometry(detector_shape=(5, 6), pixel_pitch=(3.0, 2.5), sid=60.0, sdd=100.0, primary=15.0,
-                 principal_point=(0.7, -0.4))
+    g = Geometry(
+        detector_shape=(5, 6), pixel_pitch=(3.0, 2.5), sid=60.0, sdd=100.0, primary=15.0, principal_point=(0.7, -0.4)
+    )
     s = 3
-    fine = Geometry(detector_shape=(5 * s, 6 * s), pixel_pitch=(1.0, 2.5 / s), sid=60.0, sdd=100.0, primary=15.0,
-                    principal_point=(0.7, -0.4))
+    fine = Geometry(
+        detector_shape=(5 * s, 6 * s),
+        pixel_pitch=(1.0, 2.5 / s),
+        sid=60.0,
+        sdd=100.0,
+        primary=15.0,
+        principal_point=(0.7, -0.4),
+    )
     coarse = RayProjector(mu=mu, spacing=SPACING, pixel_samples=s, device=device).integral(g).numpy()
     f = RayProjector(mu=mu, spacing=SPACING, device=device).integral(fine).numpy().astype(np.float64)
     block = f.reshape(5, s, 6, s).mean(axis=(1, 3))
@@ -162,37 +182,46 @@ def test_water_example_and_hu_model(device):
     np.testing.assert_allclose(raycast(hu, g, device=device, method="siddon").numpy(), 4 * 0.04, rtol=1e-6)
 
 
-@pytest.mark.parametrize("bad, match", [
-    (dict(sid=float("nan")), "sid must be finite"),
-    (dict(sid=0.0), "sid must be > 0"),
-    (dict(sdd=-5.0), "sdd must be > 0"),
-    (dict(primary=float("inf")), "primary must be finite"),
-])
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (dict(sid=float("nan")), "sid must be finite"),
+        (dict(sid=0.0), "sid must be > 0"),
+        (dict(sdd=-5.0), "sdd must be > 0"),
+        (dict(primary=float("inf")), "primary must be finite"),
+    ],
+)
 def test_bad_geometry_rejected(bad, match):
     with pytest.raises(ValueError, match=match):
         Geometry(**bad)
 
 
 def test_bad_pose_tensors_rejected():
-    from synxray.diff import Pose, render
+    from synxray.carm.pose import Pose, render
 
     g = Geometry(detector_shape=(4, 4), pixel_pitch=(1.0, 1.0), sid=50.0, sdd=80.0)
     proj = RayProjector(mu=np.ones((4, 4, 4), np.float32) * 0.01, device="cpu")
     base = Pose.from_geometry(g, proj.shape, proj.spacing).tensors()
-    for k, v, msg in [("primary", math.nan, "primary must be finite"), ("sid", -1.0, "sid must be > 0"),
-                      ("sdd", 0.0, "detector is at or behind the source"),
-                      ("isocenter", [0.0, math.nan, 0.0], "isocenter must be finite")]:
+    for k, v, msg in [
+        ("primary", math.nan, "primary must be finite"),
+        ("sid", -1.0, "sid must be > 0"),
+        ("sdd", 0.0, "detector is at or behind the source"),
+        ("isocenter", [0.0, math.nan, 0.0], "isocenter must be finite"),
+    ]:
         vals = dict(base)
         vals[k] = torch.tensor(v, dtype=torch.float64)
         with pytest.raises(ValueError, match=msg):
             render(proj, Pose(g, **vals))
 
 
-@pytest.mark.parametrize("kw, match", [
-    (dict(method="cone"), "unknown method"),
-    (dict(pixel_samples=0), "pixel_samples"),
-    (dict(step=0.0), "step must be"),
-])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(method="cone"), "unknown method"),
+        (dict(pixel_samples=0), "pixel_samples"),
+        (dict(step=0.0), "step must be"),
+    ],
+)
 def test_bad_options_rejected(kw, match):
     with pytest.raises(ValueError, match=match):
         RayProjector(mu=np.ones((3, 3, 3), np.float32), device="cpu", **kw)
@@ -200,8 +229,9 @@ def test_bad_options_rejected(kw, match):
 
 def test_render_carm_method_ray(device):
     """render_carm(model='attenuation', method='ray') is the ray-driven pixel, needle added, exp(-p) the image."""
-    from synxray.carm import Needle, needle_chord, pixel_rays
-    from synxray.carm_render import render_carm
+    from synxray.carm.geometry import pixel_rays
+    from synxray.carm.needle import Needle, needle_chord
+    from synxray.carm.projector import render_carm
 
     rng = np.random.default_rng(11)
     hu = rng.uniform(-1000, 1500, (10, 12, 11)).astype(np.float32)
@@ -209,29 +239,31 @@ def test_render_carm_method_ray(device):
     mu = np.maximum(0.02 * (1 + hu.astype(np.float64) / 1000), 0)
     # the reference rays are the documented pixel rays (NumPy), not the renderer's own torch mapping
     po, pd = pixel_rays(g, hu.shape, SPACING)
-    ref = ray_numpy.integrate(mu, SPACING, po.reshape(-1, 3), pd.reshape(-1, 3), "trilinear",
-                              0.5 * min(SPACING)).reshape(9, 10)
+    ref = ray_numpy.integrate(
+        mu, SPACING, po.reshape(-1, 3), pd.reshape(-1, 3), "trilinear", 0.5 * min(SPACING)
+    ).reshape(9, 10)
     out = render_carm(hu, g, model="attenuation", method="ray", spacing=SPACING, device=device, air_hu=None)
     assert _rel(out.integral.cpu().numpy(), ref) < 1e-4
     np.testing.assert_allclose(out.image.cpu().numpy(), np.exp(-out.integral.cpu().numpy()), rtol=1e-6)
     needle = Needle((2.0, 1.0, 3.0), (9.0, 12.0, 10.0), radius=1.5)
-    with_needle = render_carm(hu, g, model="attenuation", method="ray", spacing=SPACING, device=device,
-                              air_hu=None, needle=needle)
+    with_needle = render_carm(
+        hu, g, model="attenuation", method="ray", spacing=SPACING, device=device, air_hu=None, needle=needle
+    )
     chord = needle.mu * needle_chord(needle, po, pd)
     assert chord.max() > 0.1
     np.testing.assert_allclose((with_needle.integral - out.integral).cpu().numpy(), chord, atol=1e-5)
 
 
 def test_render_carm_method_ray_rejections():
-    from synxray.carm_render import CarmProjector
+    from synxray.carm.projector import CarmProjector
 
     hu = np.zeros((4, 4, 4), np.float32)
     with pytest.raises(ValueError, match="attenuation' only"):
         CarmProjector(hu, model="lut", method="ray")
-    # the default: ray for attenuation, the splat as soon as a splat mode or the numba backend is asked for
+    # the default: ray for attenuation (Warp or Numba), the splat as soon as a splat mode is asked for
     assert CarmProjector(hu, model="attenuation").method == "ray"
     assert CarmProjector(hu, model="attenuation", splat="area").method == "splat"
-    assert CarmProjector(hu, model="attenuation", backend="numba").method == "splat"
+    assert CarmProjector(hu, model="attenuation", backend="numba").method == "ray"  # the Numba ray kernel (issue 22)
     assert CarmProjector(hu, model="lut").method == "splat"
     with pytest.raises(ValueError, match="unknown method"):
         CarmProjector(hu, model="attenuation", method="siddon")
@@ -240,11 +272,18 @@ def test_render_carm_method_ray_rejections():
 @pytest.mark.parametrize("projection", ["cone", "parallel"])
 def test_carm_method_ray_on_numba_is_the_numba_ray_kernel(projection):
     # backend="numba" with method="ray": the Numba ray kernel (kernels/ray_numba.py), equal to the Warp one
-    from synxray.carm_render import CarmProjector
+    from synxray.carm.projector import CarmProjector
 
     hu = np.random.default_rng(5).uniform(-1000, 1500, (20, 18, 22)).astype(np.float32)
-    g = Geometry(detector_shape=(24, 20), pixel_pitch=(1.7, 1.9), sid=300.0, sdd=500.0, primary=25.0,
-                 secondary=-10.0, projection=projection)
+    g = Geometry(
+        detector_shape=(24, 20),
+        pixel_pitch=(1.7, 1.9),
+        sid=300.0,
+        sdd=500.0,
+        primary=25.0,
+        secondary=-10.0,
+        projection=projection,
+    )
     nb = CarmProjector(hu, model="attenuation", method="ray", backend="numba")
     wp_ = CarmProjector(hu, model="attenuation", method="ray", backend="warp", device="cpu")
     assert nb._ray.backend == "numba" and wp_._ray.backend == "warp"
@@ -256,13 +295,20 @@ def test_carm_method_ray_on_numba_is_the_numba_ray_kernel(projection):
 @pytest.mark.parametrize("projection", ["cone", "parallel"])
 def test_geometry_rays_are_the_documented_pixel_rays(projection):
     """The torch pose -> ray mapping (what the ray kernels and the gradients use) against the NumPy
-    :func:`synxray.carm.pixel_rays` built from ``Geometry.pixel_points``/``source``: an independent
+    :func:`synxray.carm.geometry.pixel_rays` built from ``Geometry.pixel_points``/``source``: an independent
     formulation of the same pose, principal point, in-plane rotation and isocentre."""
-    from synxray.carm import pixel_rays
+    from synxray.carm.geometry import pixel_rays
 
     shape = (10, 12, 11)
-    kw = dict(detector_shape=(7, 9), pixel_pitch=(1.7, 2.3), primary=31.0, secondary=-17.0, inplane=12.0,
-              principal_point=(1.5, -2.0), projection=projection)
+    kw = dict(
+        detector_shape=(7, 9),
+        pixel_pitch=(1.7, 2.3),
+        primary=31.0,
+        secondary=-17.0,
+        inplane=12.0,
+        principal_point=(1.5, -2.0),
+        projection=projection,
+    )
     for g in (Geometry(sid=70.0, sdd=110.0, **kw), Geometry(sid=70.0, sdd=110.0, isocenter=(4.0, 6.5, 5.0), **kw)):
         o, d = (x.numpy() for x in geometry_rays(g, shape, SPACING))
         po, pd = pixel_rays(g, shape, SPACING)
@@ -271,5 +317,6 @@ def test_geometry_rays_are_the_documented_pixel_rays(projection):
             np.testing.assert_allclose(o, po.reshape(-1, 3), atol=1e-9)
         else:  # origins anywhere on the same line
             off = o - po.reshape(-1, 3)
-            np.testing.assert_allclose(off - (off * pd.reshape(-1, 3)).sum(-1, keepdims=True) * pd.reshape(-1, 3),
-                                       0.0, atol=1e-9)
+            np.testing.assert_allclose(
+                off - (off * pd.reshape(-1, 3)).sum(-1, keepdims=True) * pd.reshape(-1, 3), 0.0, atol=1e-9
+            )

@@ -15,7 +15,8 @@ Commands: the README's ``bash`` blocks are extracted and checked by these rules.
    exist, and an ``sr train`` config must load and validate with its dotted overrides.
 3. In quick blocks, a few kinds of command are checked without being run.  ``pip install``
    would change the environment, so it is checked to pin ``torch==2.13.0`` in the same
-   command.  ``synxray fetch-example`` downloads, so it is parsed only.  The example CT
+   command; ``python -m venv`` and ``. .venv/bin/activate`` make the environment the test
+   already runs in (``.ci/run`` runs them for real, on a fresh clone).  ``synxray fetch-example`` downloads, so it is parsed only.  The example CT
    (``~/.cache/synxray/...``) is replaced by ``phantom:64``.
 4. A run must exit 0 and leave the outputs it promises.  ``-o`` images must be readable,
    non-empty and not constant.  Dataset folders must be complete and pass
@@ -51,6 +52,7 @@ REPO_DIRS = ("synxray", "kernels", "sr", "tests", "bench", "docs")
 
 
 # ------------------------------------------------------------------ README parsing
+
 
 def bash_blocks(text: str):
     """``[(quick, [command argv, ...]), ...]`` for the ```bash blocks of ``text``."""
@@ -122,7 +124,10 @@ def test_links_resolve_inside_the_repository(md):
     # repository paths quoted as code must exist too
     for span in CODE.findall(text):
         if span.split("/")[0] in REPO_DIRS and span.endswith((".md", ".py", ".yaml", ".json")):
-            assert (ROOT / span).exists(), f"{md.name}: `{span}` is not in the repository"
+            if any(c in span for c in "*?["):  # a pattern names the files it matches: at least one
+                assert sorted(ROOT.glob(span)), f"{md.name}: `{span}` matches no file of the repository"
+            else:
+                assert (ROOT / span).exists(), f"{md.name}: `{span}` is not in the repository"
     assert not re.search(r"(?<![\w-])(\.\./)*shared/", text), f"{md.name} refers to shared/, which a clone lacks"
 
 
@@ -149,20 +154,30 @@ def test_readme_links_the_docs():
 
 # ------------------------------------------------------------------ set-up
 
+
 def test_two_setup_commands_and_the_torch_pin():
     text = README.read_text()
     setup = text.split("## Set up", 1)[1].split("\n## ", 1)[0]
     blocks = bash_blocks(setup)
     assert len(blocks) == 2, f"README's set-up must be two commands, found {len(blocks)} blocks"
-    (install,), (tests,) = blocks[0][1][:1], blocks[1][1]
+    first, (tests,) = blocks[0][1], blocks[1][1]
+    # a virtual environment first (issue 26), made and activated in the same command line
+    assert (
+        first[0][:3] == ["python", "-m", "venv"]
+        and first[1][:1] == ["."]
+        and first[1][1] == first[0][3] + "/bin/activate"
+    ), first[:2]
+    install = first[2]
     assert install[:2] == ["pip", "install"] and "torch==2.13.0" in install, install
-    assert any(c[:2] == ["synxray", "demo"] for c in blocks[0][1]), "the first set-up command must run the demo"
+    assert any(c[:2] == ["synxray", "demo"] for c in first), "the first set-up command must run the demo"
     assert tests == ["python", "-m", "pytest", "-q", "tests"]
+    assert "cd " in setup, "the set-up must say to cd into the clone"
     # how a user elsewhere gets the CPU build (issue 16 item 8)
     assert "https://download.pytorch.org/whl/cpu" in setup
 
 
 # ------------------------------------------------------------------ every command parses
+
 
 def _all_commands():
     """Commands of the README's blocks and of the docs' blocks (the docs' are never run)."""
@@ -257,6 +272,7 @@ def test_every_input_exists_before_a_command_reads_it():
     """Read in order, each command's inputs are repository files, the phantom, the user's own data
     (:data:`USER_DATA`) or the output of an earlier README command: ``--data synxray_s`` with
     nothing building ``synxray_s`` fails here."""
+
     def walk(md, made):
         for _, cmds in bash_blocks(md.read_text()):
             for cmd in cmds:
@@ -265,8 +281,12 @@ def test_every_input_exists_before_a_command_reads_it():
                     continue
                 ins, outs = _io(argv, _parse(argv))
                 for p in ins:
-                    ok = (re.fullmatch(r"phantom(:\d+)?", p) or p in USER_DATA or (ROOT / p).exists()
-                          or any(p == m or p.startswith(m.rstrip("/") + "/") for m in made))
+                    ok = (
+                        re.fullmatch(r"phantom(:\d+)?", p)
+                        or p in USER_DATA
+                        or (ROOT / p).exists()
+                        or any(p == m or p.startswith(m.rstrip("/") + "/") for m in made)
+                    )
                     assert ok, f"{md.name}: synxray {' '.join(argv)}: nothing makes {p!r} first"
                 made = made + outs
         return made
@@ -277,6 +297,7 @@ def test_every_input_exists_before_a_command_reads_it():
 
 
 # ------------------------------------------------------------------ quick commands run
+
 
 def _quick_commands():
     out = []
@@ -355,6 +376,8 @@ def test_quick_readme_blocks_run(cmds, tmp_path, monkeypatch):
         if cmd[:2] == ["pip", "install"]:
             assert "torch==2.13.0" in cmd
             continue
+        if cmd[:3] == ["python", "-m", "venv"] or cmd[:1] in (["."], ["source"]):
+            continue  # the environment the test already runs in (.ci/run runs these for real)
         argv = synxray_argv(cmd)
         assert argv is not None, f"quick block holds a command the test cannot run: {' '.join(cmd)}"
         if argv[0] == "fetch-example":
@@ -369,7 +392,7 @@ def test_quick_readme_blocks_run(cmds, tmp_path, monkeypatch):
 def test_example_geometry_file():
     """docs/example_geometry.json loads, holds what docs/carm.md says, and renders."""
     from synxray import Geometry, render_carm
-    from synxray.io import load_ct
+    from synxray.ct.load import load_ct
 
     g = Geometry.load(ROOT / "docs" / "example_geometry.json")
     assert g.detector_shape == (240, 320) and g.pixel_pitch == (1.2, 1.2)
@@ -390,6 +413,7 @@ def test_example_geometry_file():
 
 
 # ------------------------------------------------------------------ docs/orientation.md's claims
+
 
 def _chest_ct():
     import socket
@@ -417,7 +441,7 @@ def _spine_column(img, rows):
 def test_orientation_claims_on_the_chest_ct():
     """What docs/orientation.md says each view shows, checked on the real chest CT (half size)."""
     import synxray
-    from synxray.io import load_ct
+    from synxray.ct.load import load_ct
 
     path = _chest_ct()
     ap_full = load_ct(path, view="ap", resample="none").gray  # 2.5 mm rows: cheaper, same anatomy
@@ -434,8 +458,10 @@ def test_orientation_claims_on_the_chest_ct():
     pa_full = load_ct(path, view="pa", resample="none").gray
     assert np.array_equal(pa_full, ap_full[::-1, :, ::-1])
     img_pa = synxray.render(pa_full[::2, ::2, ::2], backend="numba").numpy()
-    assert img_pa[rows, c - int(0.22 * w) : c - int(0.06 * w)].mean() > \
-        img_pa[rows, c + int(0.06 * w) : c + int(0.22 * w)].mean() + 15
+    assert (
+        img_pa[rows, c - int(0.22 * w) : c - int(0.06 * w)].mean()
+        > img_pa[rows, c + int(0.06 * w) : c + int(0.22 * w)].mean() + 15
+    )
     # tx = +30 (LAO) moves the spine right of the centre, -30 (RAO) left of it
     low = slice(int(0.64 * h), int(0.9 * h))
     lao = synxray.render(ap, angles=(30.0, 0.0), backend="numba").numpy()
@@ -454,6 +480,7 @@ def test_orientation_claims_on_the_chest_ct():
 
 
 # ------------------------------------------------------------------ python snippets name real API
+
 
 def _python_blocks(text):
     blocks, lines, i = [], text.splitlines(), 0
@@ -482,8 +509,9 @@ def test_python_snippets_name_real_api(md):
             if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "synxray":
                 mod = importlib.import_module(node.module)
                 for alias in node.names:
-                    assert hasattr(mod, alias.name) or importlib.util.find_spec(f"{node.module}.{alias.name}"), \
+                    assert hasattr(mod, alias.name) or importlib.util.find_spec(f"{node.module}.{alias.name}"), (
                         f"{md.name}: from {node.module} import {alias.name}: no such name"
+                    )
             elif isinstance(node, ast.Import):
                 for alias in node.names:
                     if alias.name.split(".")[0] == "synxray":

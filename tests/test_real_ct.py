@@ -15,7 +15,7 @@ import pytest
 
 import synxray
 from synxray.cli import main
-from synxray.io import load_ct
+from synxray.ct.load import load_ct
 
 
 def _index_reachable() -> bool:
@@ -109,8 +109,24 @@ def test_cli_renders_real_chest_ap(chest_dicom, tmp_path, capsys):
     from PIL import Image
 
     out = tmp_path / "ap.png"
-    assert main(["render", str(chest_dicom), "-o", str(out), "--view", "ap", "--insert", "0",
-                 "--backend", "numba", "--invert"]) == 0
+    assert (
+        main(
+            [
+                "render",
+                str(chest_dicom),
+                "-o",
+                str(out),
+                "--view",
+                "ap",
+                "--insert",
+                "0",
+                "--backend",
+                "numba",
+                "--invert",
+            ]
+        )
+        == 0
+    )
     img = np.asarray(Image.open(out))
     assert img.shape == (133, 512) and img.dtype == np.uint8  # (I, L) rows x columns, 2.5 mm rows
     assert "wrote" in capsys.readouterr().out

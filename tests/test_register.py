@@ -7,10 +7,10 @@ import pytest
 import torch
 
 import synxray
-from synxray.carm import Geometry
+from synxray.carm.geometry import Geometry
+from synxray.carm.rays import RayProjector
+from synxray.carm.registration import gradient_ncc, ncc, pose_error, register
 from synxray.cli import main
-from synxray.raycast import RayProjector
-from synxray.registration import gradient_ncc, ncc, pose_error, register
 
 SHAPE = (40, 40, 40)
 SPACING = (2.0, 2.0, 2.0)
@@ -23,14 +23,26 @@ def phantom():
 
 def _truth():
     iso = (np.asarray(SHAPE) - 1) / 2 * np.asarray(SPACING)
-    return Geometry(detector_shape=(48, 48), pixel_pitch=(3.0, 3.0), sid=500.0, sdd=800.0, primary=20.0,
-                    secondary=-10.0, inplane=5.0, isocenter=tuple(iso + [3.0, -2.0, 4.0]))
+    return Geometry(
+        detector_shape=(48, 48),
+        pixel_pitch=(3.0, 3.0),
+        sid=500.0,
+        sdd=800.0,
+        primary=20.0,
+        secondary=-10.0,
+        inplane=5.0,
+        isocenter=tuple(iso + [3.0, -2.0, 4.0]),
+    )
 
 
 def _start(true):
-    return dataclasses.replace(true, primary=true.primary + 6.0, secondary=true.secondary - 5.0,
-                               inplane=true.inplane + 4.0,
-                               isocenter=tuple(np.asarray(true.isocenter) + [6.0, -8.0, 5.0]))
+    return dataclasses.replace(
+        true,
+        primary=true.primary + 6.0,
+        secondary=true.secondary - 5.0,
+        inplane=true.inplane + 4.0,
+        isocenter=tuple(np.asarray(true.isocenter) + [6.0, -8.0, 5.0]),
+    )
 
 
 def test_ncc_against_numpy():
@@ -70,14 +82,17 @@ def test_register_image_kind(phantom):
     assert rot < 0.5 and dist < 1.0, (rot, dist)
 
 
-@pytest.mark.parametrize("kw, match", [
-    (dict(target=np.zeros((48, 48))), "constant"),
-    (dict(target=np.ones((10, 48))), "does not match geometry0.detector_shape"),
-    (dict(target=np.full((48, 48), np.nan)), "NaN"),
-    (dict(similarity="mi"), "unknown similarity"),
-    (dict(kind="image"), "transmission image in"),
-    (dict(scales=(16,)), "no level"),
-])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(target=np.zeros((48, 48))), "constant"),
+        (dict(target=np.ones((10, 48))), "does not match geometry0.detector_shape"),
+        (dict(target=np.full((48, 48), np.nan)), "NaN"),
+        (dict(similarity="mi"), "unknown similarity"),
+        (dict(kind="image"), "transmission image in"),
+        (dict(scales=(16,)), "no level"),
+    ],
+)
 def test_register_rejects_bad_input(phantom, kw, match):
     true = _truth()
     args = dict(target=np.random.default_rng(0).normal(size=(48, 48)) + 5)
@@ -99,8 +114,9 @@ def test_cli_register(tmp_path, phantom, capsys):
     g0 = dataclasses.replace(true, primary=true.primary + 5.0, isocenter=tuple(np.asarray(true.isocenter) + 4.0))
     g0.save(tmp_path / "g0.json")
     out = tmp_path / "g.json"
-    rc = main(["register", str(vol), str(xray), "--geometry", str(tmp_path / "g0.json"), "-o", str(out),
-               "--device", "cpu"])
+    rc = main(
+        ["register", str(vol), str(xray), "--geometry", str(tmp_path / "g0.json"), "-o", str(out), "--device", "cpu"]
+    )
     assert rc == 0, capsys.readouterr().err
     fitted = Geometry.load(out)
     rot, dist = pose_error(true, fitted)
@@ -116,14 +132,26 @@ def test_cli_register_errors(tmp_path, phantom, capsys):
     _truth().save(tmp_path / "g0.json")
     np.save(tmp_path / "small.npy", np.ones((5, 5)))
     cases = [
-        (["--geometry", str(tmp_path / "missing.json"), "-o", str(tmp_path / "g.json")], str(tmp_path / "small.npy"),
-         "no such file"),
-        (["--geometry", str(tmp_path / "g0.json"), "-o", str(tmp_path / "g.json")], str(tmp_path / "small.npy"),
-         "does not match the detector_shape"),
-        (["--geometry", str(tmp_path / "g0.json"), "-o", str(tmp_path / "g.txt")], str(tmp_path / "small.npy"),
-         "must end in .json"),
-        (["--geometry", str(tmp_path / "g0.json"), "-o", str(tmp_path / "g.json")], str(tmp_path / "x.bmp"),
-         "unknown type"),
+        (
+            ["--geometry", str(tmp_path / "missing.json"), "-o", str(tmp_path / "g.json")],
+            str(tmp_path / "small.npy"),
+            "no such file",
+        ),
+        (
+            ["--geometry", str(tmp_path / "g0.json"), "-o", str(tmp_path / "g.json")],
+            str(tmp_path / "small.npy"),
+            "does not match the detector_shape",
+        ),
+        (
+            ["--geometry", str(tmp_path / "g0.json"), "-o", str(tmp_path / "g.txt")],
+            str(tmp_path / "small.npy"),
+            "must end in .json",
+        ),
+        (
+            ["--geometry", str(tmp_path / "g0.json"), "-o", str(tmp_path / "g.json")],
+            str(tmp_path / "x.bmp"),
+            "unknown type",
+        ),
     ]
     for extra, xray, msg in cases:
         rc = main(["register", str(vol), xray, *extra])

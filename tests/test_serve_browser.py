@@ -20,12 +20,20 @@ from PIL import Image
 from playwright.sync_api import sync_playwright
 
 from synxray.cli import main
-from synxray.io import phantom_volume
+from synxray.ct.load import phantom_volume
 from synxray.serve.app import serve_in_thread
 from synxray.serve.simulator import Simulator
 
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 WAIT_MS = 30000
 
 
@@ -46,9 +54,15 @@ def browser():
     if exe is None:
         pytest.skip("no Chromium installed: apt-get install chromium (as .ci/run does) or set SYNXRAY_CHROMIUM")
     with tempfile.TemporaryDirectory(prefix="synxray-chromium-") as profile, sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(profile, executable_path=exe, headless=True, args=FLAGS,
-                                                   accept_downloads=True, bypass_csp=True,
-                                                   viewport={"width": 1150, "height": 900})
+        ctx = p.chromium.launch_persistent_context(
+            profile,
+            executable_path=exe,
+            headless=True,
+            args=FLAGS,
+            accept_downloads=True,
+            bypass_csp=True,
+            viewport={"width": 1150, "height": 900},
+        )
         yield ctx
         ctx.close()
 
@@ -66,7 +80,11 @@ def page(browser, server):
     errors = []
     pg.on("pageerror", lambda e: errors.append(str(e)))
     pg.goto(f"http://{server}/")
-    pg.wait_for_function("() => window.synxraySim && window.synxraySim.frames >= 1", timeout=WAIT_MS)
+    # the first frame may be a preview: wait for its final frame, after which nothing more arrives unasked
+    pg.wait_for_function(
+        "() => window.synxraySim && window.synxraySim.frames >= 1 && window.synxraySim.last.header.stage !== 'preview'",
+        timeout=WAIT_MS,
+    )
     yield pg
     pg.close()
     assert not errors, f"JavaScript errors on the page: {errors}"
@@ -94,9 +112,13 @@ def _width(img) -> int:
     return int(cols[-1] - cols[0] + 1)
 
 
+_FINAL = "window.synxraySim.last.header.stage !== 'preview'"  # previews come first while a pose is new
+
+
 def _wait_pose(pg, key, value):
-    pg.wait_for_function(f"() => window.synxraySim.last.header.geometry.{key} === {float(value)!r}",
-                         timeout=WAIT_MS)
+    pg.wait_for_function(
+        f"() => window.synxraySim.last.header.geometry.{key} === {float(value)!r} && {_FINAL}", timeout=WAIT_MS
+    )
 
 
 def test_page_loads_and_shows_a_frame(page):
@@ -122,8 +144,9 @@ def test_slider_changes_image_and_geometry(page):
     pitch = page.evaluate("() => window.synxraySim.hello.defaults.pitch")
     page.locator('input[type=number][name="pitch"]').fill(str(2 * pitch))
     page.locator('input[type=number][name="pitch"]').dispatch_event("input")
-    page.wait_for_function(f"() => window.synxraySim.last.header.geometry.pixel_pitch[0] === {2 * pitch!r}",
-                           timeout=WAIT_MS)
+    page.wait_for_function(
+        f"() => window.synxraySim.last.header.geometry.pixel_pitch[0] === {2 * pitch!r} && {_FINAL}", timeout=WAIT_MS
+    )
     zoomed = _frame_png(page)
     ratio = _width(zoomed) / _width(after)
     assert 0.4 < ratio < 0.6, ratio
@@ -145,8 +168,9 @@ def test_keyboard_turns_the_carm(page):
     assert np.abs(_frame_png(page).astype(np.int64) - before).mean() > 1
 
 
-@pytest.mark.parametrize("model, transport, splat", [("lut", "png", "nearest"), ("attenuation", "jpeg", "area"),
-                                                     ("physics", "png", None)])
+@pytest.mark.parametrize(
+    "model, transport, splat", [("lut", "png", "nearest"), ("attenuation", "jpeg", "area"), ("physics", "png", None)]
+)
 def test_saved_view_and_geometry_render_the_same_image_through_carm(page, tmp_path, model, transport, splat):
     page.select_option('select[name="model"]', model)
     if splat is not None:
@@ -191,9 +215,11 @@ def test_saved_view_and_geometry_render_the_same_image_through_carm(page, tmp_pa
 
 
 def test_malformed_messages_show_an_error_and_the_next_request_renders(page):
-    cases = [('{"id": 900, "type": "render", "primary": NaN}', "NaN is not allowed"),
-             ('{"id": 901, "type": "render", "size": 1000000000}', "size 1000000000 is out of range"),
-             ('{"id": 902, "type": "render", "primary": 3', "not valid JSON")]
+    cases = [
+        ('{"id": 900, "type": "render", "primary": NaN}', "NaN is not allowed"),
+        ('{"id": 901, "type": "render", "size": 1000000000}', "size 1000000000 is out of range"),
+        ('{"id": 902, "type": "render", "primary": 3', "not valid JSON"),
+    ]
     for k, (raw, needle) in enumerate(cases):
         errors = page.evaluate("() => window.synxraySim.errors")
         page.evaluate("(t) => window.synxraySim.sendRaw(t)", raw)
@@ -207,10 +233,10 @@ def test_malformed_messages_show_an_error_and_the_next_request_renders(page):
     # view it had, and renders on
     old_ws = page.evaluate_handle("() => window.synxraySim.ws")
     page.evaluate("() => window.synxraySim.sendRaw('x'.repeat((1 << 20) + 10))")
-    page.wait_for_function("() => document.getElementById('error').textContent.includes('too large')",
-                           timeout=WAIT_MS)
-    page.wait_for_function("(old) => window.synxraySim.ws !== old && window.synxraySim.ws.readyState === 1",
-                           arg=old_ws, timeout=WAIT_MS)
+    page.wait_for_function("() => document.getElementById('error').textContent.includes('too large')", timeout=WAIT_MS)
+    page.wait_for_function(
+        "(old) => window.synxraySim.ws !== old && window.synxraySim.ws.readyState === 1", arg=old_ws, timeout=WAIT_MS
+    )
     assert page.input_value('input[type=number][name="primary"]') == str(20 + len(cases) - 1)
     page.locator('input[type=range][name="primary"]').fill("55")
     _wait_pose(page, "primary", 55)

@@ -17,8 +17,13 @@ from synxray.cli import main
 
 def test_serve_starts_serves_and_stops_on_ctrl_c():
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "synxray.cli", "serve", "phantom:24", "--size", "32", "--port", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "synxray.cli", "serve", "phantom:24", "--size", "32", "--port", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         line = proc.stdout.readline()  # blocks until the server is up (or the process died)
         m = re.search(r"open http://127\.0\.0\.1:(\d+)/", line)
@@ -40,12 +45,15 @@ def test_serve_starts_serves_and_stops_on_ctrl_c():
     assert "Traceback" not in err and "KeyboardInterrupt" not in err
 
 
-@pytest.mark.parametrize("argv, needle", [
-    (["--size", "8"], "--size 8 is out of range; use 16..1024"),
-    (["--size", "600", "--max-size", "512"], "--size 600 is out of range; use 16..512"),
-    (["--port", "70000"], "--port 70000 is out of range"),
-    (["--backend", "cuda"], "unknown backend 'cuda'"),
-])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--size", "8"], "--size 8 is out of range; use 16..1024"),
+        (["--size", "600", "--max-size", "512"], "--size 600 is out of range; use 16..512"),
+        (["--port", "70000"], "--port 70000 is out of range"),
+        (["--backend", "cuda"], "unknown backend 'cuda'"),
+    ],
+)
 def test_bad_options_exit_2_with_one_line(argv, needle, capsys):
     assert main(["serve", "phantom:16", "--port", "0", *argv]) == 2
     err = capsys.readouterr().err.strip().splitlines()

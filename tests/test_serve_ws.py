@@ -10,13 +10,13 @@ import time
 import numpy as np
 import pytest
 from PIL import Image
-
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
-from synxray.carm import Geometry, Needle
-from synxray.carm_render import render_carm
-from synxray.io import phantom_volume
+from synxray.carm.geometry import Geometry
+from synxray.carm.needle import Needle
+from synxray.carm.projector import render_carm
+from synxray.ct.load import phantom_volume
 from synxray.serve.app import WS_MAX_BYTES, serve_in_thread
 from synxray.serve.simulator import Simulator, decode_frame
 
@@ -29,13 +29,16 @@ def vol():
 
 
 def _recv(ws, kind, timeout=TIMEOUT):
-    """The next message of ``kind`` ("frame" or a text type), as (header/message, image bytes or None)."""
+    """The next message of ``kind`` ("frame": the next final frame, previews skipped; or a text type), as
+    (header/message, image bytes or None)."""
     end = time.monotonic() + timeout
     while True:
         msg = ws.recv(timeout=max(0.1, end - time.monotonic()))
         if isinstance(msg, bytes):
             if kind == "frame":
-                return decode_frame(msg)
+                h, data = decode_frame(msg)
+                if h["stage"] == "final":  # a request whose final frame is slow gets a preview first
+                    return h, data
             continue
         m = json.loads(msg)
         if m["type"] == kind:
@@ -50,22 +53,54 @@ def _png(data):
 
 def test_frame_is_the_library_render(vol, backend_device):
     backend, device = backend_device
-    sim = Simulator(vol, size=32, max_size=64, backend=backend, device=device, input_args=["phantom:32"])
+    sim = Simulator(
+        vol, splat="nearest", size=32, max_size=64, backend=backend, device=device, input_args=["phantom:32"]
+    )
     with serve_in_thread(sim) as addr, connect(f"ws://{addr}/ws", open_timeout=TIMEOUT) as ws:
         hello, _ = _recv(ws, "hello")
         assert hello["shape"] == [32, 32, 32] and hello["defaults"]["size"] == 32
         assert hello["box_mm"] == [46.5, 46.5, 46.5]
         needle = {"entry": [23.25, 0.0, 23.25], "direction": [0, 1, 0], "depth": 30.0}
-        ws.send(json.dumps({"id": 5, "primary": 25.0, "secondary": -10.0, "inplane": 15.0, "sid": 700, "sdd": 1100,
-                            "pitch": 2.5, "invert": True, "needle": needle}))
+        ws.send(
+            json.dumps(
+                {
+                    "id": 5,
+                    "primary": 25.0,
+                    "secondary": -10.0,
+                    "inplane": 15.0,
+                    "sid": 700,
+                    "sdd": 1100,
+                    "pitch": 2.5,
+                    "invert": True,
+                    "needle": needle,
+                }
+            )
+        )
         header, data = _recv(ws, "frame")
-        g = Geometry(detector_shape=(32, 32), pixel_pitch=(2.5, 2.5), sid=700.0, sdd=1100.0, primary=25.0,
-                     secondary=-10.0, inplane=15.0)
+        g = Geometry(
+            detector_shape=(32, 32),
+            pixel_pitch=(2.5, 2.5),
+            sid=700.0,
+            sdd=1100.0,
+            primary=25.0,
+            secondary=-10.0,
+            inplane=15.0,
+        )
         assert header["id"] == 5 and Geometry.from_dict(header["geometry"]) == g
         assert header["needle"] == {"hub": [23.25, 0.0, 23.25], "tip": [23.25, 30.0, 23.25]}
         # reference: the library's one-call render and the fluoroscopy look of SPEC 4
-        ref = render_carm(vol, g, needle=Needle((23.25, 0.0, 23.25), (23.25, 30.0, 23.25)), splat="nearest",
-                          backend=backend, device=device).image.cpu().numpy()
+        ref = (
+            render_carm(
+                vol,
+                g,
+                needle=Needle((23.25, 0.0, 23.25), (23.25, 30.0, 23.25)),
+                splat="nearest",
+                backend=backend,
+                device=device,
+            )
+            .image.cpu()
+            .numpy()
+        )
         expect = (255.0 - np.clip(ref.astype(np.float64), 0, 255)).astype(np.uint8)
         assert expect.std() > 10
         np.testing.assert_array_equal(_png(data), expect)
@@ -76,8 +111,11 @@ def test_frame_is_the_library_render(vol, backend_device):
         assert header["id"] == 6 and header["format"] == "jpeg" and data[:2] == b"\xff\xd8"
         assert header["splat"] == "area" and "--splat area" in header["command"]
         g = Geometry(detector_shape=(32, 32), pixel_pitch=(sim.defaults.pitch,) * 2)
-        p = render_carm(vol, g, model="attenuation", splat="area", backend=backend,
-                        device=device).integral.cpu().numpy()
+        p = (
+            render_carm(vol, g, model="attenuation", splat="area", backend=backend, device=device)
+            .integral.cpu()
+            .numpy()
+        )
         ref = np.clip(p.astype(np.float64) * 255.0 / np.percentile(p, 99.5), 0, 255)
         assert np.abs(_png(data).astype(np.float64) - ref).mean() < 3.0  # JPEG q95 on a 32^2 image
 
@@ -94,17 +132,26 @@ class _SlowSimulator(Simulator):
         self.rendered = []
         self._lock = threading.Lock()
 
-    def render(self, req, extra=None):
+    def _held(self, req, call):
         with self._lock:
             self.active += 1
             self.most = max(self.most, self.active)
         try:
             time.sleep(self.delay)
             self.rendered.append(req.id)
-            return super().render(req, extra)
+            return call()
         finally:
             with self._lock:
                 self.active -= 1
+
+    def render(self, req, extra=None):
+        return self._held(req, lambda: super(_SlowSimulator, self).render(req, extra))
+
+    def render_preview(self, req, extra=None):  # request 6 ends a burst: a preview (then its final frame)
+        return self._held(req, lambda: super(_SlowSimulator, self).render_preview(req, extra))
+
+    def final_estimate(self, req):  # its final frames count as fitting the budget: a request after a pause
+        return 0.0  # is rendered at full quality at once (previews of slow finals: test_serve_progressive.py)
 
 
 def test_newest_request_only_and_one_render_at_a_time(vol):
@@ -126,7 +173,8 @@ def test_newest_request_only_and_one_render_at_a_time(vol):
         hb, _ = _recv(b, "frame")
     assert [g[:2] for g in got] == [(1, 1.0), (6, 6.0)]  # 2..5 superseded, never rendered
     assert got[-1][2] == 4 and hb["id"] == 100
-    assert sorted(sim.rendered) == [1, 6, 100] and sim.most == 1  # two pages, never two renders at once
+    # two pages, never two renders at once
+    assert sorted(set(sim.rendered)) == [1, 6, 100] and sim.most == 1
 
 
 def test_bad_messages_answered_and_the_next_request_renders(vol):
@@ -134,11 +182,13 @@ def test_bad_messages_answered_and_the_next_request_renders(vol):
     with serve_in_thread(sim) as addr:
         with connect(f"ws://{addr}/ws", max_size=None) as ws:
             _recv(ws, "hello")
-            for text, needle in [('{"id": 1, "primary": NaN}', "NaN is not allowed"),
-                                 ('{"id": 2, "size": 100000}', "size 100000 is out of range; allowed 16 .. 64"),
-                                 ('{"id": 3, "primary": ', "not valid JSON"),
-                                 (json.dumps({"id": 4, "x": "y" * 20000}), "too large"),
-                                 (b"\x00\x01", "binary messages")]:
+            for text, needle in [
+                ('{"id": 1, "primary": NaN}', "NaN is not allowed"),
+                ('{"id": 2, "size": 100000}', "size 100000 is out of range; allowed 16 .. 64"),
+                ('{"id": 3, "primary": ', "not valid JSON"),
+                (json.dumps({"id": 4, "x": "y" * 20000}), "too large"),
+                (b"\x00\x01", "binary messages"),
+            ]:
                 ws.send(text)
                 err, _ = _recv(ws, "error")
                 assert needle in err["message"]
@@ -180,8 +230,12 @@ def test_foreign_origin_refused_and_page_served(vol):
         assert exc.value.code == 400
         with socket.create_connection(("127.0.0.1", int(port)), timeout=TIMEOUT) as sock:
             with pytest.raises(InvalidStatus) as exc:  # same origin as its Host, but not a name we answer to
-                connect(f"ws://evil.example:{port}/ws", sock=sock, origin=f"http://evil.example:{port}",
-                        open_timeout=TIMEOUT)
+                connect(
+                    f"ws://evil.example:{port}/ws",
+                    sock=sock,
+                    origin=f"http://evil.example:{port}",
+                    open_timeout=TIMEOUT,
+                )
             assert exc.value.response.status_code == 400
 
 

@@ -5,9 +5,17 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from synxray.sr.archs import (ARCHS, LTE, DualModel, VGG19, _vgg19_features, build_network,
-                      relevance, search_transfer, transfer)
-
+from synxray.sr.archs import (
+    ARCHS,
+    LTE,
+    VGG19,
+    DualModel,
+    _vgg19_features,
+    build_network,
+    relevance,
+    search_transfer,
+    transfer,
+)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -61,11 +69,13 @@ def test_global_residual_starts_near_bicubic():
 
 def _numpy_relevance(q, k):
     """Brute force: 3x3 zero-padded patches, L2-normalised, all inner products, argmax."""
+
     def patches(x):
         c, h, w = x.shape
         xp = np.pad(x, ((0, 0), (1, 1), (1, 1)))
         p = np.stack([xp[:, i : i + 3, j : j + 3].reshape(-1) for i in range(h) for j in range(w)])
         return p / np.maximum(np.linalg.norm(p, axis=1, keepdims=True), 1e-12)
+
     out_s, out_i = [], []
     for b in range(q.shape[0]):
         r = patches(k[b]) @ patches(q[b]).T  # (Lr, L)
@@ -109,7 +119,11 @@ def test_offset_transfer_equals_unfold_fold(level):
 def test_search_transfer_chunked_equals_dense_form():
     g = torch.Generator().manual_seed(4)
     q, k = torch.randn(1, 256, 6, 5, generator=g), torch.randn(1, 256, 4, 4, generator=g)
-    vals = (torch.randn(1, 64, 16, 16, generator=g), torch.randn(1, 128, 8, 8, generator=g), torch.randn(1, 256, 4, 4, generator=g))
+    vals = (
+        torch.randn(1, 64, 16, 16, generator=g),
+        torch.randn(1, 128, 8, 8, generator=g),
+        torch.randn(1, 256, 4, 4, generator=g),
+    )
     S_d, T_d = search_transfer(q, k, vals, dense=True)
     with torch.no_grad():  # the offset form is what large no-grad inference uses
         S_c, T_c = search_transfer(q, k, vals, chunk=4)
@@ -125,7 +139,9 @@ def test_self_search_finds_itself():
     s, i = relevance(x, x, chunk=3)
     assert torch.equal(i[0], torch.arange(30))
     torch.testing.assert_close(s, torch.ones_like(s))
-    torch.testing.assert_close(transfer(x, i, (5, 6), (5, 6), 3), x)
+    torch.testing.assert_close(transfer(x, i, (5, 6), (5, 6), 3, norm="overlap"), x)  # the plain average
+    # official fold / 9: equal in the interior (9 overlapping patches), damped within a patch of the border
+    torch.testing.assert_close(transfer(x, i, (5, 6), (5, 6), 3)[..., 1:-1, 1:-1], x[..., 1:-1, 1:-1])
 
 
 def test_ttsr_forward_identical_dense_and_chunked():

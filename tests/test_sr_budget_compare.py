@@ -39,7 +39,9 @@ def test_difference_and_intervals_match_an_independent_computation(tmp_path):
 
 def test_a_missing_run_is_one_line_and_exit_2(tmp_path, capsys):
     _write(tmp_path / "a", "TTSR", 0, [29.0, 30.0])
-    assert main([str(tmp_path / "a"), str(tmp_path / "b"), "--seeds", "0", "--arms", "TTSR",
-                 "--kernels", "pil_bicubic"]) == 2
+    assert (
+        main([str(tmp_path / "a"), str(tmp_path / "b"), "--seeds", "0", "--arms", "TTSR", "--kernels", "pil_bicubic"])
+        == 2
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "eval_per_image.csv is missing" in err[0]

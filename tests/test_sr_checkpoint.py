@@ -12,6 +12,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 import yaml
+
 from synxray.sr.config import validate
 from synxray.sr.data import PairDataset
 from synxray.sr.train import (
@@ -38,15 +39,36 @@ def _views(n, size=32, seed=0):
 
 def _cfg(out, precision=None, **train):
     """Tiny TTSR with every kind of stored state: LTE group, dual model (aux), WGAN-GP critic (beta1 = 0)."""
-    cfg = validate({
-        "name": "tiny", "seed": 1, "device": "cpu",
-        "network": {"type": "TTSR", "n_feats": 8, "n_res_blocks": [1, 1, 1, 1]},
-        "losses": [{"type": "L1Loss", "weight": 1.0}, {"type": "AdversarialLoss", "weight": 1e-3},
-                   {"type": "TransferalPerceptualLoss", "weight": 1e-2}, {"type": "DualLoss", "weight": 1e-3, "n_feats": 4}],
-        "discriminator": {"type": "Discriminator", "n_feats": 4, "n_stages": 2},
-        "train": {"epochs": 3, "batch_size": 2, "warmup_epochs": 1, "log_every": 1, "progress": False,
-                  "val_progress": False, "out_dir": str(out), **train},
-    })
+    cfg = validate(
+        {
+            "name": "tiny",
+            "seed": 1,
+            "device": "cpu",
+            "network": {"type": "TTSR", "n_feats": 8, "n_res_blocks": [1, 1, 1, 1]},
+            "losses": [
+                {"type": "L1Loss", "weight": 1.0},
+                {"type": "AdversarialLoss", "weight": 1e-3},
+                {"type": "TransferalPerceptualLoss", "weight": 1e-2},
+                {"type": "DualLoss", "weight": 1e-3, "n_feats": 4},
+            ],
+            "discriminator": {
+                "type": "Discriminator",
+                "n_feats": 4,
+                "n_stages": 2,
+                "input_size": 16,
+            },  # the crop of _sets()
+            "train": {
+                "epochs": 3,
+                "batch_size": 2,
+                "warmup_epochs": 1,
+                "log_every": 1,
+                "progress": False,
+                "val_progress": False,
+                "out_dir": str(out),
+                **train,
+            },
+        }
+    )
     if precision is not None:  # set after validation: config.py may not list the key yet
         cfg["train"]["checkpoint_precision"] = precision
     return cfg
@@ -54,8 +76,12 @@ def _cfg(out, precision=None, **train):
 
 def _sets():
     v = _views(4)
-    return {"train": PairDataset(v[:3], v[1:4], crop=16, crops_per_pair=2, kernels=("pil_bicubic", "pil_bilinear"),
-                                 augment=True, seed=5), "val": None}
+    return {
+        "train": PairDataset(
+            v[:3], v[1:4], crop=16, crops_per_pair=2, kernels=("pil_bicubic", "pil_bilinear"), augment=True, seed=5
+        ),
+        "val": None,
+    }
 
 
 def _bits(t):
@@ -157,8 +183,21 @@ def test_beta1_zero_exp_avg_rebuilt_from_its_sign_gives_the_same_adam_step(forea
         p.grad = grads[0].clone()
         opt.step()
         if rebuild:
-            st = {"config": {}, "epoch": 0, "batch": 0, "step": 1, "best": {}, "elapsed_s": 0.0, "cpu_s": 0.0,
-                  "rng": {}, "model": {}, "aux": {}, "critic": None, "opt_g": opt.state_dict(), "opt_d": None}
+            st = {
+                "config": {},
+                "epoch": 0,
+                "batch": 0,
+                "step": 1,
+                "best": {},
+                "elapsed_s": 0.0,
+                "cpu_s": 0.0,
+                "rng": {},
+                "model": {},
+                "aux": {},
+                "critic": None,
+                "opt_g": opt.state_dict(),
+                "opt_d": None,
+            }
             packed = pack_state(st, "fp32")
             assert [r[3] for r in packed["index"] if r[0][2] == "exp_avg"] == ["signbit"]
             opt.load_state_dict(unpack_state(packed)["opt_g"])
@@ -186,8 +225,13 @@ def test_fp16_option_rounds_the_state_once_and_resumes_close(runs, tmp_path):
     for name in ("opt_g", "opt_d"):
         for pid, st in live[name]["state"].items():
             for k, v in st.items():
-                want = (v if k == "step" else torch.zeros_like(v) if (name, k) == ("opt_d", "exp_avg")
-                        else v.to(torch.bfloat16).float())
+                want = (
+                    v
+                    if k == "step"
+                    else torch.zeros_like(v)
+                    if (name, k) == ("opt_d", "exp_avg")
+                    else v.to(torch.bfloat16).float()
+                )
                 assert torch.equal(got[name]["state"][pid][k], want), (name, pid, k)
                 if k == "exp_avg_sq":  # second moments below float16's smallest subnormal survive (bfloat16 range)
                     small = (v > 0) & (v < 2.0**-24)
@@ -215,8 +259,7 @@ def _counts(cfg):
 
     torch.manual_seed(0)
     net, critic = build_network(cfg["network"]), build_network(cfg["discriminator"])
-    return (sum(p.numel() for p in net.parameters() if p.requires_grad),
-            sum(p.numel() for p in critic.parameters()))
+    return (sum(p.numel() for p in net.parameters() if p.requires_grad), sum(p.numel() for p in critic.parameters()))
 
 
 def test_file_size_is_the_parameter_count_formula(runs):
@@ -247,8 +290,21 @@ def test_thesis_scale_sizes_from_parameter_counts():
 
 
 def _state_with(x):
-    return {"config": {"name": "t"}, "epoch": 0, "batch": 0, "step": 1, "best": {}, "elapsed_s": 0.0, "cpu_s": 0.0,
-            "rng": {}, "model": {"w": x}, "aux": {}, "critic": None, "opt_g": None, "opt_d": None}
+    return {
+        "config": {"name": "t"},
+        "epoch": 0,
+        "batch": 0,
+        "step": 1,
+        "best": {},
+        "elapsed_s": 0.0,
+        "cpu_s": 0.0,
+        "rng": {},
+        "model": {"w": x},
+        "aux": {},
+        "critic": None,
+        "opt_g": None,
+        "opt_d": None,
+    }
 
 
 def test_damaged_old_and_foreign_files_are_refused_with_one_clear_error(runs, tmp_path):
@@ -263,7 +319,9 @@ def test_damaged_old_and_foreign_files_are_refused_with_one_clear_error(runs, tm
     with zipfile.ZipFile(root / "part" / "last.pt") as z:  # one flipped byte inside the largest tensor buffer
         info = max(z.infolist(), key=lambda i: i.file_size)
     raw = bytearray(good)
-    name_len, extra_len = (int.from_bytes(raw[info.header_offset + o: info.header_offset + o + 2], "little") for o in (26, 28))
+    name_len, extra_len = (
+        int.from_bytes(raw[info.header_offset + o : info.header_offset + o + 2], "little") for o in (26, 28)
+    )
     raw[info.header_offset + 30 + name_len + extra_len + info.file_size // 2] ^= 0x10
     (tmp_path / "flip.pt").write_bytes(bytes(raw))
     with pytest.raises(ValueError, match="corrupted"):
@@ -272,7 +330,9 @@ def test_damaged_old_and_foreign_files_are_refused_with_one_clear_error(runs, tm
     torch.save(ck | {"version": CHECKPOINT_VERSION + 1}, tmp_path / "new.pt")
     with pytest.raises(ValueError, match=f"layout version {CHECKPOINT_VERSION + 1}; this synxray reads"):
         load_checkpoint(tmp_path / "new.pt")
-    torch.save(ck | {"index": ck["index"][:-1] + [[["model", "x"], [10**9], "float32", "float32", 0]]}, tmp_path / "idx.pt")
+    torch.save(
+        ck | {"index": ck["index"][:-1] + [[["model", "x"], [10**9], "float32", "float32", 0]]}, tmp_path / "idx.pt"
+    )
     with pytest.raises(ValueError, match="index does not match"):
         load_checkpoint(tmp_path / "idx.pt")
     torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
@@ -293,7 +353,7 @@ def test_damaged_old_and_foreign_files_are_refused_with_one_clear_error(runs, tm
 
 def test_killed_writer_leaves_the_previous_checkpoint_and_a_temporary_that_never_loads(tmp_path):
     """SIGKILL halfway through writing last.pt: the old file stays valid, the torn .part is refused."""
-    from synxray.atomic import sweep_temporaries
+    from synxray._shared.atomic import sweep_temporaries
 
     save_checkpoint(tmp_path / "last.pt", _state_with(torch.arange(4.0)))
     before = (tmp_path / "last.pt").read_bytes()
@@ -308,8 +368,11 @@ def test_killed_writer_leaves_the_previous_checkpoint_and_a_temporary_that_never
         T.torch.save = torn
         T.save_checkpoint(sys.argv[1], torch.load(sys.argv[2], weights_only=True))
     """)
-    proc = subprocess.Popen([sys.executable, "-c", child, str(tmp_path / "last.pt"), str(tmp_path / "b.pt")],
-                            stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", child, str(tmp_path / "last.pt"), str(tmp_path / "b.pt")],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert proc.stdout.readline().strip() == "half"
     finally:

@@ -9,9 +9,7 @@ from PIL import Image
 
 from synxray.cli import main
 
-
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
 
 
 def _folder(path, n, seed):
@@ -54,15 +52,38 @@ def test_train_wrote_checkpoints_logs_and_plot(trained):
 
 def test_eval_writes_kernel_table_and_panels(trained, capsys):
     out = trained / "eval"
-    rc = main(["sr", "eval", "--checkpoint", str(trained / "run" / "best.pt"), "--data", str(trained / "val"),
-               "--kernels", "pil_bicubic,cv_linear", "-o", str(out), "--panels", "1"])
+    rc = main(
+        [
+            "sr",
+            "eval",
+            "--checkpoint",
+            str(trained / "run" / "best.pt"),
+            "--data",
+            str(trained / "val"),
+            "--kernels",
+            "pil_bicubic,cv_linear",
+            "-o",
+            str(out),
+            "--panels",
+            "1",
+        ]
+    )
     assert rc == 0
     md = (out / "results.md").read_text()
     assert "| Method | pil_bicubic | cv_linear |" in md and "| TinyTTSR |" in md and "| Bicubic |" in md
     assert "Y-channel PSNR" in md
     assert len((out / "results.csv").read_text().splitlines()) == 1 + 2 * 2
     per = list(csv.DictReader(open(out / "results_per_image.csv")))
-    assert len(per) == 2 * 2 * 1 and set(per[0]) == {"method", "kernel", "level", "index", "psnr", "ssim", "psnr_y", "ssim_y"}
+    assert len(per) == 2 * 2 * 1 and set(per[0]) == {
+        "method",
+        "kernel",
+        "level",
+        "index",
+        "psnr",
+        "ssim",
+        "psnr_y",
+        "ssim_y",
+    }
     for k in ("pil_bicubic", "cv_linear"):
         assert Image.open(out / f"panel_{k}_sr.png").size[0] > 32 * 4
         assert (out / f"panel_{k}_spectrum.png").is_file()
@@ -72,25 +93,70 @@ def test_infer_writes_x4_png(trained, capsys):
     lr = trained / "lr.png"
     Image.fromarray(np.full((8, 12), 90, np.uint8)).save(lr)
     out = trained / "sr.png"
-    rc = main(["sr", "infer", "--checkpoint", str(trained / "run" / "last.pt"), "--lr", str(lr),
-               "--ref", str(trained / "val" / "ref0.png"), "-o", str(out)])
+    rc = main(
+        [
+            "sr",
+            "infer",
+            "--checkpoint",
+            str(trained / "run" / "last.pt"),
+            "--lr",
+            str(lr),
+            "--ref",
+            str(trained / "val" / "ref0.png"),
+            "-o",
+            str(out),
+        ]
+    )
     assert rc == 0 and Image.open(out).size == (48, 32) and Image.open(out).format == "PNG"
     for suffix, fmt in ((".jpg", "JPEG"), (".tif", "TIFF")):
         o = trained / f"sr{suffix}"
-        assert main(["sr", "infer", "--checkpoint", str(trained / "run" / "last.pt"), "--lr", str(lr),
-                     "--ref", str(trained / "val" / "ref0.png"), "-o", str(o)]) == 0
+        assert (
+            main(
+                [
+                    "sr",
+                    "infer",
+                    "--checkpoint",
+                    str(trained / "run" / "last.pt"),
+                    "--lr",
+                    str(lr),
+                    "--ref",
+                    str(trained / "val" / "ref0.png"),
+                    "-o",
+                    str(o),
+                ]
+            )
+            == 0
+        )
         assert Image.open(o).format == fmt  # the format the suffix names, not PNG bytes
-    assert main(["sr", "infer", "--checkpoint", str(trained / "run" / "last.pt"), "--lr", str(lr),
-                 "--ref", str(trained / "val" / "ref0.png"), "-o", str(trained / "sr.webm")]) == 2
+    assert (
+        main(
+            [
+                "sr",
+                "infer",
+                "--checkpoint",
+                str(trained / "run" / "last.pt"),
+                "--lr",
+                str(lr),
+                "--ref",
+                str(trained / "val" / "ref0.png"),
+                "-o",
+                str(trained / "sr.webm"),
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert "unknown image suffix" in err[-1] and not (trained / "sr.webm").exists()
 
 
-@pytest.mark.parametrize("argv, msg", [
-    (["sr", "train", "missing.yaml"], "not found"),
-    (["sr", "eval", "--checkpoint", "missing.pt", "--data", "."], "not found"),
-    (["sr", "eval", "--checkpoint", "x.pt", "--data", ".", "--kernels", "lanczos"], "unknown kernel"),
-])
+@pytest.mark.parametrize(
+    "argv, msg",
+    [
+        (["sr", "train", "missing.yaml"], "not found"),
+        (["sr", "eval", "--checkpoint", "missing.pt", "--data", "."], "not found"),
+        (["sr", "eval", "--checkpoint", "x.pt", "--data", ".", "--kernels", "lanczos"], "unknown kernel"),
+    ],
+)
 def test_user_errors_exit_2_one_line(argv, msg, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -127,34 +193,98 @@ def test_infer_errors(trained, tmp_path, capsys):
     Image.fromarray(np.zeros((8, 8), np.uint8)).save(lr)
     assert main(["sr", "infer", "--checkpoint", ck, "--lr", str(lr), "-o", str(tmp_path / "o.png")]) == 2
     assert "pass --ref" in capsys.readouterr().err
-    assert main(["sr", "infer", "--checkpoint", ck, "--lr", str(tmp_path / "none.png"), "--ref", str(lr),
-                 "-o", str(tmp_path / "o.png")]) == 2
+    assert (
+        main(
+            [
+                "sr",
+                "infer",
+                "--checkpoint",
+                ck,
+                "--lr",
+                str(tmp_path / "none.png"),
+                "--ref",
+                str(lr),
+                "-o",
+                str(tmp_path / "o.png"),
+            ]
+        )
+        == 2
+    )
     assert "not found" in capsys.readouterr().err
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint")
-    assert main(["sr", "infer", "--checkpoint", str(junk), "--lr", str(lr), "--ref", str(lr), "-o", str(tmp_path / "o.png")]) == 2
+    assert (
+        main(
+            ["sr", "infer", "--checkpoint", str(junk), "--lr", str(lr), "--ref", str(lr), "-o", str(tmp_path / "o.png")]
+        )
+        == 2
+    )
     assert "checkpoint" in capsys.readouterr().err
 
 
 def test_train_and_eval_on_a_synxray_dataset_folder(tmp_path, capsys):
     ds = tmp_path / "ds"
-    assert main(["dataset", "refsr", "--ct", "phantom:48", "--patient", "a", "--image-size", "64", "--crop-size", "16",
-                 "--limit", "4", "--test-groups", "2", "--seed", "7", "--quiet", "--workers", "1", "-o", str(ds)]) == 0
+    assert (
+        main(
+            [
+                "dataset",
+                "refsr",
+                "--ct",
+                "phantom:48",
+                "--patient",
+                "a",
+                "--image-size",
+                "64",
+                "--crop-size",
+                "16",
+                "--limit",
+                "4",
+                "--test-groups",
+                "2",
+                "--seed",
+                "7",
+                "--quiet",
+                "--workers",
+                "1",
+                "-o",
+                str(ds),
+            ]
+        )
+        == 0
+    )
     cfg = tmp_path / "c.yaml"
     cfg.write_text(f"""name: DMKTiny
 device: cpu
 network: {{type: TTSR, n_feats: 8, n_res_blocks: [1, 1, 1, 1]}}
 losses: [{{type: L1Loss}}, {{type: DualLoss, weight: 1.0e-3, n_feats: 4}}]
 data: {{source: folder, train_path: {ds}, val_path: {ds}, kernels: [pil_bicubic, pil_bilinear, pil_nearest]}}
-train: {{epochs: 1, max_steps: 2, batch_size: 4, progress: false, threads: 1, out_dir: {tmp_path / 'run'}}}
+train: {{epochs: 1, max_steps: 2, batch_size: 4, progress: false, threads: 1, out_dir: {tmp_path / "run"}}}
 """)
     assert main(["sr", "train", str(cfg)]) == 0
     out = tmp_path / "eval"
-    assert main(["sr", "eval", "--checkpoint", str(tmp_path / "run" / "best.pt"), "--data", str(ds),
-                 "--kernels", "cv_cubic", "-o", str(out), "--panels", "0"]) == 0
+    assert (
+        main(
+            [
+                "sr",
+                "eval",
+                "--checkpoint",
+                str(tmp_path / "run" / "best.pt"),
+                "--data",
+                str(ds),
+                "--kernels",
+                "cv_cubic",
+                "-o",
+                str(out),
+                "--panels",
+                "0",
+            ]
+        )
+        == 0
+    )
     rows = list(csv.DictReader(open(out / "results.csv")))
-    assert [(r["method"], r["level"], r["n"]) for r in rows] == [(m, f"L{lv}", "2") for lv in (1, 2, 3, 4)
-                                                                 for m in ("Bicubic", "DMKTiny")]
+    assert [(r["method"], r["level"], r["n"]) for r in rows] == [
+        (m, f"L{lv}", "2") for lv in (1, 2, 3, 4) for m in ("Bicubic", "DMKTiny")
+    ]
     md = (out / "results.md").read_text()
     assert "Reference level L1 (headline)" in md and md.index("level L1") < md.index("level L4")
     per = list(csv.DictReader(open(out / "results_per_image.csv")))
@@ -166,15 +296,52 @@ train: {{epochs: 1, max_steps: 2, batch_size: 4, progress: false, threads: 1, ou
     # --limit, --levels; progress and an estimate on stderr
     capsys.readouterr()
     out2 = tmp_path / "eval2"
-    assert main(["sr", "eval", "--checkpoint", str(tmp_path / "run" / "best.pt"), "--data", str(ds), "--levels", "1,3",
-                 "--limit", "1", "--kernels", "pil_bicubic,cv_cubic", "-o", str(out2), "--panels", "0"]) == 0
+    assert (
+        main(
+            [
+                "sr",
+                "eval",
+                "--checkpoint",
+                str(tmp_path / "run" / "best.pt"),
+                "--data",
+                str(ds),
+                "--levels",
+                "1,3",
+                "--limit",
+                "1",
+                "--kernels",
+                "pil_bicubic,cv_cubic",
+                "-o",
+                str(out2),
+                "--panels",
+                "0",
+            ]
+        )
+        == 0
+    )
     err = capsys.readouterr().err
     assert "estimated time:" in err and "sr eval" in err and "4 test images" in err
     rows = list(csv.DictReader(open(out2 / "results.csv")))
-    assert {(r["level"], r["kernel"], r["n"]) for r in rows} == {(f"L{lv}", k, "1") for lv in (1, 3)
-                                                                 for k in ("pil_bicubic", "cv_cubic")}
-    assert main(["sr", "eval", "--checkpoint", str(tmp_path / "run" / "best.pt"), "--data", str(ds), "--levels", "7",
-                 "-o", str(out2)]) == 2
+    assert {(r["level"], r["kernel"], r["n"]) for r in rows} == {
+        (f"L{lv}", k, "1") for lv in (1, 3) for k in ("pil_bicubic", "cv_cubic")
+    }
+    assert (
+        main(
+            [
+                "sr",
+                "eval",
+                "--checkpoint",
+                str(tmp_path / "run" / "best.pt"),
+                "--data",
+                str(ds),
+                "--levels",
+                "7",
+                "-o",
+                str(out2),
+            ]
+        )
+        == 2
+    )
     assert "has levels 1, 2, 3, 4" in capsys.readouterr().err
 
 
@@ -190,8 +357,10 @@ def test_eval_and_infer_refuse_a_code_running_checkpoint(trained, tmp_path, caps
     torch.save(ck, bad)
     lr = tmp_path / "lr.png"
     Image.fromarray(np.zeros((8, 8), np.uint8)).save(lr)
-    for argv in (["sr", "eval", "--checkpoint", str(bad), "--data", str(trained / "val"), "-o", str(tmp_path / "e")],
-                 ["sr", "infer", "--checkpoint", str(bad), "--lr", str(lr), "--ref", str(lr), "-o", str(tmp_path / "o.png")]):
+    for argv in (
+        ["sr", "eval", "--checkpoint", str(bad), "--data", str(trained / "val"), "-o", str(tmp_path / "e")],
+        ["sr", "infer", "--checkpoint", str(bad), "--lr", str(lr), "--ref", str(lr), "-o", str(tmp_path / "o.png")],
+    ):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "refused" in err[0] and "Traceback" not in err[0]

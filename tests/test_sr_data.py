@@ -7,9 +7,8 @@ import pytest
 import torch
 from PIL import Image
 
-from synxray.sr.data import FolderDataset, PairDataset, synxray_s
 from synxray.degrade import downscale, resize
-
+from synxray.sr.data import FolderDataset, PairDataset, synxray_s
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -48,8 +47,12 @@ def test_crops_share_box_and_are_deterministic():
 
 
 def test_multi_kernel_draws_depend_on_epoch_and_index_only():
-    ds = PairDataset([_img(i) for i in range(6)], [_img(i + 9) for i in range(6)],
-                     kernels=("pil_bicubic", "pil_bilinear", "pil_nearest"), seed=1)
+    ds = PairDataset(
+        [_img(i) for i in range(6)],
+        [_img(i + 9) for i in range(6)],
+        kernels=("pil_bicubic", "pil_bilinear", "pil_nearest"),
+        seed=1,
+    )
     draws = [ds[i]["kernel"] for i in range(6)]
     assert len(set(draws)) > 1
     assert draws == [ds[i]["kernel"] for i in range(6)]
@@ -92,10 +95,42 @@ def test_folder_training_validates_on_a_held_out_split_never_test(tmp_path):
     from synxray.sr.data import build_datasets
 
     ds = tmp_path / "ds"
-    assert main(["dataset", "refsr", "--ct", "phantom:40", "--patient", "a", "--image-size", "64", "--crop-size", "16",
-                 "--limit", "6", "--test-groups", "1", "--quiet", "--workers", "1", "-o", str(ds)]) == 0
-    opt = {"source": "folder", "train_path": str(ds), "val_path": str(ds), "test_path": None, "kernels": ["pil_bicubic"],
-           "kernel": "pil_bicubic", "val_fraction": 0.34, "augment": True}
+    assert (
+        main(
+            [
+                "dataset",
+                "refsr",
+                "--ct",
+                "phantom:40",
+                "--patient",
+                "a",
+                "--image-size",
+                "64",
+                "--crop-size",
+                "16",
+                "--limit",
+                "6",
+                "--test-groups",
+                "1",
+                "--quiet",
+                "--workers",
+                "1",
+                "-o",
+                str(ds),
+            ]
+        )
+        == 0
+    )
+    opt = {
+        "source": "folder",
+        "train_path": str(ds),
+        "val_path": str(ds),
+        "test_path": None,
+        "kernels": ["pil_bicubic"],
+        "kernel": "pil_bicubic",
+        "val_fraction": 0.34,
+        "augment": True,
+    }
     sets = build_datasets(opt)
     tr, va = sets["train"].records, sets["val"].records
     assert {r["split"] for r in tr + va} == {"train"}  # validation is never the test split

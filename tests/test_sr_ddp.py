@@ -10,11 +10,10 @@ from pathlib import Path
 import pytest
 import torch
 
-
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-WORKER = textwrap.dedent('''
+WORKER = textwrap.dedent("""
     import json, sys
     from pathlib import Path
     import numpy as np, torch
@@ -36,7 +35,7 @@ WORKER = textwrap.dedent('''
     Path(out).mkdir(parents=True, exist_ok=True)  # only rank 0 writes the run folder
     torch.save({"net": tr.net.state_dict(), "dual": tr.losses[1].state_dict(), "init": init, "world": tr.world,
                 "ddp": type(tr.model).__name__}, f"{out}/rank{tr.rank}.pt")
-''')
+""")
 
 
 def _free_port():
@@ -49,12 +48,27 @@ def test_two_gloo_processes_match_one_process(tmp_path):
     script = tmp_path / "worker.py"
     script.write_text(WORKER)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    ddp = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--nnodes=1",
-                          f"--master_port={_free_port()}", str(script), str(tmp_path / "ddp"), "1"],
-                         env=env, capture_output=True, text=True, timeout=300)
+    ddp = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node=2",
+            "--nnodes=1",
+            f"--master_port={_free_port()}",
+            str(script),
+            str(tmp_path / "ddp"),
+            "1",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert ddp.returncode == 0, ddp.stderr[-2000:]
-    single = subprocess.run([sys.executable, str(script), str(tmp_path / "one"), "2"], env=env, capture_output=True,
-                            text=True, timeout=300)
+    single = subprocess.run(
+        [sys.executable, str(script), str(tmp_path / "one"), "2"], env=env, capture_output=True, text=True, timeout=300
+    )
     assert single.returncode == 0, single.stderr[-2000:]
     r0, r1 = (torch.load(tmp_path / "ddp" / f"rank{r}.pt") for r in (0, 1))
     one = torch.load(tmp_path / "one" / "rank0.pt")

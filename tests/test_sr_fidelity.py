@@ -20,7 +20,6 @@ from synxray.sr.data import PairDataset
 from synxray.sr.losses import AdversarialLoss, FDLoss, L1Loss, TransferalPerceptualLoss, fd_loss
 from synxray.sr.train import Trainer
 
-
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
@@ -40,18 +39,18 @@ def _official_mainnet(net, x, S, T3, T2, T1):
     up = lambda t, f: F.interpolate(t, scale_factor=f, mode="bicubic", align_corners=False)  # noqa: E731
     relu = F.relu
     x = net.head(x)
-    x = x + net.sfe(x)                                        # SFE: RBs + conv_tail, skip from the head
+    x = x + net.sfe(x)  # SFE: RBs + conv_tail, skip from the head
     x11 = x + net.fuse11(torch.cat((x, T3), 1)) * S
     x11 = x11 + net.rb11(x11)
     x21 = x11
-    x22 = net.up12(x11)                                       # conv, pixel shuffle, ReLU
+    x22 = net.up12(x11)  # conv, pixel shuffle, ReLU
     x22 = x22 + net.fuse22(torch.cat((x22, T2), 1)) * up(S, 2)
-    c = net.csfi2                                             # CSFI2: cat (x1, x21) and (x2, x12)
+    c = net.csfi2  # CSFI2: cat (x1, x21) and (x2, x12)
     x12 = relu(c.up(up(x21, 2)))
     x21d = relu(c.down(x22))
     r21 = relu(c.merge1(torch.cat((x21, x21d), 1)))
     r22 = relu(c.merge2(torch.cat((x22, x12), 1)))
-    x21, x22 = x21 + net.rb21(r21), x22 + net.rb22(r22)      # skips from before CSFI
+    x21, x22 = x21 + net.rb21(r21), x22 + net.rb22(r22)  # skips from before CSFI
     x31, x32 = x21, x22
     x33 = net.up23(x22)
     x33 = x33 + net.fuse33(torch.cat((x33, T1), 1)) * up(S, 4)
@@ -66,7 +65,7 @@ def _official_mainnet(net, x, S, T3, T2, T1):
     r2 = relu(c.merge2(torch.cat((x32, x12, x32d), 1)))
     r3 = relu(c.merge4(torch.cat((x33, x13, x23), 1)))
     x31, x32, x33 = x31 + net.rb31(r1), x32 + net.rb32(r2), x33 + net.rb33(r3)
-    t = net.tail                                              # MergeTail
+    t = net.tail  # MergeTail
     x13 = relu(t.up14(up(x31, 4)))
     x23 = relu(t.up24(up(x32, 2)))
     y = relu(t.merge(torch.cat((x33, x13, x23), 1)))
@@ -86,11 +85,29 @@ def test_ttsr_forward_is_the_official_mainnet():
 
 
 def _cfg(tmp_path, losses, **train):
-    return validate({
-        "name": "fid", "seed": 1, "device": "cpu", "network": TINY, "losses": losses,
-        "discriminator": {"type": "Discriminator", "n_feats": 4, "n_stages": 2},
-        "train": {"epochs": 1, "batch_size": 2, "log_every": 1, "progress": False, "out_dir": str(tmp_path), **train},
-    })
+    return validate(
+        {
+            "name": "fid",
+            "seed": 1,
+            "device": "cpu",
+            "network": TINY,
+            "losses": losses,
+            "discriminator": {
+                "type": "Discriminator",
+                "n_feats": 4,
+                "n_stages": 2,
+                "input_size": 32,
+            },  # the crop of _sets()
+            "train": {
+                "epochs": 1,
+                "batch_size": 2,
+                "log_every": 1,
+                "progress": False,
+                "out_dir": str(tmp_path),
+                **train,
+            },
+        }
+    )
 
 
 def _sets():
@@ -132,8 +149,16 @@ def test_transferal_perceptual_loss_uses_a_frozen_lte_copy_with_t_attached():
         torch.testing.assert_close(ours[n], want[n], rtol=1e-4, atol=1e-10, msg=n)
     lte_grad = sum(float(ours[n].abs().sum()) for n in ours if n.startswith("lte."))
     assert lte_grad > 0  # the LTE learns through T = LTE(Ref) patches
-    detached_t = grads(lambda out: 0.01 * sum(F.mse_loss(f, t.detach()) for f, t in
-                                               zip(copy.deepcopy(net.lte).requires_grad_(False)(out["sr"]), out["T"])) / 3)
+    detached_t = grads(
+        lambda out: (
+            0.01
+            * sum(
+                F.mse_loss(f, t.detach())
+                for f, t in zip(copy.deepcopy(net.lte).requires_grad_(False)(out["sr"]), out["T"])
+            )
+            / 3
+        )
+    )
     diff = sum(float((detached_t[n] - ours[n]).abs().sum()) for n in ours if n.startswith("lte."))
     assert diff > 0.1 * lte_grad  # detaching T (or an unfrozen LTE on SR) would change the LTE's gradient
 
@@ -205,7 +230,10 @@ def test_orthonormal_fd_does_not_grow_with_the_crop_side():
     g = torch.Generator().manual_seed(5)
     ratio = {}
     for norm in ("backward", "ortho"):
-        v = [fd_loss(torch.rand(4, 1, n, n, generator=g), torch.rand(4, 1, n, n, generator=g), norm).item() for n in (48, 128)]
+        v = [
+            fd_loss(torch.rand(4, 1, n, n, generator=g), torch.rand(4, 1, n, n, generator=g), norm).item()
+            for n in (48, 128)
+        ]
         ratio[norm] = v[1] / v[0]
     assert ratio["backward"] == pytest.approx(128 / 48, rel=0.05)
     assert ratio["ortho"] == pytest.approx(1.0, rel=0.05)

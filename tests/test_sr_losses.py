@@ -6,9 +6,7 @@ import torch
 
 from synxray.sr.losses import DualLoss, FDLoss, L1Loss, build_loss, fd_loss, gradient_penalty
 
-
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
 
 
 def test_fd_loss_equals_numpy_fft():
@@ -46,7 +44,11 @@ def test_gradient_penalty_of_linear_critic_is_analytic():
 
 def test_l1_and_dual_losses_equal_manual():
     g = torch.Generator().manual_seed(1)
-    hr, sr, lr = torch.rand(2, 1, 16, 16, generator=g), torch.rand(2, 1, 16, 16, generator=g), torch.rand(2, 1, 4, 4, generator=g)
+    hr, sr, lr = (
+        torch.rand(2, 1, 16, 16, generator=g),
+        torch.rand(2, 1, 16, 16, generator=g),
+        torch.rand(2, 1, 4, 4, generator=g),
+    )
     batch, out = {"HR": hr, "LR": lr}, {"sr": sr}
     # on [-1, 1] images (the official TTSR's range): twice the [0, 1] difference
     assert L1Loss(2.0)(batch, out).item() == pytest.approx(2.0 * 2.0 * (sr - hr).abs().mean().item(), rel=1e-6)

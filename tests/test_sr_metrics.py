@@ -12,9 +12,7 @@ from synxray.sr.evaluate import write_table
 from synxray.sr.metrics import all_metrics, psnr, psnr_y, ssim, ssim_y, to_uint8
 from synxray.sr.plot import magnitude_spectrum
 
-
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
 
 
 def test_psnr_of_constant_offset_is_analytic():
@@ -83,8 +81,9 @@ def test_y_channel_ssim_equals_scikit_image_with_the_official_parameters():
     hr8 = rng.integers(0, 256, (30, 26), dtype=np.uint8)
     sr8 = np.clip(hr8.astype(int) + rng.normal(0, 12, hr8.shape), 0, 255).astype(np.uint8)
     y = lambda g: g.astype(np.float64) * (65.738 + 129.057 + 25.064) / 256 + 16  # noqa: E731
-    want = structural_similarity(y(hr8), y(sr8), gaussian_weights=True, sigma=1.5, use_sample_covariance=False,
-                                 data_range=255)
+    want = structural_similarity(
+        y(hr8), y(sr8), gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=255
+    )
     assert ssim_y(sr8, hr8) == pytest.approx(want, abs=1e-12)
     assert ssim_y(hr8, hr8) == pytest.approx(1.0)
     assert all_metrics(sr8, hr8)["ssim_y"] == ssim_y(sr8, hr8)
@@ -108,8 +107,12 @@ def test_write_table_markdown_and_csv(tmp_path):
         per = [{"psnr": p + d, "ssim": 0.9, "psnr_y": p + d + 1.322, "ssim_y": 0.92} for d in (-0.5, 0.0, 0.5)][:n]
         return {"psnr": p, "ssim": 0.9, "psnr_y": p + 1.322, "ssim_y": 0.92, "n": n, "per_image": per}
 
-    levels = {lv: {k: {"Bicubic": res(30.0 + i), "TTSR": res(31.5 + i + j)} for i, k in enumerate(("pil_bicubic", "cv_cubic"))}
-              for j, lv in enumerate(("L1", "L2"))}
+    levels = {
+        lv: {
+            k: {"Bicubic": res(30.0 + i), "TTSR": res(31.5 + i + j)} for i, k in enumerate(("pil_bicubic", "cv_cubic"))
+        }
+        for j, lv in enumerate(("L1", "L2"))
+    }
     md, cv = write_table({}, tmp_path, "t", "demo", levels=levels)
     text = md.read_text()
     assert "| Method | pil_bicubic | cv_cubic |" in text and "| TTSR | 31.500/0.9000 | 32.500/0.9000 |" in text

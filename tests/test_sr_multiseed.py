@@ -6,7 +6,6 @@ from scipy import stats as sps
 
 import synxray.sr.multiseed as ms
 
-
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
@@ -44,9 +43,18 @@ train: {{epochs: 1, max_steps: 1, batch_size: 2, progress: false, val_progress: 
 
 
 def test_toy_campaign_trains_evaluates_and_resumes(tmp_path, monkeypatch):
-    cfgs = [_config(tmp_path / "a.yaml", "TinyTTSR", "{type: TTSR, n_feats: 4, n_res_blocks: [1, 1, 1, 1], global_residual: true}"),
-            _config(tmp_path / "b.yaml", "TinyRCAN", "{type: RCAN, n_feats: 4, n_resgroups: 1, n_resblocks: 1, reduction: 2, "
-                                                      "global_residual: true}")]
+    cfgs = [
+        _config(
+            tmp_path / "a.yaml",
+            "TinyTTSR",
+            "{type: TTSR, n_feats: 4, n_res_blocks: [1, 1, 1, 1], global_residual: true}",
+        ),
+        _config(
+            tmp_path / "b.yaml",
+            "TinyRCAN",
+            "{type: RCAN, n_feats: 4, n_resgroups: 1, n_resblocks: 1, reduction: 2, global_residual: true}",
+        ),
+    ]
     out = tmp_path / "ms"
     stats = ms.run_campaign(cfgs, [0, 1], out, kernels=("pil_bicubic",))
     for arm in ("TinyTTSR", "TinyRCAN"):
@@ -59,7 +67,10 @@ def test_toy_campaign_trains_evaluates_and_resumes(tmp_path, monkeypatch):
     # seeds differ (they are not one run counted twice)
     import csv
 
-    p0, p1 = ([row["psnr"] for row in csv.DictReader(open(out / "TinyTTSR" / f"seed{s}" / "eval_per_image.csv"))] for s in (0, 1))
+    p0, p1 = (
+        [row["psnr"] for row in csv.DictReader(open(out / "TinyTTSR" / f"seed{s}" / "eval_per_image.csv"))]
+        for s in (0, 1)
+    )
     assert p0 != p1
     # a rerun resumes: nothing is trained again, the statistics are the same
     monkeypatch.setattr("synxray.sr.train.train", lambda cfg: pytest.fail("retrained a finished run"))

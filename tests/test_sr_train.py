@@ -13,9 +13,7 @@ from synxray.sr.config import validate
 from synxray.sr.data import PairDataset
 from synxray.sr.train import Trainer, load_checkpoint
 
-
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
 
 
 def _views(n, size=32, seed=0):
@@ -31,27 +29,58 @@ def _views(n, size=32, seed=0):
 
 
 def _cfg(tmp_path, **train):
-    return validate({
-        "name": "tiny", "seed": 3, "device": "cpu",
-        "network": {"type": "TTSR", "n_feats": 8, "n_res_blocks": [1, 1, 1, 1]},
-        "losses": [{"type": "L1Loss", "weight": 1.0}, {"type": "FDLoss", "weight": 1e-2},
-                   {"type": "AdversarialLoss", "weight": 1e-3}, {"type": "PerceptualLoss", "weight": 1e-2, "layer": "relu1_2"},
-                   {"type": "TransferalPerceptualLoss", "weight": 1e-2}, {"type": "DualLoss", "weight": 1e-3, "n_feats": 4}],
-        "discriminator": {"type": "Discriminator", "n_feats": 4, "n_stages": 2},
-        "train": {"epochs": 3, "batch_size": 2, "warmup_epochs": 1, "log_every": 1, "progress": False,
-                  "out_dir": str(tmp_path), **train},
-    })
+    return validate(
+        {
+            "name": "tiny",
+            "seed": 3,
+            "device": "cpu",
+            "network": {"type": "TTSR", "n_feats": 8, "n_res_blocks": [1, 1, 1, 1]},
+            "losses": [
+                {"type": "L1Loss", "weight": 1.0},
+                {"type": "FDLoss", "weight": 1e-2},
+                {"type": "AdversarialLoss", "weight": 1e-3},
+                {"type": "PerceptualLoss", "weight": 1e-2, "layer": "relu1_2"},
+                {"type": "TransferalPerceptualLoss", "weight": 1e-2},
+                {"type": "DualLoss", "weight": 1e-3, "n_feats": 4},
+            ],
+            "discriminator": {
+                "type": "Discriminator",
+                "n_feats": 4,
+                "n_stages": 2,
+                "input_size": 16,
+            },  # the crop of _sets()
+            "train": {
+                "epochs": 3,
+                "batch_size": 2,
+                "warmup_epochs": 1,
+                "log_every": 1,
+                "progress": False,
+                "out_dir": str(tmp_path),
+                **train,
+            },
+        }
+    )
 
 
 def _sets(seed=0):
     v = _views(4, 32, seed)
-    return {"train": PairDataset(v[:3], v[1:4], crop=16, crops_per_pair=2,
-                                 kernels=("pil_bicubic", "pil_nearest", "pil_bilinear"), augment=True, seed=5),
-            "val": PairDataset(v[3:], v[:1])}
+    return {
+        "train": PairDataset(
+            v[:3],
+            v[1:4],
+            crop=16,
+            crops_per_pair=2,
+            kernels=("pil_bicubic", "pil_nearest", "pil_bilinear"),
+            augment=True,
+            seed=5,
+        ),
+        "val": PairDataset(v[3:], v[:1]),
+    }
 
 
 def test_overfits_one_fixed_batch():
-    """80 Adam steps (lr 3e-3) on one fixed 16x16 batch: the L1 loss falls by more than 4x (measured 9.5x)."""
+    """80 Adam steps (lr 3e-3) on one fixed 16x16 batch: the L1 loss falls by more than 3x (measured 3.4x with the
+    official fold / 9 texture normalisation, 9.8x with the overlap average: at 4 x 4 LR 12 of 16 positions are border)."""
     torch.manual_seed(0)
     net = build_network({"type": "TTSR", "n_feats": 8, "n_res_blocks": [1, 1, 1, 1]})
     ds = PairDataset(_views(2, 16), _views(2, 16, seed=1))
@@ -65,7 +94,7 @@ def test_overfits_one_fixed_batch():
         opt.step()
         losses.append(loss.item())
     first, last = losses[0], float(np.mean(losses[-10:]))
-    assert first / last > 4.0, f"loss fell only {first / last:.1f}x ({first:.4f} -> {last:.4f})"
+    assert first / last > 3.0, f"loss fell only {first / last:.1f}x ({first:.4f} -> {last:.4f})"
 
 
 def test_resume_repeats_the_uninterrupted_losses_exactly(tmp_path):
@@ -176,7 +205,7 @@ def test_checkpoint_with_a_code_running_object_is_refused(tmp_path):
 
 
 def test_log_rewrite_on_resume_is_atomic(tmp_path, monkeypatch):
-    import synxray.atomic as atomic
+    import synxray._shared.atomic as atomic
 
     Trainer(_cfg(tmp_path, max_steps=4), _sets()).fit()
     before = {n: (tmp_path / n).read_bytes() for n in ("log.jsonl", "log.csv")}
@@ -220,8 +249,9 @@ def test_two_time_slices_equal_one_uninterrupted_run(tmp_path):
         sliced.append((tr.step_losses, s))
         return s
 
-    summary = run_slices(cfg_file, [f"train.out_dir={tmp_path / 'sliced'}"], slice_s=3600, max_mb=60, runner=runner,
-                         log=lambda m: None)
+    summary = run_slices(
+        cfg_file, [f"train.out_dir={tmp_path / 'sliced'}"], slice_s=3600, max_mb=60, runner=runner, log=lambda m: None
+    )
     assert len(sliced) == 2 and sliced[0][1]["step"] == 1 and not sliced[0][1]["finished"] and summary["finished"]
     assert sliced[0][0] + sliced[1][0] == full.step_losses  # exact float equality, step by step
     a = full.net.state_dict()

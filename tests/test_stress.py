@@ -5,16 +5,34 @@ import pytest
 
 import synxray
 from synxray.kernels import project_dict
-from synxray.geometry import fixed_matrix, rotation_matrix
-from synxray.lut import LUT
+from synxray.parallel.lut import LUT
+from synxray.parallel.rotation import rotation_matrix
 
 LAM = 3.6
 WMAX = LUT().weights().max()
-ANGLES = [(0.0, 0.0), (90.0, 0.0), (-90.0, 0.0), (0.0, 90.0), (0.0, -90.0), (180.0, 0.0), (360.0, 0.0),
-          (1e-7, 0.0), (0.0, 1e-7), (-720.5, 0.0), (1e6, 0.0), (1e6, -720.5), (90.0, 90.0)]
+ANGLES = [
+    (0.0, 0.0),
+    (90.0, 0.0),
+    (-90.0, 0.0),
+    (0.0, 90.0),
+    (0.0, -90.0),
+    (180.0, 0.0),
+    (360.0, 0.0),
+    (1e-7, 0.0),
+    (0.0, 1e-7),
+    (-720.5, 0.0),
+    (1e6, 0.0),
+    (1e6, -720.5),
+    (90.0, 90.0),
+]
 SHAPES = [(1, 1, 1), (1, 6, 6), (6, 1, 1), (5, 7, 3), (2, 1, 9)]
-MODES = [dict(), dict(splat="bilinear"), dict(supersample=2), dict(accumulate="fixed"),
-         dict(accumulate="float64", splat="bilinear", supersample=2)]
+MODES = [
+    dict(),
+    dict(splat="bilinear"),
+    dict(supersample=2),
+    dict(accumulate="fixed"),
+    dict(accumulate="float64", splat="bilinear", supersample=2),
+]
 
 
 @pytest.mark.parametrize("mode", MODES, ids=lambda m: "-".join(f"{k}={v}" for k, v in m.items()) or "default")
@@ -50,11 +68,14 @@ def test_huge_angles_reduce_modulo_360(backend_device):
     np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("mode, bound", [
-    (dict(), 1e-5),
-    (dict(accumulate="float64"), 1e-12),
-    (dict(accumulate="fixed"), 2.0**-17 / 0.05),  # each w rounded to 2**-16; mean w here >= 0.05
-])
+@pytest.mark.parametrize(
+    "mode, bound",
+    [
+        (dict(), 1e-5),
+        (dict(accumulate="float64"), 1e-12),
+        (dict(accumulate="fixed"), 2.0**-17 / 0.05),  # each w rounded to 2**-16; mean w here >= 0.05
+    ],
+)
 @pytest.mark.parametrize("angles", [(0.0, 0.0), (0.0, 3.0)])
 def test_2048_deep_maximal_volume(backend_device, mode, bound, angles):
     # random values along 2048-deep rays: a voxel in the wrong bin, a lost run or a float32 drift shows
@@ -62,8 +83,12 @@ def test_2048_deep_maximal_volume(backend_device, mode, bound, angles):
     rng = np.random.default_rng(2048)
     vol = rng.integers(40, 256, (2048, 3, 3), dtype=np.uint8)
     det = (5, 5)
-    img = synxray.render(vol, angles, backend=backend, device=device, detector_shape=det,
-                         cache_counts=False, **mode).cpu().numpy().astype(np.float64)
+    img = (
+        synxray.render(vol, angles, backend=backend, device=device, detector_shape=det, cache_counts=False, **mode)
+        .cpu()
+        .numpy()
+        .astype(np.float64)
+    )
     I_ref, D_ref, _, info = project_dict.project(vol, rotation_matrix(*angles), det, LUT(), LAM, info=True)
     assert info["ties"] == 0 and (D_ref[1:4, 1:4] > 0).all()
     hit = D_ref > 0
@@ -71,8 +96,10 @@ def test_2048_deep_maximal_volume(backend_device, mode, bound, angles):
     assert np.max(np.abs(img[hit] - I_ref[hit]) / I_ref[hit]) <= max(bound, 2 * np.finfo(np.float32).eps)
 
 
-@pytest.mark.parametrize("mode, rtol", [(dict(splat="bilinear"), 1e-5), (dict(supersample=4, accumulate="fixed"), 1e-4),
-                                        (dict(supersample=2), 1e-5)])
+@pytest.mark.parametrize(
+    "mode, rtol",
+    [(dict(splat="bilinear"), 1e-5), (dict(supersample=4, accumulate="fixed"), 1e-4), (dict(supersample=2), 1e-5)],
+)
 def test_2048_deep_other_modes_at_zero_angles(backend_device, mode, rtol):
     # at (0, 0) with H = h, W = w every voxel (and sub-voxel) centre maps into its own column's bin:
     # the image is the float64 mean of w along each column, though the values vary along the ray

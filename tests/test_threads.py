@@ -12,11 +12,17 @@ import pytest
 
 import synxray
 from synxray.kernels import project_warp, threads
-from synxray.lut import LUT
+from synxray.parallel.lut import LUT
 
 CPU_BACKENDS = ["warp", "numba"]
-MODES = [dict(), dict(splat="bilinear"), dict(supersample=2), dict(accumulate="float64"),
-         dict(accumulate="fixed"), dict(accumulate="fixed", splat="bilinear", supersample=2)]
+MODES = [
+    dict(),
+    dict(splat="bilinear"),
+    dict(supersample=2),
+    dict(accumulate="float64"),
+    dict(accumulate="fixed"),
+    dict(accumulate="fixed", splat="bilinear", supersample=2),
+]
 _ids = lambda m: "-".join(f"{k}={v}" for k, v in m.items()) or "default"  # noqa: E731
 
 
@@ -28,8 +34,9 @@ def _vol(seed, shape=(23, 19, 29), air=0.3):
 
 
 def _views(backend, vol, angles, threads_, **mode):
-    proj = synxray.Projector(vol, backend=backend, device="cpu", detector_shape=(31, 37), cache_counts=False,
-                             threads=threads_, **mode)
+    proj = synxray.Projector(
+        vol, backend=backend, device="cpu", detector_shape=(31, 37), cache_counts=False, threads=threads_, **mode
+    )
     return np.stack([np.concatenate([a.cpu().numpy().ravel() for a in proj.project(ang)]) for ang in angles])
 
 

@@ -42,13 +42,19 @@ def test_numba_on_gpu_rejected():
         synxray.render(np.zeros((2, 2, 2), np.uint8), backend="numba", device="cuda:0")
 
 
-@pytest.mark.parametrize("det, exc", [((0, 5), ValueError), ((5, -1), ValueError), ((5,), TypeError), ((2.5, 3), TypeError), ("ab", TypeError)])
+@pytest.mark.parametrize(
+    "det, exc",
+    [((0, 5), ValueError), ((5, -1), ValueError), ((5,), TypeError), ((2.5, 3), TypeError), ("ab", TypeError)],
+)
 def test_bad_detector_shape(det, exc):
     with pytest.raises(exc, match="detector_shape"):
         synxray.render(np.zeros((2, 2, 2), np.uint8), device="cpu", detector_shape=det)
 
 
-@pytest.mark.parametrize("ang, exc", [((float("nan"), 0), ValueError), ((0, float("inf")), ValueError), ((1,), TypeError), (("a", 0), TypeError)])
+@pytest.mark.parametrize(
+    "ang, exc",
+    [((float("nan"), 0), ValueError), ((0, float("inf")), ValueError), ((1,), TypeError), (("a", 0), TypeError)],
+)
 def test_bad_angles(ang, exc):
     with pytest.raises(exc, match="angles"):
         synxray.render(np.zeros((2, 2, 2), np.uint8), ang, device="cpu")
@@ -84,7 +90,9 @@ def _maxrss_mib():
 def test_huge_detector_refused_before_allocating(backend):
     # 40000 x 40000 bins is legal for the kernels' indices but needs tens of GiB
     before = _maxrss_mib()
-    with pytest.raises(ValueError, match=r"detector of 40000 rows x 40000 columns needs about \d+\.\d GiB, more than the limit"):
+    with pytest.raises(
+        ValueError, match=r"detector of 40000 rows x 40000 columns needs about \d+\.\d GiB, more than the limit"
+    ):
         synxray.Projector(np.zeros((2, 2, 2), np.uint8), backend=backend, device="cpu", detector_shape=(40000, 40000))
     assert _maxrss_mib() - before < 200  # nothing of that size was touched
 

@@ -13,10 +13,16 @@ tree, install it into a fresh virtual environment together with the index's
 - the two installed file lists are disjoint and every installed file still has the
   hash its own RECORD gives, so neither package overwrote a file of the other.
 
-The fresh environment has ``--system-site-packages`` (torch, warp, ... come from the
-system, so nothing big is downloaded); synxray goes in with ``--no-deps`` and the index's
-``kernels`` with its small dependencies (huggingface-hub, tomlkit, ...), which
-``import kernels`` needs.  Skipped only when the package index cannot be reached.
+The fresh environment sees the site-packages of the interpreter running the tests (torch,
+warp, ... come from there, so nothing big is downloaded) through a ``.pth`` file listing
+``site.getsitepackages()`` and ``site.getusersitepackages()`` of the running interpreter.
+``venv --system-site-packages`` would not do: from inside a virtual or conda environment it
+exposes the *base* interpreter's site-packages, which lack torch (issue 26).  Plain path lines
+in a ``.pth`` add the folders without running their own ``.pth`` files, so the editable install
+of this checkout stays invisible.  synxray goes in with ``--no-deps`` and the index's ``kernels``
+with its small dependencies (huggingface-hub, tomlkit, ...), which ``import kernels`` needs;
+pip installs them into the fresh environment only.  Skipped only when the package index cannot
+be reached.
 """
 
 from __future__ import annotations
@@ -84,11 +90,22 @@ def build_wheel(src_root: Path, work: Path) -> Path:
     return wheel
 
 
+def parent_site_dirs() -> list[str]:
+    """The running interpreter's site-packages folders (venv, conda env or base), user site last."""
+    import site
+
+    dirs = list(site.getsitepackages())
+    if site.ENABLE_USER_SITE:
+        dirs.append(site.getusersitepackages())
+    return [d for d in dict.fromkeys(dirs) if Path(d).is_dir()]
+
+
 def make_env(wheel: Path, other: Path, work: Path) -> Path:
-    """A fresh venv with our wheel installed first, then the index's ``kernels`` over it."""
+    """A fresh venv that sees the running interpreter's packages, with our wheel installed
+    first, then the index's ``kernels`` over it."""
     venv = work / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--without-pip", "--system-site-packages", str(venv)],
-                   check=True, timeout=120)
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
+    (site_packages(venv) / "_synxray_test_parent.pth").write_text("\n".join(parent_site_dirs()) + "\n")
     python = venv / "bin" / "python"
     _check(_pip("install", "--no-deps", "-q", str(wheel), python=python), "installing synxray")
     # with its dependencies: `import kernels` needs huggingface_hub
@@ -155,8 +172,9 @@ def test_wheel_has_only_the_synxray_namespace(installed):
     # the SR configs are package data, byte for byte the repository's
     z = zipfile.ZipFile(wheel)
     ours = {p.name: p.read_bytes() for p in (ROOT / "sr" / "configs").glob("*.yaml")}
-    packed = {n.rsplit("/", 1)[1]: z.read(n) for n in names
-              if n.startswith("synxray/sr/configs/") and n.endswith(".yaml")}
+    packed = {
+        n.rsplit("/", 1)[1]: z.read(n) for n in names if n.startswith("synxray/sr/configs/") and n.endswith(".yaml")
+    }
     assert ours and packed == ours
     # the console script points into our namespace
     (ep,) = [n for n in names if n.endswith(".dist-info/entry_points.txt")]
@@ -179,8 +197,9 @@ def test_wheel_carries_every_module_and_package_data(installed):
     for prefix, src in _SOURCE_DIRS.items():
         for py in src.rglob("*.py"):
             rel = py.relative_to(src)
-            if "__pycache__" in rel.parts or not all((src / Path(*rel.parts[:i]) / "__init__.py").is_file()
-                                                     for i in range(len(rel.parts))):
+            if "__pycache__" in rel.parts or not all(
+                (src / Path(*rel.parts[:i]) / "__init__.py").is_file() for i in range(len(rel.parts))
+            ):
                 continue
             inner = "/".join(rel.parts)
             if prefix == "synxray" and rel.parts[0] in ("kernels", "sr"):
@@ -206,8 +225,9 @@ def test_both_packages_import_from_the_fresh_env(installed, tmp_path):
     sp = site_packages(venv).resolve()
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
     # run outside the checkout, so the repository's kernels/ folder is not on sys.path
-    out = subprocess.run([str(venv / "bin" / "python"), "-c", _PROBE], cwd=tmp_path, env=env,
-                         capture_output=True, text=True, timeout=300)
+    out = subprocess.run(
+        [str(venv / "bin" / "python"), "-c", _PROBE], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     got = json.loads(out.stdout.strip().splitlines()[-1])
     for key in ("kernels", "synxray", "synxray.kernels", "synxray.sr", "project_numba", "config"):

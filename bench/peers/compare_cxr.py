@@ -6,7 +6,7 @@ The chest CT that ``diffdrr==0.6.1`` ships (``diffdrr/data/cxr.nii.gz``,
 renderers get the same volume ``mu = 0.02 * (1 + HU / 1000)`` (1/mm, clipped
 at 0) and the same cone-beam rays:
 
-* synxray: :class:`synxray.carm_render.CarmProjector`, ``model="attenuation"``
+* synxray: :class:`synxray.carm.projector.CarmProjector`, ``model="attenuation"``
   (voxel-driven bilinear splatting, ``supersample="auto"``);
 * DiffDRR: its ``DRR.render`` (Siddon: exact voxel intersection lengths) on
   the source and pixel-centre points of synxray's geometry, mapped to
@@ -97,15 +97,21 @@ def main(argv=None) -> int:
     ap.add_argument("--row-batch", type=int, default=0, help="DiffDRR rows per call (0 = all at once)")
     ap.add_argument("--out", default="bench/out/peers")
     ap.add_argument("--skip-itk", action="store_true")
-    ap.add_argument("--itk-shift", type=float, nargs="+", default=[0.0],
-                    help="ITK image origin offsets in voxels to try (the first one is the headline)")
+    ap.add_argument(
+        "--itk-shift",
+        type=float,
+        nargs="+",
+        default=[0.0],
+        help="ITK image origin offsets in voxels to try (the first one is the headline)",
+    )
     args = ap.parse_args(argv)
 
     import torch
 
     import synxray  # noqa: F401
-    from synxray.carm import Geometry, pixel_rays
-    from synxray.carm_render import CarmProjector, auto_supersample
+    from synxray.carm.geometry import Geometry, pixel_rays
+    from synxray.carm.projector import CarmProjector
+    from synxray.carm.splat import auto_supersample
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -132,14 +138,19 @@ def main(argv=None) -> int:
         return ijk @ affine[:3, :3].T + affine[:3, 3]
 
     rec = {
-        "ct": str(path), "ct_shape_synxray": list(hu.shape), "spacing_mm": spacing,
-        "geometry": base.to_dict(), "supersample": list(sub), "machine": f"{platform.node()} {platform.processor()}",
-        "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), "views": {},
+        "ct": str(path),
+        "ct_shape_synxray": list(hu.shape),
+        "spacing_mm": spacing,
+        "geometry": base.to_dict(),
+        "supersample": list(sub),
+        "machine": f"{platform.node()} {platform.processor()}",
+        "cpus": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "views": {},
         "load_s": t_load,
     }
     for backend in ("numba", "warp"):
-        proj = CarmProjector(hu, model="attenuation", spacing=spacing, supersample=sub, backend=backend,
-                             device="cpu")
+        proj = CarmProjector(hu, model="attenuation", spacing=spacing, supersample=sub, backend=backend, device="cpu")
         proj.render(base)  # compile / warm up
         rec[f"synxray_{backend}_proj"] = proj
 
@@ -170,8 +181,10 @@ def main(argv=None) -> int:
         with torch.no_grad():
             if args.row_batch:
                 W = args.size
-                parts = [drr.render(mu_ddr, src, tgt[:, r * W:(r + args.row_batch) * W])
-                         for r in range(0, args.size, args.row_batch)]
+                parts = [
+                    drr.render(mu_ddr, src, tgt[:, r * W : (r + args.row_batch) * W])
+                    for r in range(0, args.size, args.row_batch)
+                ]
                 ddr = torch.cat(parts, dim=-1)
             else:
                 ddr = drr.render(mu_ddr, src, tgt)
@@ -185,7 +198,7 @@ def main(argv=None) -> int:
         _png(out / f"{name}_diffdrr.png", ddr, vmax)
         np.save(out / f"{name}_synxray.npy", mine.astype(np.float32))
         np.save(out / f"{name}_diffdrr.npy", ddr.astype(np.float32))
-        for shift in ([] if itk is None else args.itk_shift):
+        for shift in [] if itk is None else args.itk_shift:
             img3.SetOrigin([shift * spacing[2], shift * spacing[1], shift * spacing[0]])
             key = "" if shift == args.itk_shift[0] else f"_shift{shift:+g}"
             H = W = args.size

@@ -44,9 +44,9 @@ def main(argv=None):
     a = ap.parse_args(argv)
 
     from bench.peers.compare_cxr import load
-    from synxray.carm import Geometry, pixel_rays
-    from synxray.diff import Pose, render
-    from synxray.raycast import RayProjector
+    from synxray.carm.geometry import Geometry, pixel_rays
+    from synxray.carm.pose import Pose, render
+    from synxray.carm.rays import RayProjector
 
     torch.set_num_threads(2)
     path, hu_ddr, affine, drr = load()
@@ -84,8 +84,10 @@ def main(argv=None):
 
     def ddr_forward():
         with torch.no_grad():
-            return torch.cat([drr.render(mu_ddr, src, tgt[:, r * W:(r + a.row_batch) * W])
-                              for r in range(0, a.size, a.row_batch)], dim=-1)
+            return torch.cat(
+                [drr.render(mu_ddr, src, tgt[:, r * W : (r + a.row_batch) * W]) for r in range(0, a.size, a.row_batch)],
+                dim=-1,
+            )
 
     ddr, rec["diffdrr_siddon_forward_s"] = _timed(ddr_forward, a.rounds)
     ddr = ddr.view(a.size, a.size).double().numpy()
@@ -95,7 +97,7 @@ def main(argv=None):
         s = src.clone().requires_grad_(True)
         t_ = tgt.clone().requires_grad_(True)
         for r in range(0, a.size, a.row_batch):  # backward per batch: the memory of one batch at a time
-            drr.render(mu_ddr, s, t_[:, r * W:(r + a.row_batch) * W]).sum().backward()
+            drr.render(mu_ddr, s, t_[:, r * W : (r + a.row_batch) * W]).sum().backward()
 
     _, rec["diffdrr_siddon_forward_backward_s"] = _timed(ddr_fb, a.rounds)
     print("diffdrr forward+backward", rec["diffdrr_siddon_forward_backward_s"], flush=True)

@@ -13,4 +13,4 @@ losses:
 data: {source: chest_ct, volume_size: 128, image_size: 128, n_train: 60, n_val: 4, n_test: 12, crop: 48,
        crops_per_pair: 5, kernels: [pil_bicubic], cache_dir: .cache/sr}
 train: {epochs: 1000, max_steps: 200, batch_size: 4, lr: 1.0e-4, val_every: 5, log_every: 10,
-        out_dir: runs/cpu_ttsr_fd, threads: 1, progress: false}
+        out_dir: runs/cpu_ttsr_fd, threads: 1, progress: true}

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from synxray import atomic
+from synxray._shared import atomic
 
 #: Subcommand modules, in the order ``synxray --help`` lists them.
 MODULES = ("demo", "dataset", "render", "sweep", "carm", "register", "fetch_example", "sr", "serve")
@@ -22,5 +22,5 @@ class UsageError(Exception):
 
 
 def save_png_atomic(path, img8: np.ndarray) -> None:
-    """Write an 8-bit image as PNG atomically (:mod:`synxray.atomic`: no partial files, umask honoured)."""
+    """Write an 8-bit image as PNG atomically (:mod:`synxray._shared.atomic`: no partial files, umask honoured)."""
     atomic.write_image(path, img8, "PNG")

@@ -26,60 +26,116 @@ from synxray.commands import UsageError
 def _common(p, *, crop=True, test_groups=30):
     p.add_argument("-o", "--output", required=True, help="output folder (new, empty, or a build to resume)")
     p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
-    p.add_argument("--limit", type=int, default=None,
-                   help="quick trial: build only the first N training pairs and at most N test groups "
-                        "(unless --test-groups is given)")
+    p.add_argument(
+        "--limit",
+        type=int,
+        default=None,
+        help="quick trial: build only the first N training pairs and at most N test groups "
+        "(unless --test-groups is given)",
+    )
     p.add_argument("--image-size", type=int, default=512, help="view side in pixels (default 512)")
     if crop:
         p.add_argument("--crop-size", type=int, default=160, help="crop side in pixels (default 160)")
-    p.add_argument("--kernel", default="pil_bicubic",
-                   help="LR degradation kernel recorded / applied (synxray.degrade; default pil_bicubic)")
+    p.add_argument(
+        "--kernel",
+        default="pil_bicubic",
+        help="LR degradation kernel recorded / applied (synxray.degrade; default pil_bicubic)",
+    )
     if test_groups is None:
-        p.add_argument("--test-groups", type=int, default=None,
-                       help="test groups of 1 HR + 4 references (default min(23, (images - 2) // 5))")
+        p.add_argument(
+            "--test-groups",
+            type=int,
+            default=None,
+            help="test groups of 1 HR + 4 references (default min(23, (images - 2) // 5))",
+        )
     else:
-        p.add_argument("--test-groups", type=int, default=None,
-                       help=f"test groups of 1 HR + 4 references (default {test_groups}, or N with --limit N)")
+        p.add_argument(
+            "--test-groups",
+            type=int,
+            default=None,
+            help=f"test groups of 1 HR + 4 references (default {test_groups}, or N with --limit N)",
+        )
         p.set_defaults(default_test_groups=test_groups)
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                   help="local worker processes (default: the CPU count)")
+    p.add_argument(
+        "--workers", type=int, default=os.cpu_count() or 1, help="local worker processes (default: the CPU count)"
+    )
     p.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
-    p.add_argument("--scheduler-timeout", type=float, default=20.0,
-                   help="seconds to wait for the Dask scheduler (default 20)")
+    p.add_argument(
+        "--scheduler-timeout", type=float, default=20.0, help="seconds to wait for the Dask scheduler (default 20)"
+    )
     p.add_argument("--block", type=int, default=8, help="pairs (or test groups) per task (default 8)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def _ct_args(p):
-    p.add_argument("--ct", nargs="+", required=True, metavar="PATH",
-                   help="CT series: DICOM folder / NIfTI (synxray.load_ct), .npy uint8 volume, or phantom:N")
-    p.add_argument("--patient", nargs="+", default=None, metavar="ID",
-                   help="patient id per --ct series (default: the loader's PatientID, else ct0, ct1, ...)")
-    p.add_argument("--test-patient", default=None,
-                   help="patient held out of training (default: the last patient named)")
+    p.add_argument(
+        "--ct",
+        nargs="+",
+        required=True,
+        metavar="PATH",
+        help="CT series: DICOM folder / NIfTI (synxray.load_ct), .npy uint8 volume, or phantom:N",
+    )
+    p.add_argument(
+        "--patient",
+        nargs="+",
+        default=None,
+        metavar="ID",
+        help="patient id per --ct series (default: the loader's PatientID, else ct0, ct1, ...)",
+    )
+    p.add_argument(
+        "--test-patient", default=None, help="patient held out of training (default: the last patient named)"
+    )
     p.add_argument("--size", default=None, help="S (410 pairs), L (1350 pairs) or a pair count")
-    p.add_argument("--view", default="slice",
-                   help="CT view at angles (0, 0), passed to synxray.load_ct: slice, ap, pa, lateral, axial")
-    p.add_argument("--fit", default="diagonal", choices=("diagonal", "axis"),
-                   help="scale the CT so its box diagonal spans the view (no view cropped; default) or its "
-                        "longest axis (fills the frame like the thesis's 512x512 slices; oblique views lose corners)")
+    p.add_argument(
+        "--view",
+        default="slice",
+        help="CT view at angles (0, 0), passed to synxray.load_ct: slice, ap, pa, lateral, axial",
+    )
+    p.add_argument(
+        "--fit",
+        default="diagonal",
+        choices=("diagonal", "axis"),
+        help="scale the CT so its box diagonal spans the view (no view cropped; default) or its "
+        "longest axis (fills the frame like the thesis's 512x512 slices; oblique views lose corners)",
+    )
     p.add_argument("--backend", default="warp", help="renderer: warp or numba (default warp)")
-    p.add_argument("--splat", default=None, choices=("bilinear", "nearest"),
-                   help="projector splat of --model lut: bilinear (anti-aliased, default) or nearest (thesis-exact "
-                        "bins, grid streaks in oblique views)")
-    p.add_argument("--model", default="lut", choices=("lut", "physics"),
-                   help="render model: lut (the thesis projector, default) or physics (materials from HU, a SpekPy "
-                        "tube spectrum, optional quantum noise; Warp rays)")
+    p.add_argument(
+        "--splat",
+        default=None,
+        choices=("bilinear", "nearest"),
+        help="projector splat of --model lut: bilinear (anti-aliased, default) or nearest (thesis-exact "
+        "bins, grid streaks in oblique views)",
+    )
+    p.add_argument(
+        "--model",
+        default="lut",
+        choices=("lut", "physics"),
+        help="render model: lut (the thesis projector, default) or physics (materials from HU, a SpekPy "
+        "tube spectrum, optional quantum noise; Warp rays)",
+    )
     p.add_argument("--kvp", type=float, default=None, help="--model physics: tube voltage in kV (default 120)")
-    p.add_argument("--mas", type=float, default=None,
-                   help="--model physics: tube current-time product per view in mAs (default 1)")
-    p.add_argument("--noise", action="store_true",
-                   help="--model physics: Poisson quantum noise, seeded per view from --seed (recorded)")
-    p.add_argument("--display-window", type=float, nargs=2, default=None, metavar=("LO", "HI"),
-                   help="--model physics: window of -log(I/I0) (default: 0.5 and 99.5 percentiles of each view)")
-    p.add_argument("--device", default=None,
-                   help="Warp device, e.g. cpu or cuda:0 (default: best present, as in render; recorded in the "
-                        "manifest; rebuilds are byte-identical on the Warp CPU backend)")
+    p.add_argument(
+        "--mas", type=float, default=None, help="--model physics: tube current-time product per view in mAs (default 1)"
+    )
+    p.add_argument(
+        "--noise",
+        action="store_true",
+        help="--model physics: Poisson quantum noise, seeded per view from --seed (recorded)",
+    )
+    p.add_argument(
+        "--display-window",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("LO", "HI"),
+        help="--model physics: window of -log(I/I0) (default: 0.5 and 99.5 percentiles of each view)",
+    )
+    p.add_argument(
+        "--device",
+        default=None,
+        help="Warp device, e.g. cpu or cuda:0 (default: best present, as in render; recorded in the "
+        "manifest; rebuilds are byte-identical on the Warp CPU backend)",
+    )
 
 
 def add_parser(sub) -> None:
@@ -88,9 +144,14 @@ def add_parser(sub) -> None:
     r = kinds.add_parser("refsr", help="SynXray RefSR from CT series (thesis 6.2.1)")
     _ct_args(r)
     _common(r)
-    r.add_argument("--min-body", type=float, default=0.5, metavar="F",
-                   help="least body fraction of a training crop (input patch, pixels with I > 4); boxes below "
-                        "are redrawn, up to 16 seeded tries per crop (default 0.5; 0: crops anywhere)")
+    r.add_argument(
+        "--min-body",
+        type=float,
+        default=0.5,
+        metavar="F",
+        help="least body fraction of a training crop (input patch, pixels with I > 4); boxes below "
+        "are redrawn, up to 16 seeded tries per crop (default 0.5; 0: crops anywhere)",
+    )
     r.set_defaults(func=run, default_size="S")
     s = kinds.add_parser("sisr", help="SISR pairs: HR inputs of the RefSR selection, LR x4 (thesis 6.2.3)")
     _ct_args(s)
@@ -116,8 +177,10 @@ def _test_groups(args) -> None:
     args.test_groups = args.default_test_groups
     if args.limit is not None and args.limit < args.test_groups:
         args.test_groups = args.limit
-        _log(f"--limit {args.limit}: at most {args.limit} training pairs and {args.limit} of "
-             f"{args.default_test_groups} test groups (pass --test-groups to choose)")
+        _log(
+            f"--limit {args.limit}: at most {args.limit} training pairs and {args.limit} of "
+            f"{args.default_test_groups} test groups (pass --test-groups to choose)"
+        )
 
 
 def _check_args(args) -> None:
@@ -125,7 +188,7 @@ def _check_args(args) -> None:
         raise UsageError(f"--workers must be at least 1, got {args.workers}")
     _test_groups(args)
     if args.kind in ("refsr", "sisr"):
-        from synxray.devices import resolve
+        from synxray._shared.devices import resolve
 
         if args.model == "physics" and args.backend != "warp":
             raise UsageError(f"--model physics casts its rays with Warp; use --backend warp, not {args.backend!r}")
@@ -135,11 +198,27 @@ def _check_args(args) -> None:
 def _plan_ct(args, patients, test_patient=True):
     from synxray.datasets import plan_refsr, plan_sisr
 
-    common = dict(patients=patients, size=args.size or args.default_size, seed=args.seed,
-                  image_size=args.image_size, kernel=args.kernel, limit=args.limit, test_groups=args.test_groups,
-                  test_patient=args.test_patient if test_patient else None, block=args.block,
-                  backend=args.backend, device=args.device, view=args.view, fit=args.fit, splat=args.splat,
-                  model=args.model, kvp=args.kvp, mas=args.mas, noise=args.noise, window=args.display_window)
+    common = dict(
+        patients=patients,
+        size=args.size or args.default_size,
+        seed=args.seed,
+        image_size=args.image_size,
+        kernel=args.kernel,
+        limit=args.limit,
+        test_groups=args.test_groups,
+        test_patient=args.test_patient if test_patient else None,
+        block=args.block,
+        backend=args.backend,
+        device=args.device,
+        view=args.view,
+        fit=args.fit,
+        splat=args.splat,
+        model=args.model,
+        kvp=args.kvp,
+        mas=args.mas,
+        noise=args.noise,
+        window=args.display_window,
+    )
     if args.kind == "refsr":
         return plan_refsr(args.ct, crop=args.crop_size, min_body=args.min_body, **common)
     return plan_sisr(args.ct, **common)
@@ -152,9 +231,11 @@ def _report(kind, out, plan, summary) -> None:
         print(f"{out}: {kind} dataset already complete ({recs}); nothing to do")
         return
     verb = "resumed and finished" if summary["state"] == "resumed" else "built"
-    print(f"{verb} {kind} dataset in {out}: records {recs}; {c['files']} files; "
-          f"{summary['views']} images rendered/read in {summary['seconds']:.1f} s "
-          f"({summary['images_per_s']:.2f} images/s)")
+    print(
+        f"{verb} {kind} dataset in {out}: records {recs}; {c['files']} files; "
+        f"{summary['views']} images rendered/read in {summary['seconds']:.1f} s "
+        f"({summary['images_per_s']:.2f} images/s)"
+    )
 
 
 def run(args) -> int:
@@ -166,8 +247,13 @@ def run(args) -> int:
     out = Path(args.output)
     state = check_output(out)
     progress = not args.quiet
-    opts = dict(workers=args.workers, scheduler=args.scheduler, scheduler_timeout=args.scheduler_timeout,
-                progress=progress, log=_log)
+    opts = dict(
+        workers=args.workers,
+        scheduler=args.scheduler,
+        scheduler_timeout=args.scheduler_timeout,
+        progress=progress,
+        log=_log,
+    )
     if args.kind == "xray":
         from synxray.datasets import plan_xray
         from synxray.datasets.sources import list_radiographs
@@ -178,11 +264,21 @@ def run(args) -> int:
         auto = max(0, min(23, (len(names) - 2) // 5))
         if args.test_groups is None and args.limit is not None and args.limit < auto:
             args.test_groups = args.limit
-            _log(f"--limit {args.limit}: at most {args.limit} training pairs and {args.limit} of {auto} test "
-                 "groups (pass --test-groups to choose)")
-        plan = plan_xray(names, seed=args.seed, image_size=args.image_size, crop=args.crop_size,
-                         kernel=args.kernel, limit=args.limit, test_groups=args.test_groups, block=args.block,
-                         images_dir=args.images)
+            _log(
+                f"--limit {args.limit}: at most {args.limit} training pairs and {args.limit} of {auto} test "
+                "groups (pass --test-groups to choose)"
+            )
+        plan = plan_xray(
+            names,
+            seed=args.seed,
+            image_size=args.image_size,
+            crop=args.crop_size,
+            kernel=args.kernel,
+            limit=args.limit,
+            test_groups=args.test_groups,
+            block=args.block,
+            images_dir=args.images,
+        )
         summary = build(plan, out, images_dir=args.images, **opts)
         _report("xray", out, plan, summary)
         return 0
@@ -200,20 +296,35 @@ def run(args) -> int:
 
     for spec in args.ct:
         if parse_ct_spec(spec)["kind"] != "ct" and args.view != "slice":
-            raise UsageError(f"--ct {spec!r}: --view {args.view} needs a CT file read by synxray.load_ct; "
-                             "phantom and .npy volumes are used as stored")
+            raise UsageError(
+                f"--ct {spec!r}: --view {args.view} needs a CT file read by synxray.load_ct; "
+                "phantom and .npy volumes are used as stored"
+            )
     # check every option before the (slow) CT loading; patient ids may still come from the files
     _plan_ct(args, args.patient or resolve_patients(args.ct), test_patient=bool(args.patient))
+    from synxray.datasets.generate import discard_empty_work
     from synxray.datasets.lock import BuildLock
 
-    with BuildLock(out / ".work" / "lock", log=_log):  # held from the first file written to the last
-        volumes = prepare_volumes(args.ct, out / ".work", args.image_size, log=_log if progress else None,
-                                  view=args.view, fit=args.fit, model=args.model)
-        patients = resolve_patients(args.ct, args.patient, [v["patient"] for v in volumes])
-        plan = _plan_ct(args, patients)
-        if plan.config["held_out"] is None:
-            _log(f"note: one patient only ({patients[0]}); no patient is held out of training")
-        summary = build(plan, out, volumes=volumes, lock_held=True, **opts)
+    created = not out.exists()
+    try:
+        with BuildLock(out / ".work" / "lock", log=_log):  # held from the first file written to the last
+            volumes = prepare_volumes(
+                args.ct,
+                out / ".work",
+                args.image_size,
+                log=_log if progress else None,
+                view=args.view,
+                fit=args.fit,
+                model=args.model,
+            )
+            patients = resolve_patients(args.ct, args.patient, [v["patient"] for v in volumes])
+            plan = _plan_ct(args, patients)
+            if plan.config["held_out"] is None:
+                _log(f"note: one patient only ({patients[0]}); no patient is held out of training")
+            summary = build(plan, out, volumes=volumes, lock_held=True, **opts)
+    except BaseException:
+        discard_empty_work(out, created)  # a failure before any work leaves no empty .work folder
+        raise
     _report(args.kind, out, plan, summary)
     return 0
 

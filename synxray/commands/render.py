@@ -8,17 +8,27 @@ from synxray.commands._ct import add_input_args, add_projector_args, load_input,
 def add_parser(sub) -> None:
     r = sub.add_parser("render", help="render one view of a CT volume to .png (8-bit), .tif or .npy (float32)")
     add_input_args(r)
-    r.add_argument("-o", "--output", required=True,
-                   help="output image: .png (8-bit clip(I, 0, 255)), .tif/.tiff or .npy (float32 I)")
-    r.add_argument("--angles", nargs=2, type=float, default=None, metavar=("TX", "TY"),
-                   help="degrees about the row axis (C-arm orbit) and the column axis (tilt); default 0 0, "
-                        "or the pose saved in the --geometry file")
+    r.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        help="output image: .png (8-bit clip(I, 0, 255)), .tif/.tiff or .npy (float32 I)",
+    )
+    r.add_argument(
+        "--angles",
+        nargs=2,
+        type=float,
+        default=None,
+        metavar=("TX", "TY"),
+        help="degrees about the row axis (C-arm orbit) and the column axis (tilt); default 0 0, "
+        "or the pose saved in the --geometry file",
+    )
     add_projector_args(r)
     r.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from synxray.io import check_output_path, save_image
+    from synxray._shared.images import check_output_path, save_image
 
     out = check_output_path(args.output)  # fail before loading anything
     vol = load_input(args)
@@ -36,6 +46,8 @@ def run(args) -> int:
     save_image(out, img, invert=args.invert)
     h, w = proj.detector_shape
     n, vh, vw = vol.shape
-    print(f"wrote {out} ({h} rows x {w} columns, view {args.view}, angles {angles[0]:g} {angles[1]:g}; "
-          f"volume {n} slices x {vh} rows x {vw} columns; backend {proj.backend}, device {proj.device})")
+    print(
+        f"wrote {out} ({h} rows x {w} columns, view {args.view}, angles {angles[0]:g} {angles[1]:g}; "
+        f"volume {n} slices x {vh} rows x {vw} columns; backend {proj.backend}, device {proj.device})"
+    )
     return 0

@@ -14,19 +14,45 @@ _LOOPBACK = ("127.0.0.1", "localhost", "::1")
 def add_parser(sub) -> None:
     c = sub.add_parser("serve", help="live C-arm simulator in the browser (needs the 'serve' extra)")
     add_input_args(c)
-    c.add_argument("--host", default="127.0.0.1",
-                   help="address to listen on (default 127.0.0.1: this machine only)")
+    c.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
+    c.add_argument(
+        "--allow-host",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="also answer to this Host name (repeatable; e.g. a DNS name of this machine); every other "
+        "name is refused, whatever --host, against DNS rebinding",
+    )
     c.add_argument("--port", type=int, default=8000, help="TCP port (default 8000; 0 picks a free one)")
     c.add_argument("--size", type=int, default=256, help="initial detector pixels per side (default 256)")
-    c.add_argument("--max-size", type=int, default=1024,
-                   help="largest detector size the page may ask for (default 1024)")
-    c.add_argument("--model", default="lut", choices=("lut", "attenuation", "physics"),
-                   help="initial model (default lut; physics: 120 kVp, 1 mAs, no noise until the page asks)")
-    c.add_argument("--splat", default="nearest", choices=("nearest", "area", "bilinear"),
-                   help="initial voxel splat (default nearest: the thesis, and several times faster than area for "
-                        "a new pose; area is free of grid artefacts)")
-    c.add_argument("--backend", default="auto",
-                   help="auto (default: warp on a CUDA device, else numba, the faster CPU path), warp or numba")
+    c.add_argument(
+        "--max-size", type=int, default=1024, help="largest detector size the page may ask for (default 1024)"
+    )
+    c.add_argument(
+        "--model",
+        default="lut",
+        choices=("lut", "attenuation", "physics"),
+        help="initial model (default lut; physics: 120 kVp, 1 mAs, no noise until the page asks)",
+    )
+    c.add_argument(
+        "--splat",
+        default="area",
+        choices=("nearest", "area", "bilinear"),
+        help="initial voxel splat (default area: free of grid artefacts; nearest is the thesis, with a "
+        "cross through the principal point where a voxel is not one pixel)",
+    )
+    c.add_argument(
+        "--budget-ms",
+        type=float,
+        default=35.0,
+        help="frame budget of the preview frames sent while the pose moves, ms (default 35); the "
+        "full-quality frame follows when the pose stops",
+    )
+    c.add_argument(
+        "--backend",
+        default="auto",
+        help="auto (default: warp on a CUDA device, else numba, the faster CPU path), warp or numba",
+    )
     c.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: best present)")
     c.set_defaults(func=run)
 
@@ -55,33 +81,59 @@ def run(args) -> int:
         import uvicorn  # noqa: F401
         import websockets  # noqa: F401
     except ImportError as exc:
-        raise UsageError(f"synxray serve needs the serve extra ({exc.name} is missing): "
-                         "pip install torch==2.13.0 -e '.[serve]'") from None
-    from synxray.serve.app import LOOPBACK_HOSTS, bind_socket, create_app, make_server
+        raise UsageError(
+            f"synxray serve needs the serve extra ({exc.name} is missing): pip install torch==2.13.0 -e '.[serve]'"
+        ) from None
+    from synxray.serve.app import allowed_hosts_for, bind_socket, create_app, make_server
     from synxray.serve.simulator import Simulator
 
     if not 0 <= args.port <= 65535:
         raise UsageError(f"--port {args.port} is out of range; use 0..65535")
     if not 16 <= args.max_size <= 4096:
         raise UsageError(f"--max-size {args.max_size} is out of range; use 16..4096")
+    if not 1 <= args.budget_ms <= 10000:
+        raise UsageError(f"--budget-ms {args.budget_ms:g} is out of range; use 1..10000")
     if not 16 <= args.size <= args.max_size:
         raise UsageError(f"--size {args.size} is out of range; use 16..{args.max_size} (--max-size)")
+    hosts = allowed_hosts_for(args.host, args.allow_host)  # an allow-list whatever the bind address
+    from synxray._shared.progress import quiet, stage
+
     sock = bind_socket(args.host, args.port)  # a busy port fails before the CT loads
     try:
+        stage("loading the CT and compiling the first frame")
         vol = load_input(args)
-        sim = Simulator(vol, model=args.model, splat=args.splat, size=args.size, max_size=args.max_size,
-                        backend=args.backend, device=args.device, input_args=_input_args(args))
+        sim = Simulator(
+            vol,
+            model=args.model,
+            splat=args.splat,
+            size=args.size,
+            max_size=args.max_size,
+            backend=args.backend,
+            device=args.device,
+            input_args=_input_args(args),
+            budget_s=args.budget_ms / 1000.0,
+        )
         sim.render(sim.defaults)  # compile the kernels before the first page asks
-        # answer to the loopback names and the address asked for; a wildcard bind answers to any name
-        hosts = ["*"] if args.host in ("0.0.0.0", "::", "") else [*LOOPBACK_HOSTS, args.host.strip("[]")]
+        sim.warm_levels()  # build the preview levels and compile their kernels too
         server = make_server(create_app(sim, allowed_hosts=hosts))
         host, port = sock.getsockname()[:2]
         shown = f"[{host}]" if ":" in host else host
+        quiet()  # ready: no more status lines while it serves
         if args.host not in _LOOPBACK:
-            print(f"synxray serve: warning: listening on {args.host}: anyone who can reach this address can "
-                  "use the simulator", file=sys.stderr)
-        print(f"synxray serve: {vol.shape[0]}x{vol.shape[1]}x{vol.shape[2]} voxels, backend {sim.backend}; "
-              f"open http://{shown}:{port}/ (Ctrl-C stops)", flush=True)
+            print(
+                f"synxray serve: warning: listening on {args.host}: anyone who can reach this address can "
+                "use the simulator",
+                file=sys.stderr,
+            )
+            print(
+                f"synxray serve: answering to Host {', '.join(hosts)} only (add names with --allow-host)",
+                file=sys.stderr,
+            )
+        print(
+            f"synxray serve: {vol.shape[0]}x{vol.shape[1]}x{vol.shape[2]} voxels, backend {sim.backend}; "
+            f"open http://{shown}:{port}/ (Ctrl-C stops)",
+            flush=True,
+        )
         # uvicorn re-raises the signal that stopped it once it has shut down; turn SIGTERM into the
         # same clean exit as Ctrl-C
         previous = signal.signal(signal.SIGTERM, _raise_interrupt)

@@ -22,24 +22,39 @@ def add_parser(sub) -> None:
     t.set_defaults(func=run_train)
     e = s.add_parser("eval", help="PSNR/SSIM per degradation kernel, tables and panels")
     e.add_argument("--checkpoint", action="append", required=True, help="checkpoint .pt (repeat for several methods)")
-    e.add_argument("--data", required=True,
-                   help="a 'synxray dataset' folder (its test split), a folder with manifest.jsonl, "
-                        "or 'rendered' for the checkpoint config's held-out test views")
-    e.add_argument("--kernels", default="pil_bicubic,pil_nearest,pil_bilinear,cv_cubic,cv_linear",
-                   help="comma-separated degradation kernels (default all five)")
-    e.add_argument("--levels", default=None,
-                   help="comma-separated reference levels of a RefSR test split, e.g. 1,2 (default all; L1 is the headline)")
+    e.add_argument(
+        "--data",
+        required=True,
+        help="a 'synxray dataset' folder (its test split), a folder with manifest.jsonl, "
+        "or 'rendered' for the checkpoint config's held-out test views",
+    )
+    e.add_argument(
+        "--kernels",
+        default="pil_bicubic,pil_nearest,pil_bilinear,cv_cubic,cv_linear",
+        help="comma-separated degradation kernels (default all five)",
+    )
+    e.add_argument(
+        "--levels",
+        default=None,
+        help="comma-separated reference levels of a RefSR test split, e.g. 1,2 (default all; L1 is the headline)",
+    )
     e.add_argument("--limit", type=int, default=None, help="evaluate only the first N test images per kernel and level")
     e.add_argument("-o", "--output", default="sr_eval", help="output folder (default sr_eval)")
     e.add_argument("--panels", type=int, default=3, help="test images in the PNG panels (default 3; 0: none)")
     e.add_argument("--device", default="auto", help="torch device (default: cuda if present, else cpu)")
     e.set_defaults(func=run_eval)
     i = s.add_parser("infer", help="super-resolve one LR image with a reference")
-    i.add_argument("--checkpoint", required=True, help="checkpoint .pt written by 'synxray sr train' (last.pt or best.pt)")
+    i.add_argument(
+        "--checkpoint", required=True, help="checkpoint .pt written by 'synxray sr train' (last.pt or best.pt)"
+    )
     i.add_argument("--lr", required=True, help="LR image (8-bit gray or converted to gray)")
     i.add_argument("--ref", help="reference image, sides multiples of 4 (needed by TTSR models)")
-    i.add_argument("-o", "--output", required=True,
-                   help="output image; the suffix names the format: .png, .tif/.tiff, .jpg/.jpeg (lossy), .npy")
+    i.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        help="output image; the suffix names the format: .png, .tif/.tiff, .jpg/.jpeg (lossy), .npy",
+    )
     i.add_argument("--device", default="auto", help="torch device: auto (cuda if present, else cpu), cpu, cuda:0, ...")
     i.set_defaults(func=run_infer)
 
@@ -54,17 +69,28 @@ def _logging():
 
 
 def run_train(args) -> int:
+    import os
+
     from synxray.sr.config import load_config
     from synxray.sr.train import train
-
-    import os
 
     _logging()
     p = Path(args.config)
     if p.is_file() and p.suffix.lower() not in (".yaml", ".yml", ".json"):
-        raise UsageError(f"{p} is not a YAML config (suffix {p.suffix or 'none'}); "
-                         "give an experiment file such as sr/configs/ttsr_fd.yaml, the data path goes in data.*_path")
-    cfg = load_config(p, args.overrides)
+        raise UsageError(
+            f"{p} is not a YAML config (suffix {p.suffix or 'none'}); "
+            "give an experiment file such as sr/configs/ttsr_fd.yaml, the data path goes in data.*_path"
+        )
+    import yaml
+
+    try:
+        cfg = load_config(p, args.overrides)
+    except yaml.YAMLError as exc:  # a dotted override or a config YAML cannot parse (also !!python tags)
+        first = " ".join(str(exc).split())[:160]
+        raise UsageError(
+            f"cannot parse the config or an override as YAML ({first}); write overrides as "
+            "key=value with plain YAML values, e.g. train.max_steps=100"
+        ) from None
     summary = train(cfg)
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps(summary))
@@ -72,14 +98,11 @@ def run_train(args) -> int:
 
 
 def _read_gray(path) -> np.ndarray:
-    from PIL import Image
+    from synxray._shared.images import read_image
 
     if not Path(path).is_file():
         raise UsageError(f"image {path} not found")
-    try:
-        return np.asarray(Image.open(path).convert("L"))
-    except Exception:
-        raise UsageError(f"{path} is not a readable image") from None
+    return read_image(path, "image", gray=True)  # claimed size checked before decoding
 
 
 def _levels(arg, data) -> list:
@@ -102,11 +125,10 @@ def _levels(arg, data) -> list:
 
 
 def run_eval(args) -> int:
-    from tqdm import tqdm
-
+    from synxray._shared.progress import Progress
     from synxray.degrade import KERNELS
     from synxray.sr.archs import Bicubic
-    from synxray.sr.data import PairDataset, open_folder, synxray_s
+    from synxray.sr.data import PairDataset, open_folder, rendered_views
     from synxray.sr.evaluate import evaluate, load_model, save_panels, write_table
 
     _logging()
@@ -126,16 +148,18 @@ def run_eval(args) -> int:
     sets = {}
     if args.data == "rendered":
         d = cfg["data"]
-        views = synxray_s(d["source"], d["volume_size"], d["image_size"], d["n_train"], d["n_val"], d["n_test"], d["seed"], d["cache_dir"])
+        views = rendered_views(d)  # with the config's test-angle rule (and test CT, if it names one)
         hr, ref, _ = views["test"]
         sets = {(None, k): PairDataset(hr, ref, None, 1, (k,)) for k in kernels}
     else:
         sets = {(lv, k): open_folder(args.data, "test", k, level=lv) for lv in levels for k in kernels}
     sizes = {key: len(ds) if args.limit is None else min(args.limit, len(ds)) for key, ds in sets.items()}
     total = sum(sizes.values())
-    print(f"evaluating {len(nets)} methods on {total} test images ({len(levels)} level(s) x {len(kernels)} kernel(s))",
-          file=sys.stderr)
-    bar = tqdm(total=total, desc="sr eval", unit="img", file=sys.stderr, dynamic_ncols=True)
+    print(
+        f"evaluating {len(nets)} methods on {total} test images ({len(levels)} level(s) x {len(kernels)} kernel(s))",
+        file=sys.stderr,
+    )
+    bar = Progress(total, "sr eval", "img", file=sys.stderr)  # a line every 2 s with the ETA off a terminal
     t_start, done = time.perf_counter(), [0]
 
     def tick():
@@ -143,8 +167,10 @@ def run_eval(args) -> int:
         done[0] += 1
         if done[0] == min(3, total) and total > done[0]:
             per = (time.perf_counter() - t_start) / done[0]
-            tqdm.write(f"estimated time: {per * (total - done[0]):.0f} s more for {total - done[0]} images "
-                       f"({per:.1f} s per image, all methods)", file=sys.stderr)
+            bar.write(
+                f"estimated time: {per * (total - done[0]):.0f} s more for {total - done[0]} images "
+                f"({per:.1f} s per image, all methods)"
+            )
 
     by_level = {}
     try:
@@ -153,8 +179,11 @@ def run_eval(args) -> int:
             r = evaluate(nets, ds, args.device, keep=args.panels, limit=args.limit, progress=tick)
             label = f"L{lv}" if lv is not None else "all"
             by_level.setdefault(label, {})[k] = r
-            tqdm.write(f"{label} {k}: " + ", ".join(f"{n} {x['psnr']:.3f}/{x['ssim']:.4f}" for n, x in r.items())
-                       + f"  ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+            bar.write(
+                f"{label} {k}: "
+                + ", ".join(f"{n} {x['psnr']:.3f}/{x['ssim']:.4f}" for n, x in r.items())
+                + f"  ({time.perf_counter() - t0:.1f} s)"
+            )
             if args.panels and lv == levels[0]:
                 save_panels(r, ds, args.output, f"panel_{k}")
     finally:
@@ -183,11 +212,11 @@ def run_infer(args) -> int:
     sr8 = infer(net, lr8, ref8, args.device)
     dt = time.perf_counter() - t0
     if fmt == "npy":
-        from synxray.atomic import write_npy
+        from synxray._shared.atomic import write_npy
 
         write_npy(args.output, sr8)
     else:
-        from synxray.atomic import write_image
+        from synxray._shared.atomic import write_image
 
         write_image(args.output, sr8, fmt)
     print(f"wrote {args.output} ({sr8.shape[0]}x{sr8.shape[1]}, {fmt}) in {dt:.2f} s")

@@ -18,21 +18,41 @@ def add_parser(sub) -> None:
     s = sub.add_parser("sweep", help="render every view of an angle grid (one file per view) into a folder")
     add_input_args(s)
     s.add_argument("-o", "--output", required=True, help="output folder")
-    s.add_argument("--x", nargs=3, type=float, required=True, metavar=("START", "STOP", "STEP"),
-                   help="tx grid in degrees, stop inclusive (C-arm orbit; thesis -120 120 5)")
-    s.add_argument("--y", nargs=3, type=float, required=True, metavar=("START", "STOP", "STEP"),
-                   help="ty grid in degrees, stop inclusive (tilt; thesis -30 30 5)")
-    s.add_argument("--format", default="png", choices=("png", "tif", "npy"),
-                   help="file type per view (default png, 8-bit)")
+    s.add_argument(
+        "--x",
+        nargs=3,
+        type=float,
+        required=True,
+        metavar=("START", "STOP", "STEP"),
+        help="tx grid in degrees, stop inclusive (C-arm orbit; thesis -120 120 5)",
+    )
+    s.add_argument(
+        "--y",
+        nargs=3,
+        type=float,
+        required=True,
+        metavar=("START", "STOP", "STEP"),
+        help="ty grid in degrees, stop inclusive (tilt; thesis -30 30 5)",
+    )
+    s.add_argument(
+        "--format", default="png", choices=("png", "tif", "npy"), help="file type per view (default png, 8-bit)"
+    )
     s.add_argument("--block", type=int, default=16, help="views rendered per Projector.sweep call (default 16)")
-    add_projector_args(s)
+    add_projector_args(s, splat="bilinear")  # nearest leaves dot holes at tx = +-90, ty != 0 (issue 26)
     s.set_defaults(func=run)
 
 
 def grid(start: float, stop: float, step: float, name: str) -> list:
     """``start, start + step, ...`` up to and including ``stop`` (within 1e-9 of a step)."""
+    from synxray.carm.geometry import MAX_DEG
+
     if not all(math.isfinite(v) for v in (start, stop, step)):
         raise UsageError(f"--{name} START STOP STEP must be finite numbers")
+    if max(abs(start), abs(stop), abs(step)) > MAX_DEG:
+        raise UsageError(
+            f"--{name} {start:g} {stop:g} {step:g}: angles must be at most {MAX_DEG:g} degrees in "
+            "magnitude (the same bound as a geometry's)"
+        )
     if step == 0 or (stop - start) * step < 0:
         raise UsageError(f"--{name} {start:g} {stop:g} {step:g}: STEP must be non-zero and point from START to STOP")
     count = int(math.floor((stop - start) / step + 1e-9)) + 1
@@ -46,10 +66,9 @@ def _tag(a: float) -> str:
 
 
 def run(args) -> int:
-    from tqdm import tqdm
-
-    from synxray.atomic import deferred_interrupt, sync_files, write_text
-    from synxray.io import save_image
+    from synxray._shared.atomic import deferred_interrupt, sync_files, write_text
+    from synxray._shared.images import save_image
+    from synxray._shared.progress import Progress
 
     xs, ys = grid(*args.x, "x"), grid(*args.y, "y")
     angles = [(tx, ty) for tx in xs for ty in ys]
@@ -66,13 +85,15 @@ def run(args) -> int:
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise UsageError(f"cannot create the output folder {out}: {exc.strerror or exc}; choose a writable path") from None
+        raise UsageError(
+            f"cannot create the output folder {out}: {exc.strerror or exc}; choose a writable path"
+        ) from None
     rows = []
 
     def index():  # angles.csv lists exactly the views on disk, so an interrupted sweep is consistent
         write_text(out / "angles.csv", "file,tx_deg,ty_deg\n" + "".join(rows))
 
-    with tqdm(total=len(angles), unit="view", desc="sweep", file=sys.stderr, dynamic_ncols=True) as bar:
+    with Progress(len(angles), "sweep", "view", file=sys.stderr) as bar:  # a line every 2 s off a terminal
         for b in range(0, len(angles), args.block):
             views = proj.sweep(angles[b : b + args.block]).cpu().numpy()
             with deferred_interrupt():  # a Ctrl-C lands between blocks, never between a view and its row
@@ -85,7 +106,9 @@ def run(args) -> int:
                 index()
             bar.update(len(views))
     h, w = proj.detector_shape
-    print(f"wrote {len(angles)} views ({len(xs)} x {len(ys)}, {h} rows x {w} columns, {args.format}) and "
-          f"angles.csv to {out} "
-          f"[view {args.view}, backend {proj.backend}, device {proj.device}]")
+    print(
+        f"wrote {len(angles)} views ({len(xs)} x {len(ys)}, {h} rows x {w} columns, {args.format}) and "
+        f"angles.csv to {out} "
+        f"[view {args.view}, backend {proj.backend}, device {proj.device}]"
+    )
     return 0

@@ -16,13 +16,42 @@ Example::
 
 from synxray.datasets.generate import build, check_output, fluoroscopy, prepare_volumes, run_task
 from synxray.datasets.manifest import read_header, read_manifest, verify_dataset
-from synxray.datasets.recipes import (LEVELS, SIZES, Plan, input_grid, plan_refsr, plan_sisr, plan_xray,
-                                      resolve_patients, rotation_between, test_grid)
+from synxray.datasets.recipes import (
+    LEVELS,
+    SIZES,
+    Plan,
+    input_grid,
+    plan_refsr,
+    plan_sisr,
+    plan_xray,
+    resolve_patients,
+    rotation_between,
+    test_grid,
+)
 
-__all__ = ["plan_refsr", "plan_sisr", "plan_xray", "Plan", "input_grid", "test_grid", "rotation_between",
-           "resolve_patients", "SIZES", "LEVELS", "build", "check_output", "prepare_volumes", "run_task",
-           "fluoroscopy", "verify_dataset", "read_manifest", "read_header", "SynXrayRefSR", "ChestXrayRef",
-           "SynXraySISR"]
+__all__ = [
+    "plan_refsr",
+    "plan_sisr",
+    "plan_xray",
+    "Plan",
+    "input_grid",
+    "test_grid",
+    "rotation_between",
+    "resolve_patients",
+    "SIZES",
+    "LEVELS",
+    "build",
+    "check_output",
+    "prepare_volumes",
+    "run_task",
+    "fluoroscopy",
+    "verify_dataset",
+    "read_manifest",
+    "read_header",
+    "SynXrayRefSR",
+    "ChestXrayRef",
+    "SynXraySISR",
+]
 
 
 def __getattr__(name):

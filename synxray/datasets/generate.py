@@ -33,7 +33,7 @@ box and its ``body_fraction``.  The choice depends only on the
 plan and the rendered view, so it is as reproducible as the pixels.
 
 Physics model (``model="physics"`` in the config): views are rendered one at
-a time by a resident :class:`synxray.carm_physics.PhysicsProjector` of the
+a time by a resident :class:`synxray.carm.physics.PhysicsProjector` of the
 fitted HU volume through :func:`physics_geometry` (parallel, the projector's
 rays and bins), each with its planned noise seed, in the fluoroscopy look
 ``255 - rint(255 * window(-log(I / I0)))`` (:func:`physics_views`).  The
@@ -58,13 +58,20 @@ from pathlib import Path
 
 import numpy as np
 
-from synxray.atomic import sync_files
+from synxray._shared.atomic import sweep_temporaries, sync_files
 from synxray.datasets.lock import BuildLock, orphaned, start_orphan_watch
-from synxray.datasets.manifest import (FORMAT, TMP_SUFFIX, dumps_record, read_header, sha256_bytes,
-                                       write_bytes_atomic, write_json_atomic, write_png)
+from synxray.datasets.manifest import (
+    FORMAT,
+    TMP_SUFFIX,
+    dumps_record,
+    read_header,
+    sha256_bytes,
+    write_bytes_atomic,
+    write_json_atomic,
+    write_png,
+)
 
-__all__ = ["run_task", "prepare_volumes", "build", "check_output", "fluoroscopy", "physics_geometry",
-           "physics_views"]
+__all__ = ["run_task", "prepare_volumes", "build", "check_output", "fluoroscopy", "physics_geometry", "physics_views"]
 
 _LOCK = threading.Lock()
 _PROJECTORS: dict = {}
@@ -92,17 +99,33 @@ def _projector(path, digest, backend, device, size, splat):
 
 
 def _physics_projector(path, digest, spacing, device, physics):
-    """A resident :class:`~synxray.carm_physics.PhysicsProjector` of a fitted HU volume (cached per process)."""
-    key = (str(path), digest, tuple(spacing), device, physics["kvp"], physics["mas"], physics["noise"],
-           str(physics["window"]))
+    """A resident :class:`~synxray.carm.physics.PhysicsProjector` of a fitted HU volume (cached per process)."""
+    key = (
+        str(path),
+        digest,
+        tuple(spacing),
+        device,
+        physics["kvp"],
+        physics["mas"],
+        physics["noise"],
+        str(physics["window"]),
+    )
     proj = _PROJECTORS.get(key)
     if proj is None:
-        from synxray.carm_physics import PhysicsProjector
+        from synxray.carm.physics import PhysicsProjector
 
         hu = np.load(path, allow_pickle=False)
         window = physics["window"] if isinstance(physics["window"], list) else None
-        proj = PhysicsProjector(hu, spacing, kvp=physics["kvp"], mas=physics["mas"], noise=physics["noise"],
-                                look="fluoroscopy", window=window, device=device)
+        proj = PhysicsProjector(
+            hu,
+            spacing,
+            kvp=physics["kvp"],
+            mas=physics["mas"],
+            noise=physics["noise"],
+            look="fluoroscopy",
+            window=window,
+            device=device,
+        )
         while len(_PROJECTORS) >= 2:
             _PROJECTORS.pop(next(iter(_PROJECTORS)))
         _PROJECTORS[key] = proj
@@ -117,10 +140,15 @@ def physics_geometry(angles, size: int, pitch: float):
     spacing = pitch this is the thesis projector at ``(tx, ty)`` with
     ``detector_shape=(size, size)`` (docs/carm.md, "Cone beam and parallel").
     """
-    from synxray.carm import Geometry
+    from synxray.carm.geometry import Geometry
 
-    return Geometry(detector_shape=(size, size), pixel_pitch=(pitch, pitch), primary=float(angles[0]),
-                    secondary=float(angles[1]), projection="parallel")
+    return Geometry(
+        detector_shape=(size, size),
+        pixel_pitch=(pitch, pitch),
+        primary=float(angles[0]),
+        secondary=float(angles[1]),
+        projection="parallel",
+    )
 
 
 def physics_views(proj, angles, seeds, size: int, pitch: float) -> np.ndarray:
@@ -131,7 +159,8 @@ def physics_views(proj, angles, seeds, size: int, pitch: float) -> np.ndarray:
     """
     out = np.empty((len(angles), size, size), dtype=np.uint8)
     for v, (ang, sd) in enumerate(zip(angles, seeds)):
-        img = proj.sweep([physics_geometry(ang, size, pitch)], seed=int(sd))[0][0].numpy()
+        # the view is on the projector's device: one copy to the host (a CUDA tensor has no .numpy())
+        img = proj.sweep([physics_geometry(ang, size, pitch)], seed=int(sd))[0][0].cpu().numpy()
         out[v] = np.rint(np.clip(img.astype(np.float64) * 255.0, 0, 255)).astype(np.uint8)
     return out
 
@@ -171,14 +200,22 @@ def run_task(task: dict, ctx: dict) -> list[dict]:
         if task.get("angles") and ctx.get("model", "lut") == "physics":
             s = task["series"]
             pitch = ctx["pitch"][s]
-            proj = _physics_projector(ctx["hu_volumes"][s], ctx["hu_sha256"][s], (pitch,) * 3, ctx["device"],
-                                      ctx["physics"])
-            views = physics_views(proj, task["angles"], task.get("noise_seeds") or [0] * len(task["angles"]), size,
-                                  pitch)
+            proj = _physics_projector(
+                ctx["hu_volumes"][s], ctx["hu_sha256"][s], (pitch,) * 3, ctx["device"], ctx["physics"]
+            )
+            views = physics_views(
+                proj, task["angles"], task.get("noise_seeds") or [0] * len(task["angles"]), size, pitch
+            )
         elif task.get("angles"):
             s = task["series"]
-            proj = _projector(ctx["volumes"][s], ctx["volume_sha256"][s], ctx["backend"], ctx["device"], size,
-                              ctx.get("splat", "nearest"))
+            proj = _projector(
+                ctx["volumes"][s],
+                ctx["volume_sha256"][s],
+                ctx["backend"],
+                ctx["device"],
+                size,
+                ctx.get("splat", "nearest"),
+            )
             views = fluoroscopy(proj.sweep(task["angles"]).cpu().numpy())
         else:
             views = [_radiograph(Path(ctx["images_dir"]) / name, size) for name in task["images"]]
@@ -194,7 +231,7 @@ def run_task(task: dict, ctx: dict) -> list[dict]:
                 box = chosen[key][0]
             if box is not None:
                 top, left, h, w = box
-                img = img[top:top + h, left:left + w]
+                img = img[top : top + h, left : left + w]
             if f["lr"] is not None:
                 img = downscale(np.ascontiguousarray(img), f["lr"], 4)
             if orphaned():  # the driver died: its successor may own the folder now
@@ -231,7 +268,7 @@ def choose_box(view, candidates, min_fraction: float, level: int):
     """
     for box in candidates:
         top, left, h, w = box
-        frac = round(body_fraction(view[top:top + h, left:left + w], level), 6)
+        frac = round(body_fraction(view[top : top + h, left : left + w], level), 6)
         if frac >= min_fraction:
             return list(box), frac
     top0, left0, h, w = candidates[0]
@@ -249,8 +286,9 @@ def choose_box(view, candidates, min_fraction: float, level: int):
     return [t, l, h, w], float(frac[t, l])
 
 
-def prepare_volumes(cts, work: Path, image_size: int, log=None, view: str = "slice",
-                    fit: str = "diagonal", model: str = "lut") -> list[dict]:
+def prepare_volumes(
+    cts, work: Path, image_size: int, log=None, view: str = "slice", fit: str = "diagonal", model: str = "lut"
+) -> list[dict]:
     """Load every CT once and store its fitted volume under ``work/volumes``.
 
     ``model="physics"`` also stores the fitted HU volume (float32,
@@ -278,8 +316,12 @@ def prepare_volumes(cts, work: Path, image_size: int, log=None, view: str = "sli
         meta = None
         if npy.is_file() and meta_path.is_file():
             meta = json.loads(meta_path.read_text())
-            if (meta.get("ct"), meta.get("image_size"), meta.get("view"), meta.get("fit")) != (str(spec), image_size,
-                                                                                               view, fit):
+            if (meta.get("ct"), meta.get("image_size"), meta.get("view"), meta.get("fit")) != (
+                str(spec),
+                image_size,
+                view,
+                fit,
+            ):
                 meta = None
             elif physics and not ("hu_sha256" in meta and hu_npy.is_file()):
                 meta = None
@@ -294,16 +336,26 @@ def prepare_volumes(cts, work: Path, image_size: int, log=None, view: str = "sli
             buf = io.BytesIO()
             np.save(buf, fitted, allow_pickle=False)
             write_bytes_atomic(npy, buf.getvalue())
-            meta = {"ct": str(spec), "image_size": image_size, "view": view, "fit": fit, "shape": list(gray.shape),
-                    "spacing": list(spacing), "fitted_shape": list(fitted.shape),
-                    "sha256": sha256_bytes(np.ascontiguousarray(fitted).tobytes()), "patient": patient}
+            meta = {
+                "ct": str(spec),
+                "image_size": image_size,
+                "view": view,
+                "fit": fit,
+                "shape": list(gray.shape),
+                "spacing": list(spacing),
+                "fitted_shape": list(fitted.shape),
+                "sha256": sha256_bytes(np.ascontiguousarray(fitted).tobytes()),
+                "patient": patient,
+            }
             if physics:
                 fitted_hu = fit_hu_volume(hu, spacing, image_size, fit)
                 buf = io.BytesIO()
                 np.save(buf, fitted_hu, allow_pickle=False)
                 write_bytes_atomic(hu_npy, buf.getvalue())
-                meta.update(hu_sha256=sha256_bytes(fitted_hu.tobytes()),
-                            pitch_mm=fitted_pitch(gray.shape, spacing, fitted.shape))
+                meta.update(
+                    hu_sha256=sha256_bytes(fitted_hu.tobytes()),
+                    pitch_mm=fitted_pitch(gray.shape, spacing, fitted.shape),
+                )
             write_json_atomic(meta_path, meta)
         meta = dict(meta, path=str(npy))
         if physics:
@@ -367,8 +419,12 @@ def _execute(todo, ctx, workers, scheduler, on_done, timeout=20.0):
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                               initargs=(max(1, (os.cpu_count() or 1) // workers), os.getpid()))
+    pool = ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=mp.get_context("spawn"),
+        initializer=_init_worker,
+        initargs=(max(1, (os.cpu_count() or 1) // workers), os.getpid()),
+    )
     try:
         futs = {pool.submit(run_task, t, ctx): t for t in todo}
         for fut in as_completed(futs):
@@ -383,6 +439,8 @@ def _execute(todo, ctx, workers, scheduler, on_done, timeout=20.0):
                 p.terminate()
         for p in procs:
             p.join(timeout=10)
+        # a worker terminated mid-write leaves its temporary file: nothing partial may stay behind
+        sweep_temporaries(ctx["root"])
         raise
     pool.shutdown(wait=True)
 
@@ -406,8 +464,20 @@ def _sort_key(r):
     return (0 if r["split"] == "train" else 1, r.get("pair", r.get("index", r.get("group", 0))), r.get("crop", 0))
 
 
-def build(plan, root, *, volumes=None, images_dir=None, workers=1, scheduler=None, scheduler_timeout=20.0,
-          progress=True, log=None, on_task=None, lock_held=False) -> dict:
+def build(
+    plan,
+    root,
+    *,
+    volumes=None,
+    images_dir=None,
+    workers=1,
+    scheduler=None,
+    scheduler_timeout=20.0,
+    progress=True,
+    log=None,
+    on_task=None,
+    lock_held=False,
+) -> dict:
     """Build (or resume) the dataset of ``plan`` in ``root``.
 
     Parameters
@@ -456,8 +526,33 @@ def build(plan, root, *, volumes=None, images_dir=None, workers=1, scheduler=Non
         return {"state": "complete", "views": 0, "files": 0, "tasks_run": 0, "seconds": 0.0, "images_per_s": 0.0}
     if lock_held:
         return _build(plan, root, volumes, images_dir, workers, scheduler, scheduler_timeout, progress, log, on_task)
-    with BuildLock(root / ".work" / "lock", log=log):
-        return _build(plan, root, volumes, images_dir, workers, scheduler, scheduler_timeout, progress, log, on_task)
+    created = not root.exists()
+    try:
+        with BuildLock(root / ".work" / "lock", log=log):
+            return _build(
+                plan, root, volumes, images_dir, workers, scheduler, scheduler_timeout, progress, log, on_task
+            )
+    except BaseException:
+        discard_empty_work(root, created)
+        raise
+
+
+def discard_empty_work(root, created: bool = False) -> None:
+    """After a failed run: remove ``root/.work`` when it holds no file but the plan (nothing to resume), and ``root``
+    itself when this run created it and it is empty again, so a failure leaves no half-made folder.
+
+    Work worth resuming (finished task parts, prepared volumes) is kept.
+    """
+    root = Path(root)
+    work = root / ".work"
+    try:
+        keep = [p for p in work.rglob("*") if (p.is_file() or p.is_symlink()) and p != work / "plan.json"]
+        if work.is_dir() and not keep:
+            shutil.rmtree(work, ignore_errors=True)
+        if created and root.is_dir() and not any(root.iterdir()):
+            root.rmdir()
+    except OSError:
+        pass  # best effort: the failure being reported matters more
 
 
 def _build(plan, root, volumes, images_dir, workers, scheduler, scheduler_timeout, progress, log, on_task):
@@ -466,8 +561,10 @@ def _build(plan, root, volumes, images_dir, workers, scheduler, scheduler_timeou
     if plan_path.is_file():
         old = json.loads(plan_path.read_text())
         if old.get("config") != plan.config:
-            raise ValueError(f"{str(root)!r} holds an unfinished build with other settings; rerun it with the same "
-                             "arguments or use a new folder")
+            raise ValueError(
+                f"{str(root)!r} holds an unfinished build with other settings; rerun it with the same "
+                "arguments or use a new folder"
+            )
     else:
         write_json_atomic(plan_path, {"format": FORMAT, "config": plan.config, "tasks": len(plan.tasks)})
     swept = _sweep_tmp(root)
@@ -476,22 +573,31 @@ def _build(plan, root, volumes, images_dir, workers, scheduler, scheduler_timeou
     todo = [t for t in plan.tasks if not (parts / f"{t['id']}.jsonl").is_file()]
     resumed = len(todo) < len(plan.tasks)
     if log and resumed:
-        log(f"resuming: {len(plan.tasks) - len(todo)} of {len(plan.tasks)} tasks already done"
-            + (f", {swept} temporary files removed" if swept else ""))
+        log(
+            f"resuming: {len(plan.tasks) - len(todo)} of {len(plan.tasks)} tasks already done"
+            + (f", {swept} temporary files removed" if swept else "")
+        )
     ctx = {"root": str(root.resolve()), "image_size": plan.config["image_size"]}
     if volumes is not None:
-        ctx.update(volumes=[v["path"] if os.path.isabs(v["path"]) else str(Path(v["path"]).resolve())
-                            for v in volumes],
-                   volume_sha256=[v["sha256"] for v in volumes],
-                   backend=plan.config.get("backend", "warp"), device=plan.config.get("device", "cpu"),
-                   splat=plan.config.get("splat", "nearest"))
+        ctx.update(
+            volumes=[v["path"] if os.path.isabs(v["path"]) else str(Path(v["path"]).resolve()) for v in volumes],
+            volume_sha256=[v["sha256"] for v in volumes],
+            backend=plan.config.get("backend", "warp"),
+            device=plan.config.get("device", "cpu"),
+            splat=plan.config.get("splat", "nearest"),
+        )
         if plan.config.get("model") == "physics":
             if any("hu_sha256" not in v for v in volumes):
-                raise ValueError("model 'physics' renders from HU: prepare the volumes with "
-                                 "prepare_volumes(..., model='physics')")
-            ctx.update(model="physics", physics=plan.config["physics"],
-                       hu_volumes=[str(Path(v["hu_path"]).resolve()) for v in volumes],
-                       hu_sha256=[v["hu_sha256"] for v in volumes], pitch=[float(v["pitch_mm"]) for v in volumes])
+                raise ValueError(
+                    "model 'physics' renders from HU: prepare the volumes with prepare_volumes(..., model='physics')"
+                )
+            ctx.update(
+                model="physics",
+                physics=plan.config["physics"],
+                hu_volumes=[str(Path(v["hu_path"]).resolve()) for v in volumes],
+                hu_sha256=[v["hu_sha256"] for v in volumes],
+                pitch=[float(v["pitch_mm"]) for v in volumes],
+            )
     if "crop_body" in plan.config:
         ctx["crop_body"] = {k: plan.config["crop_body"][k] for k in ("min_fraction", "level")}
     if images_dir is not None:
@@ -501,10 +607,10 @@ def _build(plan, root, volumes, images_dir, workers, scheduler, scheduler_timeou
         return len(t.get("angles") or t.get("images"))
 
     total = sum(n_views(t) for t in todo)
-    from tqdm import tqdm
+    from synxray._shared.progress import Progress
 
-    bar = tqdm(total=total, unit="img", desc=f"synxray dataset {plan.recipe}", disable=not progress,
-               file=sys.stderr, dynamic_ncols=True, smoothing=0.1)
+    # a bar on a terminal, else a line every 2 s with the ETA (tasks finish up to a minute apart)
+    bar = Progress(total, f"synxray dataset {plan.recipe}", "img", enabled=progress, file=sys.stderr)
     t0 = time.perf_counter()
     files = 0
 
@@ -530,12 +636,24 @@ def _build(plan, root, volumes, images_dir, workers, scheduler, scheduler_timeou
     body = "".join(dumps_record(r) + "\n" for r in records).encode()
     write_bytes_atomic(root / "manifest.jsonl", body)
     counts = plan.counts()
-    header = {"format": FORMAT, "recipe": plan.recipe, "config": plan.config, "counts": counts,
-              "manifest_sha256": sha256_bytes(body), "sources": _header_sources(plan, volumes)}
+    header = {
+        "format": FORMAT,
+        "recipe": plan.recipe,
+        "config": plan.config,
+        "counts": counts,
+        "manifest_sha256": sha256_bytes(body),
+        "sources": _header_sources(plan, volumes),
+    }
     write_json_atomic(root / "dataset.json", header)
     shutil.rmtree(work, ignore_errors=True)
-    return {"state": "resumed" if resumed else "built", "views": total, "files": files, "tasks_run": len(todo),
-            "seconds": seconds, "images_per_s": total / seconds if seconds > 0 else 0.0}
+    return {
+        "state": "resumed" if resumed else "built",
+        "views": total,
+        "files": files,
+        "tasks_run": len(todo),
+        "seconds": seconds,
+        "images_per_s": total / seconds if seconds > 0 else 0.0,
+    }
 
 
 def _header_sources(plan, volumes):
@@ -543,8 +661,7 @@ def _header_sources(plan, volumes):
         return plan.sources
     out = []
     for src, v in zip(plan.sources, volumes):
-        d = dict(src, shape=v["shape"], spacing=v["spacing"], fitted_shape=v["fitted_shape"],
-                 fitted_sha256=v["sha256"])
+        d = dict(src, shape=v["shape"], spacing=v["spacing"], fitted_shape=v["fitted_shape"], fitted_sha256=v["sha256"])
         if "hu_sha256" in v and plan.config.get("model") == "physics":
             d.update(fitted_hu_sha256=v["hu_sha256"], pitch_mm=v["pitch_mm"])
         out.append(d)

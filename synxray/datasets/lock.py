@@ -83,8 +83,12 @@ class BuildLock:
         self.held = False
 
     def _mine(self) -> dict:
-        return {"host": socket.gethostname(), "pid": os.getpid(), "start_time": _start_time(os.getpid()),
-                "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        return {
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+            "start_time": _start_time(os.getpid()),
+            "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
 
     def _read(self):
         try:
@@ -92,7 +96,7 @@ class BuildLock:
         except (OSError, ValueError):
             return None
 
-    def acquire(self) -> "BuildLock":
+    def acquire(self) -> BuildLock:
         """Take the lock.
 
         Raises
@@ -111,14 +115,18 @@ class BuildLock:
                     time.sleep(0.2)
                     owner = self._read()
                 if owner is not None and owner.get("host") != socket.gethostname():
-                    raise FolderBusy(f"{self.path.parent.parent} is locked by a build on host {owner.get('host')} "
-                                     f"(PID {owner.get('pid')}); wait for it, or delete {self.path} if it is gone")
+                    raise FolderBusy(
+                        f"{self.path.parent.parent} is locked by a build on host {owner.get('host')} "
+                        f"(PID {owner.get('pid')}); wait for it, or delete {self.path} if it is gone"
+                    ) from None
                 if owner is not None and process_alive(owner.get("pid", -1), owner.get("start_time")):
                     if owner.get("pid") == os.getpid():
-                        raise FolderBusy(f"{self.path.parent.parent} is already being built by this process")
-                    raise FolderBusy(f"{self.path.parent.parent} is being built by another process (PID "
-                                     f"{owner.get('pid')}, since {owner.get('since')}); wait for it to finish or "
-                                     "stop it, then rerun")
+                        raise FolderBusy(f"{self.path.parent.parent} is already being built by this process") from None
+                    raise FolderBusy(
+                        f"{self.path.parent.parent} is being built by another process (PID "
+                        f"{owner.get('pid')}, since {owner.get('since')}); wait for it to finish or "
+                        "stop it, then rerun"
+                    ) from None
                 who = f"PID {owner.get('pid')}" if owner else "an unreadable owner"
                 if self.log:
                     self.log(f"taking over a stale build lock of {who}, which no longer runs")

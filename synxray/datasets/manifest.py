@@ -10,7 +10,7 @@ Layout of a dataset folder ``DIR``::
     DIR/.work/           while building: plan, fitted volumes, one manifest
                          part per finished task; removed when complete
 
-Every file is written through :mod:`synxray.atomic` (temporary name in its
+Every file is written through :mod:`synxray._shared.atomic` (temporary name in its
 folder, ``fsync``, ``os.replace``), so a killed run leaves whole files or none
 (temporary ``*.part`` files are swept at the next run).
 """
@@ -20,14 +20,26 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from synxray import atomic
+from synxray._shared import atomic
 
-__all__ = ["FORMAT", "write_bytes_atomic", "write_json_atomic", "png_bytes", "write_png", "sha256_file",
-           "sha256_bytes", "dumps_record", "read_manifest", "read_header", "verify_dataset", "TMP_SUFFIX"]
+__all__ = [
+    "FORMAT",
+    "write_bytes_atomic",
+    "write_json_atomic",
+    "png_bytes",
+    "write_png",
+    "sha256_file",
+    "sha256_bytes",
+    "dumps_record",
+    "read_manifest",
+    "read_header",
+    "verify_dataset",
+    "TMP_SUFFIX",
+]
 
 #: Format tag in ``dataset.json``.
 FORMAT = "synxray-dataset/1"
@@ -36,7 +48,7 @@ TMP_SUFFIX = atomic.TMP_SUFFIX
 
 
 def write_bytes_atomic(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (:func:`synxray.atomic.write_bytes`)."""
+    """Write ``data`` to ``path`` atomically (:func:`synxray._shared.atomic.write_bytes`)."""
     atomic.write_bytes(path, data)
 
 
@@ -70,7 +82,7 @@ def sha256_bytes(data: bytes) -> str:
 def write_png(path, img8: np.ndarray, *, durable: bool = True) -> str:
     """Write ``img8`` as PNG atomically; returns the sha256 of the bytes written.
 
-    ``durable=False``: no ``fsync`` (call :func:`synxray.atomic.sync_files` for the batch).
+    ``durable=False``: no ``fsync`` (call :func:`synxray._shared.atomic.sync_files` for the batch).
     """
     data = png_bytes(img8)
     atomic.write_bytes(path, data, durable=durable)
@@ -111,17 +123,50 @@ def read_header(root) -> dict:
     return header
 
 
+def contained_path(root, rel, what: str = "manifest") -> Path:
+    """``root / rel`` for a path a manifest names, refused unless it stays inside ``root``.
+
+    A dataset's files are relative POSIX paths under its folder: an absolute
+    path, a drive, a backslash, a ``..`` part or a symbolic link leading out
+    of the folder would make a manifest choose which files on the machine
+    are read.
+    """
+    if not isinstance(rel, str) or not rel or "\x00" in rel:
+        raise ValueError(f"{what} names a file as {json.dumps(rel)[:60]}; file names must be non-empty text")
+    pure = PurePosixPath(rel)
+    if pure.is_absolute() or "\\" in rel or ":" in pure.parts[0] or ".." in pure.parts:
+        raise ValueError(
+            f"{what} names {rel!r}, outside the dataset folder; a dataset's files are relative paths "
+            "inside it (no '/' at the start, no '..')"
+        )
+    root = Path(root)
+    path = root / pure
+    try:
+        inside = path.resolve().is_relative_to(root.resolve())
+    except (OSError, RuntimeError):
+        inside = False
+    if not inside:
+        raise ValueError(f"{what} names {rel!r}, which leads outside the dataset folder (a link?); refused")
+    return path
+
+
 def read_manifest(root) -> list[dict]:
-    """The records of ``root/manifest.jsonl``, in order."""
+    """The records of ``root/manifest.jsonl``, in order; every file path checked by :func:`contained_path`."""
     path = Path(root) / "manifest.jsonl"
     if not path.is_file():
         raise ValueError(f"{str(root)!r} has no manifest.jsonl")
     out = []
     for n, line in enumerate(path.read_text().splitlines(), 1):
         try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError as exc:
+            rec = json.loads(line)
+        except (json.JSONDecodeError, RecursionError) as exc:
             raise ValueError(f"{str(path)!r} line {n} is not valid JSON ({exc})") from None
+        files = rec.get("files", {}) if isinstance(rec, dict) else None
+        if not isinstance(files, dict):
+            raise ValueError(f"{str(path)!r} line {n} is not a record with a 'files' object")
+        for rel in files.values():
+            contained_path(root, rel, f"{path.name} line {n}")
+        out.append(rec)
     return out
 
 
@@ -175,7 +220,7 @@ def verify_dataset(root, *, check_images: bool = True) -> list[str]:
                     with Image.open(p) as im:
                         im.load()
                         got = [im.height, im.width]
-                except OSError as exc:
+                except (OSError, Image.DecompressionBombError) as exc:
                     problems.append(f"{rel}: does not decode as an image ({exc})")
                     continue
                 if size is not None and list(size) != got:

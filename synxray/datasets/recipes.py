@@ -37,7 +37,7 @@ SynXray RefSR (``refsr``)
   recommends it for datasets: nearest leaves grid streaks in oblique views),
   ``"nearest"`` for the thesis-exact bins; recorded in the config.
 - Model: ``model="lut"`` (default, the thesis :class:`synxray.Projector`) or
-  ``"physics"`` (:class:`synxray.carm_physics.PhysicsProjector` on the fitted
+  ``"physics"`` (:class:`synxray.carm.physics.PhysicsProjector` on the fitted
   HU volume: materials, a SpekPy tube spectrum at ``kvp``, ``mas``, optional
   Poisson ``noise``), through a parallel :class:`synxray.carm.Geometry` at
   pose ``(tx, ty)`` with one pixel per voxel pitch, the Projector's rays and
@@ -68,9 +68,26 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SPLATS", "DEFAULT_SPLAT", "MODELS", "noise_seed",
-           "SIZES", "INPUT_STEP", "INPUT_COUNT", "TEST_STEP", "REF_RANGE", "LEVELS", "input_grid", "test_grid",
-           "rotation_between", "resolve_patients", "plan_refsr", "plan_sisr", "plan_xray", "Plan"]
+__all__ = [
+    "SPLATS",
+    "DEFAULT_SPLAT",
+    "MODELS",
+    "noise_seed",
+    "SIZES",
+    "INPUT_STEP",
+    "INPUT_COUNT",
+    "TEST_STEP",
+    "REF_RANGE",
+    "LEVELS",
+    "input_grid",
+    "test_grid",
+    "rotation_between",
+    "resolve_patients",
+    "plan_refsr",
+    "plan_sisr",
+    "plan_xray",
+    "Plan",
+]
 
 #: Pair counts of SynXray-S and SynXray-L.
 SIZES = {"S": 410, "L": 1350}
@@ -112,8 +129,11 @@ class Plan:
         split = {}
         for r in recs:
             split[r["split"]] = split.get(r["split"], 0) + 1
-        return {"records": split, "files": sum(len(t["files"]) for t in self.tasks),
-                "views": sum(len(t.get("angles") or t.get("images")) for t in self.tasks)}
+        return {
+            "records": split,
+            "files": sum(len(t["files"]) for t in self.tasks),
+            "views": sum(len(t.get("angles") or t.get("images")) for t in self.tasks),
+        }
 
 
 def input_grid(step: float = INPUT_STEP, count: int = INPUT_COUNT) -> list[tuple[float, float]]:
@@ -130,7 +150,7 @@ def test_grid(step: float = TEST_STEP) -> list[float]:
 
 def rotation_between(a, b) -> float:
     """Rotation angle in degrees between the views ``a = (tx, ty)`` and ``b`` (angle of ``M_b M_a^T``)."""
-    from synxray.geometry import rotation_matrix
+    from synxray.parallel.rotation import rotation_matrix
 
     r = rotation_matrix(*b)[:3, :3] @ rotation_matrix(*a)[:3, :3].T
     c = (np.trace(r) - 1.0) / 2.0
@@ -219,9 +239,18 @@ def _select_pairs(train_series, n_pairs, seed, image_size, crop, n_crops, ref_ra
         boxes = _boxes(rng, image_size, crop, n_crops)
         # further candidates come after every earlier draw, so the angles and first boxes do not depend on them
         extra = _boxes(rng, image_size, crop, n_crops * (n_candidates - 1))
-        cands = [[boxes[c]] + extra[c * (n_candidates - 1):(c + 1) * (n_candidates - 1)] for c in range(n_crops)]
-        pairs.append({"pair": i, "series": s, "input_angles": [tx, ty], "ref_angles": list(ref),
-                      "boxes": boxes, "candidates": cands, "sample_seed": [seed, 1, i]})
+        cands = [[boxes[c]] + extra[c * (n_candidates - 1) : (c + 1) * (n_candidates - 1)] for c in range(n_crops)]
+        pairs.append(
+            {
+                "pair": i,
+                "series": s,
+                "input_angles": [tx, ty],
+                "ref_angles": list(ref),
+                "boxes": boxes,
+                "candidates": cands,
+                "sample_seed": [seed, 1, i],
+            }
+        )
     return pairs
 
 
@@ -251,8 +280,12 @@ def _check_model(model, splat, kvp, mas, noise, backend, window):
     if model not in MODELS:
         raise ValueError(f"unknown model {model!r}; choose one of {', '.join(MODELS)}")
     if model == "lut":
-        for name, v, default in (("kvp", kvp, None), ("mas", mas, None), ("noise", noise, False),
-                                 ("window", window, None)):
+        for name, v, default in (
+            ("kvp", kvp, None),
+            ("mas", mas, None),
+            ("noise", noise, False),
+            ("window", window, None),
+        ):
             if v is not default and v != default:
                 raise ValueError(f"{name} applies to model 'physics' only; pass model='physics' (--model physics)")
         splat = DEFAULT_SPLAT if splat is None else splat
@@ -262,40 +295,51 @@ def _check_model(model, splat, kvp, mas, noise, backend, window):
         raise ValueError("splat applies to model 'lut' only; drop it (--splat) for model 'physics'")
     if backend not in ("warp", None):
         raise ValueError(f"model 'physics' casts its rays with Warp; use backend 'warp', not {backend!r}")
-    from synxray.carm_physics import DEFAULT_FILTRATION, DEFAULT_KVP, default_spectrum
+    from synxray._shared.checks import check_window
+    from synxray.carm.physics import DEFAULT_FILTRATION, DEFAULT_KVP, default_spectrum
 
     kvp = DEFAULT_KVP if kvp is None else kvp
     mas = 1.0 if mas is None else mas
     for name, v in (("kvp", kvp), ("mas", mas)):
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v) \
-                or v <= 0:
+        if (
+            isinstance(v, bool)
+            or not isinstance(v, (int, float, np.integer, np.floating))
+            or not np.isfinite(v)
+            or v <= 0
+        ):
             raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
     if not isinstance(noise, bool):
         raise ValueError(f"noise must be True or False, got {noise!r}")
     if window is not None:
-        try:
-            lo, hi = (float(w) for w in window)
-        except (TypeError, ValueError):
-            raise ValueError(f"window must be (lo, hi) in line-integral units, got {window!r}") from None
-        if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
-            raise ValueError(f"window must be finite with hi > lo, got {window!r}")
-        window = [lo, hi]
+        window = list(check_window(window, "line-integral units"))
     try:
         default_spectrum(float(kvp))  # the kVp range of SpekPy's tables is checked here, before any rendering
     except ImportError as exc:
         raise ValueError(str(exc)) from None
-    phys = {"kvp": float(kvp), "mas": float(mas), "noise": noise, "spectrum": "SpekPy W anode 12 deg",
-            "filtration_mm": dict(DEFAULT_FILTRATION), "detector": "energy_integrating",
-            "geometry": "parallel, one pixel per fitted voxel pitch (mm), sdd 1200 mm for the photon count",
-            "window": window if window is not None else "auto: 0.5 and 99.5 percentiles of each view",
-            "noise_seed": "SeedSequence([seed, 3, stream, index, slot]) per view (recipes.noise_seed)"}
-    return None, {"model": "physics", "physics": phys,
-                  "look": "fluoroscopy: 255 - rint(255 * clip((-log(I / I0) - lo) / (hi - lo), 0, 1))"}
+    phys = {
+        "kvp": float(kvp),
+        "mas": float(mas),
+        "noise": noise,
+        "spectrum": "SpekPy W anode 12 deg",
+        "filtration_mm": dict(DEFAULT_FILTRATION),
+        "detector": "energy_integrating",
+        "geometry": "parallel, one pixel per fitted voxel pitch (mm), sdd 1200 mm for the photon count",
+        "window": window if window is not None else "auto: 0.5 and 99.5 percentiles of each view",
+        "noise_seed": "SeedSequence([seed, 3, stream, index, slot]) per view (recipes.noise_seed)",
+    }
+    return None, {
+        "model": "physics",
+        "physics": phys,
+        "look": "fluoroscopy: 255 - rint(255 * clip((-log(I / I0) - lo) / (hi - lo), 0, 1))",
+    }
 
 
 def _check_body(min_body, body_level, candidates):
-    if isinstance(min_body, bool) or not isinstance(min_body, (int, float, np.integer, np.floating)) or not (
-            0.0 <= float(min_body) <= 1.0):
+    if (
+        isinstance(min_body, bool)
+        or not isinstance(min_body, (int, float, np.integer, np.floating))
+        or not (0.0 <= float(min_body) <= 1.0)
+    ):
         raise ValueError(f"minimum body fraction must be in 0..1, got {min_body!r}")
     if isinstance(body_level, bool) or not isinstance(body_level, (int, np.integer)) or not 0 <= body_level < 255:
         raise ValueError(f"body level must be an integer in 0..254, got {body_level!r}")
@@ -317,43 +361,96 @@ def _test_groups(n_series, n_groups, seed):
         refs = []
         for k in range(1, LEVELS + 1):
             ang = (hr[0] + k * TEST_STEP * a, hr[1] + k * TEST_STEP * b)
-            refs.append({"level": k, "angles": list(ang), "offset_deg": k * TEST_STEP,
-                         "rotation_deg": round(rotation_between(hr, ang), 6)})
-        groups.append({"group": g, "series": g % n_series, "hr_angles": list(hr), "direction": [a, b],
-                       "refs": refs, "sample_seed": [seed, 2, g]})
+            refs.append(
+                {
+                    "level": k,
+                    "angles": list(ang),
+                    "offset_deg": k * TEST_STEP,
+                    "rotation_deg": round(rotation_between(hr, ang), 6),
+                }
+            )
+        groups.append(
+            {
+                "group": g,
+                "series": g % n_series,
+                "hr_angles": list(hr),
+                "direction": [a, b],
+                "refs": refs,
+                "sample_seed": [seed, 2, g],
+            }
+        )
     return groups
 
 
 def _chunks(seq, n):
-    return [seq[i:i + n] for i in range(0, len(seq), n)]
+    return [seq[i : i + n] for i in range(0, len(seq), n)]
 
 
 def _ct_sources(cts, patients):
     return [{"ct": str(c), "patient": p, "series": s} for s, (c, p) in enumerate(zip(cts, patients))]
 
 
-def _ct_config(recipe, cts, patients, held, seed, image_size, crop, kernel, limit, n_groups, backend, device,
-               view, fit, extra):
+def _ct_config(
+    recipe, cts, patients, held, seed, image_size, crop, kernel, limit, n_groups, backend, device, view, fit, extra
+):
     from synxray.datasets.sources import FITS
 
     if fit not in FITS:
         raise ValueError(f"unknown fit {fit!r}; choose one of {', '.join(FITS)}")
-    cfg = {"recipe": recipe, "cts": [str(c) for c in cts], "patients": list(patients), "held_out": held,
-           "seed": int(seed), "image_size": int(image_size), "kernel": kernel, "limit": limit,
-           "test_groups": int(n_groups), "backend": backend, "device": device, "view": view, "fit": fit,
-           "input_grid": {"step": INPUT_STEP, "count": INPUT_COUNT}, "test_step": TEST_STEP, "levels": LEVELS,
-           "look": "fluoroscopy: 255 - rint(clip(I, 0, 255))"}
+    cfg = {
+        "recipe": recipe,
+        "cts": [str(c) for c in cts],
+        "patients": list(patients),
+        "held_out": held,
+        "seed": int(seed),
+        "image_size": int(image_size),
+        "kernel": kernel,
+        "limit": limit,
+        "test_groups": int(n_groups),
+        "backend": backend,
+        "device": device,
+        "view": view,
+        "fit": fit,
+        "input_grid": {"step": INPUT_STEP, "count": INPUT_COUNT},
+        "test_step": TEST_STEP,
+        "levels": LEVELS,
+        "look": "fluoroscopy: 255 - rint(clip(I, 0, 255))",
+    }
     if crop is not None:
         cfg["crop"] = int(crop)
     cfg.update(extra)
     return cfg
 
 
-def plan_refsr(cts, *, patients=None, size="S", seed=0, image_size=512, crop=160, n_crops=N_CROPS,
-               kernel="pil_bicubic", limit=None, test_groups=30, test_patient=None, ref_range=REF_RANGE,
-               block=8, backend="warp", device="cpu", view="slice", fit="diagonal", splat=None,
-               min_body=0.5, body_level=4, crop_candidates=16, model="lut", kvp=None, mas=None, noise=False,
-               window=None) -> Plan:
+def plan_refsr(
+    cts,
+    *,
+    patients=None,
+    size="S",
+    seed=0,
+    image_size=512,
+    crop=160,
+    n_crops=N_CROPS,
+    kernel="pil_bicubic",
+    limit=None,
+    test_groups=30,
+    test_patient=None,
+    ref_range=REF_RANGE,
+    block=8,
+    backend="warp",
+    device="cpu",
+    view="slice",
+    fit="diagonal",
+    splat=None,
+    min_body=0.5,
+    body_level=4,
+    crop_candidates=16,
+    model="lut",
+    kvp=None,
+    mas=None,
+    noise=False,
+    window=None,
+) -> Plan:
     """Plan a SynXray RefSR dataset (see the module notes).
 
     Parameters
@@ -433,15 +530,40 @@ def plan_refsr(cts, *, patients=None, size="S", seed=0, image_size=512, crop=160
         pairs = pairs[:limit]
     groups = _test_groups(len(cts), int(test_groups), seed)
     sources = _ct_sources(cts, patients)
-    extra = {"size": str(size).upper() if str(size).upper() in SIZES else int(n_pairs), "pairs": n_pairs,
-             "n_crops": int(n_crops), "ref_range": float(ref_range), "block": int(block), "splat": splat}
+    extra = {
+        "size": str(size).upper() if str(size).upper() in SIZES else int(n_pairs),
+        "pairs": n_pairs,
+        "n_crops": int(n_crops),
+        "ref_range": float(ref_range),
+        "block": int(block),
+        "splat": splat,
+    }
     extra.update(model_cfg)
     noisy = model == "physics" and noise
     if min_body > 0:
-        extra["crop_body"] = {"min_fraction": float(min_body), "level": int(body_level), "candidates": n_cand,
-                              "measured_on": "input patch"}
-    config = _ct_config("refsr", cts, patients, held, seed, image_size, crop, kernel, limit, test_groups, backend,
-                        device, view, fit, extra)
+        extra["crop_body"] = {
+            "min_fraction": float(min_body),
+            "level": int(body_level),
+            "candidates": n_cand,
+            "measured_on": "input patch",
+        }
+    config = _ct_config(
+        "refsr",
+        cts,
+        patients,
+        held,
+        seed,
+        image_size,
+        crop,
+        kernel,
+        limit,
+        test_groups,
+        backend,
+        device,
+        view,
+        fit,
+        extra,
+    )
 
     def src(s):
         return {"ct": sources[s]["ct"], "patient": sources[s]["patient"], "series": s}
@@ -466,17 +588,37 @@ def plan_refsr(cts, *, patients=None, size="S", seed=0, image_size=512, crop=160
                         fin.update(pick)
                         fre.update(pick)
                     files += [fin, fre]
-                    rec = {"split": "train", "recipe": "refsr", "pair": p["pair"], "crop": c,
-                           "source": src(s), "input_angles": p["input_angles"],
-                           "ref_angles": p["ref_angles"], "box": box, "kernel": kernel, "seed": int(seed),
-                           "sample_seed": p["sample_seed"], "files": {"input": fi, "ref": fr},
-                           "sizes": {"input": [crop, crop], "ref": [crop, crop]}}
+                    rec = {
+                        "split": "train",
+                        "recipe": "refsr",
+                        "pair": p["pair"],
+                        "crop": c,
+                        "source": src(s),
+                        "input_angles": p["input_angles"],
+                        "ref_angles": p["ref_angles"],
+                        "box": box,
+                        "kernel": kernel,
+                        "seed": int(seed),
+                        "sample_seed": p["sample_seed"],
+                        "files": {"input": fi, "ref": fr},
+                        "sizes": {"input": [crop, crop], "ref": [crop, crop]},
+                    }
                     if noisy:
                         rec["noise_seeds"] = {"input": pseeds[0], "ref": pseeds[1]}
                     records.append(rec)
             tasks.append(_task(s, angles, files, records, seeds, model))
-        tasks += _group_tasks([g for g in groups if g["series"] == s], s, src(s), block, kernel, seed, image_size,
-                              "refsr", model=model, noisy=noisy)
+        tasks += _group_tasks(
+            [g for g in groups if g["series"] == s],
+            s,
+            src(s),
+            block,
+            kernel,
+            seed,
+            image_size,
+            "refsr",
+            model=model,
+            noisy=noisy,
+        )
     return _finish("refsr", config, sources, tasks)
 
 
@@ -500,12 +642,22 @@ def _group_tasks(groups, s, source, block, kernel, seed, image_size, recipe, lr=
                 angles.append(g["hr_angles"])
                 seeds.append(gseed[0])
                 fh, fl = f"test/HR/{g['group']:03d}.png", f"test/LR/{g['group']:03d}.png"
-                files += [{"path": fh, "view": v0, "box": None, "lr": None},
-                          {"path": fl, "view": v0, "box": None, "lr": kernel}]
-                rec = {"split": "test", "recipe": "sisr", "group": g["group"], "source": source,
-                       "angles": g["hr_angles"], "kernel": kernel, "seed": int(seed),
-                       "sample_seed": g["sample_seed"], "files": {"HR": fh, "LR": fl},
-                       "sizes": {"HR": sz, "LR": [image_size // 4, image_size // 4]}}
+                files += [
+                    {"path": fh, "view": v0, "box": None, "lr": None},
+                    {"path": fl, "view": v0, "box": None, "lr": kernel},
+                ]
+                rec = {
+                    "split": "test",
+                    "recipe": "sisr",
+                    "group": g["group"],
+                    "source": source,
+                    "angles": g["hr_angles"],
+                    "kernel": kernel,
+                    "seed": int(seed),
+                    "sample_seed": g["sample_seed"],
+                    "files": {"HR": fh, "LR": fl},
+                    "sizes": {"HR": sz, "LR": [image_size // 4, image_size // 4]},
+                }
                 if noisy:
                     rec["noise_seeds"] = {"HR": gseed[0], "LR": gseed[0]}
                 records.append(rec)
@@ -522,10 +674,20 @@ def _group_tasks(groups, s, source, block, kernel, seed, image_size, recipe, lr=
                 files.append({"path": names[key], "view": len(angles), "box": None, "lr": None})
                 angles.append(r["angles"])
                 seeds.append(gseed[r["level"]])
-            rec = {"split": "test", "recipe": recipe, "group": g["group"], "source": source,
-                   "hr_angles": g["hr_angles"], "direction": g["direction"], "refs": g["refs"],
-                   "kernel": kernel, "seed": int(seed), "sample_seed": g["sample_seed"], "files": names,
-                   "sizes": {k: sz for k in names}}
+            rec = {
+                "split": "test",
+                "recipe": recipe,
+                "group": g["group"],
+                "source": source,
+                "hr_angles": g["hr_angles"],
+                "direction": g["direction"],
+                "refs": g["refs"],
+                "kernel": kernel,
+                "seed": int(seed),
+                "sample_seed": g["sample_seed"],
+                "files": names,
+                "sizes": {k: sz for k in names},
+            }
             if noisy:
                 rec["noise_seeds"] = nseeds
             records.append(rec)
@@ -539,9 +701,29 @@ def _finish(recipe, config, sources, tasks):
     return Plan(recipe, config, sources, tasks)
 
 
-def plan_sisr(cts, *, patients=None, size="S", seed=0, image_size=512, kernel="pil_bicubic", limit=None,
-              test_groups=30, test_patient=None, block=8, backend="warp", device="cpu", view="slice",
-              fit="diagonal", splat=None, model="lut", kvp=None, mas=None, noise=False, window=None) -> Plan:
+def plan_sisr(
+    cts,
+    *,
+    patients=None,
+    size="S",
+    seed=0,
+    image_size=512,
+    kernel="pil_bicubic",
+    limit=None,
+    test_groups=30,
+    test_patient=None,
+    block=8,
+    backend="warp",
+    device="cpu",
+    view="slice",
+    fit="diagonal",
+    splat=None,
+    model="lut",
+    kvp=None,
+    mas=None,
+    noise=False,
+    window=None,
+) -> Plan:
     """Plan the SISR dataset: HR inputs of the RefSR selection, LR by ``kernel`` x4 (see module notes).
 
     Parameters are those of :func:`plan_refsr`; the pair selection is the
@@ -567,10 +749,30 @@ def plan_sisr(cts, *, patients=None, size="S", seed=0, image_size=512, kernel="p
         pairs = pairs[:limit]
     groups = _test_groups(len(cts), int(test_groups), seed)
     sources = _ct_sources(cts, patients)
-    config = _ct_config("sisr", cts, patients, held, seed, image_size, None, kernel, limit, test_groups, backend,
-                        device, view, fit, {"size": str(size).upper() if str(size).upper() in SIZES else int(n_pairs),
-                                 "pairs": n_pairs, "block": int(block), "scale": 4, "splat": splat,
-                                 **model_cfg})
+    config = _ct_config(
+        "sisr",
+        cts,
+        patients,
+        held,
+        seed,
+        image_size,
+        None,
+        kernel,
+        limit,
+        test_groups,
+        backend,
+        device,
+        view,
+        fit,
+        {
+            "size": str(size).upper() if str(size).upper() in SIZES else int(n_pairs),
+            "pairs": n_pairs,
+            "block": int(block),
+            "scale": 4,
+            "splat": splat,
+            **model_cfg,
+        },
+    )
     lr = [image_size // 4, image_size // 4]
     tasks = []
     for s in range(len(cts)):
@@ -584,23 +786,54 @@ def plan_sisr(cts, *, patients=None, size="S", seed=0, image_size=512, kernel="p
                 ns = noise_seed([seed, _NOISE_STREAM, 1, p["pair"], 0])  # the refsr input's seed
                 seeds.append(ns)
                 fh, fl = f"train/HR/{p['pair']:05d}.png", f"train/LR/{p['pair']:05d}.png"
-                files += [{"path": fh, "view": v, "box": None, "lr": None},
-                          {"path": fl, "view": v, "box": None, "lr": kernel}]
-                rec = {"split": "train", "recipe": "sisr", "index": p["pair"], "source": source,
-                       "angles": p["input_angles"], "kernel": kernel, "seed": int(seed),
-                       "sample_seed": p["sample_seed"], "files": {"HR": fh, "LR": fl},
-                       "sizes": {"HR": [image_size, image_size], "LR": lr}}
+                files += [
+                    {"path": fh, "view": v, "box": None, "lr": None},
+                    {"path": fl, "view": v, "box": None, "lr": kernel},
+                ]
+                rec = {
+                    "split": "train",
+                    "recipe": "sisr",
+                    "index": p["pair"],
+                    "source": source,
+                    "angles": p["input_angles"],
+                    "kernel": kernel,
+                    "seed": int(seed),
+                    "sample_seed": p["sample_seed"],
+                    "files": {"HR": fh, "LR": fl},
+                    "sizes": {"HR": [image_size, image_size], "LR": lr},
+                }
                 if noisy:
                     rec["noise_seeds"] = {"HR": ns, "LR": ns}
                 records.append(rec)
             tasks.append(_task(s, angles, files, records, seeds, model))
-        tasks += _group_tasks([g for g in groups if g["series"] == s], s, source, block, kernel, seed, image_size,
-                              "sisr", model=model, noisy=noisy)
+        tasks += _group_tasks(
+            [g for g in groups if g["series"] == s],
+            s,
+            source,
+            block,
+            kernel,
+            seed,
+            image_size,
+            "sisr",
+            model=model,
+            noisy=noisy,
+        )
     return _finish("sisr", config, sources, tasks)
 
 
-def plan_xray(images, *, seed=0, image_size=512, crop=160, n_crops=N_CROPS, kernel="pil_bicubic", limit=None,
-              test_groups=None, block=8, images_dir=None) -> Plan:
+def plan_xray(
+    images,
+    *,
+    seed=0,
+    image_size=512,
+    crop=160,
+    n_crops=N_CROPS,
+    kernel="pil_bicubic",
+    limit=None,
+    test_groups=None,
+    block=8,
+    images_dir=None,
+) -> Plan:
     """Plan a ChestXrayRef dataset from radiograph names (see the module notes).
 
     Parameters
@@ -621,22 +854,42 @@ def plan_xray(images, *, seed=0, image_size=512, crop=160, n_crops=N_CROPS, kern
     if not (isinstance(test_groups, (int, np.integer)) and test_groups >= 0):
         raise ValueError(f"test groups must be a non-negative integer, got {test_groups!r}")
     if n - per * test_groups < 2:
-        raise ValueError(f"{n} radiographs are too few for {test_groups} test groups of {per} plus 2 training "
-                         f"images; add images or lower --test-groups")
+        raise ValueError(
+            f"{n} radiographs are too few for {test_groups} test groups of {per} plus 2 training "
+            f"images; add images or lower --test-groups"
+        )
     order = [int(i) for i in _rng(seed, 0).permutation(n)]
-    test_imgs, train_imgs = order[:per * test_groups], order[per * test_groups:]
-    config = {"recipe": "xray", "images_dir": None if images_dir is None else str(images_dir), "images": images,
-              "seed": int(seed), "image_size": int(image_size), "crop": int(crop), "n_crops": int(n_crops),
-              "kernel": kernel, "limit": limit, "test_groups": int(test_groups), "block": int(block),
-              "resize": "pil_bicubic", "polarity": "MONOCHROME2 (MONOCHROME1 inverted)"}
+    test_imgs, train_imgs = order[: per * test_groups], order[per * test_groups :]
+    config = {
+        "recipe": "xray",
+        "images_dir": None if images_dir is None else str(images_dir),
+        "images": images,
+        "seed": int(seed),
+        "image_size": int(image_size),
+        "crop": int(crop),
+        "n_crops": int(n_crops),
+        "kernel": kernel,
+        "limit": limit,
+        "test_groups": int(test_groups),
+        "block": int(block),
+        "resize": "pil_bicubic",
+        "polarity": "MONOCHROME2 (MONOCHROME1 inverted)",
+    }
     sources = [{"image": name} for name in images]
     pairs = []
     for i, src in enumerate(train_imgs):
         rng = _rng(seed, 1, i)
         others = [j for j in train_imgs if j != src]
         ref = others[int(rng.integers(len(others)))]
-        pairs.append({"pair": i, "input": src, "ref": ref, "boxes": _boxes(rng, image_size, crop, n_crops),
-                      "sample_seed": [seed, 1, i]})
+        pairs.append(
+            {
+                "pair": i,
+                "input": src,
+                "ref": ref,
+                "boxes": _boxes(rng, image_size, crop, n_crops),
+                "sample_seed": [seed, 1, i],
+            }
+        )
     if limit is not None:
         pairs = pairs[:limit]
     tasks = []
@@ -648,19 +901,31 @@ def plan_xray(images, *, seed=0, image_size=512, crop=160, n_crops=N_CROPS, kern
             for c, box in enumerate(p["boxes"]):
                 stem = f"{p['pair']:05d}_{c}"
                 fi, fr = f"train/input/{stem}.png", f"train/ref/{stem}.png"
-                files += [{"path": fi, "view": vi, "box": box, "lr": None},
-                          {"path": fr, "view": vr, "box": box, "lr": None}]
-                records.append({"split": "train", "recipe": "xray", "pair": p["pair"], "crop": c,
-                                "source": {"input": images[p["input"]], "ref": images[p["ref"]]}, "box": box,
-                                "kernel": kernel, "seed": int(seed), "sample_seed": p["sample_seed"],
-                                "files": {"input": fi, "ref": fr},
-                                "sizes": {"input": [crop, crop], "ref": [crop, crop]}})
+                files += [
+                    {"path": fi, "view": vi, "box": box, "lr": None},
+                    {"path": fr, "view": vr, "box": box, "lr": None},
+                ]
+                records.append(
+                    {
+                        "split": "train",
+                        "recipe": "xray",
+                        "pair": p["pair"],
+                        "crop": c,
+                        "source": {"input": images[p["input"]], "ref": images[p["ref"]]},
+                        "box": box,
+                        "kernel": kernel,
+                        "seed": int(seed),
+                        "sample_seed": p["sample_seed"],
+                        "files": {"input": fi, "ref": fr},
+                        "sizes": {"input": [crop, crop], "ref": [crop, crop]},
+                    }
+                )
         tasks.append({"series": None, "images": views, "files": files, "records": records})
     sz = [image_size, image_size]
     for chunk in _chunks(list(range(test_groups)), block):
         views, files, records = [], [], []
         for g in chunk:
-            members = test_imgs[g * per:(g + 1) * per]
+            members = test_imgs[g * per : (g + 1) * per]
             stem = f"test/{g:03d}"
             names = {"HR": f"{stem}_HR.png"}
             files.append({"path": names["HR"], "view": len(views), "box": None, "lr": None})
@@ -669,10 +934,18 @@ def plan_xray(images, *, seed=0, image_size=512, crop=160, n_crops=N_CROPS, kern
                 names[f"ref_{k}"] = f"{stem}_ref_{k}.png"
                 files.append({"path": names[f"ref_{k}"], "view": len(views), "box": None, "lr": None})
                 views.append(images[m])
-            records.append({"split": "test", "recipe": "xray", "group": g,
-                            "source": {"HR": images[members[0]], "refs": [images[m] for m in members[1:]]},
-                            "kernel": kernel, "seed": int(seed), "sample_seed": [seed, 2, g], "files": names,
-                            "sizes": {k: sz for k in names}})
+            records.append(
+                {
+                    "split": "test",
+                    "recipe": "xray",
+                    "group": g,
+                    "source": {"HR": images[members[0]], "refs": [images[m] for m in members[1:]]},
+                    "kernel": kernel,
+                    "seed": int(seed),
+                    "sample_seed": [seed, 2, g],
+                    "files": names,
+                    "sizes": {k: sz for k in names},
+                }
+            )
         tasks.append({"series": None, "images": views, "files": files, "records": records})
     return _finish("xray", config, sources, tasks)
-

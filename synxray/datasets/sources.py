@@ -37,8 +37,18 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["parse_ct_spec", "load_ct_source", "fit_volume", "fit_hu_volume", "fitted_pitch", "fitted_shape", "FITS",
-           "read_radiograph", "list_radiographs", "RADIOGRAPH_SUFFIXES"]
+__all__ = [
+    "parse_ct_spec",
+    "load_ct_source",
+    "fit_volume",
+    "fit_hu_volume",
+    "fitted_pitch",
+    "fitted_shape",
+    "FITS",
+    "read_radiograph",
+    "list_radiographs",
+    "RADIOGRAPH_SUFFIXES",
+]
 
 #: File suffixes taken as radiographs by ``synxray dataset xray`` (besides DICOM files without one).
 RADIOGRAPH_SUFFIXES = (".dcm", ".dicom", ".png", ".jpg", ".jpeg", ".tif", ".tiff")
@@ -116,14 +126,16 @@ def load_ct_source(spec: str, view: str = "slice", hu: bool = False):
 
 
 def _load_ct_source(spec: str, view: str):
-    from synxray.volume import as_gray
+    from synxray.ct.volume import as_gray
 
     info = parse_ct_spec(spec)
     if info["kind"] != "ct" and view != "slice":
-        raise ValueError(f"--ct {spec!r}: --view {view} needs a CT file read by synxray.load_ct; "
-                         "phantom and .npy volumes are used as stored")
+        raise ValueError(
+            f"--ct {spec!r}: --view {view} needs a CT file read by synxray.load_ct; "
+            "phantom and .npy volumes are used as stored"
+        )
     if info["kind"] == "phantom":
-        from synxray.phantom import head_phantom
+        from synxray.ct.phantom import head_phantom
 
         return head_phantom(info["size"]), (1.0, 1.0, 1.0), None, None
     if info["kind"] == "npy":
@@ -133,10 +145,12 @@ def _load_ct_source(spec: str, view: str):
             raise ValueError(f"--ct {spec!r}: cannot read the .npy volume ({exc})") from None
         return as_gray(arr), (1.0, 1.0, 1.0), None, None
     try:
-        from synxray.io import load_ct
+        from synxray.ct.load import load_ct
     except ImportError:
-        raise ValueError(f"--ct {spec!r}: reading CT files needs synxray.load_ct, which this install lacks; "
-                         "pass a .npy volume or phantom:N") from None
+        raise ValueError(
+            f"--ct {spec!r}: reading CT files needs synxray.load_ct, which this install lacks; "
+            "pass a .npy volume or phantom:N"
+        ) from None
     vol = load_ct(info["path"], view=view)
     gray = as_gray(vol)
     spacing = getattr(vol, "spacing", None)
@@ -351,6 +365,11 @@ def read_radiograph(path) -> np.ndarray:
         return img
     from PIL import Image
 
+    from synxray._shared.images import open_image_header
+
+    open_image_header(
+        path, "radiograph"
+    )  # the claimed size against the memory limit before decoding (decompression bombs)
     try:
         with Image.open(path) as im:
             im.load()

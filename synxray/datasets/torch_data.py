@@ -95,11 +95,16 @@ def _split_train(train: list, split: str, frac: float, seed: int) -> list:
     perm = np.random.default_rng([seed, 7071]).permutation(len(angles))
     val_angles = {angles[i] for i in perm[:n_val]}
     patients = sorted({_patient_key(r) for r in train})
-    val_patient = patients[int(np.random.default_rng([seed, 7072]).integers(len(patients)))] if len(patients) > 1 else None
+    val_patient = (
+        patients[int(np.random.default_rng([seed, 7072]).integers(len(patients)))] if len(patients) > 1 else None
+    )
+
     def is_val_angle(r):
         return _angle_key(r) in val_angles
+
     def is_val_patient(r):
         return val_patient is None or _patient_key(r) == val_patient
+
     if split == "val":
         return [r for r in train if is_val_angle(r) and is_val_patient(r)]
     return [r for r in train if not is_val_angle(r) and (val_patient is None or not is_val_patient(r))]
@@ -108,15 +113,27 @@ def _split_train(train: list, split: str, frac: float, seed: int) -> list:
 class _Base(Dataset):
     recipes: tuple = ()
 
-    def __init__(self, root, split="train", *, kernel=None, scale=4, generator=None, return_meta=False,
-                 val_fraction=0.0, augment=False):
+    def __init__(
+        self,
+        root,
+        split="train",
+        *,
+        kernel=None,
+        scale=4,
+        generator=None,
+        return_meta=False,
+        val_fraction=0.0,
+        augment=False,
+    ):
         from synxray.degrade import KERNELS
 
         self.root = Path(root)
         header = read_header(self.root)
         if header["recipe"] not in self.recipes:
-            raise ValueError(f"{str(self.root)!r} is a {header['recipe']!r} dataset; {type(self).__name__} reads "
-                             f"{' or '.join(self.recipes)}")
+            raise ValueError(
+                f"{str(self.root)!r} is a {header['recipe']!r} dataset; {type(self).__name__} reads "
+                f"{' or '.join(self.recipes)}"
+            )
         if split not in ("train", "val", "test"):
             raise ValueError(f"split must be 'train', 'val' or 'test', got {split!r}")
         if not (isinstance(val_fraction, (int, float)) and 0.0 <= val_fraction < 1.0):
@@ -135,10 +152,14 @@ class _Base(Dataset):
             self.records = [r for r in records if r["split"] == "test"]
         else:
             train = [r for r in records if r["split"] == "train"]
-            self.records = _split_train(train, split, float(val_fraction), int(header.get("config", {}).get("seed", 0) or 0))
+            self.records = _split_train(
+                train, split, float(val_fraction), int(header.get("config", {}).get("seed", 0) or 0)
+            )
             if not self.records:
-                raise ValueError(f"{str(self.root)!r}: the {split!r} split is empty with val_fraction={val_fraction}; "
-                                 "the dataset has too few training angles or patients")
+                raise ValueError(
+                    f"{str(self.root)!r}: the {split!r} split is empty with val_fraction={val_fraction}; "
+                    "the dataset has too few training angles or patients"
+                )
 
     def _kernel(self, record) -> str:
         from synxray.degrade import TRAINING_KERNELS
@@ -171,8 +192,13 @@ class _Base(Dataset):
             ref8 = ref_sr8 = lr_sr8
         else:
             ref_sr8 = degrade_pair(ref8, "pil_bicubic", self.scale)[1]  # never the sample's kernel
-        out = {"LR": _tensor(lr8), "LR_sr": _tensor(lr_sr8), "HR": _tensor(hr8), "Ref": _tensor(ref8),
-               "Ref_sr": _tensor(ref_sr8)}
+        out = {
+            "LR": _tensor(lr8),
+            "LR_sr": _tensor(lr_sr8),
+            "HR": _tensor(hr8),
+            "Ref": _tensor(ref8),
+            "Ref_sr": _tensor(ref_sr8),
+        }
         if self.return_meta:
             out["meta"] = {"kernel": kernel, "record": record}
         return out
@@ -197,10 +223,29 @@ class SynXrayRefSR(_Base):
 
     recipes = ("refsr",)
 
-    def __init__(self, root, split="train", *, level=None, kernel=None, scale=4, generator=None, return_meta=False,
-                 val_fraction=0.0, augment=False):
-        super().__init__(root, split, kernel=kernel, scale=scale, generator=generator, return_meta=return_meta,
-                         val_fraction=val_fraction, augment=augment)
+    def __init__(
+        self,
+        root,
+        split="train",
+        *,
+        level=None,
+        kernel=None,
+        scale=4,
+        generator=None,
+        return_meta=False,
+        val_fraction=0.0,
+        augment=False,
+    ):
+        super().__init__(
+            root,
+            split,
+            kernel=kernel,
+            scale=scale,
+            generator=generator,
+            return_meta=return_meta,
+            val_fraction=val_fraction,
+            augment=augment,
+        )
         self.items = []
         for r in self.records:
             if split != "test":

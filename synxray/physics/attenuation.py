@@ -4,6 +4,7 @@
 (photoelectric + coherent + incoherent, as NIST XCOM "total with coherent"), the mixture rule of
 NIST SRD 126.  The Elam tables hold from 1 keV to 800 keV here (xraydb warns outside 0.8-800 keV).
 """
+
 from __future__ import annotations
 
 import functools
@@ -26,8 +27,9 @@ def _energies(energies_kev) -> np.ndarray:
         raise ValueError("energies_kev hold NaN/inf")
     lo, hi = ENERGY_RANGE_KEV
     if e.min() < lo or e.max() > hi:
-        raise ValueError(f"energies must lie in {lo:g}..{hi:g} keV (xraydb's Elam tables), "
-                         f"got {e.min():g}..{e.max():g} keV")
+        raise ValueError(
+            f"energies must lie in {lo:g}..{hi:g} keV (xraydb's Elam tables), got {e.min():g}..{e.max():g} keV"
+        )
     return e
 
 
@@ -36,6 +38,7 @@ def _mu_rho(name: str, energies: tuple) -> np.ndarray:
     import warnings
 
     import xraydb
+
     mat = get_material(name)
     e_ev = np.asarray(energies) * 1000.0
     out = np.zeros(len(energies))
@@ -76,13 +79,36 @@ def mass_attenuation(names, energies_kev) -> np.ndarray:
 
 # Dry air mass energy-absorption coefficient, NIST SRD 126 Table 4 (Hubbell & Seltzer 2004),
 # "Air, Dry (near sea level)", energy (keV), mu_en/rho (cm^2/g); the Ar K edge at 3.2029 keV.
-MUEN_AIR_NIST = np.array([
-    [1.0, 3599.0], [1.5, 1188.0], [2.0, 526.2], [3.0, 161.4], [3.2029, 133.0], [3.2029, 146.0],
-    [4.0, 76.36], [5.0, 39.31], [6.0, 22.70], [8.0, 9.446], [10.0, 4.742], [15.0, 1.334],
-    [20.0, 0.5389], [30.0, 0.1537], [40.0, 0.06833], [50.0, 0.04098], [60.0, 0.03041],
-    [80.0, 0.02407], [100.0, 0.02325], [150.0, 0.02496], [200.0, 0.02672], [300.0, 0.02872],
-    [400.0, 0.02949], [500.0, 0.02966], [600.0, 0.02953], [800.0, 0.02882],
-])
+MUEN_AIR_NIST = np.array(
+    [
+        [1.0, 3599.0],
+        [1.5, 1188.0],
+        [2.0, 526.2],
+        [3.0, 161.4],
+        [3.2029, 133.0],
+        [3.2029, 146.0],
+        [4.0, 76.36],
+        [5.0, 39.31],
+        [6.0, 22.70],
+        [8.0, 9.446],
+        [10.0, 4.742],
+        [15.0, 1.334],
+        [20.0, 0.5389],
+        [30.0, 0.1537],
+        [40.0, 0.06833],
+        [50.0, 0.04098],
+        [60.0, 0.03041],
+        [80.0, 0.02407],
+        [100.0, 0.02325],
+        [150.0, 0.02496],
+        [200.0, 0.02672],
+        [300.0, 0.02872],
+        [400.0, 0.02949],
+        [500.0, 0.02966],
+        [600.0, 0.02953],
+        [800.0, 0.02882],
+    ]
+)
 
 
 def muen_air(energies_kev) -> np.ndarray:

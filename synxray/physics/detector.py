@@ -5,6 +5,7 @@ NumPy inputs stay NumPy.  Random functions draw only from their ``seed`` (a fres
 ``numpy.random.Generator`` or ``torch.Generator`` per call, never global state).  Conventions:
 ``docs/physics.md``.
 """
+
 from __future__ import annotations
 
 import math
@@ -50,8 +51,18 @@ class Detection(NamedTuple):
     flat: float
 
 
-def detect(path_lengths, mass_mu, spectrum: Spectrum, *, mode="energy_integrating", mas=1.0,
-           sdd_mm=1000.0, pixel_area_mm2=1.0, response=None, chunk_mb=64.0) -> Detection:
+def detect(
+    path_lengths,
+    mass_mu,
+    spectrum: Spectrum,
+    *,
+    mode="energy_integrating",
+    mas=1.0,
+    sdd_mm=1000.0,
+    pixel_area_mm2=1.0,
+    response=None,
+    chunk_mb=64.0,
+) -> Detection:
     """Expected polychromatic detector signal ``I = sum_E N(E) E^k exp(-sum_m mu_m(E) L_m)``.
 
     Parameters
@@ -101,7 +112,7 @@ def detect(path_lengths, mass_mu, spectrum: Spectrum, *, mode="energy_integratin
         raise ValueError(f"mass_mu must be (M, {E}) for this spectrum's {E} bins, got {mu.shape}")
     if not np.all(np.isfinite(mu)) or np.any(mu < 0):
         raise ValueError("mass_mu must be finite and >= 0 (cm^2/g)")
-    w = spectrum.fluence * mas * (1000.0 / sdd) ** 2 * area * spectrum.energies_kev ** k
+    w = spectrum.fluence * mas * (1000.0 / sdd) ** 2 * area * spectrum.energies_kev**k
     if response is not None:
         r = np.asarray(response, dtype=np.float64)
         if r.shape != (E,) or not np.all(np.isfinite(r)) or np.any(r < 0) or np.any(r > 1):
@@ -113,6 +124,7 @@ def detect(path_lengths, mass_mu, spectrum: Spectrum, *, mode="energy_integratin
     torch_in = _is_torch(path_lengths)
     if torch_in:
         import torch
+
         L = path_lengths
         if not torch.is_floating_point(L):
             L = L.float()
@@ -121,8 +133,10 @@ def detect(path_lengths, mass_mu, spectrum: Spectrum, *, mode="energy_integratin
     else:
         L = np.asarray(path_lengths, dtype=np.float64)
     if L.ndim not in (3, 4) or L.shape[-3] != M:
-        raise ValueError(f"path_lengths must be (M, H, W) or (V, M, H, W) with M = {M} materials "
-                         f"(mass_mu rows), got {tuple(L.shape)}")
+        raise ValueError(
+            f"path_lengths must be (M, H, W) or (V, M, H, W) with M = {M} materials "
+            f"(mass_mu rows), got {tuple(L.shape)}"
+        )
     out_shape = tuple(L.shape[:-3]) + tuple(L.shape[-2:])
     if L.ndim == 4:
         L = L.permute(1, 0, 2, 3) if torch_in else np.moveaxis(L, 1, 0)
@@ -132,25 +146,25 @@ def detect(path_lengths, mass_mu, spectrum: Spectrum, *, mode="energy_integratin
     if bool(bad):
         raise ValueError("path_lengths must be finite and >= 0 (g/cm^2)")
     itemsize = 8 if (not torch_in or L.dtype == torch.float64) else 4
-    eb = max(1, int(chunk * 2 ** 20 // (max(P, 1) * itemsize)))
+    eb = max(1, int(chunk * 2**20 // (max(P, 1) * itemsize)))
 
     if torch_in:
         mu_t = torch.as_tensor(mu, dtype=L.dtype, device=L.device)
         w_t = torch.as_tensor(w, dtype=L.dtype, device=L.device)
         acc = torch.zeros(P, dtype=L.dtype, device=L.device)
         for a in range(0, E, eb):
-            A = torch.mm(mu_t[:, a:a + eb].T, L)  # (e, P) exponents, in place from here on
+            A = torch.mm(mu_t[:, a : a + eb].T, L)  # (e, P) exponents, in place from here on
             A.neg_().exp_()
-            acc.addmv_(A.T, w_t[a:a + eb])
+            acc.addmv_(A.T, w_t[a : a + eb])
         return Detection(acc.reshape(out_shape), flat)
     acc = np.zeros(P)
     buf = np.empty((min(eb, E), P))
     for a in range(0, E, eb):
-        A = buf[:min(eb, E - a)]
-        np.matmul(mu[:, a:a + eb].T, L, out=A)
+        A = buf[: min(eb, E - a)]
+        np.matmul(mu[:, a : a + eb].T, L, out=A)
         np.negative(A, out=A)
         np.exp(A, out=A)
-        acc += w[a:a + eb] @ A
+        acc += w[a : a + eb] @ A
     return Detection(acc.reshape(out_shape), flat)
 
 
@@ -176,6 +190,7 @@ def log_image(I, I0, *, floor=1e-12):
         raise ValueError(f"floor must lie in (0, 1), got {fl:g}")
     if _is_torch(I):
         import torch
+
         I0t = torch.as_tensor(I0, dtype=I.dtype if torch.is_floating_point(I) else torch.float32, device=I.device)
         if bool((I0t <= 0).any()) or not bool(torch.isfinite(I0t).all()):
             raise ValueError("I0 must be finite and > 0")
@@ -256,8 +271,9 @@ def _np_rng(seed, stream):
 
 def _torch_gen(seed, stream, device):
     import torch
+
     g = torch.Generator(device=device)
-    g.manual_seed((_check_seed(seed) * 1000003 + stream) % (2 ** 63))
+    g.manual_seed((_check_seed(seed) * 1000003 + stream) % (2**63))
     return g
 
 
@@ -304,6 +320,7 @@ def add_quantum_noise(signal, photons_per_pixel=None, seed=None, *, flat=None, g
         scale = 1.0
     if _is_torch(signal):
         import torch
+
         x = signal if torch.is_floating_point(signal) else signal.float()
         if bool((x < 0).any()) or not bool(torch.isfinite(x).all()):
             raise ValueError("signal must be finite and >= 0 for Poisson noise")
@@ -325,6 +342,7 @@ def add_electronic_noise(signal, sigma, seed):
     s = _check_number("sigma", sigma, nonneg=True)
     if _is_torch(signal):
         import torch
+
         x = signal if torch.is_floating_point(signal) else signal.float()
         g = _torch_gen(seed, _STREAM_ELECTRONIC, x.device)
         return x + s * torch.randn(x.shape, generator=g, dtype=x.dtype, device=x.device)
@@ -336,7 +354,7 @@ def add_electronic_noise(signal, sigma, seed):
 def gaussian_mtf(freq_cycles_per_px, sigma_px):
     """MTF of a Gaussian PSF of ``sigma_px`` pixels: ``exp(-2 pi^2 sigma^2 f^2)``, f in cycles/pixel."""
     f = np.asarray(freq_cycles_per_px, dtype=np.float64)
-    return np.exp(-2.0 * math.pi ** 2 * float(sigma_px) ** 2 * f ** 2)
+    return np.exp(-2.0 * math.pi**2 * float(sigma_px) ** 2 * f**2)
 
 
 def _sym_index(n, left, total):
@@ -365,6 +383,7 @@ def _pitch(pixel_pitch):
 def _fft_filter(img, transfer, pad):
     """Filter the last two axes of ``img`` by ``transfer(fy, fx)`` (cycles/pixel), symmetric padding."""
     from scipy.fft import next_fast_len
+
     H, W = img.shape[-2:]
     py, px = pad
     Ny, Nx = next_fast_len(H + 2 * py, real=True), next_fast_len(W + 2 * px, real=True)
@@ -374,16 +393,17 @@ def _fft_filter(img, transfer, pad):
     T = transfer(fy, fx)
     if _is_torch(img):
         import torch
+
         x = img if torch.is_floating_point(img) else img.float()
         dev = x.device
         xp = x.index_select(-2, torch.as_tensor(iy, device=dev)).index_select(-1, torch.as_tensor(ix, device=dev))
         Tt = torch.as_tensor(T, dtype=x.dtype, device=dev)
         y = torch.fft.irfft2(torch.fft.rfft2(xp) * Tt, s=(Ny, Nx))
-        return y[..., py:py + H, px:px + W].contiguous()
+        return y[..., py : py + H, px : px + W].contiguous()
     x = np.asarray(img, dtype=np.float64)
     xp = x[..., iy, :][..., ix]
     y = np.fft.irfft2(np.fft.rfft2(xp) * T, s=(Ny, Nx))
-    return np.ascontiguousarray(y[..., py:py + H, px:px + W])
+    return np.ascontiguousarray(y[..., py : py + H, px : px + W])
 
 
 def _check_image(img, name="img"):
@@ -427,7 +447,7 @@ def detector_blur(img, *, sigma_px=None, mtf=None, pixel_pitch=None, pad_px=None
         default_pad = (int(math.ceil(4 * s)),) * 2
 
         def transfer(fy, fx):
-            return np.exp(-2.0 * math.pi ** 2 * s ** 2 * (fy ** 2 + fx ** 2))
+            return np.exp(-2.0 * math.pi**2 * s**2 * (fy**2 + fx**2))
     else:
         try:
             fq, val = (np.asarray(a, dtype=np.float64) for a in mtf)
@@ -435,8 +455,14 @@ def detector_blur(img, *, sigma_px=None, mtf=None, pixel_pitch=None, pad_px=None
             raise ValueError("mtf must be a pair (freqs, values) of 1-D arrays") from None
         if fq.ndim != 1 or fq.shape != val.shape or fq.size < 2:
             raise ValueError("mtf freqs and values must be 1-D arrays of the same length >= 2")
-        if not (np.all(np.isfinite(fq)) and np.all(np.isfinite(val)) and np.all(np.diff(fq) > 0) and fq[0] >= 0
-                and np.all(val >= 0) and np.all(val <= 1)):
+        if not (
+            np.all(np.isfinite(fq))
+            and np.all(np.isfinite(val))
+            and np.all(np.diff(fq) > 0)
+            and fq[0] >= 0
+            and np.all(val >= 0)
+            and np.all(val <= 1)
+        ):
             raise ValueError("mtf freqs must be finite, >= 0 and increasing; values finite in [0, 1]")
         py_mm, px_mm = _pitch(pixel_pitch) if pixel_pitch is not None else (1.0, 1.0)
         default_pad = (H // 4, W // 4)
@@ -444,6 +470,7 @@ def detector_blur(img, *, sigma_px=None, mtf=None, pixel_pitch=None, pad_px=None
         def transfer(fy, fx):
             f = np.sqrt((fy / py_mm) ** 2 + (fx / px_mm) ** 2)  # cycles/mm (or cycles/px at pitch 1)
             return np.interp(f, fq, val)
+
     pad = default_pad if pad_px is None else tuple(int(p) for p in np.broadcast_to(pad_px, (2,)))
     if min(pad) < 0:
         raise ValueError(f"pad_px must be >= 0, got {pad_px!r}")
@@ -486,7 +513,8 @@ def scatter(primary, *, spr, kernel_sigma_mm, pixel_pitch=None, return_scatter=F
     sy, sx = sig / py_mm, sig / px_mm
 
     def transfer(fy, fx):
-        return np.exp(-2.0 * math.pi ** 2 * ((sy * fy) ** 2 + (sx * fx) ** 2))
+        return np.exp(-2.0 * math.pi**2 * ((sy * fy) ** 2 + (sx * fx) ** 2))
+
     if _is_torch(primary):
         weighted = primary * spr
     else:

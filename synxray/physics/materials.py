@@ -7,6 +7,7 @@ density calibration is piecewise linear through tissue points measured by Schnei
 Lomax (Phys. Med. Biol. 41, 111-124, 1996), pinned to water (0 HU, 1.000 g/cm^3) and dry air
 (-1000 HU, 1.205e-3 g/cm^3).  Conventions: ``docs/physics.md``.
 """
+
 from __future__ import annotations
 
 import math
@@ -61,26 +62,97 @@ class Material:
 _NIST_T2 = "NIST SRD 126 Table 2 (Hubbell & Seltzer 2004), composition of ICRU Report 44 (1989)"
 
 #: Materials available by name.  Tissue compositions: NIST SRD 126 Table 2 (ICRU-44).
-MATERIALS: dict[str, Material] = {m.name: m for m in [
-    Material("air", {"C": 0.000124, "N": 0.755268, "O": 0.231781, "Ar": 0.012827}, 1.205e-3,
-             "NIST SRD 126 Table 2, Air, Dry (near sea level)"),
-    Material("lung", {"H": 0.103, "C": 0.105, "N": 0.031, "O": 0.749, "Na": 0.002, "P": 0.002,
-                      "S": 0.003, "Cl": 0.003, "K": 0.002}, 1.05, _NIST_T2 + ", Lung Tissue"),
-    Material("adipose", {"H": 0.114, "C": 0.598, "N": 0.007, "O": 0.278, "Na": 0.001, "S": 0.001,
-                         "Cl": 0.001}, 0.95, _NIST_T2 + ", Adipose Tissue"),
-    Material("soft_tissue", {"H": 0.102, "C": 0.143, "N": 0.034, "O": 0.708, "Na": 0.002, "P": 0.003,
-                             "S": 0.003, "Cl": 0.002, "K": 0.003}, 1.06, _NIST_T2 + ", Tissue, Soft"),
-    Material("bone", {"H": 0.034, "C": 0.155, "N": 0.042, "O": 0.435, "Na": 0.001, "Mg": 0.002,
-                      "P": 0.103, "S": 0.003, "Ca": 0.225}, 1.92, _NIST_T2 + ", Bone, Cortical"),
-    Material("cortical_bone", {"H": 0.034, "C": 0.155, "N": 0.042, "O": 0.435, "Na": 0.001, "Mg": 0.002,
-                               "P": 0.103, "S": 0.003, "Ca": 0.225}, 1.92, _NIST_T2 + ", Bone, Cortical"),
-    Material("water", {"H": 0.111898, "O": 0.888102}, 1.0, "NIST SRD 126 Table 2, Water, Liquid"),
-    Material("aluminium", {"Al": 1.0}, 2.699, "NIST SRD 126 Table 1, Z = 13"),
-    Material("titanium", {"Ti": 1.0}, 4.54, "NIST SRD 126 Table 1, Z = 22"),
-    # AISI 304 nominal (ASTM A240: Cr 18-20 %, Ni 8-10.5 %, Mn <= 2 %, Fe balance), 8.00 g/cm^3
-    Material("stainless_steel", {"Fe": 0.70, "Cr": 0.19, "Ni": 0.09, "Mn": 0.02}, 8.00,
-             "AISI 304 nominal composition (ASTM A240), density 8.00 g/cm^3"),
-]}
+MATERIALS: dict[str, Material] = {
+    m.name: m
+    for m in [
+        Material(
+            "air",
+            {"C": 0.000124, "N": 0.755268, "O": 0.231781, "Ar": 0.012827},
+            1.205e-3,
+            "NIST SRD 126 Table 2, Air, Dry (near sea level)",
+        ),
+        Material(
+            "lung",
+            {
+                "H": 0.103,
+                "C": 0.105,
+                "N": 0.031,
+                "O": 0.749,
+                "Na": 0.002,
+                "P": 0.002,
+                "S": 0.003,
+                "Cl": 0.003,
+                "K": 0.002,
+            },
+            1.05,
+            _NIST_T2 + ", Lung Tissue",
+        ),
+        Material(
+            "adipose",
+            {"H": 0.114, "C": 0.598, "N": 0.007, "O": 0.278, "Na": 0.001, "S": 0.001, "Cl": 0.001},
+            0.95,
+            _NIST_T2 + ", Adipose Tissue",
+        ),
+        Material(
+            "soft_tissue",
+            {
+                "H": 0.102,
+                "C": 0.143,
+                "N": 0.034,
+                "O": 0.708,
+                "Na": 0.002,
+                "P": 0.003,
+                "S": 0.003,
+                "Cl": 0.002,
+                "K": 0.003,
+            },
+            1.06,
+            _NIST_T2 + ", Tissue, Soft",
+        ),
+        Material(
+            "bone",
+            {
+                "H": 0.034,
+                "C": 0.155,
+                "N": 0.042,
+                "O": 0.435,
+                "Na": 0.001,
+                "Mg": 0.002,
+                "P": 0.103,
+                "S": 0.003,
+                "Ca": 0.225,
+            },
+            1.92,
+            _NIST_T2 + ", Bone, Cortical",
+        ),
+        Material(
+            "cortical_bone",
+            {
+                "H": 0.034,
+                "C": 0.155,
+                "N": 0.042,
+                "O": 0.435,
+                "Na": 0.001,
+                "Mg": 0.002,
+                "P": 0.103,
+                "S": 0.003,
+                "Ca": 0.225,
+            },
+            1.92,
+            _NIST_T2 + ", Bone, Cortical",
+        ),
+        Material("water", {"H": 0.111898, "O": 0.888102}, 1.0, "NIST SRD 126 Table 2, Water, Liquid"),
+        Material("aluminium", {"Al": 1.0}, 2.699, "NIST SRD 126 Table 1, Z = 13"),
+        Material("titanium", {"Ti": 1.0}, 4.54, "NIST SRD 126 Table 1, Z = 22"),
+        # AISI 304 nominal (ASTM A240: Cr 18-20 %, Ni 8-10.5 %, Mn <= 2 %, Fe balance), 8.00 g/cm^3
+        Material(
+            "stainless_steel",
+            {"Fe": 0.70, "Cr": 0.19, "Ni": 0.09, "Mn": 0.02},
+            8.00,
+            "AISI 304 nominal composition (ASTM A240), density 8.00 g/cm^3",
+        ),
+    ]
+}
 
 
 def get_material(name) -> Material:
@@ -308,8 +380,3 @@ class MaterialModel:
         else:
             tab = self.partial_density(hu)
         return DensityTable(np.ascontiguousarray(tab, dtype=np.float32), lo, st)
-
-    def mass_attenuation(self, energies_kev) -> np.ndarray:
-        """:func:`synxray.physics.mass_attenuation` of :attr:`names`: (M, E) cm^2/g."""
-        from .attenuation import mass_attenuation
-        return mass_attenuation(self.names, energies_kev)

@@ -5,6 +5,7 @@ at 1 m from the focal spot, in air (SpekPy's ``get_spectrum(diff=False)`` at ``z
 1 mAs, divided by 100 mm^2/cm^2).  Scale by ``mas * (1000 / sdd_mm)**2 * pixel_area_mm2`` for the
 photons reaching one detector pixel (:func:`synxray.physics.detect`).
 """
+
 from __future__ import annotations
 
 import copy
@@ -32,8 +33,9 @@ def _spekpy():
     try:
         import spekpy
     except ImportError as exc:  # pragma: no cover - exercised where SpekPy is absent
-        raise ImportError(f"tube spectra need SpekPy: {SPEKPY_INSTALL} "
-                          "(or use Spectrum.monochromatic(energy_kev))") from exc
+        raise ImportError(
+            f"tube spectra need SpekPy: {SPEKPY_INSTALL} (or use Spectrum.monochromatic(energy_kev))"
+        ) from exc
     return spekpy
 
 
@@ -102,8 +104,9 @@ class Spectrum:
         return cls(np.array([e]), np.array([f]), kvp=e)
 
     @classmethod
-    def from_spekpy(cls, kvp, filtration=None, anode_angle=12.0, *, dk=0.5, target="W",
-                    keep_zero_bins=False) -> Spectrum:
+    def from_spekpy(
+        cls, kvp, filtration=None, anode_angle=12.0, *, dk=0.5, target="W", keep_zero_bins=False
+    ) -> Spectrum:
         """Tube spectrum from SpekPy (Poludniowski et al., Phys. Med. Biol. 66, 2021).
 
         Parameters
@@ -137,8 +140,10 @@ class Spectrum:
         if dk > 5.0:
             raise ValueError(f"dk must be <= 5 keV, got {dk:g}")
         filt = {"Al": 2.5} if filtration is None else dict(filtration)
-        filt = {_FILTER_ALIASES.get(str(k).lower(), k): _check_number(f"filtration[{k!r}]", v, nonneg=True)
-                for k, v in filt.items()}
+        filt = {
+            _FILTER_ALIASES.get(str(k).lower(), k): _check_number(f"filtration[{k!r}]", v, nonneg=True)
+            for k, v in filt.items()
+        }
         _spekpy()  # ImportError naming the extra, before SpekPy's own errors are wrapped below
         try:
             s = copy.deepcopy(_spek_base(kv, th, dk, str(target)))
@@ -191,9 +196,13 @@ class Spectrum:
         t = _check_number("thickness_mm", thickness_mm, nonneg=True)
         rho = get_material(material).density if density is None else _check_number("density", density, positive=True)
         mu = mass_attenuation(material, self.energies_kev)[0] * rho  # 1/cm
-        return Spectrum(self.energies_kev, self.fluence * np.exp(-mu * t / 10.0), self.kvp,
-                        dict(self.filtration, **{material: self.filtration.get(material, 0.0) + t}),
-                        self.anode_angle)
+        return Spectrum(
+            self.energies_kev,
+            self.fluence * np.exp(-mu * t / 10.0),
+            self.kvp,
+            dict(self.filtration, **{material: self.filtration.get(material, 0.0) + t}),
+            self.anode_angle,
+        )
 
     def air_kerma_weights(self) -> np.ndarray:
         """Per-bin air kerma up to a constant: ``fluence * E * mu_en/rho(air, E)`` (NIST table)."""

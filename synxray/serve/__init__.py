@@ -14,8 +14,18 @@ Needs the ``serve`` extra (Starlette, uvicorn, websockets).
 from synxray.serve.request import MAX_MESSAGE_BYTES, Limits, RequestError, ViewRequest, parse_request
 from synxray.serve.simulator import Simulator, decode_frame, display_image, encode_frame
 
-__all__ = ["Simulator", "ViewRequest", "Limits", "RequestError", "parse_request", "MAX_MESSAGE_BYTES",
-           "encode_frame", "decode_frame", "display_image", "create_app"]
+__all__ = [
+    "Simulator",
+    "ViewRequest",
+    "Limits",
+    "RequestError",
+    "parse_request",
+    "MAX_MESSAGE_BYTES",
+    "encode_frame",
+    "decode_frame",
+    "display_image",
+    "create_app",
+]
 
 
 def create_app(sim):

@@ -11,9 +11,26 @@ server renders sees every frame belong to its newest pose, never a backlog.
 A bad message gets ``{"type": "error", "id": ..., "message": ...}`` and the
 connection keeps going.
 
+Progressive frames: a request is first rendered as a preview within the
+simulator's frame budget (header ``"stage": "preview"``,
+:meth:`synxray.serve.simulator.Simulator.render_preview`) when the pose is
+being dragged (it arrives within :data:`DRAG_S` of the previous request,
+which itself came within :data:`DRAG_S` of its predecessor) or when its
+full-quality frame would not fit the budget
+(:meth:`synxray.serve.simulator.Simulator.final_estimate`, the last such
+render timed; a first one counts as too slow).  The full-quality frame of the
+same request (``"stage": "final"``, what its ``synxray carm`` command line
+writes) follows only once the hand has been still for :data:`SETTLE_S` after
+that preview was sent (no newer request): a final frame cannot be
+interrupted once started (seconds on a real CT on a CPU), so it is not
+started while requests keep coming.  A request whose full-quality frame fits
+the budget, after a pause, is rendered at full quality at once.
+
 Safety: the page can name no file (the CT is fixed when the server starts);
-requests under a host name other than the loopback names (or the address
-the server was started on) are refused, and so are WebSocket connections
+requests under a host name other than the loopback names, the address
+the server was started on (for ``0.0.0.0``: this machine's names and
+addresses) and the names given with ``--allow-host`` are refused, whatever
+the bind address (DNS rebinding), and so are WebSocket connections
 from another origin (a web page elsewhere trying to reach this local
 server); requests are capped at
 :data:`synxray.serve.request.MAX_MESSAGE_BYTES` (answered with an error) and
@@ -37,12 +54,27 @@ from urllib.parse import urlsplit
 from synxray.serve.request import RequestError, parse_request
 from synxray.serve.simulator import Simulator
 
-__all__ = ["create_app", "make_server", "bind_socket", "serve_in_thread", "WS_MAX_BYTES", "LOOPBACK_HOSTS"]
+__all__ = [
+    "create_app",
+    "make_server",
+    "bind_socket",
+    "serve_in_thread",
+    "WS_MAX_BYTES",
+    "LOOPBACK_HOSTS",
+    "allowed_hosts_for",
+]
 
+#: Two gaps this short (s) between three requests make a drag: preview first.
+DRAG_S = 0.25
+#: After a preview, the final frame is rendered when no newer request has come within this time (s): the hand
+#: has stopped (a 60 Hz drag sends every 17 ms; a final frame, once started, blocks the render thread).
+SETTLE_S = 0.15
 #: Transport-level cap (the WebSocket layer closes the connection above it).
 WS_MAX_BYTES = 1 << 20
-_CSP = ("default-src 'self'; img-src 'self' blob: data:; connect-src 'self'; style-src 'self'; "
-        "script-src 'self'; object-src 'none'; frame-ancestors 'none'; base-uri 'none'")
+_CSP = (
+    "default-src 'self'; img-src 'self' blob: data:; connect-src 'self'; style-src 'self'; "
+    "script-src 'self'; object-src 'none'; frame-ancestors 'none'; base-uri 'none'"
+)
 
 
 class _Renderer:
@@ -55,6 +87,9 @@ class _Renderer:
     async def render(self, req, extra) -> bytes:
         return await asyncio.get_running_loop().run_in_executor(self._pool, self.sim.render, req, extra)
 
+    async def preview(self, req, extra) -> tuple[bytes, bool]:
+        return await asyncio.get_running_loop().run_in_executor(self._pool, self.sim.render_preview, req, extra)
+
     def close(self):
         self._pool.shutdown(wait=True, cancel_futures=True)
 
@@ -65,6 +100,8 @@ class _Session:
     def __init__(self, ws, renderer: _Renderer):
         self.ws, self.renderer, self.sim = ws, renderer, renderer.sim
         self.pending = None
+        self.gaps = (float("inf"), float("inf"))  # seconds between the last three requests
+        self._last = None
         self.wake = asyncio.Event()
         self.dropped = 0
         self._send_lock = asyncio.Lock()
@@ -88,13 +125,17 @@ class _Session:
                 return
             text = msg.get("text")
             try:
-                req = parse_request(text if text is not None else msg.get("bytes") or b"", self.sim.limits,
-                                    self.sim.defaults)
+                req = parse_request(
+                    text if text is not None else msg.get("bytes") or b"", self.sim.limits, self.sim.defaults
+                )
             except RequestError as exc:
                 await self.error(str(exc), exc.request_id)
                 continue
             if self.pending is not None:
                 self.dropped += 1  # superseded before it was rendered
+            now = time.monotonic()
+            self.gaps = (self.gaps[1], float("inf") if self._last is None else now - self._last)
+            self._last = now
             self.pending = req
             self.wake.set()
 
@@ -105,17 +146,38 @@ class _Session:
             req, self.pending = self.pending, None
             if req is None:
                 continue
-            try:
-                frame = await self.renderer.render(req, {"dropped": self.dropped})
-            except (ValueError, TypeError) as exc:  # e.g. a geometry the projector refuses
-                await self.error(f"cannot render this view: {exc}", req.id)
-                continue
-            except Exception as exc:  # noqa: BLE001 -- a failed render must not end the session
-                traceback.print_exc(file=sys.stderr)
-                await self.error(f"render failed ({type(exc).__name__}: {exc}); see the server's log", req.id)
-                continue
-            async with self._send_lock:
-                await self.ws.send_bytes(frame)
+            est = self.sim.final_estimate(req)
+            # a save asks for the file its command line writes: never a preview
+            if not req.save and (max(self.gaps) < DRAG_S or est is None or est > self.sim.budget_s):
+                sent = await self._render_send(req, preview=True)
+                if sent is None or sent:  # failed, or the preview was already the final frame
+                    continue
+                try:  # a newer request within SETTLE_S: the hand still moves, no final frame for this one
+                    await asyncio.wait_for(self.wake.wait(), SETTLE_S)
+                    continue
+                except asyncio.TimeoutError:
+                    pass
+                if self.pending is not None:
+                    continue
+            await self._render_send(req, preview=False)
+
+    async def _render_send(self, req, preview: bool):
+        """Render and send one frame; returns whether it was final (None when the render failed)."""
+        try:
+            if preview:
+                frame, final = await self.renderer.preview(req, {"dropped": self.dropped})
+            else:
+                frame, final = await self.renderer.render(req, {"dropped": self.dropped}), True
+        except (ValueError, TypeError) as exc:  # e.g. a geometry the projector refuses
+            await self.error(f"cannot render this view: {exc}", req.id)
+            return None
+        except Exception as exc:  # noqa: BLE001 -- a failed render must not end the session
+            traceback.print_exc(file=sys.stderr)
+            await self.error(f"render failed ({type(exc).__name__}: {exc}); see the server's log", req.id)
+            return None
+        async with self._send_lock:
+            await self.ws.send_bytes(frame)
+        return final
 
 
 def _same_origin(ws) -> bool:
@@ -128,32 +190,113 @@ def _same_origin(ws) -> bool:
 #: Host names the app answers to by default (a page reached under any other name, e.g. through
 #: DNS rebinding of an attacker's domain to 127.0.0.1, gets 400).
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+_WILDCARD_BINDS = ("0.0.0.0", "::", "")
+
+
+def _host_name(header) -> str | None:
+    """The host part of a ``Host`` header, lower case, without port or brackets (``[::1]:8000`` -> ``::1``)."""
+    if not isinstance(header, str) or not header or len(header) > 255:
+        return None
+    h = header.strip().lower()
+    if h.startswith("["):  # an IPv6 literal, RFC 3986
+        end = h.find("]")
+        if end < 0 or (h[end + 1 :] and not (h[end + 1] == ":" and h[end + 2 :].isdigit())):
+            return None
+        return h[1:end] or None
+    if h.count(":") == 1:
+        h, port = h.split(":")
+        if not port.isdigit():
+            return None
+    elif ":" in h:
+        return None  # an unbracketed IPv6 literal is not a valid Host header
+    return h.rstrip(".") or None
+
+
+def allowed_hosts_for(bind_host: str, extra=()) -> tuple:
+    """The names the ``Host`` header may carry for a server bound to ``bind_host``.
+
+    Always an allow-list, whatever the bind address (DNS rebinding: a page of
+    ``evil.com`` re-pointed at this machine sends ``Host: evil.com``): the
+    loopback names, the bind address itself and, for a wildcard bind
+    (``0.0.0.0``, ``::``), this machine's host name, fully qualified name and
+    the addresses they resolve to; plus ``extra`` (``--allow-host NAME``), the
+    deliberate exceptions.
+    """
+    names = {*LOOPBACK_HOSTS}
+    b = _host_name(bind_host if ":" not in bind_host or bind_host.startswith("[") else f"[{bind_host}]")
+    if bind_host.strip("[]") in _WILDCARD_BINDS:
+        for n in {socket.gethostname(), socket.getfqdn()}:
+            if n:
+                names.add(n.lower().rstrip("."))
+                try:
+                    names.update(ai[4][0].split("%")[0].lower() for ai in socket.getaddrinfo(n, None))
+                except OSError:
+                    pass
+    elif b:
+        names.add(b)
+    for e in extra or ():
+        n = _host_name(e if ":" not in e or e.startswith("[") else f"[{e}]")
+        if n is None or n == "*":
+            raise ValueError(f"--allow-host {e!r} is not a host name or address; give one name per option")
+        names.add(n)
+    return tuple(sorted(names))
+
+
+class _HostAllowList:
+    """ASGI middleware: answer only requests whose ``Host`` names one of ``allowed`` (else 400)."""
+
+    def __init__(self, app, allowed):
+        self.app = app
+        self.allowed = frozenset(str(a).lower() for a in allowed)
+        self.any = "*" in self.allowed  # tests and notebooks only; the CLI never passes it
+
+    async def __call__(self, scope, receive, send):
+        if self.any or scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        from starlette.datastructures import Headers
+        from starlette.responses import PlainTextResponse
+
+        if _host_name(Headers(scope=scope).get("host")) in self.allowed:
+            await self.app(scope, receive, send)
+            return
+        await PlainTextResponse("Invalid host header", status_code=400)(scope, receive, send)
 
 
 def create_app(sim: Simulator, allowed_hosts=LOOPBACK_HOSTS):
     """The Starlette app serving the page, its static files and the ``/ws`` WebSocket for ``sim``.
 
-    ``allowed_hosts``: the names the ``Host`` header may carry (``["*"]``: any).
+    ``allowed_hosts``: the names the ``Host`` header may carry (:func:`allowed_hosts_for`; ``["*"]``:
+    any, for tests only).
     """
     from contextlib import asynccontextmanager
 
     from starlette.applications import Starlette
     from starlette.middleware import Middleware
-    from starlette.middleware.trustedhost import TrustedHostMiddleware
     from starlette.responses import Response
     from starlette.routing import Route, WebSocketRoute
 
     static = resources.files("synxray.serve") / "static"
     files = {name: (static / name).read_bytes() for name in ("index.html", "sim.js", "sim.css")}
-    types = {"html": "text/html; charset=utf-8", "js": "text/javascript; charset=utf-8",
-             "css": "text/css; charset=utf-8"}
+    types = {
+        "html": "text/html; charset=utf-8",
+        "js": "text/javascript; charset=utf-8",
+        "css": "text/css; charset=utf-8",
+    }
     renderer = _Renderer(sim)
 
     def page(name):
         async def endpoint(request):
-            return Response(files[name], media_type=types[name.rsplit(".", 1)[1]],
-                            headers={"Content-Security-Policy": _CSP, "Cache-Control": "no-store",
-                                     "X-Content-Type-Options": "nosniff"})
+            return Response(
+                files[name],
+                media_type=types[name.rsplit(".", 1)[1]],
+                headers={
+                    "Content-Security-Policy": _CSP,
+                    "Cache-Control": "no-store",
+                    "X-Content-Type-Options": "nosniff",
+                },
+            )
+
         return endpoint
 
     async def ws_endpoint(ws):
@@ -180,10 +323,16 @@ def create_app(sim: Simulator, allowed_hosts=LOOPBACK_HOSTS):
     async def no_icon(request):
         return Response(status_code=204)
 
-    routes = [Route("/", page("index.html")), Route("/sim.js", page("sim.js")), Route("/sim.css", page("sim.css")),
-              Route("/favicon.ico", no_icon), WebSocketRoute("/ws", ws_endpoint)]
-    return Starlette(routes=routes, lifespan=lifespan,
-                     middleware=[Middleware(TrustedHostMiddleware, allowed_hosts=list(allowed_hosts))])
+    routes = [
+        Route("/", page("index.html")),
+        Route("/sim.js", page("sim.js")),
+        Route("/sim.css", page("sim.css")),
+        Route("/favicon.ico", no_icon),
+        WebSocketRoute("/ws", ws_endpoint),
+    ]
+    return Starlette(
+        routes=routes, lifespan=lifespan, middleware=[Middleware(_HostAllowList, allowed=list(allowed_hosts))]
+    )
 
 
 def bind_socket(host: str, port: int) -> socket.socket:
@@ -195,8 +344,9 @@ def bind_socket(host: str, port: int) -> socket.socket:
         sock.bind((host, port))
     except OSError as exc:
         sock.close()
-        raise OSError(f"cannot listen on {host}:{port}: {exc.strerror or exc}; choose another --port or --host") \
-            from None
+        raise OSError(
+            f"cannot listen on {host}:{port}: {exc.strerror or exc}; choose another --port or --host"
+        ) from None
     sock.listen(16)
     sock.set_inheritable(True)
     return sock
@@ -211,9 +361,16 @@ def make_server(app, *, graceful_s: int = 2):
     """
     import uvicorn
 
-    config = uvicorn.Config(app, log_level="warning", ws="websockets-sansio", ws_max_size=WS_MAX_BYTES,
-                            ws_ping_interval=None, timeout_graceful_shutdown=graceful_s, lifespan="on",
-                            access_log=False)
+    config = uvicorn.Config(
+        app,
+        log_level="warning",
+        ws="websockets-sansio",
+        ws_max_size=WS_MAX_BYTES,
+        ws_ping_interval=None,
+        timeout_graceful_shutdown=graceful_s,
+        lifespan="on",
+        access_log=False,
+    )
     return uvicorn.Server(config)
 
 

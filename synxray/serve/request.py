@@ -18,8 +18,9 @@ Fields (units, ranges)
 ``size``            detector pixels per side, 16 .. the server's ``max_size``
 ``projection``      "cone" or "parallel"
 ``model``           "lut" (thesis), "attenuation" (exp(-line integral)) or "physics" (materials, a
-                    SpekPy tube spectrum, the detector; :mod:`synxray.carm_physics`)
-``splat``           "nearest" (the thesis; fastest), "area" or "bilinear" (:class:`synxray.CarmProjector`);
+                    SpekPy tube spectrum, the detector; :mod:`synxray.carm.physics`)
+``splat``           "area" (the server's default: no grid artefacts), "nearest" (the thesis) or "bilinear"
+                    (:class:`synxray.CarmProjector`);
                     not used by ``physics`` (it casts rays)
 ``kvp``             physics: tube voltage, kV, 40 .. 150 (the default 2.5 mm Al filtered spectrum)
 ``mas``             physics: tube current-time product, mAs, 0.001 .. 1000 (the dose of the noise)
@@ -44,8 +45,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from synxray.carm import PROJECTIONS, Geometry, Needle
-from synxray.carm_render import MODELS, SPLATS
+from synxray.carm.geometry import PROJECTIONS, Geometry
+from synxray.carm.needle import Needle
+from synxray.carm.projector import MODELS
+from synxray.carm.splat import SPLATS
 
 __all__ = ["RequestError", "ViewRequest", "Limits", "parse_request", "MAX_MESSAGE_BYTES", "FORMATS"]
 
@@ -55,8 +58,16 @@ MAX_MESSAGE_BYTES = 8192
 FORMATS = ("png", "jpeg")
 
 _ANGLES = {"primary": (-180.0, 180.0), "secondary": (-90.0, 90.0), "inplane": (-180.0, 180.0)}
-_RANGES = {**_ANGLES, "sid": (50.0, 5000.0), "sdd": (50.0, 5000.0), "pitch": (0.05, 20.0),
-           "level": (-255.0, 510.0), "width": (1.0, 1020.0), "kvp": (40.0, 150.0), "mas": (0.001, 1000.0)}
+_RANGES = {
+    **_ANGLES,
+    "sid": (50.0, 5000.0),
+    "sdd": (50.0, 5000.0),
+    "pitch": (0.05, 20.0),
+    "level": (-255.0, 510.0),
+    "width": (1.0, 1020.0),
+    "kvp": (40.0, 150.0),
+    "mas": (0.001, 1000.0),
+}
 _MAX_ID = 2**53
 
 
@@ -93,7 +104,7 @@ class ViewRequest:
     size: int = 256
     projection: str = "cone"
     model: str = "lut"
-    splat: str = "nearest"
+    splat: str = "area"
     level: float = 127.5
     width: float = 255.0
     invert: bool = False
@@ -108,9 +119,16 @@ class ViewRequest:
 
     def geometry(self) -> Geometry:
         """The C-arm geometry of this view (square detector, principal point at the centre)."""
-        return Geometry(detector_shape=(self.size, self.size), pixel_pitch=(self.pitch, self.pitch), sid=self.sid,
-                        sdd=self.sdd, primary=self.primary, secondary=self.secondary, inplane=self.inplane,
-                        projection=self.projection)
+        return Geometry(
+            detector_shape=(self.size, self.size),
+            pixel_pitch=(self.pitch, self.pitch),
+            sid=self.sid,
+            sdd=self.sdd,
+            primary=self.primary,
+            secondary=self.secondary,
+            inplane=self.inplane,
+            projection=self.projection,
+        )
 
     def needle_points(self) -> tuple[tuple, tuple] | None:
         """``(hub, tip)`` in the CT frame (mm), or None without a needle."""
@@ -182,8 +200,7 @@ def _flag(key, v, rid):
 
 def _vector(key, v, rid):
     if not isinstance(v, list) or len(v) != 3:
-        raise RequestError(f"{key} must be a list of 3 numbers (mm along axes 0, 1, 2), got {json.dumps(v)[:60]}",
-                           rid)
+        raise RequestError(f"{key} must be a list of 3 numbers (mm along axes 0, 1, 2), got {json.dumps(v)[:60]}", rid)
     out = []
     for x in v:
         if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(_float(x)):
@@ -196,8 +213,9 @@ def _needle(v, limits: Limits, rid):
     if v is None:
         return None
     if not isinstance(v, dict):
-        raise RequestError(f"needle must be null or an object with entry, direction, depth, got {json.dumps(v)[:40]}",
-                           rid)
+        raise RequestError(
+            f"needle must be null or an object with entry, direction, depth, got {json.dumps(v)[:40]}", rid
+        )
     extra = sorted(set(v) - {"entry", "direction", "depth"})
     missing = sorted({"entry", "direction", "depth"} - set(v))
     if extra or missing:
@@ -205,8 +223,11 @@ def _needle(v, limits: Limits, rid):
     entry = _vector("needle entry", v["entry"], rid)
     for axis, (c, ext) in enumerate(zip(entry, limits.box_mm)):
         if not -ext - 1.0 <= c <= 2.0 * ext + 1.0:
-            raise RequestError(f"needle entry axis {axis} = {c:g} mm is far outside the volume; allowed "
-                               f"{-ext - 1.0:g} .. {2.0 * ext + 1.0:g} mm", rid)
+            raise RequestError(
+                f"needle entry axis {axis} = {c:g} mm is far outside the volume; allowed "
+                f"{-ext - 1.0:g} .. {2.0 * ext + 1.0:g} mm",
+                rid,
+            )
     direction = np.asarray(_vector("needle direction", v["direction"], rid), dtype=np.float64)
     norm = float(np.linalg.norm(direction))
     if not norm > 1e-9:
@@ -291,6 +312,9 @@ def parse_request(text, limits: Limits = Limits(), defaults: ViewRequest = ViewR
             out[key] = _needle(v, limits, rid)
     req = replace(defaults, **out)
     if req.projection == "cone" and req.sdd < req.sid:
-        raise RequestError(f"sdd {req.sdd:g} mm is less than sid {req.sid:g} mm; the detector must lie beyond "
-                           "the isocentre (sdd >= sid)", rid)
+        raise RequestError(
+            f"sdd {req.sdd:g} mm is less than sid {req.sid:g} mm; the detector must lie beyond "
+            "the isocentre (sdd >= sid)",
+            rid,
+        )
     return req

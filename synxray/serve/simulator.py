@@ -4,7 +4,11 @@ A frame is one binary WebSocket message::
 
     b"SXF1" | uint32 little-endian header length | header (UTF-8 JSON) | image (PNG or JPEG)
 
-The header carries the request id, the exact geometry the image was
+The header carries the request id, ``stage`` (``"preview"``: a frame
+rendered within the frame budget while the pose is moving, at a coarser
+volume level and possibly a smaller detector; ``"final"``: the full-quality
+frame, exactly what the ``command`` line writes), ``lod`` (the volume level
+used, :mod:`synxray.carm.levels`), the exact geometry the image was
 rendered through (``Geometry.to_dict``, what ``synxray carm --geometry``
 reads), the needle end points, the display settings, the render and encode
 times, and the ``synxray carm`` command line that reproduces the image.
@@ -27,8 +31,8 @@ import time
 
 import numpy as np
 
-from synxray import devices
-from synxray.carm_render import CarmProjector
+from synxray._shared import devices
+from synxray.carm.projector import CarmProjector
 from synxray.serve.request import Limits, ViewRequest
 
 __all__ = ["Simulator", "encode_frame", "decode_frame", "display_image", "FRAME_MAGIC", "default_pitch"]
@@ -80,7 +84,7 @@ def decode_frame(data: bytes) -> tuple[dict, bytes]:
     (n,) = struct.unpack("<I", data[4:8])
     if 8 + n > len(data):
         raise ValueError(f"frame header of {n} bytes overruns the {len(data)}-byte message")
-    return json.loads(data[8:8 + n].decode("utf-8")), data[8 + n:]
+    return json.loads(data[8 : 8 + n].decode("utf-8")), data[8 + n :]
 
 
 def _fmt(x: float) -> str:
@@ -100,9 +104,11 @@ class Simulator:
         Initial model of the page; the others are built on first use (``physics`` once per
         kVp, mAs and noise setting, the seed given to each render; the two projectors used
         last are kept).
-    splat : {"nearest", "area", "bilinear"}
-        Initial voxel splat (:class:`synxray.CarmProjector`).  Default ``nearest``: the thesis, and
-        several times faster than ``area`` for a pose not seen before (``bench/RESULTS.md``).
+    splat : {"area", "nearest", "bilinear"}
+        Initial voxel splat (:class:`synxray.CarmProjector`).  Default ``area``: free of the grid
+        artefacts (the cross through the principal point) of the thesis's ``nearest``.
+    budget_s : float
+        Frame budget of the preview frames (:meth:`synxray.CarmProjector.preview`), seconds.
     size : int
         Initial detector pixels per side.
     max_size : int
@@ -114,10 +120,25 @@ class Simulator:
         command line shown on the page.
     """
 
-    def __init__(self, volume, *, model="lut", splat="nearest", size=256, max_size=1024, backend="auto", device=None,
-                 input_args=("INPUT",)):
+    def __init__(
+        self,
+        volume,
+        *,
+        model="lut",
+        splat="area",
+        size=256,
+        max_size=1024,
+        backend="auto",
+        device=None,
+        input_args=("INPUT",),
+        budget_s=0.035,
+    ):
         if isinstance(size, bool) or not isinstance(size, int) or not 16 <= size <= max_size:
             raise ValueError(f"size must be an int in 16..{max_size}, got {size!r}")
+        if isinstance(budget_s, bool) or not isinstance(budget_s, (int, float)) or not 0.001 <= budget_s <= 10:
+            raise ValueError(f"budget_s must be a number of seconds in 0.001..10, got {budget_s!r}")
+        self.budget_s = float(budget_s)
+        self._final_s = {}  # seconds of the last full-quality render per (projector, detector size)
         self.volume = volume
         self.backend, self.device = devices.resolve(backend, device)  # the command line names the pair used
         self._projectors = {}
@@ -127,8 +148,12 @@ class Simulator:
         box = tuple((n - 1) * s for n, s in zip(self.shape, self.spacing))
         self.limits = Limits(max_size=max_size, box_mm=box)
         g = ViewRequest()
-        self.defaults = ViewRequest(model=model, splat=splat, size=size,
-                                    pitch=round(default_pitch(self.shape, self.spacing, size, g.sid, g.sdd), 3))
+        self.defaults = ViewRequest(
+            model=model,
+            splat=splat,
+            size=size,
+            pitch=round(default_pitch(self.shape, self.spacing, size, g.sid, g.sdd), 3),
+        )
         self.projector(model, splat)  # load the initial model now: a bad volume fails before the server starts
 
     def projector(self, model: str, splat: str, req: ViewRequest | None = None) -> CarmProjector:
@@ -142,8 +167,15 @@ class Simulator:
         proj = self._projectors.pop(key, None)
         if proj is None and model == "physics":
             # the physics model casts rays with the Warp kernels (Numba has none): Warp on the CPU here
-            proj = CarmProjector(self.volume, model="physics", backend="warp",
-                                 device=self.device or "cpu", kvp=key[1], mas=key[2], noise=key[3])
+            proj = CarmProjector(
+                self.volume,
+                model="physics",
+                backend="warp",
+                device=self.device or "cpu",
+                kvp=key[1],
+                mas=key[2],
+                noise=key[3],
+            )
         elif proj is None:
             proj = CarmProjector(self.volume, model=model, splat=splat, backend=self.backend, device=self.device)
         self._projectors[key] = proj  # most recent last
@@ -151,19 +183,58 @@ class Simulator:
             self._projectors.pop(next(iter(self._projectors)))
         return proj
 
+    def warm_levels(self, req: ViewRequest | None = None) -> None:
+        """Build every level of the initial model's projector, render the full-quality frame once (timed: what
+        :meth:`final_estimate` reads) and previews until their timings settle, before the first page asks."""
+        r = req or self.defaults
+        proj = self.projector(r.model, r.splat, r)
+        g = r.geometry()
+        self.render(r)
+        for L in range(1, proj.max_level + 1):
+            proj.render(g, lod=L)
+        for _ in range(3 * len(proj._ladder(g))):
+            proj.preview(g, self.budget_s)
+
+    def _final_key(self, req: ViewRequest):
+        model_key = (req.model, req.kvp, req.mas, req.noise) if req.model == "physics" else (req.model, req.splat)
+        return model_key, req.size
+
+    def final_estimate(self, req: ViewRequest) -> float | None:
+        """Seconds the full-quality frame of ``req`` is expected to take (the last one timed with the same
+        projector and detector size); None when none was timed yet."""
+        return self._final_s.get(self._final_key(req))
+
     def info(self) -> dict:
         """The ``hello`` message: volume, defaults and limits for the page."""
         d = self.defaults.to_dict()
-        return {"type": "hello", "shape": list(self.shape), "spacing": list(self.spacing),
-                "box_mm": list(self.limits.box_mm), "max_size": self.limits.max_size, "defaults": d,
-                "backend": self.backend, "device": self.device or "", "input": " ".join(self._input_args)}
+        return {
+            "type": "hello",
+            "shape": list(self.shape),
+            "spacing": list(self.spacing),
+            "box_mm": list(self.limits.box_mm),
+            "max_size": self.limits.max_size,
+            "defaults": d,
+            "backend": self.backend,
+            "device": self.device or "",
+            "input": " ".join(self._input_args),
+        }
 
     def command_line(self, req: ViewRequest) -> str:
         """The ``synxray carm`` call that renders this view's image (default window) from the saved files."""
         args = ["synxray", "carm", *self._input_args, "--geometry", "geometry.json", "--model", req.model]
         if req.model == "physics":
-            args += ["--kvp", _fmt(req.kvp), "--mas", _fmt(req.mas), "--look", "log", "--backend", "warp",
-                     "--device", self.device or "cpu"]
+            args += [
+                "--kvp",
+                _fmt(req.kvp),
+                "--mas",
+                _fmt(req.mas),
+                "--look",
+                "log",
+                "--backend",
+                "warp",
+                "--device",
+                self.device or "cpu",
+            ]
             if req.noise:
                 args += ["--noise", "--seed", str(req.seed)]
         else:
@@ -179,9 +250,8 @@ class Simulator:
         return shlex.join(args)
 
     def render(self, req: ViewRequest, extra: dict | None = None) -> bytes:
-        """Render, display-map and encode one view; returns the frame message (``extra`` joins its header)."""
-        from PIL import Image
-
+        """Render, display-map and encode the full-quality view of ``req`` (what its command line writes); returns
+        the frame message (``extra`` joins its header)."""
         g = req.geometry()
         t0 = time.perf_counter()
         proj = self.projector(req.model, req.splat, req)
@@ -189,9 +259,26 @@ class Simulator:
             res = proj.render(g, needle=req.make_needle(), seed=req.seed)
         else:
             res = proj.render(g, needle=req.make_needle())
+        t1 = time.perf_counter()
+        self._final_s[self._final_key(req)] = t1 - t0
+        return self._frame(req, g, res, proj.level_for(g), "final", t0, t1, extra)
+
+    def render_preview(self, req: ViewRequest, extra: dict | None = None) -> tuple[bytes, bool]:
+        """A frame of ``req`` within :attr:`budget_s` (:meth:`synxray.CarmProjector.preview`); returns
+        ``(frame, final)``, ``final`` True when the preview is already the full-quality frame."""
+        g = req.geometry()
+        t0 = time.perf_counter()
+        proj = self.projector(req.model, req.splat, req)
+        pv = proj.preview(g, self.budget_s, needle=req.make_needle(), seed=req.seed if req.model == "physics" else None)
+        t1 = time.perf_counter()
+        stage = "final" if pv.final else "preview"
+        return self._frame(req, pv.geometry, pv.image, pv.level, stage, t0, t1, extra), pv.final
+
+    def _frame(self, req, g, res, level, stage, t0, t1, extra):
+        from PIL import Image
+
         img = res.image.detach().cpu().numpy()
         integ = None if res.integral is None else res.integral.detach().cpu().numpy()
-        t1 = time.perf_counter()
         u8 = display_image(req.model, img, integ, req.level, req.width, req.invert)
         buf = io.BytesIO()
         if req.format == "png":
@@ -200,12 +287,26 @@ class Simulator:
             Image.fromarray(u8).save(buf, format="JPEG", quality=req.quality)
         t2 = time.perf_counter()
         pts = req.needle_points()
-        header = {"type": "frame", "id": req.id, "save": req.save, "geometry": g.to_dict(), "model": req.model,
-                  "splat": None if req.model == "physics" else req.splat,
-                  **({"kvp": req.kvp, "mas": req.mas, "noise": req.noise, "seed": req.seed}
-                     if req.model == "physics" else {}),
-                  "level": req.level, "width": req.width, "invert": req.invert, "format": req.format,
-                  "needle": None if pts is None else {"hub": list(pts[0]), "tip": list(pts[1])},
-                  "render_ms": round(1e3 * (t1 - t0), 2), "encode_ms": round(1e3 * (t2 - t1), 2),
-                  "command": self.command_line(req), **(extra or {})}
+        header = {
+            "type": "frame",
+            "id": req.id,
+            "stage": stage,
+            "lod": int(level),
+            "save": req.save,
+            "geometry": g.to_dict(),
+            "model": req.model,
+            "splat": None if req.model == "physics" else req.splat,
+            **(
+                {"kvp": req.kvp, "mas": req.mas, "noise": req.noise, "seed": req.seed} if req.model == "physics" else {}
+            ),
+            "level": req.level,
+            "width": req.width,
+            "invert": req.invert,
+            "format": req.format,
+            "needle": None if pts is None else {"hub": list(pts[0]), "tip": list(pts[1])},
+            "render_ms": round(1e3 * (t1 - t0), 2),
+            "encode_ms": round(1e3 * (t2 - t1), 2),
+            "command": self.command_line(req),
+            **(extra or {}),
+        }
         return encode_frame(header, buf.getvalue())

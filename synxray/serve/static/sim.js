@@ -122,11 +122,13 @@
       $("latency-ms").textContent = lat.toFixed(1);
     }
     $("dropped").textContent = String(header.dropped || 0);
+    $("stage").textContent = `${header.stage || "final"} (level ${header.lod || 0}, ${header.geometry.detector_shape.join("x")})`;
+    img.dataset.stage = header.stage || "final";
     $("geometry").textContent = poseText(header);
     $("command").textContent = header.command;
     if (header.id > sim.errorAfter) $("error").hidden = true;
     img.dataset.frameId = String(header.id);
-    if (header.save) download(blob, "synxray_view.png");
+    if (header.save && header.stage !== "preview") download(blob, "synxray_view.png");
     if (sim.orbiting && !header.save) {
       let a = num("primary") + 2;
       if (a > 180) a -= 360;
@@ -205,7 +207,7 @@
   $("save-png").addEventListener("click", () => {
     const last = sim.last;
     // a PNG frame is saved as it came; a JPEG view is rendered again losslessly first
-    if (last && last.header.format === "png") download(last.blob, "synxray_view.png");
+    if (last && last.header.format === "png" && last.header.stage !== "preview") download(last.blob, "synxray_view.png");
     else if (last) sim.request({ format: "png", save: true });
   });
   $("save-geometry").addEventListener("click", () => {
