@@ -274,11 +274,15 @@ def _geoms(det=(10, 12)):
 
 
 def _table_bound(proj, g, cold=True):
-    """Upload bytes of one splat view: the three vec3d axis tables (24 B a row) of the crop, and of the whole box
-    for the counts of a new geometry."""
+    """Upload bytes of one splat view: the three vec3d axis tables (24 B a row) of the crop, and for the counts
+    of a new geometry those of the whole box (exact counts) or the closed-form counts and the band's mask (two
+    float32 accumulators) and its tiles' tables (counts="box", synxray.carm.counts)."""
     sub = proj.supersample_for(g)
     rows = lambda shape: sum(int(n) * int(s) for n, s in zip(shape, sub))  # noqa: E731
-    return 24 * (rows(proj.crop_shape) + (rows(proj.shape) if cold else 0))
+    counts = 24 * rows(proj.shape)
+    if getattr(proj, "counts", None) == "box":
+        counts += 2 * 4 * proj._k.accumulator_size(g.detector_shape) + 24 * rows(proj.shape) * 4
+    return 24 * rows(proj.crop_shape) + (counts if cold else 0)
 
 
 CARM = [

@@ -71,9 +71,10 @@ import torch
 from synxray._shared import devices
 from synxray.carm import levels as _lv
 from synxray.carm._volume import MU_WATER, _crop_box, _gray_of, _hu_of, _spacing, body_mask
+from synxray.carm.counts import band_plan, box_chords, box_counts
 from synxray.carm.geometry import Geometry, pixel_rays, sweep_geometries
 from synxray.carm.needle import Needle, needle_chord
-from synxray.carm.splat import SPLATS, _check_supersample, axis_tables, line_extents
+from synxray.carm.splat import SPLATS, _check_supersample, axis_tables, line_extents, max_magnification
 from synxray.ct.volume import hu_to_gray
 from synxray.parallel.lut import DEFAULT_LAM, as_lut
 
@@ -155,6 +156,25 @@ def _check_air(air_hu, body, model="lut", splat="area"):
     if body and air_hu is None:
         raise ValueError("body=True needs air_hu (the HU threshold the body mask is taken at)")
     return None if air_hu is None else float(air_hu)
+
+
+#: ``counts="box"`` takes the closed form only where a (sub-)voxel's footprint at the isocentre is at most this
+#: many pixels: larger footprints of the area splat do not tile the detector in an oblique view, the exact sums
+#: beat with the lattice as the weights do (and cancel in ``S / D``), the closed form does not (chest CT, level 2
+#: at 1.5 px: 7.7 gray levels off the exact counts; levels 0-1 under 1.25 px: at most 3; bench/RESULTS.md).
+BOX_MAX_FOOTPRINT = 1.25
+#: Accepted values of ``counts`` (the ``lut`` model's ``D``).
+COUNTS = ("auto", "exact", "box")
+
+
+def _check_counts(counts, splat):
+    _check_choice("counts", counts, COUNTS)
+    if counts == "auto":
+        # the closed form is the area splat's continuum value; nearest and bilinear keep the thesis's exact sums
+        return "box" if splat == "area" else "exact"
+    if counts == "box" and splat != "area":
+        raise ValueError(f"counts='box' is the area splat's closed form; use counts='exact' with splat={splat!r}")
+    return counts
 
 
 #: Accepted values of ``method``.
@@ -239,6 +259,17 @@ class CarmProjector:
         the float64 integrator on the chest CT at 4 mm pitch).  Per call:
         ``render(..., lod=)``; :meth:`preview` picks the level and detector
         size that fit a time budget.
+    counts : {"auto", "exact", "box"}
+        How the ``lut`` model gets its counts ``D`` (geometry only).
+        ``"exact"``: the splat of every (sub-)voxel of the box, one pass over
+        the whole box per new geometry (seconds on a native CT: the cost of a
+        live view's every frame).  ``"box"``: the closed form of the area
+        splat of the box, from each pixel's chord through it
+        (:func:`synxray.carm.splat.box_counts`; milliseconds; 0.2-0.7 %
+        relative L2 off the exact sums, all of it within a footprint of the
+        box's silhouette and in the voxel lattice's beat, bench/RESULTS.md).
+        ``"auto"`` (default): ``"box"`` for ``splat="area"``, ``"exact"``
+        for ``nearest`` and ``bilinear`` (the thesis's counts).
     threads : int, optional
         Warp on the CPU: threads per view, each filling a private accumulator
         over a fixed range of slices (:mod:`synxray.kernels.threads`; default
@@ -285,6 +316,7 @@ class CarmProjector:
         threads=None,
         method=None,
         lod=0,
+        counts="auto",
         **physics,
     ):
         from synxray.kernels import threads as _threads
@@ -302,6 +334,7 @@ class CarmProjector:
         if physics:
             raise TypeError(f"{', '.join(sorted(physics))}: only model='physics' takes these arguments")
         self.splat = _check_choice("splat", "area" if splat is None else splat, SPLATS)
+        self.counts = _check_counts(counts, self.splat)
         self.backend, self.device = devices.resolve(backend, device)
         self.spacing = _spacing(spacing, volume)
         from synxray.parallel.projector import _check_lam
@@ -381,6 +414,8 @@ class CarmProjector:
             self._wtab = self._arr(self.lut.weights().astype(np.float32))
         self._cache = None
         self._counts = {}
+        #: (tiles, voxels) the last new lut count of a view splatted exactly (counts="box": its silhouette band)
+        self.last_count_tiles = None
         self.lod = _lv.check_lod(lod, self.shape)
 
     def _init_physics(self, volume, spacing, device, backend, air_hu, body, threads, physics):
@@ -397,6 +432,7 @@ class CarmProjector:
         hu = _hu_of(volume)
         self.shape = tuple(int(v) for v in hu.shape)
         self._physics = PhysicsProjector(hu, self.spacing, device=self.device, threads=threads, **physics)
+        self.counts = None  # rays: no lut counts
         self._physics_args = (hu, dict(physics), threads)  # the levels' mean HU is made from it, on first use
         self._cpu = devices.is_cpu(self.device)
         self._counts = {}
@@ -460,18 +496,94 @@ class CarmProjector:
         f = geometry.sdd if geometry.projection == "cone" else 1.0
         return float(ext[0] * f / geometry.pixel_pitch[0]), float(ext[1] * f / geometry.pixel_pitch[1])
 
-    def _counts_for(self, geometry, sub, tables_full, mode, footprint, wscale, scratch):
-        """The lut counts ``D`` of ``geometry`` (geometry only), computed once and kept (LRU)."""
-        key = (geometry, sub, mode)
+    def _host_image(self, acc, det):
+        """An accumulator as a host (H, W) array (Warp's padding dropped; a copy off the CPU)."""
+        H, W = det
+        if self.backend == "numba":
+            return acc.reshape(H, W)
+        P = int(self._k.PAD)
+        return acc.numpy().reshape(H + 2 * P, W + 2 * P)[P : P + H, P : P + W]
+
+    def _from_host(self, D, det):
+        """A host (H, W) array as this backend's accumulator (float32; Warp's padding added)."""
+        D = np.asarray(D, dtype=np.float32)
+        if self.backend == "warp":
+            D = np.pad(D.reshape(det), int(self._k.PAD))
+        return self._arr(D.reshape(-1))
+
+    def _counts_cached(self, key, make):
         D = self._counts.pop(key, None)
         if D is None:
-            D = self._zeros(self._k.accumulator_size(geometry.detector_shape))
-            self._k.accumulate_counts(
-                tables_full, sub, self.shape, geometry.detector_shape, mode, footprint, wscale, D, *self._parts(scratch)
-            )
+            D = make()
         if trim_cache(self._counts, D, _COUNT_CACHE):  # $SYNXRAY_COUNT_CACHE_MB bounds the bytes (issue 23)
             self._counts[key] = D
         return D
+
+    def _flat_torch(self, a):
+        """A flat accumulator as a torch tensor on its device (zero-copy)."""
+        return torch.from_numpy(a) if self.backend == "numba" else self._wp.to_torch(a)
+
+    def _hybrid(self, geometry, wscale, S, lattice, shape, spacing, sub, fp, splat_exact):
+        """``counts="box"``: the closed form of the native box with the exact splat on the silhouette band
+        (:mod:`synxray.carm.counts`); the whole box counted exactly where the footprint is too large for the
+        closed form or the shell would be the whole box.  The band's tiles are summed and merged on the device."""
+        det = lattice.detector_shape
+        iso = max(fp) / (lattice.sid if lattice.projection == "cone" else 1.0)
+        if iso > BOX_MAX_FOOTPRINT:
+            self.last_count_tiles = None
+            return splat_exact((0, 0, 0), shape)
+        chord = box_chords(geometry, self.shape, self.spacing)
+        box = box_counts(geometry, self.shape, self.spacing, sub, wscale, chord=chord)
+        # the widest footprint: the kernels' width ar / d at the depth nearest the source, capped as they cap it
+        m = max_magnification(lattice, shape, spacing)
+        f = (m / lattice.sdd) if lattice.projection == "cone" else 1.0
+        cap = float(self._k.MAX_FOOTPRINT)
+        fpx = min(max(fp) * f, cap) if math.isfinite(m) else cap
+        # where S is zero, I = 0 whatever D: on the CPU the band is cut to S > 0 (a zero-copy read); on a GPU it
+        # is not read back (more tiles, the same D)
+        weighted = self._host_image(S, det) > 0 if self._cpu else np.ones(det, dtype=bool)
+        band, tiles = band_plan(chord, weighted, lattice, shape, spacing, fpx)
+        if tiles is None:
+            self.last_count_tiles = None
+            return splat_exact((0, 0, 0), shape)
+        self.last_count_tiles = (len(tiles), sum(int(np.prod(sz)) for _, sz in tiles))
+        D = self._from_host(box, det)
+        if not tiles:
+            return D
+        parts = [splat_exact(off, size) for off, size in tiles]
+        mask = self._from_host(band, det)
+        if not self._cpu:
+            self._wp.synchronize_device(self.device)  # the splats done before torch reads them
+        shell = self._flat_torch(parts[0])
+        for p in parts[1:]:
+            shell += self._flat_torch(p)
+        out = self._flat_torch(D)
+        torch.where(self._flat_torch(mask) > 0, shell, out, out=out)
+        if not self._cpu:
+            torch.cuda.synchronize(torch.device(str(self.device)))  # written before a Warp kernel reads D
+        return D
+
+    def _counts_for(self, geometry, sub, mode, footprint, wscale, scratch, S):
+        """The lut counts ``D`` of ``geometry`` (geometry only), computed once and kept (LRU); ``S`` (this view's
+        weights, already summed) tells the hybrid where the band matters."""
+        det = geometry.detector_shape
+        P = geometry.matrix(self.shape, self.spacing)
+
+        def splat_exact(off, size):
+            Pt = P.copy()
+            Pt[:, 3] += P[:, :3] @ np.asarray(off, dtype=np.float64)
+            D = self._zeros(self._k.accumulator_size(det))
+            self._k.accumulate_counts(
+                self._tables(Pt, size, sub), sub, size, det, mode, footprint, wscale, D, *self._parts(scratch)
+            )
+            return D
+
+        def make():
+            if self.counts == "exact":
+                return splat_exact((0, 0, 0), self.shape)
+            return self._hybrid(geometry, wscale, S, geometry, self.shape, self.spacing, sub, footprint, splat_exact)
+
+        return self._counts_cached((geometry, sub, mode, self.counts), make)
 
     def _parts(self, scratch):
         return (scratch[1:],) if self.backend == "warp" else ()
@@ -501,7 +613,6 @@ class CarmProjector:
         det = geometry.detector_shape
         if self.model == "lut":
             wscale = geometry.sid**2 if geometry.projection == "cone" else 1.0
-            D = self._counts_for(geometry, sub, self._tables(P, self.shape, sub), mode, fp, wscale, scratch)
             S = scratch[0]
             self._k.accumulate_weights(
                 self._vol,
@@ -517,6 +628,7 @@ class CarmProjector:
                 S,
                 *self._parts(scratch),
             )
+            D = self._counts_for(geometry, sub, mode, fp, wscale, scratch, S)
             self._k.finish_lut(S, D, self.lam, det, extra, image)
         else:
             A = scratch[0]
@@ -668,24 +780,33 @@ class CarmProjector:
         if self.model == "lut":
             # D of this level: the count volume through the same splat (both sums lack the sid**2 of the native
             # footprint weight; it cancels in S / D)
-            key = (geometry, sub, mode, L)
-            D = self._counts.pop(key, None)
-            if D is None:
+            def splat_exact(off, size):
                 D = self._zeros(self._k.accumulator_size(det))
-                self._k.accumulate_attenuation(
-                    st["cvol"],
-                    st["cext"],
-                    self._tables(P, shape, sub),
-                    sub,
-                    shape,
-                    det,
-                    mode,
-                    fp,
-                    D,
-                    *self._parts(scratch),
-                )
-            if trim_cache(self._counts, D, _COUNT_CACHE):  # $SYNXRAY_COUNT_CACHE_MB bounds the bytes (issue 23)
-                self._counts[key] = D
+                if tuple(off) == (0, 0, 0) and tuple(size) == tuple(shape):
+                    vol, ex, tab = st["cvol"], st["cext"], self._tables(P, shape, sub)
+                else:
+                    C = st["counts"][tuple(slice(o, o + n) for o, n in zip(off, size))]
+                    vol = (
+                        self._arr(np.ascontiguousarray(C).reshape(-1))
+                        if self.backend == "warp"
+                        else np.ascontiguousarray(C)
+                    )
+                    full = np.zeros((size[0] * size[1], 2), dtype=np.int32)
+                    full[:, 1] = size[2]
+                    ex = self._arr(full)
+                    Pt = P.copy()
+                    Pt[:, 3] += P[:, :3] @ np.asarray(off, dtype=np.float64)
+                    tab = self._tables(Pt, size, sub)
+                self._k.accumulate_attenuation(vol, ex, tab, sub, size, det, mode, fp, D, *self._parts(scratch))
+                return D
+
+            def make():
+                if self.counts == "exact":
+                    return splat_exact((0, 0, 0), shape)
+                # the native box and voxel: a cell carries its fine voxels (counts.box_counts)
+                return self._hybrid(geometry, 1.0, acc, gL, shape, sp, sub, fp, splat_exact)
+
+            D = self._counts_cached((geometry, sub, mode, L, self.counts), make)
             self._k.finish_lut(acc, D, self.lam, det, extra, image)
         else:
             # the per-pixel scale depends on the detector and the split only: uploaded once per detector (H * W
