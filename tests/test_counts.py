@@ -100,7 +100,9 @@ def test_hybrid_counts_are_exact_on_the_band_and_close_inside(backend_device, vi
         Pt = Pm.copy()
         Pt[:, 3] += Pm[:, :3] @ np.asarray(off, dtype=np.float64)
         D = P._zeros(P._k.accumulator_size(g.detector_shape))
-        P._k.accumulate_counts(P._tables(Pt, size, sub), sub, size, g.detector_shape, 2, fp, wscale, D, *P._parts(scratch))
+        P._k.accumulate_counts(
+            P._tables(Pt, size, sub), sub, size, g.detector_shape, 2, fp, wscale, D, *P._parts(scratch)
+        )
         return P._host_image(D, g.detector_shape).astype(np.float64)
 
     D, band, tiles, voxels = hybrid_counts(box, chord, weighted, g, SHAPE, SPACING, splat_tile, 1.0)
