@@ -787,10 +787,22 @@ def skip_grid(mu: np.ndarray, block: int = SKIP_BLOCK) -> np.ndarray:
     for axis in range(3):
         n = a.shape[axis]
         starts = np.arange(0, n, b)
-        m = np.maximum.reduceat(a, starts, axis=axis)
+        full = (n // b) * b
+        # the whole blocks by a reshape (one pass; reduceat along an outer axis is 10x slower), the partial last one
+        # apart
+        cut = [slice(None)] * 3
+        cut[axis] = slice(0, full)
+        shape = list(a.shape)
+        shape[axis : axis + 1] = [n // b, b]
+        m = a[tuple(cut)].reshape(shape).max(axis=axis + 1) if full else None
+        if full < n:
+            cut[axis] = slice(full, n)
+            tail = a[tuple(cut)].max(axis=axis, keepdims=True)
+            m = tail if m is None else np.concatenate([m, tail], axis=axis)
         # the apron: the voxel before and the voxel after the block (clipped indices fall inside the block)
-        m = np.maximum(m, np.take(a, np.clip(starts - 1, 0, n - 1), axis=axis))
-        a = np.maximum(m, np.take(a, np.clip(starts + b, 0, n - 1), axis=axis))
+        np.maximum(m, np.take(a, np.clip(starts - 1, 0, n - 1), axis=axis), out=m)
+        np.maximum(m, np.take(a, np.clip(starts + b, 0, n - 1), axis=axis), out=m)
+        a = m
     return np.ascontiguousarray(a, dtype=np.float32)
 
 

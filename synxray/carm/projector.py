@@ -70,7 +70,7 @@ import torch
 
 from synxray._shared import devices
 from synxray.carm import levels as _lv
-from synxray.carm._volume import MU_WATER, _crop_box, _gray_of, _hu_of, _spacing, body_mask
+from synxray.carm._volume import MU_WATER, _crop_box, _gray_of, _hu_of, _mu_of_hu, _spacing, body_mask
 from synxray.carm.counts import band_plan, box_chords, box_counts
 from synxray.carm.geometry import Geometry, pixel_rays, sweep_geometries
 from synxray.carm.needle import Needle, needle_chord
@@ -370,7 +370,7 @@ class CarmProjector:
             hu = _hu_of(volume)
             if self.air_hu is not None:
                 keep = body_mask(hu, self.air_hu) if self.body else hu >= np.float32(self.air_hu)
-            host = np.maximum(np.float32(self.mu_water) * (np.float32(1.0) + hu / np.float32(1000.0)), np.float32(0.0))
+            host = _mu_of_hu(hu, self.mu_water)
             if keep is not None:
                 host = np.where(keep, host, np.float32(0.0))
             host = np.ascontiguousarray(host, dtype=np.float32)
@@ -409,7 +409,9 @@ class CarmProjector:
             self._cpu = True
             self._vol = host
         self._k = k
-        self._extents = self._arr(line_extents(nonzero[box]))
+        self._extents_arr = None  # per-line extents of the splat, made on first use (the ray method has none)
+        # the splat's first view takes the mask (a second pass over the volume costs 0.3 s at 512^3)
+        self._extents_src = None if self.method == "ray" else nonzero[box]
         if self.model == "lut":
             self._wtab = self._arr(self.lut.weights().astype(np.float32))
         self._cache = None
@@ -417,6 +419,18 @@ class CarmProjector:
         #: (tiles, voxels) the last new lut count of a view splatted exactly (counts="box": its silhouette band)
         self.last_count_tiles = None
         self.lod = _lv.check_lod(lod, self.shape)
+
+    @property
+    def _extents(self):
+        """Per-line extents of the non-zero voxels of the cropped volume (:func:`synxray.carm.splat.line_extents`)."""
+        if self._extents_arr is None:
+            nonzero = self._extents_src
+            if nonzero is None:
+                crop = self._host if self.backend == "warp" else self._vol
+                nonzero = (self.lut.weights() != 0)[crop] if self.model == "lut" else crop != 0
+            self._extents_src = None
+            self._extents_arr = self._arr(line_extents(nonzero))
+        return self._extents_arr
 
     def _init_physics(self, volume, spacing, device, backend, air_hu, body, threads, physics):
         from synxray.carm.physics import PhysicsProjector

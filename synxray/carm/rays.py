@@ -277,7 +277,7 @@ class RayProjector:
         skip_block=None,
         clip=None,
     ):
-        from synxray.carm._volume import MU_WATER, _hu_of, _spacing
+        from synxray.carm._volume import MU_WATER, _hu_of, _mu_of_hu, _spacing
 
         self.method = _check_method(method)
         self.pixel_samples = _check_samples(pixel_samples)
@@ -304,7 +304,7 @@ class RayProjector:
                 raise ValueError("mu must be finite and >= 0 (1/mm)")
         else:
             hu = _hu_of(volume)
-            host = np.maximum(np.float32(self.mu_water) * (np.float32(1.0) + hu / np.float32(1000.0)), np.float32(0.0))
+            host = _mu_of_hu(hu, self.mu_water)
         self.mu_host = np.ascontiguousarray(host)
         self.shape = tuple(int(v) for v in host.shape)
         if step is None:
@@ -326,7 +326,8 @@ class RayProjector:
 
         self._k = ray_warp  # the differentiable path (synxray.carm.pose) runs these whatever the backend
         self._wp = devices._wp()
-        self._mu_wp = None if self.backend == "numba" else self._wp.array(self.mu_host, device=self.device)
+        # on the CPU the Warp array aliases mu_host (a 512^3 copy costs 0.2-0.8 s per projector)
+        self._mu_wp = None if self.backend == "numba" else self._mu_array()
         self.box = ray_warp.support_box(self.mu_host, self.method)
         if skip_block is None:
             skip_block = ray_warp.SKIP_BLOCK
@@ -352,8 +353,11 @@ class RayProjector:
     def _mu(self):
         """The volume as a Warp array on ``device`` (made on first use for a Numba projector: gradients)."""
         if self._mu_wp is None:
-            self._mu_wp = self._wp.array(self.mu_host, device=self.device)
+            self._mu_wp = self._mu_array()
         return self._mu_wp
+
+    def _mu_array(self):
+        return self._wp.array(self.mu_host, device=self.device, copy=not devices.is_cpu(self.device))
 
     def integrate_rays(self, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
         """Line integrals along rays (CT frame mm, unit directions), float64 (R,) on the CPU."""
