@@ -68,10 +68,10 @@ def _counts(proj, g, L):
     n = g.detector_shape[0] * g.detector_shape[1]
     if L == 0:
         sub = proj.supersample_for(g)
-        keys = [k for k in proj._counts if len(k) == 3 and k[0] == g]
+        keys = [k for k in proj._counts if len(k) == 4 and k[0] == g]  # (geometry, sub, mode, counts)
         wscale = g.sid**2 if g.projection == "cone" else 1.0
         return _flat(proj._counts[keys[-1]], n) / (wscale * np.prod(sub))
-    keys = [k for k in proj._counts if len(k) == 4 and k[0] == g and k[3] == L]
+    keys = [k for k in proj._counts if len(k) == 5 and k[0] == g and k[3] == L]  # (geometry, sub, mode, L, counts)
     sub = keys[-1][1]
     return _flat(proj._counts[keys[-1]], n) / np.prod(sub)
 
