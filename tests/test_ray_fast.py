@@ -150,6 +150,29 @@ def test_skip_grid_is_the_block_max_with_its_apron(b):
     np.testing.assert_array_equal(ray_warp.skip_grid(mu, b), _grid_brute(mu, b))
 
 
+@pytest.mark.parametrize("shape", [(5, 17, 3), (8, 16, 9), (1, 1, 1)])
+def test_skip_grid_with_axes_shorter_than_a_block(shape):
+    """Axes shorter than a block, exact multiples and a single voxel: the partial-block branch alone."""
+    rng = np.random.default_rng(2)
+    mu = rng.uniform(0, 1, shape).astype(np.float32) * (rng.uniform(0, 1, shape) > 0.7)
+    np.testing.assert_array_equal(ray_warp.skip_grid(mu, 8), _grid_brute(mu, 8))
+
+
+def test_mu_of_hu_is_the_documented_expression_bit_for_bit():
+    """The in-place HU -> mu of the projectors equals max(mu_w * (1 + HU / 1000), 0) in float32, bit for bit."""
+    from synxray.carm._volume import _mu_of_hu
+
+    rng = np.random.default_rng(3)
+    hu = rng.uniform(-2048, 3000, (7, 9, 11)).astype(np.float32)
+    hu[0, 0, :3] = [-1000.0, -1001.0, 0.0]
+    for mw in (0.02, 0.0193, 1.7):
+        ref = np.maximum(np.float32(mw) * (np.float32(1.0) + hu / np.float32(1000.0)), np.float32(0.0))
+        got = _mu_of_hu(hu, mw)
+        assert got.dtype == np.float32
+        np.testing.assert_array_equal(got, ref)
+    assert (_mu_of_hu(hu, 0.02) >= 0).all() and hu[0, 0, 0] == -1000.0  # the input is not modified
+
+
 def test_a_grid_without_the_apron_would_drop_voxels():
     """The test above has teeth: the block max without its one-voxel apron skips samples that are not zero."""
     mu = _sparse()

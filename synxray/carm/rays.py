@@ -237,7 +237,9 @@ class RayProjector:
     threads : int, optional
         CPU threads (default all cores this process may use).
     mu : array_like, optional
-        Pass ``mu`` (1/mm, float32/float64) directly instead of HU.
+        Pass ``mu`` (1/mm, float32/float64) directly instead of HU.  A
+        C-contiguous float array is read in place on the CPU (no copy, either
+        backend): do not modify it while the projector is in use.
     skip_block : int
         Empty-space skipping for trilinear: the edge (voxels, 2..64) of the
         blocks of a coarse max-mu grid (:func:`synxray.kernels.ray_warp.skip_grid`,
