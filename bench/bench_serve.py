@@ -459,6 +459,12 @@ def main(argv=None):
     ap.add_argument("--screenshot", default=None)
     ap.add_argument("--models", nargs="+", default=["attenuation", "lut"])
     ap.add_argument("--json", default=None)
+    ap.add_argument(
+        "--serve-arg",
+        action="append",
+        default=[],
+        help="an extra `synxray serve` argument (repeat it), e.g. --serve-arg=--budget-ms --serve-arg=25",
+    )
     args = ap.parse_args(argv)
     path = str(synxray.fetch_example("chest-ct-dicom"))
     out = {
@@ -467,7 +473,7 @@ def main(argv=None):
     }
     if args.ws or args.browser:
         snap = machine.snapshot()
-        proc, addr, ready = start_server([path, "--view", "ap"])
+        proc, addr, ready = start_server([path, "--view", "ap", *args.serve_arg])
         out["server"] = {"command": f"synxray serve {path} --view ap --port 0", "ready_s": round(ready, 1)}
         print("server ready", out["server"], flush=True)
         try:
