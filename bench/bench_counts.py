@@ -35,26 +35,11 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from bench import machine  # noqa: E402
-
-POSES = {"AP": (0.0, 0.0), "LAO30/CRA15": (30.0, 15.0), "lateral": (90.0, 0.0)}
+from bench.bench_lod import POSES, _counts  # noqa: E402
 
 
 def _gray(a):
     return np.clip(np.asarray(a, dtype=np.float64), 0, 255)
-
-
-def _D(proj, g):
-    """The level-0 counts of ``g`` from the projector's cache, (H * W,) float64."""
-    n = g.detector_shape[0] * g.detector_shape[1]
-    keys = [k for k in proj._counts if len(k) == 4 and k[0] == g]  # (geometry, sub, mode, counts)
-    D = proj._counts[keys[-1]]
-    D = D.numpy() if hasattr(D, "numpy") else D
-    D = np.asarray(D, dtype=np.float64)
-    if proj.backend == "warp":  # Warp's accumulator carries a border of PAD pixels
-        pad = int(proj._k.PAD)
-        H, W = g.detector_shape
-        D = D[: (H + 2 * pad) * (W + 2 * pad)].reshape(H + 2 * pad, W + 2 * pad)[pad : pad + H, pad : pad + W]
-    return D.reshape(-1)[:n]
 
 
 def main(argv=None):
@@ -100,7 +85,7 @@ def main(argv=None):
             diff = img["box"] - img["exact"]
             row["gray_rmse"] = round(float(np.sqrt(np.mean(diff**2))), 4)
             row["gray_max"] = round(float(np.abs(diff).max()), 3)
-            de, db = _D(proj["exact"], g), _D(proj["box"], g)
+            de, db = _counts(proj["exact"], g, 0), _counts(proj["box"], g, 0)  # the same scale: it cancels
             m = (img["exact"].reshape(-1) > 0) & (de > 0)
             rel = np.abs(db[m] - de[m]) / de[m]
             row["D_rel_median"] = float(f"{np.median(rel):.3g}")

@@ -59,21 +59,18 @@ def _gray_rmse(a, b):
     return float(np.sqrt(np.mean((a - b) ** 2)))
 
 
-def _flat(D, n):
-    return np.asarray(D.numpy() if hasattr(D, "numpy") else D, dtype=np.float64)[:n]
-
-
 def _counts(proj, g, L):
-    """The counts ``D`` of ``g`` at level ``L`` from the projector's cache, in fine voxels per pixel / d**2."""
-    n = g.detector_shape[0] * g.detector_shape[1]
+    """The counts ``D`` of ``g`` at level ``L`` from the projector's cache, (H * W,) float64 in fine voxels per
+    pixel / d**2 (the accumulator as the projector reads it back: ``_host_image`` drops Warp's padding)."""
     if L == 0:
-        sub = proj.supersample_for(g)
         keys = [k for k in proj._counts if len(k) == 4 and k[0] == g]  # (geometry, sub, mode, counts)
         wscale = g.sid**2 if g.projection == "cone" else 1.0
-        return _flat(proj._counts[keys[-1]], n) / (wscale * np.prod(sub))
-    keys = [k for k in proj._counts if len(k) == 5 and k[0] == g and k[3] == L]  # (geometry, sub, mode, L, counts)
-    sub = keys[-1][1]
-    return _flat(proj._counts[keys[-1]], n) / np.prod(sub)
+        scale = wscale * np.prod(proj.supersample_for(g))
+    else:
+        keys = [k for k in proj._counts if len(k) == 5 and k[0] == g and k[3] == L]  # (geometry, sub, mode, L, counts)
+        scale = np.prod(keys[-1][1])
+    D = proj._host_image(proj._counts[keys[-1]], g.detector_shape)
+    return np.asarray(D, dtype=np.float64).reshape(-1) / scale
 
 
 def reference_integral(mu64, spacing, g, stride, step_frac):

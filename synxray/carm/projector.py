@@ -409,9 +409,8 @@ class CarmProjector:
             self._cpu = True
             self._vol = host
         self._k = k
-        self._extents_arr = None  # per-line extents of the splat, made on first use (the ray method has none)
-        # the splat's first view takes the mask (a second pass over the volume costs 0.3 s at 512^3)
-        self._extents_src = None if self.method == "ray" else nonzero[box]
+        # the ray method never splats: no per-line extents (a pass over the volume, 0.1-0.3 s at 512^3)
+        self._extents = None if self.method == "ray" else self._arr(line_extents(nonzero[box]))
         if self.model == "lut":
             self._wtab = self._arr(self.lut.weights().astype(np.float32))
         self._cache = None
@@ -419,18 +418,6 @@ class CarmProjector:
         #: (tiles, voxels) the last new lut count of a view splatted exactly (counts="box": its silhouette band)
         self.last_count_tiles = None
         self.lod = _lv.check_lod(lod, self.shape)
-
-    @property
-    def _extents(self):
-        """Per-line extents of the non-zero voxels of the cropped volume (:func:`synxray.carm.splat.line_extents`)."""
-        if self._extents_arr is None:
-            nonzero = self._extents_src
-            if nonzero is None:
-                crop = self._host if self.backend == "warp" else self._vol
-                nonzero = (self.lut.weights() != 0)[crop] if self.model == "lut" else crop != 0
-            self._extents_src = None
-            self._extents_arr = self._arr(line_extents(nonzero))
-        return self._extents_arr
 
     def _init_physics(self, volume, spacing, device, backend, air_hu, body, threads, physics):
         from synxray.carm.physics import PhysicsProjector
