@@ -474,7 +474,8 @@ def main(argv=None):
     if args.ws or args.browser:
         snap = machine.snapshot()
         proc, addr, ready = start_server([path, "--view", "ap", *args.serve_arg])
-        out["server"] = {"command": f"synxray serve {path} --view ap --port 0", "ready_s": round(ready, 1)}
+        cmd = " ".join(["synxray serve", path, "--view ap", *args.serve_arg, "--port 0"])
+        out["server"] = {"command": cmd, "ready_s": round(ready, 1)}
         print("server ready", out["server"], flush=True)
         try:
             if args.ws:
