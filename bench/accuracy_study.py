@@ -2,7 +2,10 @@
 
 Run::
 
-    nice -n 10 python bench/accuracy_study.py [--size 256] [--repeats 3] [--backends numba warp]
+    nice -n 10 python bench/accuracy_study.py [--size 256] [--repeats 3] [--backends numba warp] [--device cpu]
+
+``--device cuda:0`` runs the Warp rows on that Warp device (timed with device synchronisation);
+Numba rows always run on the CPU.  ``--size 128 --detector 184`` is the quick form.
 
 For each mode and backend: the median wall time of one view (``Projector.render``
 after a warm-up render at the same angles, so compilation and uploads are
@@ -99,7 +102,7 @@ def machine() -> str:
     )
 
 
-def run(size: int, repeats: int, backends, det: int | None = None, log=print):
+def run(size: int, repeats: int, backends, det: int | None = None, log=print, device: str = "cpu"):
     shape = (size, size, size)
     det = det or int(np.ceil(size * 1.4375 / 16) * 16)  # 368 for 256: 45-degree views of the box stay uncropped
     if (det - size) % 2:
@@ -122,11 +125,17 @@ def run(size: int, repeats: int, backends, det: int | None = None, log=print):
             kw = dict(kw)
             kw.setdefault("cache_counts", False)
             v, d = (vol_half, half_det) if half else (vol, full)
-            proj = synxray.Projector(v, backend=backend, device="cpu", detector_shape=d, lam=LAM, **kw)
+            dev = device if backend == "warp" else "cpu"
+            proj = synxray.Projector(v, backend=backend, device=dev, detector_shape=d, lam=LAM, **kw)
 
             def view(a):
                 img = proj.render(a)
-                return upsample_bicubic(img, full) if half else img.cpu().numpy()
+                if dev != "cpu":
+                    import warp as wp
+
+                    wp.synchronize_device(dev)
+                img = img.cpu()
+                return upsample_bicubic(img, full) if half else img.numpy()
 
             outs, times = {}, []
             for a in ANGLES:
@@ -146,6 +155,7 @@ def run(size: int, repeats: int, backends, det: int | None = None, log=print):
             row = dict(
                 mode=label,
                 backend=backend,
+                device=dev,
                 median_s=statistics.median(times),
                 n_times=len(times),
                 rmse={k: e[0] for k, e in errs.items()},
@@ -159,7 +169,7 @@ def run(size: int, repeats: int, backends, det: int | None = None, log=print):
                 f"{label:28s} {backend:5s} {row['median_s']:8.3f} s  mean RMSE {row['mean_rmse']:.3f}  "
                 f"max {row['max_abs']:.1f}"
             )
-    return dict(shape=shape, detector=full, angles=ANGLES, rows=rows)
+    return dict(shape=shape, detector=full, angles=ANGLES, device=device, rows=rows)
 
 
 def backend_agreement(rows):
@@ -176,6 +186,7 @@ def backend_agreement(rows):
 
 
 def write_markdown(res, path: Path, command: str, machine_line: str, load: tuple, repeats: int = 3):
+    """The Markdown table of ``res`` (one row per mode, one time column per backend) written to ``path``."""
     rows = res["rows"]
     agree = backend_agreement(rows)
     backends = sorted({r["backend"] for r in rows})
@@ -186,7 +197,7 @@ def write_markdown(res, path: Path, command: str, machine_line: str, load: tuple
     lines = [
         f"Shepp-Logan head (synxray.parallel.analytic.shepp_logan_head), volume {res['shape']}, detector "
         f"{res['detector']}, lam {LAM}, thesis LUT; views {', '.join('(' + k + ')' for k in keys)}.",
-        f"Machine: {machine_line}; load average {load[0]:.2f} at start, {load[1]:.2f} at end.",
+        f"Machine: {machine_line}; Warp device {res.get('device', 'cpu')}; load average {load[0]:.2f} at start, {load[1]:.2f} at end.",
         f"Command: `{command}`",
         "",
         "| mode | "
@@ -244,7 +255,7 @@ def pareto_plot(res, path: Path):
                 label=mode if filled else None,
             )
     ax.set_xscale("log")
-    ax.set_xlabel("median time per view (s, log scale): filled = warp cpu, hollow = numba")
+    ax.set_xlabel(f"median time per view (s, log scale): filled = warp {res.get('device', 'cpu')}, hollow = numba")
     ax.set_ylabel("mean RMSE vs analytic reference (gray levels)")
     ax.set_title(f"Run time against error, Shepp-Logan head {res['shape'][0]}^3, detector {res['detector'][0]}^2")
     ax.grid(True, which="both", alpha=0.3)
@@ -260,6 +271,7 @@ def main(argv=None):
     ap.add_argument("--detector", type=int, default=None, help="square detector side; default 1.4375 x size")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--backends", nargs="+", default=["numba", "warp"], choices=synxray.BACKENDS)
+    ap.add_argument("--device", default="cpu", help="Warp device of the warp rows (default cpu; e.g. cuda:0)")
     ap.add_argument("--out", default=str(HERE), help="folder for accuracy.md, accuracy.json, pareto.png")
     ap.add_argument("--replot", action="store_true", help="only redraw pareto.png from accuracy.json in --out")
     args = ap.parse_args(argv)
@@ -269,7 +281,7 @@ def main(argv=None):
         pareto_plot(json.loads((out / "accuracy.json").read_text()), out / "pareto.png")
         return
     load0 = os.getloadavg()[0]
-    res = run(args.size, args.repeats, args.backends, args.detector)
+    res = run(args.size, args.repeats, args.backends, args.detector, device=args.device)
     load1 = os.getloadavg()[0]
     command = "nice -n 10 python bench/accuracy_study.py " + " ".join(sys.argv[1:] if argv is None else argv)
     table = write_markdown(res, out / "accuracy.md", command.strip(), machine(), (load0, load1), args.repeats)

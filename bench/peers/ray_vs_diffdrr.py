@@ -1,7 +1,7 @@
 """synxray's ray-driven projector beside DiffDRR 0.6.1's Siddon renderer: one 256^2 cone view, same CT, same rays.
 
 The CT is the one ``diffdrr==0.6.1`` ships (512 x 512 x 133, 0.703 x 0.703 x 2.5 mm), read and
-reoriented exactly as ``bench/peers/compare_cxr.py`` does; ``mu = 0.02 (1 + HU / 1000)``; the rays
+read by DiffDRR in its AP orientation (:func:`load`); ``mu = 0.02 (1 + HU / 1000)``; the rays
 are synxray's (source and pixel centres mapped to DiffDRR's world frame by its affine).  Timed:
 forward (no gradient) and forward + backward with respect to the ray end points (DiffDRR) or the
 pose (synxray), one or more rounds after a warm-up.  DiffDRR's own venv (torch pinned)::
@@ -35,6 +35,24 @@ def _timed(fn, rounds):
     return out, float(np.median(ts))
 
 
+def load():
+    """DiffDRR's chest CT: its path, HU (float32, DiffDRR's (i, j, k) voxel order), voxel-to-world affine, renderer.
+
+    DiffDRR reads ``cxr.nii.gz`` in RAS+ and centres it (``orientation="AP"``); its ``DRR`` is
+    built only for that affine and for :meth:`DRR.render`: the rays come from synxray's geometry,
+    so the detector given here is never used.
+    """
+    import diffdrr
+    from diffdrr.data import read
+    from diffdrr.drr import DRR
+
+    path = Path(diffdrr.__file__).parent / "data" / "cxr.nii.gz"
+    subject = read(str(path), orientation="AP")
+    drr = DRR(subject, sdd=1020.0, height=8, delx=1.0)
+    hu = subject.volume.data.squeeze().numpy().astype(np.float32)
+    return path, hu, drr.affine.matrix[0].double().numpy(), drr
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=256)
@@ -43,7 +61,6 @@ def main(argv=None):
     ap.add_argument("--out", default="bench/ray_vs_diffdrr.json")
     a = ap.parse_args(argv)
 
-    from bench.peers.compare_cxr import load
     from synxray.carm.geometry import Geometry, pixel_rays
     from synxray.carm.pose import Pose, render
     from synxray.carm.rays import RayProjector
