@@ -9,6 +9,10 @@ Public API::
 
 import importlib
 
+# first: sets the Warp and Numba compile caches (one folder, outside the source tree) before
+# either library is imported; light (no Warp or Numba import itself)
+import synxray.kernels as _kernels  # noqa: F401
+
 # Public names and the module that owns each.  They load on first use (PEP 562), so that
 # ``synxray --help`` and ``import synxray.cli`` pay for no torch, Warp or Numba import.
 _OWNERS = {

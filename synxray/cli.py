@@ -17,6 +17,7 @@ import argparse
 import difflib
 import importlib
 import os
+import re
 import sys
 
 from synxray.commands import MODULES, UsageError
@@ -41,15 +42,32 @@ class _Parser(argparse.ArgumentParser):
         return super().parse_known_args(args, namespace)
 
     def error(self, message):
-        opts = [s for a in self._actions for s in a.option_strings if s.startswith("--")]
-        hints = []
-        for tok in self._argv:
-            name = tok.split("=", 1)[0]
-            if name.startswith("--") and name not in opts:
-                near = difflib.get_close_matches(name, opts, n=1, cutoff=0.6)
-                if near:
-                    hints.append(f"did you mean {near[0]} (not {name})?")
-        super().error("; ".join([message, *hints]))
+        super().error("; ".join([message, *_hints(message, self._actions, self._argv)]))
+
+
+#: How close a misspelt name must be to a real one (difflib's ratio, compared without the
+#: leading dashes, which every option shares): ``veiw``/``view`` is 0.75, the unrelated
+#: ``size``/``view`` 0.5.
+_CUTOFF = 0.7
+
+
+def _hints(message: str, actions, argv) -> list[str]:
+    """``did you mean ...?`` lines for an invalid choice (a subcommand too) and unknown ``--`` options."""
+    hints = []
+    bad = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
+    if bad and "maybe you meant" not in message:  # Python 3.14's suggest_on_error has said it already
+        choices = re.findall(r"'([^']*)'", bad.group(2))
+        near = difflib.get_close_matches(bad.group(1), choices, n=1, cutoff=_CUTOFF)
+        if near:
+            hints.append(f"did you mean {near[0]}?")
+    opts = {s[2:]: s for a in actions for s in a.option_strings if s.startswith("--")}
+    for tok in argv:
+        name = tok.split("=", 1)[0]
+        if name.startswith("--") and name[2:] not in opts:
+            near = difflib.get_close_matches(name[2:], list(opts), n=1, cutoff=_CUTOFF)
+            if near:
+                hints.append(f"did you mean {opts[near[0]]} (not {name})?")
+    return hints
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -3,16 +3,19 @@
 CUDA entries are skipped with a reason when no GPU is present; set
 ``SYNXRAY_TEST_DEVICES`` (comma separated) to restrict the list.
 
-Where the suite writes (issue 26): only under temporary folders.
+Where the suite writes:
 
-- ``$SYNXRAY_CACHE`` (the example CT and radiographs, 113 MB) points into pytest's temporary
-  folder for the session (:func:`example_cache`), fetched at most once per run, never into
-  ``~/.cache/synxray``.
-- Warp's kernel cache (``WARP_CACHE_PATH``) and Numba's (``NUMBA_CACHE_DIR``) go to
-  ``<system temp>/synxray-tests-<uid>/``, set here before either library is imported.  They hold
-  compiled kernels only, keyed by the kernels' source, so they are kept between runs: compiling
-  every Warp kernel again costs minutes on two cores.  A variable the user has set is kept.
-- Hypothesis keeps its example database in the same temporary folder instead of ``./.hypothesis``.
+- Compiled kernels go to the project's one compile cache, the same folder the command line and
+  the library use (:func:`synxray.kernels.cache_dir`: ``$SYNXRAY_KERNEL_CACHE`` or
+  ``~/.cache/synxray/kernels``), so a kernel compiled by a test run is not compiled again by
+  ``synxray carm`` and the other way round.  ``import synxray`` sets it up, before Warp or Numba
+  is imported.
+- The example CT and radiographs (113 MB) are read from the one documented cache,
+  ``$SYNXRAY_CACHE`` or ``~/.cache/synxray`` (``synxray fetch-example`` writes there), fetched at
+  most once, not once per run.
+- Everything else goes to pytest's temporary folder, which ``pyproject.toml`` removes after a run
+  that passed and keeps for the last run only (``tmp_path_retention_*``).  Hypothesis keeps its
+  example database in ``<system temp>/synxray-tests-<uid>/hypothesis`` instead of ``./.hypothesis``.
 """
 
 import os
@@ -22,8 +25,6 @@ from pathlib import Path
 import pytest
 
 _TMP_CACHES = Path(tempfile.gettempdir()) / f"synxray-tests-{os.getuid() if hasattr(os, 'getuid') else 'user'}"
-os.environ.setdefault("WARP_CACHE_PATH", str(_TMP_CACHES / "warp"))
-os.environ.setdefault("NUMBA_CACHE_DIR", str(_TMP_CACHES / "numba"))
 try:
     from hypothesis.configuration import set_hypothesis_home_dir
 
@@ -31,21 +32,7 @@ try:
 except ImportError:  # hypothesis is in the test extra; without it its tests are not collected
     pass
 
-import synxray  # noqa: E402  (after the cache variables: Warp and Numba read them on import)
-
-
-@pytest.fixture(scope="session", autouse=True)
-def example_cache(tmp_path_factory):
-    """``$SYNXRAY_CACHE`` in pytest's temporary folder for the whole run (subprocesses inherit it)."""
-    old = os.environ.get("SYNXRAY_CACHE")
-    path = tmp_path_factory.mktemp("synxray-cache")
-    os.environ["SYNXRAY_CACHE"] = str(path)
-    yield path
-    if old is None:
-        os.environ.pop("SYNXRAY_CACHE", None)
-    else:
-        os.environ["SYNXRAY_CACHE"] = old
-
+import synxray  # noqa: E402
 
 _DEVICES = os.environ.get("SYNXRAY_TEST_DEVICES", "cpu,cuda:0").split(",")
 

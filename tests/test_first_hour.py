@@ -217,3 +217,29 @@ def test_demo_default_has_no_moire_rings(tmp_path):
     (e_default, n_default), (e_thesis, n_thesis) = ring_energy(tmp_path / "default"), ring_energy(tmp_path / "thesis")
     assert n_default > 2000 and n_thesis > 2000
     assert e_default < 0.5 * e_thesis, (e_default, e_thesis)
+
+
+def test_misspelt_subcommand_gets_a_suggestion(capsys):
+    from synxray.cli import main
+
+    for argv, want in ((["rendr"], "render"), (["sr", "trian"], "train"), (["dataset", "refrs"], "refsr")):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        last = capsys.readouterr().err.splitlines()[-1]
+        assert "invalid choice" in last and (f"did you mean {want}?" in last or f"maybe you meant '{want}'" in last), last
+
+
+def test_no_suggestion_points_at_an_unrelated_option(capsys):
+    from synxray.cli import main
+
+    # carm has no --size (the detector size is in the geometry): the nearest option names, --view
+    # and --seed, share only the dashes and a letter or two, so no option is suggested
+    with pytest.raises(SystemExit) as exc:
+        main(["carm", "phantom:8", "-o", "x.png", "--size", "-256"])
+    assert exc.value.code == 2
+    last = capsys.readouterr().err.splitlines()[-1]
+    assert "unrecognized arguments: --size -256" in last and "did you mean" not in last, last
+    with pytest.raises(SystemExit):
+        main(["carm", "phantom:8", "-o", "x.png", "--modle", "lut"])
+    assert "did you mean --model (not --modle)?" in capsys.readouterr().err
