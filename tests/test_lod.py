@@ -294,14 +294,25 @@ def test_preview_rule_finest_level_then_largest_size():
 
 
 def test_render_carm_default_is_native():
-    """The default is level 0 even where "auto" would pick a coarser level (large pixels)."""
+    """The default is level 0 even where "auto" would pick a coarser level (large pixels): the default
+    matches the float64 line integral of the native volume, ``lod="auto"`` (a block-mean level) does not."""
+    from synxray.carm.geometry import pixel_rays
+    from synxray.kernels import ray_numpy
+
     hu = np.zeros((32, 32, 32), np.float32)
     hu[8:24, 8:24, 8:24] = 500.0
     g = Geometry(detector_shape=(16, 16), pixel_pitch=(8.0, 8.0))
     assert lv.auto_level(g, hu.shape, (1.0, 1.0, 1.0)) >= 1
-    a = render_carm(hu, g, model="attenuation", device="cpu").integral
-    b = render_carm(hu, g, model="attenuation", device="cpu", lod=0).integral
-    c = render_carm(hu, g, model="attenuation", device="cpu", lod="auto").integral
-    np.testing.assert_array_equal(a.numpy(), b.numpy())
-    assert not np.array_equal(a.numpy(), c.numpy())
+    mu = np.maximum(0.02 * (1.0 + hu.astype(np.float64) / 1000.0), 0.0)  # the documented HU -> mu
+    o, d = pixel_rays(g, hu.shape, (1.0, 1.0, 1.0))
+    ref = ray_numpy.integrate(mu, (1.0, 1.0, 1.0), o.reshape(-1, 3), d.reshape(-1, 3), "trilinear", 0.1)
+    ref = ref.reshape(g.detector_shape)
+    assert ref.max() > 0.5  # the rays cross the volume
+
+    def rel(img):
+        return float(np.linalg.norm(img.numpy() - ref) / np.linalg.norm(ref))
+
+    assert rel(render_carm(hu, g, model="attenuation", device="cpu").integral) < 2e-4
+    assert rel(render_carm(hu, g, model="attenuation", device="cpu", lod=0).integral) < 2e-4
+    assert rel(render_carm(hu, g, model="attenuation", device="cpu", lod="auto").integral) > 1e-2
     assert CarmProjector(hu, model="lut", device="cpu").lod == 0

@@ -195,7 +195,8 @@ def test_a_grid_without_the_apron_would_drop_voxels():
 
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("method", ["trilinear", "siddon"])
-def test_batched_views_equal_single_views(device, backend, method):
+def test_batched_views_match_the_float64_reference_view_by_view(device, backend, method):
+    """One launch of six poses (cone, several rotations, a parallel view): each slice is its own pose's image."""
     if backend == "numba" and device != "cpu":
         pytest.skip("Numba runs on the CPU only")
     mu = _phantom()
@@ -211,9 +212,13 @@ def test_batched_views_equal_single_views(device, backend, method):
     proj = _proj(mu, backend, device, method=method, pixel_samples=2)
     stack = proj.sweep(geoms).cpu().numpy()
     assert stack.shape == (len(geoms),) + base.detector_shape
-    for v, g in enumerate(geoms):
-        np.testing.assert_array_equal(stack[v], proj.integral(g).cpu().numpy())
-    assert np.abs(stack[0] - stack[1]).max() > 0.01  # the views differ
+    refs = [_reference(mu, SPACING, g, 2, method, proj.step) for g in geoms]
+    for v, ref in enumerate(refs):
+        assert ref.max() > 0.2
+        assert _rel(stack[v], ref) < 3e-6, (v, _rel(stack[v], ref))
+        np.testing.assert_allclose(stack[v], ref, rtol=1e-5, atol=1e-6 * ref.max())
+        # each slice belongs to its own pose: every other pose's reference is far off
+        assert min(_rel(stack[v], r) for w, r in enumerate(refs) if w != v) > 0.01
 
 
 @pytest.mark.parametrize("method", ["trilinear", "siddon"])
