@@ -11,6 +11,20 @@ from synxray.commands._ct import add_input_args, load_input
 def add_parser(sub) -> None:
     c = sub.add_parser("carm", help="render a C-arm (cone-beam) view from a geometry JSON, optionally with a needle")
     add_input_args(c)
+    _add_output_args(c)
+    _add_geometry_args(c)
+    _add_model_args(c)
+    _add_needle_args(c)
+    _add_splat_args(c)
+    _add_image_args(c)
+    _add_device_args(c)
+    _add_write_geometry_arg(c)
+    _add_physics_args(c)
+    c.set_defaults(func=run)
+
+
+def _add_output_args(c) -> None:
+    """Options of ``synxray carm``: the output file."""
     c.add_argument(
         "-o",
         "--output",
@@ -18,6 +32,10 @@ def add_parser(sub) -> None:
         help="output image: .png (8-bit; attenuation: the line integral scaled to its 99.5th "
         "percentile), .tif/.tiff or .npy (float32 image, or the line integral with --integral)",
     )
+
+
+def _add_geometry_args(c) -> None:
+    """Options of ``synxray carm``: geometry and pose."""
     c.add_argument(
         "--geometry",
         default=None,
@@ -33,6 +51,10 @@ def add_parser(sub) -> None:
         metavar="DEG",
         help="override the pose: PRIMARY (LAO+/RAO-) [SECONDARY (cranial+/caudal-) [INPLANE]] degrees",
     )
+
+
+def _add_model_args(c) -> None:
+    """Options of ``synxray carm``: the model."""
     c.add_argument(
         "--model",
         default="lut",
@@ -40,6 +62,10 @@ def add_parser(sub) -> None:
         help="thesis LUT model (default), physical attenuation exp(-line integral), or physics "
         "(materials from HU, a tube spectrum, detector, optional noise/blur/scatter)",
     )
+
+
+def _add_needle_args(c) -> None:
+    """Options of ``synxray carm``: the needle."""
     c.add_argument(
         "--needle",
         nargs=6,
@@ -51,6 +77,10 @@ def add_parser(sub) -> None:
     c.add_argument("--needle-radius", type=float, default=0.6, help="needle radius mm (default 0.6, 18 G)")
     c.add_argument("--needle-mu", type=float, default=0.23, help="needle attenuation 1/mm (default 0.23, steel)")
     c.add_argument("--needle-tip", type=float, default=2.0, help="length of the conical tip mm (default 2)")
+
+
+def _add_splat_args(c) -> None:
+    """Options of ``synxray carm``: how voxels reach the detector (splat, rays, air, level of detail)."""
     c.add_argument(
         "--splat",
         default=None,
@@ -90,9 +120,17 @@ def add_parser(sub) -> None:
         "volume, or auto (the coarsest level whose voxel is at most half the pixel footprint at the "
         "isocentre: faster at large pixels, up to a few %% off; bench/RESULTS.md)",
     )
+
+
+def _add_image_args(c) -> None:
+    """Options of ``synxray carm``: the image written (integral, look, brightness)."""
     c.add_argument("--integral", action="store_true", help="attenuation: write the line integral, not the image")
     c.add_argument("--invert", action="store_true", help="fluoroscopy look (bone dark) for .png: 255 - the 8-bit image")
     c.add_argument("--lam", type=float, default=3.6, help="brightness lambda of the lut model (default 3.6)")
+
+
+def _add_device_args(c) -> None:
+    """Options of ``synxray carm``: where it runs."""
     c.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: best present)")
     c.add_argument(
         "--backend",
@@ -100,8 +138,24 @@ def add_parser(sub) -> None:
         choices=("auto", "warp", "numba"),
         help="default auto: Warp on CUDA, else the faster CPU backend",
     )
+
+
+def _add_write_geometry_arg(c) -> None:
+    """Options of ``synxray carm``: the geometry file written beside the image."""
     c.add_argument("--write-geometry", default=None, metavar="G.json", help="also save the geometry used")
+
+
+def _add_physics_args(c) -> None:
+    """Options of ``synxray carm``: the physics model's options, in their own help group."""
     p = c.add_argument_group("physics model (--model physics)")
+    _add_beam_args(p)
+    _add_detector_args(p)
+    _add_look_args(p)
+    _add_needle_material_arg(p)
+
+
+def _add_beam_args(p) -> None:
+    """Physics options of ``synxray carm``: the beam (tube spectrum or monochromatic, dose)."""
     p.add_argument(
         "--kvp",
         type=float,
@@ -124,6 +178,10 @@ def add_parser(sub) -> None:
         "photon fluence of the default 120 kVp spectrum",
     )
     p.add_argument("--mas", type=float, default=None, help="tube current-time product mAs (default 1)")
+
+
+def _add_detector_args(p) -> None:
+    """Physics options of ``synxray carm``: the detector and its noise."""
     p.add_argument(
         "--detector",
         default=None,
@@ -139,6 +197,10 @@ def add_parser(sub) -> None:
         help="Gaussian electronic noise, sigma in flat-field photon equivalents (implies --noise)",
     )
     p.add_argument("--seed", type=int, default=None, help="noise seed (default 0): the same seed, the same image")
+
+
+def _add_look_args(p) -> None:
+    """Physics options of ``synxray carm``: the image look, blur and scatter."""
     p.add_argument(
         "--look",
         default=None,
@@ -171,12 +233,15 @@ def add_parser(sub) -> None:
         metavar="MM",
         help="scatter kernel sigma on the detector, mm (default 40)",
     )
+
+
+def _add_needle_material_arg(p) -> None:
+    """Physics options of ``synxray carm``: the needle metal."""
     p.add_argument(
         "--needle-material",
         default=None,
         help="needle metal (default stainless_steel; e.g. titanium); --needle-mu is not used",
     )
-    c.set_defaults(func=run)
 
 
 #: Options of the physics model and their argparse names.
