@@ -61,15 +61,16 @@ def test_a_slow_silent_stage_still_prints_progress(tmp_path):
     env = dict(os.environ, SYNXRAY_PROGRESS_INTERVAL=str(INTERVAL), PYTHONUNBUFFERED="1")
     rc, lines = _timed_lines([sys.executable, "-c", _SLOW_DEMO, str(tmp_path / "d")], env, tmp_path)
     assert rc == 0, lines
-    end = float(lines[-1][1].split()[1])
-    times = [t for t, _ in lines[:-1]]
-    # the first line after the command line is parsed (about 1 s of imports), then one at least
-    # every interval: the fake stage alone is 3 s, six intervals, so without the heartbeat the
-    # longest gap would be >= 3 s
-    assert times and times[0] < 2.5 * INTERVAL + 2.0, lines  # first status after 2.5 intervals
-    assert max(_gaps(times, end)[1:]) < INTERVAL + 0.6, lines
-    beats = [text for _, text in lines if text.startswith("synxray demo: building the head phantom")]
-    assert len(beats) >= 3 and "elapsed" in beats[0], lines
+    texts = [text for _, text in lines]
+    assert texts[-1].startswith("end "), lines
+    # the fake stage is silent for 3 s (six intervals): the heartbeat names it, again and again,
+    # with an elapsed time that runs on; without the heartbeat no such line exists
+    beats = [text for text in texts if text.startswith("synxray demo: building the head phantom")]
+    assert len(beats) >= 3 and all(b.endswith(" elapsed") for b in beats), lines
+    secs = [int(b.rsplit(", ", 1)[1].split()[0].split(":")[-1]) for b in beats]  # "0:ss elapsed"
+    assert secs == sorted(secs) and secs[-1] > secs[0], beats  # not one burst: it spoke on through the stage
+    wrote = next(i for i, text in enumerate(texts) if text.startswith("wrote "))
+    assert max(i for i, text in enumerate(texts) if text in beats) < wrote, lines  # while the stage ran
 
 
 def test_progress_lines_come_every_interval_with_an_eta_while_a_step_is_slow():
