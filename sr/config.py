@@ -71,8 +71,8 @@ DEFAULTS = {
         "checkpoint_precision": "fp32",  # last.pt: fp32 exact resume, fp16 half the size (approximate resume)
         "out_dir": None,  # default runs/<name>
         "resume": None,  # checkpoint path, or "auto" (out_dir/last.pt if present)
-        "progress": True,  # training progress bar
-        "val_progress": True,  # validation progress bar (shown even when progress is off)
+        "progress": True,  # progress of training and validation; false silences both
+        "val_progress": True,  # validation progress too (only while progress is true)
         "threads": None,  # torch.set_num_threads
         "deterministic": True,
     },

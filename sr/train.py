@@ -696,19 +696,22 @@ class Trainer:
 
     @torch.no_grad()
     def validate(self) -> tuple[float, float]:
-        """Mean PSNR/SSIM (gray, range 255) over the validation set, one image at a time (with a progress bar)."""
-        from tqdm import tqdm
+        """Mean PSNR/SSIM (gray, range 255) over the validation set, one image at a time.
+
+        Progress: a bar on a terminal, else a line every 2 s (never ``\\r`` frames in a log file),
+        shown when both ``train.progress`` and ``train.val_progress`` are true, on rank 0 only.
+        """
+        from synxray._shared.progress import Progress
 
         self.net.eval()
         ps, ss = [], []
-        bar = tqdm(
-            total=len(self.val_set),
-            desc=f"validation (epoch {self.epoch})",
-            unit="img",
-            leave=False,
-            mininterval=0,
-            disable=not self.cfg["train"]["val_progress"] or self.rank != 0,
-        )  # each image shown
+        t = self.cfg["train"]
+        bar = Progress(
+            len(self.val_set),
+            f"validation (epoch {self.epoch})",
+            "img",
+            enabled=t["progress"] and t["val_progress"] and self.rank == 0,
+        )
         for i in range(len(self.val_set)):
             b = self._to_device(default_collate([self.val_set[i]]))
             sr = self.net(b["LR"], b["LR_sr"], b["Ref"], b["Ref_sr"])["sr"]

@@ -297,9 +297,19 @@ def test_best_fp16_weights_load_for_evaluation(tmp_path):
     assert (got - want).abs().max() < 2e-2 and not torch.equal(got, want)  # fp16 rounding, nothing more
 
 
-def test_validation_shows_progress_even_when_training_progress_is_off(tmp_path, capsys):
-    Trainer(_cfg(tmp_path, max_steps=3, epochs=1, val_progress=True), _sets()).fit()
+def test_progress_false_silences_training_and_validation(tmp_path, capsys):
+    """``train.progress=false`` alone silences every bar; with progress on, a log (not a terminal)
+    gets whole lines for training and validation, never tqdm's ``\\r`` frames."""
+    Trainer(_cfg(tmp_path / "quiet", max_steps=3, epochs=1, progress=False), _sets()).fit()
     err = capsys.readouterr().err
-    assert "validation (epoch 1)" in err and "1/1" in err
-    Trainer(_cfg(tmp_path / "quiet", max_steps=3, epochs=1, val_progress=False), _sets()).fit()
-    assert "validation" not in capsys.readouterr().err
+    assert "validation" not in err and "sr train" not in err and "\r" not in err, err
+    Trainer(_cfg(tmp_path / "shown", max_steps=3, epochs=1, progress=True), _sets()).fit()
+    err = capsys.readouterr().err
+    assert "\r" not in err, err
+    val = [line for line in err.splitlines() if line.startswith("validation (epoch 1): ")]
+    assert val and val[-1].startswith("validation (epoch 1): 1/1 imgs (100.0%)"), err
+    assert any(line.startswith("sr train epoch 1/1: 3/3 steps") for line in err.splitlines()), err
+    # val_progress=false hides only the validation lines
+    Trainer(_cfg(tmp_path / "noval", max_steps=3, epochs=1, progress=True, val_progress=False), _sets()).fit()
+    err = capsys.readouterr().err
+    assert "validation (epoch" not in err and "sr train epoch 1/1" in err, err
