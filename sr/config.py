@@ -6,19 +6,67 @@ start-up with the dotted key named (``unknown config key 'train.lrr'``).
 registries (:mod:`sr.archs`, :mod:`sr.losses`) and that class's keyword
 arguments, checked against its signature.  Command-line overrides are
 ``dotted.key=value`` with YAML values (``train.epochs=3``, ``data.kernels=[pil_bicubic]``).
+
+Bounds: a config file holds at most :data:`MAX_CONFIG_BYTES` bytes; every YAML text
+(the file and each override value) is read with YAML aliases refused and at most
+:data:`MAX_YAML_DEPTH` levels of nesting and :data:`MAX_YAML_NODES` values; numbers must
+be finite; network sizes stay within :data:`ARCH_LIMITS`.  Each limit is a module
+constant (``docs/limits.md`` says how to raise them).
 """
 
 from __future__ import annotations
 
 import copy
 import inspect
+import math
 from pathlib import Path
 
 import yaml
 
 from synxray.sr.registry import ARCHS, LOSSES
 
-__all__ = ["DEFAULTS", "LEGACY", "load_config", "validate", "apply_overrides", "stored_config", "form_conflicts"]
+__all__ = [
+    "DEFAULTS",
+    "LEGACY",
+    "ARCH_LIMITS",
+    "MAX_CONFIG_BYTES",
+    "MAX_YAML_DEPTH",
+    "MAX_YAML_NODES",
+    "load_config",
+    "validate",
+    "apply_overrides",
+    "stored_config",
+    "form_conflicts",
+    "check_arch_sizes",
+    "safe_yaml",
+]
+
+#: Largest config file read (bytes); the committed configs are under 2 KiB.
+MAX_CONFIG_BYTES = 1 << 20
+#: Deepest nesting of YAML collections in a config or an override value (the configs use 3).
+MAX_YAML_DEPTH = 32
+#: Most YAML values (scalars and collections) in one config file or override value.
+MAX_YAML_NODES = 100_000
+
+#: Integer size options of each network and their accepted range ``(lo, hi)``, inclusive.
+#: A config or a checkpoint outside them is refused before any network is built (a stage of
+#: 200,000 residual blocks takes minutes and GBs just to construct).  ``n_res_blocks`` is TTSR's
+#: four stages, each bounded alike.
+ARCH_LIMITS = {
+    "TTSR": {"n_feats": (1, 1024), "n_res_blocks": (0, 256), "in_channels": (1, 3), "chunk": (1, 1 << 20)},
+    "RCAN": {
+        "n_feats": (1, 1024),
+        "n_resgroups": (0, 256),
+        "n_resblocks": (0, 256),
+        "reduction": (1, 1024),
+        "in_channels": (1, 3),
+        "scale": (1, 16),
+    },
+    "RRDBNet": {"n_feats": (1, 1024), "n_blocks": (0, 256), "growth": (1, 1024), "in_channels": (1, 3)},
+    "DualModel": {"in_channels": (1, 3), "n_feats": (1, 1024), "scale": (1, 16)},
+    "Bicubic": {"scale": (1, 16)},
+    "Discriminator": {"in_channels": (1, 3), "n_feats": (1, 1024), "n_stages": (1, 12), "input_size": (1, 8192)},
+}
 
 #: Every accepted key and its default (``None`` where there is no default).
 DEFAULTS = {
@@ -79,7 +127,7 @@ DEFAULTS = {
 }
 
 
-#: The legacy forms: what a config stored without these keys was trained with (:func:`stored_config`):
+#: The forms in use before issue 25, for configs stored without these keys (:func:`stored_config`):
 #: (section, key, value, only for this ``type``).
 LEGACY = (
     ("network", "texture_norm", "overlap", "TTSR"),
@@ -90,15 +138,127 @@ LEGACY = (
 )
 
 
+def _short(v) -> str:
+    """``v`` for a message: numbers with at most 6 significant digits, anything else cut to 40 characters."""
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, int) and not isinstance(v, bool) and abs(v) >= 10**6:
+        return f"{v:.6g}"
+    text = repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+class _YamlRefused(ValueError):
+    """A YAML text past the bounds (alias, depth, node count); ``str`` is the reason."""
+
+
+class _BoundedLoader(yaml.SafeLoader):
+    """PyYAML's safe loader with aliases refused and depth and node count bounded.
+
+    An alias is refused where it is composed, so an alias bomb never expands; the
+    depth is counted before the composer recurses, so deep nesting never reaches
+    Python's recursion limit.
+    """
+
+    def __init__(self, stream):
+        super().__init__(stream)
+        self._depth = 0
+        self._nodes = 0
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            ev = self.peek_event()
+            raise _YamlRefused(
+                f"YAML alias *{ev.anchor} on line {ev.start_mark.line + 1}: aliases are not accepted "
+                "(write the value out)"
+            )
+        self._nodes += 1
+        if self._nodes > MAX_YAML_NODES:
+            raise _YamlRefused(f"more than {MAX_YAML_NODES} YAML values (sr.config.MAX_YAML_NODES)")
+        self._depth += 1
+        try:
+            if self._depth > MAX_YAML_DEPTH:
+                mark = self.peek_event().start_mark
+                raise _YamlRefused(
+                    f"nested more than {MAX_YAML_DEPTH} levels deep at line {mark.line + 1} (sr.config.MAX_YAML_DEPTH)"
+                )
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+
+def safe_yaml(text: str):
+    """Parse one YAML document with the bounds of this module: plain types only, no aliases.
+
+    Raises
+    ------
+    ValueError
+        For an alias, nesting deeper than :data:`MAX_YAML_DEPTH` or more than
+        :data:`MAX_YAML_NODES` values (nothing is expanded before the refusal).
+    yaml.YAMLError
+        For text that is not YAML or uses tags (``!!python/...``).
+    """
+    loader = _BoundedLoader(text)
+    try:
+        return loader.get_single_data()
+    finally:
+        loader.dispose()
+
+
+def _finite(obj, where: str = "") -> None:
+    """Refuse NaN and infinities anywhere in a config (JSON, where configs are stored, has none)."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        raise ValueError(f"config key '{where}' must be a finite number, got {obj}")
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _finite(v, f"{where}.{k}" if where else str(k))
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            _finite(v, f"{where}[{i}]")
+
+
+def check_arch_sizes(opt: dict, where: str) -> None:
+    """Refuse network sizes outside :data:`ARCH_LIMITS` (``where``: the config key, e.g. ``network``).
+
+    Checked on the options alone, before anything is built.
+    """
+    for key, (lo, hi) in ARCH_LIMITS.get(opt.get("type"), {}).items():
+        if key not in opt:
+            continue
+        v = opt[key]
+        if key == "n_res_blocks":
+            if not isinstance(v, (list, tuple)) or len(v) != 4:
+                raise ValueError(
+                    f"config key '{where}.n_res_blocks' must be 4 block counts (shallow, x1, x2, x4 stages), "
+                    f"got {_short(v)}"
+                )
+        for x in v if key == "n_res_blocks" else (v,):
+            if isinstance(x, bool) or not isinstance(x, int) or not lo <= x <= hi:
+                raise ValueError(
+                    f"config key '{where}.{key}' must be an integer in [{lo}, {hi}], got {_short(x)} "
+                    "(limits: sr.config.ARCH_LIMITS)"
+                )
+
+
+def _check_weights_file(opt: dict, where: str) -> None:
+    # a VGG19 weights path must name a file; its content is checked when it is loaded (archs.load_vgg19_weights)
+    for key in ("vgg19_weights",):
+        v = opt.get(key)
+        if v is None:
+            continue
+        if not isinstance(v, str) or not Path(v).is_file():
+            raise ValueError(f"config key '{where}.{key}' must name a VGG19 weights file or be null, got {_short(v)}")
+
+
 def _accepts(cls, key: str) -> bool:
     return key in inspect.signature(cls.__init__).parameters
 
 
 def stored_config(cfg: dict) -> dict:
-    """A config stored in a checkpoint or ``config.json``, with the legacy forms where its keys are absent.
+    """A config stored in a checkpoint or ``config.json``, with the pre-issue-25 forms where its keys are absent.
 
-    :func:`validate` writes every one of these keys, so a stored config without
-    one was trained with the legacy forms: the overlap-count texture
+    :func:`validate` writes every one of these keys since issue 25, so a stored
+    config without one was trained before it: with the overlap-count texture
     normalisation, the average-pool critic head, no test-angle rule and ``data.seed`` for
     the training samples.  Returns a new dict; a config that has the keys is unchanged.
     """
@@ -134,7 +294,7 @@ def form_conflicts(stored: dict, cfg: dict) -> str:
     if not bad:
         return ""
     return (
-        f"it was trained with {', '.join(bad)}: resume with these overrides (the legacy forms "
+        f"it was trained with {', '.join(bad)}: resume with these overrides (forms before issue 25 "
         "where the run is older), or start again (train.resume=null)"
     )
 
@@ -167,7 +327,7 @@ def _merge(defaults: dict, given: dict, where: str) -> dict:
 
 
 def _fill_forms(cfg: dict) -> None:
-    """Write the current defaults into ``network`` / ``discriminator`` so stored configs name them.
+    """Write the issue-25 defaults into ``network`` / ``discriminator`` so stored configs name them.
 
     ``texture_norm`` official; critic ``head`` flatten with ``input_size`` the training crop
     (``data.crop`` for the rendered sources; the class default 160, the folder patch size
@@ -201,12 +361,15 @@ def validate(cfg: dict) -> dict:
 
     if not isinstance(cfg, dict):
         raise ValueError(f"a config must be a mapping, got {type(cfg).__name__}")
+    _finite(cfg)
     cfg = _merge(DEFAULTS, cfg, "")
     for sect, reg in (("network", ARCHS), ("discriminator", ARCHS)):
         opt = cfg[sect]
         if not isinstance(opt, dict) or "type" not in opt:
             raise ValueError(f"config key '{sect}' needs a 'type'")
         _check_kwargs(reg.get(opt["type"]), opt, sect)
+        check_arch_sizes(opt, sect)
+        _check_weights_file(opt, sect)
     _fill_forms(cfg)
     if not isinstance(cfg["losses"], list) or not cfg["losses"]:
         raise ValueError("config key 'losses' must be a non-empty list of {type, weight, ...}")
@@ -214,6 +377,7 @@ def validate(cfg: dict) -> dict:
         if not isinstance(opt, dict) or "type" not in opt:
             raise ValueError(f"config key 'losses[{i}]' needs a 'type'")
         _check_kwargs(LOSSES.get(opt["type"]), opt, f"losses[{i}]")
+        _check_weights_file(opt, f"losses[{i}]")
         w = opt.get("weight", 1.0)
         if isinstance(w, bool) or not isinstance(w, (int, float)):
             raise ValueError(
@@ -278,39 +442,100 @@ def validate(cfg: dict) -> dict:
 
 
 def _set(cfg: dict, dotted: str, value) -> None:
-    node, parts = cfg, dotted.split(".")
-    for p in parts[:-1]:
-        if p.isdigit() and isinstance(node, list):
-            node = node[int(p)]
-            continue
-        node = node.setdefault(p, {})
-        if not isinstance(node, (dict, list)):
-            raise ValueError(f"override {dotted!r}: {p!r} is not a section")
-    last = parts[-1]
-    if isinstance(node, list):
-        node[int(last)] = value
-    else:
-        node[last] = value
+    """Set ``dotted`` in ``cfg``, every part checked against :data:`DEFAULTS` (sections, list indices)."""
+    parts = dotted.split(".")
+    if not all(p.strip() for p in parts):
+        raise ValueError(f"override {dotted!r} has an empty key part; write section.key=value")
+    node, schema, where = cfg, DEFAULTS, ""
+    for depth, p in enumerate(parts):
+        last = depth == len(parts) - 1
+        here = f"{where}.{p}" if where else p
+        if isinstance(node, list):
+            if not (p.isascii() and p.isdigit()) or int(p) >= len(node):
+                raise ValueError(
+                    f"override {dotted!r}: {where} has {len(node)} entries, so {p!r} is not one of its "
+                    f"indices (0..{len(node) - 1})"
+                    if node
+                    else f"override {dotted!r}: {where} is empty; set the whole list ({where}=[...])"
+                )
+            key, default, sub = int(p), None, None
+        elif isinstance(node, dict):
+            if isinstance(schema, dict) and p not in schema:
+                raise ValueError(f"override {dotted!r}: unknown config key '{here}'; accepted: {', '.join(schema)}")
+            key = p
+            default = schema.get(p) if isinstance(schema, dict) else None
+            sub = default if where == "" and p in ("data", "train") else None  # sections with a fixed key set
+        else:
+            raise ValueError(f"override {dotted!r}: '{where}' is a value ({_short(node)}), not a section")
+        if last:
+            node[key] = value
+            return
+        child = node[key] if isinstance(node, list) else node.get(key)
+        if child is None:
+            # a section the file leaves out: start from its defaults (losses.0.weight edits the default loss)
+            child = copy.deepcopy(default) if isinstance(default, (dict, list)) else {}
+            node[key] = child
+        if not isinstance(child, (dict, list)):
+            raise ValueError(f"override {dotted!r}: '{here}' is a value ({_short(child)}), not a section")
+        node, schema, where = child, sub, here
 
 
 def apply_overrides(cfg: dict, overrides) -> dict:
-    """Apply ``key.sub=value`` strings (values parsed as YAML; list items by index, ``losses.1.weight=0.1``)."""
+    """Apply ``key.sub=value`` strings (values parsed as YAML; list items by index, ``losses.1.weight=0.1``).
+
+    Raises
+    ------
+    ValueError
+        For a path that is not in the config's schema (an unknown key, an index past a
+        list's end, a part below a plain value) or a value past the YAML bounds.
+    yaml.YAMLError
+        For a value that is not YAML.
+    """
+    if not isinstance(cfg, dict):
+        raise ValueError(f"a config must be a mapping at the top level, got {type(cfg).__name__}")
     cfg = copy.deepcopy(cfg)
     for o in overrides or ():
         if "=" not in o:
             raise ValueError(f"override {o!r} must look like key.sub=value")
         k, v = o.split("=", 1)
-        _set(cfg, k.strip(), yaml.safe_load(v))
+        try:
+            value = safe_yaml(v)
+        except _YamlRefused as exc:
+            raise ValueError(f"override {k.strip()!r}: {exc}") from None
+        _set(cfg, k.strip(), value)
     return cfg
 
 
 def load_config(path, overrides=()) -> dict:
-    """Read a YAML config, apply overrides, validate.  Raises ``OSError``/``ValueError`` one-line."""
+    """Read a YAML config, apply overrides, validate.  Raises ``OSError``/``ValueError`` one-line.
+
+    The file must be at most :data:`MAX_CONFIG_BYTES` and a mapping at the top level; it is
+    parsed by :func:`safe_yaml` (no aliases, bounded depth and size).
+    """
     path = Path(path)
     if not path.is_file():
         raise OSError(f"config file {path} not found")
+    size = path.stat().st_size
+    if size > MAX_CONFIG_BYTES:
+        raise ValueError(
+            f"config {path} is {size} bytes, over the {MAX_CONFIG_BYTES}-byte limit for a config "
+            "(sr.config.MAX_CONFIG_BYTES)"
+        )
     try:
-        raw = yaml.safe_load(path.read_text()) or {}
+        text = path.read_bytes()[: MAX_CONFIG_BYTES + 1].decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"config {path} is not UTF-8 text (byte {exc.start})") from None
+    try:
+        raw = safe_yaml(text)
+    except _YamlRefused as exc:
+        raise ValueError(f"config {path}: {exc}") from None
     except yaml.YAMLError as exc:
         raise ValueError(f"config {path} is not valid YAML: {str(exc).splitlines()[0]}") from None
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise ValueError(
+            f"config {path} must be a mapping of sections (name, network, losses, data, train, ...) at the "
+            f"top level, got a {type(raw).__name__}"
+        )
     return validate(apply_overrides(raw, overrides))

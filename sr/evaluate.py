@@ -17,11 +17,11 @@ import torch
 from torch.utils.data import default_collate
 
 from synxray.sr.archs import build_network
-from synxray.sr.data import make_sample
+from synxray.sr.data import PairDataset, make_sample
 from synxray.sr.metrics import METRICS, all_metrics, to_uint8
 from synxray.sr.train import load_checkpoint, resolve_device
 
-__all__ = ["load_model", "evaluate", "write_table", "save_panels", "infer", "infer_memory"]
+__all__ = ["load_model", "evaluate", "kernel_table", "write_table", "save_panels", "infer", "infer_memory"]
 
 
 def _checkpoint_network(path, ck) -> dict:
@@ -41,9 +41,81 @@ def _checkpoint_network(path, ck) -> dict:
     return net
 
 
+def _stack_len(state: dict, prefix: str) -> int:
+    """Modules stored under ``prefix`` (``"sfe."``: ``sfe.0``, ``sfe.1``, ...): distinct integer indices."""
+    return len({k[len(prefix) :].split(".", 1)[0] for k in state if k.startswith(prefix)} - {""})
+
+
+def _weight_sizes(typ: str, state: dict) -> dict:
+    """Architecture sizes read off a state dict's keys and shapes: ``{option: (value, evidence)}``.
+
+    Only the networks :func:`load_model` builds from checkpoints are read; others give ``{}``.
+    """
+
+    def first(key):
+        t = state.get(key)
+        return None if t is None or t.dim() < 2 else t
+
+    out = {}
+    if typ == "TTSR" and first("head.0.weight") is not None:
+        w = first("head.0.weight")
+        out["n_feats"] = (int(w.shape[0]), f"weight 'head.0.weight' has shape {tuple(w.shape)}")
+        out["in_channels"] = (int(w.shape[1]), f"weight 'head.0.weight' has shape {tuple(w.shape)}")
+        stages = [max(0, _stack_len(state, f"{m}.") - 1) for m in ("sfe", "rb11", "rb21", "rb31")]
+        out["n_res_blocks"] = (stages, f"the weights hold {stages} residual blocks per stage")
+    elif typ == "RCAN" and first("head.weight") is not None:
+        w = first("head.weight")
+        out["n_feats"] = (int(w.shape[0]), f"weight 'head.weight' has shape {tuple(w.shape)}")
+        out["in_channels"] = (int(w.shape[1]), f"weight 'head.weight' has shape {tuple(w.shape)}")
+        groups = max(0, _stack_len(state, "body.") - 1)
+        out["n_resgroups"] = (groups, f"the weights hold {groups} residual groups")
+        if groups:
+            blocks = max(0, _stack_len(state, "body.0.body.") - 1)
+            out["n_resblocks"] = (blocks, f"the weights hold {blocks} blocks per group")
+    elif typ == "RRDBNet" and first("first.weight") is not None:
+        w = first("first.weight")
+        out["n_feats"] = (int(w.shape[0]), f"weight 'first.weight' has shape {tuple(w.shape)}")
+        out["in_channels"] = (int(w.shape[1]), f"weight 'first.weight' has shape {tuple(w.shape)}")
+        blocks = _stack_len(state, "body.")
+        out["n_blocks"] = (blocks, f"the weights hold {blocks} RRDB blocks")
+    return out
+
+
+def _check_sizes(path, net: dict, state) -> None:
+    """Compare a checkpoint's network options with its weights, then with :data:`sr.config.ARCH_LIMITS`.
+
+    Runs on the options and the stored tensors alone, before any network (even on the meta device) is built.
+    """
+    import inspect
+
+    from synxray.sr.archs import ARCHS
+    from synxray.sr.config import check_arch_sizes
+
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ValueError(f"{path}: the checkpoint's model is not a state dict of tensors; the file is damaged")
+    try:
+        params = inspect.signature(ARCHS.get(net["type"]).__init__).parameters
+    except ValueError as exc:
+        raise ValueError(f"{path}: the checkpoint's network config is invalid ({exc})") from None
+    for key, (got, evidence) in _weight_sizes(net["type"], state).items():
+        want = net.get(key, params[key].default if key in params else None)
+        if isinstance(want, tuple):
+            want = list(want)
+        if not isinstance(want, (int, list)) or isinstance(want, bool):
+            continue  # not a size: check_arch_sizes names it below
+        if want != got:
+            raise ValueError(
+                f"{path}: {evidence} but the config needs network.{key}={str(want)[:60]}; the file is damaged or edited"
+            )
+    try:
+        check_arch_sizes(net, "network")
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+
+
 def _check_state(path, meta_net, state) -> None:
     """Compare a checkpoint's state dict with the network its config describes (built on the meta device)."""
-    from synxray._shared.memory import check_memory
+    from synxray._shared.memory import _check_memory
 
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise ValueError(f"{path}: the checkpoint's model is not a state dict of tensors; the file is damaged")
@@ -61,7 +133,7 @@ def _check_state(path, meta_net, state) -> None:
                 f"{path}: weight {k!r} has shape {tuple(state[k].shape)} but the config needs "
                 f"{tuple(t.shape)}; the file is damaged or edited"
             )
-    check_memory(
+    _check_memory(
         float(sum(t.numel() * t.element_size() for t in want.values())) * 2,
         f"{path}: the network",
         "the checkpoint's config describes a network too large to build",
@@ -84,11 +156,12 @@ def load_model(path, device="cpu"):
     from synxray.sr.config import stored_config
 
     _checkpoint_network(path, ck)
-    ck["config"] = stored_config(ck["config"])  # legacy runs: the forms they were trained with
+    ck["config"] = stored_config(ck["config"])  # runs from before issue 25: the forms they were trained with
     ck["config"]["network"].pop("vgg19_weights", None)  # a path the checkpoint names is never opened
     lg = logging.getLogger("sr")
     level = lg.level
     lg.setLevel(logging.ERROR)  # the random-init notice does not apply: weights come from the checkpoint
+    _check_sizes(path, ck["config"]["network"], ck["model"])
     try:
         try:
             with torch.device("meta"):
@@ -149,6 +222,11 @@ def evaluate(nets: dict, dataset, device="cpu", keep: int = 0, limit: int | None
         out[name] = {m: float(np.mean([x[m] for x in r["per_image"]])) if n else float("nan") for m in METRICS}
         out[name] |= {"n": n, "images": r["images"], "per_image": r["per_image"]}
     return out
+
+
+def kernel_table(nets: dict, hr, ref, kernels, device="cpu", keep: int = 0) -> dict:
+    """``{kernel: evaluate(...)}`` with LR made from the uint8 views ``hr``/``ref`` by each kernel."""
+    return {k: evaluate(nets, PairDataset(hr, ref, None, 1, (k,)), device, keep) for k in kernels}
 
 
 def _fmt(v, digits):
@@ -279,10 +357,10 @@ def infer(net, lr8: np.ndarray, ref8: np.ndarray, device="cpu") -> np.ndarray:
     """
     if ref8.shape[0] % 4 or ref8.shape[1] % 4:
         raise ValueError(f"reference sides must be multiples of 4, got {ref8.shape}")
-    from synxray._shared.memory import check_memory
+    from synxray._shared.memory import _check_memory
 
     h, w = lr8.shape[:2]
-    check_memory(
+    _check_memory(
         infer_memory(lr8.shape[:2], ref8.shape[:2], getattr(net, "chunk", 1024)),
         f"super-resolving a {h} rows x {w} columns LR image with a {ref8.shape[0]} x {ref8.shape[1]} reference",
         "crop the LR image (and the reference) into smaller tiles, or set SYNXRAY_MEMORY_LIMIT",

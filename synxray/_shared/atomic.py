@@ -16,6 +16,13 @@ Writers of many small files (a dataset task, a sweep block) pass
 is just as atomic, and one file-system flush (``syncfs`` on Linux) replaces
 an ``fsync`` per file, which costs about 10 ms each on this machine's disk.
 
+Only a regular file (or nothing) is ever replaced: :func:`check_target` refuses a
+final name that is a folder, a device, a FIFO or a socket, a symbolic link that
+leads out of its folder (or to anything but a regular file), and names inside the
+system's ``/dev`` (other than ``/dev/shm``), ``/proc`` and ``/sys``.  Commands call it
+on their outputs before any work; :func:`open_atomic` calls it again before it
+creates the temporary file.
+
 On any exception, ``KeyboardInterrupt`` included, the temporary file is
 removed.  Only a SIGKILL can leave one behind; its name starts with ``.`` and
 ends with :data:`TMP_SUFFIX`, so :func:`sweep_temporaries` can clear it.
@@ -28,6 +35,7 @@ import io
 import json
 import os
 import signal
+import stat
 import sys
 import tempfile
 import threading
@@ -39,6 +47,8 @@ import numpy as np
 
 __all__ = [
     "TMP_SUFFIX",
+    "UnsafeTarget",
+    "check_target",
     "write_atomic",
     "write_bytes",
     "write_text",
@@ -63,6 +73,96 @@ def umask_mode() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
     return 0o666 & ~mask
+
+
+class UnsafeTarget(OSError, ValueError):
+    """An output name that an atomic write must not replace; ``str`` is the one-line reason.
+
+    Both an ``OSError`` (callers that report failed writes catch it) and a ``ValueError``
+    (a bad argument, the command line's one-line error).
+    """
+
+
+#: System folders no output may be written into (``/dev/shm`` is ordinary shared memory).
+SYSTEM_FOLDERS = ("/dev", "/proc", "/sys")
+_SYSTEM_EXCEPT = ("/dev/shm",)
+
+
+def _kind(mode: int) -> str:
+    if stat.S_ISDIR(mode):
+        return "a folder"
+    if stat.S_ISCHR(mode):
+        return "a character device"
+    if stat.S_ISBLK(mode):
+        return "a block device"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO (named pipe)"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return "not a regular file"
+
+
+def _in_system_folder(folder: Path) -> str | None:
+    real = os.path.realpath(folder)
+    for top in SYSTEM_FOLDERS:
+        if (real == top or real.startswith(top + "/")) and not any(
+            real == ex or real.startswith(ex + "/") for ex in _SYSTEM_EXCEPT
+        ):
+            return top
+    return None
+
+
+def check_target(path, what: str = "output") -> Path:
+    """Refuse a final name that an atomic write must not replace; returns it as a ``Path``.
+
+    Accepted: a name that does not exist yet, an existing regular file, or a symbolic
+    link to a regular file in the same folder (the link is replaced, not its target).
+    Nothing is created or changed.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The final file name.
+    what : str
+        How messages name it (``"-o"``, ``"--write-geometry"``).
+
+    Raises
+    ------
+    UnsafeTarget
+        For a folder, device, FIFO or socket at ``path``, a link leading out of its
+        folder or to anything but a regular file, or a name inside :data:`SYSTEM_FOLDERS`.
+    """
+    path = Path(os.fspath(path))
+    if not path.name or path.name in (".", ".."):
+        raise UnsafeTarget(f"{what} {path} names a folder, not a file; give a file name")
+    parent = path.parent
+    top = _in_system_folder(parent)
+    if top is not None:
+        raise UnsafeTarget(f"{what} {path} is inside the system folder {top}; write outputs elsewhere")
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return path
+    except OSError as exc:
+        raise UnsafeTarget(f"{what} {path} cannot be checked ({exc.strerror or exc}); choose another path") from None
+    if stat.S_ISLNK(st.st_mode):
+        target = Path(os.path.realpath(path))
+        if target.parent != Path(os.path.realpath(parent)):
+            raise UnsafeTarget(
+                f"{what} {path} is a symbolic link out of its folder (to {target}); refused: pass the real path "
+                "or remove the link"
+            )
+        try:
+            tst = os.stat(path)
+        except OSError:
+            return path  # a dangling link in its own folder: the write replaces the link
+        if not stat.S_ISREG(tst.st_mode):
+            raise UnsafeTarget(f"{what} {path} is a link to {_kind(tst.st_mode)}; only regular files are replaced")
+        return path
+    if not stat.S_ISREG(st.st_mode):
+        fix = "; name a file inside it" if stat.S_ISDIR(st.st_mode) else "; only regular files are replaced"
+        raise UnsafeTarget(f"{what} {path} is {_kind(st.st_mode)}{fix}")
+    return path
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -95,6 +195,11 @@ def open_atomic(path, mode: str = "wb", *, durable: bool = True):
         skips both (still atomic against a killed process); the caller then
         calls :func:`sync_files` for the batch.
 
+    Raises
+    ------
+    UnsafeTarget
+        Before anything is created, where :func:`check_target` refuses ``path``.
+
     Notes
     -----
     If the body raises (any ``BaseException``), ``path`` is untouched and the
@@ -102,7 +207,7 @@ def open_atomic(path, mode: str = "wb", *, durable: bool = True):
     """
     if mode not in ("wb", "w"):
         raise ValueError(f"open_atomic mode must be 'wb' or 'w', got {mode!r}")
-    path = Path(os.fspath(path))
+    path = check_target(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
         final_mode = path.stat().st_mode & 0o7777

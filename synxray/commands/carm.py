@@ -467,6 +467,9 @@ def _check_geometry_output(path, image_out) -> None:
         raise UsageError(f"--write-geometry {p}: the folder {parent} does not exist; create it or choose another path")
     if not os.access(parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
         raise UsageError(f"--write-geometry {p}: {parent} is not writable; choose a writable path")
+    from synxray._shared.atomic import check_target
+
+    check_target(p, "--write-geometry")  # a device, FIFO or link out of the folder is never replaced
 
 
 def _physics_png(res, look):

@@ -195,10 +195,12 @@ def run_eval(args) -> int:
 
 
 def run_infer(args) -> int:
+    from synxray._shared.atomic import check_target
     from synxray.sr.evaluate import infer, load_model
 
     _logging()
     _output_format(args.output)
+    check_target(args.output, "-o")  # a folder, device or link out of the folder: refused before inference
     net, _ = load_model(args.checkpoint, args.device)
     lr8 = _read_gray(args.lr)
     if args.ref is None:

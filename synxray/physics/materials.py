@@ -12,11 +12,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from numbers import Real
 from typing import NamedTuple
 
 import numpy as np
-
-from synxray._shared.checks import check_number
 
 __all__ = [
     "DEFAULT_BANDS_HU",
@@ -212,12 +211,13 @@ class DensityTable(NamedTuple):
 
 
 def _check_number(name, v, *, positive=False, nonneg=False):
-    x = check_number(v, f"{name} must be a finite number")
-    if positive and x <= 0:
+    if isinstance(v, bool) or not isinstance(v, (Real, np.integer, np.floating)) or not math.isfinite(float(v)):
+        raise ValueError(f"{name} must be a finite number, got {v!r}")
+    if positive and v <= 0:
         raise ValueError(f"{name} must be > 0, got {v!r}")
-    if nonneg and x < 0:
+    if nonneg and v < 0:
         raise ValueError(f"{name} must be >= 0, got {v!r}")
-    return x
+    return float(v)
 
 
 class MaterialModel:
