@@ -9,7 +9,7 @@ own thread (``nogil`` kernels, no Numba threading layer), added up in
 partition order.  Bins agree exactly with the Warp kernels; float sums agree
 to the rounding of another summation order, and ``fixed`` sums bit for bit.
 
-Nearest mode, the default, bins line by line (issue 10): with ``M = Rx Ry``
+Nearest mode, the default, bins line by line: with ``M = Rx Ry``
 the detector row ``x' = x cos(ty) + z sin(ty)`` does not depend on the column
 index k, so a line ``vol[i, j, :]`` falls into one detector row; its column
 advances by ``2 q[1, 1]`` fixed-point units per voxel.  The running sum stays

@@ -5,7 +5,7 @@ stepped incrementally along a line of voxels, so no (N, 4) coordinate array
 exists anywhere.
 
 On the CPU (:func:`accumulate_cpu`) the default nearest mode bins line by
-line (:func:`accumulate_rows`, issue 10): with ``M = Rx(tx) Ry(ty)`` the
+line (:func:`accumulate_rows`): with ``M = Rx(tx) Ry(ty)`` the
 detector row ``x' = x cos(ty) + z sin(ty)`` does not depend on the column
 index, so each line ``vol[i, j, :]`` falls in one detector row; its column
 advances by a fixed-point step per voxel, the running sum stays in a register

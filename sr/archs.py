@@ -389,7 +389,7 @@ def transfer(v, index, q_hw, r_hw, level: int, dense: bool | None = None, norm: 
         TTSR ``SearchTransfer`` (``F.fold(...) / (3. * 3.)``), so positions within one patch of
         the border (fewer than 9 overlapping patches) are damped: 4/9 at the corners, 6/9 along
         the edges.  ``"overlap"``: divided by the true overlap count (a plain average everywhere;
-        this project's form before issue 25).  The interior is the same in both.
+        this project's legacy form).  The interior is the same in both.
 
     Returns
     -------
@@ -512,7 +512,7 @@ class TTSR(nn.Module):
     texture_norm : {"official", "overlap"}
         Border normalisation of the transferred textures ``T`` (see :func:`transfer`):
         ``official`` (fold / 9, the official TTSR) or ``overlap`` (fold / overlap count).
-        Configs validated before issue 25 lack the key and were trained with ``overlap``;
+        Legacy configs lack the key and were trained with ``overlap``;
         :func:`sr.config.stored_config` restores it for their checkpoints.
 
     Forward: ``lr`` (B, 1, h, w), ``lr_sr`` (B, 1, 4h, 4w), ``ref``/``ref_sr`` (B, 1, Hr, Wr),
@@ -765,7 +765,7 @@ class Bicubic(nn.Module):
 
 # ---------------------------------------------------------------- discriminator
 
-#: Critic heads: the official TTSR's flatten + Linear(512*(s/32)^2, 1024), or the pre-issue-25 average pool.
+#: Critic heads: the official TTSR's flatten + Linear(512*(s/32)^2, 1024), or the legacy average pool.
 CRITIC_HEADS = ("flatten", "avgpool")
 
 
@@ -795,9 +795,9 @@ class Discriminator(nn.Module):
         ``Linear(C * s'^2, 1024)`` + LeakyReLU(0.2) + ``Linear(1024, 1)``, where ``s'`` is
         ``input_size`` after the stride-2 stages (``s / 32`` for 5 stages when ``s`` is a
         multiple of 32: 12800 inputs at the official 160, 2048 = 512 * 2 * 2 at 48); the critic then
-        takes only ``input_size`` x ``input_size`` images.  ``"avgpool"``: this project's head
-        before issue 25, global average pool + ``Linear(C, 256)`` + LeakyReLU + ``Linear(256, 1)``,
-        any input size; needed to load critics saved before issue 25.
+        takes only ``input_size`` x ``input_size`` images.  ``"avgpool"``: this project's legacy
+        head, global average pool + ``Linear(C, 256)`` + LeakyReLU + ``Linear(256, 1)``,
+        any input size; needed to load critics saved with it.
     input_size : int
         Side of the (square) critic input for the flatten head: the training crop
         (:func:`sr.config.validate` fills it from ``data.crop`` when not given; official 160).
@@ -811,9 +811,7 @@ class Discriminator(nn.Module):
     ):
         super().__init__()
         if head not in CRITIC_HEADS:
-            raise ValueError(
-                f"discriminator head must be flatten (official TTSR) or avgpool (before issue 25), got {head!r}"
-            )
+            raise ValueError(f"discriminator head must be flatten (official TTSR) or avgpool (legacy), got {head!r}")
         if isinstance(input_size, bool) or not isinstance(input_size, int) or input_size < 1:
             raise ValueError(
                 f"discriminator input_size must be a positive integer (the training crop side), got {input_size!r}"
@@ -852,6 +850,6 @@ class Discriminator(nn.Module):
             raise ValueError(
                 f"the saved critic has the {saved} head (fc.0 {tuple(w.shape)}) but this critic has the "
                 f"{self.head} head (fc.0 {tuple(self.fc[0].weight.shape)}): set discriminator.head={saved}{fix} "
-                "to load it (critics saved before issue 25 have the avgpool head)"
+                "to load it (legacy critics have the avgpool head)"
             )
         return super().load_state_dict(state_dict, strict=strict, assign=assign)

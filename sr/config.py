@@ -127,7 +127,7 @@ DEFAULTS = {
 }
 
 
-#: The forms in use before issue 25, for configs stored without these keys (:func:`stored_config`):
+#: The legacy forms: what a config stored without these keys was trained with (:func:`stored_config`):
 #: (section, key, value, only for this ``type``).
 LEGACY = (
     ("network", "texture_norm", "overlap", "TTSR"),
@@ -255,10 +255,10 @@ def _accepts(cls, key: str) -> bool:
 
 
 def stored_config(cfg: dict) -> dict:
-    """A config stored in a checkpoint or ``config.json``, with the pre-issue-25 forms where its keys are absent.
+    """A config stored in a checkpoint or ``config.json``, with the legacy forms where its keys are absent.
 
-    :func:`validate` writes every one of these keys since issue 25, so a stored
-    config without one was trained before it: with the overlap-count texture
+    :func:`validate` writes every one of these keys, so a stored config without
+    one was trained with the legacy forms: the overlap-count texture
     normalisation, the average-pool critic head, no test-angle rule and ``data.seed`` for
     the training samples.  Returns a new dict; a config that has the keys is unchanged.
     """
@@ -294,7 +294,7 @@ def form_conflicts(stored: dict, cfg: dict) -> str:
     if not bad:
         return ""
     return (
-        f"it was trained with {', '.join(bad)}: resume with these overrides (forms before issue 25 "
+        f"it was trained with {', '.join(bad)}: resume with these overrides (the legacy forms "
         "where the run is older), or start again (train.resume=null)"
     )
 
@@ -327,7 +327,7 @@ def _merge(defaults: dict, given: dict, where: str) -> dict:
 
 
 def _fill_forms(cfg: dict) -> None:
-    """Write the issue-25 defaults into ``network`` / ``discriminator`` so stored configs name them.
+    """Write the current defaults into ``network`` / ``discriminator`` so stored configs name them.
 
     ``texture_norm`` official; critic ``head`` flatten with ``input_size`` the training crop
     (``data.crop`` for the rendered sources; the class default 160, the folder patch size

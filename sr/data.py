@@ -1,6 +1,6 @@
 """Training and evaluation data for super-resolution, independent of the dataset generator.
 
-Sample contract (shared with ``synxray``'s dataset classes, issue 6): a dict of
+Sample contract (shared with ``synxray``'s dataset classes): a dict of
 float32 tensors (1, H, W) in [0, 1]::
 
     "LR"      HR degraded x4 with a named kernel (synxray.degrade)   (1, H/4, W/4)
@@ -306,11 +306,13 @@ def load_volume(source: str = "phantom", size: int = 128):
     that :func:`synxray.load_ct` reads (DICOM folder, NIfTI, ``.npy``, slice folder),
     block-mean downsampled; the source used is then the resolved path.
     """
-    import synxray
+    from synxray.ct.examples import fetch_example
+    from synxray.ct.load import load_ct
+    from synxray.ct.phantom import head_phantom
 
     if source == "chest_ct":
         try:
-            vol = synxray.load_ct(synxray.fetch_example("chest-ct-nifti"), view="ap")
+            vol = load_ct(fetch_example("chest-ct-nifti"), view="ap")
             return _downsample(np.asarray(vol.gray), size), "chest_ct"
         except Exception as exc:  # no network / no wheel: fall back, loudly
             log.warning(
@@ -319,9 +321,9 @@ def load_volume(source: str = "phantom", size: int = 128):
     elif source != "phantom":
         if not isinstance(source, (str, os.PathLike)) or not Path(source).exists():
             raise ValueError(f"data source must be 'phantom', 'chest_ct' or an existing CT path, got {source!r}")
-        vol = synxray.load_ct(source)
+        vol = load_ct(source)
         return _downsample(np.asarray(vol.gray), size), str(Path(source).resolve())
-    return synxray.head_phantom(size), "phantom"
+    return head_phantom(size), "phantom"
 
 
 def render_views(volume, angles, image_size: int | None = None, backend: str = "numba") -> np.ndarray:
@@ -330,10 +332,10 @@ def render_views(volume, angles, image_size: int | None = None, backend: str = "
     ``255 - rint(clip(I, 0, 255))`` (SPEC 4, 6) on a square ``S x S`` detector,
     ``S = image_size`` (default the volume's largest in-plane side).
     """
-    import synxray
+    from synxray.parallel.projector import Projector
 
     side = int(image_size) if image_size is not None else int(max(np.shape(volume)[1:]))
-    proj = synxray.Projector(volume, backend=backend, detector_shape=(side, side))
+    proj = Projector(volume, backend=backend, detector_shape=(side, side))
     views = proj.sweep(list(angles)).cpu().numpy()
     return (255 - np.rint(np.clip(views, 0, 255))).astype(np.uint8)
 
@@ -391,8 +393,8 @@ def synxray_s(
     ``min_test_angle`` degrees (:func:`view_distance`) of any train or validation input or
     reference.  Each input's reference is drawn uniformly within +-45 degrees per axis
     (SPEC 6).  The train and validation views do not depend on ``min_test_angle`` or
-    ``test_source``; with ``min_test_angle=0`` the test views are those of the form
-    before issue 25.
+    ``test_source``; with ``min_test_angle=0`` the test views are those of the legacy
+    form.
 
     Parameters
     ----------
@@ -449,7 +451,7 @@ def synxray_s(
     on24 = set(grid24)
     grid20 = [(20.0 * i, 20.0 * j) for i in range(-8, 9) for j in range(-8, 9) if (20.0 * i, 20.0 * j) not in on24]
     order = rng.permutation(len(grid20))
-    # references in the pre-issue-25 draw order (train, val, test), so train/val never depend on the test rule
+    # references in the legacy draw order (train, val, test), so train/val never depend on the test rule
     angles = {"train": trval[:n_train], "val": trval[n_train:]}
     refs = {s: _ref_angles(rng, angles[s]) for s in ("train", "val")}
     seen = np.array(angles["train"] + refs["train"] + angles["val"] + refs["val"], np.float64).reshape(-1, 2)
@@ -502,7 +504,7 @@ def synxray_s(
 def rendered_views(opt: dict, test_source: str | None = None, backend: str = "numba") -> dict:
     """:func:`synxray_s` from a config's ``data`` section; ``test_source`` overrides ``data.test_source``.
 
-    Keys missing from a section (configs stored before issue 25) take the pre-issue-25
+    Keys missing from a section (legacy configs) take the legacy
     values: ``min_test_angle`` 0, no ``test_source``.
     """
     ts = test_source if test_source is not None else opt.get("test_source")

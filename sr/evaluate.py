@@ -17,11 +17,11 @@ import torch
 from torch.utils.data import default_collate
 
 from synxray.sr.archs import build_network
-from synxray.sr.data import PairDataset, make_sample
+from synxray.sr.data import make_sample
 from synxray.sr.metrics import METRICS, all_metrics, to_uint8
 from synxray.sr.train import load_checkpoint, resolve_device
 
-__all__ = ["load_model", "evaluate", "kernel_table", "write_table", "save_panels", "infer", "infer_memory"]
+__all__ = ["load_model", "evaluate", "write_table", "save_panels", "infer", "infer_memory"]
 
 
 def _checkpoint_network(path, ck) -> dict:
@@ -115,7 +115,7 @@ def _check_sizes(path, net: dict, state) -> None:
 
 def _check_state(path, meta_net, state) -> None:
     """Compare a checkpoint's state dict with the network its config describes (built on the meta device)."""
-    from synxray._shared.memory import _check_memory
+    from synxray._shared.memory import check_memory
 
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise ValueError(f"{path}: the checkpoint's model is not a state dict of tensors; the file is damaged")
@@ -133,7 +133,7 @@ def _check_state(path, meta_net, state) -> None:
                 f"{path}: weight {k!r} has shape {tuple(state[k].shape)} but the config needs "
                 f"{tuple(t.shape)}; the file is damaged or edited"
             )
-    _check_memory(
+    check_memory(
         float(sum(t.numel() * t.element_size() for t in want.values())) * 2,
         f"{path}: the network",
         "the checkpoint's config describes a network too large to build",
@@ -156,7 +156,7 @@ def load_model(path, device="cpu"):
     from synxray.sr.config import stored_config
 
     _checkpoint_network(path, ck)
-    ck["config"] = stored_config(ck["config"])  # runs from before issue 25: the forms they were trained with
+    ck["config"] = stored_config(ck["config"])  # legacy runs: the forms they were trained with
     ck["config"]["network"].pop("vgg19_weights", None)  # a path the checkpoint names is never opened
     lg = logging.getLogger("sr")
     level = lg.level
@@ -222,11 +222,6 @@ def evaluate(nets: dict, dataset, device="cpu", keep: int = 0, limit: int | None
         out[name] = {m: float(np.mean([x[m] for x in r["per_image"]])) if n else float("nan") for m in METRICS}
         out[name] |= {"n": n, "images": r["images"], "per_image": r["per_image"]}
     return out
-
-
-def kernel_table(nets: dict, hr, ref, kernels, device="cpu", keep: int = 0) -> dict:
-    """``{kernel: evaluate(...)}`` with LR made from the uint8 views ``hr``/``ref`` by each kernel."""
-    return {k: evaluate(nets, PairDataset(hr, ref, None, 1, (k,)), device, keep) for k in kernels}
 
 
 def _fmt(v, digits):
@@ -357,10 +352,10 @@ def infer(net, lr8: np.ndarray, ref8: np.ndarray, device="cpu") -> np.ndarray:
     """
     if ref8.shape[0] % 4 or ref8.shape[1] % 4:
         raise ValueError(f"reference sides must be multiples of 4, got {ref8.shape}")
-    from synxray._shared.memory import _check_memory
+    from synxray._shared.memory import check_memory
 
     h, w = lr8.shape[:2]
-    _check_memory(
+    check_memory(
         infer_memory(lr8.shape[:2], ref8.shape[:2], getattr(net, "chunk", 1024)),
         f"super-resolving a {h} rows x {w} columns LR image with a {ref8.shape[0]} x {ref8.shape[1]} reference",
         "crop the LR image (and the reference) into smaller tiles, or set SYNXRAY_MEMORY_LIMIT",

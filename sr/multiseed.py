@@ -13,11 +13,11 @@ Seeds.  Run seed ``k`` sets ``seed`` (initialisation, batch order) and, by defau
 (``data_seed="run"``, ``--data-seed run``), ``data.sample_seed = k``: the training crop
 boxes, flips and TTSR-DMK's per-sample kernels differ between seeds too.  ``"fixed"``
 keeps the config's ``data.sample_seed`` (null: ``data.seed``, 0 in the shipped configs), the
-campaigns before issue 25, where only initialisation and batch order varied.  The split
+legacy campaigns, where only initialisation and batch order varied.  The split
 (``data.seed``: angles and references, hence the test views) is the same for every seed, so
 test images pair across seeds and arms.  Each run records its seeds in ``seeds.json``
 and its ``config.json``; a finished run whose stored seeds or forms differ from what is asked
-is refused (use another ``--out``).  To reproduce a campaign from before issue 25 exactly, add
+is refused (use another ``--out``).  To reproduce a legacy campaign (the :data:`sr.config.LEGACY` forms) exactly, add
 ``--data-seed fixed --set network.texture_norm=overlap --set data.min_test_angle=0``.
 
 Second CT.  ``test_source`` (``--test-source phantom``, ``chest_ct`` or a CT path) also
@@ -167,7 +167,7 @@ def _source_tag(source) -> str:
 
 
 def _check_done_run(run: Path, cfg: dict) -> None:
-    """Refuse a finished run trained with other seeds or pre-issue-25 forms than this campaign asks."""
+    """Refuse a finished run trained with other seeds or forms (legacy ones included) than this campaign asks."""
     from synxray.sr.config import form_conflicts
 
     stored = run / "config.json"
@@ -237,7 +237,7 @@ def run_campaign(
         The arm the others are compared with; default the first config's ``name``.
     data_seed : {"run", "fixed"}
         ``"run"``: ``data.sample_seed`` = the run seed (crops, flips, kernels vary with the seed);
-        ``"fixed"``: the config's (the campaigns before issue 25).  See the module docstring.
+        ``"fixed"``: the config's (the legacy campaigns).  See the module docstring.
     test_source : str, optional
         Also evaluate on this other CT (``stats_<tag>``); the returned statistics stay the
         training CT's.
@@ -347,7 +347,7 @@ def main(argv=None) -> int:
         "--data-seed",
         choices=DATA_SEEDS,
         default="run",
-        help="run: data.sample_seed = run seed (default); fixed: the config's (campaigns before issue 25)",
+        help="run: data.sample_seed = run seed (default); fixed: the config's (as the legacy campaigns)",
     )
     p.add_argument(
         "--test-source",

@@ -42,12 +42,12 @@ def _gaps(times, end):
 # a CLI command whose one stage takes 3 s and prints nothing: the heartbeat must speak for it
 _SLOW_DEMO = textwrap.dedent("""
     import sys, time
-    import synxray.commands.demo as demo
-    real = demo.smooth_phantom
+    import synxray.ct.phantom as phantom
+    real = phantom.smooth_phantom
     def slow(size):
         time.sleep(3.0)  # a fake slow stage: no output of its own
         return real(size)
-    demo.smooth_phantom = slow
+    phantom.smooth_phantom = slow
     from synxray.cli import main
     print("start", flush=True)
     t = time.monotonic()

@@ -238,16 +238,16 @@ def test_physics_blur_and_scatter_are_estimated_before_the_kernel(tmp_path, caps
 # 8. sizes in messages, the environment variables every command honours
 # ---------------------------------------------------------------------------------------------------------------
 def test_sizes_below_a_mib_are_printed_in_bytes(monkeypatch):
-    from synxray._shared.memory import _check_memory, format_bytes
+    from synxray._shared.memory import check_memory, format_bytes
 
     assert format_bytes(1) == "1 bytes" and format_bytes(1023) == "1023 bytes"
     assert format_bytes(1536) == "1.5 KiB" and format_bytes(3 * 2**20) == "3.0 MiB"
     assert format_bytes(2**50 * 20) == "20.0 PiB"
     monkeypatch.setenv("SYNXRAY_MEMORY_LIMIT", "1.5")
     with pytest.raises(ValueError, match=r"needs about 1000 bytes, more than the limit of 1 bytes \(SYNXRAY_MEMORY"):
-        _check_memory(1000, "x")
+        check_memory(1000, "x")
     with pytest.raises(ValueError, match=r"needs about an unbounded amount"):
-        _check_memory(float("inf"), "x")
+        check_memory(float("inf"), "x")
 
 
 def test_register_honours_the_memory_limit_and_names_a_bad_threads_variable(tmp_path, monkeypatch, capsys):

@@ -40,7 +40,7 @@ def test_contracts_hold_on_the_tree(staged):
     assert res.returncode == 0, res.stdout + res.stderr
     assert "0 broken" in res.stdout
     # the C-arm, CT and physics contracts and the circle check are all there
-    for name in ("synxray layers", "C-arm modules", "CT readers", "X-ray physics", "No import circle"):
+    for name in ("synxray layers", "C-arm modules", "CT readers", "X-ray physics", "No import circle", "synxray root"):
         assert f"{name}" in res.stdout
 
 
@@ -68,3 +68,20 @@ def test_ct_reader_importing_the_pipeline_breaks(staged, tmp_path):
     res = lint_layers.run(root)
     assert res.returncode != 0
     assert "CT readers sit below the load pipeline BROKEN" in res.stdout
+
+
+def test_a_library_module_importing_the_root_breaks(staged, tmp_path):
+    root = _copy(staged, tmp_path)
+    _plant(root, "synxray.datasets.sources", "def f():\n    import synxray  # noqa\n    return synxray.Projector")
+    res = lint_layers.run(root)
+    assert res.returncode != 0
+    assert "The library never imports the synxray root's re-exports BROKEN" in res.stdout
+    assert "synxray.datasets.sources -> synxray (l." in res.stdout
+
+
+def test_importing_a_subpackage_by_from_synxray_is_allowed(staged, tmp_path):
+    root = _copy(staged, tmp_path)
+    # names a module, not a re-export of the root: the root contract keeps
+    _plant(root, "synxray.datasets.sources", "from synxray import physics  # noqa")
+    res = lint_layers.run(root)
+    assert "The library never imports the synxray root's re-exports KEPT" in res.stdout, res.stdout

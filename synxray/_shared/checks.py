@@ -3,8 +3,38 @@
 from __future__ import annotations
 
 import math
+from numbers import Real
 
-__all__ = ["check_window"]
+__all__ = ["check_number", "check_window"]
+
+
+def check_number(v, message: str, *, lo=None, hi=None, positive: bool = False) -> float:
+    """``float(v)`` when ``v`` is a finite real number in range; otherwise ``ValueError(f"{message}, got {v!r}")``.
+
+    Parameters
+    ----------
+    v : object
+        The value to check.  Python and NumPy ints and floats pass; ``bool``, strings,
+        arrays, NaN, infinities and ints too large for a float do not.
+    message : str
+        The error's text before ``", got ..."``, e.g. ``"mu_water must be a finite positive number (1/mm)"``.
+    lo, hi : float, optional
+        Inclusive bounds.
+    positive : bool
+        Require ``v > 0``.
+    """
+    ok = not isinstance(v, bool) and isinstance(v, Real)  # NumPy registers its scalars as Real
+    if ok:
+        try:
+            x = float(v)
+        except OverflowError:  # an int of hundreds of digits
+            ok = False
+        else:
+            ok = math.isfinite(x) and not (positive and x <= 0)
+            ok = ok and (lo is None or x >= lo) and (hi is None or x <= hi)
+    if not ok:
+        raise ValueError(f"{message}, got {v!r}")
+    return x
 
 
 def check_window(window, units: str) -> tuple[float, float]:

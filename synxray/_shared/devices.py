@@ -11,7 +11,7 @@ import threading
 __all__ = ["BACKENDS", "warp_devices", "resolve", "is_cpu"]
 
 BACKENDS = ("auto", "warp", "numba")
-#: Backend that ``"auto"`` picks on the CPU: the faster one in bench/RESULTS.md (issue 10).
+#: Backend that ``"auto"`` picks on the CPU: the faster one in bench/RESULTS.md.
 CPU_BACKEND = "numba"
 
 

@@ -39,12 +39,12 @@ def _pil_open(path, what):
 
 def open_image_header(path, what: str = "image") -> tuple[int, int]:
     """``(rows, columns)`` from an image file's header, refusing one over the memory limit; no pixel is decoded."""
-    from synxray._shared.memory import _check_memory
+    from synxray._shared.memory import check_memory
 
     with _pil_open(path, what) as im:
         w, h = im.size
         frames = int(getattr(im, "n_frames", 1) or 1)
-    _check_memory(
+    check_memory(
         float(_READ_BYTES_PER_PIXEL) * w * h * frames,
         f"{what} {path} ({h} rows x {w} columns{f' x {frames} frames' if frames > 1 else ''})",
         "pass a smaller image (a header that claims this from a small file is a decompression bomb)",

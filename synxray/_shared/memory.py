@@ -3,7 +3,7 @@
 The rule (one place for every reader, CLI command and the server): estimate the
 bytes a step will allocate from the numbers a user or a file header gives,
 compare them with :func:`memory_limit` and refuse with one line
-(:func:`_check_memory`) before allocating anything.
+(:func:`check_memory`) before allocating anything.
 """
 
 from __future__ import annotations
@@ -53,12 +53,7 @@ def format_bytes(b) -> str:
             return f"{b:.1f} {unit}"
 
 
-def _gib(b) -> str:
-    # kept for callers from before format_bytes: GiB only when that reads well, else the right unit
-    return format_bytes(b)
-
-
-def _check_memory(need, what: str, fix: str = "use a smaller detector or fewer views") -> None:
+def check_memory(need, what: str, fix: str = "use a smaller detector or fewer views") -> None:
     """Refuse (``ValueError``, one line) when ``need`` bytes exceed :func:`memory_limit`.
 
     ``need`` may be a float (an estimate from huge user numbers): it is compared
@@ -74,9 +69,6 @@ def _check_memory(need, what: str, fix: str = "use a smaller detector or fewer v
         raise ValueError(
             f"{what} needs about {format_bytes(need)}, more than the limit of {format_bytes(limit)} ({src}): {fix}"
         )
-
-
-check_memory = _check_memory
 
 
 def check_claimed_size(path, need_bytes, have_bytes, what: str) -> None:
@@ -119,3 +111,7 @@ def trim_cache(cache: dict, incoming, max_items: int) -> bool:
     while cache and (len(cache) >= max_items or sum(_nbytes(v) for v in cache.values()) + need > limit):
         cache.pop(next(iter(cache)))
     return True
+
+
+# kept until synxray/carm/projector.py moves to check_memory
+_check_memory = check_memory

@@ -52,12 +52,12 @@ from __future__ import annotations
 
 import functools
 import math
-from numbers import Integral, Real
+from numbers import Integral
 
 import numpy as np
 import torch
 
-from synxray._shared.checks import check_window
+from synxray._shared.checks import check_number, check_window
 from synxray.carm.geometry import pixel_rays, sweep_geometries
 from synxray.carm.needle import Needle, needle_chord
 
@@ -114,9 +114,7 @@ def default_spectrum(kvp=DEFAULT_KVP, filtration=None):
 
 
 def _number(name, v, *, lo=None, positive=False):
-    if isinstance(v, bool) or not isinstance(v, (Real, np.floating, np.integer)) or not math.isfinite(float(v)):
-        raise ValueError(f"{name} must be a finite number, got {v!r}")
-    v = float(v)
+    v = check_number(v, f"{name} must be a finite number")
     if positive and v <= 0:
         raise ValueError(f"{name} must be > 0, got {v:g}")
     if lo is not None and v < lo:
@@ -367,7 +365,7 @@ class PhysicsProjector:
         :func:`synxray.physics.scatter` ``min(ceil(3 sigma / pitch), 4 H)``; the filter holds about
         32 bytes per padded pixel (the float32 image, its complex half spectrum, the float64 transfer).
         """
-        from synxray._shared.memory import _check_memory
+        from synxray._shared.memory import check_memory
 
         H, W = g.detector_shape
         if self.blur is not None:
@@ -378,7 +376,7 @@ class PhysicsProjector:
                 py, px = H // 4, W // 4
             else:
                 py, px = (float(v) for v in np.broadcast_to(np.asarray(pad, dtype=np.float64), (2,)))
-            _check_memory(
+            check_memory(
                 32.0 * (H + 2.0 * py) * (W + 2.0 * px),
                 f"a detector blur of {H}x{W} pixels padded by {py:g} x {px:g}",
                 "use a smaller --blur sigma (in pixels: a few at most for a real detector)",
@@ -387,7 +385,7 @@ class PhysicsProjector:
             pr, pc = g.pixel_pitch
             sy, sx = self.scatter["kernel_sigma_mm"] / pr, self.scatter["kernel_sigma_mm"] / pc
             py, px = min(math.ceil(3 * sy), 4 * H), min(math.ceil(3 * sx), 4 * W)
-            _check_memory(
+            check_memory(
                 32.0 * (H + 2.0 * py) * (W + 2.0 * px),
                 f"a scatter kernel on {H}x{W} pixels",
                 "use a smaller detector or --scatter-sigma",

@@ -26,13 +26,11 @@ Warp kernels (on the CPU for a ``backend="numba"`` projector).
 
 from __future__ import annotations
 
-import math
-from numbers import Real
-
 import numpy as np
 import torch
 
 from synxray._shared import devices
+from synxray._shared.checks import check_number
 from synxray.carm.geometry import Geometry
 
 __all__ = ["RayProjector", "raycast", "geometry_rays", "rays_from_pose", "pose_table", "METHODS", "DEFAULT_STEP"]
@@ -286,14 +284,7 @@ class RayProjector:
         self.backend, self.device = _resolve_backend(backend, device)
         self.spacing = _spacing(spacing, volume)
         mu_water = MU_WATER if mu_water is None else mu_water
-        if (
-            isinstance(mu_water, bool)
-            or not isinstance(mu_water, (Real, np.floating, np.integer))
-            or not math.isfinite(float(mu_water))
-            or mu_water <= 0
-        ):
-            raise ValueError(f"mu_water must be a finite positive number (1/mm), got {mu_water!r}")
-        self.mu_water = float(mu_water)
+        self.mu_water = check_number(mu_water, "mu_water must be a finite positive number (1/mm)", positive=True)
         if (volume is None) == (mu is None):
             raise ValueError("pass exactly one of volume (HU or gray) and mu (1/mm)")
         if mu is not None:
@@ -311,14 +302,8 @@ class RayProjector:
         self.shape = tuple(int(v) for v in host.shape)
         if step is None:
             step = DEFAULT_STEP * min(self.spacing)
-        if (
-            isinstance(step, bool)
-            or not isinstance(step, (Real, np.floating, np.integer))
-            or not math.isfinite(float(step))
-            or not 1e-3 * min(self.spacing) <= float(step) <= 1e3
-        ):
-            raise ValueError(f"step must be a number of mm in [{1e-3 * min(self.spacing):g}, 1000], got {step!r}")
-        self.step = float(step)
+        lo = 1e-3 * min(self.spacing)
+        self.step = check_number(step, f"step must be a number of mm in [{lo:g}, 1000]", lo=lo, hi=1e3)
         if threads is not None:
             from synxray.kernels.threads import resolve_threads
 

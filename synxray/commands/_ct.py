@@ -168,7 +168,7 @@ class _CarmViews:
 
 def make_projector(vol, args):
     """A :class:`synxray.Projector` with the projector options of ``args`` (or C-arm views with ``--geometry``)."""
-    import synxray
+    from synxray.parallel.projector import Projector
 
     if getattr(args, "geometry", None):
         if args.accumulate != "float32" or args.air_threshold is not None:
@@ -177,7 +177,7 @@ def make_projector(vol, args):
             )
         return _CarmViews(vol, args)
     detector = tuple(args.detector) if args.detector is not None else None
-    return synxray.Projector(
+    return Projector(
         vol,
         lam=args.lam,
         device=args.device,

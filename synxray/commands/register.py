@@ -85,12 +85,12 @@ _REGISTER_BYTES_PER_VOXEL = 16
 
 def _check_register_memory(vol, g0) -> None:
     """Refuse, under ``$SYNXRAY_MEMORY_LIMIT``, a detector and volume whose registration would not fit."""
-    from synxray._shared.memory import _check_memory
+    from synxray._shared.memory import check_memory
 
     H, W = g0.detector_shape
     shape = vol.hu.shape if getattr(vol, "hu", None) is not None else vol.gray.shape
     voxels = float(shape[0]) * shape[1] * shape[2]
-    _check_memory(
+    check_memory(
         _REGISTER_BYTES_PER_PIXEL * float(H) * W + _REGISTER_BYTES_PER_VOXEL * voxels,
         f"registering on a detector of {H} rows x {W} columns with a {shape[0]}x{shape[1]}x{shape[2]} volume",
         "use a smaller detector_shape (bin the X-ray) or a smaller volume",

@@ -38,7 +38,7 @@ def add_parser(sub) -> None:
         "--format", default="png", choices=("png", "tif", "npy"), help="file type per view (default png, 8-bit)"
     )
     s.add_argument("--block", type=int, default=16, help="views rendered per Projector.sweep call (default 16)")
-    add_projector_args(s, splat="bilinear")  # nearest leaves dot holes at tx = +-90, ty != 0 (issue 26)
+    add_projector_args(s, splat="bilinear")  # nearest leaves dot holes at tx = +-90, ty != 0
     s.set_defaults(func=run)
 
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from synxray._shared.memory import _check_memory, check_claimed_size
+from synxray._shared.memory import check_claimed_size, check_memory
 from synxray.ct._raw import _HINT, _Raw, _rc
 
 
@@ -75,7 +75,7 @@ def _check_claims(items, size, uid) -> None:
     """
     rows, cols = size
     n = len(items)
-    _check_memory(
+    check_memory(
         4.0 * n * rows * cols + 16.0 * rows * cols,
         f"series {uid or '<no UID>'} ({n} slices of {_rc(rows, cols)})",
         "the headers claim more than this machine can hold; check the files, or set "

@@ -237,7 +237,7 @@ def _marker_ok(folder: Path, ex: Example) -> bool:
 
     Sizes are checked first (cheap: catches truncation), then each file is hashed
     again on every reuse: a flipped byte at the same size, or a file edited with
-    its mtime restored, is caught (about 0.1 s for the 36 MB DICOM example).
+    its mtime restored, is caught.
     """
     try:
         m = json.loads((folder / MARKER).read_text())

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from synxray._shared.memory import _check_memory, check_claimed_size
+from synxray._shared.memory import check_claimed_size, check_memory
 from synxray.ct._raw import _Raw
 
 
@@ -49,7 +49,7 @@ def _check_header(img, path: Path) -> None:
             f"cannot read NIfTI file {path} (bad data type or offset in the header); the file is truncated or corrupt"
         ) from None
     dims = "x".join(str(s) for s in shape)
-    _check_memory(
+    check_memory(
         float(voxels) * (8 + itemsize),
         f"{path}: the NIfTI volume of {dims} voxels",
         "the header claims more than this machine can hold; check the file, or set SYNXRAY_MEMORY_LIMIT if it is real",

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from synxray._shared.memory import _check_memory, check_claimed_size
+from synxray._shared.memory import check_claimed_size, check_memory
 from synxray.ct._raw import _Raw
 
 
@@ -26,7 +26,7 @@ def _check_npy_header(path: Path) -> None:
     voxels = math.prod(int(s) for s in shape)
     dims = "x".join(str(s) for s in shape)
     # the array itself, then its float32 HU copy and the pipeline's gray and reoriented copies
-    _check_memory(
+    check_memory(
         float(voxels) * (dtype.itemsize + 9),
         f"{path}: the array of {dims} values",
         "the header claims more than this machine can hold; check the file, or set SYNXRAY_MEMORY_LIMIT if it is real",

@@ -15,7 +15,7 @@ import numpy as np
 
 from synxray.ct.volume import hu_to_gray
 
-__all__ = ["head_phantom", "HEAD_ELLIPSOIDS", "PHANTOM_AXES"]
+__all__ = ["head_phantom", "smooth_phantom", "HEAD_ELLIPSOIDS", "PHANTOM_AXES"]
 
 #: Patient direction each array axis points to (increasing index): left,
 #: inferior, posterior -- a right-handed frame, like a left lateral radiograph.
@@ -85,3 +85,23 @@ def head_phantom(size=128, *, hu: bool = False) -> np.ndarray:
         inside = (t0[:, None, None] + t1[None, :, None]) + t2[None, None, :] <= 1.0
         out[tuple(box)][inside] = value
     return out
+
+
+#: Largest side of the fine phantom that :func:`smooth_phantom` averages from (512^3 uint8: 134 MB).
+SMOOTH_FINE_MAX = 512
+
+
+def smooth_phantom(size: int) -> np.ndarray:
+    """The head phantom with partial-volume edges, uint8 ``[size, size, size]``.
+
+    Each voxel is the mean of the ``f^3`` voxels of ``head_phantom(f * size)`` it covers
+    (``f = 512 // size``, at most 4, at least 1), so an ellipsoid edge takes in-between gray
+    values instead of a one-voxel staircase.  The staircase's integer chord lengths are what
+    draws the concentric moire rings in every view of the binary phantom.
+    """
+    f = max(1, min(4, SMOOTH_FINE_MAX // size))
+    if f == 1:
+        return head_phantom(size)
+    fine = head_phantom(size * f)
+    acc = fine.reshape(size, f, size, f, size, f).sum(axis=(1, 3, 5), dtype=np.uint32)
+    return ((acc + f**3 // 2) // f**3).astype(np.uint8)  # rounded mean

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from synxray._shared.memory import _check_memory
+from synxray._shared.memory import check_memory
 from synxray.ct._raw import _Raw, _rc
 
 _SLICE_SUFFIXES = (".png", ".tif", ".tiff")
@@ -23,7 +23,7 @@ def _check_slice_sizes(files: list) -> None:
 
     h, w = open_image_header(files[0], "slice image")
     # uint8 slices, their stack, and the pipeline's float32 HU-free gray copies
-    _check_memory(
+    check_memory(
         3.0 * len(files) * h * w,
         f"{len(files)} slice images of {_rc(h, w)}",
         "use fewer or smaller slices, or set SYNXRAY_MEMORY_LIMIT",

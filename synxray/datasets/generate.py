@@ -88,10 +88,10 @@ def _projector(path, digest, backend, device, size, splat):
     key = (str(path), digest, backend, device, size, splat)  # the digest guards against a path reused for another CT
     proj = _PROJECTORS.get(key)
     if proj is None:
-        import synxray
+        from synxray.parallel.projector import Projector
 
         vol = np.load(path, allow_pickle=False)
-        proj = synxray.Projector(vol, backend=backend, device=device, detector_shape=(size, size), splat=splat)
+        proj = Projector(vol, backend=backend, device=device, detector_shape=(size, size), splat=splat)
         while len(_PROJECTORS) >= 2:  # keep at most two volumes resident per process
             _PROJECTORS.pop(next(iter(_PROJECTORS)))
         _PROJECTORS[key] = proj

@@ -265,7 +265,7 @@ def _check_splat(splat):
         raise ValueError(f"unknown splat mode {splat!r}; choose one of {', '.join(SPLATS)}")
 
 
-#: Render models of the CT recipes: the thesis lookup table or the physics model (issue 14).
+#: Render models of the CT recipes: the thesis lookup table or the physics model.
 MODELS = ("lut", "physics")
 _NOISE_STREAM = 3
 
@@ -295,19 +295,13 @@ def _check_model(model, splat, kvp, mas, noise, backend, window):
         raise ValueError("splat applies to model 'lut' only; drop it (--splat) for model 'physics'")
     if backend not in ("warp", None):
         raise ValueError(f"model 'physics' casts its rays with Warp; use backend 'warp', not {backend!r}")
-    from synxray._shared.checks import check_window
+    from synxray._shared.checks import check_number, check_window
     from synxray.carm.physics import DEFAULT_FILTRATION, DEFAULT_KVP, default_spectrum
 
     kvp = DEFAULT_KVP if kvp is None else kvp
     mas = 1.0 if mas is None else mas
     for name, v in (("kvp", kvp), ("mas", mas)):
-        if (
-            isinstance(v, bool)
-            or not isinstance(v, (int, float, np.integer, np.floating))
-            or not np.isfinite(v)
-            or v <= 0
-        ):
-            raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        check_number(v, f"{name} must be a finite number > 0", positive=True)
     if not isinstance(noise, bool):
         raise ValueError(f"noise must be True or False, got {noise!r}")
     if window is not None:

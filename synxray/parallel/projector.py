@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from synxray._shared import devices
-from synxray._shared.memory import _check_memory
+from synxray._shared.checks import check_number
+from synxray._shared.memory import check_memory
 from synxray.ct.volume import as_gray
 from synxray.kernels.fixed_point import fixed_matrix
 from synxray.kernels.threads import resolve_threads
@@ -63,14 +64,7 @@ MAX_LAM = 1000.0
 
 def _check_lam(lam) -> float:
     """The one rule for ``lam`` (parallel and C-arm projectors, CLI, server): a number in 0..MAX_LAM."""
-    if (
-        isinstance(lam, bool)
-        or not isinstance(lam, (Real, np.floating, np.integer))
-        or not math.isfinite(float(lam))
-        or not 0 <= lam <= MAX_LAM
-    ):
-        raise ValueError(f"lam must be a number in 0..{MAX_LAM:g} (the thesis uses 2.5 to 4.5), got {lam!r}")
-    return float(lam)
+    return check_number(lam, f"lam must be a number in 0..{MAX_LAM:g} (the thesis uses 2.5 to 4.5)", lo=0, hi=MAX_LAM)
 
 
 SPLATS = ("nearest", "bilinear")
@@ -108,7 +102,6 @@ def _check_mode(splat, supersample, accumulate, air_threshold, shape):
 
 
 #: Environment variable: the count cache's size in MiB (default 256).
-from synxray._shared.memory import COUNT_CACHE_DEFAULT_MB as _COUNT_CACHE_DEFAULT_MB  # noqa: E402,F401
 from synxray._shared.memory import COUNT_CACHE_ENV  # noqa: E402,F401
 from synxray._shared.memory import count_cache_limit as _count_cache_limit  # noqa: E402  (one rule, both projectors)
 
@@ -314,7 +307,7 @@ class Projector:
         per_bin = 16 + 16 * self.threads + 12
         need = H * W * per_bin + 4 * H * W * max(0, views - 1)
         what = f"a detector of {H} rows x {W} columns" + (f" over {views} views" if views > 1 else "")
-        _check_memory(need, what)
+        check_memory(need, what)
 
     # -- internals ------------------------------------------------------------
     def _extents(self):

@@ -12,10 +12,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from numbers import Real
 from typing import NamedTuple
 
 import numpy as np
+
+from synxray._shared.checks import check_number
 
 __all__ = [
     "DEFAULT_BANDS_HU",
@@ -211,13 +212,12 @@ class DensityTable(NamedTuple):
 
 
 def _check_number(name, v, *, positive=False, nonneg=False):
-    if isinstance(v, bool) or not isinstance(v, (Real, np.integer, np.floating)) or not math.isfinite(float(v)):
-        raise ValueError(f"{name} must be a finite number, got {v!r}")
-    if positive and v <= 0:
+    x = check_number(v, f"{name} must be a finite number")
+    if positive and x <= 0:
         raise ValueError(f"{name} must be > 0, got {v!r}")
-    if nonneg and v < 0:
+    if nonneg and x < 0:
         raise ValueError(f"{name} must be >= 0, got {v!r}")
-    return float(v)
+    return x
 
 
 class MaterialModel:
