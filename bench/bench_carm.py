@@ -71,17 +71,29 @@ def volumes():
     return out
 
 
-def _bench(benchmark, proj, label, cold):
-    benchmark.group = f"carm sweep {VIEWS} x 256^2 from 256^3: {label}"
-    proj.sweep(SWEEP[:2])  # compile and warm up
+def sweep_case(vol, model="lut", splat="area", backend="numba", device="cpu", cold=False, sweep=SWEEP, **kw):
+    """A resident :class:`CarmProjector` on ``vol`` and a call that renders the views of ``sweep``.
+
+    Kernels are compiled (two views) here.  ``cold``: the count cache is cleared before
+    every call, so each view computes its counts ``D``; otherwise they are kept from a
+    first sweep of the same geometries (a fluoroscopy loop over known poses).  Extra
+    keywords go to :class:`CarmProjector`.  Returns ``(projector, call)``.
+    """
+    proj = CarmProjector(vol, model=model, splat=splat, backend=backend, device=device, **kw)
+    proj.sweep(sweep[:2])  # compile and warm up
     setup = proj.clear_cache if cold else (lambda: None)
     if not cold:
-        proj.sweep(SWEEP)
+        proj.sweep(sweep)
 
     def run():
         setup()
-        proj.sweep(SWEEP)
+        proj.sweep(sweep)
 
+    return proj, run
+
+
+def _bench(benchmark, proj, run, label, cold):
+    benchmark.group = f"carm sweep {VIEWS} x 256^2 from 256^3: {label}"
     benchmark.pedantic(run, rounds=3, iterations=1, warmup_rounds=0)
     benchmark.extra_info["fps"] = VIEWS / benchmark.stats.stats.median
     c = time.process_time()
@@ -121,8 +133,8 @@ def test_carm(benchmark, volumes, device, backend, volume, case):
         pytest.skip("Numba runs on the CPU only")
     model, splat, skip, cold = case
     kw = dict(SKIP) if skip else {}
-    proj = CarmProjector(volumes[volume], model=model, splat=splat, backend=backend, device=device, **kw)
-    _bench(benchmark, proj, f"{volume}, {_case_id(case)}, {backend}", cold)
+    proj, run = sweep_case(volumes[volume], model, splat, backend, device, cold, **kw)
+    _bench(benchmark, proj, run, f"{volume}, {_case_id(case)}, {backend}", cold)
 
 
 # -- air-threshold / body-mask error table ------------------------------------------------------------

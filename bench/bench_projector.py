@@ -45,6 +45,22 @@ CONFIGS = {  # name: (backend, threads)
 }
 
 
+def view_case(vol, backend="numba", device="cpu", threads=None, counts="cold", angles=ANGLES):
+    """A resident :class:`synxray.Projector` on ``vol`` and a call that renders one view at ``angles``.
+
+    ``counts="cold"``: the count cache is off, every call computes S and D (a new
+    angle); ``"warm"``: D is cached and the per-line extents are found, so a call is
+    the S pass over the non-air voxels.  Kernels are compiled and the cache filled
+    here, outside any timing.  Returns ``(projector, call)``; ``call()`` returns the
+    (h, w) float32 tensor (on the projector's device).
+    """
+    COUNT_CACHE.clear()
+    proj = synxray.Projector(vol, backend=backend, device=device, threads=threads, cache_counts=(counts == "warm"))
+    proj.render(angles)  # compile, fill the count cache
+    proj.render(angles)  # second pass: finds the per-line extents
+    return proj, lambda: proj.render(angles)
+
+
 @pytest.fixture(
     scope="module",
     params=[(k, s) for k in ("random", "phantom") for s in SIZES] + [("chest", 256)],
@@ -71,13 +87,10 @@ def test_render(benchmark, volume, config, counts):
     backend, threads = CONFIGS[config]
     n = vol.shape[0]
     benchmark.group = f"one view (20, -10), {kind} {n}^3 -> {n}^2, counts {counts}"
-    COUNT_CACHE.clear()
-    proj = synxray.Projector(vol, backend=backend, device="cpu", threads=threads, cache_counts=(counts == "warm"))
-    proj.render(ANGLES)  # compile, fill the count cache
-    proj.render(ANGLES)  # second pass: finds the per-line extents
+    _, view = view_case(vol, backend, "cpu", threads, counts)
     snap = machine.snapshot()
     rounds = 5 if n >= 512 else 15
-    benchmark.pedantic(proj.render, args=(ANGLES,), rounds=rounds, iterations=1, warmup_rounds=1)
+    benchmark.pedantic(view, rounds=rounds, iterations=1, warmup_rounds=1)
     med = benchmark.stats.stats.median
     benchmark.extra_info.update(
         {

@@ -369,9 +369,27 @@ def test_fixed_cost(benchmark, volume, backend, path):
 BATCH = Geometry(detector_shape=(200, 200), pixel_pitch=(2.0, 2.0), sid=750.0, sdd=1200.0)
 
 
-def batch_poses(v, seed=0):
+def batch_poses(v, seed=0, base=BATCH):
+    """``v`` random poses of ``base``: primary uniform in +-40 degrees, secondary in +-20."""
     rng = np.random.default_rng(seed)
-    return [BATCH.with_pose(float(a), float(b)) for a, b in zip(rng.uniform(-40, 40, v), rng.uniform(-20, 20, v))]
+    return [base.with_pose(float(a), float(b)) for a, b in zip(rng.uniform(-40, 40, v), rng.uniform(-20, 20, v))]
+
+
+def batch_case(vol, spacing=None, backend="warp", device="cpu", poses=16, base=BATCH, method="trilinear"):
+    """A resident :class:`~synxray.carm.rays.RayProjector` and a call that renders ``poses`` views in one launch.
+
+    ``vol``: HU array (with ``spacing`` in mm), or anything ``RayProjector`` reads
+    (a ``Volume``, a gray array).  The poses are :func:`batch_poses` of ``base``.  The
+    kernels are compiled here; ``call()`` returns the (poses, H, W) float32 stack.
+    Returns ``(projector, call)``.
+    """
+    from synxray.carm.rays import RayProjector
+
+    kw = {} if spacing is None else dict(spacing=spacing)
+    p = RayProjector(vol, device=device, backend=backend, method=method, **kw)
+    geoms = batch_poses(poses, base=base)
+    p.sweep(geoms)
+    return p, lambda: p.sweep(geoms)
 
 
 @pytest.fixture(scope="module")
@@ -382,15 +400,11 @@ def chest4():
 @pytest.mark.parametrize("per_launch", [1, 4, 16, 64])
 @pytest.mark.parametrize("backend", ["warp", "numba"])
 def test_batched(benchmark, chest4, backend, per_launch):
-    from synxray.carm.rays import RayProjector
-
     hu, sp = chest4
-    p = RayProjector(hu, spacing=sp, device="cpu", backend=backend)
-    geoms = batch_poses(per_launch)
-    p.sweep(geoms)
+    _, run = batch_case(hu, sp, backend, "cpu", per_launch)
     benchmark.group = "200^2 cone views of the chest CT /4, one sweep call (views/s = poses / time)"
     benchmark.extra_info["poses"] = per_launch
-    benchmark.pedantic(p.sweep, args=(geoms,), rounds=3, warmup_rounds=0)
+    benchmark.pedantic(run, rounds=3, warmup_rounds=0)
 
 
 def _stats(fn, rounds):

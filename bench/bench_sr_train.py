@@ -125,6 +125,26 @@ def measure(config, steps=20, overrides=()) -> dict:
     }
 
 
+def step_case(config, overrides=(), past_warmup=True):
+    """A :class:`Trainer` from ``config`` (with ``overrides``) and a call that runs one training step.
+
+    The call alternates between two batches made here (data loading is outside it);
+    ``past_warmup``: at the first epoch after the warm-up, where every loss of the
+    config is active, else at epoch 0.  Returns ``(trainer, cfg, call)``.
+    """
+    tr, cfg = _trainer(config, overrides)
+    bs, n = cfg["train"]["batch_size"], len(tr.train_set)
+    batches = [tr._to_device(default_collate([tr.train_set[(i * bs + j) % n] for j in range(bs)])) for i in range(2)]
+    epoch = cfg["train"]["warmup_epochs"] if past_warmup else 0
+    state = {"i": 0}
+
+    def step():
+        tr.train_step(batches[state["i"] % 2], epoch)
+        state["i"] += 1
+
+    return tr, cfg, step
+
+
 def sample_sources(n=10, size=128, crop=48) -> dict:
     """Seconds per training sample: PNG patches from a dataset folder vs rendered from a resident projector."""
     import synxray
@@ -187,10 +207,11 @@ def sample_sources(n=10, size=128, crop=48) -> dict:
 
 
 def test_sr_train_step_cpu_ttsr(benchmark):
-    tr, cfg = _trainer("sr/configs/cpu_ttsr.yaml", ["data.source=phantom", "data.n_train=4", "data.cache_dir=null"])
-    b = tr._to_device(default_collate([tr.train_set[i] for i in range(cfg["train"]["batch_size"])]))
-    tr.train_step(b, 0)
-    benchmark.pedantic(tr.train_step, args=(b, 0), rounds=5, iterations=1)
+    _, _, step = step_case(
+        "sr/configs/cpu_ttsr.yaml", ["data.source=phantom", "data.n_train=4", "data.cache_dir=null"], past_warmup=False
+    )
+    step()
+    benchmark.pedantic(step, rounds=5, iterations=1)
 
 
 def main(argv=None) -> int:

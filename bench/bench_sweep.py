@@ -58,8 +58,9 @@ def _timed(benchmark, fn, views):
     return out
 
 
-def _warm_kernels(backend, **kw):
-    synxray.Projector(synxray.head_phantom(16), backend=backend, device="cpu", **kw).sweep([(20.0, -10.0)] * 3)
+def warm_kernels(backend, device="cpu", **kw):
+    """Compile the sweep kernels of ``backend`` on ``device`` (a 16^3 phantom), outside any timing."""
+    synxray.Projector(synxray.head_phantom(16), backend=backend, device=device, **kw).sweep([(20.0, -10.0)] * 3)
 
 
 def _blocks(proj, angles, block=16):
@@ -68,15 +69,27 @@ def _blocks(proj, angles, block=16):
     return views
 
 
+def sweep_case(vol, backend="numba", device="cpu", views=GRID, block=16, **kw):
+    """A new :class:`synxray.Projector` on ``vol``, the count cache cleared, and a call sweeping ``views``.
+
+    The call renders ``views`` in blocks of ``block`` (as ``synxray sweep`` does) and
+    returns the last block, (b, h, w) float32.  Its first run computes every view's
+    counts (cold); later runs reuse them and the per-line extents (warm).  Returns
+    ``(projector, call)``.
+    """
+    COUNT_CACHE.clear()
+    proj = synxray.Projector(vol, backend=backend, device=device, **kw)
+    return proj, lambda: _blocks(proj, views, block)
+
+
 def _sweep_case(benchmark, backend, counts, n, views):
     """Time ``views`` of the ``n``^3 phantom; cold counts: the cache is cleared first."""
     vol = synxray.head_phantom(n)
-    _warm_kernels(backend)
-    COUNT_CACHE.clear()
-    proj = synxray.Projector(vol, backend=backend, device="cpu")
+    warm_kernels(backend)
+    _, run = sweep_case(vol, backend, "cpu", views)
     if counts == "warm":
-        _blocks(proj, views)
-    return _timed(benchmark, lambda: _blocks(proj, views), len(views))
+        run()
+    return _timed(benchmark, run, len(views))
 
 
 @pytest.mark.parametrize("counts", ["cold", "warm"])
@@ -98,7 +111,7 @@ def test_sweep_512(benchmark, backend, counts):
 
 def test_sweep_command(benchmark, tmp_path):
     benchmark.group = "synxray sweep: 637 views, 256^3 phantom, 256x256 PNGs, counts cold"
-    _warm_kernels("numba")
+    warm_kernels("numba")
     COUNT_CACHE.clear()
     argv = ["sweep", "phantom:256", "-o", str(tmp_path / "carm"), "--x", "-120", "120", "5", "--y", "-30", "30", "5"]
     rc = _timed(benchmark, lambda: main(argv), len(GRID))
@@ -113,9 +126,8 @@ def test_dataset_view(benchmark, backend, splat):
     vol = synxray.head_phantom((280, 300, 300))
     rng = np.random.default_rng(0)
     angles = [tuple(float(a) for a in rng.uniform(-180, 180, 2)) for _ in range(16)]
-    _warm_kernels(backend, splat=splat)
-    COUNT_CACHE.clear()
-    proj = synxray.Projector(vol, backend=backend, device="cpu", detector_shape=(512, 512), splat=splat)
-    _timed(benchmark, lambda: _blocks(proj, angles, block=2), len(angles))
+    warm_kernels(backend, splat=splat)
+    _, run = sweep_case(vol, backend, "cpu", angles, block=2, detector_shape=(512, 512), splat=splat)
+    _timed(benchmark, run, len(angles))
     per_view = benchmark.stats.stats.median / len(angles)
     benchmark.extra_info["synxray_L_render_minutes"] = round(L_VIEWS * per_view / 60, 2)

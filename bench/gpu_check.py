@@ -1,4 +1,4 @@
-"""The prepared GPU check (issue 24): CUDA tests, CUDA-against-CPU equality, headline benchmarks, one table.
+"""The prepared GPU check: CUDA tests, CUDA-against-CPU equality, headline benchmarks, one table.
 
 On a machine with a GPU (at most 8 minutes; ``bench/gpu_check.sh`` wraps this)::
 
@@ -26,6 +26,11 @@ Sections, one row each in the printed table (``--json PATH`` writes the rows too
     the 637-view grid sweep (counts cold, then cached), 200^2 DRRs per second
     from a CT with the rays of a batch of views in one launch, C-arm frames
     per second (lut model, area splat), SR training steps per second (TTSR).
+    Each figure times the case that the benchmark itself times, built by its
+    function (named in the row's note): ``bench_projector.view_case``,
+    ``bench_sweep.sweep_case``, ``bench_raycast.batch_case``,
+    ``bench_carm.sweep_case``, ``bench_sr_train.step_case``; only the sizes
+    and the device are this script's.
     ``dev MiB`` is the device memory of the arrays one call keeps, computed
     from their sizes (:func:`memory_estimate`), not measured.
 
@@ -49,7 +54,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-GRID = [(float(x), float(y)) for x in range(-120, 121, 5) for y in range(-30, 31, 5)]  # 49 x 13 = 637 views
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))  # the benchmarks (bench.bench_*) when run as ``python bench/gpu_check.py``
 
 #: Sizes of the full run (a GPU) and of ``--quick`` (tiny, the CPU path of the test suite).
 SIZES = {
@@ -444,118 +450,105 @@ def run_equal(table, device, quick):
 
 def _bench_parallel(table, device, sz, n):
     import synxray
+    from bench import bench_projector
 
     vol = synxray.head_phantom(n)
-    proj = synxray.Projector(vol, backend="warp", device=device, cache_counts=False)
-    t = _timed(lambda: proj.render((20.0, -10.0)), device, sz["reps"], sz["cap_s"])
+    proj, view = bench_projector.view_case(vol, "warp", device, counts="cold")
+    t = _timed(view, device, sz["reps"], sz["cap_s"])
     table.add(
         "bench",
         f"parallel {n}^3 view (20,-10)",
         1e3 * t,
         "ms/view",
         mib=memory_estimate("parallel", vol.shape, proj.detector_shape) / MIB,
-        note="counts cold (S and D)",
+        note="counts cold (S and D); bench_projector.view_case",
     )
 
 
 def _bench_grid(table, device, sz, n):
     import synxray
+    from bench import bench_sweep
 
-    cache = sys.modules[synxray.Projector.__module__].COUNT_CACHE  # the count cache, where Projector lives
     vol = synxray.head_phantom(n)
-    cache.clear()
-    proj = synxray.Projector(vol, backend="warp", device=device, cache_counts=True)
+    bench_sweep.warm_kernels("warp", device)
+    proj, run = bench_sweep.sweep_case(vol, "warp", device, bench_sweep.GRID)
     walls = []
     for _ in range(2):  # counts cold, then cached
         _sync(device)
         t0 = time.perf_counter()
-        proj.sweep(GRID)
+        run()
         _sync(device)
         walls.append(time.perf_counter() - t0)
-    cache.clear()
-    mib = memory_estimate("sweep", vol.shape, proj.detector_shape, views=len(GRID)) / MIB
-    table.add(
-        "bench",
-        f"637-view grid {n}^3, counts cold",
-        len(GRID) / walls[0],
-        "views/s",
-        mib=mib,
-        note=f"{walls[0]:.2f} s (first sweep: module load included)",
-    )
-    table.add(
-        "bench",
-        f"637-view grid {n}^3, counts cached",
-        len(GRID) / walls[1],
-        "views/s",
-        mib=mib,
-        note=f"{walls[1]:.2f} s",
-    )
+    bench_sweep.COUNT_CACHE.clear()
+    views = len(bench_sweep.GRID)
+    mib = memory_estimate("sweep", vol.shape, proj.detector_shape, views=views) / MIB
+    for label, wall in (("cold", walls[0]), ("cached", walls[1])):
+        table.add(
+            "bench",
+            f"{views}-view grid {n}^3, counts {label}",
+            views / wall,
+            "views/s",
+            mib=mib,
+            note=f"{wall:.2f} s, blocks of 16 views; bench_sweep.sweep_case",
+        )
 
 
 def _bench_drr(table, device, sz, quick):
-    import synxray
+    from bench import bench_raycast
 
     px, B = sz["drr"], sz["drr_batch"]
     ct, what = _ct(sz["ct_n"], quick)
-    proj = synxray.RayProjector(ct, device=device, method="trilinear")
-    extent = max(s * d for s, d in zip(proj.spacing, proj.shape))
-    base = synxray.Geometry(
+    extent = _extent_mm(ct)
+    base = bench_raycast.Geometry(
         detector_shape=(px, px), pixel_pitch=(1.5 * extent / px,) * 2, sid=2.0 * extent, sdd=3.0 * extent
     )
-    geoms = [base.with_pose(-40.0 + 80.0 * i / max(1, B - 1), 5.0) for i in range(B)]
-    t = _timed(lambda: proj.sweep(geoms), device, sz["reps"], sz["cap_s"])
+    proj, run = bench_raycast.batch_case(ct, backend="warp", device=device, poses=B, base=base)
+    t = _timed(run, device, sz["reps"], sz["cap_s"])
     table.add(
         "bench",
         f"DRRs {px}^2, {B} views per ray launch",
         B / t,
         "DRR/s",
         mib=memory_estimate("rays", proj.shape, (px, px), views=B) / MIB,
-        note=what,
+        note=f"{what}; bench_raycast.batch_case",
     )
+
+
+def _extent_mm(vol) -> float:
+    """The longest side in mm of a ``Volume`` (its spacing) or of an array (1 mm voxels, the projectors' default)."""
+    if hasattr(vol, "hu"):
+        return float(max(s * n for s, n in zip(vol.spacing, vol.hu.shape)))
+    return float(max(np.shape(vol)))
 
 
 def _bench_carm(table, device, sz):
     import synxray
+    from bench import bench_carm
 
     n, H = sz["carm_n"], sz["carm_det"]
     hu = synxray.head_phantom(n).astype(np.float32) * np.float32(8.0) - np.float32(1000.0)
-    proj = synxray.CarmProjector(hu, model="lut", device=device, backend="warp")
     base = synxray.Geometry(detector_shape=(H, H), pixel_pitch=(1.5 * n / H,) * 2, sid=3.0 * n, sdd=4.5 * n)
     frames = [base.with_pose(float(a), 10.0) for a in range(-30, 31, 6)]
-    for f in frames:  # counts D cached per geometry, as in a fluoroscopy loop over known poses
-        proj.render(f)
-    state = {"i": 0}
-
-    def frame():
-        proj.render(frames[state["i"] % len(frames)])
-        state["i"] += 1
-
-    t = _timed(frame, device, max(sz["reps"], len(frames)), sz["cap_s"])
+    # counts D cached per geometry, as in a fluoroscopy loop over known poses
+    _, run = bench_carm.sweep_case(hu, "lut", "area", "warp", device, cold=False, sweep=frames)
+    t = _timed(run, device, sz["reps"], sz["cap_s"])
     table.add(
         "bench",
         f"C-arm {n}^3 lut area, {H}^2 frames",
-        1.0 / t,
+        len(frames) / t,
         "frames/s",
         mib=memory_estimate("carm", hu.shape, (H, H)) / MIB,
-        note="counts cached",
+        note=f"counts cached, sweeps of {len(frames)} frames; bench_carm.sweep_case",
     )
 
 
 def _bench_sr(table, device, sz):
     import torch
-    from torch.utils.data import default_collate
 
-    from synxray.sr.config import load_config
-    from synxray.sr.train import Trainer
+    from bench import bench_sr_train
 
     with tempfile.TemporaryDirectory(prefix="gpu_check_sr_") as tmp:
-        _sr_steps(table, device, sz, tmp, load_config, Trainer, default_collate, torch)
-
-
-def _sr_steps(table, device, sz, tmp, load_config, Trainer, default_collate, torch):
-    cfg = load_config(
-        ROOT / sz["sr_config"],
-        [
+        overrides = [
             "data.source=phantom",
             f"data.volume_size={sz['sr_volume']}",
             f"data.image_size={sz['sr_image']}",
@@ -565,23 +558,11 @@ def _sr_steps(table, device, sz, tmp, load_config, Trainer, default_collate, tor
             f"data.crop={sz['sr_crop']}",
             "data.crops_per_pair=1",
             f"data.cache_dir={tmp}",
-            f"train.out_dir={tmp}",
-            "train.progress=false",
-            "train.val_progress=false",
             f"device={device}",
-        ],
-    )
-    tr = Trainer(cfg)
-    bs, nset, epoch = cfg["train"]["batch_size"], len(tr.train_set), cfg["train"]["warmup_epochs"]
-    batches = [tr._to_device(default_collate([tr.train_set[(i * bs + j) % nset] for j in range(bs)])) for i in range(2)]
-    state = {"i": 0}
-
-    def step():
-        tr.train_step(batches[state["i"] % 2], epoch)  # past the warm-up: every loss of the config active
-        state["i"] += 1
-
-    t = _timed(step, device, sz["reps"], sz["cap_s"])
-    note = f"batch {bs}, phantom views {sz['sr_image']}^2"
+        ]
+        _, cfg, step = bench_sr_train.step_case(ROOT / sz["sr_config"], overrides)  # past the warm-up
+        t = _timed(step, device, sz["reps"], sz["cap_s"])
+    note = f"batch {cfg['train']['batch_size']}, phantom views {sz['sr_image']}^2; bench_sr_train.step_case"
     if device.startswith("cuda"):
         note += f", torch peak {torch.cuda.max_memory_allocated() / MIB:.0f} MiB"
     table.add(

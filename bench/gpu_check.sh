@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The prepared GPU check (issue 24), for the first machine with a GPU: at most 8 minutes, one table.
+# The prepared GPU check, for the first machine with a GPU: at most 8 minutes, one table.
 #
 #   bash bench/gpu_check.sh                 # cuda:0: pytest -k cuda, CUDA-vs-CPU equality, headline benchmarks
 #   bash bench/gpu_check.sh --json out.json # also the rows as JSON

@@ -2,7 +2,8 @@
 
 Runs ``bench/gpu_check.py --device cpu --quick`` as a user would (a subprocess)
 and checks that the table has every row, with a finite value, every check ok,
-fixed point bit-identical, and that bad arguments are one line with exit 2.
+fixed point bit-identical, that its benchmark rows are the benchmarks' own cases, and that
+bad arguments are one line with exit 2.
 The memory estimates are checked against the byte counts of the arrays they
 describe.
 """
@@ -75,6 +76,44 @@ def test_the_cpu_path_prints_every_row_with_finite_numbers(tmp_path):
     by = {r["check"]: r for r in rows}
     assert by["pytest tests/test_cuda_compile.py -k generic: passed"]["value"] == 1
     assert by["pytest tests/test_cuda_compile.py -k generic: failed+errors"]["value"] == 0
+
+
+@pytest.mark.slow
+def test_the_bench_rows_time_the_benchmarks_own_cases(monkeypatch):
+    """Each bench row is built by its benchmark's case function (no copy of it here): every one is called,
+    with the device under test, and its row names it."""
+    import bench.bench_carm
+    import bench.bench_projector
+    import bench.bench_raycast
+    import bench.bench_sr_train
+    import bench.bench_sweep
+
+    gc = _module()
+    cases = {
+        "bench_projector.view_case": (bench.bench_projector, "view_case"),
+        "bench_sweep.sweep_case": (bench.bench_sweep, "sweep_case"),
+        "bench_raycast.batch_case": (bench.bench_raycast, "batch_case"),
+        "bench_carm.sweep_case": (bench.bench_carm, "sweep_case"),
+        "bench_sr_train.step_case": (bench.bench_sr_train, "step_case"),
+    }
+    calls = []
+    for name, (mod, attr) in cases.items():
+        real = getattr(mod, attr)
+
+        def spy(*a, _real=real, _name=name, **k):
+            calls.append((_name, a, k))
+            return _real(*a, **k)
+
+        monkeypatch.setattr(mod, attr, spy)
+    table = gc.Table()
+    gc.run_bench(table, "cpu", True)
+    assert all(r["ok"] for r in table.rows), table.render()
+    assert sorted({c[0] for c in calls}) == sorted(cases)
+    for name, a, k in calls:
+        if name != "bench_sr_train.step_case":
+            assert any(isinstance(x, str) and x == "cpu" for x in a) or k.get("device") == "cpu", name
+    for r in table.rows:
+        assert any(n in r["note"] for n in cases), r
 
 
 @pytest.mark.parametrize(
