@@ -145,6 +145,21 @@ def main(argv=None) -> int:
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         print(f"synxray {args.command}: error: {msg}", file=sys.stderr)
         return 2
+    except MemoryError as exc:  # an allocation the size checks did not foresee: one line, never a traceback
+        print(f"synxray {args.command}: error: {_memory_error_line(exc)}", file=sys.stderr)
+        return 2
+
+
+def _memory_error_line(exc: MemoryError) -> str:
+    """The one line for a ``MemoryError``: what failed (NumPy says how much) and the memory limit to change."""
+    from synxray._shared.memory import format_bytes, memory_limit
+
+    detail = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else "an allocation failed"
+    try:
+        limit = f"the limit is {format_bytes(memory_limit())} (SYNXRAY_MEMORY_LIMIT, bytes; default half of memory)"
+    except ValueError as bad:  # a malformed $SYNXRAY_MEMORY_LIMIT
+        limit = str(bad)
+    return f"out of memory ({detail}); {limit}: use a smaller input or smaller options, or free memory"
 
 
 if __name__ == "__main__":

@@ -300,15 +300,31 @@ class Geometry:
         write_text(path, self.to_json() + "\n")
 
     @classmethod
-    def load(cls, path) -> Geometry:
-        """Read a geometry saved by :meth:`save` (at most :data:`MAX_JSON_BYTES`, UTF-8)."""
+    def load(cls, path, *, report=None) -> Geometry:
+        """Read a geometry saved by :meth:`save` (at most :data:`MAX_JSON_BYTES`, UTF-8).
+
+        ``report``, when given, is called with one line naming the fields the file does not
+        state and the defaults they took (not called when it states every field).
+        """
         path = Path(path)
         with open(path, "rb") as f:
             data = f.read(MAX_JSON_BYTES + 1)
         try:
-            return cls.from_json(data)
+            g = cls.from_json(data)
         except (ValueError, TypeError) as exc:
             raise type(exc)(f"{path}: {exc}") from None
+        if report is None:
+            return g
+        stated = json.loads(data)  # parsed once already: valid, flat and small
+        taken = [f.name for f in dataclasses.fields(cls) if f.name not in stated]
+        if taken:
+            d = g.to_dict()
+            shown = ("the volume centre" if d[k] is None else json.dumps(d[k]) for k in taken)
+            report(
+                f"{path} does not state {', '.join(taken)}; took the defaults "
+                + ", ".join(f"{k} {v}" for k, v in zip(taken, shown))
+            )
+        return g
 
     # -- maps ---------------------------------------------------------------
     def rotation(self) -> np.ndarray:

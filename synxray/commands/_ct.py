@@ -117,10 +117,12 @@ def load_input(args):
 
 def load_geometry(path):
     """:meth:`synxray.carm.Geometry.load` with one-line messages for a missing or unreadable file."""
+    import sys
+
     from synxray.carm.geometry import Geometry
 
-    try:
-        return Geometry.load(path)
+    try:  # a hand-written file may leave fields out: say which defaults it took
+        return Geometry.load(path, report=lambda line: print(f"synxray: note: {line}", file=sys.stderr))
     except FileNotFoundError:
         raise UsageError(
             f"--geometry {path}: no such file; write one with 'synxray carm --write-geometry' "

@@ -55,10 +55,18 @@ def grid(start: float, stop: float, step: float, name: str) -> list:
         )
     if step == 0 or (stop - start) * step < 0:
         raise UsageError(f"--{name} {start:g} {stop:g} {step:g}: STEP must be non-zero and point from START to STOP")
+    count = (stop - start) / step + 1  # a float: --x 0 10 1e-300 gives 1e301, compared before int()
+    if not count <= MAX_ANGLES:
+        raise UsageError(
+            f"--{name} {start:g} {stop:g} {step:g} gives {count:.6g} angles, more than {MAX_ANGLES}; use a larger STEP"
+        )
     count = int(math.floor((stop - start) / step + 1e-9)) + 1
-    if count > 100000:
-        raise UsageError(f"--{name} gives {count} angles; use a larger STEP")
     return [round(start + i * step, 9) for i in range(count)]
+
+
+#: Most angles along one axis of a sweep grid, and most views in the whole grid (the thesis grid has 637).
+MAX_ANGLES = 100000
+MAX_VIEWS = 1000000
 
 
 def _tag(a: float) -> str:
@@ -68,9 +76,15 @@ def _tag(a: float) -> str:
 def run(args) -> int:
     from synxray._shared.atomic import deferred_interrupt, sync_files, write_text
     from synxray._shared.images import save_image
+    from synxray._shared.memory import check_memory
     from synxray._shared.progress import Progress
 
     xs, ys = grid(*args.x, "x"), grid(*args.y, "y")
+    if len(xs) * len(ys) > MAX_VIEWS:
+        raise UsageError(
+            f"--x and --y give {len(xs)} x {len(ys)} = {len(xs) * len(ys)} views, more than {MAX_VIEWS}; "
+            "use larger steps or split the sweep"
+        )
     angles = [(tx, ty) for tx in xs for ty in ys]
     names = [f"view_x{_tag(tx)}_y{_tag(ty)}.{args.format}" for tx, ty in angles]
     if len(set(names)) != len(names):
@@ -82,6 +96,13 @@ def run(args) -> int:
         raise UsageError(f"output {out} exists and is not a folder; pass a folder path to -o")
     vol = load_input(args)
     proj = make_projector(vol, args)
+    h, w = proj.detector_shape
+    # each block is a float32 stack on the device and its host copy
+    check_memory(
+        8.0 * min(args.block, len(angles)) * h * w,
+        f"--block {args.block} views of {h} rows x {w} columns",
+        "use a smaller --block",
+    )
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -105,7 +126,6 @@ def run(args) -> int:
                     rows.append(f"{names[b + v]},{tx:g},{ty:g}\n")
                 index()
             bar.update(len(views))
-    h, w = proj.detector_shape
     print(
         f"wrote {len(angles)} views ({len(xs)} x {len(ys)}, {h} rows x {w} columns, {args.format}) and "
         f"angles.csv to {out} "

@@ -7,7 +7,17 @@ from pathlib import Path
 import numpy as np
 
 from synxray._shared.memory import check_claimed_size, check_memory
-from synxray.ct._raw import _HINT, _Raw, _rc
+from synxray.ct._raw import (
+    _HINT,
+    MAX_POSITION_MM,
+    MAX_SPACING_MM,
+    SPACING_RANGE,
+    _num,
+    _nums,
+    _Raw,
+    _rc,
+    _spacing_ok,
+)
 
 
 # ---------------------------------------------------------------------------
@@ -39,6 +49,8 @@ def _dicom_pixels(ds, path: Path) -> np.ndarray:
     _dicom_decoder_check(ds, path)
     try:
         arr = ds.pixel_array
+    except MemoryError:
+        raise  # not a damaged file: the CLI reports the memory limit
     except Exception as exc:  # pydicom raises many kinds for broken data
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ValueError(
@@ -63,6 +75,41 @@ def _grid(ds, path: Path) -> tuple[int, int]:
     if not (1 <= rows <= 65535 and 1 <= cols <= 65535):
         raise ValueError(f"{path.name} claims {_rc(rows, cols)}; DICOM sizes are 1..65535, the file is corrupt")
     return rows, cols
+
+
+def _tag_numbers(ds, path: Path, tag: str, count: int, bound: float, what: str) -> np.ndarray:
+    """The ``count`` numbers of DICOM ``tag`` as float64, each finite with magnitude at most ``bound``.
+
+    Anything else (text, NaN, inf, 1e300, a wrong count) is one line naming the file, the tag and the range.
+    """
+    raw = getattr(ds, tag, None)
+    try:
+        values = [float(v) for v in (raw if isinstance(raw, (list, tuple)) or hasattr(raw, "__len__") else [raw])]
+    except (TypeError, ValueError, OverflowError):
+        values = None
+    if isinstance(raw, (str, bytes)) or values is None or len(values) != count:
+        shown = "missing" if raw is None else repr(raw)[:60]
+        raise ValueError(f"{path.name}: {tag} is {shown}, not {count} numbers ({what}); fix or remove the file")
+    arr = np.array(values, dtype=np.float64)
+    if not (np.isfinite(arr).all() and float(np.abs(arr).max()) <= bound):
+        raise ValueError(
+            f"{path.name}: {tag} {_nums(arr)} is out of range; {what} must be finite with magnitude at most "
+            f"{bound:g}; fix or remove the file"
+        )
+    return arr
+
+
+def _orientation(ds, path: Path) -> np.ndarray:
+    """ImageOrientationPatient as 6 floats: two unit vectors (row, column) at a right angle (within 1e-2)."""
+    iop = _tag_numbers(ds, path, "ImageOrientationPatient", 6, 1.01, "two LPS unit vectors")
+    r, c = iop[:3], iop[3:]
+    nr, nc = float(np.linalg.norm(r)), float(np.linalg.norm(c))
+    if not (abs(nr - 1) <= 1e-2 and abs(nc - 1) <= 1e-2 and abs(float(r @ c)) <= 1e-2):
+        raise ValueError(
+            f"{path.name}: ImageOrientationPatient {_nums(iop)} is not two perpendicular unit vectors "
+            f"(lengths {_num(nr)} and {_num(nc)}, cosine {_num(float(r @ c))}); fix or remove the file"
+        )
+    return iop
 
 
 def _check_claims(items, size, uid) -> None:
@@ -91,6 +138,19 @@ def _check_claims(items, size, uid) -> None:
         check_claimed_size(p, need, p.stat().st_size, f"{_rc(rows, cols)} of {bits}-bit pixels")
 
 
+#: Largest |HU| a rescale may produce (float32's range; real CT spans about -1024..30000).
+MAX_HU = float(np.finfo(np.float32).max)
+
+
+def _rescale(ds, path: Path, tag: str, default: float) -> float:
+    """``RescaleSlope`` / ``RescaleIntercept`` of a slice (``default`` when absent or zero-length), finite."""
+    raw = getattr(ds, tag, None)
+    if raw is None or (isinstance(raw, str) and not raw.strip()):
+        return default
+    value = float(_tag_numbers(ds, path, tag, 1, MAX_HU, "a rescale")[0])
+    return value or default  # a zero slope reads as 1, as before
+
+
 def _read_dicom_folder(folder: Path, series) -> _Raw:
     import pydicom
     from pydicom.errors import InvalidDicomError
@@ -107,6 +167,8 @@ def _read_dicom_folder(folder: Path, series) -> _Raw:
     for p in files:
         try:
             ds = pydicom.dcmread(p, defer_size=4096)
+        except MemoryError:
+            raise
         except InvalidDicomError:
             if p.suffix.lower() == ".dcm":
                 raise ValueError(
@@ -181,15 +243,17 @@ def _read_dicom_folder(folder: Path, series) -> _Raw:
     directions = None
     positions = None
     if has_geometry:
-        iop = np.array([float(v) for v in ds0.ImageOrientationPatient], dtype=np.float64)
+        iop = _orientation(ds0, p0)
         for p, ds in items[1:]:
-            if not np.allclose([float(v) for v in ds.ImageOrientationPatient], iop, atol=1e-4):
+            if not np.allclose(_orientation(ds, p), iop, atol=1e-4):
                 raise ValueError(
                     f"slices of series {uid} have different orientations ({p0.name} vs {p.name}); split the series"
                 )
         row_dir, col_dir = iop[:3] / np.linalg.norm(iop[:3]), iop[3:] / np.linalg.norm(iop[3:])
         normal = np.cross(row_dir, col_dir)
-        ipp = np.array([[float(v) for v in ds.ImagePositionPatient] for _, ds in items])
+        ipp = np.array(
+            [_tag_numbers(ds, p, "ImagePositionPatient", 3, MAX_POSITION_MM, "positions in mm") for p, ds in items]
+        )
         pos = ipp @ normal
         order = np.argsort(pos, kind="stable")
         items = [items[i] for i in order]
@@ -198,7 +262,7 @@ def _read_dicom_folder(folder: Path, series) -> _Raw:
         if dup.size:
             a, b = items[dup[0]][0].name, items[dup[0] + 1][0].name
             raise ValueError(
-                f"{a} and {b} lie at the same slice position ({positions[dup[0]]:.3f} mm) in series "
+                f"{a} and {b} lie at the same slice position ({_num(positions[dup[0]])} mm) in series "
                 f"{uid}: the folder mixes repeated acquisitions; keep one file per position"
             )
         directions = np.stack([normal, col_dir, row_dir], axis=1)
@@ -214,19 +278,29 @@ def _read_dicom_folder(folder: Path, series) -> _Raw:
         items.sort(key=lambda it: int(it[1].InstanceNumber))
         sorted_by = "InstanceNumber"
         tilt = None
-        gap = getattr(ds0, "SpacingBetweenSlices", None) or getattr(ds0, "SliceThickness", None)
-        if gap is None or float(gap) <= 0:
+        tag = "SpacingBetweenSlices" if getattr(ds0, "SpacingBetweenSlices", None) else "SliceThickness"
+        if getattr(ds0, tag, None) is None:
             raise ValueError(f"series {uid} has no slice positions or slice spacing; pass spacing=(dz, dy, dx) in mm")
-        dz = float(gap)
+        dz = float(_tag_numbers(ds0, p0, tag, 1, MAX_SPACING_MM, "a slice gap in mm")[0])
+        if not _spacing_ok(dz):
+            raise ValueError(
+                f"{p0.name}: {tag} {_num(dz)} mm is out of range; a slice gap must be in {SPACING_RANGE}; "
+                "fix the file or pass spacing=(dz, dy, dx) in mm (CLI --spacing)"
+            )
     else:
         raise ValueError(
             f"cannot order the slices of series {uid}: ImagePositionPatient and InstanceNumber "
             "are missing; pass a .npy volume with spacing instead"
         )
 
-    ps = getattr(ds0, "PixelSpacing", None)
-    if ps is None or len(ps) != 2 or min(float(v) for v in ps) <= 0:
-        raise ValueError(f"series {uid} has no valid PixelSpacing; pass spacing=(dz, dy, dx) in mm")
+    if getattr(ds0, "PixelSpacing", None) is None:
+        raise ValueError(f"series {uid} has no PixelSpacing; pass spacing=(dz, dy, dx) in mm (CLI --spacing)")
+    ps = _tag_numbers(ds0, p0, "PixelSpacing", 2, MAX_SPACING_MM, "row and column spacing in mm")
+    if not all(_spacing_ok(v) for v in ps):
+        raise ValueError(
+            f"{p0.name}: PixelSpacing {_nums(ps)} mm is out of range; each must be in {SPACING_RANGE}; fix the "
+            "file or pass spacing=(dz, dy, dx) in mm (CLI --spacing)"
+        )
 
     # before any pixel is decoded: what the headers claim against the files and the memory limit
     _check_claims(items, size0, uid)
@@ -234,9 +308,15 @@ def _read_dicom_folder(folder: Path, series) -> _Raw:
     hu = np.empty((len(items),) + size0, dtype=np.float32)
     for i, (p, ds) in enumerate(items):
         arr = _dicom_pixels(ds, p)
-        slope = float(getattr(ds, "RescaleSlope", 1.0) or 1.0)
-        intercept = float(getattr(ds, "RescaleIntercept", 0.0) or 0.0)
-        hu[i] = arr.astype(np.float64) * slope + intercept
+        slope = _rescale(ds, p, "RescaleSlope", 1.0)
+        intercept = _rescale(ds, p, "RescaleIntercept", 0.0)
+        with np.errstate(over="ignore", invalid="ignore"):
+            hu[i] = arr.astype(np.float64) * slope + intercept
+        if not np.isfinite(hu[i]).all():
+            raise ValueError(
+                f"{p.name}: RescaleSlope {_num(slope)} and RescaleIntercept {_num(intercept)} take pixels past "
+                f"float32 HU (|HU| at most {_num(MAX_HU)}); fix the rescale tags or remove the file"
+            )
     meta = {
         "format": "dicom",
         "path": str(folder),

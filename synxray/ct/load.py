@@ -41,7 +41,8 @@ from pathlib import Path
 import numpy as np
 
 from synxray._shared.checks import check_window
-from synxray.ct._raw import _HINT, _Raw
+from synxray._shared.memory import check_memory
+from synxray.ct._raw import _HINT, MAX_POSITION_MM, SPACING_RANGE, _num, _nums, _Raw, _rc, _spacing_ok
 from synxray.ct.dicom import _read_dicom_folder
 from synxray.ct.nifti import _read_nifti
 from synxray.ct.npy import _read_npy
@@ -60,43 +61,58 @@ def _check_window(window) -> tuple[float, float]:
 
 
 def _check_spacing(spacing):
+    """``spacing`` as 3 floats, each a finite number of mm in :data:`SPACING_RANGE` (None passes)."""
     if spacing is None:
         return None
     try:
         sp = tuple(float(v) for v in spacing)
-    except (TypeError, ValueError):
-        raise ValueError(f"spacing must be 3 positive numbers in mm (slice, row, column), got {spacing!r}") from None
-    if len(sp) != 3 or not all(math.isfinite(v) and v > 0 for v in sp):
-        raise ValueError(f"spacing must be 3 positive numbers in mm (slice, row, column), got {spacing!r}")
+    except (TypeError, ValueError, OverflowError):
+        sp = None
+    if sp is None or len(sp) != 3 or not all(_spacing_ok(v) for v in sp):
+        shown = _nums(sp) if sp is not None else repr(spacing)[:80]
+        raise ValueError(
+            f"spacing must be 3 positive numbers of mm in {SPACING_RANGE} (slice, row, column; CLI --spacing), "
+            f"got {shown}"
+        )
     return sp
 
 
 def _check_insert(insert):
     if insert is None:
         return None
-    if isinstance(insert, bool) or not isinstance(insert, (int, np.integer)) or insert < 0:
-        raise ValueError(f"insert must be a non-negative int (slices added between neighbours), got {insert!r}")
+    # past 2**31 - 1 no output fits the kernels' int32 indexing; below it the memory check decides
+    if isinstance(insert, bool) or not isinstance(insert, (int, np.integer)) or not 0 <= insert <= _MAX_INSERT:
+        shown = _num(insert) if isinstance(insert, (int, np.integer)) else repr(insert)[:40]
+        raise ValueError(
+            f"insert must be an int in 0..{_MAX_INSERT} (slices added between neighbours; CLI --insert), got {shown}"
+        )
     return int(insert)
 
 
+_MAX_INSERT = 2**31 - 1
+
+
 def _interp_slices(data: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Linear interpolation along axis 0 at fractional slice indices ``u`` (float32 out)."""
+    """Linear interpolation along axis 0 at fractional slice indices ``u`` (float32 out).
+
+    ``a + f * (b - a)`` in float32 per voxel, exactly ``a`` at ``f = 0`` and ``b`` at ``f = 1``;
+    output slices go in blocks of about 4 M voxels, so a million thin slices take one NumPy
+    pass per block, not a Python step each.
+    """
     n = data.shape[0]
     out = np.empty((len(u),) + data.shape[1:], dtype=np.float32)
-    tmp = np.empty(data.shape[1:], dtype=np.float32)
-    for m, t in enumerate(u):
-        i0 = min(int(math.floor(t)), n - 2)
-        f = float(t - i0)
-        a = data[i0]
-        if f == 0.0:
-            out[m] = a
-        elif f == 1.0:
-            out[m] = data[i0 + 1]
-        else:
-            # a + f * (b - a), in float32
-            np.subtract(data[i0 + 1], a, out=tmp, dtype=np.float32)
-            tmp *= np.float32(f)
-            np.add(tmp, a, out=out[m], dtype=np.float32)
+    per = max(1, (1 << 22) // max(1, math.prod(data.shape[1:])))
+    for s0 in range(0, len(u), per):
+        t = np.asarray(u[s0 : s0 + per], dtype=np.float64)
+        i0 = np.minimum(np.floor(t).astype(np.intp), n - 2)
+        f = t - i0
+        a, b = data[i0], data[i0 + 1]
+        blk = out[s0 : s0 + per]
+        np.subtract(b, a, out=blk, dtype=np.float32)
+        blk *= f.astype(np.float32)[:, None, None]
+        np.add(blk, a, out=blk, dtype=np.float32)
+        blk[f == 0.0] = a[f == 0.0]
+        blk[f == 1.0] = b[f == 1.0]
     return out
 
 
@@ -130,15 +146,72 @@ def _window_chunked(hu: np.ndarray, window) -> np.ndarray:
     return gray
 
 
+#: Bytes per output voxel the pipeline allocates after interpolation: HU input keeps the float32
+#: interpolated volume, its reoriented copy and the uint8 gray; gray input the float32 interpolation,
+#: its rounded float32 copy and two uint8 arrays.  Each output slice adds 24 bytes of float64 indices.
+_BYTES_PER_VOXEL = {True: 9, False: 10}
+_BYTES_PER_SLICE = 24
+
+
+def _check_raw(raw: _Raw, path) -> None:
+    """Refuse a reader's geometry that is not finite and in range (the backstop behind each reader's tag checks).
+
+    With slice positions the slice gap is checked after interpolation (:func:`_finish`): resampling
+    replaces it, and the output size it implies is what must fit.
+    """
+    checked = raw.spacing[1:] if raw.positions is not None else raw.spacing
+    if not all(_spacing_ok(v) for v in checked):
+        raise ValueError(
+            f"{path}: voxel spacing {_nums(raw.spacing)} mm (slice, row, column) is out of range; each must be in "
+            f"{SPACING_RANGE}; fix the header or override it with spacing=(dz, dy, dx) (CLI --spacing DZ DY DX)"
+        )
+    if raw.positions is not None:
+        pos = np.asarray(raw.positions, dtype=np.float64)
+        if not (np.isfinite(pos).all() and float(np.abs(pos).max()) <= MAX_POSITION_MM):
+            bad = pos[~(np.isfinite(pos) & (np.abs(pos) <= MAX_POSITION_MM))][0]
+            raise ValueError(
+                f"{path}: slice position {_num(bad)} mm is not a finite number of magnitude at most "
+                f"{MAX_POSITION_MM:g} mm; fix the header or override it with spacing=(dz, dy, dx) (CLI --spacing)"
+            )
+    if raw.directions is not None:
+        d = np.asarray(raw.directions, dtype=np.float64)
+        with np.errstate(all="ignore"):
+            unit = d.shape == (3, 3) and np.isfinite(d).all() and np.allclose(np.linalg.norm(d, axis=0), 1, atol=1e-3)
+        if not unit:
+            raise ValueError(
+                f"{path}: the patient directions of the axes are not finite unit vectors; the orientation "
+                "in the header is damaged, fix it"
+            )
+
+
+def _check_output_size(count, h: int, w: int, is_hu: bool, nbytes: int, path, how: str, fix: str) -> None:
+    """Refuse, before any array of ``count`` slices exists, an output over the memory or voxel limit.
+
+    ``count`` (output slices, possibly a huge float from a header or option) is compared as a float,
+    so 1e300 slices are refused, not an overflow.  ``nbytes`` is the input array, kept while interpolating.
+    """
+    from synxray.ct.volume import MAX_VOXELS
+
+    count = float(count) if count < 1e300 else math.inf  # a Python int of 400 digits overflows float()
+    what = f"{path}: the {_num(count)} slices of {_rc(h, w)} that {how} makes"
+    check_memory(count * (h * w * _BYTES_PER_VOXEL[is_hu] + _BYTES_PER_SLICE) + nbytes, what, fix)
+    if count * h * w > MAX_VOXELS:
+        raise ValueError(
+            f"{what} hold {_num(count * h * w)} voxels, more than the {MAX_VOXELS} the kernels index: {fix}"
+        )
+
+
 def _finish(raw: _Raw, *, window, resample, insert, view, spacing) -> Volume:
     data, meta = raw.data, dict(raw.meta)
+    path = meta.get("path")
     if data.ndim != 3 or min(data.shape) < 1:
-        raise ValueError(f"{meta.get('path')}: volume must be 3-D [n, h, w], got shape {data.shape}")
+        raise ValueError(f"{path}: volume must be 3-D [n, h, w], got shape {data.shape}")
     if data.shape[0] < 2:
-        raise ValueError(f"{meta.get('path')}: a single slice is not a volume; pass all slices of the series")
+        raise ValueError(f"{path}: a single slice is not a volume; pass all slices of the series")
+    _check_raw(raw, path)
     sp = list(raw.spacing) if spacing is None else list(spacing)
     positions = raw.positions if spacing is None else None
-    n = data.shape[0]
+    n, h, w = data.shape
     if positions is None:
         positions = np.arange(n, dtype=np.float64) * sp[0]
     gaps = np.diff(positions)
@@ -146,14 +219,25 @@ def _finish(raw: _Raw, *, window, resample, insert, view, spacing) -> Volume:
     meta["native_shape"] = tuple(int(s) for s in data.shape)
     meta["native_spacing"] = tuple(float(s) for s in sp)
 
-    # 2. slice interpolation along axis 0 (SPEC 3)
+    # 2. slice interpolation along axis 0 (SPEC 3); every output size is checked before it is allocated
     if insert is not None:
         if not uniform:
             raise ValueError(
-                f"{meta.get('path')}: slice gaps vary ({gaps.min():.4g} to {gaps.max():.4g} mm), so an "
+                f"{path}: slice gaps vary ({gaps.min():.4g} to {gaps.max():.4g} mm), so an "
                 "insertion count is ambiguous; use resample='isotropic' (CLI --resample isotropic)"
             )
-        u = np.arange((n - 1) * (insert + 1) + 1, dtype=np.float64) / (insert + 1)
+        count = (n - 1) * (insert + 1) + 1
+        _check_output_size(
+            count,
+            h,
+            w,
+            raw.is_hu,
+            data.nbytes,
+            path,
+            f"insert={insert} (CLI --insert {insert})",
+            "insert fewer slices (a smaller --insert)",
+        )
+        u = np.arange(count, dtype=np.float64) / (insert + 1)
         sp[0] = float(sp[0]) / (insert + 1)
         meta["resample"] = f"insert {insert}"
     elif resample == "isotropic":
@@ -162,6 +246,17 @@ def _finish(raw: _Raw, *, window, resample, insert, view, spacing) -> Volume:
         if uniform and abs(sp[0] - target) <= 1e-6 * target:
             u = None
         else:
+            count = length / target + 1.0
+            _check_output_size(
+                count,
+                h,
+                w,
+                raw.is_hu,
+                data.nbytes,
+                path,
+                f"isotropic resampling of {_num(length)} mm of slices to {_num(target)} mm (the in-plane spacing)",
+                "pass resample='none' (CLI --resample none), or a larger in-plane spacing (CLI --spacing DZ DY DX)",
+            )
             count = int(math.floor(length / target + 1e-6)) + 1
             u = np.interp(positions[0] + np.arange(count) * target, positions, np.arange(n, dtype=np.float64))
             sp[0] = target
@@ -169,12 +264,23 @@ def _finish(raw: _Raw, *, window, resample, insert, view, spacing) -> Volume:
     else:
         if not uniform:
             raise ValueError(
-                f"{meta.get('path')}: slice gaps vary ({gaps.min():.4g} to {gaps.max():.4g} mm); "
+                f"{path}: slice gaps vary ({gaps.min():.4g} to {gaps.max():.4g} mm); "
                 "use resample='isotropic' (CLI --resample isotropic) to interpolate to even spacing"
             )
         u = None
         meta["resample"] = None
-    if u is not None:
+    if not _spacing_ok(sp[0]):
+        raise ValueError(
+            f"{path}: the slice spacing {_num(sp[0])} mm is out of range; it must be in {SPACING_RANGE}: "
+            "fix the slice positions, or resample (CLI --resample isotropic, or a smaller --insert)"
+        )
+    if u is None:  # the reoriented copy and the gray volume
+        check_memory(
+            float(n) * h * w * 5 + data.nbytes,
+            f"{path}: the volume of {n} slices of {_rc(h, w)}",
+            "use a smaller volume, or set SYNXRAY_MEMORY_LIMIT if it fits",
+        )
+    else:
         data = _interp_slices(data, u)
         if not raw.is_hu:
             data = np.clip(np.rint(data), 0, 255).astype(np.uint8)
@@ -186,7 +292,7 @@ def _finish(raw: _Raw, *, window, resample, insert, view, spacing) -> Volume:
     else:
         if raw.directions is None:
             raise ValueError(
-                f"{meta.get('path')}: view {view!r} needs the patient orientation, which "
+                f"{path}: view {view!r} needs the patient orientation, which "
                 f"{meta.get('format')} input lacks; use view='slice' and order the axes yourself"
             )
         perm, flip, oblique = _reorient_plan(raw.directions, _VIEW_AXES[view])

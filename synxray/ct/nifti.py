@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from synxray._shared.memory import check_claimed_size, check_memory
-from synxray.ct._raw import _Raw
+from synxray.ct._raw import MAX_POSITION_MM, SPACING_RANGE, _num, _nums, _Raw, _spacing_ok
 
 
 def _stored_bytes(path: Path, offset: int, need: int) -> int:
@@ -42,12 +42,18 @@ def _check_header(img, path: Path) -> None:
     shape = tuple(int(s) for s in img.shape)
     voxels = math.prod(shape)
     try:
-        itemsize = int(np.dtype(hdr.get_data_dtype()).itemsize)
+        dtype = np.dtype(hdr.get_data_dtype())
+        itemsize = int(dtype.itemsize)
         offset = int(hdr.get_data_offset())
     except Exception:
         raise ValueError(
             f"cannot read NIfTI file {path} (bad data type or offset in the header); the file is truncated or corrupt"
         ) from None
+    if dtype.kind not in "iuf" or dtype.fields is not None:
+        # complex voxels would lose their imaginary part, RGB ones their colour: neither is CT
+        raise ValueError(
+            f"{path}: NIfTI data type {dtype} is not a CT volume; save real numbers (e.g. int16 or float32 HU)"
+        )
     dims = "x".join(str(s) for s in shape)
     check_memory(
         float(voxels) * (8 + itemsize),
@@ -66,12 +72,16 @@ def _read_nifti(path: Path) -> _Raw:
 
     try:
         img = nib.load(str(path))
+    except MemoryError:
+        raise
     except Exception as exc:
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"cannot read NIfTI file {path} ({msg}); the file is truncated or corrupt") from None
     _check_header(img, path)
     try:
         data = img.get_fdata(dtype=np.float32)
+    except MemoryError:
+        raise  # not a damaged file: the CLI reports the memory limit
     except Exception as exc:
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"cannot read NIfTI file {path} ({msg}); the file is truncated or corrupt") from None
@@ -88,11 +98,28 @@ def _read_nifti(path: Path) -> _Raw:
             "(e.g. with -1000 HU) and save again"
         )
     affine = np.asarray(img.affine, dtype=np.float64)
+    if not np.isfinite(affine).all():
+        raise ValueError(
+            f"{path}: the NIfTI affine holds NaN/inf ({_nums(affine[:3].ravel())}); fix the header (pixdim, qform/sform)"
+        )
     m = affine[:3, :3]
-    zooms = np.linalg.norm(m, axis=0)
-    if not np.all(zooms > 0) or abs(np.linalg.det(m)) < 1e-12:
-        raise ValueError(f"{path}: the NIfTI affine is singular; fix the header (qform/sform)")
+    with np.errstate(over="ignore"):
+        zooms = np.linalg.norm(m, axis=0)
+    for axis, z in zip("ijk", zooms):
+        if not _spacing_ok(z):
+            raise ValueError(
+                f"{path}: the NIfTI voxel size {_num(z)} mm along axis {axis} (from the affine) is out of range; "
+                f"voxel sizes must be in {SPACING_RANGE}: fix the header (pixdim, qform/sform)"
+            )
+    offset_mm = affine[:3, 3]
+    if float(np.abs(offset_mm).max()) > MAX_POSITION_MM:
+        raise ValueError(
+            f"{path}: the NIfTI origin {_nums(offset_mm)} mm (the affine's offset) is out of range; "
+            f"positions must be at most {MAX_POSITION_MM:g} mm in magnitude: fix the header (qoffset, sform)"
+        )
     ras = m / zooms
+    if abs(np.linalg.det(ras)) < 1e-6:
+        raise ValueError(f"{path}: the NIfTI affine is singular; fix the header (qform/sform)")
     lps = np.diag([-1.0, -1.0, 1.0]) @ ras  # NIfTI world is RAS+, DICOM's is LPS+
     # the file's own slice-axis-first order: voxel axes (k, j, i)
     vol = np.ascontiguousarray(np.transpose(data, (2, 1, 0)))

@@ -23,6 +23,7 @@ def _check_npy_header(path: Path) -> None:
         return  # not a plain .npy header: np.load below gives the one-line reason
     if dtype.hasobject or len(shape) != 3:
         return  # refused below with the reason
+    _check_dtype(path, dtype)
     voxels = math.prod(int(s) for s in shape)
     dims = "x".join(str(s) for s in shape)
     # the array itself, then its float32 HU copy and the pipeline's gray and reoriented copies
@@ -34,17 +35,25 @@ def _check_npy_header(path: Path) -> None:
     check_claimed_size(path, voxels * dtype.itemsize, max(0, path.stat().st_size - offset), f"{dims} values")
 
 
+def _check_dtype(path: Path, dtype: np.dtype) -> None:
+    """Refuse a dtype that is not real numbers: bool, complex, timedelta64/datetime64, strings, records."""
+    if dtype.kind not in "iuf" or dtype.fields is not None:
+        # timedelta64 is a NumPy integer subtype, so the kind (not issubdtype) tells numbers apart
+        raise ValueError(f"{path}: dtype {dtype} is not a volume; save uint8 gray or HU numbers (integers or floats)")
+
+
 def _read_npy(path: Path) -> _Raw:
     _check_npy_header(path)
     try:
         arr = np.load(path, allow_pickle=False)
+    except MemoryError:
+        raise  # not a damaged file: the CLI reports the memory limit
     except Exception as exc:
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"cannot read {path} as a NumPy array ({msg}); save it with numpy.save") from None
     if arr.ndim != 3:
         raise ValueError(f"{path}: array has shape {arr.shape}; a volume must be 3-D [n, h, w] (slice, row, column)")
-    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
-        raise ValueError(f"{path}: dtype {arr.dtype} is not a volume; save uint8 gray or HU numbers")
+    _check_dtype(path, arr.dtype)
     if arr.size == 0:
         raise ValueError(f"{path}: array of shape {arr.shape} is empty")
     if np.issubdtype(arr.dtype, np.floating) and not np.isfinite(arr).all():

@@ -45,7 +45,7 @@ def _read_slices(folder: Path, files: list) -> _Raw:
                     raise ValueError(f"{p.name} holds {im.n_frames} frames; pass one slice per file")
                 mode = im.mode
                 a = np.asarray(im)
-        except ValueError:
+        except (ValueError, MemoryError):
             raise
         except Exception as exc:
             msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
