@@ -241,13 +241,34 @@ def check_arch_sizes(opt: dict, where: str) -> None:
 
 
 def _check_weights_file(opt: dict, where: str) -> None:
-    # a VGG19 weights path must name a file; its content is checked when it is loaded (archs.load_vgg19_weights)
-    for key in ("vgg19_weights",):
-        v = opt.get(key)
-        if v is None:
-            continue
-        if not isinstance(v, str) or not Path(v).is_file():
-            raise ValueError(f"config key '{where}.{key}' must name a VGG19 weights file or be null, got {_short(v)}")
+    """A ``vgg19_weights`` path must name a state dict of tensors, checked before any work.
+
+    Read with ``torch.load(weights_only=True)`` (nothing in the file can run) and memory-mapped
+    where the file allows it, so the check reads the index, not the weights.
+    """
+    v = opt.get("vgg19_weights")
+    if v is None:
+        return
+    if not isinstance(v, str) or not Path(v).is_file():
+        raise ValueError(
+            f"config key '{where}.vgg19_weights' must name a VGG19 weights file or be null, got {_short(v)}"
+        )
+    import torch
+
+    try:
+        try:
+            state = torch.load(v, map_location="cpu", weights_only=True, mmap=True)
+        except RuntimeError as exc:
+            if "mmap" not in str(exc):
+                raise
+            state = torch.load(v, map_location="cpu", weights_only=True)  # the legacy (non-zip) format
+    except Exception as exc:  # weights_only refuses other pickled objects: nothing in the file ran
+        raise ValueError(
+            f"config key '{where}.vgg19_weights': {v} is not a state dict of tensors ({type(exc).__name__}); "
+            "give torchvision's vgg19 weights saved with torch.save(model.state_dict())"
+        ) from None
+    if not isinstance(state, dict) or not all(isinstance(t, torch.Tensor) for t in state.values()):
+        raise ValueError(f"config key '{where}.vgg19_weights': {v} is not a state dict of tensors")
 
 
 def _accepts(cls, key: str) -> bool:
