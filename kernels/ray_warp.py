@@ -44,20 +44,23 @@ Empty-space skipping
 
 The backward kernels give the gradient of each ray's integral with respect to
 its origin and direction (the chain rule through the plane crossings and the
-sample positions, by hand) and, optionally, scatter it into the volume
+sample positions, by hand; for Siddon, each plane crossed at ``t_c = (c - uo_a) / ud_a`` moves
+the integral by ``(mu before - mu after) dt_c``, with ``dt_c/duo_a = -1/ud_a`` and ``dt_c/dud_a =
+-t_c/ud_a``) and, optionally, scatter it into the volume
 (``atomic_add``; then the march box must be the full box).  The same code runs
 on the CPU and on CUDA; on the CPU, :func:`integrate` splits the rays over
 threads, each launching on its own slice (a ray reads only its own inputs, so
-the result does not depend on the thread count).
+the result does not depend on the thread count).  The threads are the shared pool of
+:mod:`synxray.kernels.threads`; a pose launch deals many small parts to them as they come free,
+since rays through the body cost far more than rays through air.
 """
 
-import functools
-import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import warp as wp
+
+from synxray.kernels.threads import resolve_threads, run_parts
 
 __all__ = [
     "METHODS",
@@ -282,8 +285,35 @@ def pose_ray(poses: wp.array2d(dtype=wp.vec3d), v: int, rr: wp.float64, cc: wp.f
     return o, d / wp.length(d)
 
 
-def _make(dtype):
-    """Forward and backward kernels for one volume dtype (float32 or float64)."""
+@wp.func
+def first_cell(u: wp.float64, ud: wp.float64, lo: int, hi: int, entering: int):
+    # voxel index along one axis at the entry point
+    i = int(0)
+    if entering != 0:
+        if ud > wp.float64(0.0):
+            i = lo
+        else:
+            i = hi - 1
+    else:
+        f = wp.floor(u)
+        i = int(f)
+        if ud < wp.float64(0.0) and f == u:
+            i = i - 1
+    return wp.clamp(i, lo, hi - 1)
+
+
+@wp.func
+def next_plane(uo: wp.float64, ud: wp.float64, i: int):
+    # parameter of the first plane crossed after voxel i's entry, step in t per voxel, index step
+    if ud > wp.float64(0.0):
+        return (wp.float64(i + 1) - uo) / ud, wp.float64(1.0) / ud, int(1)
+    if ud < wp.float64(0.0):
+        return (wp.float64(i) - uo) / ud, -wp.float64(1.0) / ud, int(-1)
+    return wp.float64(_BIG), wp.float64(_BIG), int(0)
+
+
+def _samplers(dtype):
+    """``sample(mu, u)`` and ``sample_grad(mu, u, gmu, scatter, w)``: the clamped trilinear stencil at edge-space ``u``."""
 
     @wp.func
     def sample(mu: wp.array3d(dtype=dtype), u: wp.vec3d):
@@ -347,6 +377,12 @@ def _make(dtype):
             wp.atomic_add(gmu, i1, j1, k1, dtype(wi1 * fj * fk))
         return val, wp.vec3d(di, dj, dk)
 
+    return sample, sample_grad
+
+
+def _trilinear_ray(dtype, sample):
+    """``trilinear_ray``: one edge-space ray's midpoint-rule integral, with the skip grid's block walk."""
+
     @wp.func
     def trilinear_ray(
         mu: wp.array3d(dtype=dtype),
@@ -396,6 +432,12 @@ def _make(dtype):
                     tn = ntn
         return acc * dt
 
+    return trilinear_ray
+
+
+def _trilinear_kernels(dtype, sample, sample_grad):
+    """``(trilinear_forward, trilinear_backward)`` over ray arrays."""
+
     @wp.kernel(module="unique")
     def trilinear_forward(
         mu: wp.array3d(dtype=dtype),
@@ -419,6 +461,12 @@ def _make(dtype):
             for k in range(k0, k1):
                 acc += sample(mu, uo + (t0 + (wp.float64(k) + wp.float64(0.5)) * dt) * ud)
         out[r] = acc * dt
+
+    return trilinear_forward, _trilinear_backward(dtype, sample_grad)
+
+
+def _trilinear_backward(dtype, sample_grad):
+    """``trilinear_backward``: gradients through the samples and through the entry and exit planes."""
 
     @wp.kernel(module="unique")
     def trilinear_backward(
@@ -473,30 +521,11 @@ def _make(dtype):
         go[r] = g * wp.cw_mul(guo, inv_s)
         gd[r] = g * wp.cw_mul(gud, inv_s)
 
-    @wp.func
-    def first_cell(u: wp.float64, ud: wp.float64, lo: int, hi: int, entering: int):
-        # voxel index along one axis at the entry point
-        i = int(0)
-        if entering != 0:
-            if ud > wp.float64(0.0):
-                i = lo
-            else:
-                i = hi - 1
-        else:
-            f = wp.floor(u)
-            i = int(f)
-            if ud < wp.float64(0.0) and f == u:
-                i = i - 1
-        return wp.clamp(i, lo, hi - 1)
+    return trilinear_backward
 
-    @wp.func
-    def next_plane(uo: wp.float64, ud: wp.float64, i: int):
-        # parameter of the first plane crossed after voxel i's entry, step in t per voxel, index step
-        if ud > wp.float64(0.0):
-            return (wp.float64(i + 1) - uo) / ud, wp.float64(1.0) / ud, int(1)
-        if ud < wp.float64(0.0):
-            return (wp.float64(i) - uo) / ud, -wp.float64(1.0) / ud, int(-1)
-        return wp.float64(_BIG), wp.float64(_BIG), int(0)
+
+def _siddon_ray(dtype):
+    """``siddon_ray``: one edge-space ray's exact integral inside the march box."""
 
     @wp.func
     def siddon_ray(mu: wp.array3d(dtype=dtype), uo: wp.vec3d, ud: wp.vec3d, lo: wp.vec3d, hi: wp.vec3d):
@@ -537,6 +566,12 @@ def _make(dtype):
                     break
         return acc
 
+    return siddon_ray
+
+
+def _siddon_kernels(dtype, siddon_ray):
+    """``(siddon_forward, siddon_backward)`` over ray arrays."""
+
     @wp.kernel(module="unique")
     def siddon_forward(
         mu: wp.array3d(dtype=dtype),
@@ -551,6 +586,12 @@ def _make(dtype):
         r = wp.tid()
         uo, ud = edge_ray(orig[r], dirs[r], inv_s)
         out[r] = siddon_ray(mu, uo, ud, lo, hi)
+
+    return siddon_forward, _siddon_backward(dtype)
+
+
+def _siddon_backward(dtype):
+    """``siddon_backward``: the gradient through the plane crossings (module docstring)."""
 
     @wp.kernel(module="unique")
     def siddon_backward(
@@ -567,8 +608,6 @@ def _make(dtype):
         gmu: wp.array3d(dtype=dtype),
         scatter: int,
     ):
-        # each plane crossed at t_c = (c - uo_a) / ud_a moves the integral by
-        # (mu before - mu after) dt_c, with dt_c/duo_a = -1/ud_a, dt_c/dud_a = -t_c/ud_a
         r = wp.tid()
         uo, ud = edge_ray(orig[r], dirs[r], inv_s)
         t0, t1, a0, a1 = ray_box(uo, ud, lo, hi)
@@ -630,6 +669,12 @@ def _make(dtype):
         go[r] = g * wp.cw_mul(guo, inv_s)
         gd[r] = g * wp.cw_mul(gud, inv_s)
 
+    return siddon_backward
+
+
+def _trilinear_fast_kernel():
+    """``trilinear_forward_fast``: the trilinear forward kernel with float32 positions, for a float32 volume."""
+
     @wp.kernel(module="unique")
     def trilinear_forward_fast(
         mu: wp.array3d(dtype=wp.float32),
@@ -662,7 +707,11 @@ def _make(dtype):
             acc = wp.float64(s)
         out[r] = acc * dt
 
-    fast_ray = march_fast if dtype == wp.float32 else trilinear_ray  # float32 positions need a float32 volume
+    return trilinear_forward_fast
+
+
+def _pose_kernel(dtype, siddon_ray, trilinear_ray, fast_ray):
+    """``pose_forward``: in-kernel rays from a pose table, batched views, optional skipping."""
 
     @wp.kernel(module="unique")
     def pose_forward(
@@ -704,10 +753,23 @@ def _make(dtype):
                     acc += fast_ray(mu, grid, gb, uo, ud, lo, hi, step)
         out[p] = wp.float32(acc / (fs * fs))
 
-    kernels = {"siddon": (siddon_forward, siddon_backward), "trilinear": (trilinear_forward, trilinear_backward)}
+    return pose_forward
+
+
+def _make(dtype):
+    """The kernels for one volume dtype (float32 or float64): ``{method: (forward, backward)}``, ``"pose"``, ``"sample"``."""
+    sample, sample_grad = _samplers(dtype)
+    siddon_ray = _siddon_ray(dtype)
+    trilinear_ray = _trilinear_ray(dtype, sample)
+    kernels = {
+        "siddon": _siddon_kernels(dtype, siddon_ray),
+        "trilinear": _trilinear_kernels(dtype, sample, sample_grad),
+    }
+    fast_ray = trilinear_ray
     if dtype == wp.float32:
-        kernels["trilinear-fast"] = (trilinear_forward_fast, None)
-    kernels["pose"] = (pose_forward, None)  # in-kernel rays, batched views, optional skipping
+        kernels["trilinear-fast"] = (_trilinear_fast_kernel(), None)
+        fast_ray = march_fast  # float32 positions need a float32 volume
+    kernels["pose"] = (_pose_kernel(dtype, siddon_ray, trilinear_ray, fast_ray), None)
     kernels["sample"] = sample  # the trilinear sampler itself (edge-space position), for other ray kernels
     return kernels
 
@@ -726,19 +788,8 @@ def _kernels(dtype, method):
 
 
 def default_threads() -> int:
-    """CPU threads for a launch: ``SYNXRAY_THREADS`` if set, else the cores this process may use."""
-    env = os.environ.get("SYNXRAY_THREADS")
-    if env:
-        return max(1, int(env))
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(1, os.cpu_count() or 1)
-
-
-@functools.lru_cache(maxsize=8)
-def _pool(n):
-    return ThreadPoolExecutor(max_workers=n, thread_name_prefix="synxray-ray")
+    """CPU threads for a launch: ``$SYNXRAY_THREADS`` if set, else the cores this process may use."""
+    return resolve_threads(None)
 
 
 def _split(count, threads):
@@ -888,17 +939,13 @@ def integrate_poses(
         return
     if wp.get_device(mu.device).is_cpu:
         # pixels through the body cost far more than pixels through air: many small parts taken by
-        # `threads` workers as they come free (dynamic balance, as Numba's chunks) instead of one part each
+        # `threads` workers as they come free (dynamic balance, as Numba's chunks) instead of one part each;
+        # a CPU launch has a fixed cost, so one part per 16384 pixels at most, at least one per thread
         n = threads or default_threads()
-        # (a Warp CPU launch costs about 0.1 ms: one part per 16384 pixels at most, at least one per thread)
         parts = (
             _split(len(out), min(n * POSE_PARTS_PER_THREAD, max(n, len(out) // 16384))) if n > 1 else [(0, len(out))]
         )
-        if len(parts) == 1:
-            run(*parts[0])
-        else:
-            for f in [_pool(n).submit(run, a, b) for a, b in parts]:
-                f.result()
+        _run_balanced(parts, run, n)
     else:
         run(0, len(out))
 
@@ -967,12 +1014,24 @@ def _ensure_loaded(kernel, device):
 
 
 def _run_parts(parts, run):
-    if len(parts) == 1:
-        run(*parts[0])
-        return
-    futures = [_pool(len(parts)).submit(run, a, b) for a, b in parts]
-    for f in futures:
-        f.result()
+    """``run(a, b)`` for every part ``(a, b)``, one thread each (:func:`synxray.kernels.threads.run_parts`)."""
+    run_parts(lambda _p, a, b: run(a, b), parts)
+
+
+def _run_balanced(parts, run, workers):
+    """``run(a, b)`` for every part, taken in order by ``workers`` threads as each comes free."""
+    todo = iter(parts)
+    lock = threading.Lock()
+
+    def worker(_p, _lo, _hi):
+        while True:
+            with lock:
+                part = next(todo, None)
+            if part is None:
+                return
+            run(*part)
+
+    run_parts(worker, [(w, w + 1) for w in range(max(1, min(workers, len(parts))))])
 
 
 def integrate_backward(
@@ -1032,14 +1091,9 @@ def integrate_backward(
 
     if len(grad_out) == 0:
         return
-    if len(parts) == 1:
-        run(*parts[0], bufs[0])
-    else:
-        futures = [_pool(len(parts)).submit(run, a, b, buf) for (a, b), buf in zip(parts, bufs)]
-        for f in futures:
-            f.result()
-        if scatter:
-            total = grad_mu.numpy()
-            for buf in bufs[1:]:
-                total += buf.numpy()
-            wp.copy(grad_mu, wp.array(total, dtype=grad_mu.dtype, device=grad_mu.device))
+    run_parts(lambda p, a, b: run(a, b, bufs[p]), parts)
+    if scatter and len(parts) > 1:
+        total = grad_mu.numpy()
+        for buf in bufs[1:]:
+            total += buf.numpy()
+        wp.copy(grad_mu, wp.array(total, dtype=grad_mu.dtype, device=grad_mu.device))

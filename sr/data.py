@@ -433,14 +433,33 @@ def synxray_s(
     if cache_dir is not None:
         cache = Path(cache_dir) / f"synxray_s_{hashlib.sha1(key.encode()).hexdigest()[:12]}.npz"
         if cache.is_file():
-            z = np.load(cache, allow_pickle=False)
-            out = {
-                s: (z[f"{s}_hr"], z[f"{s}_ref"], [tuple(a) for a in z[f"{s}_ang"].tolist()])
-                for s in ("train", "val", "test")
-            }
-            out["source"], out["test_source"] = str(z["source"]), str(z["test_source"])
-            out["ref_angles"] = {s: [tuple(a) for a in z[f"{s}_refang"].tolist()] for s in ("train", "val", "test")}
-            return out
+            return _read_views_cache(cache)
+    angles, refs = _draw_angles(seed, n_train, n_val, n_test, min_test_angle)
+    vol, used = load_volume(source, volume_size)
+    tvol, tused = vol, used
+    if test_source is not None:
+        tvol, tused = load_volume(test_source, volume_size)
+        if tused == used:
+            raise ValueError(
+                f"data.test_source {test_source!r} resolves to the training CT ({used}): "
+                "name a CT that training never saw"
+            )
+    out = {"source": used, "test_source": tused, "ref_angles": {k: list(v) for k, v in refs.items()}}
+    for name in ("train", "val", "test"):
+        ang = angles[name]
+        views = render_views(tvol if name == "test" else vol, list(ang) + refs[name], image_size, backend)
+        out[name] = (views[: len(ang)], views[len(ang) :], list(ang))
+    if cache is not None:
+        _write_views_cache(cache, out, refs)
+    return out
+
+
+def _draw_angles(seed, n_train, n_val, n_test, min_test_angle):
+    """``(angles, refs)``: per split, the input views ``(tx, ty)`` and one reference per view, drawn from ``seed``.
+
+    Train and validation inputs lie on the 24-degree grid, test inputs on the 20-degree grid
+    off it, at least ``min_test_angle`` degrees from every train and validation input and reference.
+    """
     rng = np.random.default_rng(seed)
     grid24 = [(24.0 * i, 24.0 * j) for i in range(-7, 8) for j in range(-7, 8)]
     perm = rng.permutation(len(grid24))
@@ -467,38 +486,38 @@ def synxray_s(
         )
     angles["test"] = cand[:n_test]
     refs["test"] = _ref_angles(rng, angles["test"])
-    vol, used = load_volume(source, volume_size)
-    tvol, tused = vol, used
-    if test_source is not None:
-        tvol, tused = load_volume(test_source, volume_size)
-        if tused == used:
-            raise ValueError(
-                f"data.test_source {test_source!r} resolves to the training CT ({used}): "
-                "name a CT that training never saw"
-            )
-    out = {"source": used, "test_source": tused, "ref_angles": {k: list(v) for k, v in refs.items()}}
-    for name in ("train", "val", "test"):
-        ang = angles[name]
-        views = render_views(tvol if name == "test" else vol, list(ang) + refs[name], image_size, backend)
-        out[name] = (views[: len(ang)], views[len(ang) :], list(ang))
-    if cache is not None:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache.with_name(f"{cache.stem}.part{os.getpid()}.npz")
-        np.savez(
-            tmp,
-            source=used,
-            test_source=tused,
-            **{
-                f"{s}_{k}": v
-                for s in ("train", "val", "test")
-                for k, v in zip(
-                    ("hr", "ref", "ang", "refang"),
-                    (out[s][0], out[s][1], np.array(out[s][2]).reshape(-1, 2), np.array(refs[s]).reshape(-1, 2)),
-                )
-            },
-        )
-        os.replace(tmp, cache)
+    return angles, refs
+
+
+def _read_views_cache(cache):
+    """The :func:`synxray_s` dict stored in the ``.npz`` file ``cache``."""
+    z = np.load(cache, allow_pickle=False)
+    out = {
+        s: (z[f"{s}_hr"], z[f"{s}_ref"], [tuple(a) for a in z[f"{s}_ang"].tolist()]) for s in ("train", "val", "test")
+    }
+    out["source"], out["test_source"] = str(z["source"]), str(z["test_source"])
+    out["ref_angles"] = {s: [tuple(a) for a in z[f"{s}_refang"].tolist()] for s in ("train", "val", "test")}
     return out
+
+
+def _write_views_cache(cache, out, refs):
+    """Store :func:`synxray_s`'s ``out`` (and the reference angles ``refs``) in ``cache``, atomically (rename)."""
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cache.with_name(f"{cache.stem}.part{os.getpid()}.npz")
+    np.savez(
+        tmp,
+        source=out["source"],
+        test_source=out["test_source"],
+        **{
+            f"{s}_{k}": v
+            for s in ("train", "val", "test")
+            for k, v in zip(
+                ("hr", "ref", "ang", "refang"),
+                (out[s][0], out[s][1], np.array(out[s][2]).reshape(-1, 2), np.array(refs[s]).reshape(-1, 2)),
+            )
+        },
+    )
+    os.replace(tmp, cache)
 
 
 def rendered_views(opt: dict, test_source: str | None = None, backend: str = "numba") -> dict:

@@ -14,7 +14,7 @@ from the group and other users).  An existing file's mode is kept.
 Writers of many small files (a dataset task, a sweep block) pass
 ``durable=False`` and call :func:`sync_files` once for the batch: the rename
 is just as atomic, and one file-system flush (``syncfs`` on Linux) replaces
-an ``fsync`` per file, which costs about 10 ms each on this machine's disk.
+an ``fsync`` per file.
 
 Only a regular file (or nothing) is ever replaced: :func:`check_target` refuses a
 final name that is a folder, a device, a FIFO or a socket, a symbolic link that

@@ -566,41 +566,7 @@ def plan_refsr(
     for s in range(len(cts)):
         mine = [p for p in pairs if p["series"] == s]
         for chunk in _chunks(mine, block):
-            angles, files, records, seeds = [], [], [], []
-            for p in chunk:
-                vi, vr = len(angles), len(angles) + 1
-                angles += [p["input_angles"], p["ref_angles"]]
-                pseeds = [noise_seed([seed, _NOISE_STREAM, 1, p["pair"], slot]) for slot in (0, 1)]
-                seeds += pseeds
-                for c, box in enumerate(p["boxes"]):
-                    stem = f"{p['pair']:05d}_{c}"
-                    fi, fr = f"train/input/{stem}.png", f"train/ref/{stem}.png"
-                    fin = {"path": fi, "view": vi, "box": box, "lr": None}
-                    fre = {"path": fr, "view": vr, "box": box, "lr": None}
-                    if n_cand > 1:  # the worker picks the box from the rendered input view
-                        pick = {"candidates": p["candidates"][c], "crop_id": [p["pair"], c], "body_view": vi}
-                        fin.update(pick)
-                        fre.update(pick)
-                    files += [fin, fre]
-                    rec = {
-                        "split": "train",
-                        "recipe": "refsr",
-                        "pair": p["pair"],
-                        "crop": c,
-                        "source": src(s),
-                        "input_angles": p["input_angles"],
-                        "ref_angles": p["ref_angles"],
-                        "box": box,
-                        "kernel": kernel,
-                        "seed": int(seed),
-                        "sample_seed": p["sample_seed"],
-                        "files": {"input": fi, "ref": fr},
-                        "sizes": {"input": [crop, crop], "ref": [crop, crop]},
-                    }
-                    if noisy:
-                        rec["noise_seeds"] = {"input": pseeds[0], "ref": pseeds[1]}
-                    records.append(rec)
-            tasks.append(_task(s, angles, files, records, seeds, model))
+            tasks.append(_refsr_train_task(s, chunk, src(s), seed, kernel, crop, n_cand, noisy, model))
         tasks += _group_tasks(
             [g for g in groups if g["series"] == s],
             s,
@@ -614,6 +580,45 @@ def plan_refsr(
             noisy=noisy,
         )
     return _finish("refsr", config, sources, tasks)
+
+
+def _refsr_train_task(s, chunk, source, seed, kernel, crop, n_cand, noisy, model):
+    """One task of series ``s``: the input and reference view of each pair in ``chunk`` and their crops."""
+    angles, files, records, seeds = [], [], [], []
+    for p in chunk:
+        vi, vr = len(angles), len(angles) + 1
+        angles += [p["input_angles"], p["ref_angles"]]
+        pseeds = [noise_seed([seed, _NOISE_STREAM, 1, p["pair"], slot]) for slot in (0, 1)]
+        seeds += pseeds
+        for c, box in enumerate(p["boxes"]):
+            stem = f"{p['pair']:05d}_{c}"
+            fi, fr = f"train/input/{stem}.png", f"train/ref/{stem}.png"
+            fin = {"path": fi, "view": vi, "box": box, "lr": None}
+            fre = {"path": fr, "view": vr, "box": box, "lr": None}
+            if n_cand > 1:  # the worker picks the box from the rendered input view
+                pick = {"candidates": p["candidates"][c], "crop_id": [p["pair"], c], "body_view": vi}
+                fin.update(pick)
+                fre.update(pick)
+            files += [fin, fre]
+            rec = {
+                "split": "train",
+                "recipe": "refsr",
+                "pair": p["pair"],
+                "crop": c,
+                "source": source,
+                "input_angles": p["input_angles"],
+                "ref_angles": p["ref_angles"],
+                "box": box,
+                "kernel": kernel,
+                "seed": int(seed),
+                "sample_seed": p["sample_seed"],
+                "files": {"input": fi, "ref": fr},
+                "sizes": {"input": [crop, crop], "ref": [crop, crop]},
+            }
+            if noisy:
+                rec["noise_seeds"] = {"input": pseeds[0], "ref": pseeds[1]}
+            records.append(rec)
+    return _task(s, angles, files, records, seeds, model)
 
 
 def _task(s, angles, files, records, seeds, model):
@@ -767,39 +772,12 @@ def plan_sisr(
             **model_cfg,
         },
     )
-    lr = [image_size // 4, image_size // 4]
     tasks = []
     for s in range(len(cts)):
         source = {"ct": sources[s]["ct"], "patient": sources[s]["patient"], "series": s}
         mine = [p for p in pairs if p["series"] == s]
         for chunk in _chunks(mine, block):
-            angles, files, records, seeds = [], [], [], []
-            for p in chunk:
-                v = len(angles)
-                angles.append(p["input_angles"])
-                ns = noise_seed([seed, _NOISE_STREAM, 1, p["pair"], 0])  # the refsr input's seed
-                seeds.append(ns)
-                fh, fl = f"train/HR/{p['pair']:05d}.png", f"train/LR/{p['pair']:05d}.png"
-                files += [
-                    {"path": fh, "view": v, "box": None, "lr": None},
-                    {"path": fl, "view": v, "box": None, "lr": kernel},
-                ]
-                rec = {
-                    "split": "train",
-                    "recipe": "sisr",
-                    "index": p["pair"],
-                    "source": source,
-                    "angles": p["input_angles"],
-                    "kernel": kernel,
-                    "seed": int(seed),
-                    "sample_seed": p["sample_seed"],
-                    "files": {"HR": fh, "LR": fl},
-                    "sizes": {"HR": [image_size, image_size], "LR": lr},
-                }
-                if noisy:
-                    rec["noise_seeds"] = {"HR": ns, "LR": ns}
-                records.append(rec)
-            tasks.append(_task(s, angles, files, records, seeds, model))
+            tasks.append(_sisr_train_task(s, chunk, source, seed, kernel, image_size, noisy, model))
         tasks += _group_tasks(
             [g for g in groups if g["series"] == s],
             s,
@@ -813,6 +791,37 @@ def plan_sisr(
             noisy=noisy,
         )
     return _finish("sisr", config, sources, tasks)
+
+
+def _sisr_train_task(s, chunk, source, seed, kernel, image_size, noisy, model):
+    """One task of series ``s``: the HR view of each pair in ``chunk``, written as HR and as LR."""
+    angles, files, records, seeds = [], [], [], []
+    for p in chunk:
+        v = len(angles)
+        angles.append(p["input_angles"])
+        ns = noise_seed([seed, _NOISE_STREAM, 1, p["pair"], 0])  # the refsr input's seed
+        seeds.append(ns)
+        fh, fl = f"train/HR/{p['pair']:05d}.png", f"train/LR/{p['pair']:05d}.png"
+        files += [
+            {"path": fh, "view": v, "box": None, "lr": None},
+            {"path": fl, "view": v, "box": None, "lr": kernel},
+        ]
+        rec = {
+            "split": "train",
+            "recipe": "sisr",
+            "index": p["pair"],
+            "source": source,
+            "angles": p["input_angles"],
+            "kernel": kernel,
+            "seed": int(seed),
+            "sample_seed": p["sample_seed"],
+            "files": {"HR": fh, "LR": fl},
+            "sizes": {"HR": [image_size, image_size], "LR": [image_size // 4, image_size // 4]},
+        }
+        if noisy:
+            rec["noise_seeds"] = {"HR": ns, "LR": ns}
+        records.append(rec)
+    return _task(s, angles, files, records, seeds, model)
 
 
 def plan_xray(
@@ -886,60 +895,71 @@ def plan_xray(
         )
     if limit is not None:
         pairs = pairs[:limit]
-    tasks = []
-    for chunk in _chunks(pairs, block):
-        views, files, records = [], [], []
-        for p in chunk:
-            vi, vr = len(views), len(views) + 1
-            views += [images[p["input"]], images[p["ref"]]]
-            for c, box in enumerate(p["boxes"]):
-                stem = f"{p['pair']:05d}_{c}"
-                fi, fr = f"train/input/{stem}.png", f"train/ref/{stem}.png"
-                files += [
-                    {"path": fi, "view": vi, "box": box, "lr": None},
-                    {"path": fr, "view": vr, "box": box, "lr": None},
-                ]
-                records.append(
-                    {
-                        "split": "train",
-                        "recipe": "xray",
-                        "pair": p["pair"],
-                        "crop": c,
-                        "source": {"input": images[p["input"]], "ref": images[p["ref"]]},
-                        "box": box,
-                        "kernel": kernel,
-                        "seed": int(seed),
-                        "sample_seed": p["sample_seed"],
-                        "files": {"input": fi, "ref": fr},
-                        "sizes": {"input": [crop, crop], "ref": [crop, crop]},
-                    }
-                )
-        tasks.append({"series": None, "images": views, "files": files, "records": records})
-    sz = [image_size, image_size]
+    tasks = [_xray_train_task(chunk, images, kernel, seed, crop) for chunk in _chunks(pairs, block)]
     for chunk in _chunks(list(range(test_groups)), block):
-        views, files, records = [], [], []
-        for g in chunk:
-            members = test_imgs[g * per : (g + 1) * per]
-            stem = f"test/{g:03d}"
-            names = {"HR": f"{stem}_HR.png"}
-            files.append({"path": names["HR"], "view": len(views), "box": None, "lr": None})
-            views.append(images[members[0]])
-            for k, m in enumerate(members[1:], 1):
-                names[f"ref_{k}"] = f"{stem}_ref_{k}.png"
-                files.append({"path": names[f"ref_{k}"], "view": len(views), "box": None, "lr": None})
-                views.append(images[m])
+        tasks.append(
+            _xray_test_task(
+                chunk, [test_imgs[g * per : (g + 1) * per] for g in chunk], images, kernel, seed, image_size
+            )
+        )
+    return _finish("xray", config, sources, tasks)
+
+
+def _xray_train_task(chunk, images, kernel, seed, crop):
+    """One task: the input and reference radiograph of each pair in ``chunk`` and their crops."""
+    views, files, records = [], [], []
+    for p in chunk:
+        vi, vr = len(views), len(views) + 1
+        views += [images[p["input"]], images[p["ref"]]]
+        for c, box in enumerate(p["boxes"]):
+            stem = f"{p['pair']:05d}_{c}"
+            fi, fr = f"train/input/{stem}.png", f"train/ref/{stem}.png"
+            files += [
+                {"path": fi, "view": vi, "box": box, "lr": None},
+                {"path": fr, "view": vr, "box": box, "lr": None},
+            ]
             records.append(
                 {
-                    "split": "test",
+                    "split": "train",
                     "recipe": "xray",
-                    "group": g,
-                    "source": {"HR": images[members[0]], "refs": [images[m] for m in members[1:]]},
+                    "pair": p["pair"],
+                    "crop": c,
+                    "source": {"input": images[p["input"]], "ref": images[p["ref"]]},
+                    "box": box,
                     "kernel": kernel,
                     "seed": int(seed),
-                    "sample_seed": [seed, 2, g],
-                    "files": names,
-                    "sizes": {k: sz for k in names},
+                    "sample_seed": p["sample_seed"],
+                    "files": {"input": fi, "ref": fr},
+                    "sizes": {"input": [crop, crop], "ref": [crop, crop]},
                 }
             )
-        tasks.append({"series": None, "images": views, "files": files, "records": records})
-    return _finish("xray", config, sources, tasks)
+    return {"series": None, "images": views, "files": files, "records": records}
+
+
+def _xray_test_task(chunk, group_members, images, kernel, seed, image_size):
+    """One task: each test group ``g`` of ``chunk``, its radiographs ``group_members`` (HR first, then the references)."""
+    sz = [image_size, image_size]
+    views, files, records = [], [], []
+    for g, members in zip(chunk, group_members):
+        stem = f"test/{g:03d}"
+        names = {"HR": f"{stem}_HR.png"}
+        files.append({"path": names["HR"], "view": len(views), "box": None, "lr": None})
+        views.append(images[members[0]])
+        for k, m in enumerate(members[1:], 1):
+            names[f"ref_{k}"] = f"{stem}_ref_{k}.png"
+            files.append({"path": names[f"ref_{k}"], "view": len(views), "box": None, "lr": None})
+            views.append(images[m])
+        records.append(
+            {
+                "split": "test",
+                "recipe": "xray",
+                "group": g,
+                "source": {"HR": images[members[0]], "refs": [images[m] for m in members[1:]]},
+                "kernel": kernel,
+                "seed": int(seed),
+                "sample_seed": [seed, 2, g],
+                "files": names,
+                "sizes": {k: sz for k in names},
+            }
+        )
+    return {"series": None, "images": views, "files": files, "records": records}
