@@ -3,7 +3,7 @@
 Every refusal runs ``synxray`` in a child process (:func:`_run`) and checks what a user sees
 and what the machine pays: exit code 2, one ``error:`` line naming the problem, no traceback,
 nothing written to the output folder, a peak RSS under 1 GB and a wall time under 10 s.  The peak
-RSS is the child's own (``os.wait4``), not the largest of every child this test session ran.
+RSS is the child's own (its ``VmHWM`` as it exits), not the largest of every child this session ran.
 """
 
 from __future__ import annotations
@@ -36,7 +36,16 @@ def _run(tmp_path: Path, argv, env_extra=None, address_space=None):
     """
     log = tmp_path / "_log"
     log.mkdir(exist_ok=True)
-    code = "import sys\n"
+    hwm = log / "vmhwm"
+    hwm.unlink(missing_ok=True)
+    # the child's own peak RSS (VmHWM starts afresh at exec), written as it exits
+    code = (
+        "import atexit, sys\n"
+        "def _hwm():\n"
+        "    line = [ln for ln in open('/proc/self/status') if ln.startswith('VmHWM:')][0]\n"
+        f"    open({str(hwm)!r}, 'w').write(line.split()[1])\n"
+        "atexit.register(_hwm)\n"
+    )
     if address_space:
         code += f"import resource\nresource.setrlimit(resource.RLIMIT_AS, ({address_space}, {address_space}))\n"
     code += f"from synxray.cli import main\nsys.exit(main({list(argv)!r}))\n"
@@ -58,7 +67,10 @@ def _run(tmp_path: Path, argv, env_extra=None, address_space=None):
         p.returncode = os.waitstatus_to_exitcode(status)  # reaped here, so Popen must not wait again
         err.seek(0)
         text = err.read().decode("utf-8", "replace")
-    return p.returncode, text, wall, usage.ru_maxrss * 1024  # Linux reports KiB
+    # without the file (the child was killed), the kernel's figure: an over-estimate, as it counts the parent
+    # process the child was forked from
+    rss = int(hwm.read_text()) if hwm.exists() else usage.ru_maxrss
+    return p.returncode, text, wall, rss * 1024  # Linux reports KiB
 
 
 def _refused(tmp_path: Path, argv, *needles, env_extra=None, address_space=None) -> str:
@@ -77,6 +89,7 @@ def _refused(tmp_path: Path, argv, *needles, env_extra=None, address_space=None)
     assert sorted(os.listdir(out)) == [], "the refused command wrote something"
     assert rss < RSS_LIMIT, f"peak RSS {rss / 2**20:.0f} MiB"
     assert wall < WALL_LIMIT_S, f"took {wall:.1f} s"
+    print(f"[{wall:.2f} s, peak RSS {rss / 2**20:.0f} MiB] {line}")  # shown with pytest -s
     return line
 
 

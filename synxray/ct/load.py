@@ -71,8 +71,7 @@ def _check_spacing(spacing):
     if sp is None or len(sp) != 3 or not all(_spacing_ok(v) for v in sp):
         shown = _nums(sp) if sp is not None else repr(spacing)[:80]
         raise ValueError(
-            f"spacing must be 3 positive numbers of mm in {SPACING_RANGE} (slice, row, column; CLI --spacing), "
-            f"got {shown}"
+            f"spacing must be 3 positive numbers in {SPACING_RANGE} (slice, row, column; CLI --spacing), got {shown}"
         )
     return sp
 
