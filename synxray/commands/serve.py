@@ -54,6 +54,21 @@ def add_parser(sub) -> None:
         help="auto (default: warp on a CUDA device, else numba, the faster CPU path), warp or numba",
     )
     c.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: best present)")
+    c.add_argument(
+        "--idle-timeout",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="close a connection that sends nothing for S seconds, or takes that long for one request "
+        "(default 30; an open page is pinged, so it stays)",
+    )
+    c.add_argument(
+        "--max-connections",
+        type=int,
+        default=256,
+        metavar="N",
+        help="most connections open at once; more are answered 503 (default 256)",
+    )
     c.set_defaults(func=run)
 
 
@@ -76,17 +91,6 @@ def _input_args(args) -> list[str]:
 
 
 def run(args) -> int:
-    try:
-        import starlette  # noqa: F401
-        import uvicorn  # noqa: F401
-        import websockets  # noqa: F401
-    except ImportError as exc:
-        raise UsageError(
-            f"synxray serve needs the serve extra ({exc.name} is missing): pip install torch==2.13.0 -e '.[serve]'"
-        ) from None
-    from synxray.serve.app import allowed_hosts_for, bind_socket, create_app, make_server
-    from synxray.serve.simulator import Simulator
-
     if not 0 <= args.port <= 65535:
         raise UsageError(f"--port {args.port} is out of range; use 0..65535")
     if not 16 <= args.max_size <= 4096:
@@ -95,7 +99,33 @@ def run(args) -> int:
         raise UsageError(f"--budget-ms {args.budget_ms:g} is out of range; use 1..10000")
     if not 16 <= args.size <= args.max_size:
         raise UsageError(f"--size {args.size} is out of range; use 16..{args.max_size} (--max-size)")
-    hosts = allowed_hosts_for(args.host, args.allow_host)  # an allow-list whatever the bind address
+    if not 1 <= args.idle_timeout <= 3600:  # NaN fails too
+        raise UsageError(f"--idle-timeout {args.idle_timeout:.6g} is out of range; use 1..3600 seconds")
+    if not 1 <= args.max_connections <= 65536:
+        raise UsageError(f"--max-connections {args.max_connections} is out of range; use 1..65536")
+    try:
+        import starlette  # noqa: F401
+        import uvicorn  # noqa: F401
+        import websockets  # noqa: F401
+    except ImportError as exc:
+        raise UsageError(
+            f"synxray serve needs the serve extra ({exc.name} is missing): pip install torch==2.13.0 -e '.[serve]'"
+        ) from None
+    from synxray.serve.app import (
+        allowed_hosts_for,
+        bind_socket,
+        create_app,
+        make_server,
+        new_token,
+        reachable_address,
+    )
+    from synxray.serve.simulator import Simulator
+
+    remote = args.host not in _LOOPBACK
+    shown_host = reachable_address(args.host) if remote else args.host
+    # an allow-list whatever the bind address; the printed address is one of its names
+    hosts = allowed_hosts_for(args.host, [*args.allow_host, *([shown_host] if remote else [])])
+    token = new_token() if remote else None  # reachable from other machines: the URL carries a secret
     from synxray._shared.progress import quiet, stage
 
     sock = bind_socket(args.host, args.port)  # a busy port fails before the CT loads
@@ -115,23 +145,28 @@ def run(args) -> int:
         )
         sim.render(sim.defaults)  # compile the kernels before the first page asks
         sim.warm_levels()  # build the preview levels and compile their kernels too
-        server = make_server(create_app(sim, allowed_hosts=hosts))
-        host, port = sock.getsockname()[:2]
-        shown = f"[{host}]" if ":" in host else host
+        server = make_server(
+            create_app(sim, allowed_hosts=hosts, token=token),
+            idle_s=args.idle_timeout,
+            max_connections=args.max_connections,
+        )
+        port = sock.getsockname()[1]
+        shown = f"[{shown_host}]" if ":" in shown_host else shown_host
         quiet()  # ready: no more status lines while it serves
-        if args.host not in _LOOPBACK:
+        if remote:
             print(
-                f"synxray serve: warning: listening on {args.host}: anyone who can reach this address can "
-                "use the simulator",
+                f"synxray serve: listening on {args.host}: the address below carries an access token; "
+                "requests without it are refused (share it only with those who may use the simulator)",
                 file=sys.stderr,
             )
             print(
                 f"synxray serve: answering to Host {', '.join(hosts)} only (add names with --allow-host)",
                 file=sys.stderr,
             )
+        url = f"http://{shown}:{port}/" + (f"?token={token}" if token else "")
         print(
             f"synxray serve: {vol.shape[0]}x{vol.shape[1]}x{vol.shape[2]} voxels, backend {sim.backend}; "
-            f"open http://{shown}:{port}/ (Ctrl-C stops)",
+            f"open {url} (Ctrl-C stops)",
             flush=True,
         )
         # uvicorn re-raises the signal that stopped it once it has shut down; turn SIGTERM into the

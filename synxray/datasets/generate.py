@@ -10,8 +10,12 @@ into the fluoroscopy look ``255 - rint(clip(I, 0, 255))``, cuts the planned
 crops, writes every PNG atomically and returns the task's manifest records
 with their sha256 checksums.  The driver writes each finished task's records
 to ``.work/parts/<task>.jsonl`` (atomically); a rerun skips tasks that have a
-part, so a killed run resumes where it stopped.  When all parts exist the
-manifest is assembled in plan order and ``dataset.json`` is written last.
+part, so a killed run resumes where it stopped.  A part is checked before it is
+trusted (:func:`part_problem`: its records are the task's, its files exist with the
+recorded sha256); a damaged one is moved to ``.work/damaged/`` with a one-line note
+naming it, and its task runs again.  When all parts exist the manifest is assembled
+in plan order and ``dataset.json`` is written last.  A rerun of a finished build
+checks every file against the manifest (sha256) before it says there is nothing to do.
 
 Parallelism: ``workers=1`` runs in the calling process; more start that many
 ``spawn`` worker processes (Warp CPU launches run on one thread, and Warp is
@@ -66,12 +70,23 @@ from synxray.datasets.manifest import (
     dumps_record,
     read_header,
     sha256_bytes,
+    sha256_file,
+    verify_dataset,
     write_bytes_atomic,
     write_json_atomic,
     write_png,
 )
 
-__all__ = ["run_task", "prepare_volumes", "build", "check_output", "fluoroscopy", "physics_geometry", "physics_views"]
+__all__ = [
+    "run_task",
+    "prepare_volumes",
+    "build",
+    "check_output",
+    "part_problem",
+    "fluoroscopy",
+    "physics_geometry",
+    "physics_views",
+]
 
 _LOCK = threading.Lock()
 _PROJECTORS: dict = {}
@@ -523,6 +538,13 @@ def build(
         header = read_header(root)
         if header.get("config") != plan.config:
             raise ValueError(f"{str(root)!r} holds a finished dataset built with other settings; use a new folder")
+        problems = verify_dataset(root, check_images=False)  # "complete" only once every file matches its sha256
+        if problems:
+            raise ValueError(
+                f"{root} is a finished dataset, but {len(problems)} of its files do not match its manifest "
+                f"(first: {problems[0]}); run 'synxray dataset verify {root}' for the list, then build into a "
+                "new folder"
+            )
         return {"state": "complete", "views": 0, "files": 0, "tasks_run": 0, "seconds": 0.0, "images_per_s": 0.0}
     if lock_held:
         return _build(plan, root, volumes, images_dir, workers, scheduler, scheduler_timeout, progress, log, on_task)
@@ -555,6 +577,51 @@ def discard_empty_work(root, created: bool = False) -> None:
         pass  # best effort: the failure being reported matters more
 
 
+def part_problem(part: Path, task: dict, root: Path) -> str:
+    """What is wrong with a finished task's part file, or ``""`` when it can be trusted.
+
+    The part must be UTF-8 JSON lines, one record per planned record of ``task`` with the
+    same files, and every file it names must exist under ``root`` with the sha256 it records.
+    """
+    try:
+        lines = part.read_bytes().decode("utf-8").splitlines()
+    except UnicodeDecodeError as exc:
+        return f"byte {exc.start} is not UTF-8"
+    except OSError as exc:
+        return f"cannot be read ({exc.strerror or exc})"
+    records = []
+    for n, line in enumerate(lines, 1):
+        try:
+            records.append(json.loads(line))
+        except (ValueError, RecursionError) as exc:
+            return f"line {n} is not valid JSON: {str(exc).splitlines()[0][:80]}"
+    planned = task["records"]
+    if len(records) != len(planned):
+        return f"{len(records)} records where the task has {len(planned)}"
+    for n, (rec, want) in enumerate(zip(records, planned), 1):
+        if not isinstance(rec, dict) or rec.get("files") != want["files"] or not isinstance(rec.get("sha256"), dict):
+            return f"line {n} is not this task's record"
+        for key, rel in want["files"].items():
+            path = root / rel
+            if not path.is_file():
+                return f"{rel} is missing"
+            if sha256_file(path) != rec["sha256"].get(key):
+                return f"{rel} does not match its recorded sha256"
+    return ""
+
+
+def _set_aside(part: Path, work: Path) -> Path:
+    """Move a damaged part to ``work/damaged/`` under a name not taken yet; returns the new path."""
+    aside = work / "damaged"
+    aside.mkdir(parents=True, exist_ok=True)
+    n = 0
+    while (aside / f"{part.name}.{n}").exists():
+        n += 1
+    dest = aside / f"{part.name}.{n}"
+    os.replace(part, dest)
+    return dest
+
+
 def _build(plan, root, volumes, images_dir, workers, scheduler, scheduler_timeout, progress, log, on_task):
     work = root / ".work"
     plan_path = work / "plan.json"
@@ -570,7 +637,21 @@ def _build(plan, root, volumes, images_dir, workers, scheduler, scheduler_timeou
     swept = _sweep_tmp(root)
     parts = work / "parts"
     parts.mkdir(parents=True, exist_ok=True)
-    todo = [t for t in plan.tasks if not (parts / f"{t['id']}.jsonl").is_file()]
+    todo = []
+    for t in plan.tasks:
+        part = parts / f"{t['id']}.jsonl"
+        if not part.is_file():
+            todo.append(t)
+            continue
+        why = part_problem(part, t, root)
+        if why:
+            dest = _set_aside(part, work)
+            todo.append(t)
+            if log:
+                log(
+                    f"{part.relative_to(root)} is damaged ({why}); moved to {dest.relative_to(root)}, "
+                    f"its task runs again"
+                )
     resumed = len(todo) < len(plan.tasks)
     if log and resumed:
         log(

@@ -134,10 +134,21 @@ class BuildLock:
                     self.path.unlink()
                 continue
             try:
-                os.write(fd, body)
-                os.fsync(fd)
-            finally:
-                os.close(fd)
+                try:
+                    os.write(fd, body)
+                    os.fsync(fd)
+                finally:
+                    os.close(fd)
+            except BaseException as exc:
+                # a full disk (ENOSPC) or a read-only remount: leave no empty lock for the next build to doubt
+                with contextlib.suppress(OSError):
+                    self.path.unlink()
+                if isinstance(exc, OSError):
+                    raise OSError(
+                        f"cannot write the build lock {self.path}: {exc.strerror or exc}; free space or "
+                        "choose another output folder"
+                    ) from None
+                raise
             self.held = True
             return self
         raise FolderBusy(f"could not take the build lock {self.path}; another build keeps taking it")

@@ -35,12 +35,24 @@ from another origin (a web page elsewhere trying to reach this local
 server); requests are capped at
 :data:`synxray.serve.request.MAX_MESSAGE_BYTES` (answered with an error) and
 the WebSocket layer closes a connection on messages over 1 MiB.
+
+Connections: a connection that sends nothing for :data:`IDLE_S` seconds, or takes
+that long to send one HTTP request head (a slow-header client), is closed; a
+WebSocket page stays open through that because the server pings it every
+``IDLE_S / 3`` seconds and the browser answers.  At most :data:`MAX_CONNECTIONS`
+connections are open at once; one past the cap is answered 503 and closed at
+once (:func:`make_server`).  A server reachable from other machines
+(``--host`` other than loopback) also needs a random token (:func:`new_token`):
+the page is opened as ``/?token=...``, which sets a cookie for the page's
+own requests, and any request with neither is refused with 403.
 """
 
 from __future__ import annotations
 
 import asyncio
+import hmac
 import json
+import secrets
 import socket
 import sys
 import threading
@@ -48,8 +60,9 @@ import time
 import traceback
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
+from http.cookies import CookieError, SimpleCookie
 from importlib import resources
-from urllib.parse import urlsplit
+from urllib.parse import parse_qs, urlsplit
 
 from synxray.serve.request import RequestError, parse_request
 from synxray.serve.simulator import Simulator
@@ -62,7 +75,16 @@ __all__ = [
     "WS_MAX_BYTES",
     "LOOPBACK_HOSTS",
     "allowed_hosts_for",
+    "reachable_address",
+    "new_token",
+    "IDLE_S",
+    "MAX_CONNECTIONS",
 ]
+
+#: A connection that sends nothing for this long (s), or takes this long for one request head, is closed.
+IDLE_S = 30.0
+#: Most connections open at once (HTTP and WebSocket together); more are answered 503 and closed.
+MAX_CONNECTIONS = 256
 
 #: Two gaps this short (s) between three requests make a drag: preview first.
 DRAG_S = 0.25
@@ -263,11 +285,69 @@ class _HostAllowList:
         await PlainTextResponse("Invalid host header", status_code=400)(scope, receive, send)
 
 
-def create_app(sim: Simulator, allowed_hosts=LOOPBACK_HOSTS):
+def new_token() -> str:
+    """A random access token for a server reachable from other machines (128 bits, URL-safe text)."""
+    return secrets.token_urlsafe(16)
+
+
+class _TokenGate:
+    """ASGI middleware: answer only requests carrying ``token`` (query ``?token=`` or the cookie it sets), else 403.
+
+    A request with the token in its query gets a ``SameSite=Strict`` cookie, so the page's own
+    requests (``/sim.js``, the ``/ws`` WebSocket) need not repeat it.
+    """
+
+    def __init__(self, app, token: str):
+        self.app = app
+        self.token = token.encode()
+
+    def _ok(self, value) -> bool:
+        return isinstance(value, str) and hmac.compare_digest(value.encode(), self.token)
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        from starlette.datastructures import Headers
+        from starlette.responses import PlainTextResponse
+
+        port = (scope.get("server") or ("", 0))[1]
+        name = f"synxray_token_{port}"  # cookies are per host, not per port: one name per server
+        query = (parse_qs(scope.get("query_string", b"").decode("latin-1")).get("token") or [None])[0]
+        cookie = None
+        try:
+            jar = SimpleCookie(Headers(scope=scope).get("cookie", ""))
+            cookie = jar[name].value if name in jar else None
+        except CookieError:
+            pass
+        if self._ok(query):
+            if scope["type"] == "http":
+                set_cookie = f"{name}={self.token.decode()}; Path=/; HttpOnly; SameSite=Strict".encode()
+
+                async def send_with_cookie(message):
+                    if message["type"] == "http.response.start":
+                        message = {**message, "headers": [*message.get("headers", []), (b"set-cookie", set_cookie)]}
+                    await send(message)
+
+                await self.app(scope, receive, send_with_cookie)
+                return
+            await self.app(scope, receive, send)
+            return
+        if self._ok(cookie):
+            await self.app(scope, receive, send)
+            return
+        await PlainTextResponse(
+            "This simulator needs its access token: open the address 'synxray serve' printed (it ends in ?token=...)",
+            status_code=403,
+        )(scope, receive, send)
+
+
+def create_app(sim: Simulator, allowed_hosts=LOOPBACK_HOSTS, token: str | None = None):
     """The Starlette app serving the page, its static files and the ``/ws`` WebSocket for ``sim``.
 
     ``allowed_hosts``: the names the ``Host`` header may carry (:func:`allowed_hosts_for`; ``["*"]``:
-    any, for tests only).
+    any, for tests only).  ``token``: when given, every request must carry it (:func:`new_token`;
+    the page's ``?token=`` sets a cookie for the rest), else 403.
     """
     from contextlib import asynccontextmanager
 
@@ -330,9 +410,10 @@ def create_app(sim: Simulator, allowed_hosts=LOOPBACK_HOSTS):
         Route("/favicon.ico", no_icon),
         WebSocketRoute("/ws", ws_endpoint),
     ]
-    return Starlette(
-        routes=routes, lifespan=lifespan, middleware=[Middleware(_HostAllowList, allowed=list(allowed_hosts))]
-    )
+    middleware = [Middleware(_HostAllowList, allowed=list(allowed_hosts))]
+    if token is not None:
+        middleware.append(Middleware(_TokenGate, token=token))
+    return Starlette(routes=routes, lifespan=lifespan, middleware=middleware)
 
 
 def bind_socket(host: str, port: int) -> socket.socket:
@@ -352,36 +433,212 @@ def bind_socket(host: str, port: int) -> socket.socket:
     return sock
 
 
-def make_server(app, *, graceful_s: int = 2):
+def reachable_address(bind_host: str) -> str:
+    """An address other machines can use for a server bound to ``bind_host`` (for the URL it prints).
+
+    ``bind_host`` itself unless it is a wildcard (``0.0.0.0``, ``::``); then the address of the
+    interface this machine routes outwards through (no packet is sent), else the first
+    non-loopback address of its host name, else the host name.
+    """
+    host = bind_host.strip("[]")
+    if host not in _WILDCARD_BINDS:
+        return host
+    six = host == "::"
+    probe = ("2001:db8::1", 9) if six else ("192.0.2.1", 9)  # documentation addresses: nothing is sent
+    try:
+        with socket.socket(socket.AF_INET6 if six else socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.connect(probe)
+            addr = s.getsockname()[0].split("%")[0]
+        if addr and not addr.startswith("127.") and addr not in ("::1", "0.0.0.0", "::"):
+            return addr
+    except OSError:
+        pass
+    name = socket.gethostname()
+    try:
+        for ai in socket.getaddrinfo(name, None):
+            a = ai[4][0].split("%")[0]
+            if not a.startswith("127.") and a != "::1":
+                return a
+    except OSError:
+        pass
+    return name or "localhost"
+
+
+class _Limits:
+    """The shared state of a server's connection guards."""
+
+    def __init__(self, idle_s: float, max_connections: int):
+        self.idle_s, self.max_connections = float(idle_s), int(max_connections)
+        self.open: set = set()
+        self.refused = 0
+        self._said = -1e9
+
+    def note_refusal(self, now: float) -> None:
+        self.refused += 1
+        if now - self._said >= 60.0:  # one line a minute at most, however many are refused
+            self._said = now
+            print(
+                f"synxray serve: {len(self.open)} connections open, the cap (--max-connections "
+                f"{self.max_connections}); refusing new ones",
+                file=sys.stderr,
+                flush=True,
+            )
+
+
+class _TransportProxy:
+    """The transport as the guarded protocol sees it: a protocol switch (the WebSocket upgrade) goes
+    through the guard, so the guard keeps seeing every byte."""
+
+    def __init__(self, transport, guard):
+        self._transport, self._guard = transport, guard
+
+    def set_protocol(self, protocol):
+        self._guard._inner = protocol
+        self._guard._http = False
+
+    def get_protocol(self):
+        return self._guard._inner
+
+    def __getattr__(self, name):
+        return getattr(self._transport, name)
+
+
+class _Guard(asyncio.Protocol):
+    """Wraps uvicorn's HTTP protocol (and, after an upgrade, its WebSocket protocol) for one connection.
+
+    Closes the connection once nothing has been received for ``idle_s`` or, in HTTP, once a request
+    head has been arriving for ``idle_s`` without its blank line (a client that trickles header bytes);
+    refuses connections past ``max_connections`` with a 503.
+    """
+
+    def __init__(self, inner, limits: _Limits):
+        self._inner, self._limits = inner, limits
+        self._transport = None
+        self._timer = None
+        self._http = True
+        self._tail = b""
+        self._head_since = None
+        self._last = 0.0
+
+    def connection_made(self, transport):
+        loop = asyncio.get_running_loop()
+        lim = self._limits
+        if len(lim.open) >= lim.max_connections:
+            lim.note_refusal(loop.time())
+            transport.write(b"HTTP/1.1 503 Service Unavailable\r\nConnection: close\r\nContent-Length: 0\r\n\r\n")
+            transport.close()
+            return
+        lim.open.add(self)
+        self._transport = transport
+        self._loop = loop
+        self._last = self._head_since = loop.time()
+        self._inner.connection_made(_TransportProxy(transport, self))
+        self._timer = loop.call_later(lim.idle_s, self._check)
+
+    def _check(self):
+        self._timer = None
+        if self._transport is None or self._transport.is_closing():
+            return
+        now, idle = self._loop.time(), self._limits.idle_s
+        due = self._last + idle
+        if self._http and self._head_since is not None:
+            due = min(due, self._head_since + idle)
+        if now >= due:
+            self._transport.close()  # the protocol's connection_lost follows and cleans up
+            return
+        self._timer = self._loop.call_later(due - now, self._check)
+
+    def data_received(self, data):
+        now = self._loop.time()
+        self._last = now
+        if self._http:
+            if self._head_since is None:
+                self._head_since = now  # the first byte of a new request head
+            buf = self._tail + data
+            end = buf.rfind(b"\r\n\r\n")
+            if end >= 0:  # a head is complete; bytes after it start the next one
+                rest = buf[end + 4 :]
+                self._head_since = now if rest else None
+                self._tail = rest[-3:]
+            else:
+                self._tail = buf[-3:]
+        self._inner.data_received(data)
+
+    def eof_received(self):
+        return self._inner.eof_received() if self._transport is not None else None
+
+    def connection_lost(self, exc):
+        if self._transport is None:
+            return  # refused at the cap: the inner protocol never saw the connection
+        self._limits.open.discard(self)
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        self._inner.connection_lost(exc)
+
+    def pause_writing(self):
+        self._inner.pause_writing()
+
+    def resume_writing(self):
+        self._inner.resume_writing()
+
+
+def make_server(app, *, graceful_s: int = 2, idle_s: float = IDLE_S, max_connections: int = MAX_CONNECTIONS):
     """A ``uvicorn.Server`` for ``app`` (quiet logs, WebSocket messages capped at :data:`WS_MAX_BYTES`).
 
     Run it with ``server.run(sockets=[bind_socket(host, port)])``; it stops
     on SIGINT/SIGTERM (or ``server.should_exit = True``), closing open
-    connections within ``graceful_s`` seconds.
+    connections within ``graceful_s`` seconds.  A connection idle for ``idle_s``
+    seconds (or that long on one request head) is closed; WebSockets are pinged
+    every ``idle_s / 3`` seconds so an open page is never idle; at most
+    ``max_connections`` are open at once (see the module notes).
     """
     import uvicorn
 
+    if not (idle_s > 0 and max_connections >= 1):
+        raise ValueError(f"idle_s must be > 0 and max_connections >= 1, got {idle_s!r}, {max_connections!r}")
     config = uvicorn.Config(
         app,
         log_level="warning",
         ws="websockets-sansio",
         ws_max_size=WS_MAX_BYTES,
-        ws_ping_interval=None,
+        ws_ping_interval=idle_s / 3.0,
+        ws_ping_timeout=idle_s,
+        timeout_keep_alive=max(1, min(5, int(idle_s))),
         timeout_graceful_shutdown=graceful_s,
         lifespan="on",
         access_log=False,
     )
-    return uvicorn.Server(config)
+    config.load()
+    inner_cls, limits = config.http_protocol_class, _Limits(idle_s, max_connections)
+
+    def guarded(**kw):
+        return _Guard(inner_cls(**kw), limits)
+
+    config.http_protocol_class = guarded
+    server = uvicorn.Server(config)
+    server.synxray_limits = limits  # for tests and status: open connections, refusals
+    return server
 
 
 @contextmanager
-def serve_in_thread(sim: Simulator, host: str = "127.0.0.1", port: int = 0, *, timeout_s: float = 30.0):
+def serve_in_thread(
+    sim: Simulator,
+    host: str = "127.0.0.1",
+    port: int = 0,
+    *,
+    timeout_s: float = 30.0,
+    idle_s: float = IDLE_S,
+    max_connections: int = MAX_CONNECTIONS,
+    token: str | None = None,
+):
     """Run the simulator's server on a background thread (notebooks, tests); yields ``"host:port"``.
 
+    ``idle_s``, ``max_connections`` as in :func:`make_server`, ``token`` as in :func:`create_app`.
     The server stops (open connections closed) when the ``with`` block ends.
     """
     sock = bind_socket(host, port)
-    server = make_server(create_app(sim))
+    server = make_server(create_app(sim, token=token), idle_s=idle_s, max_connections=max_connections)
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="synxray-serve", daemon=True)
     thread.start()
     try:
