@@ -152,6 +152,34 @@ def _rescale(ds, path: Path, tag: str, default: float) -> float:
 
 
 def _read_dicom_folder(folder: Path, series) -> _Raw:
+    groups, skipped = _scan_folder(folder)
+    uid, items = _pick_series(folder, groups, series)
+    p0, ds0 = items[0]
+    size0 = _common_grid(items, uid)
+    items, positions, directions, sorted_by, tilt, dz = _order_slices(items, uid)
+    ps = _pixel_spacing(ds0, p0, uid)
+    # before any pixel is decoded: what the headers claim against the files and the memory limit
+    _check_claims(items, size0, uid)
+    hu = _hu_volume(items, size0)
+    meta = {
+        "format": "dicom",
+        "path": str(folder),
+        "series_uid": uid,
+        "modality": str(getattr(ds0, "Modality", "")),
+        "patient_position": str(getattr(ds0, "PatientPosition", "")),
+        "sorted_by": sorted_by,
+        "files": [p.name for p, _ in items],
+        "slice_positions_mm": None if positions is None else [float(v) for v in positions],
+        "gantry_tilt_deg": tilt,
+        "skipped_files": skipped,
+        "direction_lps": None if directions is None else directions.tolist(),
+    }
+    return _Raw(hu, True, (dz, float(ps[0]), float(ps[1])), positions, directions, meta)
+
+
+def _scan_folder(folder: Path):
+    """``(groups, skipped)``: the headers of the folder's image files by series UID
+    (``[(path, dataset), ...]``) and the names of the files passed over (not images, not DICOM)."""
     import pydicom
     from pydicom.errors import InvalidDicomError
 
@@ -196,6 +224,11 @@ def _read_dicom_folder(folder: Path, series) -> _Raw:
     if not groups:
         shown = ", ".join(skipped[:3]) + (", ..." if len(skipped) > 3 else "")
         raise ValueError(f"{folder} holds no DICOM image files ({len(files)} files checked: {shown}); {_HINT}")
+    return groups, skipped
+
+
+def _pick_series(folder: Path, groups: dict, series):
+    """``(uid, items)``: the series asked for (or the only one), with at least 2 single-frame slices."""
 
     def describe(uid):
         ds0 = groups[uid][0][1]
@@ -226,7 +259,11 @@ def _read_dicom_folder(folder: Path, series) -> _Raw:
                 f"{p.name} is a multi-frame DICOM; only series of single-frame slices are read "
                 "(convert it to NIfTI, e.g. with dcm2niix)"
             )
+    return uid, items
 
+
+def _common_grid(items, uid):
+    """The ``(rows, columns)`` every slice of the series has."""
     # one grid for all slices
     p0, ds0 = items[0]
     size0 = _grid(ds0, p0)
@@ -237,7 +274,18 @@ def _read_dicom_folder(folder: Path, series) -> _Raw:
                 f"unequal slice sizes in series {uid}: {p0.name} is {_rc(*size0)} but "
                 f"{p.name} is {_rc(*size)}; remove the odd slices or split the series"
             )
+    return size0
 
+
+def _order_slices(items, uid):
+    """``(items, positions, directions, sorted_by, tilt, dz)``: the slices ordered along the slice normal.
+
+    By ``ImagePositionPatient`` where every slice has it and ``ImageOrientationPatient``
+    (positions in mm along the normal, the LPS directions of the axes, the gantry tilt in
+    degrees, ``dz`` the median gap), else by ``InstanceNumber`` with the slice gap from the tags
+    (positions, directions and tilt ``None``).
+    """
+    p0, ds0 = items[0]
     # order the slices along the slice normal
     has_geometry = all("ImagePositionPatient" in ds and "ImageOrientationPatient" in ds for _, ds in items)
     directions = None
@@ -292,7 +340,11 @@ def _read_dicom_folder(folder: Path, series) -> _Raw:
             f"cannot order the slices of series {uid}: ImagePositionPatient and InstanceNumber "
             "are missing; pass a .npy volume with spacing instead"
         )
+    return items, positions, directions, sorted_by, tilt, dz
 
+
+def _pixel_spacing(ds0, p0, uid):
+    """Row and column spacing (mm) from ``PixelSpacing``, each within :data:`SPACING_RANGE`."""
     if getattr(ds0, "PixelSpacing", None) is None:
         raise ValueError(f"series {uid} has no PixelSpacing; pass spacing=(dz, dy, dx) in mm (CLI --spacing)")
     ps = _tag_numbers(ds0, p0, "PixelSpacing", 2, MAX_SPACING_MM, "row and column spacing in mm")
@@ -301,10 +353,11 @@ def _read_dicom_folder(folder: Path, series) -> _Raw:
             f"{p0.name}: PixelSpacing {_nums(ps)} mm is out of range; each must be in {SPACING_RANGE}; fix the "
             "file or pass spacing=(dz, dy, dx) in mm (CLI --spacing)"
         )
+    return ps
 
-    # before any pixel is decoded: what the headers claim against the files and the memory limit
-    _check_claims(items, size0, uid)
-    # pixel data to HU, per slice rescale
+
+def _hu_volume(items, size0):
+    """HU float32 ``(n, rows, columns)`` of the ordered slices, each with its own rescale."""
     hu = np.empty((len(items),) + size0, dtype=np.float32)
     for i, (p, ds) in enumerate(items):
         arr = _dicom_pixels(ds, p)
@@ -317,17 +370,4 @@ def _read_dicom_folder(folder: Path, series) -> _Raw:
                 f"{p.name}: RescaleSlope {_num(slope)} and RescaleIntercept {_num(intercept)} take pixels past "
                 f"float32 HU (|HU| at most {_num(MAX_HU)}); fix the rescale tags or remove the file"
             )
-    meta = {
-        "format": "dicom",
-        "path": str(folder),
-        "series_uid": uid,
-        "modality": str(getattr(ds0, "Modality", "")),
-        "patient_position": str(getattr(ds0, "PatientPosition", "")),
-        "sorted_by": sorted_by,
-        "files": [p.name for p, _ in items],
-        "slice_positions_mm": None if positions is None else [float(v) for v in positions],
-        "gantry_tilt_deg": tilt,
-        "skipped_files": skipped,
-        "direction_lps": None if directions is None else directions.tolist(),
-    }
-    return _Raw(hu, True, (dz, float(ps[0]), float(ps[1])), positions, directions, meta)
+    return hu
