@@ -216,6 +216,55 @@ def _write_stats(out: Path, stem: str, psnr, seeds, reference, note: str) -> lis
     return stats
 
 
+def _check_same_data(bases) -> None:
+    """Refuse arms (``[(config path, config), ...]``) whose data sections differ outside :data:`_TRAIN_ONLY`."""
+    data = None
+    for cpath, base in bases:
+        shared = {k: v for k, v in base["data"].items() if k not in _TRAIN_ONLY}
+        if data is None:
+            data = shared
+        elif shared != data:
+            diff = sorted(k for k in set(shared) | set(data) if shared.get(k) != data.get(k))
+            raise ValueError(
+                f"{cpath}: its data section differs from the first config's in {diff}; arms must share "
+                f"the test set (only {', '.join(_TRAIN_ONLY)} may differ)"
+            )
+
+
+def _write_seeds(run: Path, seed, sample_seed, split_seed, data_seed) -> None:
+    """``run/seeds.json``: the run seed, the data sample and split seeds and the data-seed mode."""
+    from synxray._shared.atomic import write_text
+
+    record = {
+        "seed": int(seed),
+        "data_sample_seed": sample_seed,
+        "data_split_seed": split_seed,
+        "data_seed_mode": data_seed,
+    }
+    write_text(run / "seeds.json", json.dumps(record) + "\n")
+
+
+def _eval_missing(run: Path, cfg, rows, kernels, device, src, per_csv) -> list:
+    """``rows`` with the per-image PSNRs of every kernel they lack, evaluated now and written to ``per_csv``.
+
+    A campaign resumed with more kernels evaluates only those (else their PSNR lists stay empty).
+    """
+    todo = [k for k in kernels if not any(r["kernel"] == k for r in rows)]
+    if todo:
+        ev = _eval_run(run / "best.pt", cfg, todo, device, *(() if src is None else (src,)))
+        rows = rows + [
+            {"kernel": k, "index": str(i), "psnr": f"{p:.6f}", "bicubic_psnr": f"{b:.6f}"}
+            for k in todo
+            for i, (p, b) in enumerate(zip(ev[k]["net"], ev[k]["Bicubic"]))
+        ]
+        _write_csv(
+            per_csv,
+            [["kernel", "index", "psnr", "bicubic_psnr"]]
+            + [[r["kernel"], r["index"], r["psnr"], r["bicubic_psnr"]] for r in rows],
+        )
+    return rows
+
+
 def run_campaign(
     configs,
     seeds,
@@ -250,18 +299,9 @@ def run_campaign(
     out = Path(out)
     sources = [None] + ([test_source] if test_source is not None else [])
     psnr = {src: {k: {} for k in kernels} for src in sources}
-    names, data = [], None
+    names = []
     bases = [(cpath, load_config(cpath, overrides)) for cpath in configs]
-    for cpath, base in bases:  # all arms checked before any training
-        shared = {k: v for k, v in base["data"].items() if k not in _TRAIN_ONLY}
-        if data is None:
-            data = shared
-        elif shared != data:
-            diff = sorted(k for k in set(shared) | set(data) if shared.get(k) != data.get(k))
-            raise ValueError(
-                f"{cpath}: its data section differs from the first config's in {diff}; arms must share "
-                f"the test set (only {', '.join(_TRAIN_ONLY)} may differ)"
-            )
+    _check_same_data(bases)  # all arms checked before any training
     for cpath, base in bases:
         name = str(base["name"])
         names.append(name)
@@ -286,34 +326,8 @@ def run_campaign(
                     )
                 else:
                     _check_done_run(run, cfg)
-                from synxray._shared.atomic import write_text
-
-                write_text(
-                    run / "seeds.json",
-                    json.dumps(
-                        {
-                            "seed": int(seed),
-                            "data_sample_seed": sample_seed,
-                            "data_split_seed": int(d["seed"]),
-                            "data_seed_mode": data_seed,
-                        }
-                    )
-                    + "\n",
-                )
-                # a campaign resumed with more kernels evaluates only those (else their PSNR lists were empty: NaN stats)
-                todo = [k for k in kernels if not any(r["kernel"] == k for r in rows)]
-                if todo:
-                    ev = _eval_run(run / "best.pt", cfg, todo, device, *(() if src is None else (src,)))
-                    rows += [
-                        {"kernel": k, "index": str(i), "psnr": f"{p:.6f}", "bicubic_psnr": f"{b:.6f}"}
-                        for k in todo
-                        for i, (p, b) in enumerate(zip(ev[k]["net"], ev[k]["Bicubic"]))
-                    ]
-                    _write_csv(
-                        per_csv,
-                        [["kernel", "index", "psnr", "bicubic_psnr"]]
-                        + [[r["kernel"], r["index"], r["psnr"], r["bicubic_psnr"]] for r in rows],
-                    )
+                _write_seeds(run, seed, sample_seed, int(d["seed"]), data_seed)
+                rows = _eval_missing(run, cfg, rows, kernels, device, src, per_csv)
                 for k in kernels:
                     psnr[src][k].setdefault(name, []).append([float(r["psnr"]) for r in rows if r["kernel"] == k])
                     psnr[src][k].setdefault("Bicubic", []).append(
