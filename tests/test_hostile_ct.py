@@ -299,6 +299,25 @@ def test_sweep_grid_of_too_many_views_is_refused(tmp_path):
     )
 
 
+def test_sweep_block_is_sized_before_rendering(tmp_path):
+    # 10000 views per block of 256 x 256 float32 images, on the device and on the host: about 4.9 GiB
+    line = _refused(
+        tmp_path,
+        ["sweep", "phantom:8", "-o", "out/s", "--x", "0", "9999", "1", "--y", "0", "0", "1"]
+        + ["--detector", "256", "256", "--block", "10000"],
+        "--block 10000 views of 256 rows x 256 columns needs about 4.9 GiB, more than the limit of 1.0 GiB",
+    )
+    assert "a smaller --block" in line
+
+
+def test_render_angles_past_the_bound_are_refused(tmp_path):
+    _refused(
+        tmp_path,
+        ["render", "phantom:8", "-o", "out/a.png", "--angles", "1e308", "0"],
+        "--angles 1e+308 0: angles must be finite and at most 1e+06 degrees",
+    )
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # 7. accepted silently before: non-finite geometry, non-numeric dtypes, a geometry's defaults
 # ---------------------------------------------------------------------------------------------------------------

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+
+from synxray.commands import UsageError
 from synxray.commands._ct import add_input_args, add_projector_args, load_input, make_projector
 
 
@@ -31,6 +34,15 @@ def run(args) -> int:
     from synxray._shared.images import check_output_path, save_image
 
     out = check_output_path(args.output)  # fail before loading anything
+    if args.angles is not None:
+        from synxray.carm.geometry import MAX_DEG
+
+        if not all(math.isfinite(a) and abs(a) <= MAX_DEG for a in args.angles):
+            tx, ty = args.angles
+            raise UsageError(
+                f"--angles {tx:g} {ty:g}: angles must be finite and at most {MAX_DEG:g} degrees in magnitude "
+                "(the same bound as sweep's and a geometry's)"
+            )
     vol = load_input(args)
     proj = make_projector(vol, args)
     if args.angles is not None:

@@ -95,14 +95,19 @@ def run(args) -> int:
     if out.exists() and not out.is_dir():
         raise UsageError(f"output {out} exists and is not a folder; pass a folder path to -o")
     vol = load_input(args)
+
+    def check_block(h, w):  # each block is a float32 stack on the device and its host copy
+        check_memory(
+            8.0 * min(args.block, len(angles)) * h * w,
+            f"--block {args.block} views of {h} rows x {w} columns",
+            "use a smaller --block",
+        )
+
+    if not getattr(args, "geometry", None):  # the detector is known before the projector is built
+        check_block(*(tuple(args.detector) if args.detector is not None else vol.shape[1:]))
     proj = make_projector(vol, args)
     h, w = proj.detector_shape
-    # each block is a float32 stack on the device and its host copy
-    check_memory(
-        8.0 * min(args.block, len(angles)) * h * w,
-        f"--block {args.block} views of {h} rows x {w} columns",
-        "use a smaller --block",
-    )
+    check_block(h, w)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

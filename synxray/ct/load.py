@@ -5,7 +5,8 @@ Every loader ends in the same pipeline (SPEC 1 and 3):
 1. the file's own voxel array ``[n, h, w]`` with axis 0 its slice axis
    (DICOM: slices sorted along the slice normal; NIfTI: voxel axes (k, j, i)),
    values in Hounsfield units (or 8-bit gray for PNG/TIFF stacks and uint8 ``.npy``);
-2. linear interpolation along axis 0, to isotropic voxels or by an insertion count;
+2. linear interpolation along axis 0, to isotropic voxels or by an insertion count
+   (the output's slice count is computed, and checked against the memory limit, first);
 3. reorientation to a patient view (a permutation and flips of the axes,
    chosen from the DICOM/NIfTI patient orientation), so that the projector's
    angles (0, 0) -- rays along axis 0 -- give that view;
@@ -414,8 +415,14 @@ def load_ct(
     ValueError
         For an empty folder, files that are not a volume
         (non-DICOM, a single slice, mixed series, truncated files, unequal
-        slice sizes, NaN values, a missing decoder) and invalid options; the
-        message is one line naming the problem and the fix.
+        slice sizes, NaN values, complex or non-numeric voxel types, a missing
+        decoder), geometry that is not finite or out of range (voxel spacing
+        outside 1e-6..1000 mm, positions past 1e9 mm, orientations that are
+        not unit vectors, rescales past float32), invalid options, and an
+        interpolated volume whose size (computed before it is allocated)
+        exceeds :func:`synxray._shared.memory.memory_limit` or the kernels'
+        2**31 - 1 voxels; the message is one line naming the file, tag or
+        option, the valid range and the fix.
 
     Notes
     -----
