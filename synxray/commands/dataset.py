@@ -239,7 +239,7 @@ def _report(kind, out, plan, summary) -> None:
 
 
 def run(args) -> int:
-    from synxray.datasets import build, check_output, prepare_volumes, read_header, resolve_patients
+    from synxray.datasets import check_output
 
     if args.kind == "verify":
         return _verify(args.folder)
@@ -255,33 +255,46 @@ def run(args) -> int:
         log=_log,
     )
     if args.kind == "xray":
-        from synxray.datasets import plan_xray
-        from synxray.datasets.sources import list_radiographs
+        return _run_xray(args, out, opts)
+    return _run_ct(args, out, state, opts)
 
-        names = [p.name for p in list_radiographs(args.images)]
-        if len(names) < 2:
-            raise UsageError(f"--images {args.images!r} holds {len(names)} radiographs; at least 2 are needed")
-        auto = max(0, min(23, (len(names) - 2) // 5))
-        if args.test_groups is None and args.limit is not None and args.limit < auto:
-            args.test_groups = args.limit
-            _log(
-                f"--limit {args.limit}: at most {args.limit} training pairs and {args.limit} of {auto} test "
-                "groups (pass --test-groups to choose)"
-            )
-        plan = plan_xray(
-            names,
-            seed=args.seed,
-            image_size=args.image_size,
-            crop=args.crop_size,
-            kernel=args.kernel,
-            limit=args.limit,
-            test_groups=args.test_groups,
-            block=args.block,
-            images_dir=args.images,
+
+def _run_xray(args, out: Path, opts: dict) -> int:
+    """``synxray dataset xray``: plan the radiograph pairs and build them."""
+    from synxray.datasets import build, plan_xray
+    from synxray.datasets.sources import list_radiographs
+
+    names = [p.name for p in list_radiographs(args.images)]
+    if len(names) < 2:
+        raise UsageError(f"--images {args.images!r} holds {len(names)} radiographs; at least 2 are needed")
+    auto = max(0, min(23, (len(names) - 2) // 5))
+    if args.test_groups is None and args.limit is not None and args.limit < auto:
+        args.test_groups = args.limit
+        _log(
+            f"--limit {args.limit}: at most {args.limit} training pairs and {args.limit} of {auto} test "
+            "groups (pass --test-groups to choose)"
         )
-        summary = build(plan, out, images_dir=args.images, **opts)
-        _report("xray", out, plan, summary)
-        return 0
+    plan = plan_xray(
+        names,
+        seed=args.seed,
+        image_size=args.image_size,
+        crop=args.crop_size,
+        kernel=args.kernel,
+        limit=args.limit,
+        test_groups=args.test_groups,
+        block=args.block,
+        images_dir=args.images,
+    )
+    summary = build(plan, out, images_dir=args.images, **opts)
+    _report("xray", out, plan, summary)
+    return 0
+
+
+def _run_ct(args, out: Path, state: str, opts: dict) -> int:
+    """``synxray dataset refsr|sisr``: report a finished build, or check every option, read the CTs and build."""
+    from synxray.datasets import build, prepare_volumes, read_header, resolve_patients
+
+    progress = opts["progress"]
     if state == "complete":
         cfg = read_header(out).get("config", {})
         if cfg.get("recipe") != args.kind or cfg.get("cts") != [str(c) for c in args.ct]:
