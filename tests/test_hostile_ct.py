@@ -378,12 +378,14 @@ def test_geometry_without_sid_prints_the_defaults_it_took(tmp_path, capsys):
     assert out.exists()
 
 
-def test_interpolation_matches_a_per_slice_reference():
-    # the blocked interpolation against the plain formula a + f (b - a), slice by slice in float32
+@pytest.mark.parametrize("shape", [(6, 5, 4), (6, 256, 256)], ids=["blocked", "slice-loop"])
+def test_interpolation_matches_a_per_slice_reference(shape):
+    # both paths (blocks of small slices, one large slice at a time) against the plain formula a + f (b - a),
+    # slice by slice in float32, exactly a and b at f = 0 and 1
     from synxray.ct.load import _interp_slices
 
     rng = np.random.default_rng(3)
-    data = (rng.random((6, 5, 4)) * 3000 - 1000).astype(np.float32)
+    data = (rng.random(shape) * 3000 - 1000).astype(np.float32)
     u = np.concatenate([np.arange(0, 5.01, 0.3), [5.0, 0.0, 4.999]])
     got = _interp_slices(data, u)
     for m, t in enumerate(u):

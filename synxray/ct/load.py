@@ -95,13 +95,28 @@ _MAX_INSERT = 2**31 - 1
 def _interp_slices(data: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Linear interpolation along axis 0 at fractional slice indices ``u`` (float32 out).
 
-    ``a + f * (b - a)`` in float32 per voxel, exactly ``a`` at ``f = 0`` and ``b`` at ``f = 1``;
-    output slices go in blocks of about 4 M voxels, so a million thin slices take one NumPy
-    pass per block, not a Python step each.
+    ``a + f * (b - a)`` in float32 per voxel, exactly ``a`` at ``f = 0`` and ``b`` at ``f = 1``.
+    Large slices go one at a time (views of the input, no copies); small ones in blocks of
+    about 4 M voxels, so a million thin slices take a few NumPy passes, not a Python step each.
     """
     n = data.shape[0]
     out = np.empty((len(u),) + data.shape[1:], dtype=np.float32)
-    per = max(1, (1 << 22) // max(1, math.prod(data.shape[1:])))
+    voxels = max(1, math.prod(data.shape[1:]))
+    if voxels >= _SLICE_LOOP_VOXELS:
+        tmp = np.empty(data.shape[1:], dtype=np.float32)
+        for m, t in enumerate(u):
+            i0 = min(int(math.floor(t)), n - 2)
+            f = float(t - i0)
+            if f == 0.0:
+                out[m] = data[i0]
+            elif f == 1.0:
+                out[m] = data[i0 + 1]
+            else:
+                np.subtract(data[i0 + 1], data[i0], out=tmp, dtype=np.float32)
+                tmp *= np.float32(f)
+                np.add(tmp, data[i0], out=out[m], dtype=np.float32)
+        return out
+    per = max(1, (1 << 22) // voxels)
     for s0 in range(0, len(u), per):
         t = np.asarray(u[s0 : s0 + per], dtype=np.float64)
         i0 = np.minimum(np.floor(t).astype(np.intp), n - 2)
@@ -114,6 +129,10 @@ def _interp_slices(data: np.ndarray, u: np.ndarray) -> np.ndarray:
         blk[f == 0.0] = a[f == 0.0]
         blk[f == 1.0] = b[f == 1.0]
     return out
+
+
+#: Voxels per slice from which :func:`_interp_slices` loops over slices (the Python step is then negligible).
+_SLICE_LOOP_VOXELS = 1 << 16
 
 
 def _window_kernel():
