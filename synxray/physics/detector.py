@@ -104,6 +104,15 @@ def detect(
     sdd = _check_number("sdd_mm", sdd_mm, positive=True)
     area = _check_number("pixel_area_mm2", pixel_area_mm2, positive=True)
     chunk = _check_number("chunk_mb", chunk_mb, positive=True)
+    mu, w = _energy_weights(spectrum, mass_mu, k, mas, sdd, area, response)
+    flat = float(w.sum())
+    L, out_shape, torch_in = _flat_paths(path_lengths, mu.shape[0])
+    return Detection(_expected_signal(mu, w, L, torch_in, chunk).reshape(out_shape), flat)
+
+
+def _energy_weights(spectrum, mass_mu, k, mas, sdd, area, response):
+    """``(mu (M, E), w (E,))``: mass attenuation per material and energy bin (cm^2/g) and each bin's weight,
+    photons per pixel times ``E**k`` times the detector response."""
     E = spectrum.energies_kev.size
     mu = np.asarray(mass_mu, dtype=np.float64)
     if mu.ndim == 1:
@@ -118,9 +127,11 @@ def detect(
         if r.shape != (E,) or not np.all(np.isfinite(r)) or np.any(r < 0) or np.any(r > 1):
             raise ValueError(f"response must be ({E},) values in [0, 1]")
         w = w * r
-    flat = float(w.sum())
-    M = mu.shape[0]
+    return mu, w
 
+
+def _flat_paths(path_lengths, M):
+    """``(L, out_shape, torch_in)``: path lengths as ``(M, P)`` pixels (float64 NumPy, or a float torch tensor)."""
     torch_in = _is_torch(path_lengths)
     if torch_in:
         import torch
@@ -141,14 +152,22 @@ def detect(
     if L.ndim == 4:
         L = L.permute(1, 0, 2, 3) if torch_in else np.moveaxis(L, 1, 0)
     L = L.reshape(M, -1)
-    P = L.shape[1]
     bad = (~torch.isfinite(L)).any() | (L < 0).any() if torch_in else (not np.all(np.isfinite(L)) or np.any(L < 0))
     if bool(bad):
         raise ValueError("path_lengths must be finite and >= 0 (g/cm^2)")
-    itemsize = 8 if (not torch_in or L.dtype == torch.float64) else 4
+    return L, out_shape, torch_in
+
+
+def _expected_signal(mu, w, L, torch_in, chunk):
+    """``sum_e w_e exp(-sum_m mu[m, e] L[m, p])`` per pixel ``p``, energy bins in chunks of at most ``chunk`` MiB."""
+    P = L.shape[1]
+    E = mu.shape[1]
+    itemsize = L.element_size() if torch_in else 8  # float32 or float64
     eb = max(1, int(chunk * 2**20 // (max(P, 1) * itemsize)))
 
     if torch_in:
+        import torch
+
         mu_t = torch.as_tensor(mu, dtype=L.dtype, device=L.device)
         w_t = torch.as_tensor(w, dtype=L.dtype, device=L.device)
         acc = torch.zeros(P, dtype=L.dtype, device=L.device)
@@ -156,7 +175,7 @@ def detect(
             A = torch.mm(mu_t[:, a : a + eb].T, L)  # (e, P) exponents, in place from here on
             A.neg_().exp_()
             acc.addmv_(A.T, w_t[a : a + eb])
-        return Detection(acc.reshape(out_shape), flat)
+        return acc
     acc = np.zeros(P)
     buf = np.empty((min(eb, E), P))
     for a in range(0, E, eb):
@@ -165,7 +184,7 @@ def detect(
         np.negative(A, out=A)
         np.exp(A, out=A)
         acc += w[a : a + eb] @ A
-    return Detection(acc.reshape(out_shape), flat)
+    return acc
 
 
 # -- display looks --------------------------------------------------------------------------------
