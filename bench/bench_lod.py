@@ -60,17 +60,11 @@ def _gray_rmse(a, b):
 
 
 def _counts(proj, g, L):
-    """The counts ``D`` of ``g`` at level ``L`` from the projector's cache, (H * W,) float64 in fine voxels per
-    pixel / d**2 (the accumulator as the projector reads it back: ``_host_image`` drops Warp's padding)."""
-    if L == 0:
-        keys = [k for k in proj._counts if len(k) == 4 and k[0] == g]  # (geometry, sub, mode, counts)
-        wscale = g.sid**2 if g.projection == "cone" else 1.0
-        scale = wscale * np.prod(proj.supersample_for(g))
-    else:
-        keys = [k for k in proj._counts if len(k) == 5 and k[0] == g and k[3] == L]  # (geometry, sub, mode, L, counts)
-        scale = np.prod(keys[-1][1])
-    D = proj._host_image(proj._counts[keys[-1]], g.detector_shape)
-    return np.asarray(D, dtype=np.float64).reshape(-1) / scale
+    """The counts ``D`` of ``g`` at level ``L`` (:meth:`CarmProjector.lut_counts`), (H * W,) float64 in fine
+    voxels per pixel / d**2: level 0 carries the footprint weight ``sid**2`` and both carry the split."""
+    wscale = g.sid**2 if (L == 0 and g.projection == "cone") else 1.0
+    scale = wscale * np.prod(proj.supersample_for(g, lod=L))
+    return np.asarray(proj.lut_counts(g, lod=L), dtype=np.float64).reshape(-1) / scale
 
 
 def reference_integral(mu64, spacing, g, stride, step_frac):

@@ -66,7 +66,7 @@ def projectors(hu, spacing, device="cpu"):
 
     step = 0.5 * min(spacing)
     att = CarmProjector(hu, model="attenuation", method="ray", spacing=spacing, device=device)
-    assert abs(att._ray.step - step) < 1e-12
+    assert abs(att.renderer.projector(0).step - step) < 1e-12
     phys = CarmProjector(
         hu, model="physics", spacing=spacing, device=device, step=step, spectrum=default_spectrum(120.0)
     )
@@ -85,7 +85,7 @@ def projectors(hu, spacing, device="cpu"):
     )
     return {
         "attenuation (1 channel)": att.render,
-        "path lengths (4 materials)": lambda g: phys._physics.path_lengths([g]),
+        "path lengths (4 materials)": lambda g: phys.renderer.projector(0).path_lengths([g]),
         "physics, 120 kVp, 236 bins": phys.render,
         "physics, 2 keV bins + noise, blur, scatter": fancy.render,
         **kernels_only(att, phys),
@@ -114,12 +114,12 @@ def kernels_only(att, phys):
         return rays[g]
 
     def one(g):
-        r = att._ray
+        r = att.renderer.projector(0)
         _, _, wo, wd, out = _rays(g)
         ray_warp.integrate(r._mu, r.spacing, wo, wd, r.method, r.step, r.box, out, r.threads, fast=True)
 
     def four(g):
-        p = phys._physics
+        p = phys.renderer.projector(0)
         o, d = _rays(g)[:2]
         material_warp.path_lengths(p._vol, p.spacing, o, d, p.step, threads=p.threads)
 

@@ -649,7 +649,7 @@ def test_warp_cpu_threads_are_deterministic_and_match_the_reference():
     imgs = {}
     for t in (1, 3, 3, 4):
         proj = CarmProjector(gray, spacing=spacing, air_hu=None, threads=t, device="cpu", backend="warp")
-        assert len(proj._setup(_REF_GEOM)[1]) == t  # one private accumulator per thread
+        assert len(proj.renderer.scratch(_REF_GEOM.detector_shape)[0]) == t  # one private accumulator per thread
         img = proj.render(_REF_GEOM).image.numpy()
         np.testing.assert_allclose(img, want, rtol=1e-5, atol=1e-5 * want.max())
         if t in imgs:

@@ -4,8 +4,10 @@ import numpy as np
 import pytest
 
 import synxray
+from synxray._shared.cache import COUNT_CACHE
+from synxray._shared.cache import CountCache as _CountCache
 from synxray.cli import main
-from synxray.parallel.projector import COUNT_CACHE, COUNT_CACHE_ENV, _CountCache
+from synxray.parallel.projector import COUNT_CACHE_ENV
 
 
 def test_budget_comes_from_the_environment_and_evicts_least_recent_first(monkeypatch):

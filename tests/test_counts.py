@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from synxray.carm import Geometry
-from synxray.carm.counts import box_chords, box_counts, hybrid_counts, shell_tiles, silhouette_band
+from synxray.carm.counts import box_chords, box_counts, shell_tiles, silhouette_band
 from synxray.carm.geometry import pixel_rays
 from synxray.carm.projector import CarmProjector
 
@@ -85,35 +85,27 @@ def test_hybrid_counts_are_exact_on_the_band_and_close_inside(backend_device, vi
     backend, device = backend_device
     g = _geometry(*view)
     vol = _volume()
-    P = CarmProjector(vol, model="lut", spacing=SPACING, air_hu=None, counts="exact", backend=backend, device=device)
+    kw = dict(model="lut", spacing=SPACING, air_hu=None, backend=backend, device=device)
+    E = CarmProjector(vol, counts="exact", **kw)
+    P = CarmProjector(vol, counts="box", **kw)
+    D_exact = E.lut_counts(g).astype(np.float64)
+    D = P.lut_counts(g).astype(np.float64)
+    tiles, voxels = P.last_count_tiles
+    assert tiles > 0 and voxels < np.prod(SHAPE)  # the shell only, not the box
     sub = P.supersample_for(g)
-    _, scratch, _, _ = P._setup(g)
     wscale = g.sid**2 if g.projection == "cone" else 1.0
-    fp = P._footprint(g, sub)
-    D_exact = P._host_image(P._counts_for(g, sub, 2, fp, wscale, scratch, None), g.detector_shape).astype(np.float64)
     chord = box_chords(g, SHAPE, SPACING)
     box = box_counts(g, SHAPE, SPACING, sub, wscale, chord=chord)
-    weighted = np.ones(g.detector_shape, dtype=bool)
-    Pm = g.matrix(SHAPE, SPACING)
-
-    def splat_tile(off, size):
-        Pt = Pm.copy()
-        Pt[:, 3] += Pm[:, :3] @ np.asarray(off, dtype=np.float64)
-        D = P._zeros(P._k.accumulator_size(g.detector_shape))
-        P._k.accumulate_counts(
-            P._tables(Pt, size, sub), sub, size, g.detector_shape, 2, fp, wscale, D, *P._parts(scratch)
-        )
-        return P._host_image(D, g.detector_shape).astype(np.float64)
-
-    D, band, tiles, voxels = hybrid_counts(box, chord, weighted, g, SHAPE, SPACING, splat_tile, 1.0)
-    assert tiles > 0 and voxels < np.prod(SHAPE)  # the shell only, not the box
-    assert band.any() and (band >= silhouette_band(chord, 2)).all()
+    # the band is where the hybrid differs from the closed form; it covers the silhouette's two pixels
+    band = (D != box.astype(np.float32)) | silhouette_band(chord, 2)
+    assert (band >= silhouette_band(chord, 2)).all() and band.any() and not band.all()
     # on the band: the exact splat (the shell's sum, to float32 rounding of a different summation order)
     np.testing.assert_allclose(D[band], D_exact[band], rtol=2e-4, atol=1e-3 * D_exact.max())
     # inside: the closed form, off the exact sums by the lattice's beat only
     # (random voxels up to every face at 1.2 px footprints, the worst case: measured medians 0.06-0.42 %, maxima
     # 6.2 %; the chest CT's lut image is 0.01-0.09 gray levels RMSE off, bench/RESULTS.md)
-    inner = ~band
+    band &= chord > 0
+    inner = ~band & (chord > 0)
     rel = np.abs(D[inner] - D_exact[inner]) / D_exact[inner]
     assert np.median(rel) < 0.005 and rel.max() < 0.10
     if view[:2] == (30, 15):
@@ -169,8 +161,8 @@ def test_gpu_branch_merges_the_band_on_the_device_with_the_same_image(monkeypatc
     a = host.render(g).image.numpy()
     monkeypatch.setattr(devices, "is_cpu", lambda device: False)
     gpu = CarmProjector(vol, model="lut", spacing=SPACING, air_hu=None, backend="warp", device="cpu")
-    assert gpu._cpu is False
-    monkeypatch.setattr(gpu._wp, "synchronize_device", lambda device=None: None)
+    assert gpu.renderer.backend.is_cpu is False
+    monkeypatch.setattr(gpu.renderer.backend.wp, "synchronize_device", lambda device=None: None)
     monkeypatch.setattr("torch.cuda.synchronize", lambda device=None: None)
     b = gpu.render(g).image.numpy()
     assert gpu.last_count_tiles[0] >= host.last_count_tiles[0] > 0

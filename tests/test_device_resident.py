@@ -43,7 +43,8 @@ import pytest
 import torch
 import warp
 
-from synxray._shared import devices
+from synxray._shared import cache, devices
+from synxray._shared.cache import CountCache
 
 ROOT = Path(__file__).resolve().parents[1]
 LIBRARY = tuple(str(ROOT / d) + "/" for d in ("synxray", "kernels", "sr"))
@@ -173,7 +174,9 @@ def device_path(monkeypatch):
     from synxray.parallel import projector as pp
 
     monkeypatch.setattr(devices, "is_cpu", lambda device: False)
-    monkeypatch.setattr(pp, "COUNT_CACHE", pp._CountCache())  # a cache of this test's own
+    own = CountCache()  # a cache of this test's own (the parallel and the C-arm projectors share it)
+    monkeypatch.setattr(pp, "COUNT_CACHE", own)
+    monkeypatch.setattr(cache, "COUNT_CACHE", own)
 
 
 def _phantom(n=12):
@@ -281,7 +284,7 @@ def _table_bound(proj, g, cold=True):
     rows = lambda shape: sum(int(n) * int(s) for n, s in zip(shape, sub))  # noqa: E731
     counts = 24 * rows(proj.shape)
     if getattr(proj, "counts", None) == "box":
-        counts += 2 * 4 * proj._k.accumulator_size(g.detector_shape) + 24 * rows(proj.shape) * 4
+        counts += 2 * 4 * proj.renderer.k.accumulator_size(g.detector_shape) + 24 * rows(proj.shape) * 4
     return 24 * rows(proj.crop_shape) + (counts if cold else 0)
 
 
@@ -307,7 +310,7 @@ def test_carm_views_stay_on_device(spy, device_path, monkeypatch, kw):
     )
     hu = _hu()
     proj = CarmProjector(hu, device="cpu", threads=1, lod=0, **kw)
-    assert proj._cpu is False
+    assert proj.method == "ray" or proj.renderer.backend.is_cpu is False
     g0, g1, g2 = _geoms()
     proj.render(g0)
     proj.render(g0)
@@ -319,16 +322,16 @@ def test_carm_views_stay_on_device(spy, device_path, monkeypatch, kw):
         out, ev = spy.frame(fn)
         _no_transfer(ev, f"{kw} {what}")
         up = sum(e.nbytes for e in _kinds(ev, H2D))
-        if proj._ray is not None:
+        if proj.method == "ray":
             assert up <= 144 * len(views), f"{what}: pose tables are 6 x 3 float64 a view, got {ev}"
         else:
             assert up <= sum(_table_bound(proj, g) for g in views), f"{what}: {ev}"
         assert out.image.device.type == "cpu" and torch.isfinite(out.image).all()
-    assert asked == ([True] * 5 if proj._ray is not None else []), asked
+    assert asked == ([True] * 5 if proj.method == "ray" else []), asked
     # the CUDA branch gives the host path's image
     monkeypatch.setattr(devices, "is_cpu", lambda device: True)
     host = CarmProjector(hu, device="cpu", threads=2, lod=0, **kw)
-    assert host._cpu is True
+    assert host.method == "ray" or host.renderer.backend.is_cpu is True
     host_img = host.render(g1).image
     np.testing.assert_allclose(proj.render(g1).image.numpy(), host_img.numpy(), rtol=2e-5, atol=1e-6)
 

@@ -279,12 +279,17 @@ def test_carm_honours_the_count_cache_variable(monkeypatch, capsys, tmp_path):
     vol = synxray.load_ct("phantom:16")
     g = Geometry(detector_shape=(32, 32), pixel_pitch=(1.0, 1.0))
     monkeypatch.setenv("SYNXRAY_COUNT_CACHE_MB", "0")  # 0 caches nothing
+    from synxray._shared.cache import COUNT_CACHE
+
     p = synxray.CarmProjector(vol, model="lut", backend="numba", splat="nearest")
+    p.clear_cache()
+    carm_keys = lambda: [k for k in COUNT_CACHE.keys() if k[0] == "carm"]  # noqa: E731
     a = p.render(g).image
-    assert len(p._counts) == 0
+    assert carm_keys() == []
     monkeypatch.setenv("SYNXRAY_COUNT_CACHE_MB", "64")
     b = p.render(g).image
-    assert len(p._counts) == 1 and np.array_equal(a.numpy(), b.numpy())
+    assert len(carm_keys()) == 1 and np.array_equal(a.numpy(), b.numpy())
+    p.clear_cache()
 
 
 # ---------------------------------------------------------------------------------------------------------------

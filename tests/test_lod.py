@@ -63,20 +63,20 @@ def test_projector_levels_against_float64():
     hu[5:30, 7:31, 3:33] = rng.uniform(-500, 1500, (25, 24, 30))  # an off-centre body: the crop is not aligned
     att = CarmProjector(hu, model="attenuation", device="cpu")
     lut = CarmProjector(hu, model="lut", device="cpu")
-    mu = att._ray.mu_host
+    mu = att.renderer.projector(0).mu_host
     for L in (1, 2):
-        np.testing.assert_allclose(att._level_host(L)["data"], _ref_mean(mu, L), rtol=2e-6, atol=1e-9)
-        st = lut._level(L)
-        S = np.zeros(st["shape"], np.float32)
-        lo = st["lo"]
-        d = st["data"]
+        np.testing.assert_allclose(att.field.full_level(L), _ref_mean(mu, L), rtol=2e-6, atol=1e-9)
+        st = lut.field.level(L)
+        S = np.zeros(st.shape, np.float32)
+        lo = st.lo
+        d = st.data
         S[lo[0] : lo[0] + d.shape[0], lo[1] : lo[1] + d.shape[1], lo[2] : lo[2] + d.shape[2]] = d
-        gray = lut._host if lut.backend == "warp" else lut._vol
+        gray = lut.field.level(0).crop
         full = np.zeros(lut.shape, np.uint8)
-        o, c = lut._offset, lut.crop_shape
+        o, c = lut.field.level(0).offset, lut.crop_shape
         full[o[0] : o[0] + c[0], o[1] : o[1] + c[1], o[2] : o[2] + c[2]] = gray
         np.testing.assert_allclose(S, _ref_sum(lut.lut.weights().astype(np.float64)[full], L), rtol=2e-6, atol=1e-6)
-        np.testing.assert_array_equal(st["counts"], _ref_sum(np.ones(lut.shape), L))
+        np.testing.assert_array_equal(st.counts, _ref_sum(np.ones(lut.shape), L))
 
 
 def _geom(**kw):
@@ -143,7 +143,7 @@ def test_ray_levels_integrate_over_the_native_box_only(backend_device):
     for L in (1, 2, 3):
         got = p.render(g, lod=L).integral.cpu().numpy().astype(np.float64)
         np.testing.assert_array_equal(got[outside], 0.0)  # before the fix: the tissue's full 64 mm chord
-        data = p._level_host(L)["data"]
+        data = p.field.full_level(L)
         pts = np.stack([np.full(c1.size, 31.5), c1.ravel(), c2.ravel()], axis=1)
         ref = (_level_field_ref(data, L, (1.0, 1.0, 1.0), pts) * 64.0).reshape(c1.shape)
         assert ref[~outside].max() > 1.0
@@ -277,18 +277,18 @@ def test_preview_rule_finest_level_then_largest_size():
     hu[16:48, 16:48, 16:48] = 300.0
     p = CarmProjector(hu, model="attenuation", device="cpu")
     g = Geometry(detector_shape=(256, 256), pixel_pitch=(0.5, 0.5))
-    assert p._ladder(g) == [(L, f) for L in range(0, p.max_level + 1) for f in (1, 2)]
+    assert p.preview_options(g) == [(L, f) for L in range(0, p.max_level + 1) for f in (1, 2)]
     det = g.detector_shape
     times = {(0, 1): 9.0, (0, 2): 5.0, (1, 1): 3.0, (1, 2): 0.9, (2, 1): 0.5, (2, 2): 0.2, (3, 1): 0.1, (3, 2): 0.1}
-    p._timing = {(det, o): t for o, t in times.items()}
+    p.preview_policy.timing = {(det, o): t for o, t in times.items()}
     pv = p.preview(g, budget_s=1.0)
     assert (pv.level, pv.geometry.detector_shape, pv.final) == (1, (128, 128), False)  # not (2, 256^2)
     assert pv.geometry.pixel_pitch == (1.0, 1.0)  # the same field of view
-    p._timing = {(det, o): t for o, t in times.items()}
+    p.preview_policy.timing = {(det, o): t for o, t in times.items()}
     pv = p.preview(g, budget_s=4.0)
     assert (pv.level, pv.geometry.detector_shape) == (1, (256, 256))
     # an untried better option is tried when the fitting one predicts it fits (x4 pixels, x2 per level)
-    p._timing = {(det, o): t for o, t in times.items() if o != (1, 2)}
+    p.preview_policy.timing = {(det, o): t for o, t in times.items() if o != (1, 2)}
     pv = p.preview(g, budget_s=2.0)  # (2, 1) fits at 0.5 s; (1, 2) predicted 0.5 * 1/4 * 2 = 0.25 s
     assert (pv.level, pv.geometry.detector_shape) == (1, (128, 128))
 

@@ -297,7 +297,7 @@ def test_default_spectrum_is_spekpy_120_kvp():
     from synxray.carm.physics import DEFAULT_FILTRATION, MONO_FLUENCE, default_spectrum
 
     proj = CarmProjector(np.zeros((6, 6, 6), np.float32), model="physics", device="cpu")
-    s = proj._physics.spectrum
+    s = proj.renderer.projector(0).spectrum
     assert s is default_spectrum() and s.kvp == 120.0 and s.filtration == DEFAULT_FILTRATION
     assert s.energies_kev.max() < 120.0
     np.testing.assert_allclose(s.total_fluence(), MONO_FLUENCE, rtol=1e-4)  # the CLI's --energy fluence

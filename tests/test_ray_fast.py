@@ -160,7 +160,7 @@ def test_skip_grid_with_axes_shorter_than_a_block(shape):
 
 def test_mu_of_hu_is_the_documented_expression_bit_for_bit():
     """The in-place HU -> mu of the projectors equals max(mu_w * (1 + HU / 1000), 0) in float32, bit for bit."""
-    from synxray.carm._volume import _mu_of_hu
+    from synxray.carm.volume import mu_of_hu as _mu_of_hu
 
     rng = np.random.default_rng(3)
     hu = rng.uniform(-2048, 3000, (7, 9, 11)).astype(np.float32)
@@ -254,9 +254,9 @@ def test_numba_is_the_ray_default_for_attenuation_and_is_accurate():
     mu = np.maximum(0.02 * (1.0 + hu.astype(np.float64) / 1000.0), 0.0)
     g = Geometry(detector_shape=(20, 20), pixel_pitch=(1.3, 1.3), projection="parallel")
     proj = CarmProjector(hu, model="attenuation", spacing=SPACING, backend="numba", air_hu=None)
-    assert proj.method == "ray" and proj._ray.backend == "numba"
+    assert proj.method == "ray" and proj.renderer.projector(0).backend == "numba"
     got = proj.render(g).integral.numpy()
-    ref = _reference(mu, SPACING, g, 1, "trilinear", proj._ray.step)
+    ref = _reference(mu, SPACING, g, 1, "trilinear", proj.renderer.projector(0).step)
     assert _rel(got, ref) < 1e-5
     splat = CarmProjector(hu, model="attenuation", spacing=SPACING, backend="numba", air_hu=None, method="splat")
     assert _rel(splat.render(g).integral.numpy(), ref) > 10 * _rel(got, ref)  # the old default was the splat

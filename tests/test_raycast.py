@@ -286,7 +286,7 @@ def test_carm_method_ray_on_numba_is_the_numba_ray_kernel(projection):
     )
     nb = CarmProjector(hu, model="attenuation", method="ray", backend="numba")
     wp_ = CarmProjector(hu, model="attenuation", method="ray", backend="warp", device="cpu")
-    assert nb._ray.backend == "numba" and wp_._ray.backend == "warp"
+    assert nb.renderer.projector(0).backend == "numba" and wp_.renderer.projector(0).backend == "warp"
     a, b = nb.render(g).integral.numpy(), wp_.render(g).integral.numpy()
     assert a.max() > 0.3
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)

@@ -93,25 +93,3 @@ def count_cache_limit() -> int:
     """Bytes a count cache may hold: ``$SYNXRAY_COUNT_CACHE_MB`` MiB (0 caches nothing), default 256 MiB."""
     mb = _env_number(COUNT_CACHE_ENV, "a size in MiB >= 0 (e.g. 1024; 0 caches nothing)", zero_ok=True)
     return int((COUNT_CACHE_DEFAULT_MB if mb is None else mb) * 2**20)
-
-
-def _nbytes(a) -> int:
-    n = getattr(a, "nbytes", None)
-    return int(n if n is not None else getattr(a, "capacity", 0))
-
-
-def trim_cache(cache: dict, incoming, max_items: int) -> bool:
-    """Evict the oldest entries of an insertion-ordered ``cache`` so ``incoming`` fits; False when it never fits.
-
-    The byte budget is :func:`count_cache_limit`; ``max_items`` bounds the count too.
-    """
-    limit, need = count_cache_limit(), _nbytes(incoming)
-    if need > limit:
-        return False
-    while cache and (len(cache) >= max_items or sum(_nbytes(v) for v in cache.values()) + need > limit):
-        cache.pop(next(iter(cache)))
-    return True
-
-
-# kept until synxray/carm/projector.py moves to check_memory
-_check_memory = check_memory

@@ -2,8 +2,8 @@
 
 ``D`` depends on the geometry only (every voxel of the box counts, air
 included), so in a live view, where every frame is a new pose, the exact
-count pass (one splat of every voxel of the box, seconds on a native CT) is
-the cost of every frame.  Conventions: voxel centres at ``index * spacing``
+count pass (one splat of every voxel of the box) is the cost of every
+frame.  Conventions: voxel centres at ``index * spacing``
 in the CT frame (mm), the box is the voxels' edges ``[-0.5, n - 0.5]`` per
 axis; pixels (H, W) as :class:`synxray.carm.Geometry`.
 
@@ -46,7 +46,6 @@ __all__ = [
     "box_counts",
     "silhouette_band",
     "shell_tiles",
-    "hybrid_counts",
     "TILE",
     "BAND_RADIUS",
     "MIN_CHORD",
@@ -238,27 +237,3 @@ def band_plan(chord, weighted, geometry, shape, spacing, footprint_px, radius=BA
         if r0 <= r1 and c0 <= c1 and sat[r1 + 1, c1 + 1] - sat[r0, c1 + 1] - sat[r1 + 1, c0] + sat[r0, c0] > 0:
             keep.append((off, size))
     return band, keep
-
-
-def hybrid_counts(box, chord, weighted, geometry, shape, spacing, splat_tile, footprint_px, **band):
-    """``D`` in closed form, with the exact splat on the silhouette band where the volume has weight (host arrays).
-
-    ``box``: the closed-form counts (:func:`box_counts`); ``splat_tile(offset,
-    size)`` returns the exact counts (H, W) of a lattice sub-box; the rest as
-    :func:`band_plan` (``band``: its ``radius`` and ``min_chord``).
-
-    Returns
-    -------
-    D : ndarray, float64 (H, W), or None
-        None when the shell would be the whole box (the caller counts exactly).
-    band : ndarray, bool (H, W)
-    tiles, voxels : int
-        Tiles splatted exactly, and the voxels in them.
-    """
-    mask, tiles = band_plan(chord, weighted, geometry, shape, spacing, footprint_px, **band)
-    if tiles is None:
-        return None, mask, 0, 0
-    shell = np.zeros(mask.shape, dtype=np.float64)
-    for off, size in tiles:
-        shell += splat_tile(off, size)
-    return np.where(mask, shell, box), mask, len(tiles), sum(int(np.prod(s)) for _, s in tiles)

@@ -33,9 +33,9 @@ the ray projector of a level clips its rays to the native box, ``[0, n /
 (:class:`synxray.carm.rays.RayProjector` ``clip``; a ray crossing that face
 may take one sample, half a cell of path, beyond it), and the attenuation
 splat weighs a partial cell by the part of it inside the native box (its mass
-is its mean times that volume).  Before this (issue 22) a level-2 view at LAO
-30 / CRA 15 of the chest CT was 7 % off native: rays grazing the padded face
-saw tissue where native sees air.  ``physics`` levels are not clipped yet.
+is its mean times that volume); without the clip, rays grazing the padded
+face would see tissue where native sees air.  ``physics`` levels are not
+clipped yet.
 ``lut``: an odd axis is padded with empty voxels (weight 0, count 0): a
 partial cell holds the sum and the count of the fine voxels it has, and is
 splatted at the lattice position (its centroid lies up to half a fine voxel

@@ -277,12 +277,12 @@ class RayProjector:
         skip_block=None,
         clip=None,
     ):
-        from synxray.carm._volume import MU_WATER, _hu_of, _mu_of_hu, _spacing
+        from synxray.carm.volume import MU_WATER, PreparedVolume, check_spacing, mu_of_hu
 
         self.method = _check_method(method)
         self.pixel_samples = _check_samples(pixel_samples)
         self.backend, self.device = _resolve_backend(backend, device)
-        self.spacing = _spacing(spacing, volume)
+        self.spacing = check_spacing(spacing, volume)
         mu_water = MU_WATER if mu_water is None else mu_water
         self.mu_water = check_number(mu_water, "mu_water must be a finite positive number (1/mm)", positive=True)
         if (volume is None) == (mu is None):
@@ -296,8 +296,7 @@ class RayProjector:
             if not np.isfinite(host).all() or (host < 0).any():
                 raise ValueError("mu must be finite and >= 0 (1/mm)")
         else:
-            hu = _hu_of(volume)
-            host = _mu_of_hu(hu, self.mu_water)
+            host = mu_of_hu(PreparedVolume(volume, spacing=self.spacing).hu, self.mu_water)
         self.mu_host = np.ascontiguousarray(host)
         self.shape = tuple(int(v) for v in host.shape)
         if step is None:
@@ -313,7 +312,7 @@ class RayProjector:
 
         self._k = ray_warp  # the differentiable path (synxray.carm.pose) runs these whatever the backend
         self._wp = devices._wp()
-        # on the CPU the Warp array aliases mu_host (a 512^3 copy costs 0.2-0.8 s per projector)
+        # on the CPU the Warp array aliases mu_host (no copy of the volume per projector)
         self._mu_wp = None if self.backend == "numba" else self._mu_array()
         self.box = ray_warp.support_box(self.mu_host, self.method)
         if skip_block is None:
@@ -401,62 +400,28 @@ class RayProjector:
         table = np.stack([pose_table(g, self.shape, self.spacing) for g in geoms])
         grid = self._skip()
         block = self.skip_block if grid is not None else 0
+        march = ((H, W), self.pixel_samples, self.method, self.step, self.box)  # the two kernels' common arguments
         if self.backend == "numba":
             from synxray.kernels import ray_numba
 
             out = np.empty(V * H * W, dtype=np.float32)
             ray_numba.integrate_poses(
-                self.mu_host,
-                self.spacing,
-                table,
-                (H, W),
-                self.pixel_samples,
-                self.method,
-                self.step,
-                self.box,
-                out,
-                grid,
-                block,
-                self.threads,
-                fast=True,
+                self.mu_host, self.spacing, table, *march, out, grid, block, self.threads, fast=True
             )
             return torch.from_numpy(out).view(V, H, W)
         wp = self._wp
         poses = wp.array(table, dtype=wp.vec3d, device=self.device)
         out = wp.empty(V * H * W, dtype=wp.float32, device=self.device)
-        self._k.integrate_poses(
-            self._mu,
-            self.spacing,
-            poses,
-            (H, W),
-            self.pixel_samples,
-            self.method,
-            self.step,
-            self.box,
-            out,
-            grid,
-            block,
-            self.threads,
-            fast=True,
-        )
+        self._k.integrate_poses(self._mu, self.spacing, poses, *march, out, grid, block, self.threads, fast=True)
         if on_device or devices.is_cpu(self.device):
             return wp.to_torch(out).view(V, H, W)
         return wp.to_torch(out).view(V, H, W).cpu()
 
 
 def raycast(
-    volume,
-    geometry: Geometry,
-    *,
-    spacing=None,
-    mu_water=None,
-    method="trilinear",
-    step=None,
-    pixel_samples=1,
-    device=None,
-    threads=None,
-    backend="warp",
-) -> torch.Tensor:
+    volume, geometry: Geometry, *, spacing=None, mu_water=None, method="trilinear", step=None, pixel_samples=1,
+    device=None, threads=None, backend="warp",
+) -> torch.Tensor:  # fmt: skip
     """Line-integral image of a CT volume through a C-arm geometry, by ray casting.
 
     Parameters
@@ -483,14 +448,7 @@ def raycast(
     0.16
     """
     proj = RayProjector(
-        volume,
-        spacing=spacing,
-        mu_water=mu_water,
-        method=method,
-        step=step,
-        pixel_samples=pixel_samples,
-        device=device,
-        threads=threads,
-        backend=backend,
-    )
+        volume, spacing=spacing, mu_water=mu_water, method=method, step=step, pixel_samples=pixel_samples,
+        device=device, threads=threads, backend=backend,
+    )  # fmt: skip
     return proj.integral(geometry)

@@ -26,6 +26,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from synxray._shared.checks import check_number
 from synxray.carm.geometry import Geometry
 from synxray.carm.pose import Pose, render
 from synxray.carm.rays import RayProjector
@@ -142,28 +143,26 @@ def _check_target(target, kind, shape):
     return t
 
 
+def _check_options(scales, geometry0, optimizer, similarity) -> list:
+    """The optimiser and similarity names; the pyramid factors kept: integers >= 1 whose level keeps 16 pixels a
+    side (1 always)."""
+    if not isinstance(optimizer, str) or optimizer not in OPTIMIZERS:
+        raise ValueError(f"unknown optimizer {optimizer!r}; choose one of {', '.join(OPTIMIZERS)}")
+    if not isinstance(similarity, str) or similarity not in SIMILARITIES:
+        raise ValueError(f"unknown similarity {similarity!r}; choose one of {', '.join(SIMILARITIES)}")
+    if any(isinstance(f, bool) or not isinstance(f, (int, np.integer)) or f < 1 for f in scales):
+        raise ValueError(f"scales must be integers >= 1 (pixel block sizes, coarse to fine), got {tuple(scales)}")
+    levels_f = [int(f) for f in scales if min(geometry0.detector_shape) // int(f) >= 16 or int(f) == 1]
+    if not levels_f:
+        raise ValueError(f"scales {tuple(scales)} leave no level with at least 16x16 pixels; include 1")
+    return levels_f
+
+
 def register(
-    volume,
-    target,
-    geometry0: Geometry,
-    *,
-    kind="integral",
-    similarity="ncc",
-    scales=(4, 2, 1),
-    method="trilinear",
-    step=None,
-    optimizer="lbfgs",
-    lr=(1.0, 0.5, 0.25),
-    max_iters=(40, 30, 20),
-    tol=1e-7,
-    patience=6,
-    spacing=None,
-    mu_water=None,
-    device=None,
-    threads=None,
-    projector=None,
-    callback=None,
-) -> Registration:
+    volume, target, geometry0: Geometry, *, kind="integral", similarity="ncc", scales=(4, 2, 1), method="trilinear",
+    step=None, optimizer="lbfgs", lr=(1.0, 0.5, 0.25), max_iters=(40, 30, 20), tol=1e-7, patience=6, spacing=None,
+    mu_water=None, device=None, threads=None, projector=None, callback=None,
+) -> Registration:  # fmt: skip
     """Fit the rigid pose (primary, secondary, inplane, isocentre) of an X-ray to a CT volume.
 
     Parameters
@@ -203,28 +202,16 @@ def register(
     """
     if not isinstance(geometry0, Geometry):
         raise TypeError(f"geometry0 must be a synxray.carm.Geometry, got {type(geometry0).__name__}")
-    if not isinstance(optimizer, str) or optimizer not in OPTIMIZERS:
-        raise ValueError(f"unknown optimizer {optimizer!r}; choose one of {', '.join(OPTIMIZERS)}")
-    if not isinstance(similarity, str) or similarity not in SIMILARITIES:
-        raise ValueError(f"unknown similarity {similarity!r}; choose one of {', '.join(SIMILARITIES)}")
     t_start = time.perf_counter()
+    levels_f = _check_options(scales, geometry0, optimizer, similarity)
     tgt = _check_target(target, kind, geometry0.detector_shape)
     if projector is None:
         projector = RayProjector(
             volume, spacing=spacing, mu_water=mu_water, method=method, device=device, threads=threads
         )
-    if any(isinstance(f, bool) or not isinstance(f, (int, np.integer)) or f < 1 for f in scales):
-        raise ValueError(f"scales must be integers >= 1 (pixel block sizes, coarse to fine), got {tuple(scales)}")
-    levels_f = [int(f) for f in scales if min(geometry0.detector_shape) // int(f) >= 16 or int(f) == 1]
-    if not levels_f:
-        raise ValueError(f"scales {tuple(scales)} leave no level with at least 16x16 pixels; include 1")
-    if step is not None and (
-        isinstance(step, bool)
-        or not isinstance(step, (int, float, np.integer, np.floating))
-        or not 1e-3 * min(projector.spacing) <= float(step) <= 1e3
-    ):
-        # the kernels take any step: 0 or a negative one gave one sample per ray, silently
-        raise ValueError(f"step must be a number of mm in [{1e-3 * min(projector.spacing):g}, 1000], got {step!r}")
+    if step is not None:  # the kernels take any step: 0 or a negative one gave one sample per ray, silently
+        lo = 1e-3 * min(projector.spacing)
+        check_number(step, f"step must be a number of mm in [{lo:g}, 1000]", lo=lo, hi=1e3)
     per = lambda v, i: v[min(i, len(v) - 1)] if isinstance(v, (list, tuple)) else v  # noqa: E731
     sim = _similarity(similarity)
     base_step = projector.step
@@ -237,64 +224,10 @@ def register(
     x = {k: (params[k].detach() / scale[k]).clone().requires_grad_(True) for k in _FIT}
     try:
         for li, f in enumerate(levels_f):
-            g = _coarse(geometry0, f)
-            t = _pool(tgt, f)
-            projector.step = base_step * f if step is None else float(step)
-            best = [math.inf, None]
             n0 = len(losses)
-
-            def evaluate():
-                cur = Pose(g, **{k: v * scale[k] for k, v in x.items()}, **fixed)
-                loss = 1.0 - sim(render(projector, cur), t)
-                val = float(loss.detach())
-                losses.append(val)
-                if val < best[0]:
-                    best[0], best[1] = val, {k: v.detach().clone() for k, v in x.items()}
-                if callback is not None:
-                    callback(f, len(losses) - n0 - 1, val, cur)
-                return loss
-
-            cap = int(per(max_iters, li))
-            if optimizer == "lbfgs":
-                opt = torch.optim.LBFGS(
-                    list(x.values()),
-                    lr=1.0,
-                    max_iter=cap,
-                    max_eval=cap,
-                    history_size=10,
-                    line_search_fn="strong_wolfe",
-                    tolerance_change=tol,
-                    tolerance_grad=1e-12,
-                )
-
-                def closure():
-                    opt.zero_grad()
-                    loss = evaluate()
-                    loss.backward()
-                    return loss
-
-                opt.step(closure)
-            else:
-                opt = torch.optim.Adam(list(x.values()), lr=float(per(lr, li)))
-                since, last_best = 0, math.inf
-                for _ in range(cap):
-                    opt.zero_grad()
-                    loss = evaluate()
-                    loss.backward()
-                    if best[0] < last_best - tol:
-                        last_best, since = best[0], 0
-                    else:
-                        since += 1
-                        if since == max(1, patience // 2):
-                            for grp in opt.param_groups:
-                                grp["lr"] *= 0.5
-                    if since >= patience:
-                        break
-                    opt.step()
-            if best[1] is not None:
-                with torch.no_grad():
-                    for k, v in x.items():
-                        v.copy_(best[1][k])
+            projector.step = base_step * f if step is None else float(step)
+            opts = (optimizer, int(per(max_iters, li)), float(per(lr, li)), tol, patience)
+            _fit_level(projector, _coarse(geometry0, f), _pool(tgt, f), f, x, scale, fixed, sim, opts, losses, callback)
             levels.append((f, len(losses) - n0))
     finally:  # a caller's resident projector gets its own step back, also after an error or Ctrl-C
         projector.step = base_step
@@ -303,3 +236,62 @@ def register(
     return Registration(
         geometry=out, losses=losses, seconds=time.perf_counter() - t_start, iterations=len(losses), levels=levels
     )
+
+
+def _fit_level(projector, g, target, f, x, scale, fixed, sim, opts, losses, callback):
+    """Fit ``x`` (the fitted pose parameters in optimiser units) at one pyramid level; ``x`` ends at the best
+    loss seen, every loss is appended to ``losses``."""
+    best = [math.inf, None]
+    n0 = len(losses)
+
+    def evaluate():
+        cur = Pose(g, **{k: v * scale[k] for k, v in x.items()}, **fixed)
+        loss = 1.0 - sim(render(projector, cur), target)
+        val = float(loss.detach())
+        losses.append(val)
+        if val < best[0]:
+            best[0], best[1] = val, {k: v.detach().clone() for k, v in x.items()}
+        if callback is not None:
+            callback(f, len(losses) - n0 - 1, val, cur)
+        return loss
+
+    _optimise(list(x.values()), evaluate, best, *opts)
+    if best[1] is not None:
+        with torch.no_grad():
+            for k, v in x.items():
+                v.copy_(best[1][k])
+
+
+def _optimise(params, evaluate, best, optimizer, cap, lr, tol, patience):
+    """One level's fit: L-BFGS (strong Wolfe) or Adam with patience, ``cap`` evaluations at most; ``best`` is the
+    ``[loss, state]`` that ``evaluate`` keeps up to date."""
+    if optimizer == "lbfgs":
+        opt = torch.optim.LBFGS(
+            params, lr=1.0, max_iter=cap, max_eval=cap, history_size=10, line_search_fn="strong_wolfe",
+            tolerance_change=tol, tolerance_grad=1e-12,
+        )  # fmt: skip
+
+        def closure():
+            opt.zero_grad()
+            loss = evaluate()
+            loss.backward()
+            return loss
+
+        opt.step(closure)
+        return
+    opt = torch.optim.Adam(params, lr=lr)
+    since, last_best = 0, math.inf
+    for _ in range(cap):
+        opt.zero_grad()
+        loss = evaluate()
+        loss.backward()
+        if best[0] < last_best - tol:
+            last_best, since = best[0], 0
+        else:
+            since += 1
+            if since == max(1, patience // 2):
+                for grp in opt.param_groups:
+                    grp["lr"] *= 0.5
+        if since >= patience:
+            break
+        opt.step()

@@ -101,75 +101,8 @@ def _check_mode(splat, supersample, accumulate, air_threshold, shape):
     return splat, int(supersample), accumulate, air_threshold
 
 
-#: Environment variable: the count cache's size in MiB (default 256).
-from synxray._shared.memory import COUNT_CACHE_ENV  # noqa: E402,F401
-from synxray._shared.memory import count_cache_limit as _count_cache_limit  # noqa: E402  (one rule, both projectors)
-
-
-class _CountCache:
-    """Counts D keyed by geometry: they depend on shape, angles, detector and mode only.
-
-    Shared by every Projector in the process, so D is reused across volumes
-    of one shape and across LUT or lambda changes.  Bounded in bytes (LRU):
-    ``max_bytes`` defaults to ``$SYNXRAY_COUNT_CACHE_MB`` MiB, else 256 MiB,
-    which holds the thesis's 637-view grid at 256^2 (167 MB of int32
-    counts); a 512^2 grid needs 668 MB.
-    """
-
-    def __init__(self, max_bytes=None):
-        self._max_bytes = max_bytes
-        self._items: dict = {}
-        self._bytes = 0
-        self.hits = 0
-        self.misses = 0
-
-    @property
-    def max_bytes(self) -> int:
-        if self._max_bytes is None:
-            self._max_bytes = _count_cache_limit()  # read once, at first use (a bad value fails a render)
-        return self._max_bytes
-
-    @max_bytes.setter
-    def max_bytes(self, value):
-        self._max_bytes = None if value is None else int(value)
-        self._evict()
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes held now."""
-        return self._bytes
-
-    def __len__(self):
-        return len(self._items)
-
-    def get(self, key):
-        item = self._items.pop(key, None)
-        if item is None:
-            self.misses += 1
-            return None
-        self._items[key] = item  # most recent last
-        self.hits += 1
-        return item[0]
-
-    def put(self, key, arr, nbytes):
-        if key in self._items or nbytes > self.max_bytes:
-            return
-        self._items[key] = (arr, nbytes)
-        self._bytes += nbytes
-        self._evict()
-
-    def _evict(self):
-        while self._items and self._bytes > self.max_bytes:
-            _, nb = self._items.pop(next(iter(self._items)))
-            self._bytes -= nb
-
-    def clear(self):
-        self._items.clear()
-        self._bytes = 0
-        self.hits = self.misses = 0
-
-
-COUNT_CACHE = _CountCache()
+from synxray._shared.cache import COUNT_CACHE  # noqa: E402  (one cache of counts, shared with the C-arm)
+from synxray._shared.memory import COUNT_CACHE_ENV  # noqa: E402,F401  (its size in MiB, default 256)
 
 
 class Projector:

@@ -192,7 +192,7 @@ class Simulator:
         self.render(r)
         for L in range(1, proj.max_level + 1):
             proj.render(g, lod=L)
-        for _ in range(3 * len(proj._ladder(g))):
+        for _ in range(3 * len(proj.preview_options(g))):
             proj.preview(g, self.budget_s)
 
     def _final_key(self, req: ViewRequest):
