@@ -85,68 +85,76 @@ def _nearest64(q: wp.float64, n: int):
 
 def _make(m: int, fast: bool, labelled: bool):
     """The kernel for ``m`` channels, float32 (``fast``) or float64 sampling, HU or label-map materials."""
+    return _fast_kernel(m, labelled) if fast else _exact_kernel(m, labelled)
+
+
+def _fast_kernel(m: int, labelled: bool):
+    """``material_fast``: float32 positions, HU and table (one load of values and slopes per sample)."""
     vec = wp.types.vector(length=m, dtype=wp.float32)
-    vecd = wp.types.vector(length=m, dtype=wp.float64)
     vec2 = wp.types.vector(length=2 * m, dtype=wp.float32)
-    sample64 = _ray_kernels("float32", "sample")  # float64 trilinear of a float32 volume, edge-space position
 
-    if fast:
-
-        @wp.kernel(module="unique")
-        def material_fast(
-            hu: wp.array3d(dtype=wp.float32),
-            labels: wp.array3d(dtype=wp.uint8),
-            table: wp.array(dtype=vec2),
-            table_rows: wp.array2d(dtype=wp.float32),
-            hu_min: float,
-            inv_hstep: float,
-            inv_s: wp.vec3d,
-            orig: wp.array(dtype=wp.vec3d),
-            dirs: wp.array(dtype=wp.vec3d),
-            lo: wp.vec3d,
-            hi: wp.vec3d,
-            step: wp.float64,
-            out: wp.array(dtype=vec),
-        ):
-            r = wp.tid()
-            uo, ud = edge_ray(orig[r], dirs[r], inv_s)
-            full = wp.vec3d(wp.float64(hu.shape[0]), wp.float64(hu.shape[1]), wp.float64(hu.shape[2]))
-            t0, t1, _a0, _a1 = ray_box(uo, ud, wp.vec3d(), full)
-            acc = vec()
-            dt = wp.float64(0.0)
-            if t1 > t0:
-                n, dt = steps_of(t0, t1, step)
-                k0, k1 = sample_range(uo, ud, lo, hi, t0, dt, n)
-                half = wp.vec3d(wp.float64(0.5), wp.float64(0.5), wp.float64(0.5))
-                q0d = uo + (t0 + wp.float64(0.5) * dt) * ud - half
-                q0 = wp.vec3(float(q0d[0]), float(q0d[1]), float(q0d[2]))
-                dq = wp.vec3(float(dt * ud[0]), float(dt * ud[1]), float(dt * ud[2]))
-                nt = table.shape[0]
-                for k in range(k0, k1):
-                    q = q0 + float(k) * dq
-                    h = (sample32(hu, q) - hu_min) * inv_hstep
-                    i, f = lerp_index32(h, nt)
-                    i = i & _NONNEG  # >= 0 after the clamp
-                    if wp.static(labelled):
-                        lab = (
-                            int(
-                                labels[
-                                    _nearest(q[0], hu.shape[0]) & _NONNEG,
-                                    _nearest(q[1], hu.shape[1]) & _NONNEG,
-                                    _nearest(q[2], hu.shape[2]) & _NONNEG,
-                                ]
-                            )
-                            & _NONNEG
+    @wp.kernel(module="unique")
+    def material_fast(
+        hu: wp.array3d(dtype=wp.float32),
+        labels: wp.array3d(dtype=wp.uint8),
+        table: wp.array(dtype=vec2),
+        table_rows: wp.array2d(dtype=wp.float32),
+        hu_min: float,
+        inv_hstep: float,
+        inv_s: wp.vec3d,
+        orig: wp.array(dtype=wp.vec3d),
+        dirs: wp.array(dtype=wp.vec3d),
+        lo: wp.vec3d,
+        hi: wp.vec3d,
+        step: wp.float64,
+        out: wp.array(dtype=vec),
+    ):
+        r = wp.tid()
+        uo, ud = edge_ray(orig[r], dirs[r], inv_s)
+        full = wp.vec3d(wp.float64(hu.shape[0]), wp.float64(hu.shape[1]), wp.float64(hu.shape[2]))
+        t0, t1, _a0, _a1 = ray_box(uo, ud, wp.vec3d(), full)
+        acc = vec()
+        dt = wp.float64(0.0)
+        if t1 > t0:
+            n, dt = steps_of(t0, t1, step)
+            k0, k1 = sample_range(uo, ud, lo, hi, t0, dt, n)
+            half = wp.vec3d(wp.float64(0.5), wp.float64(0.5), wp.float64(0.5))
+            q0d = uo + (t0 + wp.float64(0.5) * dt) * ud - half
+            q0 = wp.vec3(float(q0d[0]), float(q0d[1]), float(q0d[2]))
+            dq = wp.vec3(float(dt * ud[0]), float(dt * ud[1]), float(dt * ud[2]))
+            nt = table.shape[0]
+            for k in range(k0, k1):
+                q = q0 + float(k) * dq
+                h = (sample32(hu, q) - hu_min) * inv_hstep
+                i, f = lerp_index32(h, nt)
+                i = i & _NONNEG  # >= 0 after the clamp
+                if wp.static(labelled):
+                    lab = (
+                        int(
+                            labels[
+                                _nearest(q[0], hu.shape[0]) & _NONNEG,
+                                _nearest(q[1], hu.shape[1]) & _NONNEG,
+                                _nearest(q[2], hu.shape[2]) & _NONNEG,
+                            ]
                         )
-                        acc[lab] = acc[lab] + wp.lerp(table_rows[lab, i], table_rows[lab, i + 1], f)
-                    else:
-                        # one load: the M values at entry i and the M slopes to entry i + 1
-                        pk = table[i]
-                        for c in range(wp.static(m)):
-                            acc[c] = acc[c] + pk[c] + f * pk[c + wp.static(m)]
-            out[r] = acc * float(wp.float64(0.1) * dt)
+                        & _NONNEG
+                    )
+                    acc[lab] = acc[lab] + wp.lerp(table_rows[lab, i], table_rows[lab, i + 1], f)
+                else:
+                    # one load: the M values at entry i and the M slopes to entry i + 1
+                    pk = table[i]
+                    for c in range(wp.static(m)):
+                        acc[c] = acc[c] + pk[c] + f * pk[c + wp.static(m)]
+        out[r] = acc * float(wp.float64(0.1) * dt)
 
-        return material_fast
+    return material_fast
+
+
+def _exact_kernel(m: int, labelled: bool):
+    """``material_exact``: float64 positions and interpolation of the float32 HU volume and table."""
+    vecd = wp.types.vector(length=m, dtype=wp.float64)
+    vec = wp.types.vector(length=m, dtype=wp.float32)
+    sample64 = _ray_kernels("float32", "sample")  # float64 trilinear of a float32 volume, edge-space position
 
     @wp.kernel(module="unique")
     def material_exact(
