@@ -9,13 +9,15 @@ Commands: the README's ``bash`` blocks are extracted and checked by these rules.
 1. A block whose fence line directly follows the line ``<!-- readme-test: quick -->`` is
    *quick*: each of its commands is run, in-process through ``synxray.cli.main``, in a
    temporary folder in which ``sr/`` and ``docs/`` link to the repository's.  Quick blocks
-   must stay fast (small phantoms, a few steps).  Every other block is only *parsed*.
+   must stay fast (small phantoms, a few steps).  Every other README block must follow the
+   line ``<!-- readme-test: not run: REASON -->`` saying why it is not run (the test suite
+   itself, a server, minutes of work, the user's own data); it is only *parsed*.
 2. Every ``synxray`` command in every block, quick or not, must parse with the real
    command-line parser.  Repository paths in it (``sr/configs/...``, ``docs/...``) must
    exist, and an ``sr train`` config must load and validate with its dotted overrides.
 3. In quick blocks, a few kinds of command are checked without being run.  ``pip install``
    would change the environment, so it is checked to pin ``torch==2.13.0`` in the same
-   command; ``python -m venv`` and ``. .venv/bin/activate`` make the environment the test
+   command; ``python3 -m venv`` and ``. .venv/bin/activate`` make the environment the test
    already runs in (``.ci/run`` runs them for real, on a fresh clone).  ``synxray fetch-example`` downloads, so it is parsed only.  The example CT
    (``~/.cache/synxray/...``) is replaced by ``phantom:64``.
 4. A run must exit 0 and leave the outputs it promises.  ``-o`` images must be readable,
@@ -27,8 +29,11 @@ Commands: the README's ``bash`` blocks are extracted and checked by these rules.
    file, the phantom, the user's own data named in :data:`USER_DATA`, or an output of an
    earlier command.  The ``bash`` blocks of docs/*.md are parsed and checked this way too, never
    run.
-6. ``python`` snippets (README and docs) are fragments and are not run.  They must parse, and
-   every synxray name they import or use (``from synxray import X``, ``synxray.X``) must exist.
+6. The README's ``python`` blocks run, in order, in one namespace, as written.  The docs'
+   ``python`` snippets are fragments and are not run: they must parse, and every synxray name
+   they import or use (``from synxray import X``, ``synxray.X``) must exist.
+7. Every output of a README command (``-o``, ``--write-geometry``, a training run's folder)
+   and ``.venv/`` are ignored by git, so the clone stays clean after the README.
 """
 
 from __future__ import annotations
@@ -45,6 +50,8 @@ ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 DOCS = sorted((ROOT / "docs").glob("*.md"))
 QUICK = "<!-- readme-test: quick -->"
+#: Marker of a block that is not run, followed by the reason and `` -->``.
+NOT_RUN = "<!-- readme-test: not run: "
 #: Stand-in for the example CT in quick commands.
 PHANTOM = "phantom:64"
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".npy")
@@ -69,6 +76,12 @@ def bash_blocks(text: str):
             i = j
         i += 1
     return blocks
+
+
+def block_markers(text: str):
+    """The line before each ```bash fence of ``text`` (its readme-test marker, if any)."""
+    lines = text.splitlines()
+    return [lines[i - 1].strip() if i else "" for i, line in enumerate(lines) if line.strip() == "```bash"]
 
 
 def commands(body: str):
@@ -162,8 +175,9 @@ def test_two_setup_commands_and_the_torch_pin():
     assert len(blocks) == 2, f"README's set-up must be two commands, found {len(blocks)} blocks"
     first, (tests,) = blocks[0][1], blocks[1][1]
     # a virtual environment first (issue 26), made and activated in the same command line
+    # python3: stock Debian and Ubuntu have no `python` outside a virtual environment
     assert (
-        first[0][:3] == ["python", "-m", "venv"]
+        first[0][:3] == ["python3", "-m", "venv"]
         and first[1][:1] == ["."]
         and first[1][1] == first[0][3] + "/bin/activate"
     ), first[:2]
@@ -172,8 +186,22 @@ def test_two_setup_commands_and_the_torch_pin():
     assert any(c[:2] == ["synxray", "demo"] for c in first), "the first set-up command must run the demo"
     assert tests == ["python", "-m", "pytest", "-q", "tests"]
     assert "cd " in setup, "the set-up must say to cd into the clone"
-    # how a user elsewhere gets the CPU build (issue 16 item 8)
+    # how a user elsewhere gets the CPU build (issue 16 item 8), and what to do without that index
     assert "https://download.pytorch.org/whl/cpu" in setup
+    assert "cannot be reached, leave that option out" in setup
+    # the one package stock Debian/Ubuntu lack for `python3 -m venv`
+    assert "apt-get install python3-venv" in setup
+
+
+def test_every_readme_block_is_run_or_says_why_not():
+    text = README.read_text()
+    markers = block_markers(text)
+    assert len(markers) == len(bash_blocks(text))
+    for n, m in enumerate(markers):
+        reason = m[len(NOT_RUN) :].removesuffix("-->").strip() if m.startswith(NOT_RUN) else ""
+        assert m == QUICK or (m.endswith("-->") and len(reason) > 10), (
+            f"README bash block {n} follows {m!r}: mark it {QUICK} or {NOT_RUN}REASON -->"
+        )
 
 
 # ------------------------------------------------------------------ every command parses
@@ -355,6 +383,11 @@ def _check_outputs(argv, args, cwd: Path):
             assert all(np.isfinite(float(r["psnr"])) and 0 < float(r["ssim"]) <= 1 for r in got), got
         assert {"Bicubic"} < {r["method"] for r in rows}, "eval must list the checkpoint beside bicubic"
         assert (cwd / out / "results.md").is_file()
+    elif sub == "register":
+        from synxray import Geometry
+
+        fitted = Geometry.load(cwd / out)  # the README's target is at pose (30, 15)
+        assert abs(fitted.primary - 30.0) < 1.0 and abs(fitted.secondary - 15.0) < 1.0, fitted
     write_geometry = getattr(args, "write_geometry", None)
     if write_geometry:
         from synxray import Geometry
@@ -376,7 +409,7 @@ def test_quick_readme_blocks_run(cmds, tmp_path, monkeypatch):
         if cmd[:2] == ["pip", "install"]:
             assert "torch==2.13.0" in cmd
             continue
-        if cmd[:3] == ["python", "-m", "venv"] or cmd[:1] in (["."], ["source"]):
+        if cmd[:3] == ["python3", "-m", "venv"] or cmd[:1] in (["."], ["source"]):
             continue  # the environment the test already runs in (.ci/run runs these for real)
         argv = synxray_argv(cmd)
         assert argv is not None, f"quick block holds a command the test cannot run: {' '.join(cmd)}"
@@ -520,3 +553,52 @@ def test_python_snippets_name_real_api(md):
                 import synxray
 
                 assert hasattr(synxray, node.attr), f"{md.name}: synxray.{node.attr} does not exist"
+
+
+# ------------------------------------------------------------------ README python blocks run
+
+
+@pytest.mark.slow
+def test_readme_python_blocks_run_as_written(tmp_path, monkeypatch):
+    """Every ``python`` block of README.md runs, in order, in one namespace (later blocks use
+    earlier blocks' ``vol`` and ``g``), as written: a name used before it is defined, an API that
+    changed or a wrong argument fails here with the block and its line."""
+    import traceback
+
+    monkeypatch.chdir(tmp_path)
+    ns = {"__name__": "__readme__"}
+    blocks = _python_blocks(README.read_text())
+    assert blocks, "README.md has no python block"
+    for n, src in enumerate(blocks):
+        name = f"README.md python block {n}"
+        try:
+            exec(compile(src, name, "exec"), ns)
+        except Exception as exc:  # noqa: BLE001  (any error of a snippet is the failure reported)
+            frame = [f for f in traceback.extract_tb(exc.__traceback__) if f.filename == name]
+            line = src.splitlines()[frame[-1].lineno - 1].strip() if frame else "?"
+            pytest.fail(f"{name} fails at `{line}`: {type(exc).__name__}: {exc}", pytrace=False)
+
+
+# ------------------------------------------------------------------ the clone stays clean
+
+
+def test_every_readme_output_is_ignored_by_git():
+    """``git status`` is empty after the README: ``.venv/`` and every file or folder a README
+    command writes inside the clone are ignored (``git check-ignore``, which reads .gitignore)."""
+    import shutil
+    import subprocess
+
+    if not (ROOT / ".git").exists() or shutil.which("git") is None:
+        pytest.skip("not a git checkout")
+    outs = {".venv/"}
+    for _, cmds in bash_blocks(README.read_text()):
+        for cmd in cmds:
+            argv = synxray_argv(cmd)
+            if argv is not None:
+                outs.update(o for o in _io(argv, _parse(argv))[1] if not o.startswith("~"))
+    assert "out/demo" in outs and "out/runs/tiny" in outs, sorted(outs)  # the walk found the commands
+    for o in sorted(outs):
+        # a file below each output folder too: a pattern such as `out/*.png` would miss those
+        for path in (o.rstrip("/"), o.rstrip("/") + "/x.png"):
+            r = subprocess.run(["git", "check-ignore", "-q", "--no-index", path], cwd=ROOT, timeout=30)
+            assert r.returncode == 0, f"README output {path} is not ignored by git: add it to .gitignore"

@@ -463,10 +463,12 @@ def _check_geometry_output(path, image_out) -> None:
     if p.resolve() == Path(image_out).resolve():
         raise UsageError(f"--write-geometry {p} is the image output too; pass another path")
     parent = p.parent if str(p.parent) else Path(".")
-    if not parent.is_dir():
-        raise UsageError(f"--write-geometry {p}: the folder {parent} does not exist; create it or choose another path")
-    if not os.access(parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
-        raise UsageError(f"--write-geometry {p}: {parent} is not writable; choose a writable path")
+    # missing folders are created on writing, as for -o: the nearest existing one must take them
+    existing = next(q for q in (parent, *parent.parents) if q.exists())
+    if not existing.is_dir():
+        raise UsageError(f"--write-geometry {p}: {existing} is a file, not a folder; choose another path")
+    if not os.access(existing, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise UsageError(f"--write-geometry {p}: {existing} is not writable; choose a writable path")
     from synxray._shared.atomic import check_target
 
     check_target(p, "--write-geometry")  # a device, FIFO or link out of the folder is never replaced
