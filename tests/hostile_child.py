@@ -1,13 +1,16 @@
 """Run ``synxray ARGV`` in a child process and measure it: exit code, stderr, peak RSS, wall time.
 
 The refusal checks of the hostile-input tests: exit code 2, one line on stderr naming the
-problem, no traceback, and the child's own peak resident memory (``wait4``'s ``ru_maxrss``,
-this child only) and wall time under the stated limits.
+problem, no traceback, and the child's own peak resident memory and wall time under the stated
+limits.  The peak is the child's ``VmHWM`` as it exits (it starts afresh at ``exec``); ``wait4``'s
+``ru_maxrss`` is only the fallback for a child killed before it could say, since the kernel folds
+in the memory of the process it was forked from.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -19,7 +22,16 @@ from dataclasses import dataclass
 RSS_LIMIT_MB = 1024
 WALL_LIMIT_S = 10.0
 
-_CODE = "import sys\nfrom synxray.cli import main\nsys.exit(main(sys.argv[1:]))\n"
+_CODE = (
+    "import atexit, os, sys\n"
+    "def _hwm():\n"
+    "    line = [ln for ln in open('/proc/self/status') if ln.startswith('VmHWM:')]\n"
+    "    if line:\n"
+    "        open(os.environ['SYNXRAY_TEST_HWM'], 'w').write(line[0].split()[1])\n"
+    "atexit.register(_hwm)\n"
+    "from synxray.cli import main\n"
+    "sys.exit(main(sys.argv[1:]))\n"
+)
 
 
 @dataclass
@@ -38,7 +50,9 @@ class Child:
 
 def run_cli(argv, cwd=None, timeout=60.0, env=None) -> Child:
     """``synxray ARGV`` in a child (killed after ``timeout`` s); stdout/stderr go through files."""
-    full_env = {**os.environ, **(env or {})}
+    hwm_dir = tempfile.mkdtemp(prefix="synxray-hwm-")
+    hwm = os.path.join(hwm_dir, "vmhwm")
+    full_env = {**os.environ, **(env or {}), "SYNXRAY_TEST_HWM": hwm}
     with tempfile.TemporaryFile() as fo, tempfile.TemporaryFile() as fe:
         t0 = time.monotonic()
         p = subprocess.Popen(
@@ -55,8 +69,13 @@ def run_cli(argv, cwd=None, timeout=60.0, env=None) -> Child:
         fo.seek(0)
         fe.seek(0)
         out, err = fo.read().decode(errors="replace"), fe.read().decode(errors="replace")
-    # ru_maxrss is KiB on Linux, bytes on macOS
-    rss_mb = usage.ru_maxrss / (2**20 if sys.platform == "darwin" else 1024)
+    try:
+        with open(hwm) as fh:
+            rss_mb = int(fh.read()) / 1024  # VmHWM is in kB
+    except (OSError, ValueError):  # no /proc, or killed: the kernel's over-estimate
+        rss_mb = usage.ru_maxrss / (2**20 if sys.platform == "darwin" else 1024)  # KiB on Linux, bytes on macOS
+    finally:
+        shutil.rmtree(hwm_dir, ignore_errors=True)
     return Child(p.returncode, out, err, rss_mb, wall)
 
 
@@ -68,7 +87,8 @@ def assert_refused(child: Child, *needles: str) -> str:
     line = child.lines[0]
     for n in needles:
         assert n in line, f"{n!r} not in {line!r}"
-    assert child.rss_mb < RSS_LIMIT_MB, f"peak RSS {child.rss_mb:.0f} MB"
+    print(f"[{child.wall_s:.2f} s, peak RSS {child.rss_mb:.0f} MiB] {line}")  # shown with pytest -s
+    assert child.rss_mb < RSS_LIMIT_MB, f"peak RSS {child.rss_mb:.0f} MiB"
     assert child.wall_s < WALL_LIMIT_S, f"took {child.wall_s:.1f} s"
     return line
 

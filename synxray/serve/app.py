@@ -555,9 +555,10 @@ class _Guard(asyncio.Protocol):
             if self._head_since is None:
                 self._head_since = now  # the first byte of a new request head
             buf = self._tail + data
-            end = buf.rfind(b"\r\n\r\n")
+            crlf, lf = buf.rfind(b"\r\n\r\n"), buf.rfind(b"\n\n")  # h11 also takes bare LF lines
+            end = max(crlf + 4 if crlf >= 0 else -1, lf + 2 if lf >= 0 else -1)
             if end >= 0:  # a head is complete; bytes after it start the next one
-                rest = buf[end + 4 :]
+                rest = buf[end:]
                 self._head_since = now if rest else None
                 self._tail = rest[-3:]
             else:
