@@ -408,48 +408,75 @@ def accumulate(
     parts = partition(n, resolve_threads(nchunks))
     if box is None:
         box = ((0, n), (0, h), (0, w))
-    (i0, i1), (j0, j1), (k0, k1) = box
-    xi, yi, xj, yj, xk, yk = axis_terms(q, vol.shape)
-
-    def sub_box(lo, hi):
-        return np.array([max(i0, lo), min(i1, hi), j0, j1, k0, k1], dtype=np.int64)
-
+    terms = axis_terms(q, vol.shape)
     if method in ("direct", "lines"):
         if q[0, 1] != 0:
             raise ValueError("line-wise binning needs q[0, 1] == 0 (every M = Rx(tx) @ Ry(ty) has it)")
-        w64 = np.asarray(wtab, dtype=np.float64)
-        use_ext = ext is not None and not count
-        ext_arr = ext if use_ext else np.zeros((1, 1, 2), np.int32)
-        dy = np.int64(2 * int(q[1, 1]))
-        y0 = np.int64(-int(q[1, 1]) * (w - 1))
-
-        def one(p, lo, hi):
-            S = np.zeros(H * W, dtype=np.float64)
-            D = np.zeros(H * W if count else 1, dtype=np.int32)
-            _rows(vol, w64, xi, yi, xj, yj, dy, y0, H, W, sub_box(lo, hi), ext_arr, use_ext, int(count), S, D)
-            return S, D
-
-        res = run_parts(one, parts)
-        S = reduce_in_order([r[0] for r in res], out=np.empty(H * W, np.float32))
-        D = reduce_in_order([r[1] for r in res]) if count else np.zeros(H * W, np.int32)
-        return S, D
+        return _accumulate_lines(vol, wtab, q, (H, W), parts, box, terms, count, ext)
     if method not in ("splat", "fixed"):
         raise ValueError(f"unknown method {method!r}; choose one of direct, lines, splat, fixed")
     if method == "splat" and splat == "bilinear" and int(supersample) == 1 and q[0, 1] == 0:
-        w64 = np.asarray(wtab, dtype=np.float64)
-        dy = np.int64(2 * int(q[1, 1]))
-        y0 = np.int64(-int(q[1, 1]) * (w - 1))
+        return _accumulate_rows_bilinear(vol, wtab, q, (H, W), parts, box, terms, count, dtype)
+    return _accumulate_general(
+        vol, wtab, q, (H, W), parts, box, terms, method, count, splat, supersample, dtype, round_visits
+    )
 
-        def one(p, lo, hi):
-            sp = np.zeros(H * W)
-            dp = np.zeros(H * W if count else 1)
-            _rows_bilinear(vol, w64, xi, yi, xj, yj, dy, y0, H, W, sub_box(lo, hi), int(count), sp, dp)
-            return sp, dp
 
-        res = run_parts(one, parts)
-        S = reduce_in_order([r[0] for r in res], out=np.empty(H * W, dtype))
-        D = reduce_in_order([r[1] for r in res], out=np.empty(H * W, dtype)) if count else np.zeros(H * W, dtype)
+def _sub_box(box, lo, hi) -> np.ndarray:
+    """``box`` cut to slices ``lo .. hi`` along axis 0, int64 ``[i0, i1, j0, j1, k0, k1]``."""
+    (i0, i1), (j0, j1), (k0, k1) = box
+    return np.array([max(i0, lo), min(i1, hi), j0, j1, k0, k1], dtype=np.int64)
+
+
+def _accumulate_lines(vol, wtab, q, hw, parts, box, terms, count, ext):
+    """Nearest binning line by line (``direct``/``lines``): float32 ``S`` and int32 ``D``."""
+    H, W = hw
+    w = vol.shape[2]
+    xi, yi, xj, yj, _xk, _yk = terms
+    w64 = np.asarray(wtab, dtype=np.float64)
+    use_ext = ext is not None and not count
+    ext_arr = ext if use_ext else np.zeros((1, 1, 2), np.int32)
+    dy = np.int64(2 * int(q[1, 1]))
+    y0 = np.int64(-int(q[1, 1]) * (w - 1))
+
+    def one(p, lo, hi):
+        S = np.zeros(H * W, dtype=np.float64)
+        D = np.zeros(H * W if count else 1, dtype=np.int32)
+        _rows(vol, w64, xi, yi, xj, yj, dy, y0, H, W, _sub_box(box, lo, hi), ext_arr, use_ext, int(count), S, D)
         return S, D
+
+    res = run_parts(one, parts)
+    S = reduce_in_order([r[0] for r in res], out=np.empty(H * W, np.float32))
+    D = reduce_in_order([r[1] for r in res]) if count else np.zeros(H * W, np.int32)
+    return S, D
+
+
+def _accumulate_rows_bilinear(vol, wtab, q, hw, parts, box, terms, count, dtype):
+    """The bilinear splat without supersampling, row by row: float sums of ``dtype``."""
+    H, W = hw
+    w = vol.shape[2]
+    xi, yi, xj, yj, _xk, _yk = terms
+    w64 = np.asarray(wtab, dtype=np.float64)
+    dy = np.int64(2 * int(q[1, 1]))
+    y0 = np.int64(-int(q[1, 1]) * (w - 1))
+
+    def one(p, lo, hi):
+        sp = np.zeros(H * W)
+        dp = np.zeros(H * W if count else 1)
+        _rows_bilinear(vol, w64, xi, yi, xj, yj, dy, y0, H, W, _sub_box(box, lo, hi), int(count), sp, dp)
+        return sp, dp
+
+    res = run_parts(one, parts)
+    S = reduce_in_order([r[0] for r in res], out=np.empty(H * W, dtype))
+    D = reduce_in_order([r[1] for r in res], out=np.empty(H * W, dtype)) if count else np.zeros(H * W, dtype)
+    return S, D
+
+
+def _accumulate_general(vol, wtab, q, hw, parts, box, terms, method, count, splat, supersample, dtype, round_visits):
+    """Any splat and supersampling (``splat``), or int64 fixed point (``fixed``), in rounds of visits."""
+    H, W = hw
+    (i0, i1), (j0, j1), (k0, k1) = box
+    xi, yi, xj, yj, xk, yk = terms
     fixed = method == "fixed"
     acc = np.int64 if fixed else np.float64
     out_dtype = np.int64 if fixed else dtype
