@@ -4,15 +4,14 @@ import numpy as np
 import pytest
 
 import synxray
-from synxray._shared.cache import COUNT_CACHE
-from synxray._shared.cache import CountCache as _CountCache
+from synxray._shared.cache import COUNT_CACHE, CountCache
 from synxray.cli import main
 from synxray.parallel.projector import COUNT_CACHE_ENV
 
 
 def test_budget_comes_from_the_environment_and_evicts_least_recent_first(monkeypatch):
     monkeypatch.setenv(COUNT_CACHE_ENV, "1")  # 1 MiB
-    cache = _CountCache()
+    cache = CountCache()
     a = np.zeros(100_000, np.int32)  # 400 kB each: two fit in 1 MiB, three do not
     for key in "abc":
         cache.put(key, a, a.nbytes)
@@ -26,18 +25,18 @@ def test_budget_comes_from_the_environment_and_evicts_least_recent_first(monkeyp
 
 def test_zero_caches_nothing_and_the_default_is_256_mib(monkeypatch):
     monkeypatch.setenv(COUNT_CACHE_ENV, "0")
-    cache = _CountCache()
+    cache = CountCache()
     cache.put("a", np.zeros(4, np.int32), 16)
     assert len(cache) == 0 and cache.get("a") is None
     monkeypatch.delenv(COUNT_CACHE_ENV)
-    assert _CountCache().max_bytes == 256 * 2**20
+    assert CountCache().max_bytes == 256 * 2**20
 
 
 @pytest.mark.parametrize("bad", ["lots", "-5", "nan", "inf"])
 def test_a_bad_budget_is_one_clear_error(monkeypatch, bad):
     monkeypatch.setenv(COUNT_CACHE_ENV, bad)
     with pytest.raises(ValueError, match=f"SYNXRAY_COUNT_CACHE_MB must be a size in MiB >= 0.*{bad}"):
-        _ = _CountCache().max_bytes
+        _ = CountCache().max_bytes
 
 
 def test_a_grid_larger_than_the_default_budget_stays_warm_with_a_larger_one(monkeypatch):

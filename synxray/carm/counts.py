@@ -21,7 +21,8 @@ The silhouette band
     Within a pixel or so of the box's silhouette the exact sum is the splat's
     blur of the edge and the closed form is sharp; where a face is nearly
     parallel to the rays a pixel there holds hundreds of voxels or none, and
-    ``S / D`` there is wrong by any factor.  :func:`hybrid_counts` takes the
+    ``S / D`` there is wrong by any factor.  The splat renderer
+    (:mod:`synxray.carm.render_splat`, ``counts="box"``) takes the
     exact sum on the band: the pixels within ``radius`` of a pixel whose ray
     misses the box, where the volume has weight (``S > 0``; elsewhere
     ``I = 0`` whatever ``D``).  Only voxels near the box's surface reach those
