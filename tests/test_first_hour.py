@@ -228,7 +228,9 @@ def test_misspelt_subcommand_gets_a_suggestion(capsys):
             main(argv)
         assert exc.value.code == 2
         last = capsys.readouterr().err.splitlines()[-1]
-        assert "invalid choice" in last and (f"did you mean {want}?" in last or f"maybe you meant '{want}'" in last), last
+        assert "invalid choice" in last and (f"did you mean {want}?" in last or f"maybe you meant '{want}'" in last), (
+            last
+        )
 
 
 def test_no_suggestion_points_at_an_unrelated_option(capsys):
@@ -244,3 +246,34 @@ def test_no_suggestion_points_at_an_unrelated_option(capsys):
     with pytest.raises(SystemExit):
         main(["carm", "phantom:8", "-o", "x.png", "--modle", "lut"])
     assert "did you mean --model (not --modle)?" in capsys.readouterr().err
+
+
+def test_one_compile_cache_outside_the_source_tree(tmp_path):
+    """``import synxray`` points Warp's and Numba's caches at ``$SYNXRAY_KERNEL_CACHE`` before either
+    loads: a Numba kernel compiled then lands there, and nothing new appears in the source tree."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    before = {p: p.stat().st_mtime_ns for d in ("kernels", "synxray") for p in (root / d).rglob("*.nb[ic]")}
+    env = {k: v for k, v in os.environ.items() if k not in ("WARP_CACHE_PATH", "NUMBA_CACHE_DIR")}
+    env["SYNXRAY_KERNEL_CACHE"] = str(tmp_path / "kc")
+    code = textwrap.dedent("""
+        import numpy as np
+        import synxray
+        from synxray._shared.devices import warp_devices
+        from synxray.ct.load import _window_kernel
+        import warp
+        warp_devices()  # initialises Warp
+        print(warp.config.kernel_cache_dir)
+        out = np.zeros(4, np.uint8)
+        _window_kernel()(np.array([-1000.0, 0.0, 500.0, 3000.0], np.float32), -1000.0, 255.0 / 2000.0, out)
+        print(out.tolist())
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
+    assert r.returncode == 0, r.stderr
+    warp_dir, values = r.stdout.split("\n")[:2]
+    assert Path(warp_dir).resolve().is_relative_to((tmp_path / "kc" / "warp").resolve()), warp_dir
+    assert values == "[0, 128, 191, 255]", values  # rint((hu + 1000) * 255 / 2000), clipped
+    assert sorted((tmp_path / "kc" / "numba").rglob("*.nbi")), "Numba cached nothing in the kernel cache"
+    after = {p: p.stat().st_mtime_ns for d in ("kernels", "synxray") for p in (root / d).rglob("*.nb[ic]")}
+    assert {p for p, t in after.items() if before.get(p) != t} == set(), "Numba wrote into the source tree"
