@@ -789,58 +789,7 @@ class Trainer:
                 initial=self.batch_pos,
                 enabled=t["progress"] and self.rank == 0,
             )
-            # the losses stay on the device between logging intervals: one host read (a synchronisation) per
-            # interval, checkpoint, stop or epoch end instead of one per loss term and step
-            pending = []
-
-            def flush():
-                t1, c1 = time.perf_counter(), time.process_time()
-                rows = _floats([r for _, r in pending])
-                self.elapsed += time.perf_counter() - t1  # the device catching up belongs to the steps
-                self.cpu += time.process_time() - c1
-                self.step_losses.extend((s, r["loss"]) for (s, _), r in zip(pending, rows))
-                if rows:
-                    bar.set_postfix(f"loss {rows[-1]['loss']:.4g}")
-                pending.clear()
-                return rows
-
-            for b in range(self.batch_pos, len(batches)):
-                t0, c0 = time.perf_counter(), time.process_time()
-                batch = self._to_device(default_collate([self.train_set[i] for i in batches[b]]))
-                res = self._step(batch, self.epoch)
-                self.elapsed += time.perf_counter() - t0
-                self.cpu += time.process_time() - c0
-                self.step += 1
-                self.batch_pos = b + 1
-                pending.append((self.step, res))
-                bar.update(1)
-                stop_now = max_steps is not None and self.step >= max_steps
-                ckpt = bool(t["checkpoint_every"]) and self.step % t["checkpoint_every"] == 0
-                if self.step % t["log_every"] == 0 or stop_now or ckpt or b == len(batches) - 1:
-                    res = flush()[-1]
-                    if self.step % t["log_every"] == 0:
-                        self._log(
-                            {
-                                "kind": "train",
-                                "epoch": self.epoch,
-                                "step": self.step,
-                                "time_s": round(self.elapsed, 3),
-                                "cpu_s": round(self.cpu, 3),
-                            }
-                            | res
-                        )
-                if stop_now:
-                    stopped = True
-                    break
-                if ckpt:
-                    self._save()
-                if t["time_limit_s"] is not None and self._time_up(
-                    time.perf_counter() - fit_start >= t["time_limit_s"]
-                ):
-                    flush()
-                    sliced = True  # a slice ends: checkpoint and exit; the next process resumes exactly here
-                    break
-            flush()  # nothing is pending here unless the loop was left early
+            stopped, sliced = self._epoch_steps(batches, bar, max_steps, fit_start)
             bar.close()
             if stopped and self.batch_pos < len(batches):
                 self._save(best=bool(self._val_and_log()))
@@ -857,6 +806,65 @@ class Trainer:
             self._save(best=bool(best))
         self.plot()
         return self.summary()
+
+    def _epoch_steps(self, batches, bar, max_steps, fit_start) -> tuple[bool, bool]:
+        """Train on ``batches`` from ``self.batch_pos``; ``(stopped, sliced)``: ``max_steps`` reached, slice time up.
+
+        Logs every ``train.log_every`` steps and checkpoints every ``train.checkpoint_every``.
+        """
+        t = self.cfg["train"]
+        stopped = sliced = False
+        # the losses stay on the device between logging intervals: one host read (a synchronisation) per
+        # interval, checkpoint, stop or epoch end instead of one per loss term and step
+        pending = []
+
+        def flush():
+            t1, c1 = time.perf_counter(), time.process_time()
+            rows = _floats([r for _, r in pending])
+            self.elapsed += time.perf_counter() - t1  # the device catching up belongs to the steps
+            self.cpu += time.process_time() - c1
+            self.step_losses.extend((s, r["loss"]) for (s, _), r in zip(pending, rows))
+            if rows:
+                bar.set_postfix(f"loss {rows[-1]['loss']:.4g}")
+            pending.clear()
+            return rows
+
+        for b in range(self.batch_pos, len(batches)):
+            t0, c0 = time.perf_counter(), time.process_time()
+            batch = self._to_device(default_collate([self.train_set[i] for i in batches[b]]))
+            res = self._step(batch, self.epoch)
+            self.elapsed += time.perf_counter() - t0
+            self.cpu += time.process_time() - c0
+            self.step += 1
+            self.batch_pos = b + 1
+            pending.append((self.step, res))
+            bar.update(1)
+            stop_now = max_steps is not None and self.step >= max_steps
+            ckpt = bool(t["checkpoint_every"]) and self.step % t["checkpoint_every"] == 0
+            if self.step % t["log_every"] == 0 or stop_now or ckpt or b == len(batches) - 1:
+                res = flush()[-1]
+                if self.step % t["log_every"] == 0:
+                    self._log(
+                        {
+                            "kind": "train",
+                            "epoch": self.epoch,
+                            "step": self.step,
+                            "time_s": round(self.elapsed, 3),
+                            "cpu_s": round(self.cpu, 3),
+                        }
+                        | res
+                    )
+            if stop_now:
+                stopped = True
+                break
+            if ckpt:
+                self._save()
+            if t["time_limit_s"] is not None and self._time_up(time.perf_counter() - fit_start >= t["time_limit_s"]):
+                flush()
+                sliced = True  # a slice ends: checkpoint and exit; the next process resumes exactly here
+                break
+        flush()  # nothing is pending here unless the loop was left early
+        return stopped, sliced
 
     def _time_up(self, mine: bool) -> bool:
         """Whether any rank's slice time is up (all ranks stop at the same step under DDP)."""
