@@ -89,4 +89,4 @@ def test_a_slow_single_request_gets_a_preview_then_the_final_frame():
         json.loads(ws.recv(timeout=TIMEOUT))
         ws.send(json.dumps({"id": 5, "primary": 10.0}))
         (h,) = _frames_until_final(ws, 5)
-    assert (h["id"], h["stage"], h["lod"], h["splat"]) == (5, "final", 0, "area")  # area: the serve default
+    assert (h["id"], h["stage"], h["lod"], h["splat"]) == (5, "final", 0, "auto")  # auto: the serve default (lut: area)

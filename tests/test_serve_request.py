@@ -81,7 +81,7 @@ def test_missing_fields_take_the_defaults():
         ('{"seed": 2.5}', "seed must be an integer"),
         ('{"noise": "yes"}', "noise must be true or false"),
         ('{"projection": "fan"}', "projection must be one of cone, parallel"),
-        ('{"splat": "cubic"}', "splat must be one of nearest, bilinear, area"),
+        ('{"splat": "cubic"}', "splat must be one of auto, nearest, bilinear, area"),
         ('{"format": "gif"}', "format must be one of png, jpeg"),
         ('{"quality": 5}', "quality 5 is out of range"),
         ('{"invert": 1}', "invert must be true or false"),
@@ -204,3 +204,24 @@ def test_physics_frames_follow_kvp_dose_and_seed():
         mas=1.0,
     ).integral.numpy()
     np.testing.assert_array_equal(quiet, display_image("physics", None, ref, 127.5, 255.0, False))
+
+
+def test_auto_splat_renders_each_models_default_method():
+    """The page's default splat "auto" is CarmProjector's default: rays for attenuation (the documented pixel),
+    the area splat for lut; the frame's command line then names no splat, so `synxray carm` renders the same."""
+    import numpy as np
+
+    from synxray.carm.projector import render_carm
+    from synxray.ct.load import phantom_volume
+    from synxray.serve.simulator import Simulator
+
+    vol = phantom_volume(24)
+    sim = Simulator(vol, model="attenuation", size=32, max_size=64, backend="numba")
+    assert sim.defaults.splat == "auto"
+    att = sim.projector("attenuation", "auto")
+    assert att.method == "ray"
+    assert sim.projector("lut", "auto").splat == "area" and sim.projector("attenuation", "area").method == "splat"
+    g = sim.defaults.geometry()
+    want = render_carm(vol, g, model="attenuation", backend="numba").integral.numpy()
+    np.testing.assert_array_equal(att.render(g).integral.numpy(), want)
+    assert "--splat" not in sim.command_line(sim.defaults)

@@ -36,10 +36,10 @@ def add_parser(sub) -> None:
     )
     c.add_argument(
         "--splat",
-        default="area",
-        choices=("nearest", "area", "bilinear"),
-        help="initial voxel splat (default area: free of grid artefacts; nearest is the thesis, with a "
-        "cross through the principal point where a voxel is not one pixel)",
+        default="auto",
+        choices=("auto", "nearest", "area", "bilinear"),
+        help="initial voxel splat (default auto: rays for attenuation, the area splat for lut, free of grid "
+        "artefacts; nearest is the thesis, with a cross through the principal point where a voxel is not one pixel)",
     )
     c.add_argument(
         "--budget-ms",

@@ -19,9 +19,9 @@ Fields (units, ranges)
 ``projection``      "cone" or "parallel"
 ``model``           "lut" (thesis), "attenuation" (exp(-line integral)) or "physics" (materials, a
                     SpekPy tube spectrum, the detector; :mod:`synxray.carm.physics`)
-``splat``           "area" (the server's default: no grid artefacts), "nearest" (the thesis) or "bilinear"
-                    (:class:`synxray.CarmProjector`);
-                    not used by ``physics`` (it casts rays)
+``splat``           "auto" (the server's default: the model's default method, rays for ``attenuation``
+                    and the area splat for ``lut``), "area" (no grid artefacts), "nearest" (the thesis)
+                    or "bilinear" (:class:`synxray.CarmProjector`); not used by ``physics`` (it casts rays)
 ``kvp``             physics: tube voltage, kV, 40 .. 150 (the default 2.5 mm Al filtered spectrum)
 ``mas``             physics: tube current-time product, mAs, 0.001 .. 1000 (the dose of the noise)
 ``noise``           physics: bool, Poisson quantum noise at that dose
@@ -49,6 +49,9 @@ from synxray.carm.geometry import PROJECTIONS, Geometry
 from synxray.carm.needle import Needle
 from synxray.carm.projector import MODELS
 from synxray.carm.splat import SPLATS
+
+#: The page's splat menu: "auto" is the model's default method (CarmProjector with splat=None).
+SPLAT_CHOICES = ("auto",) + SPLATS
 
 __all__ = ["RequestError", "ViewRequest", "Limits", "parse_request", "MAX_MESSAGE_BYTES", "FORMATS"]
 
@@ -104,7 +107,7 @@ class ViewRequest:
     size: int = 256
     projection: str = "cone"
     model: str = "lut"
-    splat: str = "area"
+    splat: str = "auto"
     level: float = 127.5
     width: float = 255.0
     invert: bool = False
@@ -303,7 +306,7 @@ def parse_request(text, limits: Limits = Limits(), defaults: ViewRequest = ViewR
         elif key == "model":
             out[key] = _choice(key, v, MODELS, rid)
         elif key == "splat":
-            out[key] = _choice(key, v, SPLATS, rid)
+            out[key] = _choice(key, v, SPLAT_CHOICES, rid)
         elif key == "format":
             out[key] = _choice(key, v, FORMATS, rid)
         elif key in ("invert", "save", "noise"):

@@ -104,9 +104,10 @@ class Simulator:
         Initial model of the page; the others are built on first use (``physics`` once per
         kVp, mAs and noise setting, the seed given to each render; the two projectors used
         last are kept).
-    splat : {"area", "nearest", "bilinear"}
-        Initial voxel splat (:class:`synxray.CarmProjector`).  Default ``area``: free of the grid
-        artefacts (the cross through the principal point) of the thesis's ``nearest``.
+    splat : {"auto", "area", "nearest", "bilinear"}
+        Initial voxel splat (:class:`synxray.CarmProjector`).  Default ``auto``: the model's default
+        method, rays for ``attenuation`` and the area splat (free of the grid artefacts of the
+        thesis's ``nearest``) for ``lut``.
     budget_s : float
         Frame budget of the preview frames (:meth:`synxray.CarmProjector.preview`), seconds.
     size : int
@@ -125,7 +126,7 @@ class Simulator:
         volume,
         *,
         model="lut",
-        splat="area",
+        splat="auto",
         size=256,
         max_size=1024,
         backend="auto",
@@ -177,7 +178,15 @@ class Simulator:
                 noise=key[3],
             )
         elif proj is None:
-            proj = CarmProjector(self.volume, model=model, splat=splat, backend=self.backend, device=self.device)
+            method = None if splat == "auto" else "splat"  # auto: the model's default (rays for attenuation)
+            proj = CarmProjector(
+                self.volume,
+                model=model,
+                splat=None if splat == "auto" else splat,
+                method=method,
+                backend=self.backend,
+                device=self.device,
+            )
         self._projectors[key] = proj  # most recent last
         while len(self._projectors) > 2:
             self._projectors.pop(next(iter(self._projectors)))
@@ -238,7 +247,7 @@ class Simulator:
             if req.noise:
                 args += ["--noise", "--seed", str(req.seed)]
         else:
-            args += ["--splat", req.splat, "--backend", self.backend]
+            args += ([] if req.splat == "auto" else ["--splat", req.splat]) + ["--backend", self.backend]
             if self.backend == "warp":
                 args += ["--device", self.device]
         if req.invert:
