@@ -32,8 +32,8 @@ Commands: the README's ``bash`` blocks are extracted and checked by these rules.
 6. The README's ``python`` blocks run, in order, in one namespace, as written.  The docs'
    ``python`` snippets are fragments and are not run: they must parse, and every synxray name
    they import or use (``from synxray import X``, ``synxray.X``) must exist.
-7. Every output of a README command (``-o``, ``--write-geometry``, a training run's folder)
-   and ``.venv/`` are ignored by git, so the clone stays clean after the README.
+7. Every output of a README or docs command (``-o``, ``--write-geometry``, a training run's
+   folder) and ``.venv/`` are ignored by git, so the clone stays clean after the README.
 """
 
 from __future__ import annotations
@@ -583,19 +583,21 @@ def test_readme_python_blocks_run_as_written(tmp_path, monkeypatch):
 
 
 def test_every_readme_output_is_ignored_by_git():
-    """``git status`` is empty after the README: ``.venv/`` and every file or folder a README
-    command writes inside the clone are ignored (``git check-ignore``, which reads .gitignore)."""
+    """``git status`` is empty after the README: ``.venv/`` and every file or folder a command of
+    README.md or docs/*.md writes inside the clone are ignored (``git check-ignore``, which reads
+    .gitignore)."""
     import shutil
     import subprocess
 
     if not (ROOT / ".git").exists() or shutil.which("git") is None:
         pytest.skip("not a git checkout")
     outs = {".venv/"}
-    for _, cmds in bash_blocks(README.read_text()):
-        for cmd in cmds:
-            argv = synxray_argv(cmd)
-            if argv is not None:
-                outs.update(o for o in _io(argv, _parse(argv))[1] if not o.startswith("~"))
+    for md in _md_files():
+        for _, cmds in bash_blocks(md.read_text()):
+            for cmd in cmds:
+                argv = synxray_argv(cmd)
+                if argv is not None:
+                    outs.update(o for o in _io(argv, _parse(argv))[1] if not o.startswith("~"))
     assert "out/demo" in outs and "out/runs/tiny" in outs, sorted(outs)  # the walk found the commands
     for o in sorted(outs):
         # a file below each output folder too: a pattern such as `out/*.png` would miss those
