@@ -9,8 +9,9 @@ preferred to a coarser one at 256^2 when both fit (a level's error, a few % on a
 halved pixel count; bench/RESULTS.md).
 
 Times are learned online (:class:`PreviewPolicy`): a running mean per option and detector shape.  An option
-not yet timed is tried when the best option that fits predicts it fits too (its time scaled by pixels and by 2
-per level: the ray samples); with nothing known to fit, the fastest option timed, or the coarsest untried
+not yet timed is tried when the best option that fits predicts it fits too (its time scaled by pixels and by
+``level_factor`` per level: 2 for rays, whose samples per pixel halve per level, 8 for a splat, whose voxels
+do); with nothing known to fit, the fastest option timed, or the coarsest untried
 option after it (at first: the coarsest level at the smallest size).  Options over budget are tried again as
 their estimates decay (3 % a call).
 
@@ -90,6 +91,11 @@ def preview_options(base_level: int, max_level: int, detector_shape) -> list:
 class PreviewPolicy:
     """The chooser and its timing model.
 
+    Parameters
+    ----------
+    level_factor : float
+        How much slower a render is one level finer, for the predictions (module docstring).
+
     Attributes
     ----------
     timing : dict
@@ -97,7 +103,8 @@ class PreviewPolicy:
         each option's measured render time.  May be set or cleared.
     """
 
-    def __init__(self):
+    def __init__(self, level_factor: float = 2.0):
+        self.level_factor = check_number(level_factor, "level_factor must be a number >= 1", lo=1.0)
         self.timing = {}
 
     def estimate(self, det, option):
@@ -117,7 +124,7 @@ class PreviewPolicy:
             (Li, fi), ti = options[i], est(options[i])
             for j in range(i):  # the best untried option that the fitting one predicts to fit
                 Lj, fj = options[j]
-                if est(options[j]) is None and ti * (fi / fj) ** 2 * 2.0 ** (Li - Lj) <= budget_s:
+                if est(options[j]) is None and ti * (fi / fj) ** 2 * self.level_factor ** (Li - Lj) <= budget_s:
                     return options[j]
             return options[i]
         # nothing known to fit: the fastest option timed, or an untried one after it (coarser or smaller)

@@ -233,7 +233,8 @@ class CarmProjector:
         self.model = _check_choice("model", model, MODELS)
         self.lod = _lv.check_lod(lod)
         self.method = _check_method(method, self.model, backend, splat, supersample)
-        self.preview_policy = PreviewPolicy()
+        # a finer level costs 2x the ray samples, 8x the splat's voxels
+        self.preview_policy = PreviewPolicy(2.0 if self.method == "ray" else 8.0)
         if self.model == "physics":
             if (air_hu not in ("auto", None)) or body:
                 raise ValueError("air_hu and body do not apply to model='physics' (air is a material there)")

@@ -1,0 +1,40 @@
+"""The preview policy (synxray.carm.preview) on its own: options, the choice under a budget, the learned times."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from synxray.carm import CarmProjector, Geometry
+from synxray.carm.preview import PreviewPolicy, preview_options, scaled_detector
+
+
+def test_options_halve_the_detector_down_to_the_minimum_size():
+    assert preview_options(1, 3, (256, 256)) == [(L, f) for L in (1, 2, 3) for f in (1, 2)]
+    assert preview_options(0, 1, (512, 300)) == [(L, f) for L in (0, 1) for f in (1, 2)]
+    assert preview_options(2, 0, (100, 100)) == [(2, 1)]  # a request under 256 keeps its size
+    g = scaled_detector(Geometry(detector_shape=(256, 200), pixel_pitch=(1.0, 1.5)), 2)
+    assert g.detector_shape == (128, 100) and g.pixel_pitch == (2.0, 3.0)  # the same field of view
+
+
+@pytest.mark.parametrize("factor, want", [(2.0, (0, 2)), (8.0, (1, 2))])
+def test_an_untried_finer_level_is_predicted_by_the_methods_level_factor(factor, want):
+    # (1, 2) fits at 0.1 s; the untried (0, 2) is predicted at 0.2 s (rays, x2) or 0.8 s (a splat, x8) for a
+    # budget of 0.5 s: rays try it, a splat stays at level 1 (a 128^2 lut preview at level 0 took seconds)
+    pol = PreviewPolicy(factor)
+    det = (256, 256)
+    opts = preview_options(0, 2, det)
+    pol.timing = {(det, (1, 2)): 0.1, (det, (2, 2)): 0.02, (det, (1, 1)): 0.9}
+    assert pol.choose(opts, det, 0.5) == want
+
+
+def test_the_projector_predicts_by_its_method_and_learns_its_own_times():
+    hu = np.zeros((32, 32, 32), np.float32)
+    g = Geometry(detector_shape=(64, 64), pixel_pitch=(1.0, 1.0))
+    assert CarmProjector(hu, model="attenuation", backend="numba").preview_policy.level_factor == 2.0
+    lut = CarmProjector(hu, model="lut", backend="numba")
+    assert lut.preview_policy.level_factor == 8.0
+    pv = lut.preview(g, budget_s=10.0)
+    assert lut.preview_policy.estimate((64, 64), (pv.level, 1)) == pytest.approx(pv.seconds)
+    with pytest.raises(ValueError, match="level_factor must be a number >= 1"):
+        PreviewPolicy(0.5)
