@@ -624,65 +624,18 @@ def _set_aside(part: Path, work: Path) -> Path:
 
 def _build(plan, root, volumes, images_dir, workers, scheduler, scheduler_timeout, progress, log, on_task):
     work = root / ".work"
-    plan_path = work / "plan.json"
-    if plan_path.is_file():
-        old = json.loads(plan_path.read_text())
-        if old.get("config") != plan.config:
-            raise ValueError(
-                f"{str(root)!r} holds an unfinished build with other settings; rerun it with the same "
-                "arguments or use a new folder"
-            )
-    else:
-        write_json_atomic(plan_path, {"format": FORMAT, "config": plan.config, "tasks": len(plan.tasks)})
+    _check_plan_file(root, work / "plan.json", plan)
     swept = _sweep_tmp(root)
     parts = work / "parts"
     parts.mkdir(parents=True, exist_ok=True)
-    todo = []
-    for t in plan.tasks:
-        part = parts / f"{t['id']}.jsonl"
-        if not part.is_file():
-            todo.append(t)
-            continue
-        why = part_problem(part, t, root)
-        if why:
-            dest = _set_aside(part, work)
-            todo.append(t)
-            if log:
-                log(
-                    f"{part.relative_to(root)} is damaged ({why}); moved to {dest.relative_to(root)}, "
-                    f"its task runs again"
-                )
+    todo = _tasks_to_run(plan, root, work, parts, log)
     resumed = len(todo) < len(plan.tasks)
     if log and resumed:
         log(
             f"resuming: {len(plan.tasks) - len(todo)} of {len(plan.tasks)} tasks already done"
             + (f", {swept} temporary files removed" if swept else "")
         )
-    ctx = {"root": str(root.resolve()), "image_size": plan.config["image_size"]}
-    if volumes is not None:
-        ctx.update(
-            volumes=[v["path"] if os.path.isabs(v["path"]) else str(Path(v["path"]).resolve()) for v in volumes],
-            volume_sha256=[v["sha256"] for v in volumes],
-            backend=plan.config.get("backend", "warp"),
-            device=plan.config.get("device", "cpu"),
-            splat=plan.config.get("splat", "nearest"),
-        )
-        if plan.config.get("model") == "physics":
-            if any("hu_sha256" not in v for v in volumes):
-                raise ValueError(
-                    "model 'physics' renders from HU: prepare the volumes with prepare_volumes(..., model='physics')"
-                )
-            ctx.update(
-                model="physics",
-                physics=plan.config["physics"],
-                hu_volumes=[str(Path(v["hu_path"]).resolve()) for v in volumes],
-                hu_sha256=[v["hu_sha256"] for v in volumes],
-                pitch=[float(v["pitch_mm"]) for v in volumes],
-            )
-    if "crop_body" in plan.config:
-        ctx["crop_body"] = {k: plan.config["crop_body"][k] for k in ("min_fraction", "level")}
-    if images_dir is not None:
-        ctx["images_dir"] = str(Path(images_dir).resolve())
+    ctx = _task_context(plan, root, volumes, images_dir)
 
     def n_views(t):
         return len(t.get("angles") or t.get("images"))
@@ -709,6 +662,83 @@ def _build(plan, root, volumes, images_dir, workers, scheduler, scheduler_timeou
     finally:
         bar.close()
     seconds = time.perf_counter() - t0
+    _write_manifest(plan, root, parts, volumes)
+    shutil.rmtree(work, ignore_errors=True)
+    return {
+        "state": "resumed" if resumed else "built",
+        "views": total,
+        "files": files,
+        "tasks_run": len(todo),
+        "seconds": seconds,
+        "images_per_s": total / seconds if seconds > 0 else 0.0,
+    }
+
+
+def _check_plan_file(root, plan_path, plan) -> None:
+    """Refuse an unfinished build of other settings in ``root``; record this plan's config for a new one."""
+    if plan_path.is_file():
+        old = json.loads(plan_path.read_text())
+        if old.get("config") != plan.config:
+            raise ValueError(
+                f"{str(root)!r} holds an unfinished build with other settings; rerun it with the same "
+                "arguments or use a new folder"
+            )
+    else:
+        write_json_atomic(plan_path, {"format": FORMAT, "config": plan.config, "tasks": len(plan.tasks)})
+
+
+def _tasks_to_run(plan, root, work, parts, log) -> list:
+    """The tasks whose part file is missing or damaged (a damaged one is moved aside, with a log line)."""
+    todo = []
+    for t in plan.tasks:
+        part = parts / f"{t['id']}.jsonl"
+        if not part.is_file():
+            todo.append(t)
+            continue
+        why = part_problem(part, t, root)
+        if why:
+            dest = _set_aside(part, work)
+            todo.append(t)
+            if log:
+                log(
+                    f"{part.relative_to(root)} is damaged ({why}); moved to {dest.relative_to(root)}, "
+                    f"its task runs again"
+                )
+    return todo
+
+
+def _task_context(plan, root, volumes, images_dir) -> dict:
+    """What every worker needs beside its task: the output root, the volumes and their hashes, the render settings."""
+    ctx = {"root": str(root.resolve()), "image_size": plan.config["image_size"]}
+    if volumes is not None:
+        ctx.update(
+            volumes=[v["path"] if os.path.isabs(v["path"]) else str(Path(v["path"]).resolve()) for v in volumes],
+            volume_sha256=[v["sha256"] for v in volumes],
+            backend=plan.config.get("backend", "warp"),
+            device=plan.config.get("device", "cpu"),
+            splat=plan.config.get("splat", "nearest"),
+        )
+        if plan.config.get("model") == "physics":
+            if any("hu_sha256" not in v for v in volumes):
+                raise ValueError(
+                    "model 'physics' renders from HU: prepare the volumes with prepare_volumes(..., model='physics')"
+                )
+            ctx.update(
+                model="physics",
+                physics=plan.config["physics"],
+                hu_volumes=[str(Path(v["hu_path"]).resolve()) for v in volumes],
+                hu_sha256=[v["hu_sha256"] for v in volumes],
+                pitch=[float(v["pitch_mm"]) for v in volumes],
+            )
+    if "crop_body" in plan.config:
+        ctx["crop_body"] = {k: plan.config["crop_body"][k] for k in ("min_fraction", "level")}
+    if images_dir is not None:
+        ctx["images_dir"] = str(Path(images_dir).resolve())
+    return ctx
+
+
+def _write_manifest(plan, root, parts, volumes) -> None:
+    """``manifest.jsonl`` from every task's part file (sorted records) and ``dataset.json`` with its sha256."""
     records = []
     for t in plan.tasks:
         for line in (parts / f"{t['id']}.jsonl").read_text().splitlines():
@@ -726,15 +756,6 @@ def _build(plan, root, volumes, images_dir, workers, scheduler, scheduler_timeou
         "sources": _header_sources(plan, volumes),
     }
     write_json_atomic(root / "dataset.json", header)
-    shutil.rmtree(work, ignore_errors=True)
-    return {
-        "state": "resumed" if resumed else "built",
-        "views": total,
-        "files": files,
-        "tasks_run": len(todo),
-        "seconds": seconds,
-        "images_per_s": total / seconds if seconds > 0 else 0.0,
-    }
 
 
 def _header_sources(plan, volumes):
