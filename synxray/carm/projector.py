@@ -83,7 +83,7 @@ from synxray.carm.preview import (
     preview_options,
     scaled_detector,
 )
-from synxray.carm.render_rays import PhysicsRenderer, RayRenderer
+from synxray.carm.render_rays import LutRayRenderer, PhysicsRenderer, RayRenderer
 from synxray.carm.render_splat import BOX_MAX_FOOTPRINT, SplatRenderer
 from synxray.carm.splat import SPLATS, _check_supersample
 from synxray.carm.volume import MU_WATER, PreparedVolume, check_mu_water
@@ -151,10 +151,7 @@ def _check_method(method, model, backend, splat, supersample):
         # attenuation: the ray-driven kernel is the documented pixel, more accurate and faster than the area
         # splat on the chest CT (bench/RESULTS.md); asking for a splat mode selects the splat
         return "ray" if model == "attenuation" and splat is None and supersample is None else "splat"
-    _check_choice("method", method, METHODS)
-    if method == "ray" and model != "attenuation":
-        raise ValueError("method='ray' renders model='attenuation' only; use method='splat' for the lut model")
-    return method
+    return _check_choice("method", method, METHODS)
 
 
 def _check_geometry(geometry):
@@ -195,8 +192,9 @@ class CarmProjector:
     device, backend
         As :class:`synxray.Projector`.
     method : {"ray", "splat"}, optional
-        Default ``"ray"`` for ``attenuation`` unless ``splat`` or ``supersample`` is given, else ``"splat"``
-        (the only one for ``lut``).  ``"ray"``: one ray per pixel (:mod:`synxray.carm.rays`: trilinear ``mu``,
+        Default ``"ray"`` for ``attenuation`` unless ``splat`` or ``supersample`` is given, else ``"splat"``.
+        ``lut`` with ``"ray"``: ``S`` the integral of ``w(g)`` along the ray, ``D`` its chord through the box
+        (:class:`synxray.carm.render_rays.LutRayRenderer`).  ``"ray"``: one ray per pixel (:mod:`synxray.carm.rays`: trilinear ``mu``,
         step half the smallest spacing; Warp, or with ``backend="numba"`` its Numba cross-check).
     lod : int or "auto"
         Level of detail (:mod:`synxray.carm.levels`): 0 (default) the native volume, an int ``L`` level ``L`` of
@@ -283,7 +281,12 @@ class CarmProjector:
             lut=self.lut if self.model == "lut" else None,
         )
         if self.method == "ray":
-            self.renderer = RayRenderer(field, "numba" if self.backend == "numba" else "warp", self.device, threads)
+            ray = "numba" if self.backend == "numba" else "warp"
+            self.renderer = (
+                LutRayRenderer(field, ray, self.device, threads, self.lam)
+                if self.model == "lut"
+                else RayRenderer(field, ray, self.device, threads)
+            )
         else:
             args = (self.splat, supersample, level_sub, self.counts, self.lam)
             self.renderer = SplatRenderer(field, self.backend, self.device, self.threads, *args)
@@ -383,8 +386,8 @@ class CarmProjector:
 
     def lut_counts(self, geometry: Geometry, lod=None) -> np.ndarray:
         """The ``lut`` counts ``D`` of a view, float32 (H, W) on the host (rendered first if not cached)."""
-        if self.model != "lut":
-            raise ValueError("lut_counts applies to model='lut'")
+        if self.model != "lut" or self.method == "ray":
+            raise ValueError("lut_counts applies to model='lut' with method='splat' (rays divide by the chord)")
         _check_geometry(geometry)
         r, L = self.renderer, self.level_for(geometry, lod)
         key = r.count_key(r.view(geometry, L))

@@ -12,12 +12,14 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from synxray._shared import cache as _cache
 from synxray.carm import levels as _lv
+from synxray.carm.counts import box_chords
 from synxray.carm.geometry import pixel_rays
 from synxray.carm.image import Stack
 from synxray.carm.needle import Needle, needle_chord
 
-__all__ = ["RayRenderer", "PhysicsRenderer"]
+__all__ = ["RayRenderer", "LutRayRenderer", "PhysicsRenderer"]
 
 
 class RayRenderer:
@@ -46,7 +48,7 @@ class RayRenderer:
             # is [0, n / 2**L] per axis in the level's voxel-edge space (levels module, "Odd sizes")
             clip = None if L == 0 else (np.zeros(3), np.asarray(self.shape, dtype=np.float64) / 2.0**L)
             return RayProjector(
-                mu=self.field.full_level(L),
+                mu=self.volume(L),
                 spacing=_lv.level_spacing(self.spacing, L),
                 device=self.device,
                 threads=self.threads,
@@ -55,6 +57,10 @@ class RayRenderer:
             )
 
         return self.field.on_device(("rays", L, self.backend, str(self.device), self.threads), make)
+
+    def volume(self, L: int):
+        """What the rays integrate at level ``L``: mu (1/mm)."""
+        return self.field.full_level(L)
 
     def prepare(self, L: int) -> None:
         """Build level ``L``'s projector (once), so that a timed render does not pay for it."""
@@ -73,6 +79,48 @@ class RayRenderer:
                 chord = torch.from_numpy((needle.mu * needle_chord(needle, o, d)).astype(np.float32))
                 integ[v] += chord.to(integ.device)
         return Stack(torch.exp(-integ), integ)
+
+
+class LutRayRenderer(RayRenderer):
+    """``lut`` by rays: ``I = lam * S / D`` with ``S`` the integral of the LUT weight ``w(g)`` along each pixel's
+    ray (trilinear in the voxels' weights) and ``D`` the ray's chord through the volume box (mm).
+
+    ``S / D`` is the path-length mean of ``w`` along the ray, the value the splat's ``S / D`` takes (SPEC 5's
+    ``I*``, :mod:`synxray.carm.projector`); ``D`` depends on the geometry only and is kept in the count cache.
+    A needle blends the pixel toward 255 by its transmission, as the splat does.
+    """
+
+    def __init__(self, field, backend, device, threads, lam):
+        super().__init__(field, backend, device, threads)
+        self.lam = float(lam)
+
+    def volume(self, L: int):
+        """The LUT weights ``w(g)`` per voxel, float32, at level ``L`` (the mean per cell)."""
+        return self.field.weights_level(L)
+
+    def chords(self, geoms, device):
+        """``D``: each pixel's chord (mm) through the volume box, (V, H, W) float32 on ``device``."""
+
+        def make(g):
+            return torch.from_numpy(box_chords(g, self.shape, self.spacing).astype(np.float32)).to(device)
+
+        key = ("carm", "chord", str(device), self.shape, self.spacing)
+        return torch.stack([_cache.COUNT_CACHE.get_or_make(key + (g,), lambda g=g: make(g)) for g in geoms])
+
+    def sweep(self, geoms, L: int, needle=None, seed=None) -> Stack:
+        lg = [_lv.level_geometry(g, self.shape, self.spacing, L) for g in geoms]
+        S = self.projector(L).sweep(lg, on_device=True)
+        D = self.chords(geoms, S.device)
+        img = torch.where(D > 0, S * (self.lam / torch.clamp(D, min=1e-30)), torch.zeros_like(S))
+        if needle is not None:
+            if not isinstance(needle, Needle):
+                raise TypeError(f"needle must be a synxray.carm.Needle or None, got {type(needle).__name__}")
+            for v, g in enumerate(geoms):
+                o, d = pixel_rays(g, self.shape, self.spacing)
+                T = torch.from_numpy(np.exp(-needle.mu * needle_chord(needle, o, d)).astype(np.float32))
+                T = T.to(img.device)
+                img[v] = T * img[v] + (1.0 - T) * 255.0
+        return Stack(img, None)
 
 
 class PhysicsRenderer:

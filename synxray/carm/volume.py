@@ -383,6 +383,16 @@ class Field:
             self._full[L] = _lv.reduce_mean(self.full_level(L - 1))
         return self._full[L]
 
+    def weights_level(self, L: int) -> np.ndarray:
+        """``lut``: the LUT weight ``w(g)`` of every voxel, float32 (n, h, w), at level ``L`` (the mean per cell)."""
+        key = ("w", L)
+        if key not in self._full:
+            if L == 0:
+                self._full[key] = self.weights.astype(np.float32)[self.data]
+            else:
+                self._full[key] = _lv.reduce_mean(self.weights_level(L - 1))
+        return self._full[key]
+
     def on_device(self, key, make):
         """A device object of this field (an uploaded array, a projector), made once per ``key``."""
         if key not in self._devices:
