@@ -258,8 +258,7 @@ def test_render_carm_method_ray_rejections():
     from synxray.carm.projector import CarmProjector
 
     hu = np.zeros((4, 4, 4), np.float32)
-    with pytest.raises(ValueError, match="attenuation' only"):
-        CarmProjector(hu, model="lut", method="ray")
+    assert CarmProjector(hu, model="lut", method="ray").method == "ray"  # lut by rays (tests/test_carm_lut_rays.py)
     # the default: ray for attenuation (Warp or Numba), the splat as soon as a splat mode is asked for
     assert CarmProjector(hu, model="attenuation").method == "ray"
     assert CarmProjector(hu, model="attenuation", splat="area").method == "splat"
