@@ -233,12 +233,52 @@ def _finish(raw: _Raw, *, window, resample, insert, view, spacing) -> Volume:
     n, h, w = data.shape
     if positions is None:
         positions = np.arange(n, dtype=np.float64) * sp[0]
-    gaps = np.diff(positions)
-    uniform = bool(np.all(np.abs(gaps - np.median(gaps)) <= max(1e-3, 0.01 * abs(np.median(gaps)))))
     meta["native_shape"] = tuple(int(s) for s in data.shape)
     meta["native_spacing"] = tuple(float(s) for s in sp)
 
     # 2. slice interpolation along axis 0 (SPEC 3); every output size is checked before it is allocated
+    u = _slice_samples(data, raw.is_hu, sp, positions, insert, resample, meta, path)
+    if not _spacing_ok(sp[0]):
+        raise ValueError(
+            f"{path}: the slice spacing {_num(sp[0])} mm is out of range; it must be in {SPACING_RANGE}: "
+            "fix the slice positions, or resample (CLI --resample isotropic, or a smaller --insert)"
+        )
+    if u is None:  # the reoriented copy and the gray volume
+        check_memory(
+            float(n) * h * w * 5 + data.nbytes,
+            f"{path}: the volume of {n} slices of {_rc(h, w)}",
+            "use a smaller volume, or set SYNXRAY_MEMORY_LIMIT if it fits",
+        )
+    else:
+        data = _interp_slices(data, u)
+        if not raw.is_hu:
+            data = np.clip(np.rint(data), 0, 255).astype(np.uint8)
+
+    # 3. reorientation to the requested view
+    data, perm = _to_view(data, raw.directions, view, meta, path)
+    spacing_out = tuple(float(sp[p]) for p in perm)
+
+    # 4. windowing
+    if raw.is_hu:
+        hu = data.astype(np.float32, copy=False)
+        gray = _window_chunked(hu, window)
+        meta["window"] = tuple(window)
+    else:
+        hu, gray = None, np.ascontiguousarray(data, dtype=np.uint8)
+        meta["window"] = None
+    return Volume(gray=gray, hu=hu, spacing=spacing_out, meta=meta)
+
+
+def _slice_samples(data, is_hu, sp, positions, insert, resample, meta, path):
+    """Fractional slice indices to interpolate at (``None``: keep the slices), ``sp[0]`` set to their spacing.
+
+    ``insert`` slices between neighbours (even gaps only), ``resample="isotropic"`` (the in-plane
+    spacing from the first position to the last), else the slices as they are (even gaps only).
+    Each output size is checked against the memory and voxel limits first.
+    """
+    n, h, w = data.shape
+    gaps = np.diff(positions)
+    uniform = bool(np.all(np.abs(gaps - np.median(gaps)) <= max(1e-3, 0.01 * abs(np.median(gaps)))))
     if insert is not None:
         if not uniform:
             raise ValueError(
@@ -250,7 +290,7 @@ def _finish(raw: _Raw, *, window, resample, insert, view, spacing) -> Volume:
             count,
             h,
             w,
-            raw.is_hu,
+            is_hu,
             data.nbytes,
             path,
             f"insert={insert} (CLI --insert {insert})",
@@ -270,7 +310,7 @@ def _finish(raw: _Raw, *, window, resample, insert, view, spacing) -> Volume:
                 count,
                 h,
                 w,
-                raw.is_hu,
+                is_hu,
                 data.nbytes,
                 path,
                 f"isotropic resampling of {_num(length)} mm of slices to {_num(target)} mm (the in-plane spacing)",
@@ -288,47 +328,25 @@ def _finish(raw: _Raw, *, window, resample, insert, view, spacing) -> Volume:
             )
         u = None
         meta["resample"] = None
-    if not _spacing_ok(sp[0]):
-        raise ValueError(
-            f"{path}: the slice spacing {_num(sp[0])} mm is out of range; it must be in {SPACING_RANGE}: "
-            "fix the slice positions, or resample (CLI --resample isotropic, or a smaller --insert)"
-        )
-    if u is None:  # the reoriented copy and the gray volume
-        check_memory(
-            float(n) * h * w * 5 + data.nbytes,
-            f"{path}: the volume of {n} slices of {_rc(h, w)}",
-            "use a smaller volume, or set SYNXRAY_MEMORY_LIMIT if it fits",
-        )
-    else:
-        data = _interp_slices(data, u)
-        if not raw.is_hu:
-            data = np.clip(np.rint(data), 0, 255).astype(np.uint8)
+    return u
 
-    # 3. reorientation to the requested view
+
+def _to_view(data, directions, view, meta, path):
+    """``(data, perm)``: the volume reoriented to ``view`` (axis permutation ``perm``); records the axes in ``meta``."""
     if view == "slice":
-        axes = None if raw.directions is None else tuple(_axis_letter(raw.directions[:, a]) for a in range(3))
+        axes = None if directions is None else tuple(_axis_letter(directions[:, a]) for a in range(3))
         perm, flip, oblique = (0, 1, 2), (False, False, False), None
     else:
-        if raw.directions is None:
+        if directions is None:
             raise ValueError(
                 f"{path}: view {view!r} needs the patient orientation, which "
                 f"{meta.get('format')} input lacks; use view='slice' and order the axes yourself"
             )
-        perm, flip, oblique = _reorient_plan(raw.directions, _VIEW_AXES[view])
+        perm, flip, oblique = _reorient_plan(directions, _VIEW_AXES[view])
         axes = _VIEW_AXES[view]
     data = _apply_plan(data, perm, flip)
     meta.update(view=view, axes=axes, obliquity_deg=oblique, permutation=perm, flipped=flip)
-    spacing_out = tuple(float(sp[p]) for p in perm)
-
-    # 4. windowing
-    if raw.is_hu:
-        hu = data.astype(np.float32, copy=False)
-        gray = _window_chunked(hu, window)
-        meta["window"] = tuple(window)
-    else:
-        hu, gray = None, np.ascontiguousarray(data, dtype=np.uint8)
-        meta["window"] = None
-    return Volume(gray=gray, hu=hu, spacing=spacing_out, meta=meta)
+    return data, perm
 
 
 #: ``phantom`` or ``phantom:N`` names the embedded head phantom (load_ct and the CLI).
