@@ -352,7 +352,6 @@ def _air_hu(text):
 def run(args) -> int:
     from synxray._shared.images import check_output_path, save_image
     from synxray._shared.progress import stage
-    from synxray.carm.geometry import Geometry
     from synxray.carm.needle import Needle
     from synxray.carm.projector import render_carm
 
@@ -363,13 +362,7 @@ def run(args) -> int:
         raise UsageError("--integral needs --model attenuation or physics")
     stage(f"preparing the {args.model} model")  # physics: SpekPy spectrum and attenuation tables
     physics = _physics_kwargs(args)
-    from synxray.commands._ct import load_geometry
-
-    g = load_geometry(args.geometry) if args.geometry else Geometry(detector_shape=(256, 256), pixel_pitch=(1.5, 1.5))
-    if args.pose is not None:
-        if not 1 <= len(args.pose) <= 3:
-            raise UsageError(f"--pose takes 1 to 3 angles (primary, secondary, inplane), got {len(args.pose)}")
-        g = g.with_pose(*args.pose)
+    g = _geometry(args)
     needle = None
     if args.needle is not None:
         needle = Needle.from_points(
@@ -407,6 +400,30 @@ def run(args) -> int:
         lod=lod,
         **physics,
     )
+    img, invert = _image_to_save(res, args, out, physics)
+    existed = out.exists()
+    save_image(out, img, invert=invert)
+    if args.write_geometry:
+        _save_geometry(g, args.write_geometry, out, existed)
+    _report(out, g, args.model, needle, vol, physics, res)
+    return 0
+
+
+def _geometry(args):
+    """The ``--geometry`` file (or a 256 x 256 detector of 1.5 mm pixels), at ``--pose`` if given."""
+    from synxray.carm.geometry import Geometry
+    from synxray.commands._ct import load_geometry
+
+    g = load_geometry(args.geometry) if args.geometry else Geometry(detector_shape=(256, 256), pixel_pitch=(1.5, 1.5))
+    if args.pose is not None:
+        if not 1 <= len(args.pose) <= 3:
+            raise UsageError(f"--pose takes 1 to 3 angles (primary, secondary, inplane), got {len(args.pose)}")
+        g = g.with_pose(*args.pose)
+    return g
+
+
+def _image_to_save(res, args, out, physics):
+    """``(image, invert)`` for the output file: ``I``, the line integral, or an 8-bit look for a PNG."""
     if args.model == "physics" and not args.integral:
         img, invert = res.image, args.invert
         if out.suffix.lower() == ".png":
@@ -424,17 +441,21 @@ def run(args) -> int:
         img, invert = np.float32(255.0 / top) * p, args.invert
     else:
         img, invert = res.image, False
-    existed = out.exists()
-    save_image(out, img, invert=invert)
-    if args.write_geometry:
-        try:
-            g.save(args.write_geometry)
-        except OSError as exc:  # both outputs or neither: a new image is removed again
-            if not existed:
-                out.unlink(missing_ok=True)
-            raise UsageError(
-                f"cannot write --write-geometry {args.write_geometry}: {exc.strerror or exc}; {out} was not kept"
-            ) from None
+    return img, invert
+
+
+def _save_geometry(g, path, out, existed) -> None:
+    """Write the geometry JSON; on failure remove a new ``out`` again (both outputs or neither)."""
+    try:
+        g.save(path)
+    except OSError as exc:  # both outputs or neither: a new image is removed again
+        if not existed:
+            out.unlink(missing_ok=True)
+        raise UsageError(f"cannot write --write-geometry {path}: {exc.strerror or exc}; {out} was not kept") from None
+
+
+def _report(out, g, model, needle, vol, physics, res) -> None:
+    """The physics beam line (if any) and the ``wrote ...`` line."""
     H, W = g.detector_shape
     if physics:
         sp = physics["spectrum"]
@@ -446,10 +467,9 @@ def run(args) -> int:
         )
     print(
         f"wrote {out} ({H}x{W}, {g.projection} SID {g.sid:g} SDD {g.sdd:g} mm, pose {g.primary:g} {g.secondary:g} "
-        f"{g.inplane:g}, model {args.model}{', needle' if needle else ''}; volume {vol.shape[0]}x{vol.shape[1]}x"
+        f"{g.inplane:g}, model {model}{', needle' if needle else ''}; volume {vol.shape[0]}x{vol.shape[1]}x"
         f"{vol.shape[2]}, spacing {' '.join(f'{s:g}' for s in vol.spacing)} mm)"
     )
-    return 0
 
 
 def _check_geometry_output(path, image_out) -> None:
