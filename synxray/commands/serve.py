@@ -91,26 +91,7 @@ def _input_args(args) -> list[str]:
 
 
 def run(args) -> int:
-    if not 0 <= args.port <= 65535:
-        raise UsageError(f"--port {args.port} is out of range; use 0..65535")
-    if not 16 <= args.max_size <= 4096:
-        raise UsageError(f"--max-size {args.max_size} is out of range; use 16..4096")
-    if not 1 <= args.budget_ms <= 10000:
-        raise UsageError(f"--budget-ms {args.budget_ms:g} is out of range; use 1..10000")
-    if not 16 <= args.size <= args.max_size:
-        raise UsageError(f"--size {args.size} is out of range; use 16..{args.max_size} (--max-size)")
-    if not 1 <= args.idle_timeout <= 3600:  # NaN fails too
-        raise UsageError(f"--idle-timeout {args.idle_timeout:.6g} is out of range; use 1..3600 seconds")
-    if not 1 <= args.max_connections <= 65536:
-        raise UsageError(f"--max-connections {args.max_connections} is out of range; use 1..65536")
-    try:
-        import starlette  # noqa: F401
-        import uvicorn  # noqa: F401
-        import websockets  # noqa: F401
-    except ImportError as exc:
-        raise UsageError(
-            f"synxray serve needs the serve extra ({exc.name} is missing): pip install torch==2.13.0 -e '.[serve]'"
-        ) from None
+    _check_options(args)
     from synxray.serve.app import (
         allowed_hosts_for,
         bind_socket,
@@ -153,22 +134,7 @@ def run(args) -> int:
         port = sock.getsockname()[1]
         shown = f"[{shown_host}]" if ":" in shown_host else shown_host
         quiet()  # ready: no more status lines while it serves
-        if remote:
-            print(
-                f"synxray serve: listening on {args.host}: the address below carries an access token; "
-                "requests without it are refused (share it only with those who may use the simulator)",
-                file=sys.stderr,
-            )
-            print(
-                f"synxray serve: answering to Host {', '.join(hosts)} only (add names with --allow-host)",
-                file=sys.stderr,
-            )
-        url = f"http://{shown}:{port}/" + (f"?token={token}" if token else "")
-        print(
-            f"synxray serve: {vol.shape[0]}x{vol.shape[1]}x{vol.shape[2]} voxels, backend {sim.backend}; "
-            f"open {url} (Ctrl-C stops)",
-            flush=True,
-        )
+        _announce(args, vol, sim, hosts, shown, port, token, remote)
         # uvicorn re-raises the signal that stopped it once it has shut down; turn SIGTERM into the
         # same clean exit as Ctrl-C
         previous = signal.signal(signal.SIGTERM, _raise_interrupt)
@@ -182,6 +148,50 @@ def run(args) -> int:
         sock.close()
     print("synxray serve: stopped", flush=True)
     return 0
+
+
+def _check_options(args) -> None:
+    """Refuse an option out of range, or a missing serve extra, before anything is loaded."""
+    if not 0 <= args.port <= 65535:
+        raise UsageError(f"--port {args.port} is out of range; use 0..65535")
+    if not 16 <= args.max_size <= 4096:
+        raise UsageError(f"--max-size {args.max_size} is out of range; use 16..4096")
+    if not 1 <= args.budget_ms <= 10000:
+        raise UsageError(f"--budget-ms {args.budget_ms:g} is out of range; use 1..10000")
+    if not 16 <= args.size <= args.max_size:
+        raise UsageError(f"--size {args.size} is out of range; use 16..{args.max_size} (--max-size)")
+    if not 1 <= args.idle_timeout <= 3600:  # NaN fails too
+        raise UsageError(f"--idle-timeout {args.idle_timeout:.6g} is out of range; use 1..3600 seconds")
+    if not 1 <= args.max_connections <= 65536:
+        raise UsageError(f"--max-connections {args.max_connections} is out of range; use 1..65536")
+    try:
+        import starlette  # noqa: F401
+        import uvicorn  # noqa: F401
+        import websockets  # noqa: F401
+    except ImportError as exc:
+        raise UsageError(
+            f"synxray serve needs the serve extra ({exc.name} is missing): pip install torch==2.13.0 -e '.[serve]'"
+        ) from None
+
+
+def _announce(args, vol, sim, hosts, shown, port, token, remote) -> None:
+    """Print the address to open (with its token when reachable from other machines)."""
+    if remote:
+        print(
+            f"synxray serve: listening on {args.host}: the address below carries an access token; "
+            "requests without it are refused (share it only with those who may use the simulator)",
+            file=sys.stderr,
+        )
+        print(
+            f"synxray serve: answering to Host {', '.join(hosts)} only (add names with --allow-host)",
+            file=sys.stderr,
+        )
+    url = f"http://{shown}:{port}/" + (f"?token={token}" if token else "")
+    print(
+        f"synxray serve: {vol.shape[0]}x{vol.shape[1]}x{vol.shape[2]} voxels, backend {sim.backend}; "
+        f"open {url} (Ctrl-C stops)",
+        flush=True,
+    )
 
 
 def _raise_interrupt(signum, frame):
