@@ -300,84 +300,99 @@ class Projector:
         self._passes += 1
         mode = dict(splat=self.splat, supersample=self.supersample)
         if self.backend == "numba":
-            from synxray.kernels import project_numba
-
-            dtype = np.float64 if self.accumulate == "float64" else np.float32
-            ext = self._extents() if crop and self._method == "direct" else None
-            box = self._nonzero_box() if crop and self._method != "direct" else None
-            S, D = project_numba.accumulate(
-                self._vol,
-                self._wtab,
-                q,
-                self.detector_shape,
-                self.threads,
-                method=self._method,
-                count=count,
-                box=box,
-                ext=ext,
-                dtype=dtype,
-                **mode,
-            )
+            S, D = self._accumulate_numba(q, count, crop, mode)
             if count:
                 if self.cache_counts:
                     COUNT_CACHE.put(key, D, D.nbytes)
             else:
                 D = cached
             return S, D
-        from synxray.kernels import project_warp
-
         if self._cpu:
-            method = "rows" if self._method == "direct" else self._method
-            ext = self._extents() if crop and method == "rows" else None
-            box = self._nonzero_box() if crop and method != "rows" else None
-            project_warp.accumulate_cpu(
-                self._vol,
-                self._wtab,
-                q,
-                self.shape,
-                self.detector_shape,
-                self._S.numpy(),
-                self._D.numpy() if count else None,
-                method,
-                threads=self.threads,
-                count=count,
-                box=box,
-                ext=ext,
-                **mode,
-            )
+            self._accumulate_warp_cpu(q, count, crop, mode)
         else:
-            method = self._method
-            box = self._nonzero_box() if crop else None
-            if method == "direct" and count:
-                axis, method = walk_axis(m), "lines"  # run-accumulating walks along the rays
-            else:
-                axis = 0  # neighbouring threads read neighbouring columns (coalesced)
-            self._S.zero_()
-            if count:
-                self._D.zero_()
-            if self._scratch is None:
-                self._scratch = (self._wp.empty_like(self._S), self._wp.empty_like(self._D))
-            project_warp.accumulate_blocked(
-                self._vol,
-                self._wtab,
-                q,
-                self.shape,
-                self.detector_shape,
-                axis,
-                self._S,
-                self._D if count else cached,
-                method,
-                ray_axis=walk_axis(m),
-                count=count,
-                box=box,
-                scratch=self._scratch,
-                **mode,
-            )
+            self._accumulate_warp_cuda(m, q, count, cached, crop, mode)
         if count:
             if self.cache_counts:
                 COUNT_CACHE.put(key, self._wp.clone(self._D), self._D.capacity)
             return self._S, self._D
         return self._S, cached
+
+    def _accumulate_numba(self, q, count, crop, mode):
+        """``(S, D)`` NumPy arrays of one view from the Numba kernels (``D`` zero when not ``count``)."""
+        from synxray.kernels import project_numba
+
+        dtype = np.float64 if self.accumulate == "float64" else np.float32
+        ext = self._extents() if crop and self._method == "direct" else None
+        box = self._nonzero_box() if crop and self._method != "direct" else None
+        S, D = project_numba.accumulate(
+            self._vol,
+            self._wtab,
+            q,
+            self.detector_shape,
+            self.threads,
+            method=self._method,
+            count=count,
+            box=box,
+            ext=ext,
+            dtype=dtype,
+            **mode,
+        )
+        return S, D
+
+    def _accumulate_warp_cpu(self, q, count, crop, mode):
+        """Fill ``self._S`` (and ``self._D`` when ``count``) with the Warp CPU kernels, on ``self.threads`` threads."""
+        from synxray.kernels import project_warp
+
+        method = "rows" if self._method == "direct" else self._method
+        ext = self._extents() if crop and method == "rows" else None
+        box = self._nonzero_box() if crop and method != "rows" else None
+        project_warp.accumulate_cpu(
+            self._vol,
+            self._wtab,
+            q,
+            self.shape,
+            self.detector_shape,
+            self._S.numpy(),
+            self._D.numpy() if count else None,
+            method,
+            threads=self.threads,
+            count=count,
+            box=box,
+            ext=ext,
+            **mode,
+        )
+
+    def _accumulate_warp_cuda(self, m, q, count, cached, crop, mode):
+        """Fill ``self._S`` (and ``self._D`` when ``count``, else read the ``cached`` counts) on a CUDA device."""
+        from synxray.kernels import project_warp
+
+        method = self._method
+        box = self._nonzero_box() if crop else None
+        if method == "direct" and count:
+            axis, method = walk_axis(m), "lines"  # run-accumulating walks along the rays
+        else:
+            axis = 0  # neighbouring threads read neighbouring columns (coalesced)
+        self._S.zero_()
+        if count:
+            self._D.zero_()
+        if self._scratch is None:
+            self._scratch = (self._wp.empty_like(self._S), self._wp.empty_like(self._D))
+        project_warp.accumulate_blocked(
+            self._vol,
+            self._wtab,
+            q,
+            self.shape,
+            self.detector_shape,
+            axis,
+            self._S,
+            self._D if count else cached,
+            method,
+            ray_axis=walk_axis(m),
+            count=count,
+            box=box,
+            scratch=self._scratch,
+            **mode,
+        )
 
     def _scale(self):
         # fixed point: S / D carries 2**-32 / 2**-16; sub-voxel counts cancel in the ratio
