@@ -505,17 +505,8 @@ def plan_refsr(
     splat, model_cfg = _check_model(model, splat, kvp, mas, noise, backend, window)
     _check_body(min_body, body_level, crop_candidates)
     n_cand = int(crop_candidates) if min_body > 0 else 1
-    if not cts:
-        raise ValueError("give at least one CT series (--ct)")
-    patients = list(patients) if patients else resolve_patients(cts)
-    if len(patients) != len(cts):
-        raise ValueError(f"{len(patients)} patient ids for {len(cts)} CT series; give one per series")
-    if isinstance(n_crops, bool) or not isinstance(n_crops, (int, np.integer)) or n_crops <= 0:
-        raise ValueError(f"n_crops must be a positive integer, got {n_crops!r}")
-    if not (isinstance(test_groups, (int, np.integer)) and test_groups >= 0):
-        raise ValueError(f"test groups must be a non-negative integer, got {test_groups!r}")
-    if not (0 < float(ref_range) <= 180):
-        raise ValueError(f"ref_range must be in (0, 180] degrees, got {ref_range!r}")
+    patients = _series_patients(cts, patients)
+    _check_refsr_counts(n_crops, test_groups, ref_range)
     n_pairs = _pairs_wanted(size)
     held = _held_out(patients, test_patient)
     train_series = [s for s, p in enumerate(patients) if p != held]
@@ -580,6 +571,26 @@ def plan_refsr(
             noisy=noisy,
         )
     return _finish("refsr", config, sources, tasks)
+
+
+def _series_patients(cts, patients) -> list:
+    """One patient id per CT series: ``patients`` as given, else :func:`resolve_patients`."""
+    if not cts:
+        raise ValueError("give at least one CT series (--ct)")
+    patients = list(patients) if patients else resolve_patients(cts)
+    if len(patients) != len(cts):
+        raise ValueError(f"{len(patients)} patient ids for {len(cts)} CT series; give one per series")
+    return patients
+
+
+def _check_refsr_counts(n_crops, test_groups, ref_range) -> None:
+    """Crops per pair a positive int, test groups a non-negative int, the reference range in (0, 180] degrees."""
+    if isinstance(n_crops, bool) or not isinstance(n_crops, (int, np.integer)) or n_crops <= 0:
+        raise ValueError(f"n_crops must be a positive integer, got {n_crops!r}")
+    if not (isinstance(test_groups, (int, np.integer)) and test_groups >= 0):
+        raise ValueError(f"test groups must be a non-negative integer, got {test_groups!r}")
+    if not (0 < float(ref_range) <= 180):
+        raise ValueError(f"ref_range must be in (0, 180] degrees, got {ref_range!r}")
 
 
 def _refsr_train_task(s, chunk, source, seed, kernel, crop, n_cand, noisy, model):
@@ -732,11 +743,7 @@ def plan_sisr(
     _check_kernel(kernel)
     splat, model_cfg = _check_model(model, splat, kvp, mas, noise, backend, window)
     noisy = model == "physics" and noise
-    if not cts:
-        raise ValueError("give at least one CT series (--ct)")
-    patients = list(patients) if patients else resolve_patients(cts)
-    if len(patients) != len(cts):
-        raise ValueError(f"{len(patients)} patient ids for {len(cts)} CT series; give one per series")
+    patients = _series_patients(cts, patients)
     if not (isinstance(test_groups, (int, np.integer)) and test_groups >= 0):
         raise ValueError(f"test groups must be a non-negative integer, got {test_groups!r}")
     n_pairs = _pairs_wanted(size)
