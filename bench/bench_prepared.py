@@ -7,9 +7,10 @@ Run (about a minute on the 2-vCPU VM; the chest CT from ``synxray fetch-example 
 For each model and method (``lut`` area splat, ``attenuation`` rays, ``attenuation`` area splat) on the
 phantom and on the native chest CT, a ``PreparedVolume`` is made and rendered once (its fields, crops,
 projectors and the lut counts of the pose are then built), then ``render_carm(prepared, g)`` of the same pose
-runs ``--repeat`` times under cProfile.  "kernel" is the cumulative time of the kernel entry points
-(:mod:`synxray.kernels` ``accumulate_*``, ``finish_*``, ``integrate_poses``); "outside" is the rest of the
-call: validation, the projector façade, tables and uploads, torch views.  Caches warm (the compiled kernels,
+runs ``--repeat`` times.  "kernel" is the wall time inside the kernel entry points (:mod:`synxray.kernels`
+``accumulate_*``, ``finish_*``, ``integrate_poses``, timed by wrappers); "outside" is the rest of the call:
+validation, the projector façade, tables and uploads, torch views.  One more call runs under cProfile for
+the table of where the outside time goes (its own overhead inflates it).  Caches warm (the compiled kernels,
 the prepared fields, the count cache).  The median per call is reported.
 
 Also the cost the prepared volume saves: the same one-shot call on the raw array (every build paid).
@@ -45,35 +46,68 @@ CASES = {
 }
 
 
-def _kernel_seconds(stats: pstats.Stats) -> float:
-    """Cumulative seconds in the kernel entry points (outermost calls only: a kernel calling a kernel counts once)."""
-    total = 0.0
-    for (path, _line, name), (_cc, _nc, _tt, ct, callers) in stats.stats.items():
-        if name in KERNEL_FUNCS and "kernels" in path:
-            outer = [c for c in callers if not (c[2] in KERNEL_FUNCS and "kernels" in c[0])]
-            if outer:
-                total += ct
-    return total
+class _KernelClock:
+    """Wall seconds inside the kernel entry points (outermost calls), by wrapping them: no profiler overhead on
+    the Python code around them (cProfile adds microseconds to each of the call's ~1500 function calls)."""
+
+    def __init__(self):
+        from synxray.kernels import cone_numba, cone_warp, ray_numba, ray_warp
+
+        self.seconds, self._depth, self._saved = 0.0, 0, []
+        for mod in (cone_warp, cone_numba, ray_warp, ray_numba):
+            for name in KERNEL_FUNCS:
+                if hasattr(mod, name):
+                    self._saved.append((mod, name, getattr(mod, name)))
+                    setattr(mod, name, self._wrap(getattr(mod, name)))
+
+    def _wrap(self, fn):
+        def timed(*a, **k):
+            self._depth += 1
+            t = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                self._depth -= 1
+                if self._depth == 0:
+                    self.seconds += time.perf_counter() - t
+
+        return timed
+
+    def restore(self):
+        for mod, name, fn in self._saved:
+            setattr(mod, name, fn)
 
 
 def profile_case(prepared, geometry, kw, repeat: int):
+    """Median wall, kernel and outside milliseconds of ``repeat`` one-shot renders (warm); and one cProfile
+    run's table of the Python functions outside the kernels, by their own time."""
     from synxray.carm import render_carm
 
     render_carm(prepared, geometry, **kw)  # builds the field, levels, projectors and counts once
     rows = []
-    for _ in range(repeat):
-        pr = cProfile.Profile()
-        t = time.perf_counter()
-        pr.enable()
-        render_carm(prepared, geometry, **kw)
-        pr.disable()
-        wall = time.perf_counter() - t
-        k = _kernel_seconds(pstats.Stats(pr))
-        rows.append((wall, k))
-    wall = statistics.median(r[0] for r in rows)
-    kern = statistics.median(r[1] for r in rows)
-    outside = statistics.median(r[0] - r[1] for r in rows)
-    return {"wall_ms": round(1e3 * wall, 2), "kernel_ms": round(1e3 * kern, 2), "outside_ms": round(1e3 * outside, 2)}
+    clock = _KernelClock()
+    try:
+        for _ in range(repeat):
+            clock.seconds = 0.0
+            t = time.perf_counter()
+            render_carm(prepared, geometry, **kw)
+            rows.append((time.perf_counter() - t, clock.seconds))
+    finally:
+        clock.restore()
+    pr = cProfile.Profile()
+    pr.enable()
+    render_carm(prepared, geometry, **kw)
+    pr.disable()
+    top = sorted(
+        ((v[2], f"{k[0].rsplit('/', 1)[-1]}:{k[2]}") for k, v in pstats.Stats(pr).stats.items()), reverse=True
+    )[:6]
+    return {
+        "wall_ms": round(1e3 * statistics.median(r[0] for r in rows), 2),
+        "kernel_ms": round(1e3 * statistics.median(r[1] for r in rows), 2),
+        "outside_ms": round(1e3 * statistics.median(r[0] - r[1] for r in rows), 2),
+        "outside_ms_max": round(1e3 * max(r[0] - r[1] for r in rows), 2),
+        "profile_top_tottime_ms": [(name, round(1e3 * t, 3)) for t, name in top],
+    }
 
 
 def main(argv=None):

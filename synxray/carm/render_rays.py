@@ -22,6 +22,19 @@ from synxray.carm.needle import Needle, needle_chord
 __all__ = ["RayRenderer", "LutRayRenderer", "PhysicsRenderer"]
 
 
+def _transmission(integ: torch.Tensor) -> torch.Tensor:
+    """``exp(-integ)``.  On the CPU, up to a 1024^2 view, on one torch thread: waking torch's pool after the
+    kernels' threads costs milliseconds, more than the exponentials (the values are the same either way)."""
+    if integ.device.type != "cpu" or integ.numel() > 2**20:
+        return torch.exp(-integ)
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return torch.exp(-integ)
+    finally:
+        torch.set_num_threads(n)
+
+
 class RayRenderer:
     """``attenuation`` by one ray per pixel (trilinear mu, step half the smallest spacing), with a needle's chord.
 
@@ -78,7 +91,7 @@ class RayRenderer:
                 # the chord is computed on the host: one upload of H * W float32 per view with a needle
                 chord = torch.from_numpy((needle.mu * needle_chord(needle, o, d)).astype(np.float32))
                 integ[v] += chord.to(integ.device)
-        return Stack(torch.exp(-integ), integ)
+        return Stack(_transmission(integ), integ)
 
 
 class LutRayRenderer(RayRenderer):
