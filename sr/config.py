@@ -392,9 +392,22 @@ def validate(cfg: dict) -> dict:
         check_arch_sizes(opt, sect)
         _check_weights_file(opt, sect)
     _fill_forms(cfg)
-    if not isinstance(cfg["losses"], list) or not cfg["losses"]:
+    _check_losses(cfg["losses"])
+    t, d = cfg["train"], cfg["data"]
+    _check_train(t)
+    _check_data(d)
+    if cfg["scale"] != 4:
+        raise ValueError(f"config key 'scale': only x4 is implemented, got {cfg['scale']!r}")
+    if t["out_dir"] is None:
+        t["out_dir"] = str(Path("runs") / str(cfg["name"]))
+    return cfg
+
+
+def _check_losses(losses) -> None:
+    """Each loss a registered type with its keyword arguments, a numeric weight, FDLoss's norm known."""
+    if not isinstance(losses, list) or not losses:
         raise ValueError("config key 'losses' must be a non-empty list of {type, weight, ...}")
-    for i, opt in enumerate(cfg["losses"]):
+    for i, opt in enumerate(losses):
         if not isinstance(opt, dict) or "type" not in opt:
             raise ValueError(f"config key 'losses[{i}]' needs a 'type'")
         _check_kwargs(LOSSES.get(opt["type"]), opt, f"losses[{i}]")
@@ -408,7 +421,10 @@ def validate(cfg: dict) -> dict:
             raise ValueError(
                 f"config key 'losses[{i}].norm': FDLoss norm must be backward (thesis) or ortho, got {opt['norm']!r}"
             )
-    t, d = cfg["train"], cfg["data"]
+
+
+def _check_train(t: dict) -> None:
+    """The ``train`` section's counts, time limit, checkpoint precision and learning rates."""
     for k in ("epochs", "batch_size", "critic_steps", "val_every", "log_every"):
         if not isinstance(t[k], int) or t[k] < (0 if k == "epochs" else 1):
             raise ValueError(f"config key 'train.{k}' must be a positive integer, got {t[k]!r}")
@@ -429,6 +445,10 @@ def validate(cfg: dict) -> dict:
             continue
         if not (isinstance(t[k], (int, float)) and not isinstance(t[k], bool) and t[k] > 0):
             raise ValueError(f"config key 'train.{k}' must be a positive number, got {t[k]!r}")
+
+
+def _check_data(d: dict) -> None:
+    """The ``data`` section's source, LR kernels (a single name becomes a list), sample seed and test rule."""
     if d["source"] not in ("phantom", "chest_ct", "folder"):
         raise ValueError(f"config key 'data.source' must be phantom, chest_ct or folder, got {d['source']!r}")
     from synxray.degrade import KERNELS
@@ -455,11 +475,6 @@ def validate(cfg: dict) -> dict:
         raise ValueError(
             f"config key 'data.test_source' must be phantom, chest_ct or an existing CT path, got {d['test_source']!r}"
         )
-    if cfg["scale"] != 4:
-        raise ValueError(f"config key 'scale': only x4 is implemented, got {cfg['scale']!r}")
-    if t["out_dir"] is None:
-        t["out_dir"] = str(Path("runs") / str(cfg["name"]))
-    return cfg
 
 
 def _set(cfg: dict, dotted: str, value) -> None:
