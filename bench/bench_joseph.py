@@ -79,15 +79,6 @@ def chest_volume():
     return np.ascontiguousarray(mu), tuple(float(s) for s in vol.spacing)
 
 
-def _median_time(fn, items):
-    times = []
-    for x in items:
-        t = time.perf_counter()
-        fn(x)
-        times.append(time.perf_counter() - t)
-    return statistics.median(times), min(times)
-
-
 def run_volume(name, mu, spacing, threads, poses):
     """Times of the four rows on one volume, as a dict."""
     import warp as wp
@@ -126,11 +117,16 @@ def run_volume(name, mu, spacing, threads, poses):
         for fn in (jn, jw, tri):
             fn(geoms[0])  # compile, load, the skip grid
         snap = machine.snapshot()
-        rows = {"floor": _median_time(lambda _: _sum_slices(mu), range(max(5, poses)))}
-        rows["joseph_numba"] = _median_time(jn, geoms)
-        rows["joseph_warp"] = _median_time(jw, geoms)
-        rows["trilinear"] = _median_time(tri, geoms)
-        rows["floor_after"] = _median_time(lambda _: _sum_slices(mu), range(max(5, poses)))
+        # rounds interleave the rows (one new pose per round), so a change in the machine's load
+        # reaches every row alike
+        rows = {k: [] for k in ("floor", "joseph_numba", "joseph_warp", "trilinear")}
+        fns = {"floor": lambda _: _sum_slices(mu), "joseph_numba": jn, "joseph_warp": jw, "trilinear": tri}
+        for g in geoms:
+            for key, fn in fns.items():
+                t = time.perf_counter()
+                fn(g)
+                rows[key].append(time.perf_counter() - t)
+        rows = {k: (statistics.median(v), min(v)) for k, v in rows.items()}
         info = machine.since(snap)
     finally:
         nb.set_num_threads(before)

@@ -39,7 +39,11 @@ Arithmetic
     slabs' sample positions are float32 (start at the first inner slab plus a
     float32 step per slab), their bilinear values and their sum float32, the
     sum times the slab length in float64; the output is float32.  The inner
-    loop has no branch: its slab range is clipped before it starts.
+    loops have no branch: the slab range is clipped before they start, and
+    split in three, the middle part being the slabs where the position lies a
+    margin inside the interpolated range on both axes, which take the sample
+    without its clamps (the same value, bit for bit: only fewer
+    instructions).
 
 Work is parallel (``prange``, one task per tile of pixels, dynamic
 schedule) and, by default, slice-ordered: a tile's rays are planned first
@@ -107,6 +111,64 @@ def _bilinear(mu, base, qb, qc, hb, hc, mb, mc, sb, sc, ob, oc):
 
 
 @nb.njit(inline="always", nogil=True, cache=True)
+def _bilinear_inside(mu, base, qb, qc, sb, sc, ob, oc):
+    # _bilinear where 0 <= q < n - 1 on both axes (no clamp binds there: the same value, bit for bit)
+    ib = int(qb)
+    ic = int(qc)
+    fb = qb - np.float32(ib)
+    fc = qc - np.float32(ic)
+    p = np.uint64(base + ib * sb + ic * sc)
+    v00 = mu[p]
+    v01 = mu[p + np.uint64(oc)]
+    v10 = mu[p + np.uint64(ob)]
+    v11 = mu[p + np.uint64(ob + oc)]
+    lo = v00 + fc * (v01 - v00)
+    hi = v10 + fc * (v11 - v10)
+    return lo + fb * (hi - lo)
+
+
+@nb.njit(inline="always", nogil=True, cache=True)
+def _inside(q0, e, hi, count):
+    # offsets [s0, s1) within 0..count whose float32 position q0 + s e lies in [M, hi - M], M = 0.01 voxel
+    # plus 1e-6 of the range (far above the float32 rounding of the position): no clamp of _bilinear binds
+    if hi < 1.0:
+        return 0, 0
+    m = 0.01 + 1e-6 * (hi + count)
+    lo_q = m
+    hi_q = hi - m
+    if e == 0.0:
+        if lo_q <= q0 <= hi_q:
+            return 0, count
+        return 0, 0
+    x = (lo_q - q0) / e
+    y = (hi_q - q0) / e
+    if e < 0.0:
+        x, y = y, x
+    s0 = int(math.ceil(min(max(x, -1.0), count + 1.0)))
+    s1 = int(math.floor(min(max(y, -1.0), count + 1.0))) + 1
+    s0 = min(max(s0, 0), count)
+    return s0, min(max(s1, s0), count)
+
+
+@nb.njit(inline="always", nogil=True, cache=True)
+def _march(mu, k0, k1, first, f0, f1, qb0, qc0, eb, ec, s, sa, sb, sc, ob, oc, hb, hc, mb, mc):
+    # add the samples of slabs k0..k1-1 of a ray whose first inner slab is `first` to s, in slab order:
+    # clamped before f0 and from f1 on, unclamped in between
+    a = min(max(f0, k0), k1)
+    b = min(max(f1, a), k1)
+    for k in range(k0, a):
+        fk = np.float32(k - first)
+        s += _bilinear(mu, k * sa, qb0 + fk * eb, qc0 + fk * ec, hb, hc, mb, mc, sb, sc, ob, oc)
+    for k in range(a, b):
+        fk = np.float32(k - first)
+        s += _bilinear_inside(mu, k * sa, qb0 + fk * eb, qc0 + fk * ec, sb, sc, ob, oc)
+    for k in range(b, k1):
+        fk = np.float32(k - first)
+        s += _bilinear(mu, k * sa, qb0 + fk * eb, qc0 + fk * ec, hb, hc, mb, mc, sb, sc, ob, oc)
+    return s
+
+
+@nb.njit(inline="always", nogil=True, cache=True)
 def _end(mu, k, ua, da, ub, db, uc, dc, t0, t1, sa, hb, hc, mb, mc, sb, sc, ob, oc):
     # contribution of the (possibly partial) segment of slab k: length times the value at its midpoint
     ta = (k - ua) / da
@@ -145,7 +207,8 @@ def _axes(shape, strides, a):
 
 @nb.njit(inline="always", nogil=True, cache=True)
 def _setup(mu, shape, strides, inv_s, poses, v, rr, cc, lo, hi):
-    """One ray's plan: (end-slab sum, axis a, inner slabs ka..kb-1, float32 start and step of (qb, qc), 1/|u_d,a|)."""
+    """One ray's plan: (end-slab sum, axis a, inner slabs ka..kb-1, float32 start and step of (qb, qc),
+    1/|u_d,a|, the inner slabs f0..f1-1 where no clamp binds)."""
     f0 = np.float32(0.0)
     e0 = poses[v, 3, 0] + rr * poses[v, 4, 0] + cc * poses[v, 5, 0]
     e1 = poses[v, 3, 1] + rr * poses[v, 4, 1] + cc * poses[v, 5, 1]
@@ -162,7 +225,7 @@ def _setup(mu, shape, strides, inv_s, poses, v, rr, cc, lo, hi):
     m0 = max(m0, t0)
     m1 = min(m1, t1)
     if not (t1 > t0 and m1 > m0):
-        return 0.0, 0, 0, 0, f0, f0, f0, f0, 0.0
+        return 0.0, 0, 0, 0, f0, f0, f0, f0, 0.0, 0, 0
     # dominant axis a (ties: the lower axis), the others b < c
     if abs(d0) >= abs(d1) and abs(d0) >= abs(d2):
         a = 0
@@ -192,18 +255,21 @@ def _setup(mu, shape, strides, inv_s, poses, v, rr, cc, lo, hi):
     tk = (ka + 0.5 - ua) / da
     qb0 = np.float32(ub + tk * db - 0.5)
     qc0 = np.float32(uc + tk * dc - 0.5)
-    return acc, a, ka, kb, qb0, qc0, np.float32(db / da), np.float32(dc / da), 1.0 / abs(da)
+    eb = np.float32(db / da)
+    ec = np.float32(dc / da)
+    b0, b1 = _inside(np.float64(qb0), np.float64(eb), np.float64(hb), kb - ka)
+    c0, c1 = _inside(np.float64(qc0), np.float64(ec), np.float64(hc), kb - ka)
+    f0 = ka + max(b0, c0)
+    f1 = max(ka + min(b1, c1), f0)
+    return acc, a, ka, kb, qb0, qc0, eb, ec, 1.0 / abs(da), f0, f1
 
 
 @nb.njit(inline="always", nogil=True, cache=True)
 def _ray(mu, shape, strides, inv_s, poses, v, rr, cc, lo, hi):
     # one ray in pixel order (the reference order of the tiled kernel: the same sums, bit for bit)
-    acc, a, ka, kb, qb0, qc0, eb, ec, w = _setup(mu, shape, strides, inv_s, poses, v, rr, cc, lo, hi)
+    acc, a, ka, kb, qb0, qc0, eb, ec, w, f0, f1 = _setup(mu, shape, strides, inv_s, poses, v, rr, cc, lo, hi)
     sa, sb, sc, ob, oc, hb, hc, mb, mc = _axes(shape, strides, a)
-    s = np.float32(0.0)
-    for k in range(ka, kb):
-        fk = np.float32(k - ka)
-        s += _bilinear(mu, k * sa, qb0 + fk * eb, qc0 + fk * ec, hb, hc, mb, mc, sb, sc, ob, oc)
+    s = _march(mu, ka, kb, ka, f0, f1, qb0, qc0, eb, ec, np.float32(0.0), sa, sb, sc, ob, oc, hb, hc, mb, mc)
     return acc + np.float64(s) * w
 
 
@@ -239,10 +305,12 @@ def _integrate_tiles(mu, shape, strides, inv_s, poses, H, W, lo, hi, out, tile, 
         ends = np.empty(n)
         weight = np.empty(n)
         sums = np.zeros(n, np.float32)
+        f0 = np.empty(n, np.int64)
+        f1 = np.empty(n, np.int64)
         for j in range(n):
             rr = float(r0 + j // tw)
             cc = float(c0 + j % tw)
-            ends[j], axis[j], ka[j], kb[j], qb[j], qc[j], eb[j], ec[j], weight[j] = _setup(
+            ends[j], axis[j], ka[j], kb[j], qb[j], qc[j], eb[j], ec[j], weight[j], f0[j], f1[j] = _setup(
                 mu, shape, strides, inv_s, poses, v, rr, cc, lo, hi
             )
         members = np.empty(n, np.int64)
@@ -260,13 +328,10 @@ def _integrate_tiles(mu, shape, strides, inv_s, poses, H, W, lo, hi, out, tile, 
             for k0 in range(k_lo, k_hi, kblock):
                 for i in range(m):
                     j = members[i]
-                    first = ka[j]
-                    qb0, qc0, ebj, ecj = qb[j], qc[j], eb[j], ec[j]
-                    s = sums[j]
-                    for k in range(max(k0, first), min(k0 + kblock, kb[j])):
-                        fk = np.float32(k - first)
-                        s += _bilinear(mu, k * sa, qb0 + fk * ebj, qc0 + fk * ecj, hb, hc, mb, mc, sb, sc, ob, oc)
-                    sums[j] = s
+                    sums[j] = _march(
+                        mu, max(k0, ka[j]), min(k0 + kblock, kb[j]), ka[j], f0[j], f1[j], qb[j], qc[j], eb[j], ec[j],
+                        sums[j], sa, sb, sc, ob, oc, hb, hc, mb, mc,
+                    )  # fmt: skip
         base = v * H * W + r0 * W + c0
         for j in range(n):
             out[base + (j // tw) * W + j % tw] = np.float32(ends[j] + np.float64(sums[j]) * weight[j])

@@ -96,6 +96,53 @@ def bilinear(
 
 
 @wp.func
+def bilinear_inside(
+    mu: wp.array(dtype=wp.float32), base: int, qb: float, qc: float, sb: int, sc: int, ob: int, oc: int
+):
+    # bilinear where 0 <= q < n - 1 on both axes: no clamp binds, the same value bit for bit
+    ib = int(qb)
+    ic = int(qc)
+    fb = qb - float(ib)
+    fc = qc - float(ic)
+    p = base + ib * sb + ic * sc
+    v00 = mu[p]
+    v01 = mu[p + oc]
+    v10 = mu[p + ob]
+    v11 = mu[p + ob + oc]
+    lo = v00 + fc * (v01 - v00)
+    hi = v10 + fc * (v11 - v10)
+    return lo + fb * (hi - lo)
+
+
+@wp.func
+def inside_range(q0: wp.float64, e: wp.float64, hi: wp.float64, count: int):
+    # offsets [s0, s1) within 0..count whose float32 position q0 + s e lies in [M, hi - M], M = 0.01 voxel
+    # plus 1e-6 of the range (far above the float32 rounding of the position): no clamp of bilinear binds
+    s0 = int(0)
+    s1 = int(0)
+    m = wp.float64(0.01) + wp.float64(1.0e-6) * (hi + wp.float64(count))
+    lo_q = m
+    hi_q = hi - m
+    if hi >= wp.float64(1.0):
+        if e == wp.float64(0.0):
+            if q0 >= lo_q and q0 <= hi_q:
+                s1 = count
+        else:
+            x = (lo_q - q0) / e
+            y = (hi_q - q0) / e
+            if e < wp.float64(0.0):
+                z = x
+                x = y
+                y = z
+            big = wp.float64(count) + wp.float64(1.0)
+            s0 = int(wp.ceil(wp.clamp(x, wp.float64(-1.0), big)))
+            s1 = int(wp.floor(wp.clamp(y, wp.float64(-1.0), big))) + 1
+            s0 = wp.clamp(s0, 0, count)
+            s1 = wp.min(wp.max(s1, s0), count)
+    return s0, s1
+
+
+@wp.func
 def end_slab(
     mu: wp.array(dtype=wp.float32),
     k: int,
@@ -208,8 +255,19 @@ def joseph_ray(
             qc0 = float(uc + tk * dc - wp.float64(0.5))
             eb = float(db / da)
             ec = float(dc / da)
+            # slabs f0..f1-1 where no clamp binds take the unclamped sample (the same value)
+            b0, b1 = inside_range(wp.float64(qb0), wp.float64(eb), wp.float64(hb), kb - ka)
+            c0, c1 = inside_range(wp.float64(qc0), wp.float64(ec), wp.float64(hc), kb - ka)
+            f0 = ka + wp.max(b0, c0)
+            f1 = wp.max(ka + wp.min(b1, c1), f0)
             s = float(0.0)
-            for k in range(ka, kb):
+            for k in range(ka, f0):
+                fk = float(k - ka)
+                s += bilinear(mu, k * sa, qb0 + fk * eb, qc0 + fk * ec, hb, hc, mb, mc, sb, sc, ob, oc)
+            for k in range(f0, f1):
+                fk = float(k - ka)
+                s += bilinear_inside(mu, k * sa, qb0 + fk * eb, qc0 + fk * ec, sb, sc, ob, oc)
+            for k in range(f1, kb):
                 fk = float(k - ka)
                 s += bilinear(mu, k * sa, qb0 + fk * eb, qc0 + fk * ec, hb, hc, mb, mc, sb, sc, ob, oc)
             acc += wp.float64(s) / wp.abs(da)
