@@ -28,7 +28,7 @@ the chest CT at 64^3, 256^3 and native 512 x 470 x 512, Warp CPU and Numba (pyte
 "in-kernel+skip" make the rays in the kernel, without and with the 8^3 max-mu grid.)
 
 Poses per launch against views/s (issue 24.4), 200^2 cone views of the chest CT subsampled 4x
-(128 x 118 x 128, as tests/test_diff.py), 1, 4, 16, 64 poses per ``RayProjector.sweep`` call::
+(128 x 118 x 128, as tests/carm/test_diff.py), 1, 4, 16, 64 poses per ``RayProjector.sweep`` call::
 
     python -m pytest bench/bench_raycast.py -k batched --benchmark-columns=median,min,rounds
     python bench/bench_raycast.py --frames [--out bench/raycast_frames.json]    # both tables, printed
@@ -307,7 +307,7 @@ def chest_at(n):
 
 
 def chest_sub4():
-    """The chest CT subsampled 4x per axis (128 x 118 x 128, 2.8 mm), as tests/test_diff.py."""
+    """The chest CT subsampled 4x per axis (128 x 118 x 128, 2.8 mm), as tests/carm/test_diff.py."""
     import synxray
 
     vol = synxray.load_ct(str(synxray.fetch_example("chest-ct-dicom")), view="ap")

@@ -4,7 +4,7 @@ On a machine with a GPU (at most 8 minutes; ``bench/gpu_check.sh`` wraps this)::
 
     python bench/gpu_check.py --device cuda:0
 
-The same code on tiny sizes on the CPU (what ``tests/test_gpu_check.py`` runs, so this script cannot rot)::
+The same code on tiny sizes on the CPU (what ``tests/commands/test_gpu_check.py`` runs, so this script cannot rot)::
 
     python bench/gpu_check.py --device cpu --quick
 
@@ -12,7 +12,7 @@ Sections, one row each in the printed table (``--json PATH`` writes the rows too
 
 ``tests``
     ``pytest -q tests -k cuda`` in a subprocess (every test parametrised on
-    ``cuda:0`` by ``tests/conftest.py``, and ``tests/test_cuda_compile.py``):
+    ``cuda:0`` by ``tests/conftest.py``, and ``tests/kernels/test_cuda_compile.py``):
     passed, and failed + errors (must be 0).  ``--quick`` runs one small
     selection of it instead.
 ``equal``
@@ -289,7 +289,9 @@ def _ct(n, quick):
 
 
 def run_tests(table, quick, timeout_s, pytest_args):
-    args = pytest_args or (["tests/test_cuda_compile.py", "-k", "generic"] if quick else ["tests", "-k", "cuda"])
+    args = pytest_args or (
+        ["tests/kernels/test_cuda_compile.py", "-k", "generic"] if quick else ["tests", "-k", "cuda"]
+    )
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *args]
     label = "pytest " + " ".join(args)
     t0 = time.perf_counter()

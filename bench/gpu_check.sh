@@ -4,7 +4,7 @@
 #   bash bench/gpu_check.sh                 # cuda:0: pytest -k cuda, CUDA-vs-CPU equality, headline benchmarks
 #   bash bench/gpu_check.sh --json out.json # also the rows as JSON
 #   DEVICE=cuda:1 bash bench/gpu_check.sh
-#   bash bench/gpu_check.sh --device cpu --quick   # the CPU path (what tests/test_gpu_check.py runs)
+#   bash bench/gpu_check.sh --device cpu --quick   # the CPU path (what tests/commands/test_gpu_check.py runs)
 #
 # bench/gpu_check.py keeps its own budget (--budget, default 460 s: checks that would start past it are
 # failed rows); the outer timeout only guards against a hang.  Expected table: docs/cuda.md.

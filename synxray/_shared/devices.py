@@ -75,7 +75,7 @@ def is_cpu(device) -> bool:
     The projectors decide between their host path (partitions on threads,
     NumPy views of Warp arrays) and their device-resident path (one launch,
     results kept on the device) by this one call, so that
-    ``tests/test_device_resident.py`` can run the device-resident path on the
+    ``tests/_shared/test_device_resident.py`` can run the device-resident path on the
     CPU device with a spy on every host transfer.
     """
     return _wp().get_device(device).is_cpu

@@ -45,7 +45,7 @@ Monochromatic limit: with ``Spectrum.monochromatic(E)``, a one-material model
 ``rho = 1 + HU / 1000`` and no noise or scatter, ``integral`` is
 ``mu/rho(E) * L``, the attenuation model's line integral with ``mu_water =
 mu/rho(water, E) * 1 g/cm^3`` (1/mm after dividing by 10): checked in
-``tests/test_physics_carm.py``.
+``tests/carm/test_physics_carm.py``.
 """
 
 from __future__ import annotations
