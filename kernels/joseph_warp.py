@@ -33,6 +33,8 @@ wp.set_module_options({"enable_backward": False})
 
 #: Blocks of detector rows per CPU thread (pixels through the body cost far more than pixels through air).
 PARTS_PER_THREAD = 16
+#: Edge of the square pixel tiles the threads are numbered by (pixels).
+TILE = 8
 #: Fewest pixels in one CPU block (a CPU launch has a fixed cost).
 MIN_PART_PIXELS = 4096
 
@@ -285,23 +287,32 @@ def joseph_poses(
     W: int,
     lo: wp.vec3d,
     hi: wp.vec3d,
+    tile: int,
     first: int,
     out: wp.array(dtype=wp.float32),
 ):
-    # one thread per pixel p = (view, row, column), its ray made here from the pose table
-    p = first + wp.tid()
-    hw = H * W
-    v = p / hw
-    r = (p - v * hw) / W
-    c = p - v * hw - r * W
-    rr = wp.float64(r)
-    cc = wp.float64(c)
-    o = poses[v, 0] + rr * poses[v, 1] + cc * poses[v, 2]
-    e = poses[v, 3] + rr * poses[v, 4] + cc * poses[v, 5]
-    d = e / wp.length(e)
-    half = wp.vec3d(wp.float64(0.5), wp.float64(0.5), wp.float64(0.5))
-    u = wp.cw_mul(o, inv_s) + half
-    out[p] = wp.float32(joseph_ray(mu, shape, strides, u, wp.cw_mul(d, inv_s), lo, hi))
+    # one thread per pixel, numbered tile by tile (tile x tile pixels, row-major inside and between
+    # tiles; the grid padded to whole tiles, padding threads return): on the CPU the threads of one
+    # launch run in that order, so neighbouring rays in both detector directions follow each other
+    q = first + wp.tid()
+    ntc = (W + tile - 1) / tile
+    tt = tile * tile
+    per_view = ((H + tile - 1) / tile) * ntc * tt
+    v = q / per_view
+    rem = q - v * per_view
+    t = rem / tt
+    local = rem - t * tt
+    r = (t / ntc) * tile + local / tile
+    c = (t - (t / ntc) * ntc) * tile + local - (local / tile) * tile
+    if r < H and c < W:
+        rr = wp.float64(r)
+        cc = wp.float64(c)
+        o = poses[v, 0] + rr * poses[v, 1] + cc * poses[v, 2]
+        e = poses[v, 3] + rr * poses[v, 4] + cc * poses[v, 5]
+        d = e / wp.length(e)
+        half = wp.vec3d(wp.float64(0.5), wp.float64(0.5), wp.float64(0.5))
+        u = wp.cw_mul(o, inv_s) + half
+        out[v * H * W + r * W + c] = wp.float32(joseph_ray(mu, shape, strides, u, wp.cw_mul(d, inv_s), lo, hi))
 
 
 def default_threads() -> int:
@@ -324,12 +335,13 @@ def _ensure_loaded(device):
             _LOADED.add(key)
 
 
-def _row_blocks(rows, width, threads):
-    """Fixed blocks of whole detector rows ``[(first_pixel, end_pixel), ...]`` for ``threads`` workers."""
-    per = max(1, -(-MIN_PART_PIXELS // max(width, 1)))
-    count = max(1, min(threads * PARTS_PER_THREAD, -(-rows // per)))
-    edges = np.linspace(0, rows, count + 1).astype(int)
-    return [(int(a) * width, int(b) * width) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+def _blocks(total, tile_pixels, threads):
+    """Fixed blocks of whole tiles ``[(first, end), ...]`` of the padded thread grid for ``threads`` workers."""
+    tiles = total // tile_pixels
+    per = max(1, -(-MIN_PART_PIXELS // tile_pixels))
+    count = max(1, min(threads * PARTS_PER_THREAD, -(-tiles // per)))
+    edges = np.linspace(0, tiles, count + 1).astype(int)
+    return [(int(a) * tile_pixels, int(b) * tile_pixels) for a, b in zip(edges[:-1], edges[1:]) if b > a]
 
 
 def _run_balanced(parts, run, workers):
@@ -416,10 +428,11 @@ def integrate_poses(mu, spacing, poses, detector_shape, box, out, threads=None, 
             joseph_poses,
             dim=b - a,
             device=device,
-            inputs=[flat, shape, strides, inv_s, poses, H, W, wlo, whi, int(a), out],
+            inputs=[flat, shape, strides, inv_s, poses, H, W, wlo, whi, TILE, int(a), out],
         )
 
+    total = V * (-(-H // TILE) * TILE) * (-(-W // TILE) * TILE)  # the grid padded to whole tiles
     if device.is_cpu and n > 1:
-        _run_balanced(_row_blocks(V * H, W, n), run, n)
+        _run_balanced(_blocks(total, TILE * TILE, n), run, n)
     else:
-        run(0, V * H * W)
+        run(0, total)
