@@ -67,7 +67,7 @@ __all__ = ["integrate_poses", "default_threads"]
 #: Edge of the square pixel tiles (one tile per task of the dynamic schedule).
 TILE = 16
 #: Slabs per block of the storage-order walk (a tile's rays read a block of slabs while it is in cache).
-KBLOCK = 32
+KBLOCK = 16
 #: Accepted visiting orders: ``"tiles"`` (storage order per tile, default) and ``"rays"`` (pixel order).
 ORDERS = ("tiles", "rays")
 

@@ -10,11 +10,18 @@ an inner slab lies on the slice's centre plane.  Only slabs meeting the march
 box are visited; the inner loop has no branch.  Geometry float64, inner
 sample positions, values and sums float32, output float32.
 
-One kernel thread per pixel of ``V`` views.  On the CPU a launch runs its
-threads in one loop on one core, so :func:`integrate_poses` deals blocks of
-detector rows to ``threads`` workers of :mod:`synxray.kernels.threads` as they
-come free; a pixel reads only its own inputs and writes only itself, so the
-result does not depend on the thread count or the order the blocks run.
+Two kernels compute the same sums in the same order, so their images are
+identical bit for bit (and identical to the Numba kernel's on the CPU):
+``joseph_poses`` runs one thread per pixel (the CUDA path), numbered by small
+square tiles so that neighbouring rays follow each other; ``joseph_tiles``
+runs one thread per larger tile (the CPU path), which plans its rays into
+scratch arrays and then visits the slabs in storage order by blocks, every ray
+of the tile taking its samples from the block while it is in cache.  On the
+CPU a launch runs its threads in one loop on one core, so
+:func:`integrate_poses` deals fixed blocks of tiles to ``threads`` workers of
+:mod:`synxray.kernels.threads` as they come free; a pixel reads only its own
+inputs and writes only itself, so the result depends neither on the thread
+count nor on the order the blocks run.
 """
 
 from __future__ import annotations
@@ -33,8 +40,14 @@ wp.set_module_options({"enable_backward": False})
 
 #: Blocks of detector rows per CPU thread (pixels through the body cost far more than pixels through air).
 PARTS_PER_THREAD = 16
-#: Edge of the square pixel tiles the threads are numbered by (pixels).
+#: Edge of the square pixel tiles the per-pixel threads are numbered by (pixels).
 TILE = 8
+#: Edge of the square pixel tiles of the CPU storage-order kernel, one kernel thread each (pixels).
+CPU_TILE = 16
+#: Slabs per block of the storage-order walk.
+KBLOCK = 16
+#: Accepted visiting orders.
+ORDERS = ("tiles", "rays")
 #: Fewest pixels in one CPU block (a CPU launch has a fixed cost).
 MIN_PART_PIXELS = 4096
 
@@ -182,7 +195,37 @@ def end_slab(
 
 
 @wp.func
-def joseph_ray(
+def axis_params(shape: wp.vec3i, strides: wp.vec3i, a: int):
+    # per dominant axis a: strides (a, b, c), upper-neighbour offsets (0 for a single voxel: the value
+    # held), the largest centre coordinates and the largest lower stencil indices along b and c
+    b = int(1)
+    c = int(2)
+    if a == 1:
+        b = 0
+    if a == 2:
+        b = 0
+        c = 1
+    ob = int(0)
+    if shape[b] > 1:
+        ob = strides[b]
+    oc = int(0)
+    if shape[c] > 1:
+        oc = strides[c]
+    return (
+        strides[a],
+        strides[b],
+        strides[c],
+        ob,
+        oc,
+        float(shape[b] - 1),
+        float(shape[c] - 1),
+        wp.max(shape[b] - 2, 0),
+        wp.max(shape[c] - 2, 0),
+    )
+
+
+@wp.func
+def plan(
     mu: wp.array(dtype=wp.float32),
     shape: wp.vec3i,
     strides: wp.vec3i,
@@ -191,6 +234,8 @@ def joseph_ray(
     lo: wp.vec3d,
     hi: wp.vec3d,
 ):
+    # one ray's plan: end-slab sum, axis a, inner slabs ka..kb-1, float32 start and step of (qb, qc),
+    # 1/|u_d,a|, and the inner slabs f0..f1-1 where no clamp binds
     zero = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
     full = wp.vec3d(wp.float64(shape[0]), wp.float64(shape[1]), wp.float64(shape[2]))
     t0, t1 = chord(u, d, zero, full)
@@ -198,9 +243,18 @@ def joseph_ray(
     m0 = wp.max(m0, t0)
     m1 = wp.min(m1, t1)
     acc = wp.float64(0.0)
+    a = int(0)
+    ka = int(0)
+    kb = int(0)
+    qb0 = float(0.0)
+    qc0 = float(0.0)
+    eb = float(0.0)
+    ec = float(0.0)
+    w = wp.float64(0.0)
+    f0 = int(0)
+    f1 = int(0)
     if t1 > t0 and m1 > m0:
         # dominant axis a (ties: the lower axis), the others b < c
-        a = int(0)
         b = int(1)
         c = int(2)
         x0 = wp.abs(d[0])
@@ -221,21 +275,7 @@ def joseph_ray(
         uc = u[c]
         dc = d[c]
         na = shape[a]
-        nb = shape[b]
-        nc = shape[c]
-        sa = strides[a]
-        sb = strides[b]
-        sc = strides[c]
-        ob = int(0)  # the upper neighbour's offset (0 for a single voxel: held value)
-        if nb > 1:
-            ob = sb
-        oc = int(0)
-        if nc > 1:
-            oc = sc
-        hb = float(nb - 1)
-        hc = float(nc - 1)
-        mb = wp.max(nb - 2, 0)
-        mc = wp.max(nc - 2, 0)
+        sa, sb, sc, ob, oc, hb, hc, mb, mc = axis_params(shape, strides, a)
         # slabs of the full chord (kf0..kf1) and those meeting the march box (km0..km1), inclusive
         y0 = ua + t0 * da
         y1 = ua + t1 * da
@@ -250,30 +290,86 @@ def joseph_ray(
         if kf1 > kf0 and km1 == kf1:
             acc += end_slab(mu, kf1, ua, da, ub, db, uc, dc, t0, t1, sa, hb, hc, mb, mc, sb, sc, ob, oc)
         ka = wp.max(km0, kf0 + 1)
-        kb = wp.min(km1, kf1 - 1) + 1
-        if kb > ka:
-            tk = (wp.float64(ka) + wp.float64(0.5) - ua) / da
-            qb0 = float(ub + tk * db - wp.float64(0.5))
-            qc0 = float(uc + tk * dc - wp.float64(0.5))
-            eb = float(db / da)
-            ec = float(dc / da)
-            # slabs f0..f1-1 where no clamp binds take the unclamped sample (the same value)
-            b0, b1 = inside_range(wp.float64(qb0), wp.float64(eb), wp.float64(hb), kb - ka)
-            c0, c1 = inside_range(wp.float64(qc0), wp.float64(ec), wp.float64(hc), kb - ka)
-            f0 = ka + wp.max(b0, c0)
-            f1 = wp.max(ka + wp.min(b1, c1), f0)
-            s = float(0.0)
-            for k in range(ka, f0):
-                fk = float(k - ka)
-                s += bilinear(mu, k * sa, qb0 + fk * eb, qc0 + fk * ec, hb, hc, mb, mc, sb, sc, ob, oc)
-            for k in range(f0, f1):
-                fk = float(k - ka)
-                s += bilinear_inside(mu, k * sa, qb0 + fk * eb, qc0 + fk * ec, sb, sc, ob, oc)
-            for k in range(f1, kb):
-                fk = float(k - ka)
-                s += bilinear(mu, k * sa, qb0 + fk * eb, qc0 + fk * ec, hb, hc, mb, mc, sb, sc, ob, oc)
-            acc += wp.float64(s) / wp.abs(da)
-    return acc
+        kb = wp.max(wp.min(km1, kf1 - 1) + 1, ka)
+        tk = (wp.float64(ka) + wp.float64(0.5) - ua) / da
+        qb0 = float(ub + tk * db - wp.float64(0.5))
+        qc0 = float(uc + tk * dc - wp.float64(0.5))
+        eb = float(db / da)
+        ec = float(dc / da)
+        w = wp.float64(1.0) / wp.abs(da)
+        b0, b1 = inside_range(wp.float64(qb0), wp.float64(eb), wp.float64(hb), kb - ka)
+        c0, c1 = inside_range(wp.float64(qc0), wp.float64(ec), wp.float64(hc), kb - ka)
+        f0 = ka + wp.max(b0, c0)
+        f1 = wp.max(ka + wp.min(b1, c1), f0)
+    return acc, a, ka, kb, qb0, qc0, eb, ec, w, f0, f1
+
+
+@wp.func
+def march(
+    mu: wp.array(dtype=wp.float32),
+    k0: int,
+    k1: int,
+    first: int,
+    f0: int,
+    f1: int,
+    qb0: float,
+    qc0: float,
+    eb: float,
+    ec: float,
+    s0: float,
+    sa: int,
+    sb: int,
+    sc: int,
+    ob: int,
+    oc: int,
+    hb: float,
+    hc: float,
+    mb: int,
+    mc: int,
+):
+    # add the samples of slabs k0..k1-1 of a ray whose first inner slab is `first` to s0, in slab order:
+    # clamped before f0 and from f1 on, unclamped in between
+    lo = wp.min(wp.max(f0, k0), k1)
+    hi = wp.min(wp.max(f1, lo), k1)
+    s = s0
+    for k in range(k0, lo):
+        fk = float(k - first)
+        s += bilinear(mu, k * sa, qb0 + fk * eb, qc0 + fk * ec, hb, hc, mb, mc, sb, sc, ob, oc)
+    for k in range(lo, hi):
+        fk = float(k - first)
+        s += bilinear_inside(mu, k * sa, qb0 + fk * eb, qc0 + fk * ec, sb, sc, ob, oc)
+    for k in range(hi, k1):
+        fk = float(k - first)
+        s += bilinear(mu, k * sa, qb0 + fk * eb, qc0 + fk * ec, hb, hc, mb, mc, sb, sc, ob, oc)
+    return s
+
+
+@wp.func
+def pixel_ray(poses: wp.array2d(dtype=wp.vec3d), inv_s: wp.vec3d, v: int, r: int, c: int):
+    # the ray of pixel (r, c) of view v in voxel-edge space: start and direction (voxels per mm)
+    rr = wp.float64(r)
+    cc = wp.float64(c)
+    o = poses[v, 0] + rr * poses[v, 1] + cc * poses[v, 2]
+    e = poses[v, 3] + rr * poses[v, 4] + cc * poses[v, 5]
+    d = e / wp.length(e)
+    half = wp.vec3d(wp.float64(0.5), wp.float64(0.5), wp.float64(0.5))
+    return wp.cw_mul(o, inv_s) + half, wp.cw_mul(d, inv_s)
+
+
+@wp.func
+def joseph_ray(
+    mu: wp.array(dtype=wp.float32),
+    shape: wp.vec3i,
+    strides: wp.vec3i,
+    u: wp.vec3d,
+    d: wp.vec3d,
+    lo: wp.vec3d,
+    hi: wp.vec3d,
+):
+    acc, a, ka, kb, qb0, qc0, eb, ec, w, f0, f1 = plan(mu, shape, strides, u, d, lo, hi)
+    sa, sb, sc, ob, oc, hb, hc, mb, mc = axis_params(shape, strides, a)
+    s = march(mu, ka, kb, ka, f0, f1, qb0, qc0, eb, ec, float(0.0), sa, sb, sc, ob, oc, hb, hc, mb, mc)
+    return acc + wp.float64(s) * w
 
 
 @wp.kernel
@@ -305,14 +401,115 @@ def joseph_poses(
     r = (t / ntc) * tile + local / tile
     c = (t - (t / ntc) * ntc) * tile + local - (local / tile) * tile
     if r < H and c < W:
-        rr = wp.float64(r)
-        cc = wp.float64(c)
-        o = poses[v, 0] + rr * poses[v, 1] + cc * poses[v, 2]
-        e = poses[v, 3] + rr * poses[v, 4] + cc * poses[v, 5]
-        d = e / wp.length(e)
-        half = wp.vec3d(wp.float64(0.5), wp.float64(0.5), wp.float64(0.5))
-        u = wp.cw_mul(o, inv_s) + half
-        out[v * H * W + r * W + c] = wp.float32(joseph_ray(mu, shape, strides, u, wp.cw_mul(d, inv_s), lo, hi))
+        u, d = pixel_ray(poses, inv_s, v, r, c)
+        out[v * H * W + r * W + c] = wp.float32(joseph_ray(mu, shape, strides, u, d, lo, hi))
+
+
+@wp.kernel
+def joseph_tiles(
+    mu: wp.array(dtype=wp.float32),
+    shape: wp.vec3i,
+    strides: wp.vec3i,
+    inv_s: wp.vec3d,
+    poses: wp.array2d(dtype=wp.vec3d),
+    H: int,
+    W: int,
+    lo: wp.vec3d,
+    hi: wp.vec3d,
+    tile: int,
+    kblock: int,
+    first: int,
+    axis: wp.array(dtype=int),
+    ka: wp.array(dtype=int),
+    kb: wp.array(dtype=int),
+    f0: wp.array(dtype=int),
+    f1: wp.array(dtype=int),
+    qb: wp.array(dtype=wp.float32),
+    qc: wp.array(dtype=wp.float32),
+    eb: wp.array(dtype=wp.float32),
+    ec: wp.array(dtype=wp.float32),
+    sums: wp.array(dtype=wp.float32),
+    ends: wp.array(dtype=wp.float64),
+    weight: wp.array(dtype=wp.float64),
+    out: wp.array(dtype=wp.float32),
+):
+    # one thread per tile x tile block of pixels (the CPU order): every ray of the tile planned into
+    # its scratch slots, then the tile's slabs visited in storage order, kblock slabs at a time, each
+    # ray adding its samples in the block (the sums of joseph_ray, bit for bit)
+    t = first + wp.tid()
+    ntc = (W + tile - 1) / tile
+    per_view = ((H + tile - 1) / tile) * ntc
+    v = t / per_view
+    rem = t - v * per_view
+    r0 = (rem / ntc) * tile
+    c0 = (rem - (rem / ntc) * ntc) * tile
+    n = tile * tile
+    base = t * n
+    big = shape[0] + shape[1] + shape[2]
+    lo0 = big
+    lo1 = big
+    lo2 = big
+    hi0 = int(0)
+    hi1 = int(0)
+    hi2 = int(0)
+    for j in range(n):
+        g = base + j
+        r = r0 + j / tile
+        c = c0 + j - (j / tile) * tile
+        axis[g] = -1
+        if r < H and c < W:
+            u, d = pixel_ray(poses, inv_s, v, r, c)
+            acc, a, k0, k1, qb0, qc0, eb0, ec0, w, g0, g1 = plan(mu, shape, strides, u, d, lo, hi)
+            ends[g] = acc
+            weight[g] = w
+            sums[g] = float(0.0)
+            if k1 > k0:
+                axis[g] = a
+                ka[g] = k0
+                kb[g] = k1
+                f0[g] = g0
+                f1[g] = g1
+                qb[g] = qb0
+                qc[g] = qc0
+                eb[g] = eb0
+                ec[g] = ec0
+                if a == 0:
+                    lo0 = wp.min(lo0, k0)
+                    hi0 = wp.max(hi0, k1)
+                elif a == 1:
+                    lo1 = wp.min(lo1, k0)
+                    hi1 = wp.max(hi1, k1)
+                else:
+                    lo2 = wp.min(lo2, k0)
+                    hi2 = wp.max(hi2, k1)
+    for a in range(3):
+        k_lo = lo0
+        k_hi = hi0
+        if a == 1:
+            k_lo = lo1
+            k_hi = hi1
+        if a == 2:
+            k_lo = lo2
+            k_hi = hi2
+        sa, sb, sc, ob, oc, hb, hc, mb, mc = axis_params(shape, strides, a)
+        for blk in range((k_hi - k_lo + kblock - 1) / kblock):
+            k0 = k_lo + blk * kblock
+            for j in range(n):
+                g = base + j
+                if axis[g] == a:
+                    s0 = wp.max(k0, ka[g])
+                    s1 = wp.min(k0 + kblock, kb[g])
+                    if s1 > s0:
+                        sums[g] = march(
+                            mu, s0, s1, ka[g], f0[g], f1[g], qb[g], qc[g], eb[g], ec[g], sums[g],
+                            sa, sb, sc, ob, oc, hb, hc, mb, mc,
+                        )  # fmt: skip
+    for j in range(n):
+        r = r0 + j / tile
+        c = c0 + j - (j / tile) * tile
+        if r < H and c < W:
+            g = base + j
+            out[v * H * W + r * W + c] = wp.float32(ends[g] + wp.float64(sums[g]) * weight[g])
 
 
 def default_threads() -> int:
@@ -335,13 +532,14 @@ def _ensure_loaded(device):
             _LOADED.add(key)
 
 
-def _blocks(total, tile_pixels, threads):
-    """Fixed blocks of whole tiles ``[(first, end), ...]`` of the padded thread grid for ``threads`` workers."""
-    tiles = total // tile_pixels
-    per = max(1, -(-MIN_PART_PIXELS // tile_pixels))
-    count = max(1, min(threads * PARTS_PER_THREAD, -(-tiles // per)))
-    edges = np.linspace(0, tiles, count + 1).astype(int)
-    return [(int(a) * tile_pixels, int(b) * tile_pixels) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+def _blocks(total, unit, unit_pixels, threads):
+    """Fixed blocks ``[(first, end), ...]`` of ``total`` kernel threads, cut at multiples of ``unit``
+    (``unit_pixels`` pixels), for ``threads`` workers."""
+    units = total // unit
+    per = max(1, -(-MIN_PART_PIXELS // unit_pixels))
+    count = max(1, min(threads * PARTS_PER_THREAD, -(-units // per)))
+    edges = np.linspace(0, units, count + 1).astype(int)
+    return [(int(a) * unit, int(b) * unit) for a, b in zip(edges[:-1], edges[1:]) if b > a]
 
 
 def _run_balanced(parts, run, workers):
@@ -360,7 +558,7 @@ def _run_balanced(parts, run, workers):
     run_parts(worker, [(w, w + 1) for w in range(max(1, min(workers, len(parts))))])
 
 
-def integrate_poses(mu, spacing, poses, detector_shape, box, out, threads=None, device=None) -> None:
+def integrate_poses(mu, spacing, poses, detector_shape, box, out, threads=None, device=None, order=None) -> None:
     """Joseph line-integral images ``int mu ds`` of ``V`` views in one launch (per CPU block), rays from a pose table.
 
     Parameters
@@ -385,11 +583,18 @@ def integrate_poses(mu, spacing, poses, detector_shape, box, out, threads=None, 
         CPU threads (default :func:`default_threads`); ignored on CUDA.
     device : str, optional
         Warp device; default ``mu``'s.  ``poses`` and ``out`` must be on it.
+    order : {"tiles", "rays"}, optional
+        ``"tiles"`` (default on the CPU): one kernel thread per tile of
+        ``CPU_TILE`` pixels a side, which plans its rays into scratch arrays
+        and then visits the slabs in storage order by blocks of ``KBLOCK``, as
+        :func:`synxray.kernels.joseph_numba.integrate_poses`; ``"rays"``
+        (default on CUDA): one thread per pixel, numbered by ``TILE`` x
+        ``TILE`` tiles.  The images are identical, bit for bit.
 
     Raises
     ------
     ValueError
-        For arrays of the wrong type, shape, device or layout.
+        For arrays of the wrong type, shape, device or layout, or an unknown order.
     """
     device = wp.get_device(mu.device if device is None else device)
     if not isinstance(mu, wp.array) or mu.dtype != wp.float32 or mu.ndim != 3 or mu.size == 0:
@@ -413,6 +618,10 @@ def integrate_poses(mu, spacing, poses, detector_shape, box, out, threads=None, 
     for name, a in (("mu", mu), ("poses", poses), ("out", out)):
         if wp.get_device(a.device) != device:
             raise ValueError(f"{name} is on {a.device}, the launch is on {device}; make every array on one device")
+    if order is None:
+        order = "tiles" if device.is_cpu else "rays"
+    if order not in ORDERS:
+        raise ValueError(f"unknown order {order!r}; choose one of {', '.join(ORDERS)}")
     n = resolve_threads(threads)
     if V * H * W == 0:
         return
@@ -423,16 +632,26 @@ def integrate_poses(mu, spacing, poses, detector_shape, box, out, threads=None, 
     inv_s = wp.vec3d(*(1.0 / float(s) for s in sp))
     wlo, whi = wp.vec3d(*(float(x) for x in lo)), wp.vec3d(*(float(x) for x in hi))
 
-    def run(a, b):
-        wp.launch(
-            joseph_poses,
-            dim=b - a,
-            device=device,
-            inputs=[flat, shape, strides, inv_s, poses, H, W, wlo, whi, TILE, int(a), out],
-        )
+    common = [flat, shape, strides, inv_s, poses, H, W, wlo, whi]
+    if order == "tiles":
+        T = CPU_TILE
+        count = V * -(-H // T) * -(-W // T)
+        scratch = [wp.empty(count * T * T, dtype=dt, device=device) for dt in (int,) * 5 + (wp.float32,) * 5]
+        scratch += [wp.empty(count * T * T, dtype=wp.float64, device=device) for _ in range(2)]
 
-    total = V * (-(-H // TILE) * TILE) * (-(-W // TILE) * TILE)  # the grid padded to whole tiles
-    if device.is_cpu and n > 1:
-        _run_balanced(_blocks(total, TILE * TILE, n), run, n)
+        def run(a, b):
+            wp.launch(joseph_tiles, dim=b - a, device=device, inputs=[*common, T, KBLOCK, int(a), *scratch, out])
+
+        unit, unit_pixels = 1, T * T
     else:
-        run(0, total)
+        T = TILE
+        count = V * (-(-H // T) * T) * (-(-W // T) * T)  # the grid padded to whole tiles
+
+        def run(a, b):
+            wp.launch(joseph_poses, dim=b - a, device=device, inputs=[*common, T, int(a), out])
+
+        unit = unit_pixels = T * T
+    if device.is_cpu and n > 1:
+        _run_balanced(_blocks(count, unit, unit_pixels, n), run, n)
+    else:
+        run(0, count)

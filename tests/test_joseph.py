@@ -227,8 +227,9 @@ def test_warp_matches_numba_on_every_device(device):
     assert np.any(tables[-1, 1] != 0) and np.all(tables[-1, 4:] == 0)  # parallel: ob, oc set, db = dc = 0
     ref = numba_image(mu, SPACING, tables, 16, 16)
     box = (np.array([0.5, 0.0, 1.0]), np.array([19.0, 24.0, 27.5]))
-    img = warp_image(mu, SPACING, tables, 16, 16, device)
-    np.testing.assert_allclose(img, ref, rtol=1e-5, atol=1e-6 * ref.max())
+    for order in ("tiles", "rays"):
+        img = warp_image(mu, SPACING, tables, 16, 16, device, order=order)
+        np.testing.assert_allclose(img, ref, rtol=1e-5, atol=1e-6 * ref.max())
     clipped = warp_image(mu, SPACING, tables, 16, 16, device, box=box)
     np.testing.assert_allclose(
         clipped, numba_image(mu, SPACING, tables, 16, 16, box=box), rtol=1e-5, atol=1e-6 * ref.max()
@@ -242,12 +243,14 @@ def test_warp_matches_numba_on_every_device(device):
         )
 
 
-def test_warp_cpu_is_identical_for_any_thread_count():
+def test_warp_cpu_is_identical_for_any_thread_count_and_order():
+    # 19 x 23 pixels: neither kernel's tiles divide the detector (padding threads, partial tiles)
     mu = smooth(SHAPE, seed=10)
     tables = np.stack([pose_table(cone(*p, det=(19, 23)), SHAPE, SPACING) for p in OBLIQUE_POSES])
     base = warp_image(mu, SPACING, tables, 19, 23, "cpu", threads=1)
-    for n in (2, 5):
-        np.testing.assert_array_equal(warp_image(mu, SPACING, tables, 19, 23, "cpu", threads=n), base)
+    assert np.isfinite(base).all() and (base > 0).mean() > 0.5
+    for kw in ({"threads": 2}, {"threads": 5}, {"threads": 1, "order": "rays"}, {"threads": 3, "order": "rays"}):
+        np.testing.assert_array_equal(warp_image(mu, SPACING, tables, 19, 23, "cpu", **kw), base)
     np.testing.assert_array_equal(base, numba_image(mu, SPACING, tables, 19, 23))
 
 
@@ -268,3 +271,27 @@ def test_bad_arguments_raise_one_clear_error():
         joseph_numba.integrate_poses(mu, SPACING, table, (4, 4), box, np.empty(15, np.float32))
     with pytest.raises(ValueError, match="order"):
         joseph_numba.integrate_poses(mu, SPACING, table, (4, 4), box, out, order="slices")
+
+
+def test_warp_bad_arguments_raise_one_clear_error():
+    import warp as wp
+
+    from synxray.kernels import joseph_warp
+
+    mu = smooth((4, 5, 6))
+    table = pose_table(cone(0.0, 0.0, det=(4, 4)), mu.shape, SPACING)[None]
+    mu_wp = wp.array(mu, device="cpu")
+    poses = wp.array(table, dtype=wp.vec3d, device="cpu")
+    out = wp.empty(16, dtype=wp.float32, device="cpu")
+    box = full_box(mu.shape)
+    with pytest.raises(ValueError, match="float32 Warp array"):
+        joseph_warp.integrate_poses(wp.array(mu.astype(np.float64), device="cpu"), SPACING, poses, (4, 4), box, out)
+    with pytest.raises(ValueError, match="poses must be"):
+        joseph_warp.integrate_poses(mu_wp, SPACING, wp.array(table.reshape(-1)), (4, 4), box, out)
+    with pytest.raises(ValueError, match="out must be"):
+        joseph_warp.integrate_poses(mu_wp, SPACING, poses, (4, 4), box, wp.empty(15, dtype=wp.float32, device="cpu"))
+    with pytest.raises(ValueError, match="order"):
+        joseph_warp.integrate_poses(mu_wp, SPACING, poses, (4, 4), box, out, order="slices")
+    flat_poses = wp.array(table.reshape(-1, 3), dtype=wp.vec3d, device="cpu")  # the (V * 6,) form
+    joseph_warp.integrate_poses(mu_wp, SPACING, flat_poses, (4, 4), box, out)
+    np.testing.assert_array_equal(out.numpy(), numba_image(mu, SPACING, table, 4, 4))
