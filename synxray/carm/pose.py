@@ -178,6 +178,7 @@ def render(projector: RayProjector, pose: Pose, mu: torch.Tensor | None = None) 
     if not isinstance(pose, Pose):
         raise TypeError(f"pose must be a synxray.carm.pose.Pose, got {type(pose).__name__}")
     pose.check()
+    projector._no_joseph("the differentiable render")
     if mu is not None and tuple(mu.shape) != projector.shape:
         raise ValueError(f"mu shape {tuple(mu.shape)} does not match the projector's volume {projector.shape}")
     o, d = rays_from_pose(

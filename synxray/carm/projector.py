@@ -96,8 +96,8 @@ __all__ += ["PREVIEW_BUDGET_S", "PREVIEW_MIN_SIZE", "BOX_MAX_FOOTPRINT", "COUNTS
 MODELS = ("lut", "attenuation", "physics")
 #: Accepted values of ``counts`` (the ``lut`` model's ``D``).
 COUNTS = ("auto", "exact", "box")
-#: Accepted values of ``method``.
-METHODS = ("ray", "splat")
+#: Accepted values of ``method``: trilinear rays, Joseph rays (one bilinear sample per slice), the voxel splat.
+METHODS = ("ray", "joseph", "splat")
 #: ``air_hu="auto"``: the lut model's threshold from the error table in bench/RESULTS.md (<= 0.06 % relative L2
 #: on the chest CT, a quarter less work); the attenuation model keeps every voxel (-950 HU already costs 0.75 %).
 AUTO_AIR_HU = {"lut": -900.0, "attenuation": None, "physics": None}
@@ -142,15 +142,15 @@ def _check_counts(counts, splat):
 
 def _check_method(method, model, backend, splat, supersample):
     if model == "physics":
-        if splat is not None or supersample is not None or method not in (None, "ray"):
+        if splat is not None or supersample is not None or method not in (None, "ray"):  # physics: trilinear
             raise ValueError("model='physics' casts rays (method='ray'); splat and supersample do not apply")
         if backend == "numba":
             raise ValueError("model='physics' runs on Warp; pass backend='warp' or 'auto'")
         return "ray"
     if method is None:
-        # attenuation: the ray-driven kernel is the documented pixel, more accurate and faster than the area
-        # splat on the chest CT (bench/RESULTS.md); asking for a splat mode selects the splat
-        return "ray" if model == "attenuation" and splat is None and supersample is None else "splat"
+        # attenuation: Joseph rays, the documented pixel within 0.04 % of the float64 integrator on the chest CT
+        # and 1.7-2.8x faster than trilinear rays (bench/RESULTS.md); asking for a splat mode selects the splat
+        return "joseph" if model == "attenuation" and splat is None and supersample is None else "splat"
     return _check_choice("method", method, METHODS)
 
 
@@ -191,8 +191,9 @@ class CarmProjector:
         Keep only the largest connected component above ``air_hu`` (:func:`synxray.carm.volume.body_mask`).
     device, backend
         As :class:`synxray.Projector`.
-    method : {"ray", "splat"}, optional
-        Default ``"ray"`` for ``attenuation`` unless ``splat`` or ``supersample`` is given, else ``"splat"``.
+    method : {"joseph", "ray", "splat"}, optional
+        Default ``"joseph"`` for ``attenuation`` unless ``splat`` or ``supersample`` is given, else ``"splat"``.
+        ``"joseph"``: rays with one bilinear sample per slice of the dominant axis (:mod:`synxray.kernels.joseph_numba`).
         ``lut`` with ``"ray"``: ``S`` the integral of ``w(g)`` along the ray, ``D`` its chord through the box
         (:class:`synxray.carm.render_rays.LutRayRenderer`).  ``"ray"``: one ray per pixel (:mod:`synxray.carm.rays`: trilinear ``mu``,
         step half the smallest spacing; Warp, or with ``backend="numba"`` its Numba cross-check).
@@ -232,7 +233,7 @@ class CarmProjector:
         self.lod = _lv.check_lod(lod)
         self.method = _check_method(method, self.model, backend, splat, supersample)
         # a finer level costs 2x the ray samples, 8x the splat's voxels
-        self.preview_policy = PreviewPolicy(2.0 if self.method == "ray" else 8.0)
+        self.preview_policy = PreviewPolicy(8.0 if self.method == "splat" else 2.0)
         if self.model == "physics":
             if (air_hu not in ("auto", None)) or body:
                 raise ValueError("air_hu and body do not apply to model='physics' (air is a material there)")
@@ -280,12 +281,13 @@ class CarmProjector:
             mu_water=self.mu_water,
             lut=self.lut if self.model == "lut" else None,
         )
-        if self.method == "ray":
-            ray = "numba" if self.backend == "numba" else "warp"
+        if self.method in ("ray", "joseph"):
+            kind = "numba" if self.backend == "numba" else "warp"
+            how = "joseph" if self.method == "joseph" else "trilinear"
             self.renderer = (
-                LutRayRenderer(field, ray, self.device, threads, self.lam)
+                LutRayRenderer(field, kind, self.device, threads, self.lam, how)
                 if self.model == "lut"
-                else RayRenderer(field, ray, self.device, threads)
+                else RayRenderer(field, kind, self.device, threads, how)
             )
         else:
             args = (self.splat, supersample, level_sub, self.counts, self.lam)
@@ -325,8 +327,8 @@ class CarmProjector:
 
     def supersample_for(self, geometry: Geometry, lod=0) -> tuple[int, int, int]:
         """The split ``(s0, s1, s2)`` a splat view through ``geometry`` uses at level ``lod``."""
-        if self.method == "ray":
-            raise ValueError(f"model={self.model!r} with method='ray' casts rays; it has no supersample")
+        if self.method != "splat":
+            raise ValueError(f"model={self.model!r} with method={self.method!r} casts rays; it has no supersample")
         return self.renderer.supersample_for(geometry, self.level_for(geometry, lod))
 
     # -- views ---------------------------------------------------------------
@@ -373,7 +375,7 @@ class CarmProjector:
             check_memory(
                 8 * (3 * V * HW + (self.threads + 4) * (det[0] + 8) * (det[1] + 8)), f"a C-arm sweep of {what}"
             )
-        if self.method == "ray":
+        if self.method != "splat":
             return self.renderer.sweep(geoms, L, needle=needle, seed=seed)
         b = self.renderer.backend
         img = b.zeros(V * HW)
@@ -386,7 +388,7 @@ class CarmProjector:
 
     def lut_counts(self, geometry: Geometry, lod=None) -> np.ndarray:
         """The ``lut`` counts ``D`` of a view, float32 (H, W) on the host (rendered first if not cached)."""
-        if self.model != "lut" or self.method == "ray":
+        if self.model != "lut" or self.method != "splat":
             raise ValueError("lut_counts applies to model='lut' with method='splat' (rays divide by the chord)")
         _check_geometry(geometry)
         r, L = self.renderer, self.level_for(geometry, lod)

@@ -35,8 +35,10 @@ from synxray.carm.geometry import Geometry
 
 __all__ = ["RayProjector", "raycast", "geometry_rays", "rays_from_pose", "pose_table", "METHODS", "DEFAULT_STEP"]
 
-#: Accepted values of ``method``.
-METHODS = ("trilinear", "siddon")
+#: Accepted values of ``method``.  ``"joseph"`` (:mod:`synxray.kernels.joseph_numba`): one bilinear sample per
+#: slice of the ray's dominant axis, for images of pose tables only (:meth:`RayProjector.sweep`); the rays of
+#: :meth:`RayProjector.integrate_rays` and the gradients (:mod:`synxray.carm.pose`) take trilinear or siddon.
+METHODS = ("trilinear", "siddon", "joseph")
 #: Default trilinear step, in units of the smallest voxel spacing.
 DEFAULT_STEP = 0.5
 
@@ -314,7 +316,8 @@ class RayProjector:
         self._wp = devices._wp()
         # on the CPU the Warp array aliases mu_host (no copy of the volume per projector)
         self._mu_wp = None if self.backend == "numba" else self._mu_array()
-        self.box = ray_warp.support_box(self.mu_host, self.method)
+        # Joseph's slices hold the trilinear field's edge values: its support is the trilinear one
+        self.box = ray_warp.support_box(self.mu_host, "trilinear" if self.method == "joseph" else self.method)
         if skip_block is None:
             skip_block = ray_warp.SKIP_BLOCK
         if (
@@ -347,6 +350,7 @@ class RayProjector:
 
     def integrate_rays(self, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
         """Line integrals along rays (CT frame mm, unit directions), float64 (R,) on the CPU."""
+        self._no_joseph("integrate_rays")
         if self.backend == "numba":
             from synxray.kernels import ray_numba
 
@@ -382,6 +386,30 @@ class RayProjector:
             raise TypeError(f"geometry must be a synxray.carm.Geometry, got {type(geometry).__name__}")
         return self.sweep([geometry])[0]
 
+    def _no_joseph(self, what):
+        if self.method == "joseph":
+            raise ValueError(f"{what} takes method 'trilinear' or 'siddon'; 'joseph' renders pose images (sweep)")
+
+    def _sweep_joseph(self, table, H, W, on_device):
+        """Joseph images of a pose table (:mod:`synxray.kernels.joseph_numba` / ``joseph_warp``)."""
+        V = len(table)
+        if self.backend == "numba":
+            from synxray.kernels import joseph_numba
+
+            mu = self.mu_host if self.mu_host.dtype == np.float32 else self.mu_host.astype(np.float32)
+            out = np.empty(V * H * W, dtype=np.float32)
+            joseph_numba.integrate_poses(mu, self.spacing, table, (H, W), self.box, out, self.threads)
+            return torch.from_numpy(out).view(V, H, W)
+        from synxray.kernels import joseph_warp
+
+        wp = self._wp
+        poses = wp.array(table, dtype=wp.vec3d, device=self.device)
+        out = wp.empty(V * H * W, dtype=wp.float32, device=self.device)
+        joseph_warp.integrate_poses(self._mu, self.spacing, poses, (H, W), self.box, out, self.threads, self.device)
+        if on_device or devices.is_cpu(self.device):
+            return wp.to_torch(out).view(V, H, W)
+        return wp.to_torch(out).view(V, H, W).cpu()
+
     def sweep(self, geometries, *, on_device: bool = False) -> torch.Tensor:
         """Line-integral images for many geometries in one kernel launch, float32 (V, H, W).
 
@@ -398,6 +426,10 @@ class RayProjector:
         H, W = geoms[0].detector_shape
         V = len(geoms)
         table = np.stack([pose_table(g, self.shape, self.spacing) for g in geoms])
+        if self.method == "joseph":
+            if self.pixel_samples != 1:
+                raise ValueError("method='joseph' takes one ray per pixel (pixel_samples=1)")
+            return self._sweep_joseph(table, H, W, on_device)
         grid = self._skip()
         block = self.skip_block if grid is not None else 0
         march = ((H, W), self.pixel_samples, self.method, self.step, self.box)  # the two kernels' common arguments

@@ -48,8 +48,9 @@ class RayRenderer:
         Warp device; CPU threads (None: the kernels' default).
     """
 
-    def __init__(self, field, backend, device, threads):
+    def __init__(self, field, backend, device, threads, method="trilinear"):
         self.field, self.backend, self.device, self.threads = field, backend, device, threads
+        self.method = method
         self.shape, self.spacing = field.shape, field.spacing
 
     def projector(self, L: int = 0):
@@ -67,9 +68,10 @@ class RayRenderer:
                 threads=self.threads,
                 backend=self.backend,
                 clip=clip,
+                method=self.method,
             )
 
-        return self.field.on_device(("rays", L, self.backend, str(self.device), self.threads), make)
+        return self.field.on_device(("rays", L, self.backend, str(self.device), self.threads, self.method), make)
 
     def volume(self, L: int):
         """What the rays integrate at level ``L``: mu (1/mm)."""
@@ -103,8 +105,8 @@ class LutRayRenderer(RayRenderer):
     A needle blends the pixel toward 255 by its transmission, as the splat does.
     """
 
-    def __init__(self, field, backend, device, threads, lam):
-        super().__init__(field, backend, device, threads)
+    def __init__(self, field, backend, device, threads, lam, method="trilinear"):
+        super().__init__(field, backend, device, threads, method)
         self.lam = float(lam)
 
     def volume(self, L: int):

@@ -92,9 +92,10 @@ def _add_splat_args(c) -> None:
     c.add_argument(
         "--method",
         default=None,
-        choices=("ray", "splat"),
-        help="attenuation renderer: ray (default unless --splat/--supersample is given: one ray per "
-        "pixel, trilinear mu) or splat (voxel-driven); lut always splats",
+        choices=("ray", "joseph", "splat"),
+        help="renderer: joseph (attenuation's default unless --splat/--supersample is given: one ray per "
+        "pixel, one bilinear sample of mu per slice), ray (one ray per pixel, trilinear mu every half voxel) "
+        "or splat (voxel-driven; lut's default)",
     )
     c.add_argument(
         "--supersample", default=None, help="sub-voxels per voxel: N, or 'auto' (default 1 for nearest, auto otherwise)"

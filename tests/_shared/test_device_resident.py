@@ -310,7 +310,7 @@ def test_carm_views_stay_on_device(spy, device_path, monkeypatch, kw):
     )
     hu = _hu()
     proj = CarmProjector(hu, device="cpu", threads=1, lod=0, **kw)
-    assert proj.method == "ray" or proj.renderer.backend.is_cpu is False
+    assert proj.method != "splat" or proj.renderer.backend.is_cpu is False
     g0, g1, g2 = _geoms()
     proj.render(g0)
     proj.render(g0)
@@ -322,16 +322,16 @@ def test_carm_views_stay_on_device(spy, device_path, monkeypatch, kw):
         out, ev = spy.frame(fn)
         _no_transfer(ev, f"{kw} {what}")
         up = sum(e.nbytes for e in _kinds(ev, H2D))
-        if proj.method == "ray":
+        if proj.method != "splat":
             assert up <= 144 * len(views), f"{what}: pose tables are 6 x 3 float64 a view, got {ev}"
         else:
             assert up <= sum(_table_bound(proj, g) for g in views), f"{what}: {ev}"
         assert out.image.device.type == "cpu" and torch.isfinite(out.image).all()
-    assert asked == ([True] * 5 if proj.method == "ray" else []), asked
+    assert asked == ([True] * 5 if proj.method != "splat" else []), asked
     # the CUDA branch gives the host path's image
     monkeypatch.setattr(devices, "is_cpu", lambda device: True)
     host = CarmProjector(hu, device="cpu", threads=2, lod=0, **kw)
-    assert host.method == "ray" or host.renderer.backend.is_cpu is True
+    assert host.method != "splat" or host.renderer.backend.is_cpu is True
     host_img = host.render(g1).image
     np.testing.assert_allclose(proj.render(g1).image.numpy(), host_img.numpy(), rtol=2e-5, atol=1e-6)
 

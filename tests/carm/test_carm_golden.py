@@ -1,7 +1,8 @@
 """A fixed set of C-arm views, every model x method x backend x level, against values recorded before the engine
 was split into prepared volume, renderers and preview policy (tests/data/carm_golden.npz).
 
-The recording was made by the monolithic ``CarmProjector`` (commit 5274c9a) with
+The recording was made by the monolithic ``CarmProjector`` (commit 5274c9a; the attenuation cases that took its
+default method name it now, ``method="ray"``, since the default became Joseph rays) with
 ``SYNXRAY_RECORD_GOLDEN=1 python -m pytest tests/carm/test_carm_golden.py``.  On the CPU backends the refactored
 engine must give the same float32 bits.  The recording holds the CPU identity too (``cpu`` key): on another
 CPU, where LLVM or Numba may pick other instructions, the check falls back to a tolerance and says so; CUDA
@@ -70,18 +71,18 @@ for be in ("warp", "numba"):
         _CASES[f"att-ray-L{L}-{be}"] = (dict(model="attenuation", method="ray", lod=L), "cone", {})
         _CASES[f"att-area-L{L}-{be}"] = (dict(model="attenuation", splat="area", lod=L), "cone", {})
     _CASES[f"lut-parallel-{be}"] = (dict(model="lut"), "parallel", {})
-    _CASES[f"att-ray-parallel-{be}"] = (dict(model="attenuation"), "parallel", {})
+    _CASES[f"att-ray-parallel-{be}"] = (dict(model="attenuation", method="ray"), "parallel", {})
     _CASES[f"att-area-parallel-{be}"] = (dict(model="attenuation", splat="area"), "parallel", {})
     _CASES[f"lut-auto-wide-{be}"] = (dict(model="lut", lod="auto"), "wide", {})
-    _CASES[f"att-ray-auto-wide-{be}"] = (dict(model="attenuation", lod="auto"), "wide", {})
+    _CASES[f"att-ray-auto-wide-{be}"] = (dict(model="attenuation", method="ray", lod="auto"), "wide", {})
     _CASES[f"lut-needle-{be}"] = (dict(model="lut"), "cone", {"needle": NEEDLE})
-    _CASES[f"att-ray-needle-{be}"] = (dict(model="attenuation"), "cone", {"needle": NEEDLE})
+    _CASES[f"att-ray-needle-{be}"] = (dict(model="attenuation", method="ray"), "cone", {"needle": NEEDLE})
     _CASES[f"att-area-needle-L1-{be}"] = (dict(model="attenuation", splat="area", lod=1), "cone", {"needle": NEEDLE})
     _CASES[f"lut-body-{be}"] = (dict(model="lut", air_hu=-500.0, body=True), "cone", {})
     _CASES[f"att-body-{be}"] = (dict(model="attenuation", splat="area", air_hu=-500.0, body=True), "cone", {})
     _CASES[f"lut-nearest-ss2-{be}"] = (dict(model="lut", splat="nearest", supersample=2), "cone", {})
     _CASES[f"lut-sweep-{be}"] = (dict(model="lut"), ("cone", "cone"), {})
-    _CASES[f"att-sweep-mixed-{be}"] = (dict(model="attenuation", lod="auto"), ("cone", "coarse"), {})
+    _CASES[f"att-sweep-mixed-{be}"] = (dict(model="attenuation", method="ray", lod="auto"), ("cone", "coarse"), {})
 for L in (0, 1):
     _CASES[f"physics-L{L}-warp"] = (
         dict(model="physics", spectrum=Spectrum.monochromatic(60.0), lod=L),

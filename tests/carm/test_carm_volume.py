@@ -89,7 +89,7 @@ def test_a_prepared_volume_is_built_once_and_renders_as_the_raw_input(device, kw
     assert pv.nbytes() == held  # nothing built again
     q = CarmProjector(pv, device=device, **kw)
     assert q.field is p.field  # one field per model and options
-    if p.method == "ray":
+    if p.method != "splat":
         assert q.renderer.projector(1) is p.renderer.projector(1)  # one level projector (one upload) per device
     else:
         assert q.renderer.level_state(0).dev["vol"] is p.renderer.level_state(0).dev["vol"]

@@ -253,11 +253,16 @@ def test_numba_is_the_ray_default_for_attenuation_and_is_accurate():
     hu = synxray.head_phantom(24, hu=True).astype(np.float32)
     mu = np.maximum(0.02 * (1.0 + hu.astype(np.float64) / 1000.0), 0.0)
     g = Geometry(detector_shape=(20, 20), pixel_pitch=(1.3, 1.3), projection="parallel")
-    proj = CarmProjector(hu, model="attenuation", spacing=SPACING, backend="numba", air_hu=None)
+    proj = CarmProjector(hu, model="attenuation", spacing=SPACING, backend="numba", air_hu=None, method="ray")
     assert proj.method == "ray" and proj.renderer.projector(0).backend == "numba"
     got = proj.render(g).integral.numpy()
     ref = _reference(mu, SPACING, g, 1, "trilinear", proj.renderer.projector(0).step)
     assert _rel(got, ref) < 1e-5
+    # the default, Joseph rays, against the float64 trilinear field at a fine step
+    default = CarmProjector(hu, model="attenuation", spacing=SPACING, backend="numba", air_hu=None)
+    assert default.method == "joseph" and default.renderer.projector(0).method == "joseph"
+    fine = _reference(mu, SPACING, g, 1, "trilinear", 0.05 * min(SPACING))
+    assert _rel(default.render(g).integral.numpy(), fine) < 1e-3
     splat = CarmProjector(hu, model="attenuation", spacing=SPACING, backend="numba", air_hu=None, method="splat")
     assert _rel(splat.render(g).integral.numpy(), ref) > 10 * _rel(got, ref)  # the old default was the splat
 

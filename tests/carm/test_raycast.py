@@ -262,9 +262,9 @@ def test_render_carm_method_ray_rejections():
         CarmProjector(hu, model="lut", method="ray").method == "ray"
     )  # lut by rays (tests/carm/test_carm_lut_rays.py)
     # the default: ray for attenuation (Warp or Numba), the splat as soon as a splat mode is asked for
-    assert CarmProjector(hu, model="attenuation").method == "ray"
+    assert CarmProjector(hu, model="attenuation").method == "joseph"
     assert CarmProjector(hu, model="attenuation", splat="area").method == "splat"
-    assert CarmProjector(hu, model="attenuation", backend="numba").method == "ray"  # the Numba ray kernel (issue 22)
+    assert CarmProjector(hu, model="attenuation", backend="numba").method == "joseph"  # the Numba Joseph kernel
     assert CarmProjector(hu, model="lut").method == "splat"
     with pytest.raises(ValueError, match="unknown method"):
         CarmProjector(hu, model="attenuation", method="siddon")

@@ -219,7 +219,7 @@ def test_auto_splat_renders_each_models_default_method():
     sim = Simulator(vol, model="attenuation", size=32, max_size=64, backend="numba")
     assert sim.defaults.splat == "auto"
     att = sim.projector("attenuation", "auto")
-    assert att.method == "ray"
+    assert att.method == "joseph"
     assert sim.projector("lut", "auto").splat == "area" and sim.projector("attenuation", "area").method == "splat"
     g = sim.defaults.geometry()
     want = render_carm(vol, g, model="attenuation", backend="numba").integral.numpy()
