@@ -14,9 +14,13 @@ SDD 1200), one pose per call, of:
 
 and prints each in seconds and as a multiple of the floor measured in the same
 run, with the load average and the hypervisor steal share, and the Joseph
-images' relative L2 difference from the trilinear kernel's.  Usage::
+images' relative L2 difference from the trilinear kernel's.  ``--accuracy``
+adds, per pose, the Joseph image's relative L2 error against the float64
+integrator (:func:`synxray.kernels.ray_numba.integrate_poses`, trilinear in
+float64 at a step of 0.1 of the smallest spacing: the documented pixel), and
+the trilinear kernel's for comparison.  Usage::
 
-    python bench/bench_joseph.py [--threads 2] [--poses 5] [--no-ct] [--out bench/joseph.json]
+    python bench/bench_joseph.py [--threads 2] [--poses 5] [--no-ct] [--accuracy] [--out joseph.json]
 """
 
 from __future__ import annotations
@@ -79,7 +83,17 @@ def chest_volume():
     return np.ascontiguousarray(mu), tuple(float(s) for s in vol.spacing)
 
 
-def run_volume(name, mu, spacing, threads, poses):
+def float64_image(mu, spacing, table, box, threads):
+    """The documented attenuation pixel: float64 trilinear midpoint rule at 0.1 of the smallest spacing."""
+    from synxray.kernels import ray_numba
+
+    out = np.empty(256 * 256, np.float32)
+    step = 0.1 * min(spacing)
+    ray_numba.integrate_poses(mu, spacing, table, (256, 256), 1, "trilinear", step, box, out, threads=threads)
+    return out
+
+
+def run_volume(name, mu, spacing, threads, poses, accuracy=False):
     """Times of the four rows on one volume, as a dict."""
     import warp as wp
 
@@ -141,6 +155,17 @@ def run_volume(name, mu, spacing, threads, poses):
     for key, (med, low) in rows.items():
         print(f"  {key:13s} median {med * 1e3:8.1f} ms  min {low * 1e3:8.1f} ms  = {med / floor:6.2f} floors")
     print(f"  joseph vs trilinear relative L2 per pose: {', '.join(f'{d:.2e}' for d in diffs)}")
+    errors = {}
+    if accuracy:
+        for key in ("joseph", "trilinear"):
+            errors[key] = []
+        for g in geoms:
+            ref = float64_image(mu, spacing, tables[id(g)], box, threads).astype(np.float64)
+            for key in ("joseph", "trilinear"):
+                err = np.linalg.norm(images[(key, id(g))] - ref) / max(np.linalg.norm(ref), 1e-30)
+                errors[key].append(float(err))
+        for key, errs in errors.items():
+            print(f"  {key} vs float64 integrator relative L2 per pose: {', '.join(f'{e:.2e}' for e in errs)}")
     return {
         "shape": list(mu.shape),
         "spacing": list(spacing),
@@ -150,6 +175,7 @@ def run_volume(name, mu, spacing, threads, poses):
         "min_s": {k: v[1] for k, v in rows.items()},
         "floors": {k: v[0] / floor for k, v in rows.items()},
         "joseph_vs_trilinear_rel_l2": diffs,
+        "rel_l2_vs_float64": errors,
         "machine": info,
     }
 
@@ -159,6 +185,7 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (default all cores)")
     ap.add_argument("--poses", type=int, default=5, help=f"new poses per row, 1..{len(POSES)}")
     ap.add_argument("--no-ct", action="store_true", help="skip the chest CT")
+    ap.add_argument("--accuracy", action="store_true", help="also the error against the float64 integrator")
     ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     args = ap.parse_args(argv)
     if not 1 <= args.poses <= len(POSES):
@@ -166,10 +193,12 @@ def main(argv=None):
     from synxray.kernels.threads import resolve_threads
 
     threads = min(resolve_threads(args.threads), nb.config.NUMBA_NUM_THREADS)
-    results = {"smooth-256": run_volume("smooth 256^3", smooth_volume(), (1.0, 1.0, 1.0), threads, args.poses)}
+    results = {
+        "smooth-256": run_volume("smooth 256^3", smooth_volume(), (1.0, 1.0, 1.0), threads, args.poses, args.accuracy)
+    }
     ct = None if args.no_ct else chest_volume()
     if ct is not None:
-        results["chest-native"] = run_volume("chest CT native", ct[0], ct[1], threads, args.poses)
+        results["chest-native"] = run_volume("chest CT native", ct[0], ct[1], threads, args.poses, args.accuracy)
     elif not args.no_ct:
         print("\nchest CT not in ~/.cache/synxray/chest-ct-dicom: skipped (synxray fetch-example chest-ct-dicom)")
     if args.out is not None:
