@@ -1,7 +1,8 @@
 """Numba Joseph-style ray kernel: the attenuation line integral, one bilinear sample per slice.
 
-The same rule as :mod:`synxray.kernels.joseph_warp` (the two are written
-independently against this description):
+The rule below is the specification of this module and of
+:mod:`synxray.kernels.joseph_warp`; both implement it with the same arithmetic,
+and on the CPU their images agree bit for bit:
 
 Frame
     CT frame mm; the voxel-edge space of :mod:`synxray.kernels.ray_warp`: ``u =
@@ -24,8 +25,9 @@ Slabs
     at the segment's midpoint.  An inner slab's segment is the full slab: its
     midpoint lies on the slice's centre plane ``u_a = k + 1/2`` and its length is
     ``1 / |u_d,a|`` = ``spacing_a / |cos|`` mm.  The first and last slab of the
-    chord may be cut by a side face of the box; their partial segments keep the
-    same rule, so a constant volume integrates to ``mu`` times the chord length.
+    chord may be cut by a side face of the box (or by the ray's start at ``t =
+    0``); their partial segments keep the same rule, so a constant volume
+    integrates to ``mu`` times the chord length.
 March box
     ``box = (lo, hi)`` (voxel-edge space, as ``RayProjector.box``): only the
     slabs whose part of the chord meets the box are visited; the sample

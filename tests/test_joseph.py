@@ -172,6 +172,20 @@ def test_grazing_rays_enter_through_side_faces():
     np.testing.assert_allclose(const, exact, rtol=2e-6, atol=2e-6 * exact.max())
 
 
+def test_rays_starting_inside_the_volume():
+    # only t >= 0 counts: rays from points inside the volume integrate from there (a partial first slab)
+    mu = smooth(SHAPE, seed=11)
+    table = parallel_table((3.3, 2.1, 4.7), (0.0, 1.1, 0.4), (0.9, 0.0, 1.3), (0.6, -0.3, 0.74))
+    img = numba_image(mu, SPACING, table, 9, 9)
+    ref = reference(mu, SPACING, table, 9, 9)
+    assert rel_l2(img, ref) < 1e-3
+    const = numba_image(np.full(SHAPE, 0.02, np.float32), SPACING, table, 9, 9)
+    exact = exact_constant(0.02, SHAPE, SPACING, table, 9, 9)
+    full = exact_constant(0.02, SHAPE, SPACING, table - np.array([table[3] * 100, *np.zeros((5, 3))]), 9, 9)
+    assert (exact < full - 0.01).sum() > 40  # most rays start inside: the part behind them is left out
+    np.testing.assert_allclose(const, exact, rtol=2e-6, atol=2e-6 * exact.max())
+
+
 @pytest.mark.parametrize("shape, pitch", [((1, 12, 14), 2.5), ((16, 1, 1), 0.3)])
 @pytest.mark.parametrize("pose", [(0.0, 0.0), (90.0, 0.0), (0.0, 90.0), (30.0, 20.0)])
 def test_single_voxel_axes(shape, pitch, pose):
