@@ -41,7 +41,7 @@ KERNEL_FUNCS = (
 )
 CASES = {
     "lut area": dict(model="lut"),
-    "attenuation ray": dict(model="attenuation"),
+    "attenuation ray": dict(model="attenuation", method="ray"),
     "attenuation area": dict(model="attenuation", splat="area"),
 }
 
