@@ -31,6 +31,7 @@ ends with :data:`TMP_SUFFIX`, so :func:`sweep_temporaries` can clear it.
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
 import json
 import os
@@ -180,6 +181,10 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+#: errno values of a full or read-only file system, which the OS reports without the file's name on a write
+_FULL = (errno.ENOSPC, errno.EROFS, errno.EDQUOT)
+
+
 @contextlib.contextmanager
 def open_atomic(path, mode: str = "wb", *, durable: bool = True):
     """Context manager yielding a file object whose content replaces ``path`` on success.
@@ -217,13 +222,20 @@ def open_atomic(path, mode: str = "wb", *, durable: bool = True):
     done = False
     try:
         kw = {} if mode == "wb" else {"encoding": "utf-8", "newline": "\n"}
-        with os.fdopen(fd, mode, **kw) as fh:
-            yield fh
-            fh.flush()
-            if durable:
-                os.fsync(fh.fileno())
-        os.chmod(tmp, final_mode)
-        os.replace(tmp, path)
+        try:
+            with os.fdopen(fd, mode, **kw) as fh:
+                yield fh
+                fh.flush()
+                if durable:
+                    os.fsync(fh.fileno())
+            os.chmod(tmp, final_mode)
+            os.replace(tmp, path)
+        except OSError as exc:
+            if exc.errno in _FULL and not exc.filename:  # write() and fsync() name no file: say which one
+                raise OSError(
+                    exc.errno, f"{exc.strerror} while writing {path}; free some space or write elsewhere", str(path)
+                ) from None
+            raise
         done = True
     finally:
         if not done:

@@ -185,7 +185,8 @@ def _integer(key, v, lo, hi, rid):
     if isinstance(v, bool) or not isinstance(v, int):
         raise RequestError(f"{key} must be an integer, got {json.dumps(v)[:40]}", rid)
     if not lo <= v <= hi:
-        raise RequestError(f"{key} {v} is out of range; allowed {lo} .. {hi}", rid)
+        shown = v if abs(v) < 10**6 else f"{float(v):.6g}"  # a 1e308 "integer" has 309 digits
+        raise RequestError(f"{key} {shown} is out of range; allowed {lo} .. {hi}", rid)
     return v
 
 

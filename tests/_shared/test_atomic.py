@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import signal
@@ -178,3 +179,17 @@ def test_batch_writes_skip_fsync_until_sync_files(tmp_path, monkeypatch):
         assert len(calls) == 6
     else:
         assert calls == []
+
+
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EROFS])
+def test_a_full_or_read_only_disk_names_the_file_and_leaves_nothing(tmp_path, code):
+    target = tmp_path / "out" / "view.png"
+
+    def writer(fh):
+        fh.write(b"partial")
+        raise OSError(code, os.strerror(code))  # what write() raises: no file name
+
+    with pytest.raises(OSError) as e:
+        atomic.write_atomic(target, writer)
+    assert e.value.errno == code and str(target) in str(e.value) and "write elsewhere" in str(e.value)
+    assert list((tmp_path / "out").iterdir()) == []  # no partial file, no temporary

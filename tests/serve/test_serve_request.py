@@ -225,3 +225,10 @@ def test_auto_splat_renders_each_models_default_method():
     want = render_carm(vol, g, model="attenuation", backend="numba").integral.numpy()
     np.testing.assert_array_equal(att.render(g).integral.numpy(), want)
     assert "--splat" not in sim.command_line(sim.defaults)
+
+
+def test_huge_integers_are_named_with_six_digits():
+    with pytest.raises(RequestError) as e:
+        parse_request('{"size": 1e308}', LIM)
+    msg = str(e.value)
+    assert "size 1e+308 is out of range; allowed 16 .." in msg and len(msg) < 120
