@@ -165,19 +165,16 @@ class CarmProjector:
     Parameters
     ----------
     volume : synxray.carm.PreparedVolume, synxray.Volume or array_like (n, h, w)
-        Axes (slice, row, column).  A :class:`~synxray.carm.volume.PreparedVolume`
-        is read as it is (its fields, levels and device copies shared with every
-        projector of it: no build); anything else is prepared first: a
-        :class:`synxray.ct.volume.Volume` (its ``gray`` feeds ``lut``, its ``hu``
-        the others), a ``uint8`` gray array, any other numeric array as HU.
+        Axes (slice, row, column).  A :class:`~synxray.carm.volume.PreparedVolume` is read as it is (its
+        fields, levels and device copies shared: no build); anything else is prepared first (a Volume's
+        ``gray`` feeds ``lut``, its ``hu`` the others; a ``uint8`` array is gray, any other numeric one HU).
     model : {"lut", "attenuation", "physics"}
     spacing : (float, float, float), optional
         mm per voxel along axes 0, 1, 2; default the volume's, else 1 mm.
     lam, lut, mu_water
         Brightness and lookup table of ``lut``; 1/mm, ``mu = mu_water * (1 + HU / 1000)`` clipped at 0.
     splat : {"area", "nearest", "bilinear"}, optional
-        Default ``area`` (free of grid artefacts, module docstring); ``nearest`` with ``supersample=1`` is the
-        thesis.
+        Default ``area`` (no grid artefacts, module docstring); ``nearest`` with ``supersample=1``: the thesis.
     supersample : int, (int, int, int), "auto" or None
         Sub-voxels per voxel along axes 0, 1, 2 (``"auto"``: :func:`synxray.carm.splat.auto_supersample`, per
         geometry).  None (default): 1 for ``nearest`` (thesis-exact counts), ``"auto"`` otherwise and at every
@@ -193,10 +190,9 @@ class CarmProjector:
         As :class:`synxray.Projector`.
     method : {"joseph", "ray", "splat"}, optional
         Default ``"joseph"`` for ``attenuation`` unless ``splat`` or ``supersample`` is given, else ``"splat"``.
-        ``"joseph"``: rays with one bilinear sample per slice of the dominant axis (:mod:`synxray.kernels.joseph_numba`).
-        ``lut`` with ``"ray"``: ``S`` the integral of ``w(g)`` along the ray, ``D`` its chord through the box
-        (:class:`synxray.carm.render_rays.LutRayRenderer`).  ``"ray"``: one ray per pixel (:mod:`synxray.carm.rays`: trilinear ``mu``,
-        step half the smallest spacing; Warp, or with ``backend="numba"`` its Numba cross-check).
+        Rays, one per pixel (:mod:`synxray.carm.render_rays`): ``"joseph"`` one bilinear sample per slice of
+        the dominant axis, ``"ray"`` trilinear ``mu`` every half voxel; ``lut`` by rays divides the integral of
+        ``w(g)`` by the chord through the box.  Warp, or with ``backend="numba"`` the Numba kernels.
     lod : int or "auto"
         Level of detail (:mod:`synxray.carm.levels`): 0 (default) the native volume, an int ``L`` level ``L`` of
         the 2 x 2 x 2 pyramid, ``"auto"`` the coarsest level whose voxel is at most
@@ -210,10 +206,8 @@ class CarmProjector:
     threads : int, optional
         CPU threads per view (default ``$SYNXRAY_THREADS`` or every CPU; :mod:`synxray.kernels.threads`).
     **physics
-        ``model="physics"`` only: ``materials``, ``labels``, ``spectrum``, ``kvp``, ``mas``, ``detector``,
-        ``noise``, ``seed``, ``look``, ``window``, ``blur``, ``scatter``, ``needle_material``, ``step``, as
-        :class:`synxray.carm.physics.PhysicsProjector`.  ``lam``, ``lut``, ``mu_water``, ``air_hu`` and
-        ``body`` do not apply.
+        ``model="physics"`` only, as :class:`synxray.carm.physics.PhysicsProjector` (``materials``, ``spectrum``,
+        ``kvp``, ``mas``, ``noise``, ``look``, ...); ``lam``, ``lut``, ``mu_water``, ``air_hu``, ``body`` do not apply.
 
     Attributes
     ----------
