@@ -178,6 +178,8 @@ def _exercise():
             rp = synxray.RayProjector(mu=(vol / 2550.0).astype(dt), method=method, device="cpu")
             rp.integral(g)
             rp.sweep([g, g.with_pose(25.0, -5.0)])  # batched views (in-kernel rays where the projector has them)
+    # the Joseph kernels (float32 volume; one module holds the per-pixel and the CPU tile kernel)
+    synxray.RayProjector(mu=(vol / 2550.0).astype(np.float32), method="joseph", device="cpu").sweep([g])
     # the adjoints (synxray.Pose gradients), both dtypes and methods, through the kernel entry point
     rng = np.random.default_rng(0)
     o = np.tile([[-20.0, 4.0, 4.0]], (3, 1)) + rng.random((3, 3))
