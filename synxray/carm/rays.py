@@ -405,7 +405,12 @@ class RayProjector:
         wp = self._wp
         poses = wp.array(table, dtype=wp.vec3d, device=self.device)
         out = wp.empty(V * H * W, dtype=wp.float32, device=self.device)
-        joseph_warp.integrate_poses(self._mu, self.spacing, poses, (H, W), self.box, out, self.threads, self.device)
+        mu = self._mu
+        if self.mu_host.dtype != np.float32:  # Joseph reads float32: one converted copy, kept
+            if getattr(self, "_mu32", None) is None:
+                self._mu32 = wp.array(self.mu_host.astype(np.float32), device=self.device)
+            mu = self._mu32
+        joseph_warp.integrate_poses(mu, self.spacing, poses, (H, W), self.box, out, self.threads, self.device)
         if on_device or devices.is_cpu(self.device):
             return wp.to_torch(out).view(V, H, W)
         return wp.to_torch(out).view(V, H, W).cpu()

@@ -33,6 +33,7 @@ import numpy as np
 
 from synxray._shared import devices
 from synxray.carm.projector import CarmProjector
+from synxray.carm.volume import PreparedVolume
 from synxray.serve.request import Limits, ViewRequest
 
 __all__ = ["Simulator", "encode_frame", "decode_frame", "display_image", "FRAME_MAGIC", "default_pitch"]
@@ -141,6 +142,7 @@ class Simulator:
         self.budget_s = float(budget_s)
         self._final_s = {}  # seconds of the last full-quality render per (projector, detector size)
         self.volume = volume
+        self.prepared = PreparedVolume(volume)  # one build for every model's projector, kept across switches
         self.backend, self.device = devices.resolve(backend, device)  # the command line names the pair used
         self._projectors = {}
         self._input_args = list(input_args)
@@ -166,10 +168,11 @@ class Simulator:
         else:
             key = (model, splat)
         proj = self._projectors.pop(key, None)
+        fresh = proj is None
         if proj is None and model == "physics":
             # the physics model casts rays with the Warp kernels (Numba has none): Warp on the CPU here
             proj = CarmProjector(
-                self.volume,
+                self.prepared,
                 model="physics",
                 backend="warp",
                 device=self.device or "cpu",
@@ -180,13 +183,17 @@ class Simulator:
         elif proj is None:
             method = None if splat == "auto" else "splat"  # auto: the model's default (rays for attenuation)
             proj = CarmProjector(
-                self.volume,
+                self.prepared,
                 model=model,
                 splat=None if splat == "auto" else splat,
                 method=method,
                 backend=self.backend,
                 device=self.device,
             )
+        if fresh:
+            # a new model builds its levels now, so its first drag previews warm
+            for L in range(proj.max_level + 1):
+                proj.renderer.prepare(L)
         self._projectors[key] = proj  # most recent last
         while len(self._projectors) > 2:
             self._projectors.pop(next(iter(self._projectors)))

@@ -217,7 +217,7 @@ def test_saved_view_and_geometry_render_the_same_image_through_carm(page, tmp_pa
 def test_malformed_messages_show_an_error_and_the_next_request_renders(page):
     cases = [
         ('{"id": 900, "type": "render", "primary": NaN}', "NaN is not allowed"),
-        ('{"id": 901, "type": "render", "size": 1000000000}', "size 1000000000 is out of range"),
+        ('{"id": 901, "type": "render", "size": 1000000000}', "size 1e+09 is out of range"),
         ('{"id": 902, "type": "render", "primary": 3', "not valid JSON"),
     ]
     for k, (raw, needle) in enumerate(cases):

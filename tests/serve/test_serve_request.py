@@ -232,3 +232,23 @@ def test_huge_integers_are_named_with_six_digits():
         parse_request('{"size": 1e308}', LIM)
     msg = str(e.value)
     assert "size 1e+308 is out of range; allowed 16 .." in msg and len(msg) < 120
+
+
+def test_a_new_model_builds_its_levels_before_the_first_drag(monkeypatch):
+    """Switching the page's model makes that model's projector with every level ready: its previews then build
+    nothing (the first drag is warm), and every projector reads the one prepared volume."""
+    from synxray.carm import rays
+    from synxray.ct.load import phantom_volume
+    from synxray.serve.simulator import Simulator
+
+    sim = Simulator(phantom_volume(32), model="lut", size=32, max_size=64, backend="numba")
+    made = []
+    init = rays.RayProjector.__init__
+    monkeypatch.setattr(rays.RayProjector, "__init__", lambda self, *a, **k: (made.append(1), init(self, *a, **k))[1])
+    att = sim.projector("attenuation", "auto")  # the switch
+    assert len(made) == att.max_level + 1 and att.max_level >= 1  # level 0 and every coarser one, now
+    assert att.prepared is sim.prepared is sim.projector("lut", "auto").prepared
+    g = sim.defaults.geometry()
+    for L in range(att.max_level + 1):
+        att.render(g, lod=L)
+    assert len(made) == att.max_level + 1  # nothing built by the renders
