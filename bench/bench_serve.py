@@ -53,7 +53,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 
 from synxray.serve.app import serve_in_thread
 from synxray.serve.simulator import Simulator
-from tests.test_serve_browser import FLAGS, chromium_path
+from tests.serve.test_serve_browser import FLAGS, chromium_path
 
 FRAMES = 20
 WAIT_MS = 120000
