@@ -161,6 +161,9 @@ def add_parser(sub) -> None:
     x.add_argument("--images", required=True, help="folder of radiographs (.dcm, .png, .jpg, .tif)")
     _common(x, test_groups=None)
     x.set_defaults(func=run)
+    from synxray.commands import dataset_carm
+
+    dataset_carm.add_parser(kinds)
     v = kinds.add_parser("verify", help="check a dataset folder against its manifest")
     v.add_argument("folder", help="dataset folder")
     v.set_defaults(func=run)

@@ -6,6 +6,8 @@
 - :mod:`~synxray.datasets.generate` runs a plan on worker processes or a Dask
   cluster, resumably;
 - :mod:`~synxray.datasets.manifest` holds atomic writes, checksums and ``verify``;
+- :mod:`~synxray.datasets.carm_plan` plans and renders the ``carm`` recipe (C-arm views with
+  pose, material masks and landmarks), :mod:`~synxray.datasets.carm_views` reads it in torch;
 - :mod:`~synxray.datasets.torch_data` reads built folders as torch datasets
   with LR made on the fly.
 
@@ -14,6 +16,7 @@ Example::
     from synxray.datasets import plan_refsr, prepare_volumes, build, verify_dataset
 """
 
+from synxray.datasets.carm_plan import plan_carm
 from synxray.datasets.generate import build, check_output, fluoroscopy, prepare_volumes, run_task
 from synxray.datasets.manifest import read_header, read_manifest, verify_dataset
 from synxray.datasets.recipes import (
@@ -33,6 +36,7 @@ __all__ = [
     "plan_refsr",
     "plan_sisr",
     "plan_xray",
+    "plan_carm",
     "Plan",
     "input_grid",
     "test_grid",
@@ -51,6 +55,7 @@ __all__ = [
     "SynXrayRefSR",
     "ChestXrayRef",
     "SynXraySISR",
+    "CarmViews",
 ]
 
 
@@ -60,4 +65,8 @@ def __getattr__(name):
         from synxray.datasets import torch_data
 
         return getattr(torch_data, name)
+    if name == "CarmViews":
+        from synxray.datasets.carm_views import CarmViews
+
+        return CarmViews
     raise AttributeError(f"module 'synxray.datasets' has no attribute {name!r}")

@@ -212,7 +212,7 @@ def verify_dataset(root, *, check_images: bool = True) -> list[str]:
             if sha256_file(p) != sums.get(key):
                 problems.append(f"{rel}: sha256 differs from the manifest")
                 continue
-            if check_images:
+            if check_images and p.suffix == ".png":  # other files (pose JSON, .npy) are checked by sha256 only
                 size = r.get("sizes", {}).get(key)
                 try:
                     from PIL import Image

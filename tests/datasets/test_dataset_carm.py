@@ -1,0 +1,260 @@
+"""The ``carm`` recipe on a 32^3 phantom: plan, files, independent renders, verify, resume, torch dataset.
+
+Images are checked against :func:`synxray.render_carm` of the stored pose, masks against a direct
+render of the material's HU fraction, landmarks against the cone-beam formula written out here.
+"""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from synxray.carm import Geometry, render_carm
+from synxray.cli import main
+from synxray.datasets.carm_plan import MATERIALS, plan_carm, transmission_u16
+from synxray.datasets.sources import load_ct_source
+from synxray.physics.materials import MaterialModel
+
+CT = "phantom:32"
+CENTRE = [15.5, 15.5, 15.5]
+LANDMARKS = [CENTRE, [2.0, 30.0, 5.0]]
+ARGS = [CT, "--views", "5", "--seed", "4", "--size", "32", "--block", "2", "--quiet", "--workers", "1"]
+
+
+def _tree(root):
+    root = Path(root)
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _records(root):
+    return [json.loads(line) for line in (Path(root) / "manifest.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def hu():
+    _, spacing, _, vol = load_ct_source(CT, hu=True)
+    return np.asarray(vol, np.float32), tuple(spacing)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    d = tmp_path_factory.mktemp("carm")
+    (d / "lm.json").write_text(json.dumps(LANDMARKS))
+    out = d / "ds"
+    assert main(["dataset", "carm", *ARGS, "--landmarks", str(d / "lm.json"), "-o", str(out)]) == 0
+    return out
+
+
+def test_plan_is_deterministic_per_seed():
+    a = plan_carm([CT], 6, 11, detector_shape=(16, 16))
+    b = plan_carm([CT], 6, 11, detector_shape=(16, 16))
+    c = plan_carm([CT], 6, 12, detector_shape=(16, 16))
+    short = plan_carm([CT], 3, 11, detector_shape=(16, 16))
+    poses = [p for t in a.tasks for p in t["poses"]]
+    assert poses == [p for t in b.tasks for p in t["poses"]]
+    other = [p for t in c.tasks for p in t["poses"]]
+    assert all(p["primary"] != q["primary"] and p["isocenter"] != q["isocenter"] for p, q in zip(poses, other))
+    assert [p for t in short.tasks for p in t["poses"]] == poses[:3]  # a view's pose is its index's draw
+    for p in poses:
+        assert -40 <= p["primary"] <= 40 and -20 <= p["secondary"] <= 20
+        assert 700 <= p["sid"] <= 800 and 1100 <= p["sdd"] <= 1300
+        assert np.all(np.abs(np.asarray(p["isocenter"]) - 15.5) <= 10.0)
+    assert len({(p["primary"], p["secondary"]) for p in poses}) == 6
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"n_views": 0}, "n_views must be an integer"),
+        ({"primary": (10, -10)}, "primary has min 10 > max -10"),
+        ({"sid": (700, 1200)}, "sdd min 1100 mm is less than sid max 1200"),
+        ({"iso_jitter_mm": -1.0}, "iso_jitter_mm"),
+        ({"detector_shape": (4, 4)}, "detector_shape"),
+        ({"model": "xyz"}, "unknown model"),
+        ({"landmarks": [[1.0, 2.0]]}, r"\(K, 3\)"),
+        ({"landmarks": [[40.0, 1.0, 1.0]]}, "lies outside CT 0"),
+    ],
+)
+def test_bad_input_one_line(kw, match):
+    args = {"cts": [CT], "n_views": 2, "seed": 0, **kw}
+    with pytest.raises(ValueError, match=match) as e:
+        plan_carm(args.pop("cts"), args.pop("n_views"), args.pop("seed"), **args)
+    assert "\n" not in str(e.value)
+
+
+def test_cli_bad_input_exit_2_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "x"
+    assert main(["dataset", "carm", CT, "--views", "3", "--sdd", "900", "800", "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sdd has min 900 > max 800" in err[0]
+    assert not out.exists()
+
+
+def test_files_poses_and_images(built, hu):
+    vol, spacing = hu
+    plan = plan_carm([CT], 5, 4, detector_shape=(32, 32), block=2, landmarks=LANDMARKS)
+    recs = _records(built)
+    assert [r["index"] for r in recs] == list(range(5))
+    planned = {i: Geometry.from_dict(p) for t in plan.tasks for i, p in zip(t["views"], t["poses"])}
+    for r in recs:
+        g = Geometry.load(built / r["files"]["pose"])
+        assert g == planned[r["index"]]
+        img = np.asarray(Image.open(built / r["files"]["image"]))
+        assert img.dtype == np.uint16 and img.shape == (32, 32)
+        ref = render_carm(vol, g, model="attenuation", spacing=spacing, device="cpu")
+        assert np.array_equal(img, transmission_u16(ref.image.cpu().numpy()))  # bit for bit
+        want = transmission_u16(np.exp(-ref.integral.cpu().numpy().astype(np.float64)))
+        assert np.abs(img.astype(np.int64) - want).max() <= 1  # the image is exp(-integral), float32 rounding
+        assert img.min() < 60000 and img.max() == 65535  # the phantom absorbs, air around it does not
+
+
+def test_lut_model_images(tmp_path, hu):
+    vol, spacing = hu
+    out = tmp_path / "lut"
+    assert (
+        main(["dataset", "carm", CT, "--views", "2", "--size", "32", "--model", "lut", "--quiet", "-o", str(out)]) == 0
+    )
+    for r in _records(out):
+        g = Geometry.load(out / r["files"]["pose"])
+        ref = render_carm(vol, g, model="lut", spacing=spacing, device="cpu").image.cpu().numpy()
+        img = np.asarray(Image.open(out / r["files"]["image"]))
+        assert np.array_equal(img, transmission_u16(ref.astype(np.float64) / 255.0))
+        assert img.max() > 30000 and img.min() == 0  # body bright, air dark
+
+
+def test_landmarks_project_by_the_cone_formula(built, hu):
+    vol, spacing = hu
+    for r in _records(built):
+        g = Geometry.load(built / r["files"]["pose"])
+        pts = json.loads((built / r["files"]["landmarks"]).read_text())["points"]
+        for (row, col, vis), p in zip(pts, LANDMARKS):
+            # CT frame (axis 0, 1, 2) -> (x, y, z) = (axis 1, axis 2, axis 0) about the isocentre, rotated
+            c = np.asarray(p) - np.asarray(g.isocenter)
+            x = g.rotation() @ np.array([c[1], c[2], c[0]])
+            d = x[2] + g.sid
+            u, v = g.sdd * x[0] / d, g.sdd * x[1] / d
+            want = (u / g.pixel_pitch[0] + 15.5, v / g.pixel_pitch[1] + 15.5)
+            assert abs(row - want[0]) < 1e-6 and abs(col - want[1]) < 1e-6
+            assert vis == int(-0.5 <= want[0] < 31.5 and -0.5 <= want[1] < 31.5)
+    plan = plan_carm([CT], 2, 0, detector_shape=(32, 32), iso_jitter_mm=0.0, landmarks=[CENTRE])
+    from synxray.datasets.carm_plan import project_landmarks
+
+    for p in plan.tasks[0]["poses"]:
+        (row, col, vis) = project_landmarks(Geometry.from_dict(p), [CENTRE], vol.shape, spacing)[0]
+        assert abs(row - 15.5) < 1e-9 and abs(col - 15.5) < 1e-9 and vis == 1.0  # the principal point
+    g = Geometry.from_dict(plan.tasks[0]["poses"][0])
+    src = g.source(vol.shape, spacing)
+    behind = np.asarray(CENTRE) + 1.5 * (src - np.asarray(CENTRE))  # beyond the source
+    fine = Geometry.from_dict({**g.to_dict(), "pixel_pitch": [0.05, 0.05]})  # a 1.6 mm detector
+    lm = project_landmarks(g, [behind], vol.shape, spacing)
+    assert lm[0, 2] == 0.0 and np.isnan(lm[0, :2]).all()
+    lm = project_landmarks(fine, [CENTRE, [2.0, 30.0, 5.0]], vol.shape, spacing)
+    assert lm[0, 2] == 1.0 and lm[1, 2] == 0.0 and not (-0.5 <= lm[1, 0] < 31.5 and -0.5 <= lm[1, 1] < 31.5)
+
+
+def test_masks_and_lengths_match_direct_material_renders(built, hu):
+    vol, spacing = hu
+    frac = MaterialModel.default().fractions(vol)
+    r = _records(built)[1]
+    g = Geometry.load(built / r["files"]["pose"])
+    seen = 0
+    for k, m in enumerate(MATERIALS):
+        direct = (
+            render_carm(
+                (1000.0 * (frac[k] - 1.0)).astype(np.float32),
+                g,
+                model="attenuation",
+                spacing=spacing,
+                mu_water=1.0,
+                device="cpu",
+            )
+            .integral.cpu()
+            .numpy()
+        )
+        length = np.load(built / r["files"][f"length_{m}"], allow_pickle=False)
+        mask = np.asarray(Image.open(built / r["files"][f"mask_{m}"]))
+        assert length.dtype == np.float32 and mask.dtype == np.uint8
+        np.testing.assert_allclose(length, direct, rtol=1e-6, atol=1e-6)
+        assert np.array_equal(mask > 0, direct > 0) and set(np.unique(mask)) <= {0, 255}
+        seen += int((mask > 0).any())
+    assert seen >= 3  # the phantom has air, soft tissue and bone
+    # every material's length is at most the chord through the CT box along the same ray
+    total = sum(np.load(built / r["files"][f"length_{m}"]) for m in MATERIALS)
+    box = render_carm(np.zeros_like(vol), g, model="attenuation", spacing=spacing, mu_water=1.0, device="cpu")
+    np.testing.assert_allclose(total, box.integral.cpu().numpy(), rtol=1e-4, atol=1e-3)  # fractions sum to 1
+
+
+def test_verify_passes_then_finds_damage(built, tmp_path, capsys):
+    assert main(["dataset", "verify", str(built)]) == 0
+    assert "ok, carm dataset, 5 records, 55 files" in capsys.readouterr().out
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(built, copy)
+    rel = _records(copy)[2]["files"]["length_bone"]
+    data = bytearray((copy / rel).read_bytes())
+    data[-1] ^= 1
+    (copy / rel).write_bytes(bytes(data))
+    assert main(["dataset", "verify", str(copy)]) == 1
+    assert f"{rel}: sha256 differs from the manifest" in capsys.readouterr().err
+
+
+def test_killed_build_resumes_to_identical_bytes(tmp_path, built):
+    out = tmp_path / "killed"
+    args = [CT, "--views", "14", "--seed", "4", "--size", "32", "--block", "1", "--quiet", "--workers", "1"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "synxray.cli", "dataset", "carm", *args, "-o", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    parts = out / ".work" / "parts"
+    deadline = time.time() + 120
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            if parts.is_dir() and len(list(parts.glob("*.jsonl"))) >= 2:
+                break
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait()
+    done = len(list(parts.glob("*.jsonl")))
+    assert proc.returncode == -signal.SIGKILL and 2 <= done < 14, f"kill was not mid-run ({done} parts)"
+    (parts / "carm-ct0-00000.jsonl").unlink()  # a lost part: its view is rendered again
+    assert main(["dataset", "carm", *args, "-o", str(out)]) == 0
+    assert main(["dataset", "verify", str(out)]) == 0
+    clean = tmp_path / "clean"
+    assert main(["dataset", "carm", *args, "-o", str(clean)]) == 0
+    assert _tree(out) == _tree(clean)
+    # the first views of a 14-view build are the 5-view build's (same seed, same indices)
+    assert (out / "views/000003/image.png").read_bytes() == (built / "views/000003/image.png").read_bytes()
+
+
+def test_carm_views_with_two_workers(built):
+    import torch
+    from torch.utils.data import DataLoader
+
+    from synxray.datasets import CarmViews
+
+    ds = CarmViews(built)
+    assert len(ds) == 5
+    item = ds[0]
+    g = Geometry.load(built / "views/000000/pose.json")
+    assert torch.equal(item["pose"], torch.tensor([g.primary, g.secondary, g.inplane, *g.isocenter]).float())
+    np.testing.assert_array_equal(item["matrix"][:3].numpy(), g.matrix((32, 32, 32), (1.0, 1.0, 1.0)))
+    img = np.asarray(Image.open(built / "views/000000/image.png")).astype(np.float32) / 65535
+    assert torch.equal(item["image"][0], torch.from_numpy(img))
+    batches = list(DataLoader(ds, batch_size=2, num_workers=2))
+    assert [b["image"].shape[0] for b in batches] == [2, 2, 1]
+    b = batches[0]
+    assert b["image"].shape == (2, 1, 32, 32) and b["image"].dtype == torch.float32
+    assert 0.0 <= float(b["image"].min()) and float(b["image"].max()) <= 1.0
+    assert b["pose"].shape == (2, 6) and b["matrix"].shape == (2, 4, 4)
+    assert b["masks"].shape == (2, len(MATERIALS), 32, 32) and b["lengths"].shape == (2, len(MATERIALS), 32, 32)
+    assert b["landmarks"].shape == (2, 2, 3)
+    assert torch.equal(torch.cat([x["index"] for x in batches]), torch.arange(5))
