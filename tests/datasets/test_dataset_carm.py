@@ -258,3 +258,12 @@ def test_carm_views_with_two_workers(built):
     assert b["masks"].shape == (2, len(MATERIALS), 32, 32) and b["lengths"].shape == (2, len(MATERIALS), 32, 32)
     assert b["landmarks"].shape == (2, 2, 3)
     assert torch.equal(torch.cat([x["index"] for x in batches]), torch.arange(5))
+
+
+def test_two_workers_give_the_same_bytes(built, tmp_path):
+    (tmp_path / "lm.json").write_text(json.dumps(LANDMARKS))
+    out = tmp_path / "w2"
+    args = [a if a != "1" else "2" for a in ARGS]  # --workers 2
+    assert args[-1] == "2"
+    assert main(["dataset", "carm", *args, "--landmarks", str(tmp_path / "lm.json"), "-o", str(out)]) == 0
+    assert _tree(out) == _tree(built)
