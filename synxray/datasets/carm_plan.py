@@ -385,22 +385,22 @@ def render_transmission(proj, geometry) -> np.ndarray:
     return img
 
 
-def run_carm_task(task: dict, ctx: dict) -> list[dict]:
+def run_carm_task(task: dict, ctx: dict, lock) -> list[dict]:
     """Render and write one ``carm`` task; returns its records with ``sha256`` filled in.
 
-    Called by :func:`synxray.datasets.generate.run_task` for tasks of the ``carm`` recipe.
+    Called by :func:`synxray.datasets.generate.run_task` for tasks of the ``carm`` recipe, with the worker's
+    lock around its resident projectors (``lock``, a ``threading.Lock``).
     """
     from pathlib import Path
 
     from synxray._shared.atomic import sync_files, write_bytes
     from synxray.carm.geometry import Geometry
-    from synxray.datasets import generate
     from synxray.datasets.lock import orphaned
     from synxray.datasets.manifest import png_bytes, sha256_bytes, sha256_file
 
     root = Path(ctx["root"])
     src = task["source"]
-    with generate._LOCK:
+    with lock:
         hu, spacing, proj, masks = _projectors(src["ct"], task["model"])
         if sha256_bytes(hu.tobytes()) != src["hu_sha256"]:
             raise ValueError(f"CT {src['ct']} changed since the dataset was planned (its HU digest differs)")

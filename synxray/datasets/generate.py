@@ -213,7 +213,7 @@ def run_task(task: dict, ctx: dict) -> list[dict]:
     if task.get("recipe") == "carm":  # C-arm views with pose and labels (synxray.datasets.carm_plan)
         from synxray.datasets.carm_plan import run_carm_task
 
-        return run_carm_task(task, ctx)
+        return run_carm_task(task, ctx, _LOCK)
     with _LOCK:
         size = int(ctx["image_size"])
         if task.get("angles") and ctx.get("model", "lut") == "physics":
