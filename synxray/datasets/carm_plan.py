@@ -44,10 +44,10 @@ import io
 import json
 import math
 import threading
-from numbers import Real
 
 import numpy as np
 
+from synxray._shared.checks import check_number
 from synxray.datasets.recipes import Plan
 
 __all__ = ["plan_carm", "run_carm_task", "CARM_MODELS", "MATERIALS", "MAX_VIEWS", "view_pose", "project_landmarks"]
@@ -143,6 +143,81 @@ def _default_pitch(info, config) -> float:
     return round(max(diag, 1.0) * mag / min(config["detector_shape"]), 4)
 
 
+def _check_plan(cts, n_views, seed, block, model, primary, secondary, sid, sdd, iso_jitter_mm, shape, pitch, landmarks):
+    """:func:`plan_carm`'s arguments checked, one line each: ``(n_views, seed, block, ranges, (H, W), points)``."""
+    n_views = _int("n_views", n_views, 1, MAX_VIEWS)
+    seed = _int("seed", seed, 0)
+    block = _int("block", block, 1)
+    if not isinstance(model, str) or model not in CARM_MODELS:
+        raise ValueError(f"unknown model {model!r}; choose one of {', '.join(CARM_MODELS)}")
+    ranges = {
+        "primary": _range("primary", primary, (-180.0, 180.0)),
+        "secondary": _range("secondary", secondary, (-90.0, 90.0)),
+        "sid": _range("sid", sid, positive=True),
+        "sdd": _range("sdd", sdd, positive=True),
+    }
+    if ranges["sdd"][0] < ranges["sid"][1]:
+        raise ValueError(
+            f"sdd min {ranges['sdd'][0]:g} mm is less than sid max {ranges['sid'][1]:g} mm; the detector must lie "
+            "beyond the isocentre for every pose"
+        )
+    check_number(iso_jitter_mm, "iso_jitter_mm must be a finite number >= 0", lo=0.0)
+    try:
+        H, W = (int(d) for d in shape)
+        ok = all(isinstance(d, (int, np.integer)) and not isinstance(d, bool) for d in shape)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok or not (8 <= H <= 4096 and 8 <= W <= 4096):
+        raise ValueError(f"detector_shape must be two integers from 8 to 4096, got {shape!r}")
+    if pitch is not None:
+        check_number(pitch, "pitch_mm must be a positive number", positive=True)
+    if isinstance(cts, (str, bytes)) or not cts:
+        raise ValueError("cts must be a non-empty list of CT sources")
+    pts = None
+    if landmarks is not None:
+        try:
+            pts = np.asarray(landmarks, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError("landmarks must be a (K, 3) list of numbers (CT-frame mm)") from None
+        if pts.ndim != 2 or pts.shape[1] != 3 or not np.isfinite(pts).all():
+            raise ValueError(f"landmarks must be a finite (K, 3) list (CT-frame mm), got shape {pts.shape}")
+    return n_views, seed, block, ranges, (H, W), pts
+
+
+def _plan_tasks(sources, config, pts):
+    """The tasks of a plan: each CT's views (every ``len(sources)``-th view) in blocks, a pose drawn per view."""
+    n_views, seed, block, model = config["n_views"], config["seed"], config["block"], config["model"]
+    H, W = config["detector_shape"]
+    tasks = []
+    for s, info in enumerate(sources):
+        mine = list(range(s, n_views, len(sources)))
+        for b in range(0, len(mine), block):
+            idx = mine[b : b + block]
+            poses = [view_pose(seed, i, info, config).to_dict() for i in idx]
+            records, files = [], []
+            for i in idx:
+                names = _view_files(i, pts is not None)
+                files += [{"path": p} for p in names.values()]
+                sizes = {k: [H, W] for k in names if k == "image" or k.startswith("mask_")}
+                records.append({"split": "train", "index": i, "series": s, "files": names, "sizes": sizes})
+            tasks.append(
+                {
+                    "id": f"carm-ct{s}-{b // block:05d}",
+                    "recipe": "carm",
+                    "series": s,
+                    "views": idx,
+                    "angles": [[p["primary"], p["secondary"]] for p in poses],  # one per view (progress counts)
+                    "poses": poses,
+                    "source": info,
+                    "model": model,
+                    "landmarks": config["landmarks"],
+                    "files": files,
+                    "records": records,
+                }
+            )
+    return tasks
+
+
 def plan_carm(
     cts,
     n_views,
@@ -193,52 +268,21 @@ def plan_carm(
     ValueError
         One line naming the bad argument.
     """
-    n_views = _int("n_views", n_views, 1, MAX_VIEWS)
-    seed = _int("seed", seed, 0)
-    block = _int("block", block, 1)
-    if not isinstance(model, str) or model not in CARM_MODELS:
-        raise ValueError(f"unknown model {model!r}; choose one of {', '.join(CARM_MODELS)}")
-    ranges = {
-        "primary": _range("primary", primary, (-180.0, 180.0)),
-        "secondary": _range("secondary", secondary, (-90.0, 90.0)),
-        "sid": _range("sid", sid, positive=True),
-        "sdd": _range("sdd", sdd, positive=True),
-    }
-    if ranges["sdd"][0] < ranges["sid"][1]:
-        raise ValueError(
-            f"sdd min {ranges['sdd'][0]:g} mm is less than sid max {ranges['sid'][1]:g} mm; the detector must lie "
-            "beyond the isocentre for every pose"
-        )
-    if (
-        isinstance(iso_jitter_mm, bool)
-        or not isinstance(iso_jitter_mm, (Real, np.floating, np.integer))
-        or not math.isfinite(float(iso_jitter_mm))
-        or iso_jitter_mm < 0
-    ):
-        raise ValueError(f"iso_jitter_mm must be a finite number >= 0, got {iso_jitter_mm!r}")
-    try:
-        H, W = (int(d) for d in detector_shape)
-        ok = all(isinstance(d, (int, np.integer)) and not isinstance(d, bool) for d in detector_shape)
-    except (TypeError, ValueError):
-        ok = False
-    if not ok or not (8 <= H <= 4096 and 8 <= W <= 4096):
-        raise ValueError(f"detector_shape must be two integers from 8 to 4096, got {detector_shape!r}")
-    if pitch_mm is not None and (
-        isinstance(pitch_mm, bool)
-        or not isinstance(pitch_mm, (Real, np.floating, np.integer))
-        or not (math.isfinite(float(pitch_mm)) and pitch_mm > 0)
-    ):
-        raise ValueError(f"pitch_mm must be a positive number, got {pitch_mm!r}")
-    if isinstance(cts, (str, bytes)) or not cts:
-        raise ValueError("cts must be a non-empty list of CT sources")
-    pts = None
-    if landmarks is not None:
-        try:
-            pts = np.asarray(landmarks, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError("landmarks must be a (K, 3) list of numbers (CT-frame mm)") from None
-        if pts.ndim != 2 or pts.shape[1] != 3 or not np.isfinite(pts).all():
-            raise ValueError(f"landmarks must be a finite (K, 3) list (CT-frame mm), got shape {pts.shape}")
+    n_views, seed, block, ranges, (H, W), pts = _check_plan(
+        cts,
+        n_views,
+        seed,
+        block,
+        model,
+        primary,
+        secondary,
+        sid,
+        sdd,
+        iso_jitter_mm,
+        detector_shape,
+        pitch_mm,
+        landmarks,
+    )
     config = {
         "recipe": "carm",
         "cts": [str(c) for c in cts],
@@ -268,33 +312,7 @@ def plan_carm(
                     f"[0, {hi.tolist()}] mm"
                 )
         sources.append(info)
-    tasks = []
-    for s, info in enumerate(sources):
-        mine = list(range(s, n_views, len(sources)))
-        for b in range(0, len(mine), block):
-            idx = mine[b : b + block]
-            poses = [view_pose(seed, i, info, config).to_dict() for i in idx]
-            records, files = [], []
-            for i in idx:
-                names = _view_files(i, pts is not None)
-                files += [{"path": p} for p in names.values()]
-                sizes = {k: [H, W] for k in names if k == "image" or k.startswith("mask_")}
-                records.append({"split": "train", "index": i, "series": s, "files": names, "sizes": sizes})
-            tasks.append(
-                {
-                    "id": f"carm-ct{s}-{b // block:05d}",
-                    "recipe": "carm",
-                    "series": s,
-                    "views": idx,
-                    "angles": [[p["primary"], p["secondary"]] for p in poses],  # one per view (progress counts)
-                    "poses": poses,
-                    "source": info,
-                    "model": model,
-                    "landmarks": config["landmarks"],
-                    "files": files,
-                    "records": records,
-                }
-            )
+    tasks = _plan_tasks(sources, config, pts)
     return Plan("carm", config, sources, tasks)
 
 
