@@ -79,6 +79,18 @@ def chord(u: wp.vec3d, d: wp.vec3d, lo: wp.vec3d, hi: wp.vec3d):
 
 
 @wp.func
+def corners(mu: wp.array(dtype=wp.float32), p: int, fb: float, fc: float, ob: int, oc: int):
+    # the bilinear blend of the four voxels from flat index p (offsets ob, oc along the slice's axes)
+    v00 = mu[p]
+    v01 = mu[p + oc]
+    v10 = mu[p + ob]
+    v11 = mu[p + ob + oc]
+    lo = v00 + fc * (v01 - v00)
+    hi = v10 + fc * (v11 - v10)
+    return lo + fb * (hi - lo)
+
+
+@wp.func
 def bilinear(
     mu: wp.array(dtype=wp.float32),
     base: int,
@@ -100,14 +112,7 @@ def bilinear(
     ic = wp.min(int(xc), mc)
     fb = xb - float(ib)
     fc = xc - float(ic)
-    p = base + ib * sb + ic * sc
-    v00 = mu[p]
-    v01 = mu[p + oc]
-    v10 = mu[p + ob]
-    v11 = mu[p + ob + oc]
-    lo = v00 + fc * (v01 - v00)
-    hi = v10 + fc * (v11 - v10)
-    return lo + fb * (hi - lo)
+    return corners(mu, base + ib * sb + ic * sc, fb, fc, ob, oc)
 
 
 @wp.func
@@ -119,14 +124,7 @@ def bilinear_inside(
     ic = int(qc)
     fb = qb - float(ib)
     fc = qc - float(ic)
-    p = base + ib * sb + ic * sc
-    v00 = mu[p]
-    v01 = mu[p + oc]
-    v10 = mu[p + ob]
-    v11 = mu[p + ob + oc]
-    lo = v00 + fc * (v01 - v00)
-    hi = v10 + fc * (v11 - v10)
-    return lo + fb * (hi - lo)
+    return corners(mu, base + ib * sb + ic * sc, fb, fc, ob, oc)
 
 
 @wp.func
