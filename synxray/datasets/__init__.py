@@ -7,7 +7,8 @@
   cluster, resumably;
 - :mod:`~synxray.datasets.manifest` holds atomic writes, checksums and ``verify``;
 - :mod:`~synxray.datasets.carm_plan` plans and renders the ``carm`` recipe (C-arm views with
-  pose, material masks and landmarks), :mod:`~synxray.datasets.carm_views` reads it in torch;
+  pose, material masks and landmarks), :mod:`~synxray.datasets.carm_views` reads it in torch and
+  :mod:`~synxray.datasets.carm_online` renders its views while a network trains;
 - :mod:`~synxray.datasets.torch_data` reads built folders as torch datasets
   with LR made on the fly.
 
@@ -56,6 +57,7 @@ __all__ = [
     "ChestXrayRef",
     "SynXraySISR",
     "CarmViews",
+    "OnlineCarm",
 ]
 
 
@@ -69,4 +71,8 @@ def __getattr__(name):
         from synxray.datasets.carm_views import CarmViews
 
         return CarmViews
+    if name == "OnlineCarm":
+        from synxray.datasets.carm_online import OnlineCarm
+
+        return OnlineCarm
     raise AttributeError(f"module 'synxray.datasets' has no attribute {name!r}")
