@@ -25,12 +25,19 @@ evaluates every run on the same test angles rendered from that CT, which trainin
 (:func:`sr.data.synxray_s`): ``eval_per_image_<tag>.csv`` per run and ``stats_<tag>.{md,csv}``.
 
 Statistics (``<out>/stats.md``, ``stats.csv``), for each arm against the
-reference arm and against bicubic, per kernel, on PSNR (gray, SPEC 7):
+reference arm and against bicubic (and for each extra ``pairs`` entry, ``--compare A:B``),
+per kernel, on PSNR and SSIM (gray, data range 255, SPEC 7; SSIM is scikit-image's
+``structural_similarity`` with its defaults: a 7x7 uniform window, not Gaussian, sample covariance):
 
 - paired by seed: the difference of the test-set means, averaged over seeds,
   with a 95% Student-t interval across seeds;
 - per image: a 95% percentile bootstrap interval (resampling test images,
   paired across arms, seed-averaged per image; 2000 resamples, fixed seed).
+
+A run whose per-image CSV predates SSIM gets it from ``best.pt`` when that is on disk (its stored
+PSNRs must agree with the re-evaluation); without a checkpoint its SSIM stays unmeasured and every
+comparison that needs it says ``not measured`` (``nan`` in the CSV).  A run whose CSVs hold every
+kernel asked is never retrained, so the statistics can be recomputed from committed CSVs alone.
 
 Run (the CPU experiment of ``sr/RESULTS.md``; CPU hours on this machine)::
 
@@ -56,6 +63,11 @@ __all__ = ["run_campaign", "paired_stats", "main", "DATA_SEEDS"]
 log = logging.getLogger("sr")
 
 _KERNELS = ("pil_bicubic", "pil_nearest", "pil_bilinear", "cv_cubic", "cv_linear")
+#: Columns of a run's ``eval_per_image*.csv`` (files written before SSIM lack the last two).
+_PER_IMAGE = ("kernel", "index", "psnr", "bicubic_psnr", "ssim", "bicubic_ssim")
+#: Largest |stored - re-evaluated| PSNR (dB) accepted when a run's SSIM is filled in from its checkpoint
+#: (the CSVs keep 6 decimals).
+_PSNR_AGREE = 1e-5
 #: Data keys that shape only the training samples (DMK trains on several kernels): arms may differ in these.
 _TRAIN_ONLY = ("kernels", "crop", "crops_per_pair", "augment", "sample_seed")
 #: ``data_seed`` modes of :func:`run_campaign`.
@@ -80,32 +92,42 @@ def _bootstrap(per_image_diff, n_boot: int = 2000, seed: int = 0) -> tuple[float
     return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
-def paired_stats(psnr: dict, reference: str) -> list[dict]:
-    """Paired differences of every arm against ``reference`` and ``"Bicubic"``.
+def paired_stats(psnr: dict, reference: str, pairs=()) -> list[dict]:
+    """Paired differences of every arm against ``reference`` and ``"Bicubic"``, and of ``pairs``.
 
     Parameters
     ----------
     psnr : dict
-        ``{kernel: {arm: array (n_seeds, n_images)}}`` per-image PSNR, the same seeds
-        and images (in the same order) for every arm; ``"Bicubic"`` has one row per seed too.
+        ``{kernel: {arm: array (n_seeds, n_images)}}`` per-image values of one metric (PSNR in dB,
+        or SSIM), the same seeds and images (in the same order) for every arm; ``"Bicubic"`` has one
+        row per seed too.  A NaN (an unmeasured value) makes the rows that use it NaN.
     reference : str
         The arm the others are compared with (e.g. ``"TTSR"``).
+    pairs : sequence of (str, str)
+        Extra ``(arm, baseline)`` comparisons (e.g. ``("TTSR-DMK", "TTSR-MK")``), after the others;
+        one whose arms are absent is refused.
 
     Returns
     -------
     list of dict
-        One row per (kernel, arm, baseline): ``mean`` / ``sd`` of the arm's PSNR over seeds,
-        ``diff`` (mean paired difference), ``ci_lo``/``ci_hi`` (t across seeds),
+        One row per (kernel, arm, baseline): ``mean`` / ``sd`` of the arm's value over seeds,
+        ``diff`` (mean paired difference, arm minus baseline), ``ci_lo``/``ci_hi`` (t across seeds),
         ``boot_lo``/``boot_hi`` (per-image bootstrap), ``n_seeds``, ``n_images``.
     """
     rows = []
     for kernel, arms in psnr.items():
+        for arm, base in pairs:
+            if arm not in arms or base not in arms or arm == base:
+                raise ValueError(
+                    f"comparison {arm}:{base} needs two different arms of the campaign ({', '.join(arms)})"
+                )
         for arm, a in arms.items():
             if arm == "Bicubic":
                 continue
             a = np.asarray(a, np.float64)
             seed_means = a.mean(axis=1)
-            for base in dict.fromkeys(["Bicubic", reference]):
+            extra = [b for x, b in pairs if x == arm]
+            for base in dict.fromkeys(["Bicubic", reference, *extra]):
                 if base not in arms or base == arm:
                     continue
                 b = np.asarray(arms[base], np.float64)
@@ -145,6 +167,8 @@ def _eval_run(ck_path, cfg, kernels, device, test_source=None):
         out[k] = {
             "net": [x["psnr"] for x in r["net"]["per_image"]],
             "Bicubic": [x["psnr"] for x in r["Bicubic"]["per_image"]],
+            "net_ssim": [x["ssim"] for x in r["net"]["per_image"]],
+            "Bicubic_ssim": [x["ssim"] for x in r["Bicubic"]["per_image"]],
         }
     return out
 
@@ -178,39 +202,48 @@ def _check_done_run(run: Path, cfg: dict) -> None:
         raise ValueError(f"{run} is a finished run that does not match this campaign: {why}; or use another --out")
 
 
-def _write_stats(out: Path, stem: str, psnr, seeds, reference, note: str) -> list[dict]:
+_STAT_COLS = ("mean", "sd", "diff", "ci_lo", "ci_hi", "boot_lo", "boot_hi")
+
+
+def _ssim_text(r: dict) -> str:
+    if not np.isfinite(r["ssim_diff"]):
+        return "not measured (rerun needed) | |"
+    return (
+        f"{r['ssim_mean']:.4f} | {r['ssim_diff']:+.4f} ({r['ssim_ci_lo']:+.4f} to {r['ssim_ci_hi']:+.4f}) | "
+        f"{r['ssim_boot_lo']:+.4f} to {r['ssim_boot_hi']:+.4f}"
+    )
+
+
+def _write_stats(out: Path, stem: str, psnr, ssim, seeds, reference, note: str, pairs=()) -> list[dict]:
+    """``stem.csv`` / ``stem.md``: :func:`paired_stats` of PSNR, with the same comparisons' SSIM as ``ssim_*`` keys."""
     from synxray._shared.atomic import write_text
 
-    stats = paired_stats(psnr, reference)
-    cols = [
-        "kernel",
-        "arm",
-        "baseline",
-        "mean",
-        "sd",
-        "diff",
-        "ci_lo",
-        "ci_hi",
-        "boot_lo",
-        "boot_hi",
-        "n_seeds",
-        "n_images",
-    ]
-    _write_csv(
-        out / f"{stem}.csv",
-        [cols] + [[r[c] if isinstance(r[c], (str, int)) else f"{r[c]:.4f}" for c in cols] for r in stats],
-    )
+    stats = paired_stats(psnr, reference, pairs)
+    by_key = {(r["kernel"], r["arm"], r["baseline"]): r for r in paired_stats(ssim, reference, pairs)}
+    for r in stats:
+        q = by_key[(r["kernel"], r["arm"], r["baseline"])]
+        r.update({f"ssim_{c}": q[c] for c in _STAT_COLS})
+    cols = ["kernel", "arm", "baseline", *_STAT_COLS, "n_seeds", "n_images", *(f"ssim_{c}" for c in _STAT_COLS)]
+
+    def cell(c, v):
+        if isinstance(v, (str, int)):
+            return v
+        return f"{v:.6f}" if c.startswith("ssim_") else f"{v:.4f}"
+
+    _write_csv(out / f"{stem}.csv", [cols] + [[cell(c, r[c]) for c in cols] for r in stats])
     lines = [
-        f"Paired PSNR differences (dB, gray), seeds {', '.join(map(str, seeds))}; 95% t interval across seeds "
-        f"and per-image bootstrap. {note}",
+        f"Paired PSNR differences (dB, gray) and SSIM differences (gray, data range 255, scikit-image "
+        f"structural_similarity: 7x7 uniform window), seeds {', '.join(map(str, seeds))}; 95% t interval "
+        f"across seeds and per-image bootstrap. {note}",
         "",
-        "| kernel | arm | vs | arm mean +- SD | mean diff | 95% CI (seeds) | 95% CI (bootstrap) |",
-        "|---|---|---|---|---|---|---|",
+        "| kernel | arm | vs | arm mean +- SD | mean diff | 95% CI (seeds) | 95% CI (bootstrap) "
+        "| SSIM arm mean | SSIM diff (95% CI, seeds) | SSIM 95% CI (bootstrap) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in stats:
         lines.append(
             f"| {r['kernel']} | {r['arm']} | {r['baseline']} | {r['mean']:.3f} +- {r['sd']:.3f} | {r['diff']:+.3f} | "
-            f"{r['ci_lo']:+.3f} to {r['ci_hi']:+.3f} | {r['boot_lo']:+.3f} to {r['boot_hi']:+.3f} |"
+            f"{r['ci_lo']:+.3f} to {r['ci_hi']:+.3f} | {r['boot_lo']:+.3f} to {r['boot_hi']:+.3f} | {_ssim_text(r)} |"
         )
     write_text(out / f"{stem}.md", "\n".join(lines) + "\n")
     return stats
@@ -244,25 +277,60 @@ def _write_seeds(run: Path, seed, sample_seed, split_seed, data_seed) -> None:
     write_text(run / "seeds.json", json.dumps(record) + "\n")
 
 
-def _eval_missing(run: Path, cfg, rows, kernels, device, src, per_csv) -> list:
-    """``rows`` with the per-image PSNRs of every kernel they lack, evaluated now and written to ``per_csv``.
+def _has_ssim(row: dict) -> bool:
+    return row.get("ssim") not in (None, "") and row.get("bicubic_ssim") not in (None, "")
 
-    A campaign resumed with more kernels evaluates only those (else their PSNR lists stay empty).
+
+def _eval_missing(run: Path, cfg, rows, kernels, device, src, per_csv) -> list:
+    """``rows`` with every kernel they lack, and the SSIMs they lack, evaluated now and written to ``per_csv``.
+
+    A campaign resumed with more kernels evaluates only those (else their lists stay empty).  Rows
+    written before SSIM was recorded get it from ``best.pt`` when that exists, after checking that
+    the re-evaluated PSNRs equal the stored ones (within :data:`_PSNR_AGREE`); without a checkpoint
+    they keep an empty SSIM (unmeasured).
     """
     todo = [k for k in kernels if not any(r["kernel"] == k for r in rows)]
-    if todo:
-        ev = _eval_run(run / "best.pt", cfg, todo, device, *(() if src is None else (src,)))
-        rows = rows + [
-            {"kernel": k, "index": str(i), "psnr": f"{p:.6f}", "bicubic_psnr": f"{b:.6f}"}
-            for k in todo
-            for i, (p, b) in enumerate(zip(ev[k]["net"], ev[k]["Bicubic"]))
-        ]
-        _write_csv(
-            per_csv,
-            [["kernel", "index", "psnr", "bicubic_psnr"]]
-            + [[r["kernel"], r["index"], r["psnr"], r["bicubic_psnr"]] for r in rows],
+    ck = run / "best.pt"
+    redo = [k for k in kernels if k not in todo and not all(_has_ssim(r) for r in rows if r["kernel"] == k)]
+    redo = redo if ck.is_file() else []
+    if not (todo or redo):
+        return rows
+    ev = _eval_run(ck, cfg, todo + redo, device, *(() if src is None else (src,)))
+    rows = [dict(r) for r in rows]
+    for k in redo:
+        mine = sorted((r for r in rows if r["kernel"] == k), key=lambda r: int(r["index"]))
+        got = np.array(ev[k]["net"], np.float64)
+        had = np.array([float(r["psnr"]) for r in mine])
+        if got.shape != had.shape or np.abs(got - had).max() > _PSNR_AGREE:
+            raise ValueError(
+                f"{per_csv}: its stored {k} PSNRs differ from {ck}'s re-evaluation (largest difference "
+                f"{np.abs(got - had).max() if got.shape == had.shape else 'in the image count'}); the checkpoint "
+                "is not the run those rows came from: move the run away or use another --out"
+            )
+        for r, s_net, s_bic in zip(mine, ev[k]["net_ssim"], ev[k]["Bicubic_ssim"]):
+            r["ssim"], r["bicubic_ssim"] = f"{s_net:.6f}", f"{s_bic:.6f}"
+    rows += [
+        {
+            "kernel": k,
+            "index": str(i),
+            "psnr": f"{p:.6f}",
+            "bicubic_psnr": f"{b:.6f}",
+            "ssim": f"{sn:.6f}",
+            "bicubic_ssim": f"{sb:.6f}",
+        }
+        for k in todo
+        for i, (p, b, sn, sb) in enumerate(
+            zip(ev[k]["net"], ev[k]["Bicubic"], ev[k]["net_ssim"], ev[k]["Bicubic_ssim"])
         )
+    ]
+    _write_csv(per_csv, [list(_PER_IMAGE)] + [[r.get(c) or "" for c in _PER_IMAGE] for r in rows])
     return rows
+
+
+def _metric(rows, kernel: str, col: str) -> list[float]:
+    """One column of a kernel's rows in image order (an empty cell: NaN, unmeasured)."""
+    mine = sorted((r for r in rows if r["kernel"] == kernel), key=lambda r: int(r["index"]))
+    return [float(r[col]) if r.get(col) not in (None, "") else float("nan") for r in mine]
 
 
 def run_campaign(
@@ -275,6 +343,7 @@ def run_campaign(
     reference=None,
     data_seed: str = "run",
     test_source=None,
+    pairs=(),
 ) -> list[dict]:
     """Train (or resume) and evaluate every config with every seed; write and return the paired statistics.
 
@@ -290,6 +359,8 @@ def run_campaign(
     test_source : str, optional
         Also evaluate on this other CT (``stats_<tag>``); the returned statistics stay the
         training CT's.
+    pairs : sequence of (str, str)
+        Extra ``(arm, baseline)`` comparisons by config ``name`` (e.g. ``("TTSR-DMK", "TTSR-MK")``).
     """
     from synxray.sr.config import load_config
     from synxray.sr.train import train
@@ -297,8 +368,10 @@ def run_campaign(
     if data_seed not in DATA_SEEDS:
         raise ValueError(f"data_seed must be run (the data seed follows the run seed) or fixed, got {data_seed!r}")
     out = Path(out)
+    pairs = [tuple(x) for x in pairs]
     sources = [None] + ([test_source] if test_source is not None else [])
     psnr = {src: {k: {} for k in kernels} for src in sources}
+    ssim = {src: {k: {} for k in kernels} for src in sources}
     names = []
     bases = [(cpath, load_config(cpath, overrides)) for cpath in configs]
     _check_same_data(bases)  # all arms checked before any training
@@ -314,7 +387,8 @@ def run_campaign(
             for src in sources:
                 per_csv = run / ("eval_per_image.csv" if src is None else f"eval_per_image_{_source_tag(src)}.csv")
                 rows = list(csv.DictReader(open(per_csv))) if per_csv.is_file() else []
-                if not (run / "best.pt").is_file() or (src is None and not rows):
+                complete = all(any(r["kernel"] == k for r in rows) for k in kernels)
+                if not complete and (not (run / "best.pt").is_file() or (src is None and not rows)):
                     summary = train(cfg)  # resumes (train.resume=auto), or returns at once when finished
                     log.info(
                         "%s seed %d (data sample seed %d, split seed %d) trained: %s",
@@ -324,15 +398,15 @@ def run_campaign(
                         d["seed"],
                         json.dumps(summary),
                     )
-                else:
+                else:  # evaluated (maybe from committed CSVs alone, no checkpoint) or trained
                     _check_done_run(run, cfg)
                 _write_seeds(run, seed, sample_seed, int(d["seed"]), data_seed)
                 rows = _eval_missing(run, cfg, rows, kernels, device, src, per_csv)
                 for k in kernels:
-                    psnr[src][k].setdefault(name, []).append([float(r["psnr"]) for r in rows if r["kernel"] == k])
-                    psnr[src][k].setdefault("Bicubic", []).append(
-                        [float(r["bicubic_psnr"]) for r in rows if r["kernel"] == k]
-                    )
+                    psnr[src][k].setdefault(name, []).append(_metric(rows, k, "psnr"))
+                    psnr[src][k].setdefault("Bicubic", []).append(_metric(rows, k, "bicubic_psnr"))
+                    ssim[src][k].setdefault(name, []).append(_metric(rows, k, "ssim"))
+                    ssim[src][k].setdefault("Bicubic", []).append(_metric(rows, k, "bicubic_ssim"))
     note = (
         "Data sample seed = run seed (crops, flips, kernels vary)."
         if data_seed == "run"
@@ -340,11 +414,14 @@ def run_campaign(
     )
     result = None
     for src in sources:
-        for k in kernels:  # bicubic is deterministic: one row per seed of the first arm, for pairing
-            psnr[src][k]["Bicubic"] = psnr[src][k]["Bicubic"][: len(seeds)]
+        for k in kernels:  # bicubic is deterministic: one row per seed of the first arm with SSIM, for pairing
+            for tab in (psnr[src][k], ssim[src][k]):
+                per_arm = [tab["Bicubic"][i : i + len(seeds)] for i in range(0, len(tab["Bicubic"]), len(seeds))]
+                measured = [b for b in per_arm if np.isfinite(np.asarray(b, np.float64)).all()]
+                tab["Bicubic"] = (measured or per_arm)[0]  # paired_stats names a count mismatch
         stem = "stats" if src is None else f"stats_{_source_tag(src)}"
         where = "" if src is None else f" Test views rendered from {src}, a CT training never saw."
-        stats = _write_stats(out, stem, psnr[src], seeds, reference or names[0], note + where)
+        stats = _write_stats(out, stem, psnr[src], ssim[src], seeds, reference or names[0], note + where, pairs)
         result = stats if src is None else result
     return result
 
@@ -368,7 +445,19 @@ def main(argv=None) -> int:
         default=None,
         help="also evaluate on the test angles rendered from this CT (phantom, chest_ct or a CT path)",
     )
+    p.add_argument(
+        "--compare",
+        action="append",
+        default=[],
+        metavar="ARM:BASE",
+        help="an extra paired comparison by arm name, ARM minus BASE (repeatable), e.g. TTSR-DMK:TTSR-MK",
+    )
     a = p.parse_args(argv)
+    pairs = [tuple(c.split(":", 1)) for c in a.compare]
+    bad = [c for c, x in zip(a.compare, pairs) if len(x) != 2 or not all(x)]
+    if bad:
+        print(f"multiseed: error: --compare {bad[0]!r} is not ARM:BASE (two arm names and a colon)", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s", stream=sys.stderr)
     try:
         run_campaign(
@@ -380,6 +469,7 @@ def main(argv=None) -> int:
             a.device,
             data_seed=a.data_seed,
             test_source=a.test_source,
+            pairs=pairs,
         )
     except (ValueError, OSError) as exc:
         print(f"multiseed: error: {str(exc).splitlines()[0]}", file=sys.stderr)

@@ -99,3 +99,86 @@ def test_arms_may_differ_in_training_kernels_but_not_in_the_test_set(tmp_path, m
     with pytest.raises(Trained):
         ms.run_campaign([dmk, a], [0], tmp_path / "y", kernels=("pil_bicubic",))
     assert trained == ["D"]
+
+
+def _rows(path):
+    import csv
+
+    return list(csv.DictReader(open(path)))
+
+
+def test_campaign_ssim_is_scikit_images_and_its_statistics_pair_it(tmp_path):
+    from skimage.metrics import structural_similarity
+
+    from synxray.sr.config import load_config
+    from synxray.sr.data import PairDataset, rendered_views
+    from synxray.sr.metrics import to_uint8
+
+    net = "{type: RCAN, n_feats: 4, n_resgroups: 1, n_resblocks: 1, reduction: 2, global_residual: true}"
+    cfgs = [_config(tmp_path / "a.yaml", "A", net), _config(tmp_path / "b.yaml", "B", net)]
+    out = tmp_path / "ms"
+    stats = ms.run_campaign(cfgs, [0, 1], out, kernels=("pil_bicubic",), pairs=[("A", "B")])
+    # bicubic's SSIM, recomputed here from the rendered test views: skimage, uint8, 7x7 uniform window
+    hr, ref, _ = rendered_views(load_config(cfgs[0])["data"])["test"]
+    ds = PairDataset(hr, ref, None, 1, ("pil_bicubic",))
+    want = [structural_similarity(to_uint8(s["HR"]), to_uint8(s["LR_sr"]), data_range=255) for s in ds]
+    per = {(a, s): _rows(out / a / f"seed{s}" / "eval_per_image.csv") for a in "AB" for s in (0, 1)}
+    assert [float(r["bicubic_ssim"]) for r in per["A", 0]] == pytest.approx(want, abs=1e-6)
+    assert all(0 < float(r["ssim"]) <= 1 for rows in per.values() for r in rows)
+    # B - A on SSIM: the mean over seeds of the per-seed mean differences, from the CSVs
+    d = [np.mean([float(x["ssim"]) - float(y["ssim"]) for x, y in zip(per["B", s], per["A", s])]) for s in (0, 1)]
+    r = next(r for r in stats if (r["arm"], r["baseline"]) == ("B", "A"))
+    assert r["ssim_diff"] == pytest.approx(np.mean(d), abs=2e-6)
+    # the extra pair A - B is the negative of B - A, PSNR and SSIM
+    q = next(r for r in stats if (r["arm"], r["baseline"]) == ("A", "B"))
+    assert q["diff"] == pytest.approx(-r["diff"], abs=1e-12) and q["ssim_diff"] == pytest.approx(-r["ssim_diff"])
+    assert "SSIM" in (out / "stats.md").read_text() and "not measured" not in (out / "stats.md").read_text()
+    with pytest.raises(ValueError, match="comparison A:Z needs two different arms"):
+        ms.run_campaign(cfgs, [0, 1], out, kernels=("pil_bicubic",), pairs=[("A", "Z")])
+
+
+def test_committed_csvs_without_checkpoints_give_statistics_and_unmeasured_ssim(tmp_path, monkeypatch):
+    net = "{type: RCAN, n_feats: 4, n_resgroups: 1, n_resblocks: 1, reduction: 2, global_residual: true}"
+    cfg = _config(tmp_path / "a.yaml", "A", net)
+    out = tmp_path / "ms"
+    first = ms.run_campaign([cfg], [0, 1], out, kernels=("pil_bicubic",))
+    for s in (0, 1):  # as committed: no checkpoints, and a CSV from before SSIM was recorded
+        run = out / "A" / f"seed{s}"
+        for f in run.glob("*.pt"):
+            f.unlink()
+        rows = _rows(run / "eval_per_image.csv")
+        (run / "eval_per_image.csv").write_text(
+            "kernel,index,psnr,bicubic_psnr\n"
+            + "".join(f"{r['kernel']},{r['index']},{r['psnr']},{r['bicubic_psnr']}\n" for r in rows)
+        )
+    monkeypatch.setattr("synxray.sr.train.train", lambda cfg: pytest.fail("retrained a run its CSVs describe"))
+    again = ms.run_campaign([cfg], [0, 1], out, kernels=("pil_bicubic",))
+    for a, b in zip(first, again):
+        assert {k: a[k] for k in ("diff", "ci_lo", "boot_hi")} == {k: b[k] for k in ("diff", "ci_lo", "boot_hi")}
+        assert np.isfinite(a["ssim_diff"]) and np.isnan(b["ssim_diff"])
+    assert "not measured (rerun needed)" in (out / "stats.md").read_text()
+    assert ",nan," in (out / "stats.csv").read_text()
+
+
+def test_ssim_filled_from_a_checkpoint_only_when_its_psnr_matches_the_stored_rows(tmp_path):
+    net = "{type: RCAN, n_feats: 4, n_resgroups: 1, n_resblocks: 1, reduction: 2, global_residual: true}"
+    cfg = _config(tmp_path / "a.yaml", "A", net)
+    out = tmp_path / "ms"
+    ms.run_campaign([cfg], [0], out, kernels=("pil_bicubic",))
+    per = out / "A" / "seed0" / "eval_per_image.csv"
+    rows = _rows(per)
+
+    def old_format(psnr_shift=0.0):
+        per.write_text(
+            "kernel,index,psnr,bicubic_psnr\n"
+            + "".join(
+                f"{r['kernel']},{r['index']},{float(r['psnr']) + psnr_shift:.6f},{r['bicubic_psnr']}\n" for r in rows
+            )
+        )
+
+    old_format()
+    ms.run_campaign([cfg], [0], out, kernels=("pil_bicubic",))  # best.pt is there: SSIM re-evaluated
+    assert [r["ssim"] for r in _rows(per)] == [r["ssim"] for r in rows]
+    old_format(psnr_shift=0.01)  # rows that another model wrote
+    with pytest.raises(ValueError, match="stored pil_bicubic PSNRs differ"):
+        ms.run_campaign([cfg], [0], out, kernels=("pil_bicubic",))
