@@ -78,7 +78,7 @@ DEFAULTS = {
     "losses": [{"type": "L1Loss", "weight": 1.0}],
     "discriminator": {"type": "Discriminator"},
     "data": {
-        "source": "phantom",  # phantom | chest_ct | folder
+        "source": "phantom",  # phantom | chest_ct | folder | online (C-arm views rendered while training)
         "volume_size": 128,  # phantom voxels per axis
         "image_size": None,  # resize views to this side (None: volume size)
         "n_train": 40,
@@ -98,6 +98,7 @@ DEFAULTS = {
         "train_path": None,
         "val_path": None,
         "test_path": None,
+        "online": {"ct": None, "model": "attenuation"},  # source online: CT (null: phantom:<volume_size>), model
     },
     "train": {
         "epochs": 10,
@@ -449,8 +450,8 @@ def _check_train(t: dict) -> None:
 
 def _check_data(d: dict) -> None:
     """The ``data`` section's source, LR kernels (a single name becomes a list), sample seed and test rule."""
-    if d["source"] not in ("phantom", "chest_ct", "folder"):
-        raise ValueError(f"config key 'data.source' must be phantom, chest_ct or folder, got {d['source']!r}")
+    if d["source"] not in ("phantom", "chest_ct", "folder", "online"):
+        raise ValueError(f"config key 'data.source' must be phantom, chest_ct, folder or online, got {d['source']!r}")
     from synxray.degrade import KERNELS
 
     if isinstance(d["kernels"], str):

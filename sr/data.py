@@ -44,6 +44,8 @@ __all__ = [
     "load_volume",
     "build_datasets",
     "to_tensor",
+    "OnlinePairs",
+    "online_datasets",
 ]
 
 log = logging.getLogger("sr")
@@ -542,11 +544,97 @@ def rendered_views(opt: dict, test_source: str | None = None, backend: str = "nu
     )
 
 
+def _to_u8(t: torch.Tensor) -> np.ndarray:
+    """A view's image value in 0..1 (float tensor, any device) as uint8 ``rint(clip(t, 0, 1) * 255)`` (H, W)."""
+    return np.rint(np.clip(t.detach().cpu().numpy().astype(np.float64), 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+class OnlinePairs(Dataset):
+    """Training pairs rendered when they are read: item ``idx`` of epoch ``e`` is the HR view
+    ``2 (e n + idx)`` and the Ref view ``2 (e n + idx) + 1`` of an :class:`synxray.datasets.OnlineCarm`
+    (``n = len(self)``, one sweep of both poses), each as uint8 ``rint(t * 255)``.
+
+    The crop box (the same on HR and Ref), the kernel of a multi-kernel run and the flips draw from
+    ``default_rng((seed, epoch, idx))``, as :class:`PairDataset`; so every epoch sees fresh views and a
+    resumed run the same ones.  The views are made in the process that reads the item (the trainer's).
+    """
+
+    def __init__(self, online, n: int, crop=None, kernels=("pil_bicubic",), scale=4, augment=False, seed=0):
+        for k in kernels:
+            if k not in KERNELS:
+                raise ValueError(f"unknown degradation kernel {k!r}; choose from {', '.join(KERNELS)}")
+        H, W = online.config["detector_shape"]
+        if crop is not None and (crop % scale or crop <= 0 or crop > min(H, W)):
+            raise ValueError(
+                f"data.crop must be a positive multiple of {scale} up to the view side {min(H, W)}, got {crop}"
+            )
+        self.online, self.n, self.crop, self.kernels = online, int(n), crop, tuple(kernels)
+        self.scale, self.augment, self.seed, self.epoch = scale, augment, int(seed), 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the epoch's views and draws."""
+        self.epoch = int(epoch)
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, idx):
+        i = 2 * (self.epoch * self.n + int(idx))
+        img = self.online.render([i, i + 1])["image"]
+        hr, ref = _to_u8(img[0, 0]), _to_u8(img[1, 0])
+        rng = np.random.default_rng((self.seed, self.epoch, int(idx)))
+        if self.crop is not None:
+            c = self.crop
+            y, x = int(rng.integers(0, hr.shape[0] - c + 1)), int(rng.integers(0, hr.shape[1] - c + 1))
+            hr, ref = hr[y : y + c, x : x + c], ref[y : y + c, x : x + c]
+        kernel = self.kernels[int(rng.integers(len(self.kernels)))] if len(self.kernels) > 1 else self.kernels[0]
+        if self.augment:
+            hr, ref = _flip_transpose(hr, ref, rng)
+        return make_sample(np.ascontiguousarray(hr), np.ascontiguousarray(ref), kernel, self.scale)
+
+
+def online_datasets(opt: dict, splits=("train", "val")) -> dict:
+    """``data.source=online``: C-arm views of ``data.online.ct`` (null: ``phantom:<data.volume_size>``)
+    rendered during training (:class:`OnlinePairs`) on a ``data.image_size`` (null: ``data.volume_size``)
+    square detector with the ``carm`` recipe's default pose ranges and ``data.online.model``.
+
+    Poses draw from ``data.seed``; ``train`` has ``data.n_train`` pairs per epoch, new each epoch;
+    ``val`` the first ``data.n_val`` pairs of the seed ``data.seed + 1`` (whole views, rendered once
+    here).  There is no test split: evaluate on a rendered or folder source.
+    """
+    from synxray.datasets.carm_online import OnlineCarm
+
+    if "test" in splits:
+        raise ValueError("data.source=online has no test split; evaluate on a phantom, chest_ct or folder source")
+    on = opt.get("online") or {}
+    ct = on.get("ct") or f"phantom:{int(opt['volume_size'])}"
+    side = int(opt["image_size"] or opt["volume_size"])
+    online = OnlineCarm([ct], int(opt["seed"]), 2 * int(opt["n_train"]), model=on.get("model", "attenuation"),
+                        detector_shape=(side, side))  # fmt: skip
+    out = {"source": f"online:{ct}", "test_source": None}
+    sample_seed = opt.get("sample_seed")
+    if "train" in splits:
+        out["train"] = OnlinePairs(
+            online,
+            int(opt["n_train"]),
+            opt["crop"],
+            opt["kernels"],
+            augment=opt["augment"],
+            seed=opt["seed"] if sample_seed is None else int(sample_seed),
+        )
+    if "val" in splits:
+        img = online.render(range(2 * int(opt["n_val"])), seed=int(opt["seed"]) + 1)["image"]
+        hr = [_to_u8(img[2 * k, 0]) for k in range(int(opt["n_val"]))]
+        ref = [_to_u8(img[2 * k + 1, 0]) for k in range(int(opt["n_val"]))]
+        out["val"] = PairDataset(hr, ref, None, 1, (opt.get("kernel") or "pil_bicubic",), seed=opt["seed"])
+    return out
+
+
 def build_datasets(opt: dict, splits=("train", "val")) -> dict:
     """Datasets from a config's ``data`` section (see :mod:`sr.config`).
 
     ``data.source`` is ``phantom`` or ``chest_ct`` (rendered in memory by
-    :func:`synxray_s`) or ``folder`` (``data.train_path`` / ``val_path`` / ``test_path``, see
+    :func:`synxray_s`), ``online`` (C-arm views rendered while training, :func:`online_datasets`) or ``folder`` (``data.train_path`` / ``val_path`` / ``test_path``, see
     :func:`open_folder`; a ``synxray dataset`` folder's ``val`` split, ``data.val_fraction`` of its
     training angles, serves validation: never its test split).
     Training crops and kernels come from the section; val/test use whole views and
@@ -554,6 +642,8 @@ def build_datasets(opt: dict, splits=("train", "val")) -> dict:
     ``data.sample_seed`` (null: ``data.seed``) the training crop boxes, flips and per-sample kernels.
     """
     out = {}
+    if opt["source"] == "online":
+        return online_datasets(opt, splits)
     if opt["source"] == "folder":
         paths = {s: opt.get(f"{s}_path") for s in ("train", "val", "test")}
         for s in splits:

@@ -165,3 +165,39 @@ def test_memory_checked_before_workers_start(monkeypatch):
 def test_bad_options_one_line(kw, match):
     with pytest.raises(ValueError, match=match):
         _online(**kw)
+
+
+def test_sr_train_from_online_views(tmp_path):
+    """``sr train data.source=online``: a TTSR-FD run on fresh C-arm views of a small phantom, losses finite,
+    and each epoch's pairs are new views (the HR of epoch 1 is not one of epoch 0's)."""
+    from synxray.sr.config import load_config
+    from synxray.sr.data import build_datasets
+
+    cfg = tmp_path / "online.yaml"
+    cfg.write_text(f"""name: OnlineTTSR
+device: cpu
+network: {{type: TTSR, n_feats: 8, n_res_blocks: [1, 1, 1, 1]}}
+losses: [{{type: L1Loss, weight: 1.0}}, {{type: FDLoss, weight: 0.01}}]
+data: {{source: online, volume_size: 32, image_size: 32, n_train: 4, n_val: 1, crop: 16, cache_dir: null}}
+train: {{epochs: 2, batch_size: 2, log_every: 1, progress: false, threads: 1, out_dir: {tmp_path / "run"}}}
+""")
+    assert main(["sr", "train", str(cfg)]) == 0
+    rows = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    train = [r for r in rows if r.get("kind") == "train"]
+    assert len(train) == 4 and all(np.isfinite(r["loss"]) and r["loss"] > 0 for r in train)
+    assert any(r.get("kind") == "val" and np.isfinite(r["val_psnr"]) for r in rows)
+    ds = build_datasets(load_config(cfg)["data"])["train"]
+    a = ds[0]["HR"]
+    ds.set_epoch(1)
+    assert not any(torch.equal(a, ds[i]["HR"]) for i in range(len(ds)))
+    # the pair is views 0 and 1 of the seed, as uint8, cropped with the same box
+    views = OnlineCarm(["phantom:32"], 0, length=2, batch=2, detector_shape=(32, 32)).render([0, 1])["image"]
+    ds.set_epoch(0)
+    hr8 = np.rint(np.clip(views[0, 0].numpy().astype(np.float64), 0, 1) * 255).astype(np.uint8)
+    rng = np.random.default_rng((0, 0, 0))  # PairDataset's draws: the box, then flip and transpose
+    y, x = int(rng.integers(0, 17)), int(rng.integers(0, 17))
+    flip, rot = rng.integers(2, size=2)
+    want = hr8[y : y + 16, x : x + 16]
+    want = want[:, ::-1] if flip else want
+    want = want.T if rot else want
+    assert torch.equal(ds[0]["HR"][0], torch.from_numpy(np.ascontiguousarray(want).astype(np.float32) / 255.0))
