@@ -1,4 +1,4 @@
-"""The ``carm`` dataset recipe: C-arm views of CTs with their pose, material masks and landmarks.
+"""The ``carm`` dataset recipe: C-arm views of CTs with their pose, label masks, landmarks and needle.
 
 Plan
 ----
@@ -12,26 +12,39 @@ with the same views.  Tasks are blocks of ``block`` views of one CT.
 
 Outputs of view ``i`` (folder ``views/<i:06d>/``)
 -------------------------------------------------
-``image.png``
-    16-bit grayscale PNG, ``rint(clip(t, 0, 1) * 65535)`` of ``t``: the transmission
-    ``exp(-p)`` of the line integral ``p`` for ``model="attenuation"`` (default), ``I / I0``
-    for ``physics`` (no noise), and for ``lut`` the thesis brightness ``image / 255`` (body
-    bright, air dark: the other way round).
+``image.png`` (``image_format="png16"``, default), ``image.npy`` or ``image.tiff``
+    The image value ``t``: the transmission ``exp(-p)`` of the line integral ``p`` for
+    ``model="attenuation"`` (default), ``I / I0`` for ``physics`` (look ``transmission``; with
+    ``noise`` the Poisson draw of the view's ``noise_seed``), and for ``lut`` the thesis
+    brightness ``image / 255`` (body bright, air dark: the other way round).  ``png16``: a
+    16-bit grayscale PNG of ``rint(clip(t, 0, 1) * 65535)``; ``npy`` and ``tiff``: ``t`` as
+    float32 (H, W), unclipped.
 ``pose.json``
     The view's :class:`synxray.carm.Geometry` (:meth:`~synxray.carm.Geometry.save`; the
     isocentre is stated in CT-frame mm, so the file alone fixes the view).
-``mask_<material>.png`` and ``length_<material>.npy``
-    For each material of :meth:`synxray.physics.materials.MaterialModel.default` (air, lung,
-    soft_tissue, bone): the line length in mm through it, float32 (H, W), and the binary
-    mask ``length > 0`` as uint8 0/255.  The lengths are the attenuation line integral of the
-    material's HU fraction (its linear ramp between neighbouring materials) inside the CT box:
-    an approximate segmentation from HU, not a label volume.  Air outside the CT box is not
+``mask_<name>.png`` and ``length_<name>.npy``
+    The line length in mm through a label, float32 (H, W), and the binary mask ``length > 0``
+    as uint8 0/255.  With a label volume (``labels``): one pair per non-zero label value
+    ``<name>`` (the union over the CTs; a value a CT lacks gives zeros), the length being the
+    attenuation line integral (1/mm, ``method="ray"``: trilinear samples every half voxel) of
+    the label's 0/1 indicator: the chord through the label's voxels (their outer faces), to the
+    interpolation, which rounds the label's edges and corners off within half a voxel.  Without one: per material of
+    :meth:`synxray.physics.materials.MaterialModel.default` (air, lung, soft_tissue, bone), the
+    integral of the material's HU fraction (its linear ramp between neighbouring materials)
+    inside the CT box: an approximate segmentation from HU.  Air outside the CT box is not
     counted.
 ``landmarks.json``
     ``{"points": [[row, col, visible], ...]}`` per given landmark (CT-frame mm): the continuous
     pixel coordinate ``Geometry.matrix`` gives (pixel centres at integers), ``visible`` 1 when the
     point lies in front of the source and within the detector (``-0.5 <= row < H - 0.5``, likewise
     columns), else 0.
+``needle_chord.npy``
+    With a ``needle``: the exact chord (mm) of each pixel's ray through it
+    (:func:`synxray.carm.needle.needle_chord`), float32 (H, W).  The needle is in the image too.
+
+The manifest record of a view holds its ``noise_seed``: ``default_rng([seed, i, 1])``'s first
+``integers(0, 2**31 - 1)`` (:func:`view_noise_seed`), passed to the physics render, so a rerun
+gives the same bytes and ``synxray carm --geometry pose.json --seed <noise_seed>`` the same image.
 
 Every file is written atomically and recorded with its sha256 in the manifest, so
 :func:`synxray.datasets.verify_dataset` and a resumed :func:`synxray.datasets.build` treat the
@@ -50,7 +63,19 @@ import numpy as np
 from synxray._shared.checks import check_number
 from synxray.datasets.recipes import Plan
 
-__all__ = ["plan_carm", "run_carm_task", "CARM_MODELS", "MATERIALS", "MAX_VIEWS", "view_pose", "project_landmarks"]
+__all__ = [
+    "plan_carm",
+    "run_carm_task",
+    "CARM_MODELS",
+    "IMAGE_FORMATS",
+    "MATERIALS",
+    "MAX_LABELS",
+    "MAX_VIEWS",
+    "load_labels",
+    "view_pose",
+    "view_noise_seed",
+    "project_landmarks",
+]
 
 #: Render models the recipe accepts.
 CARM_MODELS = ("attenuation", "lut", "physics")
@@ -58,6 +83,10 @@ CARM_MODELS = ("attenuation", "lut", "physics")
 MATERIALS = ("air", "lung", "soft_tissue", "bone")
 #: Most views one plan may hold.
 MAX_VIEWS = 1_000_000
+#: Image file formats: 16-bit PNG, float32 NumPy, float32 TIFF.
+IMAGE_FORMATS = {"png16": "image.png", "npy": "image.npy", "tiff": "image.tiff"}
+#: Most distinct non-zero values a label volume may hold (one mask and length file each per view).
+MAX_LABELS = 64
 
 _CACHE: dict = {}
 _CACHE_LOCK = threading.Lock()
@@ -108,6 +137,113 @@ def _load_hu(spec):
                 _CACHE.pop(next(k for k in _CACHE if k[0] == "hu"))
             _CACHE[key] = got
     return got
+
+
+def _read_label_file(spec):
+    """``(labels, spacing or None)`` of a label source, its axes (slice, row, column) as the CT loader reads them."""
+    from pathlib import Path
+
+    path = Path(str(spec))
+    name = path.name.lower()
+    if not path.exists():
+        raise ValueError(f"labels {str(spec)!r}: no such file or folder; give a NIfTI, .npy or DICOM series label map")
+    if name.endswith(".npy"):
+        try:
+            return np.load(path, allow_pickle=False), None
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"labels {str(spec)!r}: cannot read the .npy array ({exc})") from None
+    if name.endswith((".nii", ".nii.gz")):
+        import nibabel as nib
+
+        try:
+            img = nib.load(str(path))
+            data = np.asanyarray(img.dataobj)
+        except Exception as exc:  # nibabel raises many types for a damaged file
+            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ValueError(f"labels {str(spec)!r}: cannot read the NIfTI file ({msg})") from None
+        if data.ndim == 4 and data.shape[3] == 1:
+            data = data[..., 0]
+        if data.ndim != 3:
+            raise ValueError(f"labels {str(spec)!r}: the NIfTI image has shape {data.shape}; a 3-D label map is needed")
+        zooms = np.linalg.norm(np.asarray(img.affine, np.float64)[:3, :3], axis=0)
+        # the CT loader's order for NIfTI: voxel axes (k, j, i) as (slice, row, column)
+        return np.transpose(data, (2, 1, 0)), (float(zooms[2]), float(zooms[1]), float(zooms[0]))
+    if path.is_dir():
+        from synxray.ct.load import load_ct
+
+        vol = load_ct(str(path), resample="none")  # an integer map is never interpolated
+        if vol.hu is None:
+            raise ValueError(f"labels {str(spec)!r}: the DICOM series holds no stored values (gray images only)")
+        return vol.hu, tuple(float(x) for x in vol.spacing)
+    raise ValueError(f"labels {str(spec)!r}: unknown type; give a .nii/.nii.gz, .npy or a DICOM series folder")
+
+
+def load_labels(spec, shape, spacing, what="labels") -> np.ndarray:
+    """An integer label volume checked against its CT: int32 (n, h, w), 0 = no label.
+
+    Parameters
+    ----------
+    spec : str
+        NIfTI (``.nii``, ``.nii.gz``; voxel axes (k, j, i) read as (slice, row, column), as the CT
+        loader reads a NIfTI CT), ``.npy`` of integers (taken at the CT's spacing), or a DICOM
+        series folder of integer values (a DICOM-SEG-like map, slices as stored).
+    shape, spacing : sequence of 3
+        The CT as the recipe loads it (voxels; mm per voxel).
+    what : str
+        The name the error messages give the source.
+
+    Raises
+    ------
+    ValueError
+        One line: unreadable, not 3-D integers, a shape or spacing other than the CT's, values
+        outside 0 .. 2**31 - 1, more than :data:`MAX_LABELS` values.
+    """
+    data, lab_spacing = _read_label_file(spec)
+    data = np.asarray(data)
+    if data.ndim != 3:
+        raise ValueError(f"{what} {str(spec)!r}: shape {data.shape} is not 3-D; a (slice, row, column) map is needed")
+    if data.dtype.kind not in "biuf":
+        raise ValueError(f"{what} {str(spec)!r}: dtype {data.dtype} is not numeric; store integer labels")
+    if data.dtype.kind == "f" and not (np.isfinite(data).all() and np.array_equal(data, np.rint(data))):
+        raise ValueError(f"{what} {str(spec)!r}: the values are not all integers; store an integer label map")
+    if tuple(data.shape) != tuple(int(n) for n in shape):
+        raise ValueError(
+            f"{what} {str(spec)!r}: shape {tuple(data.shape)} differs from the CT's {tuple(int(n) for n in shape)} "
+            "(slice, row, column, as loaded: DICOM/NIfTI resampled to isotropic voxels); give the label map on the "
+            "CT's voxel grid"
+        )
+    if lab_spacing is not None and not np.allclose(lab_spacing, spacing, rtol=1e-3, atol=1e-6):
+        raise ValueError(
+            f"{what} {str(spec)!r}: spacing {tuple(round(v, 6) for v in lab_spacing)} mm differs from the CT's "
+            f"{tuple(round(float(v), 6) for v in spacing)} mm; resample the label map to the CT's voxel grid"
+        )
+    lo, hi = (float(data.min()), float(data.max())) if data.size else (0.0, 0.0)
+    if lo < 0 or hi > 2**31 - 1:
+        raise ValueError(f"{what} {str(spec)!r}: values {lo:g} .. {hi:g} leave 0 .. 2**31 - 1 (0 = no label)")
+    labels = np.ascontiguousarray(data, dtype=np.int32)
+    n = np.unique(labels).size
+    if n - 1 > MAX_LABELS:
+        raise ValueError(f"{what} {str(spec)!r}: {n - 1} label values, more than {MAX_LABELS}; merge labels first")
+    return labels
+
+
+def _labels_of(spec, shape, spacing, what="labels"):
+    """:func:`load_labels` cached per process (a worker renders many views of one CT)."""
+    key = ("labels", str(spec), tuple(shape), tuple(spacing))
+    with _CACHE_LOCK:
+        got = _CACHE.get(key)
+    if got is None:
+        got = load_labels(spec, shape, spacing, what)
+        with _CACHE_LOCK:
+            while len([k for k in _CACHE if k[0] == "labels"]) >= 1:
+                _CACHE.pop(next(k for k in _CACHE if k[0] == "labels"))
+            _CACHE[key] = got
+    return got
+
+
+def view_noise_seed(seed: int, index: int) -> int:
+    """The noise seed of view ``index``: ``default_rng([seed, index, 1]).integers(0, 2**31 - 1)``."""
+    return int(np.random.default_rng([int(seed), int(index), 1]).integers(0, 2**31 - 1))
 
 
 def view_pose(seed: int, index: int, info: dict, config: dict):
@@ -184,6 +320,76 @@ def _check_plan(cts, n_views, seed, block, model, primary, secondary, sid, sdd, 
     return n_views, seed, block, ranges, (H, W), pts
 
 
+_PHYSICS_KEYS = ("kvp", "energy_kev", "mas", "noise")
+
+
+def _check_physics(model, physics):
+    """The physics options as stored in the plan (``None`` for other models), checked; one line each."""
+    if physics is None or physics == {}:
+        physics = {}
+    if not isinstance(physics, dict):
+        raise ValueError(f"physics must be a dict of {', '.join(_PHYSICS_KEYS)}, got {type(physics).__name__}")
+    if model != "physics":
+        if physics:
+            raise ValueError(f"physics options {', '.join(sorted(physics))} need model='physics'")
+        return None
+    bad = sorted(set(physics) - set(_PHYSICS_KEYS))
+    if bad:
+        raise ValueError(f"unknown physics option {bad[0]!r}; choose from {', '.join(_PHYSICS_KEYS)}")
+    out = {"kvp": None, "energy_kev": None, "mas": 1.0, "noise": bool(physics.get("noise", False))}
+    for k in ("kvp", "energy_kev", "mas"):
+        if physics.get(k) is not None:
+            out[k] = float(check_number(physics[k], f"physics {k} must be a positive number", positive=True))
+    if out["kvp"] is not None and out["energy_kev"] is not None:
+        raise ValueError("physics: give kvp (a SpekPy tube spectrum) or energy_kev (monochromatic), not both")
+    _spectrum(out)  # no SpekPy: fails here, before any file is written
+    return out
+
+
+def _spectrum(physics):
+    from synxray.carm.physics import DEFAULT_KVP, MONO_FLUENCE, default_spectrum
+    from synxray.physics import Spectrum
+
+    if physics["energy_kev"] is not None:
+        return Spectrum.monochromatic(physics["energy_kev"], fluence=MONO_FLUENCE)
+    kvp = DEFAULT_KVP if physics["kvp"] is None else physics["kvp"]
+    try:
+        return default_spectrum(kvp)
+    except ImportError as exc:
+        raise ValueError(f"{exc}; or give a monochromatic beam (physics energy_kev, CLI --energy KEV)") from None
+
+
+def _check_needle(needle):
+    """The needle as a plan dict (hub, tip, radius, mu, tip_length), or None."""
+    if needle is None:
+        return None
+    from synxray.carm.needle import Needle
+
+    if isinstance(needle, dict):
+        needle = Needle(**needle)
+    if not isinstance(needle, Needle):
+        raise ValueError(f"needle must be a synxray.carm.Needle or its dict, got {type(needle).__name__}")
+    return {
+        "hub": list(needle.hub),
+        "tip": list(needle.tip),
+        "radius": needle.radius,
+        "mu": needle.mu,
+        "tip_length": needle.tip_length,
+    }
+
+
+def _check_labels(labels, n_cts):
+    """One label source (or None) per CT."""
+    if labels is None:
+        return [None] * n_cts
+    if isinstance(labels, (str, bytes)) or hasattr(labels, "__fspath__"):
+        labels = [labels]
+    labels = [None if x is None else str(x) for x in labels]
+    if len(labels) != n_cts:
+        raise ValueError(f"labels gives {len(labels)} label maps for {n_cts} CTs; give one per CT (in the CT order)")
+    return labels
+
+
 def _plan_tasks(sources, config, pts):
     """The tasks of a plan: each CT's views (every ``len(sources)``-th view) in blocks, a pose drawn per view."""
     n_views, seed, block, model = config["n_views"], config["seed"], config["block"], config["model"]
@@ -195,11 +401,13 @@ def _plan_tasks(sources, config, pts):
             idx = mine[b : b + block]
             poses = [view_pose(seed, i, info, config).to_dict() for i in idx]
             records, files = [], []
-            for i in idx:
-                names = _view_files(i, pts is not None)
+            seeds = [view_noise_seed(seed, i) for i in idx]
+            for i, ns in zip(idx, seeds):
+                names = _view_files(i, pts is not None, config)
                 files += [{"path": p} for p in names.values()]
-                sizes = {k: [H, W] for k in names if k == "image" or k.startswith("mask_")}
-                records.append({"split": "train", "index": i, "series": s, "files": names, "sizes": sizes})
+                sizes = {k: [H, W] for k, p in names.items() if p.endswith(".png")}
+                rec = {"split": "train", "index": i, "series": s, "files": names, "sizes": sizes, "noise_seed": ns}
+                records.append(rec)
             tasks.append(
                 {
                     "id": f"carm-ct{s}-{b // block:05d}",
@@ -210,6 +418,11 @@ def _plan_tasks(sources, config, pts):
                     "poses": poses,
                     "source": info,
                     "model": model,
+                    "physics": config["physics"],
+                    "needle": config["needle"],
+                    "image_format": config["image_format"],
+                    "masks": config["materials"],
+                    "noise_seeds": seeds,
                     "landmarks": config["landmarks"],
                     "files": files,
                     "records": records,
@@ -233,6 +446,10 @@ def plan_carm(
     model="attenuation",
     landmarks=None,
     block=8,
+    labels=None,
+    image_format="png16",
+    physics=None,
+    needle=None,
 ) -> Plan:
     """Plan ``n_views`` C-arm views of ``cts`` from one seed (module docstring: poses and outputs).
 
@@ -262,6 +479,18 @@ def plan_carm(
         Points in CT-frame mm, each inside every CT's box.
     block : int
         Views per task.
+    labels : str or list of (str or None), optional
+        One integer label volume per CT (:func:`load_labels`: NIfTI, ``.npy`` or DICOM series, on the
+        CT's voxel grid); its non-zero values give the masks.  Default: the approximate material masks.
+        Every CT needs one when any has one.
+    image_format : {"png16", "npy", "tiff"}
+        16-bit PNG of the clipped image, or the float32 image (module docstring).
+    physics : dict, optional
+        ``model="physics"`` only: ``kvp`` (SpekPy tube spectrum, default 120) or ``energy_kev``
+        (monochromatic at the default spectrum's fluence), ``mas`` (default 1), ``noise`` (Poisson,
+        seeded per view; default False).
+    needle : synxray.carm.Needle or dict, optional
+        A needle (CT-frame mm) in every view; its chord is written per view.
 
     Raises
     ------
@@ -283,6 +512,13 @@ def plan_carm(
         pitch_mm,
         landmarks,
     )
+    if not isinstance(image_format, str) or image_format not in IMAGE_FORMATS:
+        raise ValueError(f"unknown image_format {image_format!r}; choose one of {', '.join(IMAGE_FORMATS)}")
+    physics = _check_physics(model, physics)
+    needle = _check_needle(needle)
+    label_specs = _check_labels(labels, len(cts))
+    if any(x is not None for x in label_specs) and any(x is None for x in label_specs):
+        raise ValueError("labels: give a label map for every CT, or for none (the masks would differ per CT)")
     config = {
         "recipe": "carm",
         "cts": [str(c) for c in cts],
@@ -297,7 +533,15 @@ def plan_carm(
         "pitch_mm": None if pitch_mm is None else float(pitch_mm),
         "landmarks": None if pts is None else pts.tolist(),
         "materials": list(MATERIALS),
-        "image": "uint16 PNG of rint(clip(transmission, 0, 1) * 65535)",
+        "mask_source": "materials (approximate, from HU)",
+        "image_format": image_format,
+        "image": {
+            "png16": "uint16 PNG of rint(clip(t, 0, 1) * 65535)",
+            "npy": "float32 .npy of t",
+            "tiff": "float32 TIFF of t",
+        }[image_format],
+        "physics": physics,
+        "needle": needle,
     }
     sources = []
     for s, spec in enumerate(cts):
@@ -311,19 +555,33 @@ def plan_carm(
                     f"landmark {int(out[0])} {pts[out[0]].tolist()} mm lies outside CT {s} ({spec}), whose box is "
                     f"[0, {hi.tolist()}] mm"
                 )
+        if label_specs[s] is not None:
+            lab = _labels_of(label_specs[s], info["shape"], info["spacing"], f"labels of CT {s}")
+            from synxray.datasets.manifest import sha256_bytes
+
+            values = [int(v) for v in np.unique(lab) if v != 0]
+            info["labels"] = {"path": label_specs[s], "sha256": sha256_bytes(lab.tobytes()), "values": values}
         sources.append(info)
+    if label_specs[0] is not None:
+        config["materials"] = [str(v) for v in sorted({v for x in sources for v in x["labels"]["values"]})]
+        config["mask_source"] = "label volume"
+        config["labels"] = label_specs
     tasks = _plan_tasks(sources, config, pts)
     return Plan("carm", config, sources, tasks)
 
 
-def _view_files(i: int, landmarks: bool) -> dict:
+def _view_files(i: int, landmarks: bool, config=None) -> dict:
+    """File names of view ``i``: key (``image``, ``pose``, ``mask_<name>``, ...) -> path in the dataset."""
+    config = config or {}
     d = f"views/{i:06d}"
-    names = {"image": f"{d}/image.png", "pose": f"{d}/pose.json"}
-    for m in MATERIALS:
+    names = {"image": f"{d}/{IMAGE_FORMATS[config.get('image_format', 'png16')]}", "pose": f"{d}/pose.json"}
+    for m in config.get("materials", MATERIALS):
         names[f"mask_{m}"] = f"{d}/mask_{m}.png"
         names[f"length_{m}"] = f"{d}/length_{m}.npy"
     if landmarks:
         names["landmarks"] = f"{d}/landmarks.json"
+    if config.get("needle") is not None:
+        names["needle_chord"] = f"{d}/needle_chord.npy"
     return names
 
 
@@ -369,23 +627,108 @@ def material_volumes(hu) -> dict:
     return {m: np.ascontiguousarray(frac[k], dtype=np.float32) for k, m in enumerate(MATERIALS)}
 
 
-def _projectors(spec, model):
-    """Resident projectors of one CT: the image model and one attenuation projector per material (cached)."""
-    key = ("proj", str(spec), model)
+class _LabelProjector:
+    """The attenuation projector of one label's 0/1 indicator, cropped to the label's box.
+
+    The crop keeps two zero voxels around the label (the indicator is 0 there in the full volume
+    too), and :meth:`length` moves the isocentre by the crop's corner, so the rays meet the same
+    voxels as in the full volume.  Rays sample the trilinear indicator every half voxel
+    (``method="ray"``): the line length in mm.
+    """
+
+    def __init__(self, indicator, spacing, empty_shape=None):
+        from synxray.carm import CarmProjector
+
+        self.spacing = tuple(float(v) for v in spacing)
+        idx = np.nonzero(indicator)
+        self.empty = idx[0].size == 0
+        if self.empty:
+            return
+        lo = np.array([int(a.min()) for a in idx]) - 2
+        hi = np.array([int(a.max()) for a in idx]) + 3
+        pad_lo = np.maximum(-lo, 0)
+        pad_hi = np.maximum(hi - np.asarray(indicator.shape), 0)
+        sl = tuple(slice(max(int(a), 0), int(b)) for a, b in zip(lo, hi))
+        crop = np.pad(indicator[sl].astype(np.float32), list(zip(pad_lo.tolist(), pad_hi.tolist())))
+        self.shift_mm = lo.astype(np.float64) * np.asarray(self.spacing)
+        # mu = mu_water * (1 + HU / 1000) with mu_water = 1/mm and HU = 1000 (f - 1): mu = f, the integral is mm
+        self.proj = CarmProjector(
+            1000.0 * (crop - 1.0), model="attenuation", spacing=spacing, mu_water=1.0, device="cpu", method="ray"
+        )
+
+    def length(self, geometry) -> np.ndarray:
+        """Line length (mm) through the label per pixel, float32 (H, W)."""
+        from synxray.carm.geometry import Geometry
+
+        if self.empty:
+            return np.zeros(geometry.detector_shape, np.float32)
+        iso = np.asarray(geometry.isocenter, np.float64) - self.shift_mm
+        g = Geometry.from_dict({**geometry.to_dict(), "isocenter": [float(v) for v in iso]})
+        return self.proj.render(g).integral.cpu().numpy().astype(np.float32)
+
+
+class _MaterialProjector:
+    """The attenuation projector of one material's HU fraction (over the whole CT box)."""
+
+    def __init__(self, fraction, spacing):
+        from synxray.carm import CarmProjector
+
+        # mu = mu_water * (1 + HU / 1000) with mu_water = 1/mm and HU = 1000 (f - 1): mu = f, the integral is mm
+        self.proj = CarmProjector(
+            1000.0 * (fraction - 1.0), model="attenuation", spacing=spacing, mu_water=1.0, device="cpu"
+        )
+
+    def length(self, geometry) -> np.ndarray:
+        """Line length (mm) through the material per pixel, float32 (H, W)."""
+        return self.proj.render(geometry).integral.cpu().numpy().astype(np.float32)
+
+    def render(self, geometry):
+        return self.proj.render(geometry)
+
+
+def _image_projector(prepared, model, physics):
+    from synxray.carm import CarmProjector
+
+    if model != "physics":
+        return CarmProjector(prepared, model=model, device="cpu")
+    physics = physics or {"kvp": None, "energy_kev": None, "mas": 1.0, "noise": False}
+    return CarmProjector(
+        prepared,
+        model="physics",
+        device="cpu",
+        spectrum=_spectrum(physics),
+        mas=physics["mas"],
+        noise=bool(physics["noise"]),
+        look="transmission",
+    )
+
+
+def _projectors(spec, model, physics=None, labels=None):
+    """Resident projectors of one CT (cached): ``(hu, spacing, image projector, {mask name: projector})``.
+
+    ``physics``: the plan's physics options (``model="physics"``); ``labels``: the source's
+    ``labels`` entry of the plan (path and values), else the material projectors.  Each mask
+    projector's ``length(geometry)`` is the line length in mm, float32 (H, W).
+    """
+    key = ("proj", str(spec), model, json.dumps(physics, sort_keys=True), json.dumps(labels, sort_keys=True))
     with _CACHE_LOCK:
         got = _CACHE.get(key)
     if got is not None:
         return got
-    from synxray.carm import CarmProjector, PreparedVolume
+    from synxray.carm import PreparedVolume
 
     hu, spacing = _load_hu(spec)
     prepared = PreparedVolume(hu, spacing=spacing)
-    image = CarmProjector(prepared, model=model, device="cpu")
-    # mu = mu_water * (1 + HU / 1000) with mu_water = 1/mm and HU = 1000 (f - 1): mu = f, the integral is mm
-    masks = {
-        m: CarmProjector(1000.0 * (f - 1.0), model="attenuation", spacing=spacing, mu_water=1.0, device="cpu")
-        for m, f in material_volumes(hu).items()
-    }
+    image = _image_projector(prepared, model, physics)
+    if labels is None:
+        masks = {m: _MaterialProjector(f, spacing) for m, f in material_volumes(hu).items()}
+    else:
+        from synxray.datasets.manifest import sha256_bytes
+
+        lab = _labels_of(labels["path"], hu.shape, spacing)
+        if sha256_bytes(lab.tobytes()) != labels["sha256"]:
+            raise ValueError(f"label map {labels['path']} changed since the dataset was planned (its digest differs)")
+        masks = {str(v): _LabelProjector(lab == v, spacing) for v in labels["values"]}
     got = (hu, spacing, image, masks)
     with _CACHE_LOCK:
         while len([k for k in _CACHE if k[0] == "proj"]) >= 1:  # one CT's projectors resident per process
@@ -394,13 +737,41 @@ def _projectors(spec, model):
     return got
 
 
-def render_transmission(proj, geometry) -> np.ndarray:
-    """The image value ``t`` in 0..1 of one view (module docstring), float64 (H, W) on the host."""
-    out = proj.render(geometry)
+def render_transmission(proj, geometry, needle=None, seed=None) -> np.ndarray:
+    """The image value ``t`` of one view (module docstring), float64 (H, W) on the host.
+
+    ``needle`` (a :class:`synxray.carm.Needle`) is drawn in; ``seed`` is the physics noise seed
+    of the view (:func:`view_noise_seed`), unused by the other models.
+    """
+    out = (
+        proj.render(geometry, needle=needle, seed=seed)
+        if proj.model == "physics"
+        else proj.render(geometry, needle=needle)
+    )
     img = out.image.cpu().numpy().astype(np.float64)
     if proj.model == "lut":
         return img / 255.0
     return img
+
+
+def _npy_bytes(a) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, a, allow_pickle=False)
+    return buf.getvalue()
+
+
+def image_bytes(t, image_format: str) -> bytes:
+    """The stored bytes of image value ``t`` (H, W) in ``image_format`` (module docstring)."""
+    if image_format == "png16":
+        return _png16_bytes(transmission_u16(t))
+    a = np.ascontiguousarray(t, dtype=np.float32)
+    if image_format == "npy":
+        return _npy_bytes(a)
+    import tifffile
+
+    buf = io.BytesIO()
+    tifffile.imwrite(buf, a)
+    return buf.getvalue()
 
 
 def run_carm_task(task: dict, ctx: dict, lock) -> list[dict]:
@@ -418,27 +789,41 @@ def run_carm_task(task: dict, ctx: dict, lock) -> list[dict]:
 
     root = Path(ctx["root"])
     src = task["source"]
+    fmt = task.get("image_format", "png16")
+    names_cfg = {"image_format": fmt, "materials": task.get("masks", list(MATERIALS)), "needle": task.get("needle")}
+    needle = None
+    if task.get("needle") is not None:
+        from synxray.carm.needle import Needle
+
+        needle = Needle(**task["needle"])
+    seeds = task.get("noise_seeds") or [None] * len(task["views"])
     with lock:
-        hu, spacing, proj, masks = _projectors(src["ct"], task["model"])
+        hu, spacing, proj, masks = _projectors(src["ct"], task["model"], task.get("physics"), src.get("labels"))
         if sha256_bytes(hu.tobytes()) != src["hu_sha256"]:
             raise ValueError(f"CT {src['ct']} changed since the dataset was planned (its HU digest differs)")
         pts = None if task["landmarks"] is None else np.asarray(task["landmarks"], np.float64)
         sums = {}
         written = []
-        for i, pose in zip(task["views"], task["poses"]):
+        for i, pose, ns in zip(task["views"], task["poses"], seeds):
             g = Geometry.from_dict(pose)
-            names = _view_files(i, pts is not None)
-            blobs = {"image": _png16_bytes(transmission_u16(render_transmission(proj, g)))}
-            for m, mp in masks.items():
-                length = mp.render(g).integral.cpu().numpy().astype(np.float32)
-                buf = io.BytesIO()
-                np.save(buf, length, allow_pickle=False)
-                blobs[f"length_{m}"] = buf.getvalue()
+            names = _view_files(i, pts is not None, names_cfg)
+            blobs = {"image": image_bytes(render_transmission(proj, g, needle=needle, seed=ns), fmt)}
+            for m in names_cfg["materials"]:
+                mp = masks.get(m)
+                length = mp.length(g) if mp is not None else np.zeros(g.detector_shape, np.float32)
+                blobs[f"length_{m}"] = _npy_bytes(length)
                 blobs[f"mask_{m}"] = png_bytes(np.where(length > 0, 255, 0).astype(np.uint8))
             if pts is not None:
                 lm = project_landmarks(g, pts, hu.shape, spacing)
                 rows = [[None if not np.isfinite(v) else float(v) for v in p[:2]] + [int(p[2])] for p in lm]
                 blobs["landmarks"] = (json.dumps({"points": rows}, sort_keys=True) + "\n").encode()
+            if needle is not None:
+                from synxray.carm.geometry import pixel_rays
+                from synxray.carm.needle import needle_chord
+
+                blobs["needle_chord"] = _npy_bytes(
+                    needle_chord(needle, *pixel_rays(g, hu.shape, spacing)).astype(np.float32)
+                )
             if orphaned():
                 raise SystemExit("synxray dataset worker: the build that started me is gone; stopping")
             for k, data in blobs.items():

@@ -267,3 +267,252 @@ def test_two_workers_give_the_same_bytes(built, tmp_path):
     assert args[-1] == "2"
     assert main(["dataset", "carm", *args, "--landmarks", str(tmp_path / "lm.json"), "-o", str(out)]) == 0
     assert _tree(out) == _tree(built)
+
+
+# --- label volumes, physics options, float images, needle, Dask, pose.json round trip -------------
+# A 20 x 24 x 22 NIfTI CT of 1.25 mm voxels (water body, a bone block) and its label map: a cube
+# of label 3 and a small block of label 7.  The NIfTI's voxel axes (i, j, k) are the CT's
+# (column, row, slice), so the arrays below are written transposed.
+SP = 1.25
+CUBE = (slice(6, 16), slice(8, 20), slice(5, 14))  # voxels of label 3, (slice, row, column)
+SMALL = (slice(2, 5), slice(3, 6), slice(3, 6))  # label 7
+NLM = [[10.0, 15.0, 12.5], [3.0, 26.0, 5.0]]  # landmarks, CT-frame mm
+NARGS = ["--views", "4", "--seed", "9", "--size", "40", "--block", "2", "--quiet", "--workers", "1"]
+
+
+def _save_nifti(arr, path):
+    import nibabel as nib
+
+    nib.save(nib.Nifti1Image(np.transpose(arr, (2, 1, 0)), np.diag([SP, SP, SP, 1.0])), str(path))
+
+
+@pytest.fixture(scope="module")
+def nifti(tmp_path_factory):
+    d = tmp_path_factory.mktemp("nifti")
+    shape = (20, 24, 22)
+    z, y, x = np.meshgrid(*[np.arange(n) for n in shape], indexing="ij")
+    body = ((z - 9.5) / 9.0) ** 2 + ((y - 11.5) / 11.0) ** 2 + ((x - 10.5) / 10.0) ** 2 <= 1.0
+    hu = np.where(body, 40.0, -1000.0).astype(np.float32)
+    hu[8:12, 10:14, 9:13] = 900.0
+    lab = np.zeros(shape, np.int16)
+    lab[CUBE] = 3
+    lab[SMALL] = 7
+    _save_nifti(hu, d / "ct.nii.gz")
+    _save_nifti(lab, d / "lab.nii.gz")
+    np.save(d / "lab.npy", lab.astype(np.int32))
+    _save_nifti(lab[:, :, :-1], d / "short.nii.gz")
+    (d / "lm.json").write_text(json.dumps(NLM))
+    _, spacing, _, got = load_ct_source(str(d / "ct.nii.gz"), hu=True)
+    assert got.shape == shape and tuple(spacing) == (SP, SP, SP) and np.array_equal(got, hu)  # the CT as planned
+    return d
+
+
+@pytest.fixture(scope="module")
+def labelled(nifti):
+    out = nifti / "ds"
+    args = [
+        str(nifti / "ct.nii.gz"),
+        *NARGS,
+        "--labels",
+        str(nifti / "lab.nii.gz"),
+        "--landmarks",
+        str(nifti / "lm.json"),
+    ]
+    assert main(["dataset", "carm", *args, "-o", str(out)]) == 0
+    return out
+
+
+def _chord(g, shape, spacing, box_vox):
+    """Analytic chord (mm) of every pixel's ray through a voxel block (slab intersection with its box).
+
+    Also a mask of the rays whose crossing of each face's ramp (the half voxel either side of the
+    face, where the interpolated 0/1 indicator rises from 0 to 1) stays half a voxel clear of the
+    other faces: there the indicator along the ray is one linear ramp, whose integral is the chord.
+    Near an edge the interpolation rounds the block off.
+    """
+    sp = np.asarray(spacing, np.float64)
+    lo = np.array([s.start - 0.5 for s in box_vox]) * sp  # the block's outer voxel faces
+    hi = np.array([s.stop - 0.5 for s in box_vox]) * sp
+    src = g.source(shape, spacing)
+    d = g.pixel_points(shape, spacing) - src
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    with np.errstate(divide="ignore"):
+        t0, t1 = (lo - src) / d, (hi - src) / d
+    enter = np.minimum(t0, t1).max(axis=-1)
+    leave = np.maximum(t0, t1).min(axis=-1)
+    chord = np.clip(leave - np.maximum(enter, 0.0), 0.0, None)
+    clear = chord > 0
+    for t, a in ((enter, np.minimum(t0, t1).argmax(axis=-1)), (leave, np.maximum(t0, t1).argmin(axis=-1))):
+        da = np.take_along_axis(np.abs(d), a[..., None], -1)[..., 0]
+        half = 0.5 * sp[a] / np.maximum(da, 1e-12)  # ray length across half a voxel of the face's axis
+        for tt in (t - half, t + half):
+            x = src + tt[..., None] * d
+            margin = np.minimum(x - lo, hi - x) / sp - 0.5  # voxels inside the box shrunk by half a voxel
+            np.put_along_axis(margin, a[..., None], np.inf, -1)  # the face's own axis ramps: not checked
+            clear &= margin.min(axis=-1) >= 0.0
+    return chord, clear
+
+
+def test_label_lengths_equal_the_analytic_chord(labelled, nifti):
+    recs = _records(labelled)
+    assert json.loads((labelled / "dataset.json").read_text())["config"]["materials"] == ["3", "7"]
+    checked = {"3": 0, "7": 0}
+    for r in recs:
+        assert set(r["files"]) == {"image", "pose", "mask_3", "length_3", "mask_7", "length_7", "landmarks"}
+        g = Geometry.load(labelled / r["files"]["pose"])
+        shape = (20, 24, 22)
+        for name, box in (("3", CUBE), ("7", SMALL)):
+            length = np.load(labelled / r["files"][f"length_{name}"], allow_pickle=False)
+            mask = np.asarray(Image.open(labelled / r["files"][f"mask_{name}"]))
+            want, core = _chord(g, shape, (SP, SP, SP), box)
+            assert length.dtype == np.float32 and length.shape == (40, 40)
+            assert np.array_equal(mask > 0, length > 0) and set(np.unique(mask)) <= {0, 255}
+            core &= want >= 0.5 * want.max()  # short chords: the half-voxel sampling of the ramps shows
+            checked[name] += int(core.sum())
+            err = np.abs(length[core] - want[core]) / want[core]
+            assert err.max(initial=0.0) < 0.01, (name, float(err.max(initial=0.0)))
+            assert np.all(length[want == 0] < 0.75 * SP * 2)  # outside: at most the interpolated rim
+            assert (length[want > 0] > 0).all()  # every ray through the block is in the mask
+    assert checked["3"] >= 40  # (the 3-voxel block of label 7 has few rays clear of its edges)
+
+
+def test_landmarks_equal_the_geometry_matrix(labelled):
+    for r in _records(labelled):
+        g = Geometry.load(labelled / r["files"]["pose"])
+        P = g.matrix((20, 24, 22), (SP, SP, SP))
+        pts = json.loads((labelled / r["files"]["landmarks"]).read_text())["points"]
+        for (row, col, vis), p in zip(pts, NLM):
+            h = P @ np.array([*(np.asarray(p) / SP), 1.0])
+            assert abs(row - h[0] / h[2]) <= 1e-6 and abs(col - h[1] / h[2]) <= 1e-6
+            assert vis == int(h[2] > 0 and -0.5 <= h[0] / h[2] < 39.5 and -0.5 <= h[1] / h[2] < 39.5)
+
+
+def test_npy_labels_give_the_same_files(labelled, nifti):
+    out = nifti / "ds_npy"
+    args = [str(nifti / "ct.nii.gz"), *NARGS, "--labels", str(nifti / "lab.npy"), "--landmarks", str(nifti / "lm.json")]
+    assert main(["dataset", "carm", *args, "-o", str(out)]) == 0
+    a, b = _tree(out), _tree(labelled)
+    views = [k for k in a if k.startswith("views/")]
+    assert views and all(a[k] == b[k] for k in views)
+
+
+@pytest.mark.parametrize(
+    "which, match",
+    [
+        ("short.nii.gz", r"shape \(20, 24, 21\) differs from the CT's \(20, 24, 22\)"),
+        ("missing.nii.gz", "no such file"),
+        ("float.npy", "not all integers"),
+        ("spacing.nii.gz", r"spacing \(2.0, 2.0, 2.0\) mm differs from the CT's \(1.25, 1.25, 1.25\) mm"),
+    ],
+)
+def test_bad_labels_exit_2_one_line_nothing_written(nifti, tmp_path, capsys, which, match):
+    import nibabel as nib
+
+    np.save(tmp_path / "float.npy", np.full((20, 24, 22), 0.5))
+    lab = np.asarray(nib.load(str(nifti / "lab.nii.gz")).dataobj)
+    nib.save(nib.Nifti1Image(lab, np.diag([2.0, 2.0, 2.0, 1.0])), str(tmp_path / "spacing.nii.gz"))
+    src = nifti / which if (nifti / which).exists() or which == "missing.nii.gz" else tmp_path / which
+    out = tmp_path / "x"
+    assert main(["dataset", "carm", str(nifti / "ct.nii.gz"), *NARGS, "--labels", str(src), "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and __import__("re").search(match, err[0]), err
+    assert not out.exists()
+
+
+def test_pose_json_rendered_by_synxray_carm_is_the_stored_image(labelled, nifti, tmp_path, capsys):
+    r = _records(labelled)[2]
+    x = tmp_path / "x.npy"
+    pose = str(labelled / r["files"]["pose"])
+    assert main(["carm", str(nifti / "ct.nii.gz"), "--geometry", pose, "--model", "attenuation", "-o", str(x)]) == 0
+    stored = np.asarray(Image.open(labelled / r["files"]["image"]))
+    assert np.array_equal(transmission_u16(np.load(x)), stored)  # bit for bit
+    # the float format stores the image itself: the same bytes of values as synxray carm's .npy
+    out = tmp_path / "npy"
+    assert main(["dataset", "carm", str(nifti / "ct.nii.gz"), *NARGS, "--image-format", "npy", "-o", str(out)]) == 0
+    r = _records(out)[2]
+    assert r["files"]["image"].endswith("image.npy") and "sizes" in r
+    img = np.load(out / r["files"]["image"], allow_pickle=False)
+    assert img.dtype == np.float32 and np.array_equal(img, np.load(x))
+    assert main(["dataset", "verify", str(out)]) == 0
+
+
+def test_physics_noise_seeded_per_view_and_float_tiff(nifti, tmp_path):
+    import tifffile
+
+    base = [str(nifti / "ct.nii.gz"), *NARGS, "--model", "physics", "--energy", "60", "--mas", "0.05"]
+    a, b, quiet = tmp_path / "a", tmp_path / "b", tmp_path / "q"
+    assert main(["dataset", "carm", *base, "--noise", "--image-format", "tiff", "-o", str(a)]) == 0
+    assert main(["dataset", "carm", *base, "--noise", "--image-format", "tiff", "-o", str(b)]) == 0
+    assert main(["dataset", "carm", *base, "--image-format", "tiff", "-o", str(quiet)]) == 0
+    assert _tree(a) == _tree(b)  # a rerun gives the same bytes
+    recs = _records(a)
+    seeds = [r["noise_seed"] for r in recs]
+    assert len(set(seeds)) == len(seeds)
+    from synxray.datasets.carm_plan import view_noise_seed
+
+    assert seeds == [view_noise_seed(9, i) for i in range(4)]
+    for r in recs:
+        noisy = tifffile.imread(a / r["files"]["image"])
+        clean = tifffile.imread(quiet / r["files"]["image"])
+        assert noisy.dtype == np.float32 and noisy.shape == (40, 40)
+        assert not np.array_equal(noisy, clean) and abs(float(noisy.mean() - clean.mean())) < 0.05
+    # synxray carm with the view's pose and noise seed renders the stored noisy image
+    r = recs[1]
+    x = tmp_path / "x.npy"
+    cmd = ["carm", str(nifti / "ct.nii.gz"), "--geometry", str(a / r["files"]["pose"]), "--model", "physics"]
+    cmd += ["--energy", "60", "--mas", "0.05", "--noise", "--seed", str(r["noise_seed"]), "--look", "transmission"]
+    assert main([*cmd, "-o", str(x)]) == 0
+    assert np.array_equal(np.load(x), tifffile.imread(a / r["files"]["image"]))
+
+
+def test_needle_chord_by_sampling_the_rays(nifti, tmp_path):
+    from synxray.carm.geometry import pixel_rays
+
+    hub, tip = np.array([4.0, 6.0, 5.0]), np.array([18.0, 22.0, 20.0])
+    out = tmp_path / "needle"
+    needle = ["--needle", *map(str, [*hub, *tip]), "--needle-radius", "1.0", "--needle-tip", "0"]
+    assert main(["dataset", "carm", str(nifti / "ct.nii.gz"), *NARGS, *needle, "-o", str(out)]) == 0
+    plain = tmp_path / "plain"
+    assert main(["dataset", "carm", str(nifti / "ct.nii.gz"), *NARGS, "-o", str(plain)]) == 0
+    axis = (tip - hub) / np.linalg.norm(tip - hub)
+    L = float(np.linalg.norm(tip - hub))
+    for r in _records(out)[:2]:
+        chord = np.load(out / r["files"]["needle_chord"], allow_pickle=False)
+        assert chord.dtype == np.float32 and chord.shape == (40, 40) and chord.max() > 1.5
+        g = Geometry.load(out / r["files"]["pose"])
+        o, d = pixel_rays(g, (20, 24, 22), (SP, SP, SP))
+        hit = np.argwhere(chord > 0)
+        pick = [tuple(p) for p in hit[:: max(1, len(hit) // 12)]] + [(0, 0), (39, 39)]
+        t = np.arange(0.0, 2000.0, 0.002)
+        for p in pick:
+            x = o[p] + t[:, None] * d[p]  # points along the ray, mm
+            a = (x - hub) @ axis
+            inside = (a >= 0) & (a <= L) & (np.linalg.norm(x - hub - a[:, None] * axis, axis=1) <= 1.0)
+            assert abs(inside.sum() * 0.002 - chord[p]) < 0.01
+        img = np.asarray(Image.open(out / r["files"]["image"])).astype(np.int64)
+        ref = np.asarray(Image.open(plain / r["files"]["image"])).astype(np.int64)
+        assert (img[chord > 0.5] < ref[chord > 0.5]).all() and np.array_equal(img[chord == 0], ref[chord == 0])
+
+
+@pytest.mark.slow
+def test_dask_local_cluster_and_scheduler_address_give_the_bytes_of_one_worker(labelled, nifti, tmp_path):
+    from distributed import LocalCluster
+
+    args = [
+        str(nifti / "ct.nii.gz"),
+        *NARGS,
+        "--labels",
+        str(nifti / "lab.nii.gz"),
+        "--landmarks",
+        str(nifti / "lm.json"),
+    ]
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        out = tmp_path / "address"
+        assert main(["dataset", "carm", *args, "--scheduler", cluster.scheduler_address, "-o", str(out)]) == 0
+        workers = cluster.scheduler_info["workers"]
+        assert len(workers) == 2
+    assert _tree(out) == _tree(labelled)
+    local = tmp_path / "local"
+    two = [a if a != "1" else "2" for a in args]
+    assert main(["dataset", "carm", *two, "--scheduler", "local", "-o", str(local)]) == 0
+    assert _tree(local) == _tree(labelled)
