@@ -79,6 +79,12 @@ def test_plan_is_deterministic_per_seed():
         ({"model": "xyz"}, "unknown model"),
         ({"landmarks": [[1.0, 2.0]]}, r"\(K, 3\)"),
         ({"landmarks": [[40.0, 1.0, 1.0]]}, "lies outside CT 0"),
+        ({"image_format": "jpeg"}, "unknown image_format 'jpeg'"),
+        ({"physics": {"noise": True}}, "physics options noise need model='physics'"),
+        ({"model": "physics", "physics": {"energy_kev": 60, "kvp": 80}}, "not both"),
+        ({"model": "physics", "physics": {"mas": -1}}, "physics mas must be a positive number"),
+        ({"needle": {"hub": (1, 1, 1), "tip": (1, 1, 1)}}, "needle hub and tip must differ"),
+        ({"labels": ["a.npy", "b.npy"]}, "2 label maps for 1 CTs"),
     ],
 )
 def test_bad_input_one_line(kw, match):
@@ -205,9 +211,13 @@ def test_verify_passes_then_finds_damage(built, tmp_path, capsys):
     assert f"{rel}: sha256 differs from the manifest" in capsys.readouterr().err
 
 
-def test_killed_build_resumes_to_identical_bytes(tmp_path, built):
+def test_killed_build_resumes_to_identical_bytes(tmp_path, built, hu):
     out = tmp_path / "killed"
+    vol, _ = hu
+    np.save(tmp_path / "lab.npy", np.where(vol > 300, 2, np.where(vol > -500, 1, 0)).astype(np.uint8))  # from HU
+    (tmp_path / "lm.json").write_text(json.dumps(LANDMARKS))
     args = [CT, "--views", "14", "--seed", "4", "--size", "32", "--block", "1", "--quiet", "--workers", "1"]
+    args += ["--labels", str(tmp_path / "lab.npy"), "--landmarks", str(tmp_path / "lm.json")]
     proc = subprocess.Popen(
         [sys.executable, "-m", "synxray.cli", "dataset", "carm", *args, "-o", str(out)],
         stdout=subprocess.DEVNULL,
@@ -228,6 +238,10 @@ def test_killed_build_resumes_to_identical_bytes(tmp_path, built):
     (parts / "carm-ct0-00000.jsonl").unlink()  # a lost part: its view is rendered again
     assert main(["dataset", "carm", *args, "-o", str(out)]) == 0
     assert main(["dataset", "verify", str(out)]) == 0
+    recs = _records(out)  # 14 distinct views, none twice
+    assert [r["index"] for r in recs] == list(range(14))
+    assert len({r["sha256"]["image"] for r in recs}) == 14 and len({r["sha256"]["pose"] for r in recs}) == 14
+    assert all(set(r["files"]) >= {"mask_1", "mask_2", "length_1", "length_2", "landmarks"} for r in recs)
     clean = tmp_path / "clean"
     assert main(["dataset", "carm", *args, "-o", str(clean)]) == 0
     assert _tree(out) == _tree(clean)
