@@ -1,5 +1,6 @@
 # CPU experiment (sr/RESULTS.md): TTSR, reconstruction loss only, a fixed small budget.
 #   nice -n 10 synxray sr train sr/configs/cpu_ttsr.yaml
+# Deviation (docs/sr.md, Deviations): the texture extractor trains at train.lr_lte 1e-5 (official TTSR code); the thesis gives only lr 1e-4.
 # Budget: train.max_steps generator steps, batch 4, 48x48 HR crops (12x12 LR) from 128x128 views
 # of the real chest CT; adversarial/perceptual terms omitted (no pretrained VGG19 here, and the
 # budget is shorter than the thesis's 2 warm-up epochs of reconstruction loss alone).

@@ -1,5 +1,7 @@
 # CPU experiment (sr/RESULTS.md): TTSR-DMK = TTSR + dual loss (1e-3) + random PIL kernel per sample, a fixed small budget.
 #   nice -n 10 synxray sr train sr/configs/cpu_ttsr_dmk.yaml
+# Deviation (docs/sr.md, Deviations): the texture extractor trains at train.lr_lte 1e-5 (official TTSR code); the thesis gives only lr 1e-4.
+# Deviation: the dual model has 64 features (DualLoss n_feats default; the thesis gives no width), the generator 32.
 # Budget: train.max_steps generator steps, batch 4, 48x48 HR crops (12x12 LR) from 128x128 views
 # of the real chest CT; adversarial/perceptual terms omitted (no pretrained VGG19 here, and the
 # budget is shorter than the thesis's 2 warm-up epochs of reconstruction loss alone).

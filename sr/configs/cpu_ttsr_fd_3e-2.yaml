@@ -1,5 +1,8 @@
-# CPU experiment (sr/RESULTS.md section 0): the lambda_fd sweep of issue 13 item 11, TTSR-FD with FD weight 3e-2.
+# CPU experiment (sr/RESULTS.md section 4): the lambda_fd sweep of issue 13 item 11, TTSR-FD with FD weight 3e-2.
 #   nice -n 10 synxray sr train sr/configs/cpu_ttsr_fd_3e-2.yaml
+# Deviation (docs/sr.md, Deviations): the texture extractor trains at train.lr_lte 1e-5 (official TTSR code); the thesis gives only lr 1e-4.
+# Deviation: FDLoss is the mean modulus over rfft2's half spectrum; the thesis's Eq. 5-4 reads as 0.51-1.27x that, a factor on the effective lambda_fd.
+# On 48^2 crops FD/L1 is about 3.2x smaller than on the thesis's 160^2, so lambda_fd 1e-2 here weighs like its 3.1e-3 (3e-2 like its 1e-2).
 # Budget: train.max_steps generator steps, batch 4, 48x48 HR crops (12x12 LR) from 128x128 views
 # of the real chest CT; adversarial/perceptual terms omitted (no pretrained VGG19 here, and the
 # budget is shorter than the thesis's 2 warm-up epochs of reconstruction loss alone).

@@ -1,12 +1,12 @@
-# CPU experiment (sr/RESULTS.md section 2): TTSR-MK = TTSR + a random PIL kernel per sample, no dual model
-# (thesis 6.4's TTSR-MK), a fixed small budget.  The control that separates TTSR-DMK's two changes:
-# TTSR-MK - TTSR is the kernels' effect, TTSR-DMK - TTSR-MK the dual closed loop's.
+# CPU experiment (sr/RESULTS.md section 2.1): TTSR-MK = TTSR + a random PIL kernel per sample, no dual model (thesis 6.4).
 #   nice -n 10 synxray sr train sr/configs/cpu_ttsr_mk.yaml
-# Identical to cpu_ttsr_dmk.yaml except the DualLoss line: same data draw (data.sample_seed picks the
-# same crops, flips and per-sample kernels), same network.  Budget: train.max_steps generator steps,
-# batch 4, 48x48 HR crops (12x12 LR) from 128x128 views of the real chest CT; adversarial/perceptual
-# terms omitted (no pretrained VGG19 here, and the budget is shorter than the thesis's 2 warm-up
-# epochs of reconstruction loss alone).
+# Deviation (docs/sr.md, Deviations): the texture extractor trains at train.lr_lte 1e-5 (official TTSR code); the thesis gives only lr 1e-4.
+# The control that separates TTSR-DMK's two changes: TTSR-MK - TTSR is the kernels' effect,
+# TTSR-DMK - TTSR-MK the dual closed loop's. Identical to cpu_ttsr_dmk.yaml except the DualLoss line:
+# the same data draw (data.sample_seed picks the same crops, flips and per-sample kernels), the same network.
+# Budget: train.max_steps generator steps, batch 4, 48x48 HR crops (12x12 LR) from 128x128 views
+# of the real chest CT; adversarial/perceptual terms omitted (no pretrained VGG19 here, and the
+# budget is shorter than the thesis's 2 warm-up epochs of reconstruction loss alone).
 name: TTSR-MK
 seed: 0
 device: cpu

@@ -1,5 +1,7 @@
 # Thesis-scale TTSR-FD (SPEC 7, thesis 6.3.1) in time slices on an accelerator (issue 13 item 13).
 #   python -m synxray.sr.slices sr/configs/full_ttsr_fd.yaml --slice-s 480 --max-mb 60
+# Deviation (docs/sr.md, Deviations): the texture extractor trains at train.lr_lte 1e-5 (official TTSR code); the thesis gives only lr 1e-4.
+# Deviation: FDLoss is the mean modulus over rfft2's half spectrum; the thesis's Eq. 5-4 reads as 0.51-1.27x that, a factor on the effective lambda_fd.
 # Full networks, 160x160 crops, all losses after the 2 warm-up epochs; device auto (cuda when present).
 # Pretrained VGG19: add vgg19_weights: /path/vgg19.pth to network and PerceptualLoss (random init without).
 # last.pt: 120.2 MB with exact resume (train.checkpoint_precision fp32), 59.9 MB with fp16 (approximate

@@ -1,5 +1,6 @@
 # TTSR-MK (TTSR, LR from a random PIL kernel per sample; thesis 6.4) on a SynXray-S-style set, thesis settings (SPEC 7, thesis 6.3.1); a GPU run.
 #   synxray sr train sr/configs/ttsr_mk.yaml
+# Deviation (docs/sr.md, Deviations): the texture extractor trains at train.lr_lte 1e-5 (official TTSR code); the thesis gives only lr 1e-4.
 # Pretrained VGG19: add vgg19_weights: /path/vgg19.pth to network and PerceptualLoss.
 # min_test_angle 0: 400 training pairs and their +-45 degree references leave no test-grid angle 10 degrees
 # from every training view (issue 25 item 2); these runs are held out by angle only: test on another CT
