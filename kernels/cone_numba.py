@@ -36,19 +36,28 @@ MAX_FOOTPRINT = 4.0
 
 
 @nb.njit(inline="always", nogil=True)
+def _floor(x):
+    # floor of a float well inside the int64 range, as a float: Numba calls libm for math.floor (a function
+    # call per voxel, most of the splat's time), while int() truncates in one instruction
+    t = np.float64(np.int64(x))
+    return t - 1.0 if x < t else t
+
+
+@nb.njit(inline="always", nogil=True)
 def _splat(out, r, c, inv, val, H, W, mode, ar, ac):
     # out is padded by PAD pixels on every side, (H + 2 PAD) x (W + 2 PAD)
     Wp = W + 2 * PAD
     if mode == 0:
-        rf = math.floor(r + 0.5)
-        cf = math.floor(c + 0.5)
-        if rf >= 0.0 and cf >= 0.0 and rf < H and cf < W:
-            out[np.uint64((int(rf) + PAD) * Wp + int(cf) + PAD)] += val
+        # floor(x) >= 0 and < H exactly when x >= 0 and x < H; there int() is the floor
+        rr = r + 0.5
+        cr = c + 0.5
+        if rr >= 0.0 and cr >= 0.0 and rr < H and cr < W:
+            out[np.uint64((int(rr) + PAD) * Wp + int(cr) + PAD)] += val
         return
     if mode == 1:
-        rf = math.floor(r)
-        cf = math.floor(c)
-        if rf >= -1.0 and cf >= -1.0 and rf < H and cf < W:
+        if r >= -1.0 and c >= -1.0 and r < H and c < W:
+            rf = _floor(r)
+            cf = _floor(c)
             fr = np.float32(r - rf)
             fc = np.float32(c - cf)
             b = np.uint64((int(rf) + PAD) * Wp + int(cf) + PAD)
@@ -69,10 +78,13 @@ def _splat(out, r, c, inv, val, H, W, mode, ar, ac):
     if wr <= 2.0 and wc <= 2.0:
         # common case: the footprint lies in pixels q - 1, q, q + 1 of each axis (q holds the
         # centre); nine unconditional taps, zero weights and the padding absorb the rest
-        qr = math.floor(r + 0.5)
-        qc = math.floor(c + 0.5)
-        if qr < -1.0 or qc < -1.0 or qr > H or qc > W:
+        # floor(x) in [-1, H] exactly when x in [-1, H + 1)
+        rr = r + 0.5
+        cr = c + 0.5
+        if not (rr >= -1.0 and cr >= -1.0 and rr < H + 1.0 and cr < W + 1.0):
             return
+        qr = _floor(rr)
+        qc = _floor(cr)
         ir = 1.0 / wr
         ic = 1.0 / wc
         lr = r - 0.5 * wr
@@ -166,9 +178,9 @@ def _nearest_bin(b0, b1, b2, x, y, z, Hf, Wf, Wp):
     if d <= 0.0:
         return -1, 0.0
     inv = 1.0 / d
-    rf = math.floor((b0 + x) * inv + 0.5)
-    cf = math.floor((b1 + y) * inv + 0.5)
-    if rf >= 0.0 and cf >= 0.0 and rf < Hf and cf < Wf:
+    rf = (b0 + x) * inv + 0.5
+    cf = (b1 + y) * inv + 0.5
+    if rf >= 0.0 and cf >= 0.0 and rf < Hf and cf < Wf:  # as mode 0 of _splat: int() is the floor here
         return (int(rf) + PAD) * Wp + int(cf) + PAD, inv
     return -1, inv
 

@@ -31,7 +31,7 @@ import threading
 import numpy as np
 import warp as wp
 
-from synxray.kernels.joseph_numba import check_arguments
+from synxray.kernels.joseph_numba import check_arguments, tile_shape
 from synxray.kernels.threads import resolve_threads, run_parts
 
 __all__ = ["integrate_poses", "default_threads"]
@@ -414,7 +414,8 @@ def joseph_tiles(
     W: int,
     lo: wp.vec3d,
     hi: wp.vec3d,
-    tile: int,
+    tr: int,
+    tc: int,
     kblock: int,
     first: int,
     axis: wp.array(dtype=int),
@@ -431,17 +432,17 @@ def joseph_tiles(
     weight: wp.array(dtype=wp.float64),
     out: wp.array(dtype=wp.float32),
 ):
-    # one thread per tile x tile block of pixels (the CPU order): every ray of the tile planned into
+    # one thread per tr x tc block of pixels (the CPU order): every ray of the tile planned into
     # its scratch slots, then the tile's slabs visited in storage order, kblock slabs at a time, each
     # ray adding its samples in the block (the sums of joseph_ray, bit for bit)
     t = first + wp.tid()
-    ntc = (W + tile - 1) / tile
-    per_view = ((H + tile - 1) / tile) * ntc
+    ntc = (W + tc - 1) / tc
+    per_view = ((H + tr - 1) / tr) * ntc
     v = t / per_view
     rem = t - v * per_view
-    r0 = (rem / ntc) * tile
-    c0 = (rem - (rem / ntc) * ntc) * tile
-    n = tile * tile
+    r0 = (rem / ntc) * tr
+    c0 = (rem - (rem / ntc) * ntc) * tc
+    n = tr * tc
     base = t * n
     big = shape[0] + shape[1] + shape[2]
     lo0 = big
@@ -452,8 +453,8 @@ def joseph_tiles(
     hi2 = int(0)
     for j in range(n):
         g = base + j
-        r = r0 + j / tile
-        c = c0 + j - (j / tile) * tile
+        r = r0 + j / tc
+        c = c0 + j - (j / tc) * tc
         axis[g] = -1
         if r < H and c < W:
             u, d = pixel_ray(poses, inv_s, v, r, c)
@@ -503,8 +504,8 @@ def joseph_tiles(
                             sa, sb, sc, ob, oc, hb, hc, mb, mc,
                         )  # fmt: skip
     for j in range(n):
-        r = r0 + j / tile
-        c = c0 + j - (j / tile) * tile
+        r = r0 + j / tc
+        c = c0 + j - (j / tc) * tc
         if r < H and c < W:
             g = base + j
             out[v * H * W + r * W + c] = wp.float32(ends[g] + wp.float64(sums[g]) * weight[g])
@@ -556,7 +557,9 @@ def _run_balanced(parts, run, workers):
     run_parts(worker, [(w, w + 1) for w in range(max(1, min(workers, len(parts))))])
 
 
-def integrate_poses(mu, spacing, poses, detector_shape, box, out, threads=None, device=None, order=None) -> None:
+def integrate_poses(
+    mu, spacing, poses, detector_shape, box, out, threads=None, device=None, order=None, tile=None
+) -> None:
     """Joseph line-integral images ``int mu ds`` of ``V`` views in one launch (per CPU block), rays from a pose table.
 
     Parameters
@@ -583,11 +586,14 @@ def integrate_poses(mu, spacing, poses, detector_shape, box, out, threads=None, 
         Warp device; default ``mu``'s.  ``poses`` and ``out`` must be on it.
     order : {"tiles", "rays"}, optional
         ``"tiles"`` (default on the CPU): one kernel thread per tile of
-        ``CPU_TILE`` pixels a side, which plans its rays into scratch arrays
+        pixels (``tile``), which plans its rays into scratch arrays
         and then visits the slabs in storage order by blocks of ``KBLOCK``, as
         :func:`synxray.kernels.joseph_numba.integrate_poses`; ``"rays"``
         (default on CUDA): one thread per pixel, numbered by ``TILE`` x
         ``TILE`` tiles.  The images are identical, bit for bit.
+    tile : (int, int), optional
+        ``"tiles"``: the tile ``(rows, columns)``; default on the CPU
+        :func:`synxray.kernels.joseph_numba.tile_shape` of the first view (any tile gives the same image).
 
     Raises
     ------
@@ -632,15 +638,17 @@ def integrate_poses(mu, spacing, poses, detector_shape, box, out, threads=None, 
 
     common = [flat, shape, strides, inv_s, poses, H, W, wlo, whi]
     if order == "tiles":
-        T = CPU_TILE
-        count = V * -(-H // T) * -(-W // T)
-        scratch = [wp.empty(count * T * T, dtype=dt, device=device) for dt in (int,) * 5 + (wp.float32,) * 5]
-        scratch += [wp.empty(count * T * T, dtype=wp.float64, device=device) for _ in range(2)]
+        if tile is None:
+            tile = tile_shape(poses.numpy()[0], mu.shape, sp, (H, W)) if device.is_cpu else (CPU_TILE, CPU_TILE)
+        tr, tc = (int(x) for x in tile)
+        count = V * -(-H // tr) * -(-W // tc)
+        scratch = [wp.empty(count * tr * tc, dtype=dt, device=device) for dt in (int,) * 5 + (wp.float32,) * 5]
+        scratch += [wp.empty(count * tr * tc, dtype=wp.float64, device=device) for _ in range(2)]
 
         def run(a, b):
-            wp.launch(joseph_tiles, dim=b - a, device=device, inputs=[*common, T, KBLOCK, int(a), *scratch, out])
+            wp.launch(joseph_tiles, dim=b - a, device=device, inputs=[*common, tr, tc, KBLOCK, int(a), *scratch, out])
 
-        unit, unit_pixels = 1, T * T
+        unit, unit_pixels = 1, tr * tc
     else:
         T = TILE
         count = V * (-(-H // T) * T) * (-(-W // T) * T)  # the grid padded to whole tiles

@@ -131,7 +131,7 @@ def _axis(q, n):
         return 0, min(1, n - 1), 0.0
     if q >= n - 1.0:
         return n - 1, n - 1, 0.0
-    i = int(math.floor(q))
+    i = int(q)  # 0 < q < n - 1: truncation is the floor (math.floor is a libm call in Numba)
     return i, i + 1, q - i
 
 

@@ -398,8 +398,13 @@ class CarmProjector:
 
     # -- live views --------------------------------------------------------------
     def preview_options(self, geometry: Geometry) -> list:
-        """:meth:`preview`'s options ``(level, detector divisor)`` for ``geometry``, best first."""
-        return preview_options(self.level_for(geometry, "auto"), self.max_level, geometry.detector_shape)
+        """:meth:`preview`'s options ``(level, detector divisor)`` for ``geometry``, best first.
+
+        From ``lod="auto"``'s level, but never level 0 where the volume has a coarser one: the native volume is
+        the final frame's, and a time learned at a coarse level does not predict it (the lut splat's new-pose
+        counts and the native weights pass cost more than the level factor says)."""
+        base = max(self.level_for(geometry, "auto"), min(1, self.max_level))
+        return preview_options(base, self.max_level, geometry.detector_shape)
 
     def preview(self, geometry: Geometry, budget_s: float = PREVIEW_BUDGET_S, needle=None, seed=None) -> Preview:
         """A view of ``geometry`` within a time budget: the level and detector size that fit it

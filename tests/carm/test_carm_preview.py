@@ -38,3 +38,19 @@ def test_the_projector_predicts_by_its_method_and_learns_its_own_times():
     assert lut.preview_policy.estimate((64, 64), (pv.level, 1)) == pytest.approx(pv.seconds)
     with pytest.raises(ValueError, match="level_factor must be a number >= 1"):
         PreviewPolicy(0.5)
+
+
+@pytest.mark.parametrize("model", ["lut", "attenuation"])
+def test_a_preview_never_renders_the_native_level_when_a_coarser_one_exists(model):
+    # a generous budget would fit level 0 at full size; the preview still stays on level >= 1, while a volume
+    # too small for a coarser level previews natively
+    hu = np.random.default_rng(0).uniform(-500, 500, (32, 32, 32)).astype(np.float32)
+    g = Geometry(detector_shape=(64, 64), pixel_pitch=(1.0, 1.0))
+    proj = CarmProjector(hu, model=model, backend="numba")
+    assert proj.max_level >= 1
+    assert min(L for L, _ in proj.preview_options(g)) == 1
+    for _ in range(3):
+        pv = proj.preview(g, budget_s=30.0)
+        assert pv.level >= 1 and not pv.final
+    tiny = CarmProjector(hu[:, :2, :2], model=model, backend="numba")
+    assert tiny.max_level == 0 and tiny.preview(g, budget_s=30.0).level == 0

@@ -224,7 +224,14 @@ def test_orders_threads_and_batches_agree_bit_for_bit():
     tables = np.stack([pose_table(cone(*p, det=(19, 23)), SHAPE, SPACING) for p in (AXIS_POSES[1], OBLIQUE_POSES[2])])
     base = numba_image(mu, SPACING, tables, 19, 23, threads=1)
     assert np.isfinite(base).all() and (base > 0).any()
-    for kw in ({"threads": 2}, {"threads": 3, "order": "rays"}, {"order": "rays", "threads": 1}):
+    for kw in (
+        {"threads": 2},
+        {"threads": 3, "order": "rays"},
+        {"order": "rays", "threads": 1},
+        {"tile": (4, 64)},
+        {"tile": (64, 4), "threads": 2},
+        {"tile": (3, 7)},
+    ):
         np.testing.assert_array_equal(numba_image(mu, SPACING, tables, 19, 23, **kw), base)
     for v in range(2):  # each view of the batch is the single-view image
         np.testing.assert_array_equal(
@@ -263,7 +270,15 @@ def test_warp_cpu_is_identical_for_any_thread_count_and_order():
     tables = np.stack([pose_table(cone(*p, det=(19, 23)), SHAPE, SPACING) for p in OBLIQUE_POSES])
     base = warp_image(mu, SPACING, tables, 19, 23, "cpu", threads=1)
     assert np.isfinite(base).all() and (base > 0).mean() > 0.5
-    for kw in ({"threads": 2}, {"threads": 5}, {"threads": 1, "order": "rays"}, {"threads": 3, "order": "rays"}):
+    for kw in (
+        {"threads": 2},
+        {"threads": 5},
+        {"threads": 1, "order": "rays"},
+        {"threads": 3, "order": "rays"},
+        {"tile": (4, 64)},
+        {"tile": (64, 4), "threads": 2},
+        {"tile": (3, 7)},
+    ):
         np.testing.assert_array_equal(warp_image(mu, SPACING, tables, 19, 23, "cpu", **kw), base)
     np.testing.assert_array_equal(base, numba_image(mu, SPACING, tables, 19, 23))
 
@@ -309,3 +324,24 @@ def test_warp_bad_arguments_raise_one_clear_error():
     flat_poses = wp.array(table.reshape(-1, 3), dtype=wp.vec3d, device="cpu")  # the (V * 6,) form
     joseph_warp.integrate_poses(mu_wp, SPACING, flat_poses, (4, 4), box, out)
     np.testing.assert_array_equal(out.numpy(), numba_image(mu, SPACING, table, 4, 4))
+
+
+def test_tile_shape_follows_the_contiguous_axis():
+    # a ray along axis 2 (the contiguous one) keeps the square tile; otherwise the tile is long along the
+    # detector axis that moves the sample along axis 2
+    def shape_for(p):
+        g = cone(*p, det=(64, 64))
+        return joseph_numba.tile_shape(pose_table(g, SHAPE, SPACING), SHAPE, SPACING, (64, 64))
+
+    assert shape_for(AXIS_POSES[2]) == (joseph_numba.TILE, joseph_numba.TILE)
+    for axis in (0, 1):
+        tr, tc = shape_for(AXIS_POSES[axis])
+        assert tr * tc == joseph_numba.TILE**2 and sorted((tr, tc)) == sorted(joseph_numba.LONG_TILE)
+        # which way: the column step must move the ray's sample along axis 2 more than the row step does
+        table = pose_table(cone(*AXIS_POSES[axis], det=(64, 64)), SHAPE, SPACING)
+        o, d = rays_of(table, 64, 64)
+        centre = np.asarray(SHAPE) * np.asarray(SPACING) / 2 - np.asarray(SPACING) / 2
+        p = o + ((centre - o) * d).sum(1, keepdims=True) * d
+        p = p.reshape(64, 64, 3)
+        along_cols = abs(p[32, 33, 2] - p[32, 32, 2]) >= abs(p[33, 32, 2] - p[32, 32, 2])
+        assert (tc > tr) == along_cols
