@@ -24,8 +24,9 @@ key            content
 =============  ==================================================================================
 ``image``      float32 (1, H, W) on the projector's device: the recipe's image value ``t``
                (``exp(-p)`` for ``attenuation``, ``I / I0`` for ``physics``, ``I / 255`` for
-               ``lut``); with ``quantize=True`` the value the recipe stores,
-               ``rint(clip(t, 0, 1) * 65535) / 65535`` (what :class:`CarmViews` reads)
+               ``lut``; a needle drawn in); with ``quantize=True`` the value the recipe stores:
+               ``rint(clip(t, 0, 1) * 65535) / 65535`` for ``image_format="png16"`` (what
+               :class:`CarmViews` reads), float32 ``t`` for ``npy`` and ``tiff``
 ``integral``   float32 (1, H, W) on the device, ``attenuation`` and ``physics`` only: the line
                integral ``p`` (``-log(I / I0)`` for ``physics``)
 ``pose``       float32 (6,): ``primary, secondary, inplane`` (degrees), isocentre (mm, CT frame)
@@ -35,8 +36,10 @@ key            content
 ``index``      int64 (): the view's global index
 =============  ==================================================================================
 
-The labels (all but ``image`` and ``integral``) are on the CPU.  Material masks are not rendered
-online (each would cost one more render per view); build the recipe for them.
+The labels (all but ``image`` and ``integral``) are on the CPU.  Masks, line lengths and the needle
+chord are not rendered online (each mask would cost one more render per view; ``labels`` is refused);
+build the recipe for them.  ``physics`` with ``noise`` renders view ``i`` alone with the recipe's
+noise seed (:func:`~synxray.datasets.carm_plan.view_noise_seed`) and stacks the views (a copy).
 
 No copy
 -------
@@ -108,7 +111,7 @@ class OnlineCarm(IterableDataset):
     **plan_options
         The recipe's pose ranges, detector, model and landmarks (:func:`plan_carm` keywords: ``primary``,
         ``secondary``, ``sid``, ``sdd``, ``iso_jitter_mm``, ``detector_shape``, ``pitch_mm``, ``model``,
-        ``landmarks``), checked as the recipe checks them.
+        ``physics``, ``needle``, ``landmarks``, ``image_format``), checked as the recipe checks them.
 
     Raises
     ------
@@ -131,12 +134,19 @@ class OnlineCarm(IterableDataset):
         cts = [cts] if isinstance(cts, str) else list(cts)
         if "n_views" in plan_options or "block" in plan_options:
             raise TypeError("OnlineCarm takes length and batch, not n_views or block")
+        if plan_options.get("labels") is not None:
+            raise ValueError("OnlineCarm renders images, not label masks: leave labels out (build the recipe for them)")
         # one view per CT: the plan's checks, its config (ranges, pitch per CT) and each CT's shape and spacing
         plan = plan_carm(cts, len(cts), seed, **plan_options)
         self.seed, self.config, self.sources = int(plan.config["seed"]), plan.config, plan.sources
         self.model = self.config["model"]
         lm = self.config["landmarks"]
         self.landmarks = None if lm is None else np.asarray(lm, np.float64)
+        self._needle = None
+        if self.config.get("needle") is not None:
+            from synxray.carm.needle import Needle
+
+            self._needle = Needle(**self.config["needle"])
         self.set_epoch(epoch)
         H, W = self.config["detector_shape"]
         voxels = sum(math.prod(s["shape"]) for s in self.sources)
@@ -166,19 +176,35 @@ class OnlineCarm(IterableDataset):
         return self.length if self.batch is None else -(-self.length // self.batch)
 
     def projector(self, series: int):
-        """The resident :class:`synxray.carm.CarmProjector` of CT ``series`` in this process (built once)."""
+        """The resident :class:`synxray.carm.CarmProjector` of CT ``series`` in this process (built once).
+
+        Made as the recipe makes its image projector (the same prepared volume and, for ``physics``, the
+        plan's spectrum, mAs, noise and the ``transmission`` look), on this dataset's device and backend.
+        """
         if self._projectors is None:
             self._projectors = {}
         if series not in self._projectors:
             from synxray.carm import CarmProjector, PreparedVolume
-            from synxray.datasets.carm_plan import _load_hu
+            from synxray.datasets.carm_plan import _load_hu, _spectrum
 
             hu, spacing = _load_hu(self.sources[series]["ct"])
-            prepared = PreparedVolume(hu, spacing=spacing)
-            self._projectors[series] = CarmProjector(
-                prepared, model=self.model, device=self.device, backend=self.backend
-            )
+            kw = {"model": self.model, "device": self.device, "backend": self.backend}
+            if self.model == "physics":
+                ph = self.config.get("physics") or {"kvp": None, "energy_kev": None, "mas": 1.0, "noise": False}
+                kw |= {"spectrum": _spectrum(ph), "mas": ph["mas"], "noise": bool(ph["noise"]), "look": "transmission"}
+            self._projectors[series] = CarmProjector(PreparedVolume(hu, spacing=spacing), **kw)
         return self._projectors[series]
+
+    def _sweep(self, series, geoms, indices, seed):
+        """One CT's views: one sweep, or with physics noise one render per view at the recipe's noise seed."""
+        proj = self.projector(series)
+        if not (self.config.get("physics") or {}).get("noise"):
+            return proj.sweep(geoms, needle=self._needle)
+        from synxray.carm.image import Stack
+        from synxray.datasets.carm_plan import view_noise_seed
+
+        outs = [proj.render(g, needle=self._needle, seed=view_noise_seed(seed, i)) for g, i in zip(geoms, indices)]
+        return Stack(torch.stack([o.image for o in outs]), torch.stack([o.integral for o in outs]))
 
     def geometry(self, index: int):
         """The :class:`synxray.carm.Geometry` of global view ``index``."""
@@ -197,7 +223,7 @@ class OnlineCarm(IterableDataset):
         parts = {}
         for s in sorted({i % n for i in indices}):
             pos = [k for k, i in enumerate(indices) if i % n == s]
-            parts[s] = (pos, self.projector(s).sweep([geoms[k] for k in pos]))
+            parts[s] = (pos, self._sweep(s, [geoms[k] for k in pos], [indices[k] for k in pos], seed))
         if len(parts) == 1:
             ((_, out),) = parts.values()
             img, integ = out.image, out.integral
@@ -210,7 +236,8 @@ class OnlineCarm(IterableDataset):
 
             t = img.cpu().numpy().astype(np.float64)
             t = t / 255.0 if self.model == "lut" else t
-            img = torch.from_numpy(transmission_u16(t).astype(np.float32) / 65535.0).to(img.device)
+            q = transmission_u16(t).astype(np.float32) / 65535.0 if self.config["image_format"] == "png16" else t
+            img = torch.from_numpy(q.astype(np.float32)).to(img.device)
         elif self.model == "lut":
             img = img / 255.0
         V = len(indices)

@@ -201,3 +201,24 @@ train: {{epochs: 2, batch_size: 2, log_every: 1, progress: false, threads: 1, ou
     want = want[:, ::-1] if flip else want
     want = want.T if rot else want
     assert torch.equal(ds[0]["HR"][0], torch.from_numpy(np.ascontiguousarray(want).astype(np.float32) / 255.0))
+
+
+def test_physics_noise_and_needle_as_the_recipe(tmp_path):
+    """Physics with noise (the recipe's per-view noise seed) and a needle drawn in: the recipe's float images."""
+    from synxray.datasets import build, plan_carm
+
+    needle = {"hub": [2.0, 16.0, 16.0], "tip": [20.0, 16.0, 16.0], "radius": 1.0, "mu": 0.5, "tip_length": 2.0}
+    kw = dict(detector_shape=(16, 16), model="physics", physics={"energy_kev": 60.0, "noise": True}, needle=needle)
+    out = tmp_path / "ds"
+    build(plan_carm([CT], 3, 9, image_format="npy", block=3, **kw), out, progress=False)
+    ds = OnlineCarm([CT], 9, length=3, batch=3, image_format="npy", quantize=True, **kw)
+    (it,) = list(ds)
+    for k in range(3):
+        stored = np.load(out / f"views/{k:06d}/image.npy")
+        assert np.array_equal(it["image"][k, 0].numpy(), stored)
+    assert not np.array_equal(it["image"][0, 0].numpy(), it["image"][1, 0].numpy())
+
+
+def test_labels_are_refused_online():
+    with pytest.raises(ValueError, match="not label masks"):
+        _online(labels="labels.nii.gz")
