@@ -5,7 +5,8 @@ Each item is a dict of tensors:
 =============  ==================================================================================
 key            content
 =============  ==================================================================================
-``image``      float32 (1, H, W) in [0, 1]: the stored 16-bit transmission divided by 65535
+``image``      float32 (1, H, W): the stored image value, ``image.png`` (16-bit) divided by 65535
+               (in [0, 1]), or ``image.npy`` / ``image.tiff`` as stored (float32)
 ``pose``       float32 (6,): ``primary, secondary, inplane`` (degrees) and the isocentre (mm, CT
                frame axes 0, 1, 2)
 ``distances``  float32 (2,): ``sid, sdd`` (mm)
@@ -16,6 +17,8 @@ key            content
 ``lengths``    float32 (M, H, W): line length in mm through each material
 ``landmarks``  float32 (K, 3): ``row, col, visible`` (row and col NaN behind the source); (0, 3)
                when the dataset has no landmarks
+``needle``     float32 (1, H, W): the needle's chord in mm per pixel (only when the dataset has a
+               needle)
 ``flip``       int64 (2,): 1 where the item was mirrored along rows (axis 0), columns (axis 1)
 ``index``      int64 (): the view's index in the plan
 =============  ==================================================================================
@@ -27,7 +30,7 @@ always in this order, whichever options are on: two fair coins (mirror rows, mir
 gain ``a ~ U(1 - intensity, 1 + intensity)``, an offset ``b ~ U(-intensity, intensity)``, then
 an (H, W) standard normal field ``z``.  So an item is the same in any process and worker.
 
-- ``flip=True``: where its coin says so, ``image``, ``masks`` and ``lengths`` are mirrored along
+- ``flip=True``: where its coin says so, ``image``, ``masks``, ``lengths`` and ``needle`` are mirrored along
   that axis, the landmarks move with them (``row -> H - 1 - row``, ``col -> W - 1 - col``; pixel
   centres at integers; ``visible`` kept) and ``matrix`` is left-multiplied by the same pixel
   map, so ``matrix`` applied to a landmark's voxel point still gives its stored pixel.  ``pose``
@@ -139,8 +142,16 @@ class CarmViews(Dataset):
         from synxray.carm.geometry import Geometry
 
         f = r["files"]
-        with Image.open(self._path(f["image"])) as im:
-            img = np.asarray(im, dtype=np.uint16).astype(np.float32) / 65535.0
+        path = self._path(f["image"])
+        if path.suffix == ".npy":
+            img = np.load(path, allow_pickle=False).astype(np.float32)
+        elif path.suffix in (".tif", ".tiff"):
+            import tifffile
+
+            img = np.asarray(tifffile.imread(path), dtype=np.float32)
+        else:
+            with Image.open(path) as im:
+                img = np.asarray(im, dtype=np.uint16).astype(np.float32) / 65535.0
         g = Geometry.load(self._path(f["pose"]))
         src = self.sources[r["series"]]
         m = np.eye(4)
@@ -155,11 +166,16 @@ class CarmViews(Dataset):
             lm = np.array([[np.nan if v is None else v for v in p] for p in pts], dtype=np.float32).reshape(-1, 3)
         else:
             lm = np.zeros((0, 3), np.float32)
-        return g, img, m, np.stack(masks).astype(np.uint8), np.stack(lengths).astype(np.float32), lm
+        extra = (
+            [np.load(self._path(f["needle_chord"]), allow_pickle=False).astype(np.float32)]
+            if "needle_chord" in f
+            else []
+        )
+        return g, img, m, np.stack(masks).astype(np.uint8), np.stack(lengths).astype(np.float32), lm, extra
 
     def __getitem__(self, i: int) -> dict:
         r = self.records[i]
-        g, img, m, masks, lengths, lm = self._read(r)
+        g, img, m, masks, lengths, lm, needle = self._read(r)
         H, W = img.shape
         rng = np.random.default_rng([self.seed, self.epoch, int(i)])
         coins = rng.integers(2, size=2).astype(bool)
@@ -170,11 +186,12 @@ class CarmViews(Dataset):
         for axis, on in enumerate(flips):
             if on:
                 img, masks, lengths = np.flip(img, axis), np.flip(masks, axis + 1), np.flip(lengths, axis + 1)
+                needle = [np.flip(x, axis) for x in needle]
                 lm[:, axis] = (img.shape[axis] - 1) - lm[:, axis]
         m = flip_matrix((H, W), *flips) @ m
         if self.intensity > 0 or self.noise > 0:
             img = np.clip(gain * img.astype(np.float64) + offset + self.noise * z, 0.0, 1.0).astype(np.float32)
-        return {
+        item = {
             "image": torch.from_numpy(np.ascontiguousarray(img))[None],
             "pose": torch.tensor([g.primary, g.secondary, g.inplane, *g.isocenter], dtype=torch.float32),
             "distances": torch.tensor([g.sid, g.sdd], dtype=torch.float32),
@@ -185,3 +202,6 @@ class CarmViews(Dataset):
             "flip": torch.from_numpy(flips.astype(np.int64)),
             "index": torch.tensor(int(r["index"]), dtype=torch.int64),
         }
+        if needle:
+            item["needle"] = torch.from_numpy(np.ascontiguousarray(needle[0]))[None]
+        return item

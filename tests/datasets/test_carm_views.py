@@ -129,3 +129,31 @@ def test_two_workers_give_the_items_of_the_main_process(built):
         assert torch.equal(got, torch.stack([it[key] for it in main_items])), key
     lm = torch.cat([b["landmarks"] for b in batches])
     assert torch.allclose(lm, torch.stack([it["landmarks"] for it in main_items]), equal_nan=True)
+
+
+@pytest.mark.parametrize("fmt", ["npy", "tiff"])
+def test_float_images_and_the_needle_chord(tmp_path, fmt):
+    from synxray.datasets import build, plan_carm
+
+    needle = {"hub": [2.0, 16.0, 16.0], "tip": [20.0, 16.0, 16.0], "radius": 4.0, "mu": 0.5, "tip_length": 2.0}
+    out = tmp_path / "ds"
+    build(plan_carm([CT], 2, 1, detector_shape=(16, 16), image_format=fmt, needle=needle), out, progress=False)
+    ds = CarmViews(out)
+    it = ds[1]
+    d = out / "views/000001"
+    if fmt == "npy":
+        stored = np.load(d / "image.npy")
+    else:
+        import tifffile
+
+        stored = tifffile.imread(d / "image.tiff")
+    assert torch.equal(it["image"][0], torch.from_numpy(stored))
+    chord = np.load(d / "needle_chord.npy")
+    assert chord.max() > 0  # the needle is in view
+    assert torch.equal(it["needle"][0], torch.from_numpy(chord))
+    aug = CarmViews(out, flip=True, seed=0)
+    for epoch in range(6):
+        aug.set_epoch(epoch)
+        a = aug[1]
+        dims = [k + 1 for k, on in enumerate(a["flip"].tolist()) if on]
+        assert torch.equal(a["needle"], torch.flip(it["needle"], dims) if dims else it["needle"])
