@@ -212,13 +212,84 @@ def _line_attenuation_nearest(line, out, t2x, t2y, t2z, b0, b1, b2, ka, kb, H, W
             out[np.uint64(idx)] += v * np.float32(inv * inv)
 
 
+@nb.njit(cache=True, nogil=True, inline="never")
+def _line_weights_area(line, wtab, out, t2x, t2y, t2z, b0, b1, b2, ka, kb, H, W, ar, ac, wscale):
+    # the area splat of one line without sub-voxels, in float32, for footprints of at most one pixel per axis:
+    # the box then covers pixels q and q + 1 of each axis (q = floor(x - w / 2 + 1 / 2)), four taps, and the
+    # taps of consecutive voxels that share q are summed in registers and stored once (a voxel is a third of a
+    # pixel at the serve's pitch: most neighbours share their 2 x 2 block).  A wider footprint (a voxel near
+    # the source) takes the general splat.
+    Wp = W + 2 * PAD
+    Hf, Wf = np.float32(H), np.float32(W)
+    arf, acf = np.float32(ar), np.float32(ac)
+    iar, iac = np.float32(1.0 / ar), np.float32(1.0 / ac)
+    half, one, zero = np.float32(0.5), np.float32(1.0), np.float32(0.0)
+    ws = np.float32(wscale)
+    b0f, b1f, b2f = np.float32(b0), np.float32(b1), np.float32(b2)
+    cur = np.uint64(0)
+    have = False
+    a00 = a01 = a10 = a11 = zero
+    for k in range(np.uint64(ka), np.uint64(kb)):
+        g = wtab[line[k]]
+        if g == zero:
+            continue
+        d = b2f + t2z[k]
+        if not d > zero:
+            continue
+        inv = one / d
+        wr = arf * inv
+        wc = acf * inv
+        r = (b0f + t2x[k]) * inv
+        c = (b1f + t2y[k]) * inv
+        if wr > one or wc > one:
+            d64 = np.float64(b2) + np.float64(t2z[k])
+            i64 = 1.0 / d64
+            _splat(
+                out, (b0 + t2x[k]) * i64, (b1 + t2y[k]) * i64, i64, g * np.float32(wscale * i64 * i64), H, W, 2, ar, ac
+            )
+            continue
+        tr = r - half * wr + half
+        tc = c - half * wc + half
+        # q in [-1, H - 1]: the block (q, q + 1) meets the detector; there int() with the test is the floor
+        if not (tr >= -one and tc >= -one and tr < Hf and tc < Wf):
+            continue
+        qr = np.float32(_floor(tr))
+        qc = np.float32(_floor(tc))
+        fr = max(tr - qr + wr - one, zero) * d * iar
+        fc = max(tc - qc + wc - one, zero) * d * iac
+        idx = np.uint64((np.int64(qr) + PAD) * Wp + np.int64(qc) + PAD)
+        if idx != cur or not have:
+            if have:
+                out[cur] += a00
+                out[cur + np.uint64(1)] += a01
+                out[cur + np.uint64(Wp)] += a10
+                out[cur + np.uint64(Wp + 1)] += a11
+            cur = idx
+            have = True
+            a00 = a01 = a10 = a11 = zero
+        v = g * ws * inv * inv
+        top = v * (one - fr)
+        bot = v * fr
+        a00 += top * (one - fc)
+        a01 += top * fc
+        a10 += bot * (one - fc)
+        a11 += bot * fc
+    if have:
+        out[cur] += a00
+        out[cur + np.uint64(1)] += a01
+        out[cur + np.uint64(Wp)] += a10
+        out[cur + np.uint64(Wp + 1)] += a11
+
+
 @nb.njit(parallel=True, cache=True, nogil=True)
-def _weights(gray, extents, wtab, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, wscale, nchunks):
+def _weights(gray, extents, wtab, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, wscale, nchunks, fast):
     n, h, w = gray.shape
     ns, hs = n * s0, h * s1
     sp = np.zeros((nchunks, (H + 2 * PAD) * (W + 2 * PAD)), dtype=np.float32)
     t2x, t2y, t2z = t2[:, 0].copy(), t2[:, 1].copy(), t2[:, 2].copy()
+    t2xf, t2yf, t2zf = t2x.astype(np.float32), t2y.astype(np.float32), t2z.astype(np.float32)
     nearest = mode == 0 and s2 == 1
+    area1 = fast and mode == 2 and s2 == 1
     per = (ns + nchunks - 1) // nchunks
     for ch in nb.prange(nchunks):
         S = sp[ch]
@@ -233,6 +304,9 @@ def _weights(gray, extents, wtab, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, ws
                 b0, b1, b2 = t0[I, 0] + t1[J, 0], t0[I, 1] + t1[J, 1], t0[I, 2] + t1[J, 2]
                 if nearest:
                     _line_weights_nearest(gray[i, j], wtab, S, t2x, t2y, t2z, b0, b1, b2, ka, kb, H, W, wscale)
+                    continue
+                if area1:
+                    _line_weights_area(gray[i, j], wtab, S, t2xf, t2yf, t2zf, b0, b1, b2, ka, kb, H, W, ar, ac, wscale)
                     continue
                 for k in range(ka, kb):
                     g = wtab[gray[i, j, k]]
@@ -321,11 +395,14 @@ def accumulate_counts(tables, supersample, shape, detector_shape, mode, footprin
 
 
 def accumulate_weights(
-    gray, extents, wtab, tables, supersample, shape, detector_shape, mode, footprint, wscale, S
+    gray, extents, wtab, tables, supersample, shape, detector_shape, mode, footprint, wscale, S, fast=False
 ) -> None:
     """Fill flat float32 ``S`` (H * W,) with one view's ``w(g) f`` (overwritten); see :mod:`.cone_warp`.
 
-    ``gray`` may be flat or (n, h, w) uint8; ``tables`` NumPy float64 (L, 3).
+    ``gray`` may be flat or (n, h, w) uint8; ``tables`` NumPy float64 (L, 3).  ``fast=True`` (area splat, no
+    split along axis 2): footprints up to one pixel in float32 with four taps, the taps of neighbours that
+    share a pixel block summed before the store; the same splat to float32 rounding of the positions
+    (relative 1e-5 of ``S`` on the chest CT), not the same bits.
     """
     s0, s1, s2, H, W, ar, ac = _args(supersample, detector_shape, footprint)
     n, h, w = shape
@@ -344,6 +421,7 @@ def accumulate_weights(
         ac,
         float(wscale),
         _chunks(n * s0),
+        bool(fast),
     )
 
 

@@ -171,6 +171,7 @@ class SplatRenderer:
                 v.wscale,
                 acc,
                 *parts,
+                fast=self.counts != "exact",
             )
         else:
             self.k.accumulate_attenuation(

@@ -6,7 +6,9 @@ default method name it now, ``method="ray"``, since the default became Joseph ra
 ``SYNXRAY_RECORD_GOLDEN=1 python -m pytest tests/carm/test_carm_golden.py``.  On the CPU backends the refactored
 engine must give the same float32 bits.  The recording holds the CPU identity too (``cpu`` key): on another
 CPU, where LLVM or Numba may pick other instructions, the check falls back to a tolerance and says so; CUDA
-(atomics in another order) is compared with the same tolerance.
+(atomics in another order) is compared with the same tolerance.  The lut views at ``counts="box"`` took the
+float32 four-tap weights pass after the recording (``FAST_WEIGHTS``): they are held to the recorded float64
+splat within 1e-4 relative.
 """
 
 from __future__ import annotations
@@ -101,6 +103,15 @@ _CASES["physics-noise-warp"] = (
 )
 
 
+#: lut views whose level-0 weights pass became the fast float32 one (``counts`` other than "exact", area splat)
+#: after the recording: compared to it within float32 rounding of the positions, not bit for bit
+FAST_WEIGHTS = {
+    n
+    for n, (kw, _, _) in _CASES.items()
+    if kw.get("model") == "lut" and kw.get("counts") != "exact" and kw.get("splat", "area") == "area"
+}
+
+
 def _render(name, device):
     kw, gname, rkw = _CASES[name]
     backend = name.rsplit("-", 1)[1]
@@ -156,12 +167,16 @@ def test_view_matches_recording(name, golden, device):
     got = _arrays(_render(name, device))
     want = {k.split("/", 1)[1]: v for k, v in golden.items() if k.startswith(name + "/")}
     assert sorted(got) == sorted(want), f"{name}: outputs {sorted(got)} against recorded {sorted(want)}"
-    exact = device == "cpu" and str(golden["cpu"]) == _cpu_id()
+    exact = device == "cpu" and str(golden["cpu"]) == _cpu_id() and name not in FAST_WEIGHTS
     for k, v in want.items():
         assert got[k].shape == v.shape and got[k].dtype == v.dtype
         assert np.isfinite(got[k]).all()
         if exact:
             np.testing.assert_array_equal(got[k], v, err_msg=f"{name}/{k}: not bit-identical to the recording")
+        elif name in FAST_WEIGHTS:
+            # the float32 four-tap weights pass against the recorded float64 nine-tap splat: the same splat to the
+            # rounding of float32 positions
+            np.testing.assert_allclose(got[k], v, rtol=1e-4, atol=1e-4 * float(np.abs(v).max()), err_msg=name)
         else:
             # another CPU or a GPU: float32 sums in another order
             np.testing.assert_allclose(got[k], v, rtol=2e-5, atol=2e-5 * float(np.abs(v).max()), err_msg=name)

@@ -155,3 +155,23 @@ def test_warp_cpu_threads_are_deterministic_and_match_the_reference():
         if t in imgs:
             np.testing.assert_array_equal(img, imgs[t])  # the same partition gives the same bits
         imgs[t] = img
+
+
+@pytest.mark.parametrize("sid, pitch, det", [(400.0, 3.0, 16), (100.0, 2.0, 24)])
+def test_fast_weights_pass_equals_the_exact_splat(backend_device, sid, pitch, det):
+    # counts="box" (the default) sums S with the float32 four-tap pass, counts="exact" with the float64 splat;
+    # S = image * D / lam from each.  Without a split (asserted), sid 400 keeps every footprint under a pixel;
+    # at sid 100 the voxels are wider than a pixel (the general splat inside the fast pass)
+    backend, device = backend_device
+    gray = ref_volume()
+    g = Geometry(detector_shape=(det, det), pixel_pitch=(pitch, pitch), sid=sid, sdd=2 * sid, primary=20, secondary=-15)
+    s = []
+    for counts in ("box", "exact"):
+        proj = CarmProjector(gray, spacing=(1.3, 0.9, 1.1), counts=counts, air_hu=None, device=device, backend=backend)
+        assert proj.supersample_for(g) == (1, 1, 1)
+        img = proj.render(g).image.cpu().numpy().astype(np.float64)
+        D = np.asarray(proj.lut_counts(g), dtype=np.float64).reshape(img.shape)
+        s.append(img * D / proj.lam)
+    fast, exact = s
+    assert np.count_nonzero(exact) > 0.5 * exact.size
+    np.testing.assert_allclose(fast, exact, rtol=1e-4, atol=1e-4 * exact.max())
