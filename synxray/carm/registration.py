@@ -27,9 +27,10 @@ import numpy as np
 import torch
 
 from synxray._shared.checks import check_number
+from synxray.carm import levels as _lv
 from synxray.carm.geometry import Geometry
 from synxray.carm.pose import Pose, render
-from synxray.carm.rays import RayProjector
+from synxray.carm.rays import DEFAULT_STEP, RayProjector
 
 __all__ = ["register", "Registration", "SIMILARITIES", "ncc", "gradient_ncc", "pose_error"]
 
@@ -41,6 +42,9 @@ _FIT = ("primary", "secondary", "inplane", "isocenter")
 _UNIT = {"primary": 1.0, "secondary": 1.0, "inplane": 1.0, "isocenter": 2.0}  # degrees, mm
 #: Accepted values of ``optimizer``.
 OPTIMIZERS = ("lbfgs", "adam")
+#: ``lod="auto"``: each pyramid level renders the coarsest volume level whose cell is at most this fraction of
+#: its pixel footprint at the isocentre (:func:`synxray.carm.levels.auto_level`).
+LOD_FRACTION = 1.0
 
 
 class Registration(NamedTuple):
@@ -161,7 +165,7 @@ def _check_options(scales, geometry0, optimizer, similarity) -> list:
 def register(
     volume, target, geometry0: Geometry, *, kind="integral", similarity="ncc", scales=(4, 2, 1), method="trilinear",
     step=None, optimizer="lbfgs", lr=(1.0, 0.5, 0.25), max_iters=(40, 30, 20), tol=1e-7, patience=6, spacing=None,
-    mu_water=None, device=None, threads=None, projector=None, callback=None,
+    mu_water=None, device=None, threads=None, projector=None, callback=None, lod="auto",
 ) -> Registration:  # fmt: skip
     """Fit the rigid pose (primary, secondary, inplane, isocentre) of an X-ray to a CT volume.
 
@@ -195,6 +199,12 @@ def register(
         A resident volume to reuse across registrations.
     callback : callable, optional
         ``callback(level_factor, iteration, loss, pose)`` after every step.
+    lod : "auto" or int
+        Volume level of detail (:mod:`synxray.carm.levels`, the 2 x 2 x 2 mean of ``mu``) per pyramid level.
+        ``"auto"`` (default): the coarsest level whose cell is at most :data:`LOD_FRACTION` of that pyramid
+        level's pixel footprint at the isocentre (level 1 for 128^2 pixels of 3.2 mm on a 0.7 mm CT); an int:
+        that level at every pyramid level (0: the native volume throughout).  The levels are made once per
+        ``projector`` and kept on it.
 
     Returns
     -------
@@ -222,15 +232,25 @@ def register(
     scale = {k: _UNIT[k] for k in _FIT}
     # optimise in units of about one degree / two mm, so that L-BFGS's first step is sensible
     x = {k: (params[k].detach() / scale[k]).clone().requires_grad_(True) for k in _FIT}
+    lod = _lv.check_lod(lod, projector.shape)
+    steps = {}
     try:
         for li, f in enumerate(levels_f):
             n0 = len(losses)
-            projector.step = base_step * f if step is None else float(step)
+            g = _coarse(geometry0, f)
+            L = _lv.auto_level(g, projector.shape, projector.spacing, LOD_FRACTION) if lod == "auto" else lod
+            proj = _level_projector(projector, L)
+            steps.setdefault(id(proj), (proj, proj.step))
+            want = base_step * f if step is None else float(step)
+            proj.step = max(want, DEFAULT_STEP * min(proj.spacing)) if step is None else want
+            off = torch.as_tensor(_lv.level_offset(projector.spacing, L), dtype=torch.float64)
             opts = (optimizer, int(per(max_iters, li)), float(per(lr, li)), tol, patience)
-            _fit_level(projector, _coarse(geometry0, f), _pool(tgt, f), f, x, scale, fixed, sim, opts, losses, callback)
+            _fit_level(proj, g, _pool(tgt, f), f, x, scale, fixed, sim, opts, losses, callback, off)
             levels.append((f, len(losses) - n0))
     finally:  # a caller's resident projector gets its own step back, also after an error or Ctrl-C
         projector.step = base_step
+        for proj, s in steps.values():
+            proj.step = s
     params = {k: v.detach() * scale[k] for k, v in x.items()}
     out = Pose(geometry0, **params, **fixed).to_geometry()
     return Registration(
@@ -238,15 +258,44 @@ def register(
     )
 
 
-def _fit_level(projector, g, target, f, x, scale, fixed, sim, opts, losses, callback):
+def _level_projector(projector: RayProjector, L: int) -> RayProjector:
+    """The projector of volume level ``L`` (``projector`` itself at 0), made from level ``L - 1`` once and kept on
+    ``projector``; its frame is the level's (isocentre minus :func:`synxray.carm.levels.level_offset`)."""
+    if L == 0:
+        return projector
+    kept = projector.__dict__.setdefault("_register_levels", {0: projector})
+    for k in range(1, L + 1):
+        if k not in kept:
+            fine = kept[k - 1].mu_host
+            # odd axes are padded by their edge voxel: the rays see the native box, [0, n / 2**k] in level voxels
+            clip = (np.zeros(3), np.asarray(projector.shape, dtype=np.float64) / 2.0**k)
+            kept[k] = RayProjector(
+                mu=_lv.reduce_mean(np.asarray(fine, dtype=np.float32)),
+                spacing=_lv.level_spacing(projector.spacing, k),
+                method=projector.method,
+                device=projector.device,
+                threads=projector.threads,
+                backend=projector.backend,
+                clip=clip,
+            )
+    return kept[L]
+
+
+def _fit_level(projector, g, target, f, x, scale, fixed, sim, opts, losses, callback, offset=None):
     """Fit ``x`` (the fitted pose parameters in optimiser units) at one pyramid level; ``x`` ends at the best
-    loss seen, every loss is appended to ``losses``."""
+    loss seen, every loss is appended to ``losses``.  ``offset`` (mm, CT frame): the level frame's origin, taken
+    off the isocentre before rendering (the callback and ``x`` stay in the CT frame)."""
     best = [math.inf, None]
     n0 = len(losses)
 
     def evaluate():
         cur = Pose(g, **{k: v * scale[k] for k, v in x.items()}, **fixed)
-        loss = 1.0 - sim(render(projector, cur), target)
+        seen = cur
+        if offset is not None and bool((offset != 0).any()):
+            t = cur.tensors()
+            t["isocenter"] = t["isocenter"] - offset
+            seen = Pose(g, **t)
+        loss = 1.0 - sim(render(projector, seen), target)
         val = float(loss.detach())
         losses.append(val)
         if val < best[0]:

@@ -158,3 +158,36 @@ def test_cli_register_errors(tmp_path, phantom, capsys):
         err = capsys.readouterr().err
         assert rc == 2 and msg in err and "Traceback" not in err, err
         assert not (tmp_path / "g.json").exists()
+
+
+def _fine_case():
+    # an 80^3 phantom at 1 mm under 48^2 pixels of 3.5 mm (2.2 mm at the isocentre): volume levels 1 (2 mm)
+    # and 2 (4 mm) fit the coarser pyramid levels
+    shape, spacing = (80, 80, 80), (1.0, 1.0, 1.0)
+    iso = (np.asarray(shape) - 1) / 2 * np.asarray(spacing)
+    true = dataclasses.replace(_truth(), pixel_pitch=(3.5, 3.5), isocenter=tuple(iso + [3.0, -2.0, 4.0]))
+    proj = RayProjector(synxray.head_phantom(shape, hu=True), spacing=spacing, device="cpu")
+    return true, proj, proj.integral(true)
+
+
+@pytest.mark.slow
+def test_register_auto_level_renders_coarse_volume_levels_and_recovers_the_pose():
+    true, proj, target = _fine_case()
+    res = register(None, target, _start(true), projector=proj, scales=(4, 2, 1))
+    assert sorted(proj._register_levels) == [0, 1, 2]  # made once, kept for the next registration
+    rot, dist = pose_error(true, res.geometry)
+    assert rot < 1.0 and dist < 1.0, (rot, dist)
+    with pytest.raises(ValueError, match="lod"):
+        register(None, target, _start(true), projector=proj, lod=9)
+
+
+@pytest.mark.parametrize("lod", [1, 2])
+def test_register_on_a_volume_level_keeps_the_ct_frame(lod):
+    # started at the true pose, a fit on level L stays there: the level's frame is shifted by (2**L - 1) / 2
+    # voxels (0.87 or 2.6 mm), which, left in, would move the fitted isocentre by about that much
+    from synxray.carm.levels import level_offset
+
+    true, proj, target = _fine_case()
+    res = register(None, target, true, projector=proj, scales=(1,), lod=lod)
+    rot, dist = pose_error(true, res.geometry)
+    assert rot < 0.5 and dist < 0.5 * np.linalg.norm(level_offset((1.0, 1.0, 1.0), lod)), (rot, dist)
