@@ -11,6 +11,7 @@ registration is run first and not counted (it pays torch's one-time optimiser im
 Script (the study: success rate, median time per registration and per iteration)::
 
     python bench/bench_register.py [--n 20] [--seed 0] [--out bench/register.json]
+    python bench/bench_register.py --native --n 10 --out bench/register_native.json  # the native CT, lod auto
 
 pytest-benchmark (one registration, the first target)::
 
@@ -70,24 +71,37 @@ def cases(n, seed, shape, spacing):
     return out
 
 
-def study(n=20, seed=0, out=None, similarity="ncc", optimizer="lbfgs"):
+def native_volume():
+    """The example chest CT at its native resolution (512 x 470 x 512, 0.70 mm), HU, and its spacing."""
+    import synxray
+
+    vol = synxray.load_ct(str(synxray.fetch_example("chest-ct-dicom")), view="ap")
+    return np.ascontiguousarray(vol.hu, dtype=np.float32), tuple(vol.spacing)
+
+
+def study(n=20, seed=0, out=None, similarity="ncc", optimizer="lbfgs", native=False, lod="auto"):
     from synxray.carm.rays import RayProjector
     from synxray.carm.registration import pose_error, register
 
-    (hu, sp), (small, sp_small) = volumes()
-    render = RayProjector(hu, spacing=sp, pixel_samples=2)
-    reg = RayProjector(small, spacing=sp_small)
+    if native:  # targets with 2 x 2 rays per pixel from the native CT; the fit on the same CT by its levels
+        hu, sp = native_volume()
+        render = RayProjector(hu, spacing=sp, pixel_samples=2)
+        reg = RayProjector(hu, spacing=sp)
+    else:
+        (hu, sp), (small, sp_small) = volumes()
+        render = RayProjector(hu, spacing=sp, pixel_samples=2)
+        reg = RayProjector(small, spacing=sp_small)
     pairs = cases(n, seed, hu.shape, sp)
     # both volumes share the CT frame (voxel [0, 0, 0] and the far corner voxel coincide); isocentres
     # are compared in it
     targets = [render.integral(t) for t, _ in pairs]
     register(
-        None, targets[0], pairs[0][1], projector=reg, similarity=similarity, optimizer=optimizer, max_iters=3
-    )  # warm-up, not counted
+        None, targets[0], pairs[0][1], projector=reg, similarity=similarity, optimizer=optimizer, max_iters=3, lod=lod
+    )  # warm-up, not counted (it also makes the volume levels, once per projector)
     load = os.getloadavg()
     rows = []
     for (true, start), tgt in zip(pairs, targets):
-        res = register(None, tgt, start, projector=reg, similarity=similarity, optimizer=optimizer)
+        res = register(None, tgt, start, projector=reg, similarity=similarity, optimizer=optimizer, lod=lod)
         rot0, d0 = pose_error(true, start)
         rot, dist = pose_error(true, res.geometry)
         rows.append(
@@ -113,6 +127,8 @@ def study(n=20, seed=0, out=None, similarity="ncc", optimizer="lbfgs"):
     summary = dict(
         n=n,
         seed=seed,
+        volume="native chest CT" if native else "chest CT at 128^3",
+        lod=lod,
         similarity=similarity,
         optimizer=optimizer,
         success_rate=float(np.mean([r["success"] for r in rows])),
@@ -156,5 +172,7 @@ if __name__ == "__main__":
     ap.add_argument("--similarity", default="ncc")
     ap.add_argument("--optimizer", default="lbfgs")
     ap.add_argument("--out", default="bench/register.json")
+    ap.add_argument("--native", action="store_true", help="register on the native chest CT (by its volume levels)")
+    ap.add_argument("--lod", default="auto", help="register's lod: 'auto' or an int level")
     a = ap.parse_args()
-    study(a.n, a.seed, a.out, a.similarity, a.optimizer)
+    study(a.n, a.seed, a.out, a.similarity, a.optimizer, a.native, a.lod if a.lod == "auto" else int(a.lod))
