@@ -530,3 +530,27 @@ def test_dask_local_cluster_and_scheduler_address_give_the_bytes_of_one_worker(l
     two = [a if a != "1" else "2" for a in args]
     assert main(["dataset", "carm", *two, "--scheduler", "local", "-o", str(local)]) == 0
     assert _tree(local) == _tree(labelled)
+
+
+def test_dicom_series_labels(tmp_path):
+    from tests.ct.ct_factory import write_series
+
+    shape = (12, 16, 14)
+    hu = np.full(shape, -1000.0)
+    hu[2:10, 3:13, 2:12] = 40.0
+    lab = np.zeros(shape, np.int16)
+    lab[4:8, 5:11, 4:9] = 5
+    kw = {"dz": SP, "pixel_spacing": (SP, SP)}
+    write_series(tmp_path / "ct", hu, **kw)
+    write_series(tmp_path / "seg", lab, intercept=0.0, series_uid="1.2.826.0.1.3680043.10.2", **kw)
+    np.save(tmp_path / "seg.npy", lab)
+    _, spacing, _, got = load_ct_source(str(tmp_path / "ct"), hu=True)
+    assert got.shape == shape and np.array_equal(got, hu) and tuple(spacing) == (SP, SP, SP)
+    a, b = tmp_path / "a", tmp_path / "b"
+    base = [str(tmp_path / "ct"), "--views", "2", "--size", "24", "--quiet", "--workers", "1"]
+    assert main(["dataset", "carm", *base, "--labels", str(tmp_path / "seg"), "-o", str(a)]) == 0
+    assert main(["dataset", "carm", *base, "--labels", str(tmp_path / "seg.npy"), "-o", str(b)]) == 0
+    ta, tb = _tree(a), _tree(b)
+    assert sorted(k for k in ta if "length_" in k) == ["views/000000/length_5.npy", "views/000001/length_5.npy"]
+    assert all(ta[k] == tb[k] for k in ta if k.startswith("views/"))
+    assert np.load(a / "views/000000/length_5.npy").max() > 4.0
