@@ -72,6 +72,7 @@ def test_plan_is_deterministic_per_seed():
     "kw, match",
     [
         ({"n_views": 0}, "n_views must be an integer"),
+        ({"n_views": 1_000_001}, "n_views must be an integer of at least 1 and at most 1000000"),
         ({"primary": (10, -10)}, "primary has min 10 > max -10"),
         ({"sid": (700, 1200)}, "sdd min 1100 mm is less than sid max 1200"),
         ({"iso_jitter_mm": -1.0}, "iso_jitter_mm"),
