@@ -636,7 +636,7 @@ class _LabelProjector:
     (``method="ray"``): the line length in mm.
     """
 
-    def __init__(self, indicator, spacing, empty_shape=None):
+    def __init__(self, indicator, spacing):
         from synxray.carm import CarmProjector
 
         self.spacing = tuple(float(v) for v in spacing)
@@ -683,6 +683,7 @@ class _MaterialProjector:
         return self.proj.render(geometry).integral.cpu().numpy().astype(np.float32)
 
     def render(self, geometry):
+        """The projector's :class:`~synxray.carm.CarmImage` (``integral``: the length in mm, as a tensor)."""
         return self.proj.render(geometry)
 
 
