@@ -11,8 +11,9 @@ detector unless ``--ct`` / ``--size`` say otherwise:
    model (``attenuation``, ``lut``, ``physics``), on 1 and 2 local worker processes and on a Dask
    ``LocalCluster`` of 2 single-threaded worker processes.  A view is its image plus one mask and line-length
    render per material (4) and its files.  *wall*: views over the whole build (worker start-up, CT load and
-   the resident projectors included); *steady*: views finished after the first task over the time from the
-   first to the last finished task, the rate that scales to a large dataset.
+   the resident projectors included); *steady*: with ``W`` workers, the views of the tasks finished after
+   the ``W``-th over the time from the ``W``-th to the last (every worker started: the rate that scales to
+   a large dataset).
 2. **Online views**: :class:`synxray.datasets.OnlineCarm` in this process, the image only (no masks), batches
    of ``--batch`` poses in one sweep, the first (projector build) excluded.
 3. **SR training from online views**: ``sr train`` with ``data.source=online`` (the default TTSR config:
@@ -53,6 +54,18 @@ def _cpu() -> float:
     )
 
 
+def _drop_caches() -> None:
+    """Free the recipe's per-process projectors: a 1-worker build runs in this process and keeps them
+    (about 5 GB for the native chest CT), which the 2-worker runs beside it would double."""
+    import gc
+
+    from synxray.datasets import carm_plan
+
+    with carm_plan._CACHE_LOCK:
+        carm_plan._CACHE.clear()
+    gc.collect()
+
+
 def recipe(ct: str, model: str, views: int, size: int, out: Path, workers: int, scheduler=None) -> dict:
     """Build ``views`` views of the recipe; the wall and steady rates (module docstring)."""
     from synxray.datasets import build, plan_carm
@@ -63,8 +76,11 @@ def recipe(ct: str, model: str, views: int, size: int, out: Path, workers: int, 
     build(plan, out, workers=workers, scheduler=scheduler, progress=False, on_task=lambda t, n: marks.append((t, n)))
     dt = time.perf_counter() - t0
     info = machine.since(snap)
+    _drop_caches()
     marks.sort()
-    steady = sum(n for _, n in marks[1:]) / (marks[-1][0] - marks[0][0]) if len(marks) >= 2 else float("nan")
+    # steady: from the moment every worker has finished a task (all started) to the last task
+    k = min(workers, len(marks) - 1)
+    steady = sum(n for _, n in marks[k:]) / (marks[-1][0] - marks[k - 1][0]) if len(marks) > k >= 1 else float("nan")
     return {
         "model": model,
         "how": "LocalCluster(2)" if scheduler else f"{workers} worker(s)",
@@ -73,6 +89,7 @@ def recipe(ct: str, model: str, views: int, size: int, out: Path, workers: int, 
         "wall": views / dt,
         "steady": steady,
         "first_task_s": marks[0][0] if marks else float("nan"),
+        "task_done_s": [round(t, 2) for t, _ in marks],
         # children's CPU counts only once they exit (local workers); a Dask cluster's workers are not children
         "cpu_per_view": (_cpu() - c0) / views if not scheduler else float("nan"),
     } | info
@@ -90,6 +107,8 @@ def online(ct: str, model: str, views: int, size: int, batch: int) -> dict:
     for s in range(batch, views + batch, batch):
         ds.render(range(s, min(s + batch, views + batch)))
     dt = time.perf_counter() - t0
+    del ds
+    _drop_caches()
     row = {"model": model, "views": views, "batch": batch, "first_s": first, "seconds": dt, "rate": views / dt}
     return row | machine.since(snap)
 
@@ -144,7 +163,7 @@ def main() -> None:
     ap.add_argument("--ct", default=None, help="CT source (default: the native example chest CT)")
     ap.add_argument("--size", type=int, default=256, help="detector side (default 256)")
     ap.add_argument("--models", default=",".join(MODELS), help="comma-separated models (default all three)")
-    ap.add_argument("--views", default="attenuation=12,lut=4,physics=8", help="recipe views per model")
+    ap.add_argument("--views", default="attenuation=16,lut=8,physics=12", help="recipe views per model")
     ap.add_argument("--online-views", type=int, default=16, help="OnlineCarm views per model (default 16)")
     ap.add_argument("--batch", type=int, default=4, help="OnlineCarm poses per sweep (default 4)")
     ap.add_argument("--sr-steps", type=int, default=3, help="SR training steps (0: skip; default 3)")
