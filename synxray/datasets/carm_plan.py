@@ -178,6 +178,28 @@ def _read_label_file(spec):
     raise ValueError(f"labels {str(spec)!r}: unknown type; give a .nii/.nii.gz, .npy or a DICOM series folder")
 
 
+def _to_isotropic_slices(data, lab_spacing, shape, spacing):
+    """A label map on a CT's native, evenly spaced slices taken to the CT's isotropic slices, nearest slice.
+
+    The CT loader resamples such slices (gap ``g``) to the in-plane spacing ``s``: slice ``k`` of
+    the CT lies at ``k * s / g`` native slices.  When the label map's header says it is on those
+    native slices (same rows, columns and in-plane spacing, ``g > s``, and the CT's slice count is
+    ``floor((n - 1) g / s) + 1``), slice ``k`` of the result is native slice ``floor(k s / g + 0.5)``;
+    otherwise the map is returned as it is.
+    """
+    if lab_spacing is None or data.ndim != 3 or tuple(data.shape) == tuple(int(n) for n in shape):
+        return data, lab_spacing
+    g, s = float(lab_spacing[0]), float(spacing[0])
+    same_plane = tuple(data.shape[1:]) == tuple(int(n) for n in shape[1:]) and np.allclose(
+        lab_spacing[1:], spacing[1:], rtol=1e-3, atol=1e-6
+    )
+    n = data.shape[0]
+    if not (same_plane and g > s * (1 + 1e-6) and n >= 2 and int(math.floor((n - 1) * g / s + 1e-6)) + 1 == shape[0]):
+        return data, lab_spacing
+    k = np.floor(np.arange(int(shape[0])) * s / g + 0.5).astype(np.int64)
+    return data[np.minimum(k, n - 1)], (s, *lab_spacing[1:])
+
+
 def load_labels(spec, shape, spacing, what="labels") -> np.ndarray:
     """An integer label volume checked against its CT: int32 (n, h, w), 0 = no label.
 
@@ -186,7 +208,10 @@ def load_labels(spec, shape, spacing, what="labels") -> np.ndarray:
     spec : str
         NIfTI (``.nii``, ``.nii.gz``; voxel axes (k, j, i) read as (slice, row, column), as the CT
         loader reads a NIfTI CT), ``.npy`` of integers (taken at the CT's spacing), or a DICOM
-        series folder of integer values (a DICOM-SEG-like map, slices as stored).
+        series folder of integer values (a DICOM-SEG-like map, slices as stored).  A NIfTI or
+        DICOM map on the CT's native, evenly spaced slices, which the CT loader resampled to
+        isotropic voxels, is taken to the CT's slices by the nearest slice
+        (:func:`_to_isotropic_slices`).
     shape, spacing : sequence of 3
         The CT as the recipe loads it (voxels; mm per voxel).
     what : str
@@ -206,6 +231,7 @@ def load_labels(spec, shape, spacing, what="labels") -> np.ndarray:
         raise ValueError(f"{what} {str(spec)!r}: dtype {data.dtype} is not numeric; store integer labels")
     if data.dtype.kind == "f" and not (np.isfinite(data).all() and np.array_equal(data, np.rint(data))):
         raise ValueError(f"{what} {str(spec)!r}: the values are not all integers; store an integer label map")
+    data, lab_spacing = _to_isotropic_slices(data, lab_spacing, shape, spacing)
     if tuple(data.shape) != tuple(int(n) for n in shape):
         raise ValueError(
             f"{what} {str(spec)!r}: shape {tuple(data.shape)} differs from the CT's {tuple(int(n) for n in shape)} "

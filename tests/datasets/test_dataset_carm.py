@@ -555,3 +555,30 @@ def test_dicom_series_labels(tmp_path):
     assert sorted(k for k in ta if "length_" in k) == ["views/000000/length_5.npy", "views/000001/length_5.npy"]
     assert all(ta[k] == tb[k] for k in ta if k.startswith("views/"))
     assert np.load(a / "views/000000/length_5.npy").max() > 4.0
+
+
+def test_labels_on_the_native_slices_of_a_resampled_ct(tmp_path):
+    import nibabel as nib
+
+    # 10 slices 2.5 mm apart, 1.25 mm in-plane: the CT loader interpolates 19 slices of 1.25 mm,
+    # slice k at native slice k / 2; the label map stays on the 10 native slices
+    shape = (10, 16, 14)
+    hu = np.full(shape, -1000.0, np.float32)
+    hu[1:9, 2:14, 2:12] = 40.0
+    lab = np.zeros(shape, np.uint8)
+    lab[3:7, 4:12, 3:10] = 2
+    aff = np.diag([SP, SP, 2.5, 1.0])  # NIfTI axes (i, j, k) = (column, row, slice)
+    nib.save(nib.Nifti1Image(np.transpose(hu, (2, 1, 0)), aff), str(tmp_path / "ct.nii.gz"))
+    nib.save(nib.Nifti1Image(np.transpose(lab, (2, 1, 0)), aff), str(tmp_path / "lab.nii.gz"))
+    _, spacing, _, got = load_ct_source(str(tmp_path / "ct.nii.gz"), hu=True)
+    assert got.shape == (19, 16, 14) and tuple(spacing) == (SP, SP, SP)
+    # nearest native slice of CT slice k: floor(k / 2 + 0.5), so native 3..6 are CT slices 5..12
+    on_grid = np.zeros((19, 16, 14), np.uint8)
+    on_grid[5:13, 4:12, 3:10] = 2
+    np.save(tmp_path / "grid.npy", on_grid)
+    base = [str(tmp_path / "ct.nii.gz"), "--views", "2", "--size", "24", "--quiet", "--workers", "1"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["dataset", "carm", *base, "--labels", str(tmp_path / "lab.nii.gz"), "-o", str(a)]) == 0
+    assert main(["dataset", "carm", *base, "--labels", str(tmp_path / "grid.npy"), "-o", str(b)]) == 0
+    ta, tb = _tree(a), _tree(b)
+    assert "views/000001/length_2.npy" in ta and all(ta[k] == tb[k] for k in ta if k.startswith("views/"))
