@@ -11,9 +11,13 @@ halved pixel count; bench/RESULTS.md).
 Times are learned online (:class:`PreviewPolicy`): a running mean per option and detector shape.  An option
 not yet timed is tried when the best option that fits predicts it fits too (its time scaled by pixels and by
 ``level_factor`` per level: 2 for rays, whose samples per pixel halve per level, 8 for a splat, whose voxels
-do); with nothing known to fit, the fastest option timed, or the coarsest untried
+do).  Only the part of the time above the coarsest level's (same detector size, once timed) is scaled by
+levels: that part is the per-pixel cost that no level removes (the lut model's new-pose counts at 256^2 take
+about as long as a whole level-6 view), and scaling it too kept the lut previews on the coarsest level.  With
+nothing known to fit, the fastest option timed, or the coarsest untried
 option after it (at first: the coarsest level at the smallest size).  Options over budget are tried again as
-their estimates decay (3 % a call).
+their estimates decay: 3 % a call, times ``budget / estimate`` for one over budget (a retry of a level-1
+lut preview at four times the budget costs four frames, so it comes four times less often).
 
 :meth:`synxray.carm.CarmProjector.preview` and ``synxray serve`` use this module; so can any caller with its
 own renderer.
@@ -120,11 +124,15 @@ class PreviewPolicy:
             i = ok[0]
             for j in range(i):  # better options once over budget: retried as their estimates decay
                 if est(options[j]) is not None:
-                    self.timing[(det, options[j])] = DECAY * est(options[j])
+                    e = est(options[j])  # far over budget decays slower: a retry costs its whole time
+                    self.timing[(det, options[j])] = DECAY ** min(1.0, budget_s / e) * e
             (Li, fi), ti = options[i], est(options[i])
+            coarsest = max(L for L, _ in options)
+            fixed = min(est((coarsest, fi)) or 0.0, ti)  # the time no level removes, at option i's size
             for j in range(i):  # the best untried option that the fitting one predicts to fit
                 Lj, fj = options[j]
-                if est(options[j]) is None and ti * (fi / fj) ** 2 * self.level_factor ** (Li - Lj) <= budget_s:
+                pred = (fi / fj) ** 2 * (fixed + (ti - fixed) * self.level_factor ** (Li - Lj))
+                if est(options[j]) is None and pred <= budget_s:
                     return options[j]
             return options[i]
         # nothing known to fit: the fastest option timed, or an untried one after it (coarser or smaller)

@@ -54,3 +54,30 @@ def test_a_preview_never_renders_the_native_level_when_a_coarser_one_exists(mode
         assert pv.level >= 1 and not pv.final
     tiny = CarmProjector(hu[:, :2, :2], model=model, backend="numba")
     assert tiny.max_level == 0 and tiny.preview(g, budget_s=30.0).level == 0
+
+
+def test_the_time_of_the_coarsest_level_is_not_scaled_by_levels():
+    # a lut preview whose every level costs about the same (the new-pose counts dominate: 28 ms at the coarsest
+    # level 3, 30 ms at level 2) may try level 1: only the 2 ms above the coarsest level's time scale by 8
+    pol = PreviewPolicy(8.0)
+    det = (256, 256)
+    opts = preview_options(1, 3, det)
+    pol.timing = {(det, (3, 1)): 0.028, (det, (2, 1)): 0.030}
+    assert pol.choose(opts, det, 0.05) == (1, 1)  # 0.028 + 0.002 * 8 = 0.044 fits 0.05
+    assert pol.choose(opts, det, 0.04) == (1, 2)  # 0.044 does not fit 0.04; level 1 at 128^2 (0.011) does
+    # without a timed coarsest level the whole time scales, as before
+    pol.timing = {(det, (2, 1)): 0.030}
+    assert pol.choose(opts, det, 0.05) == (2, 1)
+
+
+def test_an_option_far_over_budget_decays_slower():
+    # each call decays the better over-budget estimates: 3 % for one just over, less the further over it is
+    from synxray.carm.preview import DECAY
+
+    pol = PreviewPolicy(8.0)
+    det = (256, 256)
+    opts = [(1, 1), (2, 1), (3, 1)]
+    pol.timing = {(det, (1, 1)): 0.140, (det, (2, 1)): 0.036, (det, (3, 1)): 0.020}
+    assert pol.choose(opts, det, 0.035) == (3, 1)
+    assert pol.estimate(det, (2, 1)) == pytest.approx(0.036 * DECAY ** (0.035 / 0.036))
+    assert pol.estimate(det, (1, 1)) == pytest.approx(0.140 * DECAY**0.25)
