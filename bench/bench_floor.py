@@ -10,7 +10,8 @@ volume: the time to stream it from memory once.  Then, per model and method at i
 backend and level, a resident ``CarmProjector`` renders ``--poses`` new poses (each unseen: the lut counts
 are cold) at each detector size; the median is reported in ms and in floors.  Per-sample cost of the ray
 methods: ns per (ray, slice of the dominant axis) per core, from the median and the rays' slab counts.
-Also a one-shot ``render_carm`` of a raw volume at its defaults (the build included).
+Also a one-shot ``render_carm`` of a raw volume at its defaults (the build included), and at the 256^2 poses
+the gray-level error (images clipped to 0..255) of the lut default against its exact splat (``counts="exact"``).
 """
 
 from __future__ import annotations
@@ -123,6 +124,20 @@ def main(argv=None):
                         f"{row['floors']:6.2f} floors {row.get('ns_per_sample_core', '')}",
                         flush=True,
                     )
+    if 256 in args.sizes:  # the lut default against the exact splat (counts="exact"), at the 256^2 poses timed
+        pitch = default_pitch(shape, sp, 256, 750.0, 1200.0)
+        fast = CarmProjector(pv, model="lut", backend="numba")
+        exact = CarmProjector(pv, model="lut", backend="numba", counts="exact")
+        acc = []
+        for p, s in poses(args.poses, seed=256):
+            g = Geometry(detector_shape=(256, 256), pixel_pitch=(pitch, pitch), primary=p, secondary=s)
+            a = np.clip(fast.render(g).image.cpu().numpy().astype(np.float64), 0, 255)
+            b = np.clip(exact.render(g).image.cpu().numpy().astype(np.float64), 0, 255)
+            acc.append(dict(pose=(round(p, 2), round(s, 2)), gray_rmse=float(np.sqrt(((a - b) ** 2).mean())),
+                            gray_max=float(np.abs(a - b).max())))  # fmt: skip
+            print(f"lut default vs exact splat at {acc[-1]['pose']}: RMSE {acc[-1]['gray_rmse']:.4f}, "
+                  f"max {acc[-1]['gray_max']:.3f} gray levels", flush=True)  # fmt: skip
+        out["lut_default_vs_exact"] = acc
     for cname in ("attenuation joseph (default)", "lut area splat, box counts (default)"):
         g = Geometry(
             detector_shape=(256, 256), pixel_pitch=(default_pitch(shape, sp, 256, 750.0, 1200.0),) * 2, primary=21.0
