@@ -180,15 +180,18 @@ def test_every_verdict_follows_the_rule_and_says_what_was_tested():
         if not numeric:
             assert m.group(1) == "not tested", f"{row[0]}: nothing measured, so the verdict must be 'not tested'"
             continue
-        # the verdict reads the longest budget measured: the first measured column (1000 steps, then 200)
+        # the verdict reads the longest budget measured: the first measured column (1000 steps, then 200),
+        # at the CSV's precision (a bound printed +0.000 may be above 0)
         i, cell = numeric[0]
         thesis = float(_THESIS.match(row[1]).group(1))
-        want = _rule(thesis, float(cell.group(2)), float(cell.group(3)))
+        kernel, arm, base = _CLAIM.match(row[0]).groups()
+        r = _stats(cols[i])[(kernel, arm, base)]
+        want = _rule(thesis, float(r["ci_lo"]), float(r["ci_hi"]))
         assert m.group(1) == want, f"{row[0]}: verdict {m.group(1)!r}, the rule on {header[i]} gives {want!r}"
         assert re.search(r"\d+ steps", verdict), f"{row[0]}: the verdict does not name the budget it tested"
         pct = re.search(r"(\d+)% of the thesis", verdict)
         if pct:
-            assert int(pct.group(1)) == round(100 * float(cell.group(1)) / thesis), f"{row[0]}: {pct.group(0)}"
+            assert int(pct.group(1)) == round(100 * float(r["diff"]) / thesis), f"{row[0]}: {pct.group(0)}"
 
 
 def test_absolute_psnr_table_is_the_1000_step_means():
