@@ -21,7 +21,7 @@ from synxray.sr.data import make_sample
 from synxray.sr.metrics import METRICS, all_metrics, to_uint8
 from synxray.sr.train import load_checkpoint, resolve_device
 
-__all__ = ["load_model", "evaluate", "write_table", "save_panels", "infer", "infer_memory"]
+__all__ = ["load_model", "evaluate", "write_table", "save_panels", "infer", "infer_memory", "infer_tiles"]
 
 
 def _checkpoint_network(path, ck) -> dict:
@@ -143,12 +143,18 @@ def _check_state(path, meta_net, state) -> None:
 def load_model(path, device="cpu"):
     """Network from a training checkpoint, in eval mode on ``device``; returns ``(net, config)``.
 
+    ``path=None`` loads the shipped default model (:func:`sr.pretrained.load_default`, its
+    file's sha256 checked; ``config`` is then ``{"name", "network"}`` only).
     The config is checked before anything is allocated: the network is first
     built on PyTorch's ``meta`` device (no memory) and its parameter names and
     shapes compared with the stored weights.  Paths inside the config
     (``network.vgg19_weights``) are ignored: a checkpoint never picks the files
     that are read.
     """
+    if path is None:
+        from synxray.sr.pretrained import load_default
+
+        return load_default(device)
     device = resolve_device(device) if isinstance(device, str) else device
     ck = load_checkpoint(path, "cpu")
     if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
@@ -344,24 +350,76 @@ def infer_memory(lr_shape, ref_shape, chunk: int | None = 1024) -> float:
     return 3072.0 * P + 768.0 * Pr + 9216.0 * (L + Lr) + 4.0 * Lr * block
 
 
+def infer_tiles(lr_shape, tile: int | None = 128, overlap: int = 16) -> list[tuple[slice, slice, slice, slice]]:
+    """Tiles of an LR image for :func:`infer`: ``[(rows, cols, out_rows, out_cols), ...]`` in raster order.
+
+    The LR image is cut into cores of ``tile x tile`` pixels (smaller at the right and
+    bottom edges); each core is processed with ``overlap`` more LR pixels on every side
+    (clipped at the image border) and only the core's x4 region is kept.  ``rows``/``cols``
+    slice the padded tile out of the LR image, ``out_rows``/``out_cols`` the core out of the
+    tile's x4 output.  ``tile=None``, or an image no larger than ``tile``, is one tile.
+    """
+    h, w = (int(v) for v in lr_shape)
+    if tile is None or (h <= tile and w <= tile):
+        return [(slice(0, h), slice(0, w), slice(0, 4 * h), slice(0, 4 * w))]
+    out = []
+    for y in range(0, h, tile):
+        for x in range(0, w, tile):
+            y0, x0 = max(0, y - overlap), max(0, x - overlap)
+            y1, x1 = min(h, y + tile + overlap), min(w, x + tile + overlap)
+            cy, cx = min(h, y + tile) - y, min(w, x + tile) - x
+            out.append(
+                (
+                    slice(y0, y1),
+                    slice(x0, x1),
+                    slice(4 * (y - y0), 4 * (y - y0 + cy)),
+                    slice(4 * (x - x0), 4 * (x - x0 + cx)),
+                )
+            )
+    return out
+
+
 @torch.no_grad()
-def infer(net, lr8: np.ndarray, ref8: np.ndarray, device="cpu") -> np.ndarray:
+def infer(
+    net, lr8: np.ndarray, ref8: np.ndarray, device="cpu", tile: int | None = 128, overlap: int = 16, progress=None
+) -> np.ndarray:
     """SR uint8 (4h, 4w) of a uint8 LR (h, w) with a uint8 reference (Hr, Wr), sides multiples of 4.
 
-    ``LR_sr`` and ``Ref_sr`` are made with PIL bicubic as in training.
+    ``LR_sr`` and ``Ref_sr`` are made with PIL bicubic as in training.  An LR image larger
+    than ``tile`` pixels on a side is processed in tiles (:func:`infer_tiles`) with
+    ``overlap`` LR pixels of context on each side, which bounds the memory; the result
+    then differs slightly from one whole-image pass (RCAN's channel attention averages over
+    its input, TTSR searches the whole reference for every tile).  ``tile=None`` is one pass.
+    The memory of the largest tile (:func:`infer_memory`) is checked before any allocation.
+
+    Parameters
+    ----------
+    progress : callable, optional
+        Called as ``progress(done, total)`` after each tile.
     """
     if ref8.shape[0] % 4 or ref8.shape[1] % 4:
         raise ValueError(f"reference sides must be multiples of 4, got {ref8.shape}")
     from synxray._shared.memory import check_memory
 
     h, w = lr8.shape[:2]
+    tiles = infer_tiles((h, w), tile, overlap)
+    th = max(t[0].stop - t[0].start for t in tiles)
+    tw = max(t[1].stop - t[1].start for t in tiles)
     check_memory(
-        infer_memory(lr8.shape[:2], ref8.shape[:2], getattr(net, "chunk", 1024)),
-        f"super-resolving a {h} rows x {w} columns LR image with a {ref8.shape[0]} x {ref8.shape[1]} reference",
+        infer_memory((th, tw), ref8.shape[:2], getattr(net, "chunk", 1024)) + 16.0 * h * w,
+        f"super-resolving a {h} rows x {w} columns LR image with a {ref8.shape[0]} x {ref8.shape[1]} reference"
+        + (f" in {len(tiles)} tiles of {th} x {tw}" if len(tiles) > 1 else ""),
         "crop the LR image (and the reference) into smaller tiles, or set SYNXRAY_MEMORY_LIMIT",
     )
-    hr_shape = (lr8.shape[0] * 4, lr8.shape[1] * 4)
-    dummy = np.zeros(hr_shape, np.uint8)
-    s = make_sample(dummy, ref8, lr8=lr8)  # HR unused; LR_sr = PIL bicubic of lr8
     device = resolve_device(device) if isinstance(device, str) else device
-    return predict(net, s, device)
+    out = np.empty((4 * h, 4 * w), np.uint8)
+    for i, (rs, cs, ors, ocs) in enumerate(tiles):
+        part = np.ascontiguousarray(lr8[rs, cs])
+        dummy = np.zeros((4 * part.shape[0], 4 * part.shape[1]), np.uint8)
+        s = make_sample(dummy, ref8, lr8=part)  # HR unused; LR_sr = PIL bicubic of the tile
+        sr = predict(net, s, device)
+        y, x = 4 * rs.start, 4 * cs.start  # the tile's origin in the output
+        out[y + ors.start : y + ors.stop, x + ocs.start : x + ocs.stop] = sr[ors, ocs]
+        if progress is not None:
+            progress(i + 1, len(tiles))
+    return out

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from synxray.commands import UsageError
+from synxray.degrade import KERNELS
 
 
 def add_parser(sub) -> None:
@@ -43,12 +44,51 @@ def add_parser(sub) -> None:
     e.add_argument("--panels", type=int, default=3, help="test images in the PNG panels (default 3; 0: none)")
     e.add_argument("--device", default="auto", help="torch device (default: cuda if present, else cpu)")
     e.set_defaults(func=run_eval)
-    i = s.add_parser("infer", help="super-resolve one LR image with a reference")
-    i.add_argument(
-        "--checkpoint", required=True, help="checkpoint .pt written by 'synxray sr train' (last.pt or best.pt)"
+    i = s.add_parser(
+        "infer",
+        help="super-resolve an image x4 (the shipped default model, or a trained checkpoint)",
+        description="Super-resolve IMAGE x4.  Without --checkpoint the shipped default model is used "
+        "(a small RCAN trained on views of the example chest CT, sr/pretrained.py).  With --degrade "
+        "KERNEL, IMAGE is the high-resolution image: it is reduced x4 with KERNEL, super-resolved, and a "
+        "panel LR | bicubic | SR | HR with each one's PSNR/SSIM against HR is written beside -o.",
     )
-    i.add_argument("--lr", required=True, help="LR image (8-bit gray or converted to gray)")
-    i.add_argument("--ref", help="reference image, sides multiples of 4 (needed by TTSR models)")
+    i.add_argument(
+        "image",
+        nargs="?",
+        help="input image, the LR (or the HR with --degrade): PNG, TIFF, JPEG or a DICOM radiograph, "
+        "read as 8-bit gray as 'synxray dataset xray' reads radiographs",
+    )
+    i.add_argument("--lr", help="the LR input image (the older spelling of IMAGE; not with --degrade)")
+    i.add_argument(
+        "--checkpoint",
+        default=None,
+        help="checkpoint .pt written by 'synxray sr train' (last.pt or best.pt); default: the shipped default model",
+    )
+    i.add_argument(
+        "--ref",
+        help="reference image, sides multiples of 4, for reference-based (TTSR) models; default: the nearest "
+        "bundled reference view (largest correlation of 32x32 thumbnails)",
+    )
+    i.add_argument(
+        "--degrade",
+        metavar="KERNEL",
+        choices=KERNELS,
+        help=f"IMAGE is HR: make its LR x4 with KERNEL ({', '.join(KERNELS)}), super-resolve it and write the "
+        "panel <output name>_panel.png; sides are cropped to multiples of 4",
+    )
+    i.add_argument(
+        "--size",
+        type=int,
+        default=None,
+        help="resize IMAGE to N x N first (PIL bicubic, as 'synxray dataset xray' does), e.g. 512",
+    )
+    i.add_argument(
+        "--tile",
+        type=int,
+        default=128,
+        help="process the LR image in tiles of this side (with 16 pixels of overlap) to bound memory and "
+        "report progress; 0: one pass (default 128)",
+    )
     i.add_argument(
         "-o",
         "--output",
@@ -194,24 +234,84 @@ def run_eval(args) -> int:
     return 0
 
 
+def _read_input(path) -> np.ndarray:
+    """IMAGE as 8-bit gray, read as ``synxray dataset xray`` reads radiographs (DICOM windowed, bone bright)."""
+    if not Path(path).is_file():
+        raise UsageError(f"image {path} not found")
+    from synxray.datasets.sources import read_radiograph
+
+    return read_radiograph(path)
+
+
+def _infer_input(args) -> str:
+    """The input path from IMAGE or --lr, refusing both, neither, or --lr with --degrade."""
+    if args.image is not None and args.lr is not None:
+        raise UsageError("give the input once: IMAGE or --lr, not both")
+    if args.image is None and args.lr is None:
+        raise UsageError("no input image: synxray sr infer IMAGE -o OUT (IMAGE is LR, or HR with --degrade KERNEL)")
+    if args.lr is not None and args.degrade is not None:
+        raise UsageError("--degrade makes the LR from an HR image: pass it as IMAGE, not --lr")
+    if args.size is not None and not 16 <= args.size <= 16384:
+        raise UsageError(f"--size must be a side of 16 to 16384 pixels, got {args.size}")
+    if args.tile != 0 and not 16 <= args.tile <= 4096:
+        raise UsageError(f"--tile must be 0 (one pass) or 16 to 4096 LR pixels, got {args.tile}")
+    return args.image if args.image is not None else args.lr
+
+
 def run_infer(args) -> int:
     from synxray._shared.atomic import check_target
-    from synxray.sr.evaluate import infer, load_model
+    from synxray._shared.progress import Progress
+    from synxray.degrade import downscale, resize
+    from synxray.sr.evaluate import infer, infer_tiles, load_model
 
     _logging()
-    _output_format(args.output)
-    check_target(args.output, "-o")  # a folder, device or link out of the folder: refused before inference
-    net, _ = load_model(args.checkpoint, args.device)
-    lr8 = _read_gray(args.lr)
-    if args.ref is None:
-        if getattr(net, "uses_ref", False):
-            raise UsageError("this model is reference-based: pass --ref IMG")
-        ref8 = np.zeros((4, 4), np.uint8)
-    else:
-        ref8 = _read_gray(args.ref)
+    src = _infer_input(args)
     fmt = _output_format(args.output)
+    check_target(args.output, "-o")  # a folder, device or link out of the folder: refused before inference
+    out = Path(args.output)
+    panel_path = out.with_name(out.stem + "_panel.png") if args.degrade else None
+    if panel_path is not None:
+        check_target(panel_path, "the panel")
+    img8 = _read_input(src)
+    if args.size is not None:
+        img8 = resize(img8, (args.size, args.size), "pil_bicubic")
+    hr8 = None
+    if args.degrade:
+        h, w = img8.shape[0] // 4 * 4, img8.shape[1] // 4 * 4
+        if min(h, w) < 16:
+            raise UsageError(f"--degrade needs an image of at least 16 x 16 pixels, {src} has {img8.shape}")
+        hr8 = np.ascontiguousarray(img8[:h, :w])
+        lr8 = downscale(hr8, args.degrade, 4)
+    else:
+        lr8 = img8
+    net, cfg = load_model(args.checkpoint, args.device)
+    name = str(cfg.get("name", "model"))
+    if args.ref is not None:
+        ref8 = _read_gray(args.ref)
+    elif getattr(net, "uses_ref", False):
+        from synxray.sr.pretrained import pick_reference
+
+        ref_name, ref8 = pick_reference(lr8)
+        print(
+            f"reference: bundled view {ref_name} (nearest by thumbnail correlation; --ref overrides)", file=sys.stderr
+        )
+    else:
+        ref8 = np.zeros((4, 4), np.uint8)
+    tile = args.tile or None
+    n_tiles = len(infer_tiles(lr8.shape, tile))
+    bar = Progress(n_tiles, "sr infer", "tile", file=sys.stderr, enabled=n_tiles > 1)
     t0 = time.perf_counter()
-    sr8 = infer(net, lr8, ref8, args.device)
+
+    def tick(done, total):
+        bar.update(1)
+        if done == 1 and total > 1:
+            per = time.perf_counter() - t0
+            bar.write(f"estimated time: {per * (total - 1):.0f} s more for {total - 1} tiles ({per:.1f} s per tile)")
+
+    try:
+        sr8 = infer(net, lr8, ref8, args.device, tile=tile, progress=tick)
+    finally:
+        bar.close()
     dt = time.perf_counter() - t0
     if fmt == "npy":
         from synxray._shared.atomic import write_npy
@@ -221,8 +321,32 @@ def run_infer(args) -> int:
         from synxray._shared.atomic import write_image
 
         write_image(args.output, sr8, fmt)
-    print(f"wrote {args.output} ({sr8.shape[0]}x{sr8.shape[1]}, {fmt}) in {dt:.2f} s")
+    print(f"wrote {args.output} ({sr8.shape[0]}x{sr8.shape[1]}, {fmt}, {name}) in {dt:.2f} s")
+    if hr8 is not None:
+        _write_panel(panel_path, hr8, lr8, sr8, args.degrade, name)
     return 0
+
+
+def _write_panel(path, hr8, lr8, sr8, kernel, name) -> None:
+    """The panel LR | bicubic | SR | HR, each labelled with its PSNR/SSIM against HR, and the same figures printed."""
+    from synxray.degrade import resize
+    from synxray.sr.metrics import psnr, ssim
+    from synxray.sr.plot import panel
+
+    lr_big = np.kron(lr8, np.ones((4, 4), np.uint8))  # the LR's pixels, enlarged
+    bic8 = resize(lr8, hr8.shape, "pil_bicubic")
+    cols = []
+    scores = {}
+    for label, im in ((f"LR ({kernel})", lr_big), ("bicubic", bic8), (f"SR ({name})", sr8)):
+        p, s = psnr(im, hr8), ssim(im, hr8)
+        scores[label] = (p, s)
+        cols.append((f"{label}  {p:.2f} dB / {s:.4f}", im))
+        print(f"{label}: PSNR {p:.3f} dB, SSIM {s:.4f} (against HR)")
+    cols.append(("HR", hr8))
+    d = scores[f"SR ({name})"][0] - scores["bicubic"][0]
+    print(f"SR - bicubic: {d:+.3f} dB PSNR, {scores[f'SR ({name})'][1] - scores['bicubic'][1]:+.4f} SSIM")
+    panel(path, [cols])
+    print(f"wrote {path} (LR | bicubic | SR | HR; PSNR/SSIM against HR, skimage, data range 255)")
 
 
 _FORMATS = {".png": "PNG", ".tif": "TIFF", ".tiff": "TIFF", ".jpg": "JPEG", ".jpeg": "JPEG", ".npy": "npy"}

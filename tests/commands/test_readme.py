@@ -292,7 +292,7 @@ def _io(argv, args):
         if args.data != "rendered":
             ins.append(args.data)
     elif sub == "sr infer":
-        ins += [args.checkpoint, args.lr] + ([args.ref] if args.ref else [])
+        ins += [p for p in (args.checkpoint, args.image, args.lr, args.ref) if p]  # no --checkpoint: the shipped model
     return ins, outs
 
 

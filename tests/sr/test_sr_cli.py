@@ -191,8 +191,9 @@ def test_infer_errors(trained, tmp_path, capsys):
     ck = str(trained / "run" / "last.pt")
     lr = trained / "lr2.png"
     Image.fromarray(np.zeros((8, 8), np.uint8)).save(lr)
-    assert main(["sr", "infer", "--checkpoint", ck, "--lr", str(lr), "-o", str(tmp_path / "o.png")]) == 2
-    assert "pass --ref" in capsys.readouterr().err
+    # no --ref: a reference-based model takes the nearest bundled view (tests/sr/test_infer.py)
+    assert main(["sr", "infer", "--checkpoint", ck, "--lr", str(lr), "-o", str(tmp_path / "o.png")]) == 0
+    assert "bundled view" in capsys.readouterr().err
     assert (
         main(
             [
