@@ -213,7 +213,59 @@ def _axes(shape, strides, a):
 
 
 @nb.njit(inline="always", nogil=True, cache=True)
-def _setup(mu, shape, strides, inv_s, poses, v, rr, cc, lo, hi):
+def _cell_exit(u, d, i, gb):
+    # parameter where the ray leaves cell i of one axis (from the index: no accumulated rounding)
+    if d > 0.0:
+        return ((i + 1) * gb - u) / d
+    if d < 0.0:
+        return (i * gb - u) / d
+    return np.inf
+
+
+@nb.njit(inline="always", nogil=True, cache=True)
+def _occupied(u0, u1, u2, d0, d1, d2, m0, m1, grid, gb):
+    """The part ``[e0, e1]`` of ``[m0, m1]`` from the entry of the first cell of the max-mu grid whose value is
+    > 0 to the exit of the last one (``e1 <= e0``: none).  A sample outside it lies in a zero cell and reads
+    only zeros (the grid's one-voxel apron, :func:`synxray.kernels.ray_warp.skip_grid`)."""
+    g0, g1, g2 = grid.shape
+    fgb = float(gb)
+    tm = m0 + 1e-9 * (m1 - m0)  # the cell the ray is in just after m0 (m0 may lie on a cell plane)
+    i = min(max(int(math.floor((u0 + tm * d0) / fgb)), 0), g0 - 1)
+    j = min(max(int(math.floor((u1 + tm * d1) / fgb)), 0), g1 - 1)
+    k = min(max(int(math.floor((u2 + tm * d2) / fgb)), 0), g2 - 1)
+    si, sj, sk = (1 if d0 > 0 else -1), (1 if d1 > 0 else -1), (1 if d2 > 0 else -1)
+    ti, tj, tk = _cell_exit(u0, d0, i, fgb), _cell_exit(u1, d1, j, fgb), _cell_exit(u2, d2, k, fgb)
+    e0, e1 = m1, m0
+    t = m0
+    for _ in range(g0 + g1 + g2 + 3):
+        tn = min(ti, min(tj, tk), m1)
+        if grid[i, j, k] > 0.0:
+            if e0 > e1:
+                e0 = t
+            e1 = tn
+        if tn >= m1:
+            break
+        t = tn
+        if ti <= tj and ti <= tk:
+            i += si
+            if i < 0 or i >= g0:
+                break
+            ti = _cell_exit(u0, d0, i, fgb)
+        elif tj <= tk:
+            j += sj
+            if j < 0 or j >= g1:
+                break
+            tj = _cell_exit(u1, d1, j, fgb)
+        else:
+            k += sk
+            if k < 0 or k >= g2:
+                break
+            tk = _cell_exit(u2, d2, k, fgb)
+    return e0, e1
+
+
+@nb.njit(inline="always", nogil=True, cache=True)
+def _setup(mu, shape, strides, inv_s, poses, v, rr, cc, lo, hi, grid, gb):
     """One ray's plan: (end-slab sum, axis a, inner slabs ka..kb-1, float32 start and step of (qb, qc),
     1/|u_d,a|, the inner slabs f0..f1-1 where no clamp binds)."""
     f0 = np.float32(0.0)
@@ -231,8 +283,10 @@ def _setup(mu, shape, strides, inv_s, poses, v, rr, cc, lo, hi):
     m0, m1 = _chord(u0, u1, u2, d0, d1, d2, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
     m0 = max(m0, t0)
     m1 = min(m1, t1)
+    if gb > 0 and t1 > t0 and m1 > m0:
+        m0, m1 = _occupied(u0, u1, u2, d0, d1, d2, m0, m1, grid, gb)
     if not (t1 > t0 and m1 > m0):
-        return 0.0, 0, 0, 0, f0, f0, f0, f0, 0.0, 0, 0
+        return 0.0, 0, 0, 0, f0, f0, f0, f0, 0.0, 0, 0, 0
     # dominant axis a (ties: the lower axis), the others b < c
     if abs(d0) >= abs(d1) and abs(d0) >= abs(d2):
         a = 0
@@ -257,40 +311,47 @@ def _setup(mu, shape, strides, inv_s, poses, v, rr, cc, lo, hi):
         acc += _end(mu, kf0, ua, da, ub, db, uc, dc, t0, t1, sa, hb, hc, mb, mc, sb, sc, ob, oc)
     if kf1 > kf0 and km1 == kf1:
         acc += _end(mu, kf1, ua, da, ub, db, uc, dc, t0, t1, sa, hb, hc, mb, mc, sb, sc, ob, oc)
-    ka = max(km0, kf0 + 1)
+    # positions start at the chord's first inner slab whatever the clip, so that a clip changes which samples
+    # are taken, never their float32 values
+    first = kf0 + 1
+    ka = max(km0, first)
     kb = max(min(km1, kf1 - 1) + 1, ka)
-    tk = (ka + 0.5 - ua) / da
+    tk = (first + 0.5 - ua) / da
     qb0 = np.float32(ub + tk * db - 0.5)
     qc0 = np.float32(uc + tk * dc - 0.5)
     eb = np.float32(db / da)
     ec = np.float32(dc / da)
-    b0, b1 = _inside(np.float64(qb0), np.float64(eb), np.float64(hb), kb - ka)
-    c0, c1 = _inside(np.float64(qc0), np.float64(ec), np.float64(hc), kb - ka)
-    f0 = ka + max(b0, c0)
-    f1 = max(ka + min(b1, c1), f0)
-    return acc, a, ka, kb, qb0, qc0, eb, ec, 1.0 / abs(da), f0, f1
+    b0, b1 = _inside(np.float64(qb0), np.float64(eb), np.float64(hb), max(kb - first, 0))
+    c0, c1 = _inside(np.float64(qc0), np.float64(ec), np.float64(hc), max(kb - first, 0))
+    f0 = first + max(b0, c0)
+    f1 = max(first + min(b1, c1), f0)
+    return acc, a, ka, kb, qb0, qc0, eb, ec, 1.0 / abs(da), f0, f1, first
 
 
 @nb.njit(inline="always", nogil=True, cache=True)
-def _ray(mu, shape, strides, inv_s, poses, v, rr, cc, lo, hi):
+def _ray(mu, shape, strides, inv_s, poses, v, rr, cc, lo, hi, grid, gb):
     # one ray in pixel order (the reference order of the tiled kernel: the same sums, bit for bit)
-    acc, a, ka, kb, qb0, qc0, eb, ec, w, f0, f1 = _setup(mu, shape, strides, inv_s, poses, v, rr, cc, lo, hi)
+    acc, a, ka, kb, qb0, qc0, eb, ec, w, f0, f1, first = _setup(
+        mu, shape, strides, inv_s, poses, v, rr, cc, lo, hi, grid, gb
+    )
     sa, sb, sc, ob, oc, hb, hc, mb, mc = _axes(shape, strides, a)
-    s = _march(mu, ka, kb, ka, f0, f1, qb0, qc0, eb, ec, np.float32(0.0), sa, sb, sc, ob, oc, hb, hc, mb, mc)
+    s = _march(mu, ka, kb, first, f0, f1, qb0, qc0, eb, ec, np.float32(0.0), sa, sb, sc, ob, oc, hb, hc, mb, mc)
     return acc + np.float64(s) * w
 
 
 @nb.njit(parallel=True, nogil=True, cache=True)
-def _integrate_rays(mu, shape, strides, inv_s, poses, H, W, lo, hi, out):
+def _integrate_rays(mu, shape, strides, inv_s, poses, H, W, lo, hi, grid, gb, out):
     for row in nb.prange(poses.shape[0] * H):
         v = row // H
         r = row - v * H
         for c in range(W):
-            out[row * W + c] = np.float32(_ray(mu, shape, strides, inv_s, poses, v, float(r), float(c), lo, hi))
+            out[row * W + c] = np.float32(
+                _ray(mu, shape, strides, inv_s, poses, v, float(r), float(c), lo, hi, grid, gb)
+            )
 
 
 @nb.njit(parallel=True, nogil=True, cache=True)
-def _integrate_tiles(mu, shape, strides, inv_s, poses, H, W, lo, hi, out, tr, tc, kblock):
+def _integrate_tiles(mu, shape, strides, inv_s, poses, H, W, lo, hi, grid, gb, out, tr, tc, kblock):
     # one tr x tc block of pixels per iteration: every ray planned first, then the tile's slabs
     # visited in storage order, kblock slabs at a time, each ray taking its samples in that block
     ntr = (H + tr - 1) // tr
@@ -314,11 +375,12 @@ def _integrate_tiles(mu, shape, strides, inv_s, poses, H, W, lo, hi, out, tr, tc
         sums = np.zeros(n, np.float32)
         f0 = np.empty(n, np.int64)
         f1 = np.empty(n, np.int64)
+        first = np.empty(n, np.int64)
         for j in range(n):
             rr = float(r0 + j // tw)
             cc = float(c0 + j % tw)
-            ends[j], axis[j], ka[j], kb[j], qb[j], qc[j], eb[j], ec[j], weight[j], f0[j], f1[j] = _setup(
-                mu, shape, strides, inv_s, poses, v, rr, cc, lo, hi
+            ends[j], axis[j], ka[j], kb[j], qb[j], qc[j], eb[j], ec[j], weight[j], f0[j], f1[j], first[j] = _setup(
+                mu, shape, strides, inv_s, poses, v, rr, cc, lo, hi, grid, gb
             )
         members = np.empty(n, np.int64)
         for a in range(3):
@@ -336,7 +398,7 @@ def _integrate_tiles(mu, shape, strides, inv_s, poses, H, W, lo, hi, out, tr, tc
                 for i in range(m):
                     j = members[i]
                     sums[j] = _march(
-                        mu, max(k0, ka[j]), min(k0 + kblock, kb[j]), ka[j], f0[j], f1[j], qb[j], qc[j], eb[j], ec[j],
+                        mu, max(k0, ka[j]), min(k0 + kblock, kb[j]), first[j], f0[j], f1[j], qb[j], qc[j], eb[j], ec[j],
                         sums[j], sa, sb, sc, ob, oc, hb, hc, mb, mc,
                     )  # fmt: skip
         base = v * H * W + r0 * W + c0
@@ -406,7 +468,9 @@ def check_arguments(spacing, poses, detector_shape, box):
     return sp, poses, (H, W), lo, hi
 
 
-def integrate_poses(mu, spacing, poses, detector_shape, box, out, threads=None, order="tiles", tile=None) -> None:
+def integrate_poses(
+    mu, spacing, poses, detector_shape, box, out, threads=None, order="tiles", tile=None, grid=None, block=0
+) -> None:
     """Joseph line-integral images ``int mu ds`` of ``V`` views, rays made per pixel from a pose table.
 
     Parameters
@@ -436,6 +500,12 @@ def integrate_poses(mu, spacing, poses, detector_shape, box, out, threads=None, 
     tile : (int, int), optional
         ``"tiles"``: the tile ``(rows, columns)``; default :func:`tile_shape` of
         the first view (any tile gives the same image).
+    grid, block : ndarray float32 (G0, G1, G2), int
+        The max-mu grid of ``mu`` in cells of ``block`` voxels
+        (:func:`synxray.kernels.ray_warp.skip_grid`); each ray's slabs are then
+        clipped to the span from its first to its last cell above 0 (the
+        samples cut off read only zeros: the same image, bit for bit).  None
+        (default): the march box only.
 
     Raises
     ------
@@ -467,11 +537,18 @@ def integrate_poses(mu, spacing, poses, detector_shape, box, out, threads=None, 
         return
     shape = np.array(mu.shape, dtype=np.int64)
     strides = np.array([mu.shape[1] * mu.shape[2], mu.shape[2], 1], dtype=np.int64)
+    if grid is None or int(block) <= 0:
+        grid, gb = np.zeros((1, 1, 1), np.float32), 0
+    else:
+        grid, gb = np.ascontiguousarray(grid, dtype=np.float32), int(block)
+        want = tuple(-(-int(s) // gb) for s in mu.shape)
+        if grid.shape != want:
+            raise ValueError(f"grid must be ceil(mu.shape / block) = {want}, got {grid.shape}")
     before = nb.get_num_threads()
     nb.set_num_threads(n)  # thread-local in Numba: other Python threads keep theirs
     try:
         with nb.parallel_chunksize(1):
-            args = (mu.reshape(-1), shape, strides, 1.0 / sp, poses, H, W, lo, hi, out)
+            args = (mu.reshape(-1), shape, strides, 1.0 / sp, poses, H, W, lo, hi, grid, gb, out)
             if order == "tiles":
                 tr, tc = tile_shape(poses[0], mu.shape, sp, (H, W)) if tile is None else tile
                 _integrate_tiles(*args, int(tr), int(tc), KBLOCK)

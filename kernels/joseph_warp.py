@@ -223,6 +223,70 @@ def axis_params(shape: wp.vec3i, strides: wp.vec3i, a: int):
 
 
 @wp.func
+def cell_exit(u: wp.float64, d: wp.float64, i: int, gb: wp.float64):
+    # parameter where the ray leaves cell i of one axis (from the index: no accumulated rounding)
+    if d > wp.float64(0.0):
+        return (wp.float64(i + 1) * gb - u) / d
+    if d < wp.float64(0.0):
+        return (wp.float64(i) * gb - u) / d
+    return wp.float64(1.0e300)
+
+
+@wp.func
+def occupied(u: wp.vec3d, d: wp.vec3d, m0: wp.float64, m1: wp.float64, grid: wp.array3d(dtype=wp.float32), gb: int):
+    # [e0, e1] of [m0, m1]: from the entry of the first cell of the max-mu grid above 0 to the exit of the last
+    # (e1 <= e0: none); joseph_numba._occupied
+    g0 = grid.shape[0]
+    g1 = grid.shape[1]
+    g2 = grid.shape[2]
+    fgb = wp.float64(gb)
+    tm = m0 + wp.float64(1e-9) * (m1 - m0)
+    i = wp.clamp(int(wp.floor((u[0] + tm * d[0]) / fgb)), 0, g0 - 1)
+    j = wp.clamp(int(wp.floor((u[1] + tm * d[1]) / fgb)), 0, g1 - 1)
+    k = wp.clamp(int(wp.floor((u[2] + tm * d[2]) / fgb)), 0, g2 - 1)
+    si = int(1)
+    if not d[0] > wp.float64(0.0):
+        si = -1
+    sj = int(1)
+    if not d[1] > wp.float64(0.0):
+        sj = -1
+    sk = int(1)
+    if not d[2] > wp.float64(0.0):
+        sk = -1
+    ti = cell_exit(u[0], d[0], i, fgb)
+    tj = cell_exit(u[1], d[1], j, fgb)
+    tk = cell_exit(u[2], d[2], k, fgb)
+    e0 = m1
+    e1 = m0
+    t = m0
+    for _step in range(g0 + g1 + g2 + 3):
+        tn = wp.min(wp.min(ti, wp.min(tj, tk)), m1)
+        if grid[i, j, k] > wp.float32(0.0):
+            if e0 > e1:
+                e0 = t
+            e1 = tn
+        if tn >= m1:
+            break
+        t = tn
+        if ti <= tj and ti <= tk:
+            i += si
+            if i < 0 or i >= g0:
+                break
+            ti = cell_exit(u[0], d[0], i, fgb)
+        elif tj <= tk:
+            j += sj
+            if j < 0 or j >= g1:
+                break
+            tj = cell_exit(u[1], d[1], j, fgb)
+        else:
+            k += sk
+            if k < 0 or k >= g2:
+                break
+            tk = cell_exit(u[2], d[2], k, fgb)
+    return e0, e1
+
+
+@wp.func
 def plan(
     mu: wp.array(dtype=wp.float32),
     shape: wp.vec3i,
@@ -231,15 +295,20 @@ def plan(
     d: wp.vec3d,
     lo: wp.vec3d,
     hi: wp.vec3d,
+    grid: wp.array3d(dtype=wp.float32),
+    gb: int,
 ):
     # one ray's plan: end-slab sum, axis a, inner slabs ka..kb-1, float32 start and step of (qb, qc),
-    # 1/|u_d,a|, and the inner slabs f0..f1-1 where no clamp binds
+    # 1/|u_d,a|, the inner slabs f0..f1-1 where no clamp binds, and the chord's first inner slab (where the
+    # positions start)
     zero = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
     full = wp.vec3d(wp.float64(shape[0]), wp.float64(shape[1]), wp.float64(shape[2]))
     t0, t1 = chord(u, d, zero, full)
     m0, m1 = chord(u, d, lo, hi)
     m0 = wp.max(m0, t0)
     m1 = wp.min(m1, t1)
+    if gb > 0 and t1 > t0 and m1 > m0:
+        m0, m1 = occupied(u, d, m0, m1, grid, gb)
     acc = wp.float64(0.0)
     a = int(0)
     ka = int(0)
@@ -251,6 +320,7 @@ def plan(
     w = wp.float64(0.0)
     f0 = int(0)
     f1 = int(0)
+    first = int(0)
     if t1 > t0 and m1 > m0:
         # dominant axis a (ties: the lower axis), the others b < c
         b = int(1)
@@ -287,19 +357,20 @@ def plan(
             acc += end_slab(mu, kf0, ua, da, ub, db, uc, dc, t0, t1, sa, hb, hc, mb, mc, sb, sc, ob, oc)
         if kf1 > kf0 and km1 == kf1:
             acc += end_slab(mu, kf1, ua, da, ub, db, uc, dc, t0, t1, sa, hb, hc, mb, mc, sb, sc, ob, oc)
-        ka = wp.max(km0, kf0 + 1)
+        first = kf0 + 1
+        ka = wp.max(km0, first)
         kb = wp.max(wp.min(km1, kf1 - 1) + 1, ka)
-        tk = (wp.float64(ka) + wp.float64(0.5) - ua) / da
+        tk = (wp.float64(first) + wp.float64(0.5) - ua) / da
         qb0 = float(ub + tk * db - wp.float64(0.5))
         qc0 = float(uc + tk * dc - wp.float64(0.5))
         eb = float(db / da)
         ec = float(dc / da)
         w = wp.float64(1.0) / wp.abs(da)
-        b0, b1 = inside_range(wp.float64(qb0), wp.float64(eb), wp.float64(hb), kb - ka)
-        c0, c1 = inside_range(wp.float64(qc0), wp.float64(ec), wp.float64(hc), kb - ka)
-        f0 = ka + wp.max(b0, c0)
-        f1 = wp.max(ka + wp.min(b1, c1), f0)
-    return acc, a, ka, kb, qb0, qc0, eb, ec, w, f0, f1
+        b0, b1 = inside_range(wp.float64(qb0), wp.float64(eb), wp.float64(hb), wp.max(kb - first, 0))
+        c0, c1 = inside_range(wp.float64(qc0), wp.float64(ec), wp.float64(hc), wp.max(kb - first, 0))
+        f0 = first + wp.max(b0, c0)
+        f1 = wp.max(first + wp.min(b1, c1), f0)
+    return acc, a, ka, kb, qb0, qc0, eb, ec, w, f0, f1, first
 
 
 @wp.func
@@ -363,10 +434,12 @@ def joseph_ray(
     d: wp.vec3d,
     lo: wp.vec3d,
     hi: wp.vec3d,
+    grid: wp.array3d(dtype=wp.float32),
+    gb: int,
 ):
-    acc, a, ka, kb, qb0, qc0, eb, ec, w, f0, f1 = plan(mu, shape, strides, u, d, lo, hi)
+    acc, a, ka, kb, qb0, qc0, eb, ec, w, f0, f1, first = plan(mu, shape, strides, u, d, lo, hi, grid, gb)
     sa, sb, sc, ob, oc, hb, hc, mb, mc = axis_params(shape, strides, a)
-    s = march(mu, ka, kb, ka, f0, f1, qb0, qc0, eb, ec, float(0.0), sa, sb, sc, ob, oc, hb, hc, mb, mc)
+    s = march(mu, ka, kb, first, f0, f1, qb0, qc0, eb, ec, float(0.0), sa, sb, sc, ob, oc, hb, hc, mb, mc)
     return acc + wp.float64(s) * w
 
 
@@ -381,6 +454,8 @@ def joseph_poses(
     W: int,
     lo: wp.vec3d,
     hi: wp.vec3d,
+    grid: wp.array3d(dtype=wp.float32),
+    gb: int,
     tile: int,
     first: int,
     out: wp.array(dtype=wp.float32),
@@ -400,7 +475,7 @@ def joseph_poses(
     c = (t - (t / ntc) * ntc) * tile + local - (local / tile) * tile
     if r < H and c < W:
         u, d = pixel_ray(poses, inv_s, v, r, c)
-        out[v * H * W + r * W + c] = wp.float32(joseph_ray(mu, shape, strides, u, d, lo, hi))
+        out[v * H * W + r * W + c] = wp.float32(joseph_ray(mu, shape, strides, u, d, lo, hi, grid, gb))
 
 
 @wp.kernel
@@ -414,11 +489,14 @@ def joseph_tiles(
     W: int,
     lo: wp.vec3d,
     hi: wp.vec3d,
+    grid: wp.array3d(dtype=wp.float32),
+    gb: int,
     tr: int,
     tc: int,
     kblock: int,
     first: int,
     axis: wp.array(dtype=int),
+    fst: wp.array(dtype=int),
     ka: wp.array(dtype=int),
     kb: wp.array(dtype=int),
     f0: wp.array(dtype=int),
@@ -458,7 +536,7 @@ def joseph_tiles(
         axis[g] = -1
         if r < H and c < W:
             u, d = pixel_ray(poses, inv_s, v, r, c)
-            acc, a, k0, k1, qb0, qc0, eb0, ec0, w, g0, g1 = plan(mu, shape, strides, u, d, lo, hi)
+            acc, a, k0, k1, qb0, qc0, eb0, ec0, w, g0, g1, k_first = plan(mu, shape, strides, u, d, lo, hi, grid, gb)
             ends[g] = acc
             weight[g] = w
             sums[g] = float(0.0)
@@ -468,6 +546,7 @@ def joseph_tiles(
                 kb[g] = k1
                 f0[g] = g0
                 f1[g] = g1
+                fst[g] = k_first
                 qb[g] = qb0
                 qc[g] = qc0
                 eb[g] = eb0
@@ -500,7 +579,7 @@ def joseph_tiles(
                     s1 = wp.min(k0 + kblock, kb[g])
                     if s1 > s0:
                         sums[g] = march(
-                            mu, s0, s1, ka[g], f0[g], f1[g], qb[g], qc[g], eb[g], ec[g], sums[g],
+                            mu, s0, s1, fst[g], f0[g], f1[g], qb[g], qc[g], eb[g], ec[g], sums[g],
                             sa, sb, sc, ob, oc, hb, hc, mb, mc,
                         )  # fmt: skip
     for j in range(n):
@@ -558,7 +637,7 @@ def _run_balanced(parts, run, workers):
 
 
 def integrate_poses(
-    mu, spacing, poses, detector_shape, box, out, threads=None, device=None, order=None, tile=None
+    mu, spacing, poses, detector_shape, box, out, threads=None, device=None, order=None, tile=None, grid=None, block=0
 ) -> None:
     """Joseph line-integral images ``int mu ds`` of ``V`` views in one launch (per CPU block), rays from a pose table.
 
@@ -594,6 +673,10 @@ def integrate_poses(
     tile : (int, int), optional
         ``"tiles"``: the tile ``(rows, columns)``; default on the CPU
         :func:`synxray.kernels.joseph_numba.tile_shape` of the first view (any tile gives the same image).
+    grid, block : warp.array3d float32, int
+        The max-mu grid and its cell (voxels), as
+        :func:`synxray.kernels.joseph_numba.integrate_poses`: each ray clipped to
+        its cells above 0, the same image bit for bit.  None: the box only.
 
     Raises
     ------
@@ -636,13 +719,20 @@ def integrate_poses(
     inv_s = wp.vec3d(*(1.0 / float(s) for s in sp))
     wlo, whi = wp.vec3d(*(float(x) for x in lo)), wp.vec3d(*(float(x) for x in hi))
 
-    common = [flat, shape, strides, inv_s, poses, H, W, wlo, whi]
+    if grid is None or int(block) <= 0:
+        grid, gb = wp.zeros((1, 1, 1), dtype=wp.float32, device=device), 0
+    else:
+        gb = int(block)
+        want = tuple(-(-int(s) // gb) for s in mu.shape)
+        if not isinstance(grid, wp.array) or grid.dtype != wp.float32 or tuple(grid.shape) != want:
+            raise ValueError(f"grid must be a float32 Warp array of shape ceil(mu.shape / block) = {want}")
+    common = [flat, shape, strides, inv_s, poses, H, W, wlo, whi, grid, gb]
     if order == "tiles":
         if tile is None:
             tile = tile_shape(poses.numpy()[0], mu.shape, sp, (H, W)) if device.is_cpu else (CPU_TILE, CPU_TILE)
         tr, tc = (int(x) for x in tile)
         count = V * -(-H // tr) * -(-W // tc)
-        scratch = [wp.empty(count * tr * tc, dtype=dt, device=device) for dt in (int,) * 5 + (wp.float32,) * 5]
+        scratch = [wp.empty(count * tr * tc, dtype=dt, device=device) for dt in (int,) * 6 + (wp.float32,) * 5]
         scratch += [wp.empty(count * tr * tc, dtype=wp.float64, device=device) for _ in range(2)]
 
         def run(a, b):

@@ -371,9 +371,10 @@ class RayProjector:
     def _skip(self):
         """The empty-space grid of the resident volume (:func:`synxray.kernels.ray_warp.skip_grid`), built once.
 
-        ``None`` with ``skip_block=0`` or for Siddon (it clips to the support box instead).
+        ``None`` with ``skip_block=0`` or for Siddon (it clips to the support box instead); Joseph clips each ray's
+        slabs to its cells above 0 with it.
         """
-        if self.skip_block == 0 or self.method != "trilinear":
+        if self.skip_block == 0 or self.method not in ("trilinear", "joseph"):
             return None
         if self._grid is None:
             host = self._k.skip_grid(self.mu_host, self.skip_block)
@@ -398,7 +399,11 @@ class RayProjector:
 
             mu = self.mu_host if self.mu_host.dtype == np.float32 else self.mu_host.astype(np.float32)
             out = np.empty(V * H * W, dtype=np.float32)
-            joseph_numba.integrate_poses(mu, self.spacing, table, (H, W), self.box, out, self.threads)
+            grid = self._skip()
+            block = self.skip_block if grid is not None else 0
+            joseph_numba.integrate_poses(
+                mu, self.spacing, table, (H, W), self.box, out, self.threads, grid=grid, block=block
+            )
             return torch.from_numpy(out).view(V, H, W)
         from synxray.kernels import joseph_warp
 
@@ -410,7 +415,11 @@ class RayProjector:
             if getattr(self, "_mu32", None) is None:
                 self._mu32 = wp.array(self.mu_host.astype(np.float32), device=self.device)
             mu = self._mu32
-        joseph_warp.integrate_poses(mu, self.spacing, poses, (H, W), self.box, out, self.threads, self.device)
+        grid = self._skip()
+        block = self.skip_block if grid is not None else 0
+        joseph_warp.integrate_poses(
+            mu, self.spacing, poses, (H, W), self.box, out, self.threads, self.device, grid=grid, block=block
+        )
         if on_device or devices.is_cpu(self.device):
             return wp.to_torch(out).view(V, H, W)
         return wp.to_torch(out).view(V, H, W).cpu()

@@ -345,3 +345,40 @@ def test_tile_shape_follows_the_contiguous_axis():
         p = p.reshape(64, 64, 3)
         along_cols = abs(p[32, 33, 2] - p[32, 32, 2]) >= abs(p[33, 32, 2] - p[32, 32, 2])
         assert (tc > tr) == along_cols
+
+
+def _holed(shape, seed):
+    # a smooth field with empty space around it, a hole inside and empty end slabs
+    mu = smooth(shape, seed=seed)
+    z, y, x = np.meshgrid(*[np.linspace(-1, 1, n) for n in shape], indexing="ij")
+    mu[(y**2 + x**2) > 0.6] = 0
+    mu[np.abs(z) > 0.7] = 0
+    mu[(y - 0.1) ** 2 + x**2 < 0.05] = 0
+    return mu
+
+
+@pytest.mark.parametrize("block", [4, 8])
+def test_empty_space_grid_gives_the_same_image_bit_for_bit(device, block):
+    # each ray's slabs clipped to its cells of the max-mu grid above 0: the samples cut off read zeros, and the
+    # positions start at the chord's first inner slab either way, so the image is the same, bit for bit
+    from synxray.kernels import ray_warp
+
+    shape = (40, 44, 36)
+    mu = _holed(shape, seed=3)
+    grid = ray_warp.skip_grid(mu, block)
+    assert 0.2 < (grid == 0).mean() < 0.8
+    poses = [*AXIS_POSES.values(), *OBLIQUE_POSES]
+    tables = np.stack([pose_table(cone(*p, det=(23, 29), pitch=2.5), shape, SPACING) for p in poses])
+    base = numba_image(mu, SPACING, tables, 23, 29)
+    assert (base > 0).mean() > 0.5
+    for kw in ({}, {"order": "rays"}, {"tile": (4, 64)}):
+        np.testing.assert_array_equal(numba_image(mu, SPACING, tables, 23, 29, grid=grid, block=block, **kw), base)
+    import warp as wp
+
+    g = wp.array(grid, dtype=wp.float32, device=device)
+    ref = warp_image(mu, SPACING, tables, 23, 29, device)
+    for order in ("tiles", "rays"):
+        img = warp_image(mu, SPACING, tables, 23, 29, device, order=order, grid=g, block=block)
+        np.testing.assert_array_equal(img, ref)
+    if device == "cpu":
+        np.testing.assert_array_equal(ref, base)
