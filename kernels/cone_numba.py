@@ -214,18 +214,16 @@ def _line_attenuation_nearest(line, out, t2x, t2y, t2z, b0, b1, b2, ka, kb, H, W
 
 @nb.njit(cache=True, nogil=True, inline="never")
 def _line_weights_area(line, wtab, out, t2x, t2y, t2z, b0, b1, b2, ka, kb, H, W, ar, ac, wscale):
-    # the area splat of one line without sub-voxels, in float32, for footprints of at most one pixel per axis:
-    # the box then covers pixels q and q + 1 of each axis (q = floor(x - w / 2 + 1 / 2)), four taps, and the
-    # taps of consecutive voxels that share q are summed in registers and stored once (a voxel is a third of a
-    # pixel at the serve's pitch: most neighbours share their 2 x 2 block).  A wider footprint (a voxel near
-    # the source) takes the general splat.
+    # the area splat of one line without sub-voxels, for footprints of at most one pixel per axis: the box then
+    # covers pixels q and q + 1 of each axis (q = floor(x - w / 2 + 1 / 2)), four taps, and the taps of
+    # consecutive voxels that share q are summed in registers and stored once (a voxel is a third of a pixel at
+    # the serve's pitch: most neighbours share their 2 x 2 block).  Positions and overlaps in float64 (an
+    # overlap of a thousandth of a pixel at the silhouette lost a tenth of its value in float32), the sums in
+    # float32.  A wider footprint (a voxel near the source) takes the general splat.
     Wp = W + 2 * PAD
-    Hf, Wf = np.float32(H), np.float32(W)
-    arf, acf = np.float32(ar), np.float32(ac)
-    iar, iac = np.float32(1.0 / ar), np.float32(1.0 / ac)
-    half, one, zero = np.float32(0.5), np.float32(1.0), np.float32(0.0)
-    ws = np.float32(wscale)
-    b0f, b1f, b2f = np.float32(b0), np.float32(b1), np.float32(b2)
+    Hf, Wf = np.float64(H), np.float64(W)
+    iar, iac = 1.0 / ar, 1.0 / ac
+    zero = np.float32(0.0)
     cur = np.uint64(0)
     have = False
     a00 = a01 = a10 = a11 = zero
@@ -233,30 +231,26 @@ def _line_weights_area(line, wtab, out, t2x, t2y, t2z, b0, b1, b2, ka, kb, H, W,
         g = wtab[line[k]]
         if g == zero:
             continue
-        d = b2f + t2z[k]
-        if not d > zero:
+        d = b2 + t2z[k]
+        if not d > 0.0:
             continue
-        inv = one / d
-        wr = arf * inv
-        wc = acf * inv
-        r = (b0f + t2x[k]) * inv
-        c = (b1f + t2y[k]) * inv
-        if wr > one or wc > one:
-            d64 = np.float64(b2) + np.float64(t2z[k])
-            i64 = 1.0 / d64
-            _splat(
-                out, (b0 + t2x[k]) * i64, (b1 + t2y[k]) * i64, i64, g * np.float32(wscale * i64 * i64), H, W, 2, ar, ac
-            )
+        inv = 1.0 / d
+        wr = ar * inv
+        wc = ac * inv
+        r = (b0 + t2x[k]) * inv
+        c = (b1 + t2y[k]) * inv
+        if wr > 1.0 or wc > 1.0:
+            _splat(out, r, c, inv, g * np.float32(wscale * inv * inv), H, W, 2, ar, ac)
             continue
-        tr = r - half * wr + half
-        tc = c - half * wc + half
+        tr = r - 0.5 * wr + 0.5
+        tc = c - 0.5 * wc + 0.5
         # q in [-1, H - 1]: the block (q, q + 1) meets the detector; there int() with the test is the floor
-        if not (tr >= -one and tc >= -one and tr < Hf and tc < Wf):
+        if not (tr >= -1.0 and tc >= -1.0 and tr < Hf and tc < Wf):
             continue
-        qr = np.float32(_floor(tr))
-        qc = np.float32(_floor(tc))
-        fr = max(tr - qr + wr - one, zero) * d * iar
-        fc = max(tc - qc + wc - one, zero) * d * iac
+        qr = _floor(tr)
+        qc = _floor(tc)
+        fr = np.float32(max(tr - qr + wr - 1.0, 0.0) * d * iar)
+        fc = np.float32(max(tc - qc + wc - 1.0, 0.0) * d * iac)
         idx = np.uint64((np.int64(qr) + PAD) * Wp + np.int64(qc) + PAD)
         if idx != cur or not have:
             if have:
@@ -267,12 +261,12 @@ def _line_weights_area(line, wtab, out, t2x, t2y, t2z, b0, b1, b2, ka, kb, H, W,
             cur = idx
             have = True
             a00 = a01 = a10 = a11 = zero
-        v = g * ws * inv * inv
-        top = v * (one - fr)
+        v = g * np.float32(wscale * inv * inv)
+        top = v * (np.float32(1.0) - fr)
         bot = v * fr
-        a00 += top * (one - fc)
+        a00 += top * (np.float32(1.0) - fc)
         a01 += top * fc
-        a10 += bot * (one - fc)
+        a10 += bot * (np.float32(1.0) - fc)
         a11 += bot * fc
     if have:
         out[cur] += a00
@@ -287,7 +281,6 @@ def _weights(gray, extents, wtab, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, ws
     ns, hs = n * s0, h * s1
     sp = np.zeros((nchunks, (H + 2 * PAD) * (W + 2 * PAD)), dtype=np.float32)
     t2x, t2y, t2z = t2[:, 0].copy(), t2[:, 1].copy(), t2[:, 2].copy()
-    t2xf, t2yf, t2zf = t2x.astype(np.float32), t2y.astype(np.float32), t2z.astype(np.float32)
     nearest = mode == 0 and s2 == 1
     area1 = fast and mode == 2 and s2 == 1
     per = (ns + nchunks - 1) // nchunks
@@ -306,7 +299,7 @@ def _weights(gray, extents, wtab, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, ws
                     _line_weights_nearest(gray[i, j], wtab, S, t2x, t2y, t2z, b0, b1, b2, ka, kb, H, W, wscale)
                     continue
                 if area1:
-                    _line_weights_area(gray[i, j], wtab, S, t2xf, t2yf, t2zf, b0, b1, b2, ka, kb, H, W, ar, ac, wscale)
+                    _line_weights_area(gray[i, j], wtab, S, t2x, t2y, t2z, b0, b1, b2, ka, kb, H, W, ar, ac, wscale)
                     continue
                 for k in range(ka, kb):
                     g = wtab[gray[i, j, k]]
@@ -400,9 +393,9 @@ def accumulate_weights(
     """Fill flat float32 ``S`` (H * W,) with one view's ``w(g) f`` (overwritten); see :mod:`.cone_warp`.
 
     ``gray`` may be flat or (n, h, w) uint8; ``tables`` NumPy float64 (L, 3).  ``fast=True`` (area splat, no
-    split along axis 2): footprints up to one pixel in float32 with four taps, the taps of neighbours that
-    share a pixel block summed before the store; the same splat to float32 rounding of the positions
-    (relative 1e-5 of ``S`` on the chest CT), not the same bits.
+    split along axis 2): footprints up to one pixel with four taps, the taps of neighbours that share a pixel
+    block summed in float32 before the store; the same splat to float32 rounding (relative 1e-5 of ``S`` on
+    the chest CT), not the same bits.
     """
     s0, s1, s2, H, W, ar, ac = _args(supersample, detector_shape, footprint)
     n, h, w = shape

@@ -273,28 +273,23 @@ def weights_area_kernel(
     p: ConePlan,
     S: wp.array(dtype=wp.float32),
 ):
-    # the area splat without a split along axis 2, float32, for footprints up to one pixel per axis: four
-    # taps (pixels q, q + 1 of each axis, q = floor(x - w / 2 + 1 / 2)), the taps of consecutive voxels that
-    # share q summed in registers and added once; a wider footprint takes _splat (cone_numba's rule)
+    # the area splat without a split along axis 2 for footprints up to one pixel per axis: four taps (pixels
+    # q, q + 1 of each axis, q = floor(x - w / 2 + 1 / 2)), positions and overlaps in float64, the taps of
+    # consecutive voxels that share q summed in float32 registers and added once; a wider footprint takes
+    # _splat (cone_numba's rule)
     tid = wp.tid()
     I = p.I0 + tid // p.hs
     J = tid - (tid // p.hs) * p.hs
     line = (I // p.s0) * p.h + J // p.s1
     base = line * p.w
     b = t0[I] + t1[J]
-    b0 = wp.float32(b[0])
-    b1 = wp.float32(b[1])
-    b2 = wp.float32(b[2])
-    half = wp.float32(0.5)
-    one = wp.float32(1.0)
-    zero = wp.float32(0.0)
-    arf = wp.float32(p.ar)
-    acf = wp.float32(p.ac)
-    iar = wp.float32(wp.float64(1.0) / p.ar)
-    iac = wp.float32(wp.float64(1.0) / p.ac)
-    ws = wp.float32(p.wscale)
-    rows = wp.float32(p.rows)
-    cols = wp.float32(p.cols)
+    half = wp.float64(0.5)
+    one = wp.float64(1.0)
+    zero = wp.float64(0.0)
+    iar = one / p.ar
+    iac = one / p.ac
+    rows = wp.float64(p.rows)
+    cols = wp.float64(p.cols)
     wpad = p.cols + 2 * PAD
     cur = int(-1)
     a00 = wp.float32(0.0)
@@ -303,29 +298,27 @@ def weights_area_kernel(
     a11 = wp.float32(0.0)
     for k in range(extents[line, 0], extents[line, 1]):
         g = wtab[int(gray[base + k])]
-        if g != zero:
-            q = t2[k]
-            d = b2 + wp.float32(q[2])
+        if g != wp.float32(0.0):
+            q = b + t2[k]
+            d = q[2]
             if d > zero:
                 inv = one / d
-                wr = arf * inv
-                wc = acf * inv
+                wr = p.ar * inv
+                wc = p.ac * inv
                 if wr > one or wc > one:
-                    qq = b + q
-                    i64 = wp.float64(1.0) / qq[2]
-                    _splat(S, qq[0] * i64, qq[1] * i64, i64, g * wp.float32(p.wscale * i64 * i64), p)
+                    _splat(S, q[0] * inv, q[1] * inv, inv, g * wp.float32(p.wscale * inv * inv), p)
                 else:
-                    tr = (b0 + wp.float32(q[0])) * inv - half * wr + half
-                    tc = (b1 + wp.float32(q[1])) * inv - half * wc + half
+                    tr = q[0] * inv - half * wr + half
+                    tc = q[1] * inv - half * wc + half
                     if tr >= -one and tc >= -one and tr < rows and tc < cols:
                         ir = int(tr)
                         ic = int(tc)
-                        if tr < wp.float32(ir):
+                        if tr < wp.float64(ir):
                             ir = ir - 1
-                        if tc < wp.float32(ic):
+                        if tc < wp.float64(ic):
                             ic = ic - 1
-                        fr = wp.max(tr - wp.float32(ir) + wr - one, zero) * d * iar
-                        fc = wp.max(tc - wp.float32(ic) + wc - one, zero) * d * iac
+                        fr = wp.float32(wp.max(tr - wp.float64(ir) + wr - one, zero) * d * iar)
+                        fc = wp.float32(wp.max(tc - wp.float64(ic) + wc - one, zero) * d * iac)
                         idx = (ir + PAD) * wpad + ic + PAD
                         if idx != cur:
                             if cur >= 0:
@@ -334,16 +327,16 @@ def weights_area_kernel(
                                 wp.atomic_add(S, cur + wpad, a10)
                                 wp.atomic_add(S, cur + wpad + 1, a11)
                             cur = idx
-                            a00 = zero
-                            a01 = zero
-                            a10 = zero
-                            a11 = zero
-                        v = g * ws * inv * inv
-                        top = v * (one - fr)
+                            a00 = wp.float32(0.0)
+                            a01 = wp.float32(0.0)
+                            a10 = wp.float32(0.0)
+                            a11 = wp.float32(0.0)
+                        v = g * wp.float32(p.wscale * inv * inv)
+                        top = v * (wp.float32(1.0) - fr)
                         bot = v * fr
-                        a00 += top * (one - fc)
+                        a00 += top * (wp.float32(1.0) - fc)
                         a01 += top * fc
-                        a10 += bot * (one - fc)
+                        a10 += bot * (wp.float32(1.0) - fc)
                         a11 += bot * fc
     if cur >= 0:
         wp.atomic_add(S, cur, a00)
@@ -496,8 +489,8 @@ def accumulate_weights(
     ``gray`` is the flat uint8 volume (C order) of ``shape``, ``extents`` the
     int32 ``(n * h, 2)`` array of :func:`synxray.carm.splat.line_extents`, ``wtab``
     the float32 (256,) weight table; the rest as :func:`accumulate_counts`.  ``fast=True`` with the area
-    splat and no split along axis 2: :func:`weights_area_kernel` (float32, four taps, neighbours summed before
-    the store; :func:`synxray.kernels.cone_numba.accumulate_weights` states the rule).
+    splat and no split along axis 2: :func:`weights_area_kernel` (four taps, neighbours summed in float32
+    before the store; :func:`synxray.kernels.cone_numba.accumulate_weights` states the rule).
     """
     dev = gray.device
     for name, arr, dt in (("wtab", wtab, wp.float32), ("S", S, wp.float32), ("extents", extents, wp.int32)):

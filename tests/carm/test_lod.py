@@ -259,9 +259,9 @@ def test_preview_within_budget_and_final(device):
     assert (pv.level, pv.geometry.detector_shape, pv.final) == (p.max_level, (48, 48), False)
     np.testing.assert_array_equal(pv.image.image.cpu().numpy(), p.render(pv.geometry, lod=pv.level).image.cpu().numpy())
     for _ in range(12):
-        pv = p.preview(g, budget_s=100.0)  # everything fits: it climbs to the final frame
-    assert pv.final and pv.level == 0 and pv.geometry == g
-    np.testing.assert_array_equal(pv.image.image.cpu().numpy(), p.render(g).image.cpu().numpy())
+        pv = p.preview(g, budget_s=100.0)  # everything fits: it climbs to level 1 (level 0 is the final frame's)
+    assert not pv.final and pv.level == 1 and pv.geometry == g
+    np.testing.assert_array_equal(pv.image.image.cpu().numpy(), p.render(g, lod=1).image.cpu().numpy())
     with pytest.raises(ValueError, match="budget_s must be a positive number"):
         p.preview(g, budget_s=0)
 
@@ -277,7 +277,7 @@ def test_preview_rule_finest_level_then_largest_size():
     hu[16:48, 16:48, 16:48] = 300.0
     p = CarmProjector(hu, model="attenuation", device="cpu")
     g = Geometry(detector_shape=(256, 256), pixel_pitch=(0.5, 0.5))
-    assert p.preview_options(g) == [(L, f) for L in range(0, p.max_level + 1) for f in (1, 2)]
+    assert p.preview_options(g) == [(L, f) for L in range(1, p.max_level + 1) for f in (1, 2)]  # never level 0
     det = g.detector_shape
     times = {(0, 1): 9.0, (0, 2): 5.0, (1, 1): 3.0, (1, 2): 0.9, (2, 1): 0.5, (2, 2): 0.2, (3, 1): 0.1, (3, 2): 0.1}
     p.preview_policy.timing = {(det, o): t for o, t in times.items()}
@@ -287,9 +287,10 @@ def test_preview_rule_finest_level_then_largest_size():
     p.preview_policy.timing = {(det, o): t for o, t in times.items()}
     pv = p.preview(g, budget_s=4.0)
     assert (pv.level, pv.geometry.detector_shape) == (1, (256, 256))
-    # an untried better option is tried when the fitting one predicts it fits (x4 pixels, x2 per level)
+    # an untried better option is tried when the fitting one predicts it fits (x4 pixels, x2 per level on the
+    # time above the coarsest level's)
     p.preview_policy.timing = {(det, o): t for o, t in times.items() if o != (1, 2)}
-    pv = p.preview(g, budget_s=2.0)  # (2, 1) fits at 0.5 s; (1, 2) predicted 0.5 * 1/4 * 2 = 0.25 s
+    pv = p.preview(g, budget_s=2.0)  # (2, 1) fits at 0.5 s; (1, 2) predicted 1/4 * (0.1 + 0.4 * 2) = 0.225 s
     assert (pv.level, pv.geometry.detector_shape) == (1, (128, 128))
 
 
