@@ -13,7 +13,7 @@ The shipped weights are ``weights/rcan_default.pt`` next to this module: a plain
 ``torch.load(weights_only=True)``, its sha256 recorded in :data:`WEIGHTS_SHA256` and
 checked on every load.
 
-Reproduce them (about 25 CPU minutes on one thread)::
+Reproduce them (one thread, a few thousand steps; sr/RESULTS.md gives the cost)::
 
     OMP_NUM_THREADS=1 nice -n 19 python -m synxray.sr.pretrained --train -o out/sr_default
 
