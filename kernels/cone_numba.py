@@ -143,11 +143,16 @@ def _crop_sum(priv, H, W):
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
-def _counts(shape, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, wscale, nchunks):
+def _counts(shape, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, wscale, nchunks, fast):
     n, h, w = shape
     ns, hs, ws = n * s0, h * s1, w * s2
     dp = np.zeros((nchunks, (H + 2 * PAD) * (W + 2 * PAD)), dtype=np.float32)
     per = (ns + nchunks - 1) // nchunks
+    area1 = fast and mode == 2 and s2 == 1
+    # the four-tap line of the weights pass with weight 1: a line of gray 1 through the table (0, 1)
+    ones = np.ones(ws, dtype=np.uint8)
+    unit = np.array([0.0, 1.0], dtype=np.float32)
+    t2x, t2y, t2z = t2[:, 0].copy(), t2[:, 1].copy(), t2[:, 2].copy()
     for ch in nb.prange(nchunks):
         D = dp[ch]
         for I in range(ch * per, min(ns, (ch + 1) * per)):
@@ -155,6 +160,9 @@ def _counts(shape, t0, t1, t2, s0, s1, s2, H, W, mode, ar, ac, wscale, nchunks):
                 b0 = t0[I, 0] + t1[J, 0]
                 b1 = t0[I, 1] + t1[J, 1]
                 b2 = t0[I, 2] + t1[J, 2]
+                if area1:
+                    _line_weights_area(ones, unit, D, t2x, t2y, t2z, b0, b1, b2, 0, ws, H, W, ar, ac, wscale)
+                    continue
                 for K in range(ws):
                     d = b2 + t2[K, 2]
                     if d <= 0.0:
@@ -377,14 +385,15 @@ def _args(supersample, detector_shape, footprint):
     return s0, s1, s2, H, W, ar, ac
 
 
-def accumulate_counts(tables, supersample, shape, detector_shape, mode, footprint, wscale, D) -> None:
+def accumulate_counts(tables, supersample, shape, detector_shape, mode, footprint, wscale, D, fast=False) -> None:
     """Fill flat float32 ``D`` (H * W,) with the footprint weights of every sub-voxel of a ``shape`` box.
 
-    See :func:`synxray.kernels.cone_warp.accumulate_counts`; ``D`` is overwritten.
+    See :func:`synxray.kernels.cone_warp.accumulate_counts`; ``D`` is overwritten.  ``fast``: the four-tap
+    pass of :func:`accumulate_weights` (area splat, no split along axis 2).
     """
     s0, s1, s2, H, W, ar, ac = _args(supersample, detector_shape, footprint)
     n, h, w = (int(v) for v in shape)
-    D[:] = _counts((n, h, w), *tables, s0, s1, s2, H, W, int(mode), ar, ac, float(wscale), _chunks(n * s0))
+    D[:] = _counts((n, h, w), *tables, s0, s1, s2, H, W, int(mode), ar, ac, float(wscale), _chunks(n * s0), bool(fast))
 
 
 def accumulate_weights(

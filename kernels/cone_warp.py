@@ -262,27 +262,23 @@ def weights_kernel(
                     _splat(S, q[0] * inv, q[1] * inv, inv, g * wp.float32(p.wscale * inv * inv), p)
 
 
-@wp.kernel
-def weights_area_kernel(
-    gray: wp.array(dtype=wp.uint8),
-    extents: wp.array2d(dtype=wp.int32),
-    wtab: wp.array(dtype=wp.float32),
-    t0: wp.array(dtype=wp.vec3d),
-    t1: wp.array(dtype=wp.vec3d),
-    t2: wp.array(dtype=wp.vec3d),
-    p: ConePlan,
+@wp.func
+def _area_line(
     S: wp.array(dtype=wp.float32),
+    gray: wp.array(dtype=wp.uint8),
+    wtab: wp.array(dtype=wp.float32),
+    base: int,
+    unit: int,
+    b: wp.vec3d,
+    t2: wp.array(dtype=wp.vec3d),
+    k0: int,
+    k1: int,
+    p: ConePlan,
 ):
-    # the area splat without a split along axis 2 for footprints up to one pixel per axis: four taps (pixels
-    # q, q + 1 of each axis, q = floor(x - w / 2 + 1 / 2)), positions and overlaps in float64, the taps of
-    # consecutive voxels that share q summed in float32 registers and added once; a wider footprint takes
-    # _splat (cone_numba's rule)
-    tid = wp.tid()
-    I = p.I0 + tid // p.hs
-    J = tid - (tid // p.hs) * p.hs
-    line = (I // p.s0) * p.h + J // p.s1
-    base = line * p.w
-    b = t0[I] + t1[J]
+    # the area splat of voxels k0..k1-1 of one line (no split along axis 2) for footprints up to one pixel per
+    # axis: four taps (pixels q, q + 1 of each axis, q = floor(x - w / 2 + 1 / 2)), positions and overlaps in
+    # float64, the taps of consecutive voxels that share q summed in float32 registers and added once; a wider
+    # footprint takes _splat (cone_numba's rule).  Weight wtab[gray[base + k]], or 1 with unit = 1 (counts)
     half = wp.float64(0.5)
     one = wp.float64(1.0)
     zero = wp.float64(0.0)
@@ -296,8 +292,10 @@ def weights_area_kernel(
     a01 = wp.float32(0.0)
     a10 = wp.float32(0.0)
     a11 = wp.float32(0.0)
-    for k in range(extents[line, 0], extents[line, 1]):
-        g = wtab[int(gray[base + k])]
+    for k in range(k0, k1):
+        g = wp.float32(1.0)
+        if unit == 0:
+            g = wtab[int(gray[base + k])]
         if g != wp.float32(0.0):
             q = b + t2[k]
             d = q[2]
@@ -343,6 +341,42 @@ def weights_area_kernel(
         wp.atomic_add(S, cur + 1, a01)
         wp.atomic_add(S, cur + wpad, a10)
         wp.atomic_add(S, cur + wpad + 1, a11)
+
+
+@wp.kernel
+def weights_area_kernel(
+    gray: wp.array(dtype=wp.uint8),
+    extents: wp.array2d(dtype=wp.int32),
+    wtab: wp.array(dtype=wp.float32),
+    t0: wp.array(dtype=wp.vec3d),
+    t1: wp.array(dtype=wp.vec3d),
+    t2: wp.array(dtype=wp.vec3d),
+    p: ConePlan,
+    S: wp.array(dtype=wp.float32),
+):
+    # weights_kernel's sums by _area_line (the area splat, no split along axis 2)
+    tid = wp.tid()
+    I = p.I0 + tid // p.hs
+    J = tid - (tid // p.hs) * p.hs
+    line = (I // p.s0) * p.h + J // p.s1
+    _area_line(S, gray, wtab, line * p.w, 0, t0[I] + t1[J], t2, extents[line, 0], extents[line, 1], p)
+
+
+@wp.kernel
+def counts_area_kernel(
+    t0: wp.array(dtype=wp.vec3d),
+    t1: wp.array(dtype=wp.vec3d),
+    t2: wp.array(dtype=wp.vec3d),
+    gray: wp.array(dtype=wp.uint8),
+    wtab: wp.array(dtype=wp.float32),
+    p: ConePlan,
+    D: wp.array(dtype=wp.float32),
+):
+    # counts_kernel's sums by _area_line (every voxel of the line, weight 1)
+    tid = wp.tid()
+    I = p.I0 + tid // p.hs
+    J = tid - (tid // p.hs) * p.hs
+    _area_line(D, gray, wtab, 0, 1, t0[I] + t1[J], t2, 0, p.ws, p)
 
 
 @wp.kernel
@@ -453,7 +487,9 @@ def _launch(kernel, inputs_of, shape, supersample, detector_shape, mode, footpri
     _threads.reduce_in_order(host, out=host[0])
 
 
-def accumulate_counts(tables, supersample, shape, detector_shape, mode, footprint, wscale, D, scratch=()) -> None:
+def accumulate_counts(
+    tables, supersample, shape, detector_shape, mode, footprint, wscale, D, scratch=(), fast=False
+) -> None:
     """Overwrite the flat float32 ``D`` with the footprint weights of every sub-voxel of a ``shape`` box.
 
     Each sub-voxel adds ``f = wscale / d**2`` (times the splat weight):
@@ -475,9 +511,18 @@ def accumulate_counts(tables, supersample, shape, detector_shape, mode, footprin
         See :func:`accumulator_size`.
     scratch : sequence of warp.array
         CPU: private accumulators like ``D`` for threads 2, 3, ... (none: one thread).
+    fast : bool
+        With the area splat and no split along axis 2, the four-tap pass of :func:`accumulate_weights`.
     """
     dev = D.device
     _check("D", D, wp.float32, dev)
+    if fast and int(mode) == 2 and int(supersample[2]) == 1:
+        dummy = (wp.zeros(1, dtype=wp.uint8, device=dev), wp.zeros(1, dtype=wp.float32, device=dev))
+        _launch(
+            counts_area_kernel, [*tables, *dummy], shape, supersample, detector_shape, mode, footprint, wscale, D,
+            scratch, dev,
+        )  # fmt: skip
+        return
     _launch(counts_kernel, list(tables), shape, supersample, detector_shape, mode, footprint, wscale, D, scratch, dev)
 
 

@@ -243,7 +243,9 @@ class SplatRenderer:
         parts = self.backend.parts(scratch)
         tab = self.tables(_shifted(v.P, off), size, v.sub)
         if v.level == 0:
-            self.k.accumulate_counts(tab, v.sub, size, v.det, self.mode, v.fp, v.wscale, D, *parts)
+            # counts="box": the silhouette band by the weights pass's four-tap splat, as S is made
+            fast = self.counts != "exact"
+            self.k.accumulate_counts(tab, v.sub, size, v.det, self.mode, v.fp, v.wscale, D, *parts, fast=fast)
             return D
         st = v.st
         if tuple(off) == (0, 0, 0) and tuple(size) == tuple(st.shape):
