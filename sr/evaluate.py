@@ -381,7 +381,7 @@ def infer_tiles(lr_shape, tile: int | None = 128, overlap: int = 16) -> list[tup
 
 @torch.no_grad()
 def infer(
-    net, lr8: np.ndarray, ref8: np.ndarray, device="cpu", tile: int | None = 128, overlap: int = 16, progress=None
+    net, lr8: np.ndarray, ref8: np.ndarray, device="cpu", tile: int | None = None, overlap: int = 16, progress=None
 ) -> np.ndarray:
     """SR uint8 (4h, 4w) of a uint8 LR (h, w) with a uint8 reference (Hr, Wr), sides multiples of 4.
 
@@ -389,7 +389,8 @@ def infer(
     than ``tile`` pixels on a side is processed in tiles (:func:`infer_tiles`) with
     ``overlap`` LR pixels of context on each side, which bounds the memory; the result
     then differs slightly from one whole-image pass (RCAN's channel attention averages over
-    its input, TTSR searches the whole reference for every tile).  ``tile=None`` is one pass.
+    its input, TTSR searches the whole reference for every tile).  ``tile=None`` (the
+    default) is one pass; ``synxray sr infer`` uses tiles of 128.
     The memory of the largest tile (:func:`infer_memory`) is checked before any allocation.
 
     Parameters

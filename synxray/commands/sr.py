@@ -272,6 +272,7 @@ def run_infer(args) -> int:
     panel_path = out.with_name(out.stem + "_panel.png") if args.degrade else None
     if panel_path is not None:
         check_target(panel_path, "the panel")
+    net, cfg = load_model(args.checkpoint, args.device)  # the device and the checkpoint first, as before
     img8 = _read_input(src)
     if args.size is not None:
         img8 = resize(img8, (args.size, args.size), "pil_bicubic")
@@ -284,7 +285,6 @@ def run_infer(args) -> int:
         lr8 = downscale(hr8, args.degrade, 4)
     else:
         lr8 = img8
-    net, cfg = load_model(args.checkpoint, args.device)
     name = str(cfg.get("name", "model"))
     if args.ref is not None:
         ref8 = _read_gray(args.ref)
