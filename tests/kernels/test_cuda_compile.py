@@ -162,6 +162,9 @@ def _exercise():
         for splat in ("area", "nearest", "bilinear"):
             synxray.CarmProjector(hu, model=model, splat=splat, backend="warp", device="cpu", method="splat").render(g)
     synxray.CarmProjector(hu, model="attenuation", backend="warp", device="cpu", method="ray").render(g)
+    # the lut default on a detector that sees the whole box: the silhouette band's counts (the four-tap pass)
+    wide = synxray.Geometry(detector_shape=(6, 7), pixel_pitch=(4.0, 4.0), sid=100.0, sdd=150.0, primary=10.0)
+    synxray.CarmProjector(hu, model="lut", backend="warp", device="cpu").render(wide)
     spec = Spectrum.monochromatic(60.0)
     synxray.CarmProjector(hu, model="physics", spectrum=spec, device="cpu").render(g)
     labels = (vol > 100).astype(np.int64)
