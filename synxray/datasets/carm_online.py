@@ -73,7 +73,7 @@ from synxray.datasets.carm_plan import plan_carm, project_landmarks, view_pose
 __all__ = ["OnlineCarm", "BYTES_PER_VOXEL"]
 
 #: Resident bytes per CT voxel per worker in the estimate: the HU copy, the prepared field and the
-#: renderer's float32 volume (measured on the chest CT, bench/RESULTS.md), with a margin.
+#: renderer's float32 volume (12.3-13.0 bytes of RSS measured on the native chest CT), with a margin.
 BYTES_PER_VOXEL = 16
 
 
