@@ -96,9 +96,9 @@ def recorded(monkeypatch):
     return seen
 
 
-@pytest.mark.parametrize("backend", ["warp", "numba"])
-def test_tensors_are_the_renderers_output_buffers(recorded, backend):
-    ds = _online(batch=2, backend=backend)
+def test_tensors_are_the_renderers_output_buffers(recorded, backend_device):
+    backend, device = backend_device
+    ds = _online(batch=2, backend=backend, device=device)
     proj = ds.projector(0)  # built before recording
     got = []
     sweep = proj.sweep
@@ -119,6 +119,7 @@ def test_tensors_are_the_renderers_output_buffers(recorded, backend):
     # the image is the render's own tensor, viewed (V, 1, H, W)
     assert it["image"].data_ptr() == got[-1].image.data_ptr()
     assert it["image"].shape == (2, 1, SIZE, SIZE)
+    assert it["image"].device == it["integral"].device == torch.device(device)
 
 
 def test_workers_and_epochs_replay(built):
