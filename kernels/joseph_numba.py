@@ -36,10 +36,16 @@ March box
     (:func:`synxray.kernels.ray_warp.support_box` with ``"trilinear"``) the
     result equals the full-box result; a smaller box (a clip) may count one
     slab beyond it at each face crossed.
+Empty-space grid
+    With the max-mu grid of :func:`synxray.kernels.ray_warp.skip_grid`
+    (cells of ``block`` voxels and a one-voxel apron), each ray's part of the
+    march box is cut further to the span from the entry of its first cell
+    above 0 to the exit of its last: a sample outside it reads only zeros, so
+    the image is the same, bit for bit.
 Arithmetic
     Geometry (ray, chord, slab ranges, end segments) in float64; the inner
-    slabs' sample positions are float32 (start at the first inner slab plus a
-    float32 step per slab), their bilinear values and their sum float32, the
+    slabs' sample positions are float32 (start at the chord's first inner slab,
+    whatever the box or grid clip, plus a float32 step per slab), their bilinear values and their sum float32, the
     sum times the slab length in float64; the output is float32.  The inner
     loops have no branch: the slab range is clipped before they start, and
     split in three, the middle part being the slabs where the position lies a
