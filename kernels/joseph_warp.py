@@ -31,7 +31,7 @@ import threading
 import numpy as np
 import warp as wp
 
-from synxray.kernels.joseph_numba import check_arguments, tile_shape
+from synxray.kernels.joseph_numba import check_arguments
 from synxray.kernels.threads import resolve_threads, run_parts
 
 __all__ = ["integrate_poses", "default_threads"]
@@ -671,8 +671,9 @@ def integrate_poses(
         (default on CUDA): one thread per pixel, numbered by ``TILE`` x
         ``TILE`` tiles.  The images are identical, bit for bit.
     tile : (int, int), optional
-        ``"tiles"``: the tile ``(rows, columns)``; default on the CPU
-        :func:`synxray.kernels.joseph_numba.tile_shape` of the first view (any tile gives the same image).
+        ``"tiles"``: the tile ``(rows, columns)``, e.g.
+        :func:`synxray.kernels.joseph_numba.tile_shape` of the first view (default square ``CPU_TILE``: the
+        pose table stays on its device); any tile gives the same image.
     grid, block : warp.array3d float32, int
         The max-mu grid and its cell (voxels), as
         :func:`synxray.kernels.joseph_numba.integrate_poses`: each ray clipped to
@@ -728,8 +729,8 @@ def integrate_poses(
             raise ValueError(f"grid must be a float32 Warp array of shape ceil(mu.shape / block) = {want}")
     common = [flat, shape, strides, inv_s, poses, H, W, wlo, whi, grid, gb]
     if order == "tiles":
-        if tile is None:
-            tile = tile_shape(poses.numpy()[0], mu.shape, sp, (H, W)) if device.is_cpu else (CPU_TILE, CPU_TILE)
+        if tile is None:  # the caller holds the host pose table (RayProjector passes tile_shape's pick)
+            tile = (CPU_TILE, CPU_TILE)
         tr, tc = (int(x) for x in tile)
         count = V * -(-H // tr) * -(-W // tc)
         scratch = [wp.empty(count * tr * tc, dtype=dt, device=device) for dt in (int,) * 6 + (wp.float32,) * 5]

@@ -405,7 +405,7 @@ class RayProjector:
                 mu, self.spacing, table, (H, W), self.box, out, self.threads, grid=grid, block=block
             )
             return torch.from_numpy(out).view(V, H, W)
-        from synxray.kernels import joseph_warp
+        from synxray.kernels import joseph_numba, joseph_warp
 
         wp = self._wp
         poses = wp.array(table, dtype=wp.vec3d, device=self.device)
@@ -417,9 +417,12 @@ class RayProjector:
             mu = self._mu32
         grid = self._skip()
         block = self.skip_block if grid is not None else 0
+        # the storage-order tile from the host table (the kernel never reads the poses back)
+        tile = joseph_numba.tile_shape(table[0], self.shape, self.spacing, (H, W))
         joseph_warp.integrate_poses(
-            mu, self.spacing, poses, (H, W), self.box, out, self.threads, self.device, grid=grid, block=block
-        )
+            mu, self.spacing, poses, (H, W), self.box, out, self.threads, self.device, tile=tile, grid=grid,
+            block=block,
+        )  # fmt: skip
         if on_device or devices.is_cpu(self.device):
             return wp.to_torch(out).view(V, H, W)
         return wp.to_torch(out).view(V, H, W).cpu()
