@@ -66,11 +66,11 @@ def _drop_caches() -> None:
     gc.collect()
 
 
-def recipe(ct: str, model: str, views: int, size: int, out: Path, workers: int, scheduler=None) -> dict:
+def recipe(ct: str, model: str, views: int, size: int, out: Path, workers: int, scheduler=None, masks=True) -> dict:
     """Build ``views`` views of the recipe; the wall and steady rates (module docstring)."""
     from synxray.datasets import build, plan_carm
 
-    plan = plan_carm([ct], views, 0, detector_shape=(size, size), model=model, block=2)
+    plan = plan_carm([ct], views, 0, detector_shape=(size, size), model=model, block=2, masks=masks)
     marks = []
     snap, c0, t0 = machine.snapshot(), _cpu(), time.perf_counter()
     build(plan, out, workers=workers, scheduler=scheduler, progress=False, on_task=lambda t, n: marks.append((t, n)))
@@ -168,6 +168,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=4, help="OnlineCarm poses per sweep (default 4)")
     ap.add_argument("--sr-steps", type=int, default=3, help="SR training steps (0: skip; default 3)")
     ap.add_argument("--skip-recipe", action="store_true", help="only the online measurements")
+    ap.add_argument("--no-masks", action="store_true", help="recipe views without masks (one render a view)")
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
     a = ap.parse_args()
     ct = a.ct or _ct()
@@ -181,13 +182,15 @@ def main() -> None:
 
             for m in models:
                 for w in (1, 2):
-                    r = recipe(ct, m, counts[m], a.size, tmp / f"{m}_{w}", w)
+                    r = recipe(ct, m, counts[m], a.size, tmp / f"{m}_{w}", w, masks=not a.no_masks)
                     res["recipe"].append(r)
                     print(json.dumps(r), flush=True)
                 with LocalCluster(
                     n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=40
                 ) as cluster:
-                    r = recipe(ct, m, counts[m], a.size, tmp / f"{m}_dask", 2, cluster.scheduler_address)
+                    r = recipe(
+                        ct, m, counts[m], a.size, tmp / f"{m}_dask", 2, cluster.scheduler_address, not a.no_masks
+                    )
                 res["recipe"].append(r)
                 print(json.dumps(r), flush=True)
         for m in models:

@@ -56,6 +56,11 @@ def add_parser(kinds) -> None:
     c.add_argument("--iso-jitter", type=float, default=10.0, help="isocentre jitter per axis in mm (default 10)")
     c.add_argument("--landmarks", default=None, help="JSON file: a list of [axis0, axis1, axis2] points in CT-frame mm")
     c.add_argument(
+        "--no-masks",
+        action="store_true",
+        help="write no masks or line lengths (one render a view: image, pose, landmarks, needle)",
+    )
+    c.add_argument(
         "--labels",
         nargs="+",
         default=None,
@@ -177,6 +182,7 @@ def run(args) -> int:
         image_format=args.image_format,
         physics=physics or None,
         needle=needle,
+        masks=not args.no_masks,
     )
     out = Path(args.output)
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731

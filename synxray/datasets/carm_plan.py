@@ -476,6 +476,7 @@ def plan_carm(
     image_format="png16",
     physics=None,
     needle=None,
+    masks=True,
 ) -> Plan:
     """Plan ``n_views`` C-arm views of ``cts`` from one seed (module docstring: poses and outputs).
 
@@ -542,7 +543,11 @@ def plan_carm(
         raise ValueError(f"unknown image_format {image_format!r}; choose one of {', '.join(IMAGE_FORMATS)}")
     physics = _check_physics(model, physics)
     needle = _check_needle(needle)
+    if not isinstance(masks, bool):
+        raise ValueError(f"masks must be True or False, got {masks!r}")
     label_specs = _check_labels(labels, len(cts))
+    if not masks and any(x is not None for x in label_specs):
+        raise ValueError("labels are written as masks: give labels or masks=False (--no-masks), not both")
     if any(x is not None for x in label_specs) and any(x is None for x in label_specs):
         raise ValueError("labels: give a label map for every CT, or for none (the masks would differ per CT)")
     config = {
@@ -588,6 +593,9 @@ def plan_carm(
             values = [int(v) for v in np.unique(lab) if v != 0]
             info["labels"] = {"path": label_specs[s], "sha256": sha256_bytes(lab.tobytes()), "values": values}
         sources.append(info)
+    if not masks:  # images, poses, landmarks and needle only: one render a view
+        config["materials"] = []
+        config["mask_source"] = "none (masks=False)"
     if label_specs[0] is not None:
         config["materials"] = [str(v) for v in sorted({v for x in sources for v in x["labels"]["values"]})]
         config["mask_source"] = "label volume"
@@ -730,14 +738,14 @@ def _image_projector(prepared, model, physics):
     )
 
 
-def _projectors(spec, model, physics=None, labels=None):
+def _projectors(spec, model, physics=None, labels=None, masks=True):
     """Resident projectors of one CT (cached): ``(hu, spacing, image projector, {mask name: projector})``.
 
     ``physics``: the plan's physics options (``model="physics"``); ``labels``: the source's
     ``labels`` entry of the plan (path and values), else the material projectors.  Each mask
     projector's ``length(geometry)`` is the line length in mm, float32 (H, W).
     """
-    key = ("proj", str(spec), model, json.dumps(physics, sort_keys=True), json.dumps(labels, sort_keys=True))
+    key = ("proj", str(spec), model, json.dumps(physics, sort_keys=True), json.dumps(labels, sort_keys=True), masks)
     with _CACHE_LOCK:
         got = _CACHE.get(key)
     if got is not None:
@@ -747,7 +755,9 @@ def _projectors(spec, model, physics=None, labels=None):
     hu, spacing = _load_hu(spec)
     prepared = PreparedVolume(hu, spacing=spacing)
     image = _image_projector(prepared, model, physics)
-    if labels is None:
+    if not masks:  # masks=False: no mask projector (each holds a float32 copy of the CT)
+        masks = {}
+    elif labels is None:
         masks = {m: _MaterialProjector(f, spacing) for m, f in material_volumes(hu).items()}
     else:
         from synxray.datasets.manifest import sha256_bytes
@@ -762,6 +772,23 @@ def _projectors(spec, model, physics=None, labels=None):
             _CACHE.pop(next(k for k in _CACHE if k[0] == "proj"))
         _CACHE[key] = got
     return got
+
+
+def _check_digest(hu, src) -> None:
+    """The loaded CT is the planned one (its HU digest); hashed once per loaded volume and process, not per task
+    (half a second for the chest CT's 493 MB, which cost more than a task's renders)."""
+    from synxray.datasets.manifest import sha256_bytes
+
+    key = ("digest", id(hu), src["hu_sha256"])
+    with _CACHE_LOCK:
+        if _CACHE.get(key) is hu:
+            return
+    if sha256_bytes(hu.tobytes()) != src["hu_sha256"]:
+        raise ValueError(f"CT {src['ct']} changed since the dataset was planned (its HU digest differs)")
+    with _CACHE_LOCK:
+        for k in [k for k in _CACHE if k[0] == "digest"]:
+            _CACHE.pop(k)
+        _CACHE[key] = hu  # held with the key: the id stays this volume's
 
 
 def render_transmission(proj, geometry, needle=None, seed=None) -> np.ndarray:
@@ -825,9 +852,10 @@ def run_carm_task(task: dict, ctx: dict, lock) -> list[dict]:
         needle = Needle(**task["needle"])
     seeds = task.get("noise_seeds") or [None] * len(task["views"])
     with lock:
-        hu, spacing, proj, masks = _projectors(src["ct"], task["model"], task.get("physics"), src.get("labels"))
-        if sha256_bytes(hu.tobytes()) != src["hu_sha256"]:
-            raise ValueError(f"CT {src['ct']} changed since the dataset was planned (its HU digest differs)")
+        hu, spacing, proj, masks = _projectors(
+            src["ct"], task["model"], task.get("physics"), src.get("labels"), bool(names_cfg["materials"])
+        )
+        _check_digest(hu, src)
         pts = None if task["landmarks"] is None else np.asarray(task["landmarks"], np.float64)
         sums = {}
         written = []

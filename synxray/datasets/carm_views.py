@@ -171,7 +171,10 @@ class CarmViews(Dataset):
             if "needle_chord" in f
             else []
         )
-        return g, img, m, np.stack(masks).astype(np.uint8), np.stack(lengths).astype(np.float32), lm, extra
+        hw = img.shape[-2:]
+        masks = np.stack(masks).astype(np.uint8) if masks else np.zeros((0, *hw), np.uint8)  # masks=False: M = 0
+        lengths = np.stack(lengths).astype(np.float32) if lengths else np.zeros((0, *hw), np.float32)
+        return g, img, m, masks, lengths, lm, extra
 
     def __getitem__(self, i: int) -> dict:
         r = self.records[i]

@@ -582,3 +582,24 @@ def test_labels_on_the_native_slices_of_a_resampled_ct(tmp_path):
     assert main(["dataset", "carm", *base, "--labels", str(tmp_path / "grid.npy"), "-o", str(b)]) == 0
     ta, tb = _tree(a), _tree(b)
     assert "views/000001/length_2.npy" in ta and all(ta[k] == tb[k] for k in ta if k.startswith("views/"))
+
+
+def test_no_masks_writes_the_same_images_and_no_masks(built, tmp_path):
+    # --no-masks: one render a view; image, pose and landmarks are the masked build's bytes, no mask files,
+    # and CarmViews gives (0, H, W) masks
+    from synxray.datasets import CarmViews
+
+    (tmp_path / "lm.json").write_text(json.dumps(LANDMARKS))
+    out = tmp_path / "ds"
+    assert main(["dataset", "carm", *ARGS, "--landmarks", str(tmp_path / "lm.json"), "--no-masks", "-o", str(out)]) == 0
+    full, bare = _records(built), _records(out)
+    assert [r["index"] for r in bare] == [r["index"] for r in full]
+    for a, b in zip(full, bare):
+        assert sorted(b["files"]) == ["image", "landmarks", "pose"]
+        for k in b["files"]:
+            assert (out / b["files"][k]).read_bytes() == (built / a["files"][k]).read_bytes()
+    item = CarmViews(out)[0]
+    assert item["masks"].shape == (0, 32, 32) and item["lengths"].shape == (0, 32, 32)
+    assert main(["dataset", "verify", str(out)]) == 0
+    with pytest.raises(ValueError, match="masks=False"):
+        plan_carm([CT], 2, 0, labels=["x.npy"], masks=False)
