@@ -70,6 +70,8 @@ import math
 import numba as nb
 import numpy as np
 
+from synxray.kernels.ray_numba import _plane  # where a ray leaves a grid cell (the trilinear walk's rule)
+
 __all__ = ["integrate_poses", "default_threads"]
 
 #: Edge of the square pixel tiles (one tile per task of the dynamic schedule) where the ray runs along the
@@ -219,16 +221,6 @@ def _axes(shape, strides, a):
 
 
 @nb.njit(inline="always", nogil=True, cache=True)
-def _cell_exit(u, d, i, gb):
-    # parameter where the ray leaves cell i of one axis (from the index: no accumulated rounding)
-    if d > 0.0:
-        return ((i + 1) * gb - u) / d
-    if d < 0.0:
-        return (i * gb - u) / d
-    return np.inf
-
-
-@nb.njit(inline="always", nogil=True, cache=True)
 def _occupied(u0, u1, u2, d0, d1, d2, m0, m1, grid, gb):
     """The part ``[e0, e1]`` of ``[m0, m1]`` from the entry of the first cell of the max-mu grid whose value is
     > 0 to the exit of the last one (``e1 <= e0``: none).  A sample outside it lies in a zero cell and reads
@@ -240,7 +232,7 @@ def _occupied(u0, u1, u2, d0, d1, d2, m0, m1, grid, gb):
     j = min(max(int(math.floor((u1 + tm * d1) / fgb)), 0), g1 - 1)
     k = min(max(int(math.floor((u2 + tm * d2) / fgb)), 0), g2 - 1)
     si, sj, sk = (1 if d0 > 0 else -1), (1 if d1 > 0 else -1), (1 if d2 > 0 else -1)
-    ti, tj, tk = _cell_exit(u0, d0, i, fgb), _cell_exit(u1, d1, j, fgb), _cell_exit(u2, d2, k, fgb)
+    ti, tj, tk = _plane(u0, d0, i, fgb), _plane(u1, d1, j, fgb), _plane(u2, d2, k, fgb)
     e0, e1 = m1, m0
     t = m0
     for _ in range(g0 + g1 + g2 + 3):
@@ -256,17 +248,17 @@ def _occupied(u0, u1, u2, d0, d1, d2, m0, m1, grid, gb):
             i += si
             if i < 0 or i >= g0:
                 break
-            ti = _cell_exit(u0, d0, i, fgb)
+            ti = _plane(u0, d0, i, fgb)
         elif tj <= tk:
             j += sj
             if j < 0 or j >= g1:
                 break
-            tj = _cell_exit(u1, d1, j, fgb)
+            tj = _plane(u1, d1, j, fgb)
         else:
             k += sk
             if k < 0 or k >= g2:
                 break
-            tk = _cell_exit(u2, d2, k, fgb)
+            tk = _plane(u2, d2, k, fgb)
     return e0, e1
 
 
@@ -474,6 +466,17 @@ def check_arguments(spacing, poses, detector_shape, box):
     return sp, poses, (H, W), lo, hi
 
 
+def _grid_argument(grid, block, shape):
+    """``(grid, block)`` for the kernels: the checked max-mu grid, or a 1-cell dummy and 0 (no grid)."""
+    if grid is None or int(block) <= 0:
+        return np.zeros((1, 1, 1), np.float32), 0
+    grid, gb = np.ascontiguousarray(grid, dtype=np.float32), int(block)
+    want = tuple(-(-int(s) // gb) for s in shape)
+    if grid.shape != want:
+        raise ValueError(f"grid must be ceil(mu.shape / block) = {want}, got {grid.shape}")
+    return grid, gb
+
+
 def integrate_poses(
     mu, spacing, poses, detector_shape, box, out, threads=None, order="tiles", tile=None, grid=None, block=0
 ) -> None:
@@ -543,13 +546,7 @@ def integrate_poses(
         return
     shape = np.array(mu.shape, dtype=np.int64)
     strides = np.array([mu.shape[1] * mu.shape[2], mu.shape[2], 1], dtype=np.int64)
-    if grid is None or int(block) <= 0:
-        grid, gb = np.zeros((1, 1, 1), np.float32), 0
-    else:
-        grid, gb = np.ascontiguousarray(grid, dtype=np.float32), int(block)
-        want = tuple(-(-int(s) // gb) for s in mu.shape)
-        if grid.shape != want:
-            raise ValueError(f"grid must be ceil(mu.shape / block) = {want}, got {grid.shape}")
+    grid, gb = _grid_argument(grid, block, mu.shape)
     before = nb.get_num_threads()
     nb.set_num_threads(n)  # thread-local in Numba: other Python threads keep theirs
     try:

@@ -636,6 +636,33 @@ def _run_balanced(parts, run, workers):
     run_parts(worker, [(w, w + 1) for w in range(max(1, min(workers, len(parts))))])
 
 
+def _check_arrays(mu, spacing, poses, detector_shape, box, out, device):
+    """The validated arguments of :func:`integrate_poses`: ``(device, spacing, (H, W), lo, hi, poses (V, 6), V)``."""
+    device = wp.get_device(mu.device if device is None else device)
+    if not isinstance(mu, wp.array) or mu.dtype != wp.float32 or mu.ndim != 3 or mu.size == 0:
+        raise ValueError(
+            f"mu must be a non-empty float32 Warp array (n, h, w), got {type(mu).__name__} "
+            f"{getattr(mu, 'dtype', '')} {getattr(mu, 'shape', '')}"
+        )
+    if not mu.is_contiguous or mu.size >= 2**31:
+        raise ValueError(f"mu must be a contiguous Warp array of fewer than 2**31 voxels, got shape {mu.shape}")
+    sp, _, (H, W), lo, hi = check_arguments(spacing, None, detector_shape, box)
+    if not isinstance(poses, wp.array) or poses.dtype != wp.vec3d or poses.size % 6 or poses.ndim > 2:
+        raise ValueError("poses must be a Warp array of vec3d, (V, 6) or (V * 6,): wp.array(table, dtype=wp.vec3d)")
+    V = poses.size // 6
+    if poses.ndim == 1:
+        poses = poses.reshape((V, 6))
+    if not isinstance(out, wp.array) or out.dtype != wp.float32 or out.shape != (V * H * W,):
+        raise ValueError(
+            f"out must be a float32 Warp array ({V * H * W},), got {getattr(out, 'dtype', type(out).__name__)} "
+            f"{getattr(out, 'shape', '')}"
+        )
+    for name, a in (("mu", mu), ("poses", poses), ("out", out)):
+        if wp.get_device(a.device) != device:
+            raise ValueError(f"{name} is on {a.device}, the launch is on {device}; make every array on one device")
+    return device, sp, (H, W), lo, hi, poses, V
+
+
 def integrate_poses(
     mu, spacing, poses, detector_shape, box, out, threads=None, device=None, order=None, tile=None, grid=None, block=0
 ) -> None:
@@ -684,28 +711,7 @@ def integrate_poses(
     ValueError
         For arrays of the wrong type, shape, device or layout, or an unknown order.
     """
-    device = wp.get_device(mu.device if device is None else device)
-    if not isinstance(mu, wp.array) or mu.dtype != wp.float32 or mu.ndim != 3 or mu.size == 0:
-        raise ValueError(
-            f"mu must be a non-empty float32 Warp array (n, h, w), got {type(mu).__name__} "
-            f"{getattr(mu, 'dtype', '')} {getattr(mu, 'shape', '')}"
-        )
-    if not mu.is_contiguous or mu.size >= 2**31:
-        raise ValueError(f"mu must be a contiguous Warp array of fewer than 2**31 voxels, got shape {mu.shape}")
-    sp, _, (H, W), lo, hi = check_arguments(spacing, None, detector_shape, box)
-    if not isinstance(poses, wp.array) or poses.dtype != wp.vec3d or poses.size % 6 or poses.ndim > 2:
-        raise ValueError("poses must be a Warp array of vec3d, (V, 6) or (V * 6,): wp.array(table, dtype=wp.vec3d)")
-    V = poses.size // 6
-    if poses.ndim == 1:
-        poses = poses.reshape((V, 6))
-    if not isinstance(out, wp.array) or out.dtype != wp.float32 or out.shape != (V * H * W,):
-        raise ValueError(
-            f"out must be a float32 Warp array ({V * H * W},), got {getattr(out, 'dtype', type(out).__name__)} "
-            f"{getattr(out, 'shape', '')}"
-        )
-    for name, a in (("mu", mu), ("poses", poses), ("out", out)):
-        if wp.get_device(a.device) != device:
-            raise ValueError(f"{name} is on {a.device}, the launch is on {device}; make every array on one device")
+    device, sp, (H, W), lo, hi, poses, V = _check_arrays(mu, spacing, poses, detector_shape, box, out, device)
     if order is None:
         order = "tiles" if device.is_cpu else "rays"
     if order not in ORDERS:
